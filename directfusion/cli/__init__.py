@@ -1,0 +1,1 @@
+"""The ``directfusion`` command line: one module per command, registered in :mod:`directfusion.cli.app`."""

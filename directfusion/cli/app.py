@@ -1,0 +1,92 @@
+"""``directfusion`` entry point: the command table and the one error handler.
+
+Domain errors (:class:`~directfusion.errors.DirectFusionError`) become ``error: <message>`` on stderr
+and exit code 1; usage errors exit with 2; anything unexpected is reported in one line as an
+internal error (exit 3). ``--debug`` shows the traceback instead.
+"""
+
+from __future__ import annotations
+
+import sys
+import traceback
+
+import click
+import typer
+from rich.markup import escape
+
+from directfusion import __version__
+from directfusion.cli import common
+from directfusion.errors import DirectFusionError
+
+app = typer.Typer(
+    name="directfusion",
+    help="RealSense / RGB-D captures to calibrated rigs, aligned frames and dense surfel maps, on a CPU.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+    context_settings={"help_option_names": ["-h", "--help"]},
+)
+
+_state = {"debug": False}
+
+
+def _version(value: bool) -> None:
+    if value:
+        common.out.print(f"directfusion {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    verbose: int = typer.Option(0, "--verbose", "-v", count=True, help="More log output (-vv for debug)."),
+    debug: bool = typer.Option(False, "--debug", help="Show tracebacks for errors."),
+    version: bool = typer.Option(False, "--version", callback=_version, is_eager=True, help="Print the version."),
+) -> None:
+    _state["debug"] = debug
+    common.setup_logging(2 if debug and verbose < 2 else verbose)
+
+
+def _register() -> None:
+    from directfusion.cli import info
+
+    app.command("info", help="Show what a capture, recording or rig holds.")(info.command)
+
+
+_register()
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = list(sys.argv[1:] if argv is None else argv)
+    _state["debug"] = "--debug" in args
+    try:
+        rv = app(args=args, prog_name="directfusion", standalone_mode=False)
+        return int(rv) if isinstance(rv, int) else 0
+    except click.exceptions.Exit as e:
+        return e.exit_code
+    except click.exceptions.Abort:
+        common.err.print("aborted", highlight=False)
+        return 130
+    except click.ClickException as e:
+        e.show(file=sys.stderr)
+        return e.exit_code
+    except KeyboardInterrupt:
+        common.err.print("interrupted", highlight=False)
+        return 130
+    except DirectFusionError as e:
+        if _state["debug"]:
+            traceback.print_exc()
+        common.err.print(f"[bold red]error:[/] {escape(str(e))}", highlight=False, soft_wrap=True)
+        return 1
+    except Exception as e:  # noqa: BLE001 - the one place that turns surprises into a clean message
+        if _state["debug"]:
+            traceback.print_exc()
+        msg = " ".join(f"{type(e).__name__}: {e}".split())
+        common.err.print(
+            f"[bold red]error:[/] internal error ({escape(msg)}); rerun with --debug for the traceback and please report it",
+            highlight=False, soft_wrap=True,
+        )
+        return 3
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,134 @@
+"""What every command shares: consoles, progress bars, summary tables, option types.
+
+Output policy: results and summary tables go to stdout; progress bars, warnings and errors go to
+stderr, so that ``directfusion info --json ... > out.json`` stays clean.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import sys
+from contextlib import contextmanager
+from typing import Any, Iterable, Iterator, Sequence, TypeVar
+
+from rich.console import Console
+from rich.logging import RichHandler
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    TaskProgressColumn,
+    TextColumn,
+    TimeElapsedColumn,
+    TimeRemainingColumn,
+)
+from rich.table import Table
+
+T = TypeVar("T")
+
+def _console(stderr: bool) -> Console:
+    c = Console(stderr=stderr, soft_wrap=True)
+    if not c.is_terminal:  # files and pipes: wide enough for the summary tables
+        c = Console(stderr=stderr, soft_wrap=True, width=max(140, int(os.environ.get("COLUMNS", "0") or 0)))
+    return c
+
+
+out = _console(False)
+err = _console(True)
+
+
+def setup_logging(verbose: int) -> None:
+    level = logging.WARNING if verbose <= 0 else logging.INFO if verbose == 1 else logging.DEBUG
+    root = logging.getLogger("directfusion")
+    root.handlers[:] = [RichHandler(console=err, show_time=False, show_path=verbose > 1, markup=False)]
+    root.setLevel(level)
+    root.propagate = False
+
+
+def progress_enabled() -> bool:
+    return os.environ.get("DIRECTFUSION_NO_PROGRESS", "") in ("", "0")
+
+
+@contextmanager
+def progress_bar(description: str, total: int | None, extra: str = "") -> Iterator["ProgressHandle"]:
+    """A rich progress bar on stderr; ``handle.advance(n, **fields)`` updates it.
+
+    ``extra`` is a format string over fields given to ``advance`` (e.g. ``"{fps:.1f} fps {state}"``).
+    """
+    columns = [
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TaskProgressColumn(),
+        TimeElapsedColumn(),
+        TimeRemainingColumn(),
+    ]
+    if extra:
+        columns.append(TextColumn("{task.fields[extra]}"))
+    prog = Progress(*columns, console=err, transient=False, disable=not progress_enabled() or not err.is_terminal)
+    with prog:
+        task = prog.add_task(description, total=total, extra="")
+        yield ProgressHandle(prog, task, extra)
+
+
+class ProgressHandle:
+    def __init__(self, prog: Progress, task: int, extra: str):
+        self._prog, self._task, self._extra = prog, task, extra
+
+    def advance(self, n: int = 1, **fields: Any) -> None:
+        kw = {}
+        if self._extra and fields:
+            try:
+                kw["extra"] = self._extra.format(**fields)
+            except (KeyError, ValueError):
+                pass
+        self._prog.update(self._task, advance=n, **kw)
+
+
+def track(iterable: Iterable[T], description: str, total: int | None = None) -> Iterator[T]:
+    """Iterate with a progress bar."""
+    if total is None and hasattr(iterable, "__len__"):
+        total = len(iterable)  # type: ignore[arg-type]
+    with progress_bar(description, total) as bar:
+        for item in iterable:
+            yield item
+            bar.advance()
+
+
+def summary_table(title: str, rows: Sequence[tuple[Any, ...]], columns: Sequence[str] = ("", "value")) -> Table:
+    table = Table(title=title, title_justify="left", show_header=any(columns))
+    for i, c in enumerate(columns):
+        table.add_column(c, justify="left" if i == 0 else "right")
+    for r in rows:
+        table.add_row(*[_fmt(v) for v in r])
+    return table
+
+
+def print_summary(title: str, rows: Sequence[tuple[Any, ...]], columns: Sequence[str] = ("", "value")) -> None:
+    out.print(summary_table(title, rows, columns))
+
+
+def _fmt(v: Any) -> str:
+    if isinstance(v, float):
+        if v == 0:
+            return "0"
+        a = abs(v)
+        if 1e5 <= a < 1e12:  # timestamps and large counts: keep the digits
+            return f"{v:.6f}".rstrip("0").rstrip(".")
+        if a >= 1e12:
+            return f"{v:.4e}"
+        if a < 1e-3:
+            return f"{v:.4g}"
+        if a >= 100:
+            return f"{v:.1f}"
+        return f"{v:.4g}"
+    return str(v)
+
+
+def warn(message: str) -> None:
+    err.print(f"[yellow]warning:[/] {message}", highlight=False)
+
+
+def stdout_is_tty() -> bool:
+    return sys.stdout.isatty()

@@ -1,0 +1,116 @@
+"""``directfusion info PATH [--rig R] [--json]``: what a capture, recording or rig holds."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, Optional
+
+import numpy as np
+import typer
+
+from directfusion.cli import common
+from directfusion.errors import DirectFusionError
+from directfusion.io import open_capture
+from directfusion.rig import PRESETS, Rig, load_rig
+
+
+def rig_summary(rig: Rig) -> dict[str, Any]:
+    cams = {}
+    for name, cam in rig.cameras.items():
+        k = cam.intrinsics
+        d: dict[str, Any] = {
+            "size": f"{k.width}x{k.height}",
+            "fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy,
+            "distortion": k.distortion.model,
+            "coeffs": list(k.distortion.coeffs),
+        }
+        if name != rig.reference:
+            T = rig.T_ref_cam[name]
+            from directfusion.geometry import rotation_angle_deg
+
+            d[f"T_{rig.reference}_{name}"] = {
+                "translation_m": T[:3, 3].tolist(),
+                "rotation_deg": float(rotation_angle_deg(T[:3, :3])),
+            }
+        if cam.calibration:
+            d["calibration"] = dict(cam.calibration)
+        cams[name] = d
+    return {
+        "name": rig.name,
+        "reference": rig.reference,
+        "depth_camera": rig.depth_camera,
+        "color_camera": rig.color_camera,
+        "depth_scale_m_per_unit": rig.depth_scale,
+        "depth_units_per_m": 1.0 / rig.depth_scale,
+        "registered": rig.registered,
+        "cameras": cams,
+    }
+
+
+def _is_rig_spec(path: str) -> bool:
+    p = Path(path)
+    if path in PRESETS:
+        return True
+    if p.is_file() and p.suffix in (".yaml", ".yml") and p.name != "capture.yaml":
+        return True
+    return False
+
+
+def command(
+    path: str = typer.Argument(..., help="Capture folder, TUM folder, RealSense .bag/.db3, rig file or preset name."),
+    rig: Optional[str] = typer.Option(None, "--rig", "-r", help="Rig file or preset (tum-fr1|tum-fr2|tum-fr3|d415-paper) to read the capture with."),
+    as_json: bool = typer.Option(False, "--json", help="Print JSON instead of tables."),
+) -> None:
+    if _is_rig_spec(path):
+        info: dict[str, Any] = {"rig": rig_summary(load_rig(path))}
+    else:
+        with open_capture(path, rig=rig) as cap:
+            desc = cap.describe()
+            ts = cap.timestamps()
+            if len(ts):
+                desc["first_timestamp"] = float(ts[0])
+                desc["last_timestamp"] = float(ts[-1])
+                desc["duration_s"] = float(ts[-1] - ts[0])
+                if len(ts) > 1:
+                    desc["fps"] = float((len(ts) - 1) / max(ts[-1] - ts[0], 1e-9))
+            info = {"capture": desc, "rig": rig_summary(cap.rig)}
+    if as_json:
+        common.out.print_json(json.dumps(info, default=_json_default))
+        return
+    if "capture" in info:
+        c = info["capture"]
+        common.print_summary(f"capture: {c['path']}", [(k, v) for k, v in c.items() if k != "path"])
+    r = info["rig"]
+    common.print_summary(
+        f"rig: {r['name'] or '(unnamed)'}",
+        [
+            ("reference", r["reference"]),
+            ("depth camera", r["depth_camera"]),
+            ("colour camera", r["color_camera"]),
+            ("depth scale", f"{r['depth_scale_m_per_unit']:.6g} m/unit ({r['depth_units_per_m']:.6g} units/m)"),
+        ],
+    )
+    rows = []
+    for name, c in r["cameras"].items():
+        ext = next((v for k, v in c.items() if k.startswith("T_")), None)
+        rows.append((
+            name, c["size"], f"{c['fx']:.3f}", f"{c['fy']:.3f}", f"{c['cx']:.3f}", f"{c['cy']:.3f}",
+            c["distortion"] + ("" if not c["coeffs"] else " [" + ", ".join(f"{v:.4g}" for v in c["coeffs"]) + "]"),
+            "-" if ext is None else "t=(" + ", ".join(f"{v * 1000:.2f}" for v in ext["translation_m"]) + ") mm, "
+            + f"{ext['rotation_deg']:.3f}°",
+        ))
+    common.print_summary("cameras", rows, ("camera", "size", "fx", "fy", "cx", "cy", "distortion", f"pose in {r['reference']}"))
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, (np.generic,)):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+__all__ = ["command", "rig_summary", "DirectFusionError"]

@@ -1,0 +1,107 @@
+"""Typed configurations: dataclasses that read from and write to plain dicts / YAML.
+
+Every command builds its components from one config dataclass and writes it, as it ran, to
+``config.yaml`` beside its outputs (kiss-icp style), so that a run can be reproduced from its
+output folder alone.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime as _dt
+import platform
+import sys
+from pathlib import Path
+from typing import Any, Mapping, TypeVar
+
+import yaml
+
+from directfusion.errors import DirectFusionError
+from directfusion.io.atomic import atomic_write_text
+
+__all__ = ["ConfigError", "to_plain", "from_mapping", "write_config", "read_config"]
+
+T = TypeVar("T")
+
+
+class ConfigError(DirectFusionError):
+    """A configuration value is unknown or of the wrong type."""
+
+
+def to_plain(obj: Any) -> Any:
+    """Dataclasses, paths, tuples and numpy scalars to YAML-friendly Python values."""
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {f.name: to_plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, Path):
+        return str(obj)
+    if isinstance(obj, Mapping):
+        return {str(k): to_plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [to_plain(v) for v in obj]
+    if hasattr(obj, "item") and callable(obj.item) and getattr(obj, "shape", None) == ():
+        return obj.item()
+    return obj
+
+
+def from_mapping(cls: type[T], data: Mapping[str, Any] | None, where: str = "config") -> T:
+    """Build dataclass ``cls`` from ``data``; nested dataclass fields recurse; unknown keys are errors."""
+    data = dict(data or {})
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = set(data) - set(fields)
+    if unknown:
+        raise ConfigError(f"{where}: unknown option(s) {', '.join(sorted(unknown))}; known: {', '.join(fields)}")
+    kwargs = {}
+    for name, value in data.items():
+        f = fields[name]
+        ftype = f.type if not isinstance(f.type, str) else None
+        default = f.default if f.default is not dataclasses.MISSING else (
+            f.default_factory() if f.default_factory is not dataclasses.MISSING else None)
+        if dataclasses.is_dataclass(default) and isinstance(value, Mapping):
+            kwargs[name] = from_mapping(type(default), value, f"{where}.{name}")
+        elif ftype is not None and dataclasses.is_dataclass(ftype) and isinstance(value, Mapping):
+            kwargs[name] = from_mapping(ftype, value, f"{where}.{name}")
+        else:
+            if default is not None and not isinstance(default, (list, tuple, dict)) and value is not None:
+                want = type(default)
+                if want is float and isinstance(value, int) and not isinstance(value, bool):
+                    value = float(value)
+                elif want is bool and not isinstance(value, bool):
+                    raise ConfigError(f"{where}.{name}: expected true/false, got {value!r}")
+                elif want in (int, float) and (isinstance(value, bool) or not isinstance(value, (int, float))):
+                    raise ConfigError(f"{where}.{name}: expected a number, got {value!r}")
+                elif want is str and not isinstance(value, str):
+                    raise ConfigError(f"{where}.{name}: expected text, got {value!r}")
+            kwargs[name] = tuple(value) if isinstance(default, tuple) and isinstance(value, list) else value
+    try:
+        return cls(**kwargs)
+    except (TypeError, ValueError) as e:
+        raise ConfigError(f"{where}: {e}") from None
+
+
+def write_config(out_dir: str | Path, command: str, config: Any, arguments: Mapping[str, Any] | None = None) -> Path:
+    """Write ``config.yaml``: the command, its arguments, the typed config and the environment."""
+    from directfusion import __version__
+
+    doc = {
+        "directfusion": __version__,
+        "command": command,
+        "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "python": sys.version.split()[0],
+        "platform": platform.platform(),
+        "arguments": to_plain(dict(arguments or {})),
+        "config": to_plain(config),
+    }
+    path = Path(out_dir) / "config.yaml"
+    atomic_write_text(path, yaml.safe_dump(doc, sort_keys=False))
+    return path
+
+
+def read_config(path: str | Path) -> dict[str, Any]:
+    p = Path(path)
+    try:
+        doc = yaml.safe_load(p.read_text(encoding="utf-8"))
+    except (OSError, yaml.YAMLError, UnicodeDecodeError) as e:
+        raise ConfigError(f"cannot read config: {e}".splitlines()[0], p) from None
+    if not isinstance(doc, dict):
+        raise ConfigError("expected a YAML mapping", p)
+    return doc

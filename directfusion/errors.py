@@ -1,0 +1,56 @@
+"""Domain exceptions.
+
+Every error a user can cause by what they feed a command is a :class:`DirectFusionError`. Its
+message is one line that names the file (or field) and the problem, and where possible says what
+to do about it. The CLI prints it as ``error: <message>`` and exits with code 1.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+class DirectFusionError(Exception):
+    """Base class of all errors caused by input, configuration or environment."""
+
+    def __init__(self, message: str, path: str | Path | None = None):
+        self.path = Path(path) if path is not None else None
+        self.problem = message
+        text = f"{path}: {message}" if path is not None else message
+        super().__init__(" ".join(text.split()))  # always one line
+
+
+class InputError(DirectFusionError):
+    """A file or folder is missing, unreadable, truncated or of the wrong kind."""
+
+
+class ImageError(InputError):
+    """An image is unreadable, truncated, or of the wrong size, dtype or channel count."""
+
+
+class RigError(DirectFusionError):
+    """A rig file or preset is malformed, inconsistent or unknown."""
+
+
+class CaptureError(InputError):
+    """A capture (TUM folder, capture folder, RealSense recording) is malformed or incomplete."""
+
+
+class TrajectoryError(InputError):
+    """A trajectory file is malformed (bad numbers, non-monotonic timestamps, bad quaternions)."""
+
+
+class CalibrationError(DirectFusionError):
+    """Calibration cannot be done with the data given (no boards, too few views, ...)."""
+
+
+class TrackingError(DirectFusionError):
+    """Tracking cannot start or continue (e.g. no frame with valid depth)."""
+
+
+class OutputError(DirectFusionError):
+    """An output path is unusable: inside the input, a file where a folder is needed, not writable."""
+
+
+class DependencyError(DirectFusionError):
+    """An optional dependency or external tool needed for the requested feature is missing."""

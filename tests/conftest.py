@@ -1,0 +1,52 @@
+"""Shared test fixtures: the real-data path setting and an in-process CLI runner.
+
+Real data lives in ``DIRECTFUSION_DATA`` (default ``../shared/data`` beside the project root).
+Tests that need it use :func:`data_path`; they skip with a reason when it is absent, and fail
+instead when ``DIRECTFUSION_REQUIRE_DATA=1`` (CI sets it, because CI has the data).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = Path(os.environ.get("DIRECTFUSION_DATA", ROOT.parent / "shared" / "data")).expanduser()
+REQUIRE_DATA = os.environ.get("DIRECTFUSION_REQUIRE_DATA", "") == "1"
+
+os.environ.setdefault("DIRECTFUSION_NO_PROGRESS", "1")
+
+
+def data_path(*parts: str) -> Path:
+    """Path of a real-data item; skips (or fails under DIRECTFUSION_REQUIRE_DATA=1) when absent."""
+    p = DATA.joinpath(*parts)
+    if not p.exists():
+        msg = f"real data {p} not found (set DIRECTFUSION_DATA to the shared data folder)"
+        if REQUIRE_DATA:
+            pytest.fail(msg + "; DIRECTFUSION_REQUIRE_DATA=1 makes this a failure")
+        pytest.skip(msg)
+    return p
+
+
+@dataclass
+class CliResult:
+    code: int
+    stdout: str
+    stderr: str
+
+
+@pytest.fixture
+def cli(capsys):
+    """Run ``directfusion ARGS`` in-process; returns :class:`CliResult`."""
+    from directfusion.cli.app import main
+
+    def run(*args: str) -> CliResult:
+        capsys.readouterr()
+        code = main([str(a) for a in args])
+        o = capsys.readouterr()
+        return CliResult(code, o.out, o.err)
+
+    return run
