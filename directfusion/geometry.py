@@ -194,13 +194,20 @@ def nearest_rotation(M: np.ndarray) -> np.ndarray:
     return (U * D[..., None, :]) @ Vt
 
 
+#: rotation blocks this close (Frobenius) to a rotation are kept bit for bit: float32 factory
+#: calibrations (librealsense: 1e-7 to 1e-6 away) must reach rs.align-exact code unchanged.
+KEEP_EXACT_TOL = 1e-5
+
+
 def as_rigid(T, what: str = "pose", tol: float = 1e-2) -> np.ndarray:
-    """Validate a ``(4, 4)`` rigid transform and return it re-orthonormalised as float64.
+    """Validate a ``(4, 4)`` rigid transform and return it as float64, re-orthonormalised if needed.
 
     Raises :class:`NonRigidError` naming ``what`` when the shape is wrong, a value is not finite,
     the last row is not ``[0, 0, 0, 1]``, or the rotation block is farther than ``tol`` (Frobenius)
-    from a rotation. Printed rotations pass (the seed paper's RGB|left matrix is 3.4e-3 away); a
-    scaled, sheared or reflected matrix fails.
+    from a rotation. Printed rotations pass and are replaced by the nearest rotation (the seed
+    paper's RGB|left matrix is 3.4e-3 away); a scaled, sheared or reflected matrix fails. A rotation
+    block within :data:`KEEP_EXACT_TOL` of a rotation (machine or float32 precision) is returned
+    unchanged, so that exact values such as librealsense's factory extrinsics survive.
     """
     try:
         T = np.asarray(T, dtype=np.float64)
@@ -220,6 +227,8 @@ def as_rigid(T, what: str = "pose", tol: float = 1e-2) -> np.ndarray:
         raise NonRigidError(
             f"{what}: rotation block is not a rotation (distance {err:.3g} from the nearest one)"
         )
+    if err <= KEEP_EXACT_TOL:
+        return make_T(T[:3, :3], T[:3, 3])
     return make_T(R, T[:3, 3])
 
 
