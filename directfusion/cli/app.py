@@ -29,6 +29,16 @@ app = typer.Typer(
 
 _state = {"debug": False}
 
+# typer >= 0.2x raises the exceptions of its own vendored copy of click; catch both kinds.
+_EXIT = (click.exceptions.Exit, typer.Exit)
+_ABORT = (click.exceptions.Abort, typer.Abort)
+try:
+    from typer._click import exceptions as _typer_click
+except ImportError:  # pragma: no cover - typer that uses the click package itself
+    _USAGE: tuple[type[BaseException], ...] = (click.ClickException,)
+else:
+    _USAGE = (click.ClickException, _typer_click.ClickException)
+
 
 def _version(value: bool) -> None:
     if value:
@@ -47,9 +57,10 @@ def _root(
 
 
 def _register() -> None:
-    from directfusion.cli import info
+    from directfusion.cli import evaluate, info
 
     app.command("info", help="Show what a capture, recording or rig holds.")(info.command)
+    app.command("evaluate", help="ATE and RPE of an estimated trajectory against a ground truth (as evo).")(evaluate.command)
 
 
 _register()
@@ -61,12 +72,12 @@ def main(argv: list[str] | None = None) -> int:
     try:
         rv = app(args=args, prog_name="directfusion", standalone_mode=False)
         return int(rv) if isinstance(rv, int) else 0
-    except click.exceptions.Exit as e:
+    except _EXIT as e:
         return e.exit_code
-    except click.exceptions.Abort:
+    except _ABORT:
         common.err.print("aborted", highlight=False)
         return 130
-    except click.ClickException as e:
+    except _USAGE as e:
         e.show(file=sys.stderr)
         return e.exit_code
     except KeyboardInterrupt:
