@@ -71,6 +71,10 @@ def from_mapping(cls: type[T], data: Mapping[str, Any] | None, where: str = "con
                     raise ConfigError(f"{where}.{name}: expected a number, got {value!r}")
                 elif want is str and not isinstance(value, str):
                     raise ConfigError(f"{where}.{name}: expected text, got {value!r}")
+                elif isinstance(default, Path):
+                    if not isinstance(value, (str, Path)):
+                        raise ConfigError(f"{where}.{name}: expected a path, got {value!r}")
+                    value = Path(value)  # config.yaml stores paths as text
             kwargs[name] = tuple(value) if isinstance(default, tuple) and isinstance(value, list) else value
     try:
         return cls(**kwargs)

@@ -52,15 +52,28 @@ def _is_rig_spec(path: str) -> bool:
     p = Path(path)
     if path in PRESETS:
         return True
+    if not p.exists() and "/" not in path and not p.suffix:
+        return True  # a bare name: a preset, or load_rig says which presets exist
     if p.is_file() and p.suffix in (".yaml", ".yml") and p.name != "capture.yaml":
         return True
     return False
+
+
+def frame_summary(frame) -> dict[str, Any]:
+    """Depth statistics of one decoded frame (what ``info`` shows of the first frame)."""
+    d = frame.depth_m()
+    valid = d > 0
+    return {
+        "valid_depth_fraction": float(valid.mean()),
+        "median_depth_m": float(np.median(d[valid])) if valid.any() else 0.0,
+    }
 
 
 def command(
     path: str = typer.Argument(..., help="Capture folder, TUM folder, RealSense .bag/.db3, rig file or preset name."),
     rig: Optional[str] = typer.Option(None, "--rig", "-r", help="Rig file or preset (tum-fr1|tum-fr2|tum-fr3|d415-paper) to read the capture with."),
     as_json: bool = typer.Option(False, "--json", help="Print JSON instead of tables."),
+    check: bool = typer.Option(False, "--check", help="Decode every frame (not only the first) to check the whole capture."),
 ) -> None:
     if _is_rig_spec(path):
         info: dict[str, Any] = {"rig": rig_summary(load_rig(path))}
@@ -74,6 +87,22 @@ def command(
                 desc["duration_s"] = float(ts[-1] - ts[0])
                 if len(ts) > 1:
                     desc["fps"] = float((len(ts) - 1) / max(ts[-1] - ts[0], 1e-9))
+            # decoding frames validates their files (sizes, bit depths) against the rig
+            if check:
+                n = 0
+                for frame in common.track(cap, "checking frames", total=len(cap)):
+                    if n == 0:
+                        desc.update({f"first_frame_{k}": v for k, v in frame_summary(frame).items()})
+                    n += 1
+                desc["frames_checked"] = n
+            else:
+                if cap.random_access:
+                    first = cap.frame(0)
+                else:
+                    frames = iter(cap)
+                    first = next(frames)
+                    getattr(frames, "close", lambda: None)()  # stop the playback now
+                desc.update({f"first_frame_{k}": v for k, v in frame_summary(first).items()})
             info = {"capture": desc, "rig": rig_summary(cap.rig)}
     if as_json:
         common.out.print_json(json.dumps(info, default=_json_default))

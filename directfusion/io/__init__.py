@@ -41,10 +41,12 @@ def open_capture(path: str | Path, rig: str | Path | Rig | None = None) -> Captu
         return CaptureFolder(p, rig=rig_obj)
     if is_tum_folder(p):
         return TumCapture(p, rig=rig_obj)
+    # a directfusion output without capture.yaml (frames.txt, or the config.yaml every command
+    # writes first) is an interrupted run, not an image folder, though it has color/ and depth/
+    if (p / "frames.txt").is_file() or (is_image_folder(p) and (p / "config.yaml").is_file()):
+        raise CaptureError("incomplete capture folder: capture.yaml is missing (interrupted run? rerun it)", p)
     if is_image_folder(p):
         return ImageFolderCapture(p, rig=rig_obj)
-    if (p / "frames.txt").is_file():
-        raise CaptureError("incomplete capture folder: capture.yaml is missing (interrupted run? rerun it)", p)
     if not any(p.iterdir()):
         raise CaptureError("folder is empty", p)
     raise CaptureError(

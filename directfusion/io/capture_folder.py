@@ -99,17 +99,26 @@ class CaptureFolder(Capture):
             raise CaptureError("expected a YAML mapping", meta_path)
         if meta.get("schema") != CAPTURE_SCHEMA:
             raise CaptureError(f"schema: expected {CAPTURE_SCHEMA!r}, got {meta.get('schema')!r}", meta_path)
-        self.metadata: dict[str, Any] = dict(meta.get("metadata") or {})
+        extra = meta.get("metadata") or {}
+        if not isinstance(extra, dict):
+            raise CaptureError(f"metadata: expected a mapping, got {extra!r}", meta_path)
+        names = {}
+        for key, default in (("rig", "rig.yaml"), ("index", "frames.txt")):
+            v = meta.get(key, default)
+            if not isinstance(v, str) or not v or Path(v).is_absolute() or ".." in Path(v).parts:
+                raise CaptureError(f"{key}: expected a file name inside the folder, got {v!r}", meta_path)
+            names[key] = v
+        self.metadata: dict[str, Any] = dict(extra)
         self.metadata["name"] = meta.get("name", self.path.name)
         if "source" in meta:
             self.metadata["source"] = meta["source"]
-        rig_file = self.path / str(meta.get("rig", "rig.yaml"))
+        rig_file = self.path / names["rig"]
         if rig is None:
             if not rig_file.is_file():
                 raise CaptureError(f"rig file {rig_file.name} is missing", self.path)
             rig = Rig.load(rig_file)
         self.rig = rig
-        index_file = self.path / str(meta.get("index", "frames.txt"))
+        index_file = self.path / names["index"]
         try:
             text = index_file.read_text(encoding="utf-8")
         except FileNotFoundError:

@@ -14,7 +14,7 @@ decodes one frame at a time and pairs colour with depth frames:
 * **Pairing.** A frame is a colour frame and a depth frame. Every colour frame is paired with the
   depth frame nearest in time, each depth frame used at most once, pairs taken greedily by
   increasing time difference (TUM's ``associate.py``, as :func:`directfusion.io.tum.associate`),
-  at most ``max_diff`` seconds apart: by default one frame period of the slower stream (librealsense's
+  less than ``max_diff`` seconds apart: by default one frame period of the slower stream (librealsense's
   syncer matches within half a period; a full period also pairs streams that are not hardware
   synchronised). Colour frames without a partner are skipped (counted in ``metadata``). Frames are
   keyed by the colour timestamp, so timestamps strictly increase and nothing is duplicated.
@@ -167,7 +167,7 @@ class RealSenseCapture(Capture):
             "recorded_color_frames": self._n_raw["color"],
             "recorded_depth_frames": self._n_raw["depth"],
             "unpaired_color_frames": self._n_raw["color"] - len(self._pairs),
-            "pairing": f"colour with nearest depth, each used once, max {self.max_diff:.4g} s",
+            "pairing": f"colour with nearest depth, each used once, closer than {self.max_diff:.4g} s",
             "calibration": "factory" if rig is None else "user rig",
         }
 

@@ -79,12 +79,13 @@ def parse_tum(text: str, source: str = "trajectory") -> Trajectory:
         if not np.all(np.isfinite(vals)):
             raise TrajectoryError(f"line {lineno}: NaN or infinite value", source)
         q = vals[4:]
-        n = float(np.linalg.norm(q))
+        with np.errstate(over="ignore"):  # huge values: an infinite norm, rejected below
+            n = float(np.linalg.norm(q))
         if abs(n - 1.0) > QUAT_NORM_TOL:
             raise TrajectoryError(f"line {lineno}: quaternion norm {n:.6g} is not 1 (not a rotation)", source)
         if ts and vals[0] <= ts[-1]:
             raise TrajectoryError(
-                f"line {lineno}: timestamp {parts[0]} is not after the previous one {ts[-1]!r} (timestamps must increase)",
+                f"line {lineno}: timestamp {parts[0]} is not after the previous one {float(ts[-1])!r} (timestamps must increase)",
                 source,
             )
         ts.append(vals[0])

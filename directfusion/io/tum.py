@@ -62,8 +62,8 @@ def read_tum_list(path: Path, columns: int = 2) -> list[list[str]]:
 def associate(first: np.ndarray, second: np.ndarray, max_diff: float = MAX_DIFF) -> list[tuple[int, int]]:
     """Pairs ``(i, j)`` matching timestamps ``first[i]`` and ``second[j]`` as TUM's ``associate.py``.
 
-    Candidate pairs within ``max_diff`` are taken greedily by increasing time difference, each
-    element used once; the result is sorted by ``i``.
+    Candidate pairs closer than ``max_diff`` (strictly, as ``associate.py``) are taken greedily by
+    increasing time difference, each element used once; the result is sorted by ``i``.
     """
     first = np.asarray(first, dtype=np.float64)
     second = np.asarray(second, dtype=np.float64)
@@ -74,7 +74,9 @@ def associate(first: np.ndarray, second: np.ndarray, max_diff: float = MAX_DIFF)
         lo = np.searchsorted(s_sorted, t - max_diff, "left")
         hi = np.searchsorted(s_sorted, t + max_diff, "right")
         for k in range(lo, hi):
-            cand.append((abs(s_sorted[k] - t), i, int(order[k])))
+            d = abs(s_sorted[k] - t)
+            if d < max_diff:
+                cand.append((d, i, int(order[k])))
     cand.sort()
     used_i, used_j, pairs = set(), set(), []
     for _, i, j in cand:
@@ -136,7 +138,7 @@ class TumCapture(Capture):
         ts = np.array([t for t, _ in self._rgb])
         bad = np.nonzero(np.diff(ts) <= 0)[0]
         if len(bad):
-            raise CaptureError(f"RGB timestamps are not increasing at frame {bad[0] + 1} ({ts[bad[0] + 1]!r})", self.path)
+            raise CaptureError(f"RGB timestamps are not increasing at frame {bad[0] + 1} ({float(ts[bad[0] + 1])!r})", self.path)
         for (_, rp), (_, dp) in zip(self._rgb, self._depth):
             for rel in (rp, dp):
                 if not (self.path / rel).is_file():

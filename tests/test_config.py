@@ -1,0 +1,95 @@
+"""Typed configurations: dataclass <-> YAML, validation with the field named, config.yaml."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from directfusion import __version__
+from directfusion.config import ConfigError, from_mapping, read_config, to_plain, write_config
+from directfusion.errors import DirectFusionError
+
+
+@dataclass
+class Pyramid:
+    levels: int = 3
+    scale: float = 0.5
+
+
+@dataclass
+class TrackConfig:
+    name: str = "dvo"
+    robust: bool = True
+    huber: float = 4.0
+    iterations: int = 20
+    sizes: tuple = (80, 60)
+    pyramid: Pyramid = field(default_factory=Pyramid)
+    out: Path = Path("out")
+
+
+def test_round_trip_through_yaml(tmp_path):
+    cfg = TrackConfig(name="x", huber=2.5, sizes=(4, 5), pyramid=Pyramid(levels=5), out=tmp_path)
+    plain = to_plain(cfg)
+    assert plain == {"name": "x", "robust": True, "huber": 2.5, "iterations": 20, "sizes": [4, 5],
+                     "pyramid": {"levels": 5, "scale": 0.5}, "out": str(tmp_path)}
+    back = from_mapping(TrackConfig, yaml.safe_load(yaml.safe_dump(plain)))
+    assert back.pyramid == Pyramid(levels=5) and back.sizes == (4, 5) and back.huber == 2.5
+    assert to_plain({"a": np.float64(1.5), "b": np.int32(3), "c": (1, 2)}) == {"a": 1.5, "b": 3, "c": [1, 2]}
+    assert from_mapping(TrackConfig, None) == TrackConfig()
+
+
+def test_ints_are_accepted_for_floats():
+    cfg = from_mapping(TrackConfig, {"huber": 3})
+    assert cfg.huber == 3.0 and isinstance(cfg.huber, float)
+
+
+@pytest.mark.parametrize(
+    "data,msg",
+    [
+        ({"hubr": 1.0}, r"track: unknown option\(s\) hubr; known: name, robust"),
+        ({"robust": "yes"}, r"track\.robust: expected true/false, got 'yes'"),
+        ({"huber": "4"}, r"track\.huber: expected a number, got '4'"),
+        ({"iterations": True}, r"track\.iterations: expected a number"),
+        ({"name": 3}, r"track\.name: expected text, got 3"),
+        ({"pyramid": {"levls": 2}}, r"track\.pyramid: unknown option\(s\) levls"),
+        ({"pyramid": {"scale": "half"}}, r"track\.pyramid\.scale: expected a number"),
+    ],
+)
+def test_bad_values_name_the_option(data, msg):
+    with pytest.raises(ConfigError, match=msg) as e:
+        from_mapping(TrackConfig, data, "track")
+    assert isinstance(e.value, DirectFusionError)
+
+
+def test_write_and_read_config(tmp_path):
+    path = write_config(tmp_path, "track", TrackConfig(), {"capture": Path("/data/x"), "rig": "tum-fr1"})
+    assert path == tmp_path / "config.yaml"
+    doc = read_config(path)
+    assert doc["directfusion"] == __version__ and doc["command"] == "track"
+    assert doc["arguments"] == {"capture": "/data/x", "rig": "tum-fr1"}
+    assert from_mapping(TrackConfig, doc["config"]) == TrackConfig(out=Path("out"))
+    assert {"created", "python", "platform"} <= set(doc)
+    assert [p.name for p in tmp_path.iterdir()] == ["config.yaml"]  # written atomically, no temporaries
+
+
+def test_read_config_errors(tmp_path):
+    with pytest.raises(ConfigError, match="cannot read config"):
+        read_config(tmp_path / "missing.yaml")
+    (tmp_path / "bad.yaml").write_text("a: [1, 2\n")
+    with pytest.raises(ConfigError, match=r"bad\.yaml: cannot read config") as e:
+        read_config(tmp_path / "bad.yaml")
+    assert "\n" not in str(e.value)
+    (tmp_path / "list.yaml").write_text("- 1\n")
+    with pytest.raises(ConfigError, match="expected a YAML mapping"):
+        read_config(tmp_path / "list.yaml")
+
+
+def test_paths_come_back_as_paths():
+    cfg = from_mapping(TrackConfig, {"out": "/tmp/x"})
+    assert cfg.out == Path("/tmp/x") and isinstance(cfg.out, Path)
+    with pytest.raises(ConfigError, match=r"config\.out: expected a path, got 3"):
+        from_mapping(TrackConfig, {"out": 3})
