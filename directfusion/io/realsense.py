@@ -38,6 +38,7 @@ import logging
 import queue
 import threading
 import time
+import weakref
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable, Iterator
@@ -127,6 +128,7 @@ class RealSenseCapture(Capture):
                  timeout_s: float = 10.0):
         self.path = Path(path)
         self.timeout_s = float(timeout_s)
+        self._players: weakref.WeakSet = weakref.WeakSet()  # iterations running, stopped by close()
         if not self.path.exists():
             raise CaptureError("recording not found", self.path)
         if self.path.is_dir():
@@ -340,6 +342,11 @@ class RealSenseCapture(Capture):
 
     # -- frames ----------------------------------------------------------------------------------
     def __iter__(self) -> Iterator[Frame]:
+        frames = self._frames()
+        self._players.add(frames)
+        return frames
+
+    def _frames(self) -> Iterator[Frame]:
         want_c = {i: k for k, (i, _) in enumerate(self._pairs)}  # colour ordinal -> frame index
         want_d = {j: k for k, (_, j) in enumerate(self._pairs)}
         colors: dict[int, np.ndarray] = {}
@@ -379,12 +386,20 @@ class RealSenseCapture(Capture):
         for s in streams:
             if s not in self.streams:
                 raise CaptureError(f"recording has no {s} stream (streams: {', '.join(self.streams)})", self.path)
-        yield from self._play(streams, decode)
+        frames = self._play(streams, decode)
+        self._players.add(frames)
+        return frames
 
     def describe(self) -> dict[str, Any]:
         d = super().describe()
         d["random_access"] = False
         return d
+
+    def close(self) -> None:
+        """Stop every playback still running (iterations left unfinished)."""
+        for player in list(self._players):
+            player.close()
+        self._players.clear()
 
     # -- playback --------------------------------------------------------------------------------
     def _play(self, names: Iterable[str], decode: bool) -> Iterator[StreamFrame]:
@@ -501,6 +516,12 @@ class RealSenseCapture(Capture):
                     sensor.stop()
                 except RuntimeError:
                     pass  # the playback stops its sensors itself at the end of the file
+            # Release the device only once its reading thread has stopped: stopping early can race
+            # with the playback's own stop at the end of the file, and destroying the device while
+            # that thread still runs crashes librealsense ("pure virtual method called").
+            deadline = time.monotonic() + 2.0
+            while pb.current_status() != rs.playback_status.stopped and time.monotonic() < deadline:
+                time.sleep(0.005)
             if opened:
                 try:
                     sensor.close()

@@ -310,6 +310,11 @@ def test_stopping_early_releases_the_playback(recording):
     it.close()
     del it
     gc.collect()
+    # close() stops a playback left running
+    it = iter(cap)
+    next(it)
+    cap.close()
+    assert next(it, None) is None
     # the recording plays again from the start, completely
     assert [f.index for f in cap] == list(range(6))
     with open_capture(path) as again:
@@ -322,12 +327,12 @@ def test_rs_align_on_pushed_frames_equals_rs_align_on_playback(tmp_path, seed, m
     rng = np.random.default_rng(seed)
     T = make_T(Rotation.from_rotvec(rng.normal(size=3) * 0.05).as_matrix(), rng.normal(size=3) * 0.02)
     color = Intrinsics(640, 360, 460.5, 461.25, 322.0, 178.5, Distortion(model, (0.05, -0.1, 0.001, 0.0005, 0.02)))
-    frames = make_frames(3, color_size=(640, 360), seed=seed, dt_depth=0.0)
-    path = write_recording(tmp_path / "al.db3", frames, D_INTR, color, T)
+    frames = make_frames(4, color_size=(640, 360), seed=seed, dt_depth=0.0)
+    path = write_recording(tmp_path / "al.db3", frames, D_INTR, color, T, pace=True)
     cap = open_capture(path)
     depth_by_number = {s.frame_number: s.image for s in cap.stream_frames(["depth"])}
     played = list(rs_align_recording(path))
-    assert len(played) >= 2
+    assert len(played) >= 2  # the pipeline's syncer drops the first frameset
     with RsAligner.from_rig(cap.rig) as aligner:
         for depth_number, _, aligned in played:
             assert aligned.shape == (360, 640)
