@@ -41,10 +41,10 @@ def open_capture(path: str | Path, rig: str | Path | Rig | None = None) -> Captu
         return CaptureFolder(p, rig=rig_obj)
     if is_tum_folder(p):
         return TumCapture(p, rig=rig_obj)
+    if (p / "frames.txt").is_file():  # before image folders: an unfinished capture folder has color/ + depth/
+        raise CaptureError("incomplete capture folder: capture.yaml is missing (interrupted run? rerun it)", p)
     if is_image_folder(p):
         return ImageFolderCapture(p, rig=rig_obj)
-    if (p / "frames.txt").is_file():
-        raise CaptureError("incomplete capture folder: capture.yaml is missing (interrupted run? rerun it)", p)
     if not any(p.iterdir()):
         raise CaptureError("folder is empty", p)
     raise CaptureError(

@@ -46,6 +46,14 @@ class FrameRecord(tuple):
     depth_timestamp = property(lambda s: s[4])
 
 
+def _is_file(p: Path) -> bool:
+    """``Path.is_file()`` that treats unusable names (too long, ...) from an index as absent files."""
+    try:
+        return p.is_file()
+    except (OSError, ValueError):
+        return False
+
+
 def is_capture_folder(path: str | Path) -> bool:
     return (Path(path) / "capture.yaml").is_file()
 
@@ -99,13 +107,15 @@ class CaptureFolder(Capture):
             raise CaptureError("expected a YAML mapping", meta_path)
         if meta.get("schema") != CAPTURE_SCHEMA:
             raise CaptureError(f"schema: expected {CAPTURE_SCHEMA!r}, got {meta.get('schema')!r}", meta_path)
+        if not isinstance(meta.get("metadata") or {}, dict):
+            raise CaptureError("metadata: expected a mapping", meta_path)
         self.metadata: dict[str, Any] = dict(meta.get("metadata") or {})
         self.metadata["name"] = meta.get("name", self.path.name)
         if "source" in meta:
             self.metadata["source"] = meta["source"]
         rig_file = self.path / str(meta.get("rig", "rig.yaml"))
         if rig is None:
-            if not rig_file.is_file():
+            if not _is_file(rig_file):
                 raise CaptureError(f"rig file {rig_file.name} is missing", self.path)
             rig = Rig.load(rig_file)
         self.rig = rig
@@ -122,7 +132,7 @@ class CaptureFolder(Capture):
             raise CaptureError(f"frames: capture.yaml says {n_meta}, {index_file.name} lists {len(self.records)}", meta_path)
         for r in self.records:
             for rel in (r.color, r.depth):
-                if not (self.path / rel).is_file():
+                if not _is_file(self.path / rel):
                     raise CaptureError(f"frame {r.index}: file {rel} named in {index_file.name} is missing", self.path)
 
     def __len__(self) -> int:
@@ -163,6 +173,10 @@ class CaptureWriter:
         meta = self.path / "capture.yaml"
         if meta.exists():
             meta.unlink()
+        # Mark the folder as an unfinished capture folder (finish() replaces this index), so that
+        # readers report "incomplete" instead of taking color/ + depth/ for a plain image folder.
+        atomic_write_text(self.path / "frames.txt", "# incomplete capture folder: frames are being written; "
+                                                    "capture.yaml is written last\n")
 
     @staticmethod
     def relpaths(index: int) -> tuple[str, str]:

@@ -27,6 +27,14 @@ ASSOCIATION_FILES = ("rgbd_assoc.txt", "associations.txt", "associate.txt")
 MAX_DIFF = 0.02
 
 
+def _is_file(p: Path) -> bool:
+    """``Path.is_file()`` that treats unusable names (too long, ...) from an index as absent files."""
+    try:
+        return p.is_file()
+    except (OSError, ValueError):
+        return False
+
+
 def is_tum_folder(path: str | Path) -> bool:
     p = Path(path)
     return (p / "rgb.txt").is_file() and (p / "depth.txt").is_file()
@@ -127,6 +135,12 @@ class TumCapture(Capture):
         else:
             rgb = [(float(r[0]), r[1]) for r in read_tum_list(self.path / "rgb.txt")]
             dep = [(float(r[0]), r[1]) for r in read_tum_list(self.path / "depth.txt")]
+            for name, lst in (("rgb.txt", rgb), ("depth.txt", dep)):  # association would drop duplicates silently
+                ts = np.array([t for t, _ in lst])
+                bad = np.nonzero(np.diff(ts) <= 0)[0]
+                if len(bad):
+                    raise CaptureError(f"entry {bad[0] + 2}: timestamp {ts[bad[0] + 1]!r} is not after the previous one "
+                                       "(timestamps must increase)", self.path / name)
             pairs = associate(np.array([t for t, _ in rgb]), np.array([t for t, _ in dep]), max_diff)
             self._rgb = [rgb[i] for i, _ in pairs]
             self._depth = [dep[j] for _, j in pairs]
@@ -139,7 +153,7 @@ class TumCapture(Capture):
             raise CaptureError(f"RGB timestamps are not increasing at frame {bad[0] + 1} ({ts[bad[0] + 1]!r})", self.path)
         for (_, rp), (_, dp) in zip(self._rgb, self._depth):
             for rel in (rp, dp):
-                if not (self.path / rel).is_file():
+                if not _is_file(self.path / rel):
                     raise CaptureError(f"file {rel} listed in the index is missing", self.path)
         gt = self.path / "groundtruth.txt"
         if gt.is_file():
