@@ -139,7 +139,7 @@ class TumCapture(Capture):
                 ts = np.array([t for t, _ in lst])
                 bad = np.nonzero(np.diff(ts) <= 0)[0]
                 if len(bad):
-                    raise CaptureError(f"entry {bad[0] + 2}: timestamp {ts[bad[0] + 1]!r} is not after the previous one "
+                    raise CaptureError(f"entry {bad[0] + 2}: timestamp {float(ts[bad[0] + 1])!r} is not after the previous one "
                                        "(timestamps must increase)", self.path / name)
             pairs = associate(np.array([t for t, _ in rgb]), np.array([t for t, _ in dep]), max_diff)
             self._rgb = [rgb[i] for i, _ in pairs]
@@ -150,7 +150,7 @@ class TumCapture(Capture):
         ts = np.array([t for t, _ in self._rgb])
         bad = np.nonzero(np.diff(ts) <= 0)[0]
         if len(bad):
-            raise CaptureError(f"RGB timestamps are not increasing at frame {bad[0] + 1} ({ts[bad[0] + 1]!r})", self.path)
+            raise CaptureError(f"RGB timestamps are not increasing at frame {bad[0] + 1} ({float(ts[bad[0] + 1])!r})", self.path)
         for (_, rp), (_, dp) in zip(self._rgb, self._depth):
             for rel in (rp, dp):
                 if not _is_file(self.path / rel):
