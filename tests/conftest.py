@@ -20,6 +20,16 @@ REQUIRE_DATA = os.environ.get("DIRECTFUSION_REQUIRE_DATA", "") == "1"
 os.environ.setdefault("DIRECTFUSION_NO_PROGRESS", "1")
 
 
+def pytest_collection_modifyitems(config, items):
+    """Deselect ``longrun`` tests unless the ``-m`` expression names the marker (``-m longrun``)."""
+    if "longrun" in (config.getoption("markexpr", "") or ""):
+        return
+    dropped = [it for it in items if it.get_closest_marker("longrun") is not None]
+    if dropped:
+        config.hook.pytest_deselected(items=dropped)
+        items[:] = [it for it in items if it.get_closest_marker("longrun") is None]
+
+
 def data_path(*parts: str) -> Path:
     """Path of a real-data item; skips (or fails under DIRECTFUSION_REQUIRE_DATA=1) when absent."""
     p = DATA.joinpath(*parts)

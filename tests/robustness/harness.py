@@ -555,7 +555,7 @@ class Outcome:
     expect: str
     mode: str = ""
     code: int | None = None
-    result: str = ""  # error | skip | ok | n/a | not run
+    result: str = ""  # error | skip | ok | not read | tolerated | n/a | not run
     message: str = ""
     stderr: str = ""
     violations: list[str] = field(default_factory=list)
@@ -756,6 +756,10 @@ def _check(case: Case, oc: Outcome, res: Any, effect: Effect, values: dict[str, 
                     v.append(f"exit 0 but {m} is missing")
         if exp == "ok" and errors:
             v.append("exit 0 with an error line")
+        if exp == "any" and oc.result == "ok" and case.fault is not None:
+            # the command legitimately did not look at the broken part (info decodes no pixels)
+            oc.result = "not read" if case.fault.level == "frames" and not case.command.reads_frames else "tolerated"
+            oc.reason = case.command.tolerate.get(case.fault.name, "the command decodes no frames")
         return
     oc.result = "error"
     if exp == "ok":
