@@ -717,6 +717,18 @@ def _rec_truncated(ctx):
     return Effect((f.name, str(f)))
 
 
+def _rec_corrupt_middle(ctx):
+    """4 KiB inverted in the middle, size unchanged. (A .db3 so damaged plays back 1 of 6 framesets
+    through pyrealsense2 2.59 without any error: the reader must notice.)"""
+    f = ctx.path
+    b = bytearray(f.read_bytes())
+    mid = len(b) // 2
+    for k in range(mid, min(mid + 4096, len(b))):
+        b[k] ^= 0xFF
+    f.write_bytes(bytes(b))
+    return Effect((f.name, str(f)))
+
+
 def _rec_zero_byte(ctx):
     ctx.path.write_bytes(b"")
     return Effect((ctx.path.name, str(ctx.path)))
@@ -890,6 +902,9 @@ FAULTS: list[Fault] = [
     # recordings
     Fault("recording-truncated", "recording", "the recording cut to half its bytes", _rec_truncated,
           r"truncat|corrupt|incomplete|not a|cannot|invalid|unreadable|damaged", subprocess=True),
+    Fault("recording-corrupt-middle", "recording", "4 KiB inverted in the middle of the recording (bit rot)",
+          _rec_corrupt_middle, r"corrupt|malformed|damaged|truncat|incomplete|cannot|invalid|unreadable|expected",
+          subprocess=True),
     Fault("recording-zero-byte", "recording", "a 0-byte recording", _rec_zero_byte,
           r"empty|0 bytes|truncat|corrupt|not a|cannot|invalid"),
     Fault("recording-not-a-recording", "recording", "a text file with the recording's name", _rec_not_a_recording,

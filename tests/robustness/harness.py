@@ -73,6 +73,7 @@ __all__ = [
 ]
 
 TMP_PREFIX = ".tmp-"
+ESCAPED = 99  # pseudo exit code: an exception (or sys.exit) escaped main() in-process
 _PH = re.compile(r"\{(\w+)(?::(\w+))?\}")
 _ANSI = re.compile(r"\x1b\[[0-9;?]*[A-Za-z]")
 TESTS_DIR = Path(__file__).resolve().parents[1]
@@ -694,11 +695,14 @@ def run_case(case: Case, inputs: Inputs, case_dir: Path, runner: Callable[..., A
         else:
             run = runner or InProcessRunner()
             with _chdir(cwd):
-                if sandbox is not None and sandbox.mode == "enospc":
-                    with enospc_after(sandbox.path, sandbox.free):
+                try:
+                    if sandbox is not None and sandbox.mode == "enospc":
+                        with enospc_after(sandbox.path, sandbox.free):
+                            res = run(*argv)
+                    else:
                         res = run(*argv)
-                else:
-                    res = run(*argv)
+                except (Exception, SystemExit) as e:  # main() must turn everything into an exit code
+                    res = CliResult(ESCAPED, "", f"<{type(e).__name__} escaped main(): {e}>")
     finally:
         if restore is not None:
             restore()
@@ -721,7 +725,9 @@ def _check(case: Case, oc: Outcome, res: Any, effect: Effect, values: dict[str, 
         v.append("traceback in the output")
     if "internal error" in res.stderr or res.code == 3:
         v.append("internal error (exit 3): an unexpected exception escaped")
-    if res.code is not None and res.code < 0:
+    if res.code == ESCAPED:
+        v.append(f"an exception escaped the CLI's main(): {res.stderr.strip()[:200]}")
+    elif res.code is not None and res.code < 0:
         v.append(f"killed by signal {-res.code} or timed out")
     # data safety
     in_after = tree_state(in_dir)

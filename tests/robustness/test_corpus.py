@@ -32,6 +32,20 @@ def test_every_registered_command_is_declared():
     assert not missing, f"commands registered in the CLI but not declared in robustness/commands.py: {missing}"
 
 
+def test_the_table_lists_every_fault():
+    """bench/robustness_table.md is regenerated whenever faults or commands change."""
+    from pathlib import Path
+
+    from robustness.commands import COMMANDS as cmds
+
+    table = (Path(__file__).resolve().parents[2] / "bench" / "robustness_table.md").read_text()
+    faults = table.split("## Faults", 1)[1]
+    missing = [f.name for f in FAULTS if f"| {f.name} |" not in faults]
+    assert not missing, f"rerun bench/robustness_table.py: the table lacks {missing}"
+    header = table.split("## Summary", 1)[1].splitlines()[2]
+    assert all(f" {c.name} |" in header for c in cmds), "rerun bench/robustness_table.py: commands changed"
+
+
 @pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])
 def test_case(case, pristine, tmp_path, cli):
     if case.command.name not in available_commands():

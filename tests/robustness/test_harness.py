@@ -72,6 +72,7 @@ def test_a_correct_command_passes(pristine, tmp_path):
     ("marker", "completion marker"),
     ("cwd", "working directory"),
     ("wrote-on-open", "files were written"),
+    ("escapes", "escaped the CLI's main()"),
 ])
 def test_each_broken_promise_is_flagged(pristine, tmp_path, misbehaviour, expected):
     fault = "png-truncated" if misbehaviour != "wrote-on-open" else "capture-yaml-corrupt"
@@ -83,6 +84,8 @@ def test_each_broken_promise_is_flagged(pristine, tmp_path, misbehaviour, expect
             out.mkdir(parents=True)
             (out / "config.yaml").write_text("a: 1\n")
             return CliResult(1, "", f"error: {capture / 'capture.yaml'}: cannot parse: bad\n")
+        if misbehaviour == "escapes":
+            raise SystemExit(2)
         if misbehaviour == "modify-input":
             (capture / "frames.txt").write_text("# rewritten\n")
             return good
