@@ -7,6 +7,7 @@ bytes), which resumable commands rely on.
 
 from __future__ import annotations
 
+import zlib
 from pathlib import Path
 
 import cv2
@@ -37,10 +38,33 @@ def read_image_bytes(path: str | Path) -> bytes:
     if data.startswith(_PNG_SIG):
         if not data.rstrip(b"\x00").endswith(_PNG_IEND):
             raise ImageError(f"truncated PNG ({len(data)} bytes, no IEND chunk)", p)
+        _check_png_chunks(data, p)
     elif data[:2] == b"\xff\xd8":
         if b"\xff\xd9" not in data[-64:]:
             raise ImageError(f"truncated JPEG ({len(data)} bytes, no end marker)", p)
     return data
+
+
+def _check_png_chunks(data: bytes, p: Path) -> None:
+    """Walk the PNG chunks and check their CRCs (~3 % of a decode).
+
+    Damaged data is reported here, naming the chunk, instead of reaching libpng, which prints its
+    own "libpng error: ..." lines on stderr before OpenCV gives up.
+    """
+    view, n, i = memoryview(data), len(data), len(_PNG_SIG)
+    while i + 12 <= n:
+        length = int.from_bytes(view[i:i + 4], "big")
+        end = i + 12 + length
+        if end > n:
+            raise ImageError(f"corrupt PNG: the chunk at byte {i} claims {length} bytes, past the end of the file", p)
+        kind = bytes(view[i + 4:i + 8])
+        if zlib.crc32(view[i + 4:i + 8 + length]) != int.from_bytes(view[i + 8 + length:end], "big"):
+            raise ImageError(f"corrupt PNG: CRC error in the {kind.decode('latin-1')!r} chunk at byte {i} "
+                             "(the file is damaged)", p)
+        if kind == b"IEND":
+            return
+        i = end
+    raise ImageError(f"truncated PNG ({n} bytes, no IEND chunk)", p)
 
 
 def _decode(path: Path, flags: int) -> np.ndarray:

@@ -84,7 +84,7 @@ def parse_tum(text: str, source: str = "trajectory") -> Trajectory:
             raise TrajectoryError(f"line {lineno}: quaternion norm {n:.6g} is not 1 (not a rotation)", source)
         if ts and vals[0] <= ts[-1]:
             raise TrajectoryError(
-                f"line {lineno}: timestamp {parts[0]} is not after the previous one {ts[-1]!r} (timestamps must increase)",
+                f"line {lineno}: timestamp {parts[0]} is not after the previous one {float(ts[-1])!r} (timestamps must increase)",
                 source,
             )
         ts.append(vals[0])
