@@ -38,9 +38,11 @@ COMMANDS: list[Command] = [
     Command(
         "align",
         (
-            Variant("capture", ("align", "{capture_d415}", "-o", "{out}")),
-            Variant("rig", ("align", "{capture_d415}", "--rig", "{rig_d415}", "-o", "{out}")),
-            Variant("db3", ("align", "{recording_db3}", "-o", "{out}"), requires=REALSENSE),
+            # -j 1: inline (a spawn pool costs ~2 s per case); the "pool" variant keeps the default pool
+            Variant("capture", ("align", "{capture_d415}", "-o", "{out}", "-j", "1")),
+            Variant("rig", ("align", "{capture_d415}", "--rig", "{rig_d415}", "-o", "{out}", "-j", "1")),
+            Variant("db3", ("align", "{recording_db3}", "-o", "{out}", "-j", "1"), requires=REALSENSE),
+            Variant("pool", ("align", "{capture_d415}", "-o", "{out}"), faults=("png-truncated",)),
         ),
         frame_faults="skip-or-error",  # "reported and skipped or a clear error by flag, never a silent hole"
         markers=("{out}/capture.yaml",),

@@ -549,6 +549,8 @@ def _capture_interrupted(ctx):
 
 
 def _capture_rig_corrupt(ctx):
+    if any(PLACEHOLDER_KINDS[k] == "rig" for k in ctx.values if k in PLACEHOLDER_KINDS):
+        raise NotApplicable("the variant passes --rig, which replaces the capture's own rig.yaml")
     p = ctx.path / "rig.yaml"
     p.write_text(p.read_text().replace("depth_scale: 0.001", "depth_scale: -0.001"))
     return Effect(("rig.yaml",))
@@ -652,7 +654,10 @@ def _rig_size_mismatch(ctx):
         for c in d["cameras"].values():
             c["width"] = int(c["width"]) + 32
             c["cx"] = float(c["cx"]) + 16
-    return _edit_rig(ctx, edit)
+    eff = _edit_rig(ctx, edit)
+    # which of the two is wrong is ambiguous: naming an image of the capture is as good as the rig
+    others = tuple(v for k, v in ctx.values.items() if PLACEHOLDER_KINDS.get(k) in ("capture", "tum", "recording"))
+    return Effect(eff.names + others)
 
 
 def _rig_unknown_preset(ctx):
@@ -824,7 +829,7 @@ def _write_enospc(ctx):
     base.mkdir()
     new = base / Path(ctx.values[ctx.target]).name
     ctx.values[ctx.target] = str(new)
-    return Effect((str(new), new.name), Sandbox("enospc", base, free=int(ctx.rng.integers(0, 4096))))
+    return Effect((str(new), new.name), Sandbox("enospc", base, free=int(ctx.rng.integers(0, 1024))))
 
 
 _NAMED_IMAGE = r"truncated|no IEND"
@@ -938,9 +943,9 @@ FAULTS: list[Fault] = [
           r"no space left on device", "write", subprocess=True, needs=("unshare",)),
     Fault("disk-full-file", "out_file", "output file on a full filesystem (tmpfs)", _disk_full,
           r"no space left on device", "write", subprocess=True, needs=("unshare",)),
-    Fault("write-enospc", "out_dir", "writes fail with ENOSPC after 0-4 KiB (injected in-process)", _write_enospc,
+    Fault("write-enospc", "out_dir", "writes fail with ENOSPC after 0-1 KiB (injected in-process)", _write_enospc,
           r"no space left on device", "write"),
-    Fault("write-enospc-file", "out_file", "writes fail with ENOSPC after 0-4 KiB (injected in-process)", _write_enospc,
+    Fault("write-enospc-file", "out_file", "writes fail with ENOSPC after 0-1 KiB (injected in-process)", _write_enospc,
           r"no space left on device", "write"),
 ]
 

@@ -89,6 +89,7 @@ class Variant:
     label: str
     argv: tuple[str, ...]
     requires: tuple[str, ...] = ()  # modules that must be importable (e.g. a reader on another branch)
+    faults: tuple[str, ...] | None = None  # only these faults (slow variants); None: every fault of its kinds
 
     def missing(self) -> str | None:
         """Why this variant cannot run on this branch, or None."""
@@ -154,6 +155,7 @@ class Case:
     variant: Variant
     fault: Fault | None
     target: str | None
+    subprocess: bool = False  # run in a real subprocess (the fault's representative case for this command)
 
     @property
     def id(self) -> str:
@@ -175,16 +177,33 @@ class Case:
 
 
 def cases(commands: Iterable[Command], faults: Sequence[Fault] = FAULTS, baseline: bool = True) -> list[Case]:
-    """Every (command variant, fault) pair where the variant takes an input of the fault's kind."""
+    """Every (command variant, fault) pair where the variant takes an input of the fault's kind.
+
+    Output faults (``level="write"``) run once per command, on its first variant with that output
+    (how a command writes does not depend on which input variant it read). A fault marked
+    ``subprocess`` runs in a subprocess on the first variant it applies to, in-process elsewhere.
+    """
     out = []
     for cmd in commands:
+        seen_write: set[str] = set()
+        seen_sub: set[str] = set()
         for var in cmd.variants:
             if baseline and cmd.baseline:
                 out.append(Case(cmd, var, None, None))
             for f in faults:
+                if var.faults is not None and f.name not in var.faults:
+                    continue
                 target = next((p for p, _ in var.placeholders if PLACEHOLDER_KINDS[p] in f.kinds), None)
-                if target is not None:
-                    out.append(Case(cmd, var, f, target))
+                if target is None:
+                    continue
+                if f.level == "write":
+                    if f.name in seen_write:
+                        continue
+                    seen_write.add(f.name)
+                sub = f.subprocess and f.name not in seen_sub
+                if sub:
+                    seen_sub.add(f.name)
+                out.append(Case(cmd, var, f, target, sub))
     return out
 
 
@@ -311,6 +330,7 @@ class _Budget:
     def __init__(self, base: Path, free: int):
         self.base = str(Path(base).resolve())
         self.free = int(free)
+        self.exhausted = False
 
     def covers(self, path: Any) -> bool:
         try:
@@ -322,6 +342,7 @@ class _Budget:
     def take(self, n: int) -> int:
         """How many of ``n`` bytes fit; raises ENOSPC when none do."""
         if n and self.free <= 0:
+            self.exhausted = True
             raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
         k = min(n, self.free)
         self.free -= k
@@ -338,6 +359,7 @@ class _FullFile:
         k = self._b.take(len(data))
         if k < len(data):
             self._f.write(data[:k])
+            self._b.exhausted = True
             raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
         return self._f.write(data)
 
@@ -360,11 +382,13 @@ class _FullFile:
 
 
 @contextlib.contextmanager
-def enospc_after(base: str | Path, free: int) -> Iterator[None]:
+def enospc_after(base: str | Path, free: int) -> Iterator[_Budget]:
     """Within the block, files written under ``base`` fail with ENOSPC after ``free`` bytes.
 
     Patches ``open`` (``builtins``, ``io``; ``os.fdopen`` goes through ``io.open``) and ``os.write``: every write the
-    product makes from Python. Writers in C (``cv2.imwrite``) are not covered; the tmpfs sandbox is.
+    product makes from Python in this process. Writers in C (``cv2.imwrite``) and worker processes
+    started with ``spawn`` are not covered (``budget.exhausted`` tells whether a write was refused);
+    the tmpfs sandbox covers both.
     """
     budget = _Budget(Path(base), free)
     real_open, real_io_open, real_write = builtins.open, io.open, os.write
@@ -388,7 +412,7 @@ def enospc_after(base: str | Path, free: int) -> Iterator[None]:
 
     builtins.open, io.open, os.write = fake_open, fake_open, fake_write  # os.fdopen calls io.open
     try:
-        yield
+        yield budget
     finally:
         builtins.open, io.open, os.write = real_open, real_io_open, real_write
 
@@ -661,7 +685,7 @@ def run_case(case: Case, inputs: Inputs, case_dir: Path, runner: Callable[..., A
     cwd.mkdir()
     in_dir = case_dir / "in"
     sandbox = effect.sandbox
-    wants = case.fault is not None and case.fault.subprocess and not in_process
+    wants = case.subprocess and not in_process
     mode = "subprocess" if (force_subprocess or wants) else "in-process"
     restore: Callable[[], None] | None = None
     if sandbox is not None and sandbox.mode == "readonly":
@@ -687,6 +711,7 @@ def run_case(case: Case, inputs: Inputs, case_dir: Path, runner: Callable[..., A
 
     in_before = tree_state(in_dir)
     out_before = tree_state(case_dir, skip=outside_inputs)
+    injected: bool | None = None  # in-process ENOSPC: whether a write was refused
     t0 = time.perf_counter()
     try:
         if mode.startswith("subprocess"):
@@ -697,8 +722,9 @@ def run_case(case: Case, inputs: Inputs, case_dir: Path, runner: Callable[..., A
             with _chdir(cwd):
                 try:
                     if sandbox is not None and sandbox.mode == "enospc":
-                        with enospc_after(sandbox.path, sandbox.free):
+                        with enospc_after(sandbox.path, sandbox.free) as budget:
                             res = run(*argv)
+                        injected = budget.exhausted
                     else:
                         res = run(*argv)
                 except (Exception, SystemExit) as e:  # main() must turn everything into an exit code
@@ -708,6 +734,10 @@ def run_case(case: Case, inputs: Inputs, case_dir: Path, runner: Callable[..., A
             restore()
     oc.seconds = time.perf_counter() - t0
     oc.code = res.code
+    if res.code == 0 and sandbox is not None and sandbox.mode == "enospc" and not injected:
+        # the command's writes never went through this process's patched I/O (worker processes)
+        oc.result, oc.reason = "n/a", "the injected ENOSPC was not reached (writes happen in worker processes); disk-full covers it"
+        return oc
     oc.stderr = _ANSI.sub("", res.stderr)
     _check(case, oc, res, effect, values, case_dir, in_dir, in_before, out_before, outside_inputs)
     return oc

@@ -43,23 +43,27 @@ def test_capture_writer_survives_sigkill_at_random_frames(tmp_path):
 
 @pytest.fixture(scope="module")
 def long_d415_capture(tmp_path_factory):
-    """30 frames of the d415 form at 160x120: long enough for align to be killed mid-way."""
+    """24 frames of the d415 form at 160x120: long enough for align to be killed mid-way."""
     from directfusion.fixtures import SyntheticCapture
     from directfusion.fixtures.captures import write_synthetic_capture
     from robustness.corpus import small_rigs
 
     d415, _ = small_rigs()
-    cap = SyntheticCapture(seed=5, form="d415", rig=d415, frames=30)
+    cap = SyntheticCapture(seed=5, form="d415", rig=d415, frames=24)
     return write_synthetic_capture(cap, tmp_path_factory.mktemp("long") / "d415")
 
 
+@pytest.mark.slow
 @pytest.mark.skipif("align" not in available_commands(), reason="command align is not on this branch yet (issue 4)")
 def test_align_killed_and_rerun_is_byte_identical(tmp_path, long_d415_capture):
+    """Killed inline (-j 1) and with its default process pool; both resumed runs must equal one
+    uninterrupted inline run byte for byte (so the output does not depend on the worker count)."""
     rng = np.random.default_rng(4)
     clean = None
-    for k in range(2):
-        at = int(rng.integers(2, 28))
-        rep = crash_resume(lambda out: ["align", str(long_d415_capture), "-o", str(out)], tmp_path / f"run{k}",
+    for k, workers in enumerate(("1", None)):
+        at = int(rng.integers(2, 22))
+        extra = ["-j", workers] if workers else []
+        rep = crash_resume(lambda out: ["align", str(long_d415_capture), "-o", str(out), *extra], tmp_path / f"run{k}",
                            count_files("depth/*.png"), kill_after=at, seed=k, clean=clean)
         clean = clean or tmp_path / "run0" / "clean" / "out"
         _assert_resumed(rep)
