@@ -108,6 +108,7 @@ class Inputs:
     recording_db3: Path | None
     board: Path | None
     recording_source: Callable[[], Path] | None = None  # returns the real .bag (may skip the test)
+    unavailable: dict[str, str] = field(default_factory=dict)  # placeholder -> why it is None
 
     def path(self, placeholder: str) -> Path | None:
         if placeholder == "recording":
@@ -165,8 +166,12 @@ def build_inputs(root: Path, recording_source: Callable[[], Path] | None = None)
         db3 = write_db3(root / "recording.db3", cap_d415)
     except Exception:  # noqa: BLE001 - pyrealsense2 without recorder support: db3 faults skip
         db3 = None
-    board = _write_boards(root / "board")
-    return Inputs(root, capture, capture_d415, tum, rig, rig_d415, trajectory, estimate, db3, board, recording_source)
+    unavailable: dict[str, str] = {}
+    if db3 is None:
+        unavailable["recording_db3"] = "pyrealsense2 could not write a .db3 here"
+    board = _write_boards(root / "board", unavailable)
+    return Inputs(root, capture, capture_d415, tum, rig, rig_d415, trajectory, estimate, db3, board, recording_source,
+                  unavailable)
 
 
 def _write_tum_folder(out: Path, cap, traj) -> Path:
@@ -246,13 +251,22 @@ def write_db3(path: Path, cap) -> Path:
     return path
 
 
-def _write_boards(out: Path) -> Path | None:
-    """Board images of the calibration stage's fixture, when it exists on this branch."""
+BOARD_SPEC = "9x6@0.025"  # the board of the calibrate variant in commands.py
+
+
+def _write_boards(out: Path, unavailable: dict[str, str]) -> Path | None:
+    """Six rgb views of a 9x6 board (calibration stage's renderer), when it is on this branch."""
     try:
-        from directfusion.fixtures import boards  # noqa: F401  (branch calib)
+        from directfusion.fixtures.boards import write_board_folders  # branch calib
     except ImportError:
+        unavailable["board"] = "the board renderer (fixtures/boards.py, branch calib) is not on this branch yet"
         return None
-    return None  # phase 2: render a small rgb board set through fixtures.boards once its API is on main
+    try:
+        folders = write_board_folders(out, board=BOARD_SPEC, n_views=6, cameras=["rgb"], seed=2)
+    except Exception as e:  # noqa: BLE001 - an API change must not break every other case
+        unavailable["board"] = f"fixtures.boards.write_board_folders failed: {type(e).__name__}: {e}"
+        return None
+    return Path(folders["rgb"])
 
 
 # ------------------------------------------------------------------------------------------------
@@ -813,7 +827,7 @@ def _out_readonly(ctx):
     parent.mkdir()
     new = parent / Path(ctx.values[ctx.target]).name
     ctx.values[ctx.target] = str(new)
-    return Effect((str(new), str(parent), new.name), Sandbox("readonly", parent))
+    return Effect((str(parent), new.name), Sandbox("readonly", parent))
 
 
 def _disk_full(ctx):
@@ -821,7 +835,7 @@ def _disk_full(ctx):
     mount.mkdir()
     new = mount / Path(ctx.values[ctx.target]).name
     ctx.values[ctx.target] = str(new)
-    return Effect((str(new), new.name), Sandbox("full", mount, free=0))
+    return Effect((str(mount), new.name), Sandbox("full", mount, free=0))  # any file written there
 
 
 def _write_enospc(ctx):
@@ -829,7 +843,7 @@ def _write_enospc(ctx):
     base.mkdir()
     new = base / Path(ctx.values[ctx.target]).name
     ctx.values[ctx.target] = str(new)
-    return Effect((str(new), new.name), Sandbox("enospc", base, free=int(ctx.rng.integers(0, 1024))))
+    return Effect((str(base), new.name), Sandbox("enospc", base, free=int(ctx.rng.integers(0, 1024))))
 
 
 _NAMED_IMAGE = r"truncated|no IEND"
@@ -916,7 +930,7 @@ FAULTS: list[Fault] = [
           r"not a|corrupt|cannot|invalid|unreadable|unsupported"),
     # calibration boards
     Fault("board-not-boards", "board", "a folder of room pictures without any board", _board_not_boards,
-          r"no board|not found|detect|too few"),
+          r"no (usable )?(\w+ )?board|board.*not found|not detected|too few"),
     Fault("board-empty", "board", "an empty image folder", _board_empty, r"empty|no image"),
     # outputs
     Fault("out-inside-input", "out_dir", "output folder inside the input folder", _out_inside_input,

@@ -618,7 +618,8 @@ def _materialise(case: Case, inputs: Inputs, case_dir: Path) -> dict[str, str]:
                 dst = ind / ph
                 values[ph] = str(dst)  # the fault makes this input itself
                 continue
-            raise CaseNotRunnable(f"pristine input {ph} is not available on this branch/machine")
+            why = inputs.unavailable.get(ph, "not available on this branch/machine")
+            raise CaseNotRunnable(f"pristine input {ph}: {why}")
         dst = ind / ph / src.name
         dst.parent.mkdir(parents=True, exist_ok=True)
         if src.is_dir():
