@@ -44,6 +44,8 @@ assert n == int(sys.argv[2]), n
 @pytest.mark.longrun
 def test_reading_a_long_capture_has_bounded_memory(long_capture, tmp_path):
     prof = profile_rss([str(long_capture), str(FRAMES)], tmp_path, base=[sys.executable, "-c", READ_ALL])
+    print(f"read {FRAMES} frames: RSS growth {prof.growth_mib():.1f} MiB, peak {prof.peak_mib:.0f} MiB, "
+          f"{prof.seconds[-1]:.1f} s")
     assert prof.returncode == 0, prof.stderr[-1000:]
     assert prof.growth_mib() < 10, f"RSS grew {prof.growth_mib():.1f} MiB (peak {prof.peak_mib:.0f} MiB)"
 
@@ -52,6 +54,8 @@ def test_reading_a_long_capture_has_bounded_memory(long_capture, tmp_path):
 @pytest.mark.skipif("track" not in available_commands(), reason="command track is not on this branch yet (issue 5)")
 def test_track_has_bounded_memory(long_capture, tmp_path):
     prof = profile_rss(["track", str(long_capture), "-o", str(tmp_path / "out")], tmp_path)
+    print(f"track {FRAMES} frames: RSS growth {prof.growth_mib():.1f} MiB, peak {prof.peak_mib:.0f} MiB, "
+          f"{prof.seconds[-1]:.1f} s")
     assert prof.returncode == 0, prof.stderr[-1000:]
     assert prof.growth_mib() < 64, f"RSS grew {prof.growth_mib():.1f} MiB over {FRAMES} frames (peak {prof.peak_mib:.0f})"
 
@@ -61,6 +65,8 @@ def test_track_has_bounded_memory(long_capture, tmp_path):
 def test_fuse_has_bounded_memory(long_capture, tmp_path):
     prof = profile_rss(["fuse", str(long_capture), "--trajectory", str(long_capture / "groundtruth.tum"),
                         "-o", str(tmp_path / "out")], tmp_path)
+    print(f"fuse {FRAMES} frames: RSS growth {prof.growth_mib():.1f} MiB, peak {prof.peak_mib:.0f} MiB, "
+          f"{prof.seconds[-1]:.1f} s")
     assert prof.returncode == 0, prof.stderr[-1000:]
     assert prof.growth_mib() < 64, f"RSS grew {prof.growth_mib():.1f} MiB over {FRAMES} frames (peak {prof.peak_mib:.0f})"
 
