@@ -56,11 +56,12 @@ def _check_png_chunks(data: bytes, p: Path) -> None:
         length = int.from_bytes(view[i:i + 4], "big")
         end = i + 12 + length
         if end > n:
-            raise ImageError(f"corrupt PNG: the chunk at byte {i} claims {length} bytes, past the end of the file", p)
+            raise ImageError(f"not a readable image: corrupt PNG (the chunk at byte {i} claims {length} bytes, "
+                             "past the end of the file)", p)
         kind = bytes(view[i + 4:i + 8])
         if zlib.crc32(view[i + 4:i + 8 + length]) != int.from_bytes(view[i + 8 + length:end], "big"):
-            raise ImageError(f"corrupt PNG: CRC error in the {kind.decode('latin-1')!r} chunk at byte {i} "
-                             "(the file is damaged)", p)
+            raise ImageError(f"not a readable image: corrupt PNG (CRC error in the {kind.decode('latin-1')!r} chunk "
+                             f"at byte {i}; the file is damaged)", p)
         if kind == b"IEND":
             return
         i = end
