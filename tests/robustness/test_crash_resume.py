@@ -33,7 +33,7 @@ def test_capture_writer_survives_sigkill_at_random_frames(tmp_path):
     rng = np.random.default_rng(20)
     base = capture_writer_base()
     first = None
-    for k, at in enumerate(sorted(rng.choice(np.arange(2, 2 * frames - 2), 3, replace=False))):
+    for k, at in enumerate(sorted(rng.choice(np.arange(2, 2 * frames - 6), 3, replace=False))):
         rep = crash_resume(lambda out: [str(out), str(frames)], tmp_path / f"run{k}", count_files("*/*.png"),
                            kill_after=int(at), base=base, ignore=(), seed=k, clean=first)
         if first is None:

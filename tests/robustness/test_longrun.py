@@ -79,12 +79,14 @@ def _collect(*extra: str) -> str:
 
 
 def test_longrun_is_deselected_by_default_and_selected_on_request():
+    names = [n for n, f in globals().items() if n.startswith("test_") and hasattr(f, "pytestmark")
+             and any(m.name == "longrun" for m in f.pytestmark)]
+    assert names
     default = _collect()
-    assert "test_reading_a_long_capture_has_bounded_memory" not in default
-    assert "3 deselected" in default, default[-500:]
+    assert not any(n in default for n in names), default[-500:]
+    assert f"{len(names)} deselected" in default, default[-500:]
     assert "test_longrun_is_deselected_by_default_and_selected_on_request" in default
     chosen = _collect("-m", "longrun")
-    for name in ("test_reading_a_long_capture_has_bounded_memory", "test_track_has_bounded_memory",
-                 "test_fuse_has_bounded_memory"):
+    for name in names:
         assert name in chosen, chosen[-500:]
     assert "test_longrun_is_deselected_by_default_and_selected_on_request" not in chosen
