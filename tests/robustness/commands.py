@@ -72,6 +72,12 @@ COMMANDS: list[Command] = [
         issue="issue 3",
     ),
     Command(
+        "target",
+        (Variant("", ("target", "9x6@0.025", "-o", "{out_file:svg}")),),
+        markers=("{out_file}",),
+        issue="issue 3",
+    ),
+    Command(
         "reconstruct",
         (Variant("", ("reconstruct", "{capture}", "-o", "{out}")),),
         frame_faults="skip-or-error",

@@ -807,7 +807,7 @@ def _out_is_file(ctx):
 
 
 def _out_file_is_folder(ctx):
-    d = ctx.case_dir / "a_folder.json"
+    d = ctx.case_dir / f"a_folder{Path(ctx.values[ctx.target]).suffix}"
     d.mkdir()
     (d / "keep.txt").write_text("keep me\n")
     ctx.values[ctx.target] = str(d)
