@@ -1,0 +1,253 @@
+"""Z-buffered splatting of depth values onto a pixel grid (the scatter half of registration).
+
+Both registration methods end the same way: every depth pixel has been mapped to integer pixel
+coordinates on the colour grid and must be written there, the *smallest* depth winning where
+several land on the same pixel (a z-buffer: the nearest surface hides the ones behind it), and
+pixels nobody writes stay 0.
+
+* :meth:`ZBuffer.points` writes each value to one pixel.
+* :meth:`ZBuffer.rects` fills an inclusive rectangle ``[x0, x1] x [y0, y1]`` per value, clipped
+  to the image pixel by pixel, as librealsense's ``rs.align`` does.
+
+Implementation (all vectorised, no Python loop over pixels):
+
+* Values are stored as ``(d - 1) XOR 0x8000`` in int16, so that a plain signed ``amin`` orders
+  them like the unsigned depths, 0 (no data) becomes the empty marker 32767, and the final
+  ``XOR 0x8000, + 1`` maps the empty marker back to 0 by uint16 wrap-around. Invalid inputs
+  therefore need no mask: they are written as "empty" and lose every z-test.
+* One ``torch.scatter_reduce_(..., "amin")`` over a padded canvas does the z-test; coordinates
+  outside the image land in the padding (or are clamped into it), which is cropped.
+* Rectangles are grouped by size class ``(w, h)``: each class gets its own canvas where every
+  rectangle is written once at its top-left corner, then a ``w x h`` erosion (a min filter,
+  OpenCV) spreads it over the rectangle, and the classes are combined by ``min``. The minimum
+  over rectangles covering a pixel does not depend on how the rectangles are grouped, so this
+  equals filling every rectangle pixel by pixel. The few rectangles outside the common size
+  classes (depth edges, absurd projections) are expanded explicitly.
+
+Buffers are allocated once per :class:`ZBuffer` (per output size), which makes a ``ZBuffer``
+cheap to call per frame but not thread-safe: use one per thread.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import cv2
+import numpy as np
+import torch
+
+__all__ = ["ZBuffer", "encode_values", "INT32_MIN"]
+
+log = logging.getLogger(__name__)
+
+INT32_MIN = np.iinfo(np.int32).min
+_EMPTY16 = np.int16(32767)  # (0 - 1) XOR 0x8000 seen as int16
+
+
+def encode_values(depth: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """uint16 depth ``(N,)`` -> int16 z-buffer keys ``(d - 1) ^ 0x8000`` (0 -> 32767, the empty marker)."""
+    d = np.asarray(depth)
+    if d.dtype != np.uint16:
+        raise TypeError(f"depth values must be uint16, got {d.dtype}")
+    out16 = np.subtract(d, np.uint16(1), out=None if out is None else out.view(np.uint16))
+    np.bitwise_xor(out16, np.uint16(0x8000), out=out16)
+    return out16.view(np.int16)
+
+
+def _scatter_amin(canvas: torch.Tensor, index: np.ndarray, keys: np.ndarray) -> None:
+    """``canvas[index[i]] = min(canvas[index[i]], keys[i])`` (torch ``scatter_reduce_`` amin).
+
+    Run on one thread: the scatter is memory-bound, and torch's parallel version is slower and
+    erratic when the cores are shared (the batch runs one process per core anyway).
+    """
+    n = torch.get_num_threads()
+    if n != 1:
+        torch.set_num_threads(1)
+    try:
+        canvas.scatter_reduce_(0, torch.from_numpy(index), torch.from_numpy(keys), "amin", include_self=True)
+    finally:
+        if n != 1:
+            torch.set_num_threads(n)
+
+
+class ZBuffer:
+    """Min-compositing of uint16 depth values onto an ``(H, W)`` grid.
+
+    ``pad`` is the margin (pixels) added around the image for out-of-image writes; it must be at
+    least the largest rectangle size handled by the fast path (``max_class``).
+    """
+
+    def __init__(self, height: int, width: int, max_class: int = 4):
+        self.height = int(height)
+        self.width = int(width)
+        self.max_class = int(max_class)
+        self.pad = self.max_class + 1
+        self.hp = self.height + 2 * self.pad
+        self.wp = self.width + 2 * self.pad
+        self.plane = self.hp * self.wp
+        self._canvas = torch.empty(self.plane, dtype=torch.int16)
+        self._canvases: torch.Tensor | None = None
+        self._const: dict[int, dict[str, np.ndarray]] = {}
+
+    # -- helpers ------------------------------------------------------------------------------
+    def _finish(self, canvas2d: np.ndarray) -> np.ndarray:
+        """Crop the padding and decode keys back to uint16 depth (empty -> 0)."""
+        p = self.pad
+        out = canvas2d[p : p + self.height, p : p + self.width].view(np.uint16)
+        out = np.bitwise_xor(out, np.uint16(0x8000))
+        out += np.uint16(1)
+        return out
+
+    def _clamp_index(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Flat padded-canvas index ``(N,)`` int64 of pixel ``(x, y)`` (int64, image coordinates).
+
+        Coordinates are shifted by the padding and clamped into the canvas; anything outside
+        ``[-pad, size + pad)`` lands in the margin, which is cropped.
+        """
+        p = self.pad
+        xi = x + p
+        np.clip(xi, 0, self.wp - 1, out=xi)
+        yi = y + p
+        np.clip(yi, 0, self.hp - 1, out=yi)
+        yi *= self.wp
+        yi += xi
+        return yi
+
+    # -- points -------------------------------------------------------------------------------
+    def points_padded(self, index: np.ndarray, keys: np.ndarray) -> np.ndarray:
+        """Z-buffer of keys at flat *padded* canvas indices ``(N,)`` int64 -> uint16 ``(H, W)``.
+
+        The fast entry for callers that compute padded indices themselves (``index`` must lie in
+        ``[0, hp * wp)``); ``keys`` come from :func:`encode_values`.
+        """
+        c = self._canvas
+        c.numpy().fill(_EMPTY16)
+        _scatter_amin(c, index, keys)
+        return self._finish(c.numpy().reshape(self.hp, self.wp))
+
+    def points(self, x: np.ndarray, y: np.ndarray, depth: np.ndarray) -> np.ndarray:
+        """Write ``depth[i]`` (uint16, 0 = skip) at pixel ``(x[i], y[i])`` (ints, any range); min wins."""
+        x = np.asarray(x, dtype=np.int64).reshape(-1)
+        y = np.asarray(y, dtype=np.int64).reshape(-1)
+        keys = encode_values(np.asarray(depth).reshape(-1))
+        if not (x.shape == y.shape == keys.shape):
+            raise ValueError(f"x, y and depth must have the same length, got {x.shape}, {y.shape}, {keys.shape}")
+        inside = (x >= 0) & (x < self.width) & (y >= 0) & (y < self.height)
+        x = np.where(inside, x, -self.pad)
+        return self.points_padded(self._clamp_index(x, y), keys)
+
+    # -- rectangles ---------------------------------------------------------------------------
+    def _consts(self, n: int) -> dict[str, np.ndarray]:
+        """Constant int32 arrays of length ``n`` (numpy's min/max against an array is much
+        faster than against a scalar)."""
+        c = self._const.get(n)
+        if c is None:
+            c = {
+                "zero": np.zeros(n, np.int32),
+                "wmax": np.full(n, self.wp - 1, np.int32),
+                "hmax": np.full(n, self.hp - 1, np.int32),
+            }
+            self._const = {n: c}
+        return c
+
+    def rects(self, x0: np.ndarray, y0: np.ndarray, x1: np.ndarray, y1: np.ndarray, depth: np.ndarray,
+              w_lo: int = 1, h_lo: int = 1, n_classes: int = 2) -> np.ndarray:
+        """Fill ``[x0, x1] x [y0, y1]`` (inclusive, int32, clipped to the image) with ``depth`` (uint16).
+
+        Where rectangles overlap the smaller depth wins; ``depth == 0`` writes nothing. Empty
+        rectangles (``x1 < x0`` or ``y1 < y0``) write nothing. Rectangles with ``x1 - x0`` in
+        ``[w_lo, w_lo + n_classes)`` and ``y1 - y0`` in ``[h_lo, h_lo + n_classes)`` take the fast
+        path (one canvas per size class); the others are expanded explicitly. Corners follow C
+        int32 semantics, so ``INT32_MIN`` corners (librealsense's result for NaN or overflow)
+        are handled like librealsense's loops handle them. The inputs are not modified.
+        """
+        x0 = np.ascontiguousarray(x0, dtype=np.int32).reshape(-1)
+        y0 = np.ascontiguousarray(y0, dtype=np.int32).reshape(-1)
+        x1 = np.ascontiguousarray(x1, dtype=np.int32).reshape(-1)
+        y1 = np.ascontiguousarray(y1, dtype=np.int32).reshape(-1)
+        dep = np.asarray(depth).reshape(-1)
+        keys = encode_values(dep)
+        n = x0.shape[0]
+        if not (y0.shape[0] == x1.shape[0] == y1.shape[0] == keys.shape[0] == n):
+            raise ValueError("x0, y0, x1, y1 and depth must have the same length")
+        k = int(n_classes)
+        if w_lo < 0 or h_lo < 0 or k < 1 or max(w_lo, h_lo) + k > self.max_class + 1:
+            raise ValueError(f"size classes [{w_lo}, {w_lo + k}) x [{h_lo}, {h_lo + k}) exceed max_class={self.max_class}")
+        c = self._consts(n)
+        # Size class per rectangle; anything outside [0, k) -- including the int32 wrap-around of
+        # absurd corners -- becomes k, the overflow class (slot index k*k).
+        with np.errstate(over="ignore"):
+            cw = np.subtract(x1, x0)
+            cw -= np.int32(w_lo)
+            ch = np.subtract(y1, y0)
+            ch -= np.int32(h_lo)
+        cwu = cw.view(np.uint32)
+        chu = ch.view(np.uint32)
+        over = (cwu >= np.uint32(k)) | (chu >= np.uint32(k))
+        slot = ch
+        slot *= np.int32(k)
+        slot += cw
+        slot[over] = k * k
+        # anchor = top-left corner in the padded canvas, clamped into the margins
+        ax = np.add(x0, np.int32(self.pad))
+        np.maximum(ax, c["zero"], out=ax)
+        np.minimum(ax, c["wmax"], out=ax)
+        ay = np.add(y0, np.int32(self.pad))
+        np.maximum(ay, c["zero"], out=ay)
+        np.minimum(ay, c["hmax"], out=ay)
+        ay *= np.int32(self.wp)
+        ay += ax
+        slot *= np.int32(self.plane)
+        slot += ay
+        idx = slot.astype(np.int64)
+        nslots = k * k + 1
+        if self._canvases is None or self._canvases.shape[0] != nslots * self.plane:
+            self._canvases = torch.empty(nslots * self.plane, dtype=torch.int16)
+        cv = self._canvases
+        cv.numpy().fill(_EMPTY16)
+        _scatter_amin(cv, idx, keys)
+        planes = cv.numpy().reshape(nslots, self.hp, self.wp)
+        result = None
+        for hc in range(k):
+            for wc in range(k):
+                plane = planes[hc * k + wc]
+                if plane.min() == _EMPTY16:
+                    continue
+                kw, kh = wc + w_lo + 1, hc + h_lo + 1
+                if kw == 1 and kh == 1:
+                    spread = plane
+                else:
+                    spread = cv2.erode(plane, np.ones((kh, kw), np.uint8), anchor=(kw - 1, kh - 1),
+                                       borderType=cv2.BORDER_CONSTANT, borderValue=int(_EMPTY16))
+                result = spread.copy() if result is None else np.minimum(result, spread, out=result)
+        if result is None:
+            result = np.full((self.hp, self.wp), _EMPTY16, dtype=np.int16)
+        if planes[k * k].min() != _EMPTY16:
+            sel = np.flatnonzero(over & (dep != 0))
+            if sel.size:
+                self._expand_into(result, x0[sel], y0[sel], x1[sel], y1[sel], keys[sel])
+        return self._finish(result)
+
+    def _expand_into(self, canvas: np.ndarray, x0, y0, x1, y1, keys) -> None:
+        """Fill the (rare) rectangles outside the size classes pixel by pixel, vectorised."""
+        x0 = np.maximum(x0.astype(np.int64), 0)
+        y0 = np.maximum(y0.astype(np.int64), 0)
+        x1 = np.minimum(x1.astype(np.int64), self.width - 1)
+        y1 = np.minimum(y1.astype(np.int64), self.height - 1)
+        w = x1 - x0 + 1
+        h = y1 - y0 + 1
+        ok = (w > 0) & (h > 0)
+        if not ok.any():
+            return
+        x0, y0, w, h, keys = x0[ok], y0[ok], w[ok], h[ok], keys[ok]
+        area = w * h
+        total = int(area.sum())
+        log.debug("z-buffer: %d rectangles (%d pixels) outside the size classes", len(area), total)
+        rid = np.repeat(np.arange(len(area)), area)
+        start = np.cumsum(area) - area
+        local = np.arange(total) - start[rid]
+        px = x0[rid] + local % w[rid]
+        py = y0[rid] + local // w[rid]
+        flat = (py + self.pad) * self.wp + (px + self.pad)
+        view = canvas.reshape(-1)
+        np.minimum.at(view, flat, keys[rid])

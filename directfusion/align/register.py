@@ -1,0 +1,142 @@
+"""Per-frame depth-to-colour registration: one entry point for both methods.
+
+``DepthRegistrar(rig, config)`` is built once per rig (it precomputes the W matrix tables or
+librealsense's corner maps and allocates its buffers); calling it registers one depth image::
+
+    reg = DepthRegistrar(rig)                 # method "w-matrix" (the paper's), or "exact"
+    depth_on_color = reg(frame.depth)         # (H_c, W_c) uint16, same depth scale, 0 = no data
+
+``register_depth(depth, rig, method)`` does the same with a per-rig cache, for callers (tracker,
+reconstruct) that register unaligned captures on the fly.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import weakref
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from directfusion.align.exact import ExactAligner, RsExtrinsics
+from directfusion.align.wmatrix import SPLATS, WMatrixAligner
+from directfusion.errors import DirectFusionError
+from directfusion.rig import Rig
+
+__all__ = ["METHODS", "AlignError", "RegisterConfig", "DepthRegistrar", "register_depth", "check_rig"]
+
+log = logging.getLogger(__name__)
+
+METHODS = ("w-matrix", "exact")
+
+
+class AlignError(DirectFusionError):
+    """Registration is impossible with the rig or images given."""
+
+
+@dataclass
+class RegisterConfig:
+    """How depth is registered to the colour camera.
+
+    method: ``w-matrix`` (the paper's W^-1 product, default) or ``exact`` (bit-identical to rs.align).
+    splat: w-matrix only: ``point`` (each depth pixel to its nearest RGB pixel) or ``footprint``
+        (the RGB pixels whose centres its projected footprint covers).
+    exact_z: w-matrix only: divide by W^-1's third row (exact projection) and carry the depth in
+        the RGB frame instead of the paper's d_RGB ≈ d_d.
+    """
+
+    method: str = "w-matrix"
+    splat: str = "point"
+    exact_z: bool = False
+
+    def __post_init__(self):
+        if self.method not in METHODS:
+            raise AlignError(f"unknown method {self.method!r}; expected one of {', '.join(METHODS)}")
+        if self.splat not in SPLATS:
+            raise AlignError(f"unknown splat {self.splat!r}; expected one of {', '.join(SPLATS)}")
+
+
+def check_rig(rig: Rig, source: str | None = None) -> None:
+    """Raise :class:`AlignError` unless ``rig`` has a colour camera distinct from its depth camera."""
+    if rig.registered:
+        raise AlignError(
+            f"rig has no colour camera apart from its depth camera ({rig.depth_camera!r}): the depth is already "
+            "on the colour grid, nothing to align (give a rig whose color_camera is the RGB camera)", source)
+
+
+class DepthRegistrar:
+    """Registers depth images of ``rig.depth_camera`` onto the pixel grid of ``rig.color_camera``.
+
+    ``device_extrinsics`` (exact only): the device's own float32 ``depth_to_color`` extrinsic, as
+    librealsense holds it, for bit-identity when the rig's extrinsic went through
+    re-orthonormalisation or inversion (see :mod:`directfusion.align.exact`).
+
+    Not thread-safe (buffers are reused between calls); make one per thread or process.
+    """
+
+    def __init__(self, rig: Rig, config: RegisterConfig | None = None, device_extrinsics: RsExtrinsics | None = None,
+                 **overrides: Any):
+        cfg = config or RegisterConfig()
+        if overrides:
+            cfg = RegisterConfig(**{**cfg.__dict__, **overrides})
+        check_rig(rig)
+        self.rig = rig
+        self.config = cfg
+        self.method = cfg.method
+        depth, color = rig.depth, rig.color
+        self.depth_shape = depth.shape
+        self.color_shape = color.shape
+        if cfg.method == "exact":
+            ext = device_extrinsics or RsExtrinsics.from_T(rig.T_color_depth)
+            self._impl = ExactAligner(depth, color, ext, rig.depth_scale)
+        else:
+            self._impl = WMatrixAligner(depth, color, rig.T_color_depth, rig.depth_scale,
+                                        exact_z=cfg.exact_z, splat=cfg.splat)
+
+    @property
+    def W(self) -> np.ndarray | None:
+        """The paper's W (eq. 13) for w-matrix, None for exact."""
+        return getattr(self._impl, "W", None)
+
+    @property
+    def W_inv(self) -> np.ndarray | None:
+        return getattr(self._impl, "W_inv", None)
+
+    def __call__(self, depth: np.ndarray, source: str | None = None) -> np.ndarray:
+        """``(H_d, W_d)`` or ``(B, H_d, W_d)`` uint16 depth -> same on the colour grid ``(H_c, W_c)``."""
+        depth = np.asarray(depth)
+        if depth.dtype != np.uint16:
+            raise AlignError(f"depth must be uint16 raw units, got {depth.dtype}", source)
+        if depth.ndim == 3:
+            return np.stack([self(d, source) for d in depth])
+        if depth.ndim != 2:
+            raise AlignError(f"depth must be (H, W) or (B, H, W), got shape {depth.shape}", source)
+        if depth.shape != self.depth_shape:
+            raise AlignError(
+                f"depth image is {depth.shape[1]}x{depth.shape[0]} but the rig's depth camera "
+                f"{self.rig.depth_camera!r} is {self.depth_shape[1]}x{self.depth_shape[0]}", source)
+        return self._impl(depth)
+
+
+_cache: "weakref.WeakKeyDictionary[Rig, dict]" = weakref.WeakKeyDictionary()
+_cache_lock = threading.Lock()
+
+
+def register_depth(depth: np.ndarray, rig: Rig, method: str = "w-matrix", **options: Any) -> np.ndarray:
+    """Register ``depth`` (uint16, rig's depth grid) to the rig's colour grid with ``method``.
+
+    The :class:`DepthRegistrar` is cached per (rig object, thread, options), so calling this per
+    frame costs only the per-frame work.
+    """
+    cfg = RegisterConfig(method=method, **options)
+    key = (threading.get_ident(), cfg.method, cfg.splat, cfg.exact_z)
+    with _cache_lock:
+        per_rig = _cache.setdefault(rig, {})
+        reg = per_rig.get(key)
+    if reg is None:
+        reg = DepthRegistrar(rig, cfg)
+        with _cache_lock:
+            per_rig[key] = reg
+    return reg(depth)
