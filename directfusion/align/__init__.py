@@ -10,11 +10,17 @@ See CONVENTIONS.md, "Alignment", for what each method does.
 """
 
 from directfusion.align.exact import ExactAligner, RsExtrinsics
+from directfusion.align.batch import ON_BAD_FRAME, AlignConfig, AlignSummary, align_capture, default_workers
 from directfusion.align.register import METHODS, AlignError, DepthRegistrar, RegisterConfig, check_rig, register_depth
 from directfusion.align.wmatrix import SPLATS, WMatrixAligner, augmented_K, w_matrix, w_matrix_inverse
 
 __all__ = [
     "METHODS",
+    "ON_BAD_FRAME",
+    "AlignConfig",
+    "AlignSummary",
+    "align_capture",
+    "default_workers",
     "SPLATS",
     "AlignError",
     "RegisterConfig",

@@ -50,6 +50,9 @@ def _register() -> None:
     from directfusion.cli import info
 
     app.command("info", help="Show what a capture, recording or rig holds.")(info.command)
+    from directfusion.cli import align
+
+    app.command("align", help="Register depth to the colour camera (the paper's W matrix, or exactly as rs.align).")(align.command)
 
 
 _register()

@@ -39,6 +39,9 @@ class FrameRecord(tuple):
     def __new__(cls, index: int, timestamp: float, color: str, depth: str, depth_timestamp: float | None = None):
         return super().__new__(cls, (index, timestamp, color, depth, depth_timestamp))
 
+    def __getnewargs__(self):  # picklable (process pools): tuple's default passes one argument
+        return tuple(self)
+
     index = property(lambda s: s[0])
     timestamp = property(lambda s: s[1])
     color = property(lambda s: s[2])
@@ -192,17 +195,23 @@ class CaptureWriter:
         write_depth(self.path / d, frame.depth)
 
     def finish(self, records: Iterable[tuple[int, float] | tuple[int, float, float | None]]) -> Path:
-        """Write the index and metadata for frames ``(index, timestamp[, depth_timestamp])``."""
+        """Write the index and metadata for frames ``(index, timestamp[, depth_timestamp[, file_index]])``.
+
+        ``file_index`` (default: ``index``) names the images written by :meth:`write_frame` for a
+        frame whose ``Frame.index`` was ``file_index``: a writer that skips bad input frames keeps
+        the input numbering in its file names while frames.txt indices run 0..N-1.
+        """
         lines = ["# index timestamp color_path depth_path [depth_timestamp]"]
         n = 0
         for rec in records:
             idx, ts = int(rec[0]), float(rec[1])
             dts = rec[2] if len(rec) > 2 else None
+            fidx = int(rec[3]) if len(rec) > 3 and rec[3] is not None else idx
             if idx != n:
                 raise CaptureError(f"frame indices must run 0..N-1, got {idx} at position {n}")
-            c, d = self.relpaths(idx)
-            if not self.has_frame(idx, verify=False):
-                raise CaptureError(f"frame {idx} was not written", self.path)
+            c, d = self.relpaths(fidx)
+            if not self.has_frame(fidx, verify=False):
+                raise CaptureError(f"frame {fidx} was not written", self.path)
             line = f"{idx} {ts:.6f} {c} {d}"
             if dts is not None:
                 line += f" {float(dts):.6f}"

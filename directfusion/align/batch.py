@@ -1,0 +1,448 @@
+"""Batch registration of a whole capture into a directfusion capture folder (``directfusion align``).
+
+``align_capture`` reads every frame of a capture, registers its depth to the colour camera
+(:class:`~directfusion.align.register.DepthRegistrar`) and writes a capture folder through
+:class:`~directfusion.io.capture_folder.CaptureWriter`: colour frames unchanged, registered depth
+as 16-bit PNG in the same depth scale, the rig ``rig.registered_to_color()``, timestamps kept.
+
+Resumability: ``config.yaml`` (the run's configuration and a fingerprint of everything that
+determines the output) is written first and ``capture.yaml`` last. A rerun with the same
+arguments keeps every frame whose two images exist and decode at the right size (writes are
+atomic, so such a frame is complete) and redoes the rest; the encoder is deterministic, so the
+result is byte-identical to an uninterrupted run. A rerun with different arguments is refused
+unless ``force``; ``force`` redoes every frame.
+
+Bad frames (unreadable, truncated, wrong size in the middle of a capture) are skipped and listed
+(summary, log, ``capture.yaml`` metadata ``skipped_frames``) with ``on_bad_frame="skip"``, or stop
+the run with a one-line error with ``"error"``. Output frames are renumbered 0..N-1 in
+frames.txt; image files keep the input frame number.
+
+Parallelism: a process pool (``spawn``) over frames. Random-access captures that can be pickled
+are read by the workers themselves; sequential readers (RealSense playback) are read by the main
+process, which hands the decoded frames to the workers.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import hashlib
+import logging
+import multiprocessing as mp
+import os
+import pickle
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterator
+
+import numpy as np
+import yaml
+
+from directfusion.align.exact import RsExtrinsics
+from directfusion.align.register import AlignError, DepthRegistrar, RegisterConfig, check_rig
+from directfusion.config import to_plain, write_config
+from directfusion.errors import DirectFusionError, OutputError
+from directfusion.frame import Capture, Frame
+from directfusion.io.atomic import TMP_PREFIX, prepare_output_dir
+from directfusion.io.capture_folder import CaptureWriter
+from directfusion.io.images import write_color, write_depth
+from directfusion.rig import Rig, resolve_rig
+
+__all__ = ["AlignConfig", "AlignSummary", "align_capture", "default_workers", "ON_BAD_FRAME"]
+
+log = logging.getLogger(__name__)
+
+ON_BAD_FRAME = ("skip", "error")
+ProgressFn = Callable[..., None]
+
+
+def default_workers() -> int:
+    """One worker per core available to this process."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover - non-Linux
+        return max(1, os.cpu_count() or 1)
+
+
+@dataclass
+class AlignConfig:
+    """Configuration of ``directfusion align`` (written to ``config.yaml``)."""
+
+    register: RegisterConfig = field(default_factory=RegisterConfig)
+    workers: int = 0  # 0: one process per core
+    on_bad_frame: str = "skip"
+    force: bool = False
+
+    def __post_init__(self):
+        if self.on_bad_frame not in ON_BAD_FRAME:
+            raise AlignError(f"on_bad_frame must be one of {', '.join(ON_BAD_FRAME)}, got {self.on_bad_frame!r}")
+        if isinstance(self.workers, bool) or not isinstance(self.workers, int) or self.workers < 0:
+            raise AlignError(f"workers must be a non-negative integer (0 = one per core), got {self.workers!r}")
+
+
+@dataclass
+class AlignSummary:
+    """What ``align_capture`` did."""
+
+    out_dir: Path
+    source: str
+    method: str
+    frames_in: int
+    frames_out: int
+    written: int
+    reused: int
+    skipped: list[tuple[int, str]]
+    workers: int
+    seconds: float
+    valid_share: float  # mean share of colour pixels with registered depth, over frames written now
+
+    @property
+    def fps(self) -> float:
+        done = self.written
+        return done / self.seconds if self.seconds > 0 and done else 0.0
+
+    def rows(self) -> list[tuple[str, Any]]:
+        return [
+            ("output", str(self.out_dir)),
+            ("source", self.source),
+            ("method", self.method),
+            ("input frames", self.frames_in),
+            ("output frames", self.frames_out),
+            ("registered now", self.written),
+            ("kept from an earlier run", self.reused),
+            ("skipped (bad input)", len(self.skipped)),
+            ("workers", self.workers),
+            ("time (s)", round(self.seconds, 2)),
+            ("frames/s", round(self.fps, 2)),
+            ("depth coverage of colour pixels", f"{100 * self.valid_share:.1f}%" if self.written else "-"),
+        ]
+
+
+# -- the per-frame job (runs in workers or inline) -------------------------------------------------
+_W: dict[str, Any] = {}
+
+
+def _init_worker(state: bytes) -> None:
+    """Process-pool initializer: unpickle the capture (if workers read it) and build the registrar."""
+    import torch
+
+    torch.set_num_threads(1)
+    st = pickle.loads(state)
+    _W.clear()
+    _W.update(st)
+    _W["registrar"] = DepthRegistrar(st["rig"], st["register"], device_extrinsics=st.get("device_extrinsics"))
+
+
+def _process(index: int, frame: Frame | None) -> tuple[int, str, Any]:
+    """Register and write one frame. Returns ``(index, "ok", (ts, dts, valid))`` or ``(index, "bad", reason)``."""
+    try:
+        if frame is None:
+            frame = _W["capture"].frame(index)
+        depth = _W["registrar"](frame.depth)
+    except DirectFusionError as e:
+        return index, "bad", str(e)
+    color = frame.color
+    if color.shape[:2] != _W["color_shape"]:
+        return index, "bad", (f"frame {index}: colour is {color.shape[1]}x{color.shape[0]}, the rig's colour camera is "
+                              f"{_W['color_shape'][1]}x{_W['color_shape'][0]}")
+    out = Path(_W["out"])
+    c, d = CaptureWriter.relpaths(index)
+    write_color(out / c, color)
+    write_depth(out / d, depth)
+    valid = float(np.count_nonzero(depth)) / depth.size
+    return index, "ok", (float(frame.timestamp), frame.depth_timestamp, valid)
+
+
+def _process_batch(indices: list[int]) -> list[tuple[int, str, Any]]:
+    return [_process(i, None) for i in indices]
+
+
+def _process_frame(index: int, frame: Frame) -> tuple[int, str, Any]:
+    return _process(index, frame)
+
+
+# -- helpers ------------------------------------------------------------------------------------
+def _fingerprint(doc: dict[str, Any]) -> str:
+    return hashlib.sha256(yaml.safe_dump(doc, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _is_empty_output(path: Path) -> bool:
+    """True when ``path`` holds nothing but (empty) color/ depth/ folders and stale temporaries."""
+    for p in path.iterdir():
+        if p.name.startswith(TMP_PREFIX):
+            continue
+        if p.is_dir() and p.name in ("color", "depth") and all(q.name.startswith(TMP_PREFIX) for q in p.iterdir()):
+            continue
+        return False
+    return True
+
+
+def _check_previous_run(out: Path, fingerprint: str, force: bool) -> None:
+    if not out.exists():
+        return
+    cfg = out / "config.yaml"
+    if cfg.is_file():
+        try:
+            doc = yaml.safe_load(cfg.read_text(encoding="utf-8")) or {}
+        except (OSError, yaml.YAMLError, UnicodeDecodeError):
+            doc = {}
+        if doc.get("command") != "align":
+            raise OutputError(f"holds the output of another command ({doc.get('command')!r}); choose a new folder", out)
+        old = (doc.get("arguments") or {}).get("fingerprint")
+        if old != fingerprint and not force:
+            raise OutputError("holds an align run with different inputs or options; rerun with --force to redo it "
+                              "or choose another output folder", out)
+        return
+    if not _is_empty_output(out):
+        raise OutputError("output folder exists and is not empty (and is not an earlier align run); "
+                          "choose a new or empty folder", out)
+
+
+def _preflight(capture: Capture, registrar: DepthRegistrar, rig: Rig) -> None:
+    """Decode the first readable frame (of the first three) and check its sizes against the rig."""
+    errors = []
+    for i in range(min(3, len(capture))):
+        try:
+            f = capture.frame(i) if capture.random_access else next(iter(capture))
+        except DirectFusionError as e:
+            errors.append(str(e))
+            if not capture.random_access:
+                break
+            continue
+        if f.depth.shape != rig.depth.shape:
+            raise AlignError(f"depth images are {f.depth.shape[1]}x{f.depth.shape[0]} but the rig's depth camera "
+                             f"{rig.depth_camera!r} is {rig.depth.width}x{rig.depth.height}", capture.path)
+        if f.color.shape[:2] != rig.color.shape:
+            raise AlignError(f"colour images are {f.color.shape[1]}x{f.color.shape[0]} but the rig's colour camera "
+                             f"{rig.color_camera!r} is {rig.color.width}x{rig.color.height}", capture.path)
+        return
+    if errors:
+        raise AlignError(f"cannot read the first frames: {errors[0]}", capture.path)
+
+
+def _times_of(capture: Capture, index: int) -> tuple[float, float | None]:
+    """``(timestamp, depth_timestamp)`` of an input frame, without decoding when the reader knows them."""
+    recs = getattr(capture, "records", None)
+    if recs is not None and index < len(recs) and hasattr(recs[index], "depth_timestamp"):
+        return float(recs[index].timestamp), recs[index].depth_timestamp
+    f = capture.frame(index)
+    return float(f.timestamp), f.depth_timestamp
+
+
+def _picklable(obj: Any) -> bytes | None:
+    try:
+        data = pickle.dumps(obj)
+        pickle.loads(data)
+        return data
+    except Exception:  # noqa: BLE001 - anything unpicklable (devices, locks) means "read in main"
+        return None
+
+
+# -- the batch ----------------------------------------------------------------------------------
+def align_capture(
+    capture: Capture | str | Path,
+    out_dir: str | Path,
+    rig: Rig | str | Path | None = None,
+    method: str | None = None,
+    workers: int | None = None,
+    force: bool | None = None,
+    on_bad_frame: str | None = None,
+    progress: ProgressFn | None = None,
+    config: AlignConfig | None = None,
+    device_extrinsics: RsExtrinsics | None = None,
+) -> AlignSummary:
+    """Register every frame of ``capture`` to its colour camera and write a capture folder to ``out_dir``.
+
+    ``capture``: a :class:`Capture` or a path (``open_capture``). ``rig`` (preset, rig file or
+    :class:`Rig`) replaces the capture's own calibration. Keyword arguments override ``config``.
+    ``progress(done, total, **fields)`` is called after each frame. Returns an :class:`AlignSummary`.
+    """
+    cfg = config or AlignConfig()
+    reg_cfg = RegisterConfig(**{**cfg.register.__dict__, **({"method": method} if method is not None else {})})
+    cfg = AlignConfig(
+        register=reg_cfg,
+        workers=cfg.workers if workers is None else workers,
+        on_bad_frame=cfg.on_bad_frame if on_bad_frame is None else on_bad_frame,
+        force=cfg.force if force is None else force,
+    )
+    rig_obj = resolve_rig(rig)
+    owns_capture = not isinstance(capture, Capture)
+    if owns_capture:
+        from directfusion.io import open_capture
+
+        capture = open_capture(capture, rig=rig_obj)
+    try:
+        return _align(capture, Path(out_dir), rig_obj or capture.rig, cfg, progress, device_extrinsics,
+                      rig_overridden=rig_obj is not None)
+    finally:
+        if owns_capture:
+            capture.close()
+
+
+def _align(capture: Capture, out: Path, rig: Rig, cfg: AlignConfig, progress: ProgressFn | None,
+           device_extrinsics: RsExtrinsics | None, rig_overridden: bool) -> AlignSummary:
+    t0 = time.perf_counter()
+    src = str(capture.path)
+    check_rig(rig, src)
+    if device_extrinsics is None and not rig_overridden:
+        device_extrinsics = getattr(capture, "device_depth_to_color", None)
+    registrar = DepthRegistrar(rig, cfg.register, device_extrinsics=device_extrinsics)
+    n = len(capture)
+    if n == 0:
+        raise AlignError("capture has no frames", capture.path)
+    out_rig = rig.registered_to_color()
+    fingerprint = _fingerprint({
+        "source": os.path.abspath(src),
+        "frames": n,
+        "register": to_plain(cfg.register),
+        "rig": rig.to_dict(),
+        "device_extrinsics": to_plain(device_extrinsics.__dict__) if device_extrinsics else None,
+    })
+    out = prepare_output_dir(out, inputs=[capture.path])
+    _check_previous_run(out, fingerprint, cfg.force)
+    _preflight(capture, registrar, rig)
+    write_config(out, "align", cfg, arguments={"source": src, "rig": rig.name, "fingerprint": fingerprint})
+    meta = {
+        "aligned_by": "directfusion align",
+        "method": cfg.register.method,
+        "splat": cfg.register.splat if cfg.register.method == "w-matrix" else None,
+        "exact_z": cfg.register.exact_z if cfg.register.method == "w-matrix" else None,
+        "input_frames": n,
+        "input_rig": rig.name,
+        "input_depth_camera": rig.depth_camera,
+    }
+    writer = CaptureWriter(out, out_rig, inputs=[capture.path], name=getattr(capture, "metadata", {}).get("name") or out.name,
+                           source=src, metadata=meta)
+
+    times: dict[int, tuple[float, float | None]] = {}
+    skipped: dict[int, str] = {}
+    reused = 0
+    todo: list[int] = []
+    for i in range(n):
+        if not cfg.force and writer.has_frame(i, verify=True):
+            reused += 1
+        else:
+            todo.append(i)
+    done = 0
+
+    def report(**fields: Any) -> None:
+        nonlocal done
+        done += 1
+        if progress is not None:
+            progress(done, n, **fields)
+
+    todo_set = set(todo)
+    if capture.random_access:
+        for i in range(n):
+            if i not in todo_set:
+                times[i] = _times_of(capture, i)
+                report(state="kept")
+
+    nworkers = cfg.workers or default_workers()
+    nworkers = max(1, min(nworkers, len(todo))) if todo else 1
+    valid: list[float] = []
+
+    def handle(res: tuple[int, str, Any]) -> None:
+        idx, status, payload = res
+        if status == "ok":
+            ts, dts, v = payload
+            times[idx] = (ts, dts)
+            valid.append(v)
+            report(state="ok")
+        else:
+            if cfg.on_bad_frame == "error":
+                raise AlignError(f"frame {idx}: {payload} (run with on_bad_frame=skip to skip bad frames)", capture.path)
+            log.warning("skipping frame %d: %s", idx, payload)
+            skipped[idx] = payload
+            report(state="skipped")
+
+    state = {
+        "rig": rig, "register": cfg.register, "device_extrinsics": device_extrinsics,
+        "out": str(out), "color_shape": rig.color.shape,
+    }
+    if todo:
+        if nworkers == 1:
+            _W.clear()
+            _W.update(state)
+            _W["registrar"] = registrar
+            if capture.random_access:
+                _W["capture"] = capture
+                for i in todo:
+                    handle(_process(i, None))
+            else:
+                for i, f in _iter_frames(capture, todo_set, skipped, times, cfg, report):
+                    handle(_process(i, f))
+            _W.clear()
+        else:
+            cap_bytes = _picklable(capture) if capture.random_access else None
+            if cap_bytes is not None:
+                state["capture"] = capture
+            payload = pickle.dumps(state)
+            ctx = mp.get_context("spawn")
+            with cf.ProcessPoolExecutor(max_workers=nworkers, mp_context=ctx, initializer=_init_worker,
+                                        initargs=(payload,)) as pool:
+                try:
+                    if cap_bytes is not None:
+                        chunk = max(1, min(8, len(todo) // (4 * nworkers) or 1))
+                        futs = [pool.submit(_process_batch, todo[k:k + chunk]) for k in range(0, len(todo), chunk)]
+                        for fut in cf.as_completed(futs):
+                            for res in fut.result():
+                                handle(res)
+                    else:
+                        inflight: deque = deque()
+                        for i, f in _iter_frames(capture, todo_set, skipped, times, cfg, report):
+                            inflight.append(pool.submit(_process_frame, i, f))
+                            while len(inflight) >= 2 * nworkers:
+                                handle(inflight.popleft().result())
+                        while inflight:
+                            handle(inflight.popleft().result())
+                except BaseException:
+                    pool.shutdown(wait=True, cancel_futures=True)
+                    raise
+    good = [i for i in range(n) if i in times]
+    if not good:
+        raise AlignError(f"no frame could be read ({len(skipped)} bad); nothing written", capture.path)
+    writer.metadata["skipped_frames"] = [{"index": i, "reason": skipped[i]} for i in sorted(skipped)]
+    writer.finish([(k, times[i][0], times[i][1], i) for k, i in enumerate(good)])
+    return AlignSummary(
+        out_dir=out, source=src, method=cfg.register.method, frames_in=n, frames_out=len(good),
+        written=len(valid), reused=reused, skipped=sorted(skipped.items()), workers=nworkers,
+        seconds=time.perf_counter() - t0, valid_share=float(np.mean(valid)) if valid else 0.0,
+    )
+
+
+def _iter_frames(capture: Capture, wanted: set[int], skipped: dict[int, str],
+                 times: dict[int, tuple[float, float | None]], cfg: AlignConfig,
+                 report: Callable[..., None]) -> Iterator[tuple[int, Frame]]:
+    """Frames of a sequential reader with the indices in ``wanted``; read errors become bad frames.
+
+    Frames not wanted (kept from an earlier run) only have their timestamps recorded.
+    """
+    it = iter(capture)
+    i = 0
+    n = len(capture)
+    while i < n:
+        try:
+            f = next(it)
+        except StopIteration:
+            break
+        except DirectFusionError as e:
+            if i in wanted:
+                if cfg.on_bad_frame == "error":
+                    raise AlignError(f"frame {i}: {e}", capture.path) from None
+                log.warning("skipping frame %d: %s", i, e)
+                skipped[i] = str(e)
+                report(state="skipped")
+            i += 1
+            continue
+        if i in wanted:
+            yield i, f
+        else:
+            times[i] = (float(f.timestamp), f.depth_timestamp)
+            report(state="kept")
+        i += 1
+    for j in range(i, n):
+        if j in wanted and j not in skipped:
+            skipped[j] = "the recording ended early"
+            report(state="skipped")

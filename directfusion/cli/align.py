@@ -1,0 +1,73 @@
+"""``directfusion align CAPTURE [CAPTURE ...] -o OUT [--rig RIG] [--method w-matrix|exact] [--workers N]``.
+
+Registers the depth of each capture to its colour camera and writes a directfusion capture folder
+(one capture: ``OUT``; several: ``OUT/<capture name>`` each). Resumable; ``--force`` redoes all.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+
+from directfusion.align import METHODS, ON_BAD_FRAME, SPLATS, AlignConfig, RegisterConfig, align_capture
+from directfusion.align.register import AlignError
+from directfusion.cli import common
+
+
+def _out_dirs(captures: list[str], out: Path) -> list[Path]:
+    if len(captures) == 1:
+        return [out]
+    names: list[str] = []
+    for c in captures:
+        p = Path(c)
+        base = (p.stem if p.is_file() else p.name) or "capture"
+        name, k = base, 2
+        while name in names:
+            name, k = f"{base}-{k}", k + 1
+        names.append(name)
+    return [out / n for n in names]
+
+
+def command(
+    captures: List[str] = typer.Argument(..., metavar="CAPTURE...", help="RealSense .bag/.db3, capture folder, or image folder (with --rig)."),
+    out: Path = typer.Option(..., "--out", "-o", help="Output capture folder (several captures: one sub-folder each)."),
+    rig: Optional[str] = typer.Option(None, "--rig", "-r", help="Rig file or preset; replaces the capture's own calibration (e.g. a calibrate result)."),
+    method: str = typer.Option("w-matrix", "--method", "-m", help="w-matrix (the paper's W matrix, default) or exact (bit-identical to rs.align)."),
+    workers: int = typer.Option(0, "--workers", "-j", min=0, help="Worker processes (0: one per core)."),
+    force: bool = typer.Option(False, "--force", help="Redo every frame instead of resuming."),
+    on_bad_frame: str = typer.Option("skip", "--on-bad-frame", help="skip (report and skip unreadable frames) or error (stop)."),
+    splat: str = typer.Option("point", "--splat", help="w-matrix: point (nearest pixel, the paper) or footprint (fill covered pixels)."),
+    exact_z: bool = typer.Option(False, "--exact-z", help="w-matrix: exact projection and colour-frame depth instead of d_RGB ≈ d_d."),
+) -> None:
+    if method not in METHODS:
+        raise AlignError(f"--method: expected one of {', '.join(METHODS)}, got {method!r}")
+    if on_bad_frame not in ON_BAD_FRAME:
+        raise AlignError(f"--on-bad-frame: expected one of {', '.join(ON_BAD_FRAME)}, got {on_bad_frame!r}")
+    if splat not in SPLATS:
+        raise AlignError(f"--splat: expected one of {', '.join(SPLATS)}, got {splat!r}")
+    cfg = AlignConfig(register=RegisterConfig(method=method, splat=splat, exact_z=exact_z), workers=workers,
+                      on_bad_frame=on_bad_frame, force=force)
+    outs = _out_dirs(captures, out)
+    rows = []
+    for cap, o in zip(captures, outs):
+        with common.progress_bar(f"align {Path(cap).name}", None, extra="{state}") as bar:
+            def progress(done: int, total: int, **fields) -> None:
+                bar._prog.update(bar._task, total=total)
+                bar.advance(1, **fields)
+
+            summary = align_capture(cap, o, rig=rig, config=cfg, progress=progress)
+        for idx, reason in summary.skipped:
+            common.warn(f"{cap}: frame {idx} skipped: {reason}")
+        rows.append(summary)
+    if len(rows) == 1:
+        common.print_summary("align", rows[0].rows())
+    else:
+        common.print_summary("align", [
+            (Path(s.source).name, str(s.out_dir), s.frames_out, s.written, s.reused, len(s.skipped), f"{s.fps:.2f}")
+            for s in rows
+        ], ("capture", "output", "frames", "registered now", "kept", "skipped", "frames/s"))
+
+
+__all__ = ["command"]
