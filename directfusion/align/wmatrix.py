@@ -26,8 +26,8 @@ camera, when the rig has it, is applied to the result (full model, float32). The
 wins in a z-buffer (:class:`~directfusion.align.raster.ZBuffer`); pixels nothing maps to stay 0.
 
 Splatting: ``point`` (default) writes each depth pixel to the RGB pixel nearest its centre;
-``footprint`` maps the depth pixel's corners and fills the RGB pixels whose centres lie inside
-``(u_tl, u_br] x (v_tl, v_br]``, which covers the image without holes when the RGB grid is finer
+``footprint`` maps the midpoints of the depth pixel's edges and fills the RGB pixels whose centres
+lie inside ``(u_left, u_right] x (v_top, v_bottom]``, which covers the image without holes when the RGB grid is finer
 than the depth grid (e.g. a D435: 390 px focal length depth, 613 px colour).
 """
 
@@ -70,7 +70,7 @@ def w_matrix_inverse(depth: Intrinsics, color: Intrinsics, T_color_depth: np.nda
 class _Tables:
     """Per-pixel, frame-independent parts of ``W^-1 (u, v, 1, ·)`` for one set of sample points."""
 
-    base_u: np.ndarray  # (N,) float32, rows 1-2 of W^-1 applied to (u, v, 1), plus offsets
+    base_u: np.ndarray  # (N,) float32, rows 1-2 of W^-1 applied to (u, v, 1)
     base_v: np.ndarray
     base_r: np.ndarray | None  # row 3 (ρ without the 1/d term), for exact_z
 
@@ -105,18 +105,25 @@ class WMatrixAligner:
         self._buf = [np.empty(n, np.float32) for _ in range(6)]
         self._ibuf = [np.empty(n, np.int64) for _ in range(4)]
         self._keys = np.empty(n, np.int16)
+        self._buf_extra = [np.empty(n, np.float32) for _ in range(2)]
         self._pad = self._zbuf.pad
         if splat == "point":
-            self._tables = [self._make_tables(0.0)]
+            self._tables = [self._make_tables(0.0, 0.0)]
         else:
-            self._tables = [self._make_tables(-0.5), self._make_tables(0.5)]
+            # x range from the left / right edge midpoints, y range from the top / bottom ones: a
+            # pixel's right edge is its neighbour's left edge (same table value), so equal depths
+            # tile the RGB image without gaps or double cover.
+            self._tables = [self._make_tables(-0.5, 0.0), self._make_tables(0.0, -0.5),
+                            self._make_tables(0.5, 0.0), self._make_tables(0.0, 0.5)]
+            self._centre = self._make_tables(0.0, 0.0) if exact_z else None
             if self.W_inv[0, 0] < 0 or self.W_inv[1, 1] < 0:
                 log.warning("w-matrix footprint: the rig flips the image axes; footprints may be empty")
 
-    def _make_tables(self, corner: float) -> _Tables:
+    def _make_tables(self, du: float, dv: float) -> _Tables:
+        """Tables for the sample points ``(u + du, v + dv)`` of every depth pixel."""
         d = self.depth
         v, u = np.mgrid[0 : d.height, 0 : d.width].astype(np.float64)
-        pix = np.stack([u + corner, v + corner], axis=-1).reshape(-1, 2)
+        pix = np.stack([u + du, v + dv], axis=-1).reshape(-1, 2)
         if d.distortion.is_identity:
             uv = pix
         else:  # undistorted (pinhole) coordinates of the depth samples, once per rig
@@ -184,11 +191,17 @@ class WMatrixAligner:
                 np.copyto(xi, u, casting="unsafe")
                 np.copyto(yi, v, casting="unsafe")
                 return zb.points_padded(self._padded_index(xi, yi), keys)
-            # footprint: the RGB pixels whose centres lie in (u_tl, u_br] x (v_tl, v_br]
+            # footprint: the RGB pixels whose centres lie in (u_left, u_right] x (v_top, v_bottom]
             u0, v0, u1, v1 = b[1], b[2], b[3], b[4]
             rho = b[5] if self.exact_z else None
-            self._project(inv, self._tables[0], f32(pad), u0, v0, rho)
-            self._project(inv, self._tables[1], f32(pad), u1, v1, rho)
+            scratch = self._buf_extra
+            t = self._tables
+            self._project(inv, t[0], f32(pad), u0, scratch[0], rho)   # left edge: u
+            self._project(inv, t[1], f32(pad), scratch[1], v0, rho)   # top edge: v
+            self._project(inv, t[2], f32(pad), u1, scratch[0], rho)   # right edge: u
+            self._project(inv, t[3], f32(pad), scratch[1], v1, rho)   # bottom edge: v
+            if self.exact_z:  # the carried depth: ρ at the pixel centre
+                self._project(inv, self._centre, f32(0), scratch[0], scratch[1], rho)
             keys = self._keys_for(d, rho)
             lim = f32(1 << 20)
             corners = []

@@ -1,0 +1,131 @@
+"""The paper's W matrix (eqs. 6-14) and the w-matrix registration against float64 geometry."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from directfusion.align import DepthRegistrar, augmented_K, w_matrix, w_matrix_inverse
+from directfusion.camera import Distortion, Intrinsics
+from directfusion.geometry import transform_points
+from directfusion.rig import Rig, load_rig
+
+
+@pytest.fixture(scope="module")
+def rig():
+    return load_rig("d415-paper")
+
+
+def test_augmented_K_and_W_follow_the_paper(rig):
+    K = augmented_K(rig.depth)
+    assert np.array_equal(K, [[594.123, 0, 328.46, 0], [0, 594.123, 221.199, 0], [0, 0, 1, 0], [0, 0, 0, 1]])
+    W = w_matrix(rig.depth, rig.color, rig.T(rig.depth_camera, rig.color_camera))
+    Wi = w_matrix_inverse(rig.depth, rig.color, rig.T_color_depth)
+    assert np.allclose(W @ Wi, np.eye(4), atol=1e-12)
+    assert np.array_equal(W[3], [0, 0, 0, 1])
+    # eq. 11: W (u_rgb, v_rgb, 1, 1/d_rgb) = (d_rgb / d_d) (u_d, v_d, 1, 1/d_d), exactly
+    rng = np.random.default_rng(0)
+    pix = np.c_[rng.uniform(0, 640, 50), rng.uniform(0, 480, 50)]
+    P_rgb = rig.color.unproject(pix) * rng.uniform(0.4, 5, 50)[:, None]
+    P_d = transform_points(rig.T(rig.depth_camera, rig.color_camera), P_rgb)
+    uv_rgb = rig.color.project(P_rgb)
+    uv_d = rig.depth.project(P_d)
+    lhs = (W @ np.c_[uv_rgb, np.ones(50), 1 / P_rgb[:, 2]].T).T
+    ratio = P_d[:, 2] / P_rgb[:, 2]  # d_d / d_RGB
+    assert np.allclose(lhs[:, 2], ratio, atol=1e-12)
+    assert np.allclose(lhs[:, :2] / lhs[:, 2:3], uv_d, atol=1e-9)
+    # eq. 14 (the paper's d_RGB ≈ d_d): off by (1 - ratio) x the coordinates, under 2 px here
+    assert np.abs(lhs[:, :2] - uv_d).max() < 2.0
+
+
+def _dots(intr: Intrinsics, step: int = 23, z0: float = 1.3, scale: float = 0.001):
+    """A sparse depth image: isolated valid pixels at varying depth (no overlaps in the output)."""
+    d = np.zeros(intr.shape, np.uint16)
+    v, u = np.mgrid[3 : intr.height - 3 : step, 5 : intr.width - 5 : step]
+    z = z0 + 0.9 * np.sin(u / 70.0) * np.cos(v / 55.0)
+    d[v, u] = np.round(z / scale).astype(np.uint16)
+    return d, u.ravel(), v.ravel()
+
+
+def _truth(rig: Rig, d, u, v):
+    z = d[v, u].astype(np.float64) * rig.depth_scale
+    rays = rig.depth.unproject(np.c_[u, v].astype(np.float64))
+    P = transform_points(rig.T_color_depth, rays * z[:, None])
+    return rig.color.project(P), P[:, 2], z
+
+
+CAMS = {
+    "pinhole": lambda r: r,
+    "colour-plumb-bob": lambda r: r.with_camera("rgb", Intrinsics(640, 480, 616.409, 615.933, 309.112, 235.685,
+                                                                   Distortion("plumb_bob", (0.11, -0.21, 0.001, -0.0015, 0.05)))),
+    "depth-plumb-bob": lambda r: r.with_camera("left", Intrinsics(640, 480, 594.123, 594.123, 328.46, 221.199,
+                                                                   Distortion("plumb_bob", (-0.04, 0.03, 0.0005, 0.0002, 0.0)))),
+}
+
+
+@pytest.mark.parametrize("cams", list(CAMS))
+def test_points_land_where_float64_geometry_puts_them(rig, cams):
+    r = CAMS[cams](rig)
+    d, u, v = _dots(r.depth)
+    uv, z_rgb, z_d = _truth(r, d, u, v)
+    # exact_z: exact projection, colour-frame depth
+    out = DepthRegistrar(r, method="w-matrix", exact_z=True)(d)
+    target = np.floor(uv + 0.5).astype(int)
+    inside = (target[:, 0] >= 0) & (target[:, 0] < 640) & (target[:, 1] >= 0) & (target[:, 1] < 480)
+    frac = np.abs(uv - np.floor(uv) - 0.5)
+    clear = inside & (frac.min(axis=1) > 1e-3)  # not on a rounding boundary
+    assert clear.sum() > 300
+    got = out[target[clear, 1], target[clear, 0]]
+    assert np.array_equal(got, np.round(z_rgb[clear] / r.depth_scale).astype(np.uint16))
+    assert np.count_nonzero(out) == inside.sum()
+    # the paper's form: same depth value carried (d_d), position off by the d_RGB ≈ d_d term
+    paper = DepthRegistrar(r, method="w-matrix")(d)
+    ys, xs = np.nonzero(paper)
+    assert len(ys) >= clear.sum() - 5
+    vals = paper[ys, xs]
+    assert set(vals.tolist()) <= set(d[v, u].tolist())
+    for val, y, x in zip(vals[:200], ys[:200], xs[:200]):
+        k = np.flatnonzero(d[v, u] == val)
+        assert np.min(np.abs(uv[k] - [x, y]).max(axis=1)) < 2.5
+
+
+def test_footprint_covers_a_plane_without_holes(rig):
+    d = np.full(rig.depth.shape, 1500, np.uint16)
+    pt = DepthRegistrar(rig, method="w-matrix", splat="point")(d)
+    fp = DepthRegistrar(rig, method="w-matrix", splat="footprint")(d)
+    inner = (slice(40, 440), slice(60, 580))
+    assert (fp[inner] == 0).sum() <= 2
+    assert 0.85 < (pt[inner] > 0).mean() < 0.99  # 594 px -> 616 px focal length leaves regular holes
+    assert set(np.unique(fp[inner]).tolist()) <= {0, 1500}
+
+
+def test_zbuffer_keeps_the_nearest_surface(rig):
+    d = np.full(rig.depth.shape, 3000, np.uint16)
+    d[200:260, 300:360] = 600  # a box in front: its disparity is larger, it occludes the wall
+    for kw in ({}, {"exact_z": True}, {"splat": "footprint"}):
+        out = DepthRegistrar(rig, method="w-matrix", **kw)(d)
+        box = (out > 0) & (out < 1500)
+        ys, xs = np.nonzero(box)
+        assert 3000 < box.sum() < 4500
+        core = out[ys.min() + 3 : ys.max() - 2, xs.min() + 3 : xs.max() - 2]
+        if kw.get("splat") == "footprint":
+            assert (core < 1500).all()
+        else:  # point splatting leaves regular holes, through which a few wall points show
+            leaked = (core >= 1500).mean()
+            assert leaked < 0.01 and (core > 0).mean() > 0.85
+
+
+def test_register_depth_checks_shapes_and_rigs(rig):
+    from directfusion.align import AlignError, register_depth
+
+    with pytest.raises(AlignError, match="depth camera 'left' is 640x480"):
+        register_depth(np.zeros((240, 320), np.uint16), rig)
+    with pytest.raises(AlignError, match="uint16"):
+        register_depth(np.zeros((480, 640), np.float32), rig)
+    with pytest.raises(AlignError, match="nothing to align"):
+        register_depth(np.zeros((480, 640), np.uint16), load_rig("tum-fr1"))
+    with pytest.raises(AlignError, match="unknown method"):
+        register_depth(np.zeros((480, 640), np.uint16), rig, method="bilinear")
+    batch = np.stack([np.full((480, 640), 1000, np.uint16)] * 2)
+    out = register_depth(batch, rig)
+    assert out.shape == (2, 480, 640) and np.array_equal(out[0], out[1])
