@@ -131,7 +131,8 @@ def _init_worker(state: bytes) -> None:
     st = pickle.loads(state)
     _W.clear()
     _W.update(st)
-    _W["registrar"] = DepthRegistrar(st["rig"], st["register"], device_extrinsics=st.get("device_extrinsics"))
+    reg_cfg = RegisterConfig(**{**st["register"].__dict__, "threads": 1})  # one process per core already
+    _W["registrar"] = DepthRegistrar(st["rig"], reg_cfg, device_extrinsics=st.get("device_extrinsics"))
 
 
 def _process(index: int, frame: Frame | None) -> tuple[int, str, Any]:

@@ -36,6 +36,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from directfusion.align.parallel import default_threads, run_ranges
 from directfusion.align.raster import INT32_MIN, ZBuffer
 from directfusion.camera import Intrinsics
 
@@ -157,7 +158,9 @@ class ExactAligner:
     ``(H_c, W_c)`` uint16. Not thread-safe (it reuses buffers): one instance per thread.
     """
 
-    def __init__(self, depth: Intrinsics, color: Intrinsics, depth_to_color: RsExtrinsics, depth_scale: float):
+    def __init__(self, depth: Intrinsics, color: Intrinsics, depth_to_color: RsExtrinsics, depth_scale: float,
+                 threads: int | None = None):
+        self.threads = default_threads() if threads is None else max(1, int(threads))
         self.depth = depth
         self.color = color
         self.extrinsics = depth_to_color
@@ -194,10 +197,11 @@ class ExactAligner:
                         "use method w-matrix to apply them", " and ".join(ignored))
 
     # -- per frame ------------------------------------------------------------------------------
-    def _corner(self, dd: np.ndarray, zr: tuple[np.ndarray, np.ndarray, np.ndarray], maps, ox: np.ndarray, oy: np.ndarray) -> None:
-        """Integer colour-pixel coordinates ``trunc(u + 0.5)`` of one corner of every depth pixel."""
-        mx, my = maps
-        b = self._buf
+    def _corner(self, lo: int, hi: int, maps, ox: np.ndarray, oy: np.ndarray) -> None:
+        """Integer colour-pixel coordinates ``trunc(u + 0.5)`` of one corner, pixels ``lo:hi``."""
+        mx, my = maps[0][lo:hi], maps[1][lo:hi]
+        b = [q[lo:hi] for q in self._buf]
+        dd, zr = b[0], (b[1], b[2], b[3])
         px, py, X, Y, Z, tmp = b[4], b[5], b[6], b[7], b[8], b[9]
         r = self._r
         np.multiply(dd, mx, out=px)
@@ -227,38 +231,40 @@ class ExactAligner:
         Y *= self._cfy
         Y += self._cppy
         Y += f32(0.5)
-        _trunc_i32(X, ox)
-        _trunc_i32(Y, oy)
+        _trunc_i32(X, ox[lo:hi])
+        _trunc_i32(Y, oy[lo:hi])
 
-    def corners(self, depth: np.ndarray) -> tuple[np.ndarray, ...]:
-        """``(x0, y0, x1, y1)`` int32 ``(N,)``: the integer rectangle of every depth pixel (views of buffers)."""
-        d = depth.reshape(-1)
+    def _corners_range(self, d: np.ndarray, lo: int, hi: int) -> None:
         b = self._buf
-        dd = b[0]
-        np.multiply(d, self._scale, out=dd)
+        dd = b[0][lo:hi]
+        np.multiply(d[lo:hi], self._scale, out=dd)
         r, t = self._r, self._t
-        z0, z1, z2 = b[1], b[2], b[3]
-        np.multiply(dd, r[6], out=z0)
-        z0 += t[0]
-        np.multiply(dd, r[7], out=z1)
-        z1 += t[1]
-        np.multiply(dd, r[8], out=z2)
-        z2 += t[2]
+        for q, ri, ti in ((b[1], r[6], t[0]), (b[2], r[7], t[1]), (b[3], r[8], t[2])):
+            z = q[lo:hi]
+            np.multiply(dd, ri, out=z)
+            z += ti
         x0, y0, x1, y1 = self._ibuf
         with np.errstate(all="ignore"):
-            self._corner(dd, (z0, z1, z2), self._maps[0], x0, y0)
+            self._corner(lo, hi, self._maps[0], x0, y0)
             if self.both_corners:
-                self._corner(dd, (z0, z1, z2), self._maps[1], x1, y1)
+                self._corner(lo, hi, self._maps[1], x1, y1)
             else:
-                x1[...] = x0
-                y1[...] = y0
-        return x0, y0, x1, y1
+                x1[lo:hi] = x0[lo:hi]
+                y1[lo:hi] = y0[lo:hi]
+
+    def corners(self, depth: np.ndarray) -> tuple[np.ndarray, ...]:
+        """``(x0, y0, x1, y1)`` int32 ``(N,)``: the integer rectangle of every depth pixel (work buffers)."""
+        d = np.ascontiguousarray(depth).reshape(-1)
+        run_ranges(d.shape[0], self.threads, lambda lo, hi: self._corners_range(d, lo, hi))
+        return tuple(self._ibuf)
 
     def __call__(self, depth: np.ndarray) -> np.ndarray:
         if depth.shape != self.depth.shape or depth.dtype != np.uint16:
             raise ValueError(f"depth must be {self.depth.width}x{self.depth.height} uint16, got {depth.shape} {depth.dtype}")
-        x0, y0, x1, y1 = self.corners(np.ascontiguousarray(depth))
+        depth = np.ascontiguousarray(depth)
+        x0, y0, x1, y1 = self.corners(depth)
         d = depth.reshape(-1)
         if self.both_corners:
-            return self._zbuf.rects(x0, y0, x1, y1, d, w_lo=self._w_lo, h_lo=self._w_lo, n_classes=self._k)
-        return self._zbuf.rects(x0, y0, x1, y1, d, w_lo=0, h_lo=0, n_classes=1)
+            return self._zbuf.rects(x0, y0, x1, y1, d, w_lo=self._w_lo, h_lo=self._w_lo, n_classes=self._k,
+                                    threads=self.threads)
+        return self._zbuf.rects(x0, y0, x1, y1, d, w_lo=0, h_lo=0, n_classes=1, threads=self.threads)

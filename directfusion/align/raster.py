@@ -19,7 +19,7 @@ Implementation (all vectorised, no Python loop over pixels):
   outside the image land in the padding (or are clamped into it), which is cropped.
 * Rectangles are grouped by size class ``(w, h)``: each class gets its own canvas where every
   rectangle is written once at its top-left corner, then a ``w x h`` erosion (a min filter,
-  OpenCV) spreads it over the rectangle, and the classes are combined by ``min``. The minimum
+  spreads it over the rectangle, and the classes are combined by ``min``. The minimum
   over rectangles covering a pixel does not depend on how the rectangles are grouped, so this
   equals filling every rectangle pixel by pixel. The few rectangles outside the common size
   classes (depth edges, absurd projections) are expanded explicitly.
@@ -32,9 +32,10 @@ from __future__ import annotations
 
 import logging
 
-import cv2
 import numpy as np
 import torch
+
+from directfusion.align.parallel import run_ranges
 
 __all__ = ["ZBuffer", "encode_values", "INT32_MIN"]
 
@@ -54,27 +55,64 @@ def encode_values(depth: np.ndarray, out: np.ndarray | None = None) -> np.ndarra
     return out16.view(np.int16)
 
 
-def _scatter_amin(canvas: torch.Tensor, index: np.ndarray, keys: np.ndarray) -> None:
+def _scatter_amin(canvas: torch.Tensor, index: np.ndarray, keys: np.ndarray, index64: torch.Tensor | None = None) -> None:
     """``canvas[index[i]] = min(canvas[index[i]], keys[i])`` (torch ``scatter_reduce_`` amin).
 
-    Run on one thread: the scatter is memory-bound, and torch's parallel version is slower and
-    erratic when the cores are shared (the batch runs one process per core anyway).
+    ``index64``: a preallocated int64 tensor for int32 ``index`` (avoids a fresh 2.4 MB buffer,
+    whose page faults cost as much as the scatter).
     """
     n = torch.get_num_threads()
-    if n != 1:
+    if n != 1:  # one thread: torch's per-operation parallelism stalls badly when the cores are shared
         torch.set_num_threads(1)
     try:
-        canvas.scatter_reduce_(0, torch.from_numpy(index), torch.from_numpy(keys), "amin", include_self=True)
+        idx = torch.from_numpy(index)
+        if idx.dtype != torch.int64:
+            if index64 is None or index64.shape[0] != idx.shape[0]:
+                index64 = torch.empty(idx.shape[0], dtype=torch.int64)
+            index64.copy_(idx)
+            idx = index64
+        canvas.scatter_reduce_(0, idx, torch.from_numpy(keys), "amin", include_self=True)
     finally:
         if n != 1:
             torch.set_num_threads(n)
 
 
+def _spread(plane: np.ndarray, kw: int, kh: int, tmp: list[np.ndarray]) -> np.ndarray:
+    """Erosion with a ``kh x kw`` box anchored at its bottom-right: ``out[y, x] = min plane[y-i, x-j]``.
+
+    Separable, in numpy (exact; no threads). Returns ``plane`` itself for 1x1, else ``tmp[1]``.
+    """
+    if kw == 1 and kh == 1:
+        return plane
+    a, b = tmp
+    np.copyto(a, plane)
+    for j in range(1, kw):
+        np.minimum(a[:, j:], plane[:, :-j], out=a[:, j:])
+    np.copyto(b, a)
+    for i in range(1, kh):
+        np.minimum(b[i:], a[:-i], out=b[i:])
+    return b
+
+
+class _Work:
+    """Per-length work buffers (allocated once: fresh megabyte-sized temporaries page-fault)."""
+
+    def __init__(self, n: int, wp: int, hp: int, pad: int):
+        self.n = n
+        self.zero = np.zeros(n, np.int32)
+        self.wmax = np.full(n, wp - 1, np.int32)
+        self.hmax = np.full(n, hp - 1, np.int32)
+        self.i32 = [np.empty(n, np.int32) for _ in range(4)]
+        self.b = [np.empty(n, bool) for _ in range(2)]
+        self.keys = np.empty(n, np.int16)
+        self.idx64 = torch.empty(n, dtype=torch.int64)
+
+
 class ZBuffer:
     """Min-compositing of uint16 depth values onto an ``(H, W)`` grid.
 
-    ``pad`` is the margin (pixels) added around the image for out-of-image writes; it must be at
-    least the largest rectangle size handled by the fast path (``max_class``).
+    ``pad`` is the margin (pixels) added around the image for out-of-image writes; it is larger
+    than the largest rectangle size handled by the fast path (``max_class``).
     """
 
     def __init__(self, height: int, width: int, max_class: int = 4):
@@ -87,14 +125,22 @@ class ZBuffer:
         self.plane = self.hp * self.wp
         self._canvas = torch.empty(self.plane, dtype=torch.int16)
         self._canvases: torch.Tensor | None = None
-        self._const: dict[int, dict[str, np.ndarray]] = {}
+        self._result = np.empty((self.hp, self.wp), np.int16)
+        self._tmp = [np.empty((self.hp, self.wp), np.int16) for _ in range(2)]
+        self._work: _Work | None = None
+
+    def _w(self, n: int) -> _Work:
+        if self._work is None or self._work.n != n:
+            self._work = _Work(n, self.wp, self.hp, self.pad)
+        return self._work
 
     # -- helpers ------------------------------------------------------------------------------
     def _finish(self, canvas2d: np.ndarray) -> np.ndarray:
-        """Crop the padding and decode keys back to uint16 depth (empty -> 0)."""
+        """Crop the padding and decode keys back to uint16 depth (empty -> 0): a new array."""
         p = self.pad
-        out = canvas2d[p : p + self.height, p : p + self.width].view(np.uint16)
-        out = np.bitwise_xor(out, np.uint16(0x8000))
+        crop = canvas2d[p : p + self.height, p : p + self.width].view(np.uint16)
+        out = np.empty((self.height, self.width), np.uint16)
+        np.bitwise_xor(crop, np.uint16(0x8000), out=out)
         out += np.uint16(1)
         return out
 
@@ -102,7 +148,7 @@ class ZBuffer:
         """Flat padded-canvas index ``(N,)`` int64 of pixel ``(x, y)`` (int64, image coordinates).
 
         Coordinates are shifted by the padding and clamped into the canvas; anything outside
-        ``[-pad, size + pad)`` lands in the margin, which is cropped.
+        ``[-pad, size + pad)`` lands in the margin, which is cropped. (Slow path, allocates.)
         """
         p = self.pad
         xi = x + p
@@ -113,16 +159,33 @@ class ZBuffer:
         yi += xi
         return yi
 
+    def padded_index(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """Flat padded-canvas index ``(N,)`` int32 of float32 coordinates already shifted by the
+        padding (truncated: floor for the meaningful, positive values; NaN, infinity and anything
+        outside the canvas are clamped into its margins). Returns a work buffer."""
+        w = self._w(u.shape[0])
+        xi, yi = w.i32[0], w.i32[1]
+        with np.errstate(invalid="ignore"):
+            np.copyto(xi, u, casting="unsafe")
+            np.copyto(yi, v, casting="unsafe")
+        np.maximum(xi, w.zero, out=xi)
+        np.minimum(xi, w.wmax, out=xi)
+        np.maximum(yi, w.zero, out=yi)
+        np.minimum(yi, w.hmax, out=yi)
+        yi *= np.int32(self.wp)
+        yi += xi
+        return yi
+
     # -- points -------------------------------------------------------------------------------
     def points_padded(self, index: np.ndarray, keys: np.ndarray) -> np.ndarray:
-        """Z-buffer of keys at flat *padded* canvas indices ``(N,)`` int64 -> uint16 ``(H, W)``.
+        """Z-buffer of keys at flat *padded* canvas indices ``(N,)`` (int32 or int64) -> uint16 ``(H, W)``.
 
         The fast entry for callers that compute padded indices themselves (``index`` must lie in
         ``[0, hp * wp)``); ``keys`` come from :func:`encode_values`.
         """
         c = self._canvas
         c.numpy().fill(_EMPTY16)
-        _scatter_amin(c, index, keys)
+        _scatter_amin(c, index, keys, self._w(index.shape[0]).idx64)
         return self._finish(c.numpy().reshape(self.hp, self.wp))
 
     def points(self, x: np.ndarray, y: np.ndarray, depth: np.ndarray) -> np.ndarray:
@@ -137,21 +200,8 @@ class ZBuffer:
         return self.points_padded(self._clamp_index(x, y), keys)
 
     # -- rectangles ---------------------------------------------------------------------------
-    def _consts(self, n: int) -> dict[str, np.ndarray]:
-        """Constant int32 arrays of length ``n`` (numpy's min/max against an array is much
-        faster than against a scalar)."""
-        c = self._const.get(n)
-        if c is None:
-            c = {
-                "zero": np.zeros(n, np.int32),
-                "wmax": np.full(n, self.wp - 1, np.int32),
-                "hmax": np.full(n, self.hp - 1, np.int32),
-            }
-            self._const = {n: c}
-        return c
-
     def rects(self, x0: np.ndarray, y0: np.ndarray, x1: np.ndarray, y1: np.ndarray, depth: np.ndarray,
-              w_lo: int = 1, h_lo: int = 1, n_classes: int = 2) -> np.ndarray:
+              w_lo: int = 1, h_lo: int = 1, n_classes: int = 2, threads: int = 1) -> np.ndarray:
         """Fill ``[x0, x1] x [y0, y1]`` (inclusive, int32, clipped to the image) with ``depth`` (uint16).
 
         Where rectangles overlap the smaller depth wins; ``depth == 0`` writes nothing. Empty
@@ -160,70 +210,82 @@ class ZBuffer:
         path (one canvas per size class); the others are expanded explicitly. Corners follow C
         int32 semantics, so ``INT32_MIN`` corners (librealsense's result for NaN or overflow)
         are handled like librealsense's loops handle them. The inputs are not modified.
+        ``threads`` splits the index arithmetic (see :mod:`directfusion.align.parallel`).
         """
         x0 = np.ascontiguousarray(x0, dtype=np.int32).reshape(-1)
         y0 = np.ascontiguousarray(y0, dtype=np.int32).reshape(-1)
         x1 = np.ascontiguousarray(x1, dtype=np.int32).reshape(-1)
         y1 = np.ascontiguousarray(y1, dtype=np.int32).reshape(-1)
         dep = np.asarray(depth).reshape(-1)
-        keys = encode_values(dep)
         n = x0.shape[0]
-        if not (y0.shape[0] == x1.shape[0] == y1.shape[0] == keys.shape[0] == n):
+        if not (y0.shape[0] == x1.shape[0] == y1.shape[0] == dep.shape[0] == n):
             raise ValueError("x0, y0, x1, y1 and depth must have the same length")
         k = int(n_classes)
         if w_lo < 0 or h_lo < 0 or k < 1 or max(w_lo, h_lo) + k > self.max_class + 1:
             raise ValueError(f"size classes [{w_lo}, {w_lo + k}) x [{h_lo}, {h_lo + k}) exceed max_class={self.max_class}")
-        c = self._consts(n)
-        # Size class per rectangle; anything outside [0, k) -- including the int32 wrap-around of
-        # absurd corners -- becomes k, the overflow class (slot index k*k).
-        with np.errstate(over="ignore"):
-            cw = np.subtract(x1, x0)
-            cw -= np.int32(w_lo)
-            ch = np.subtract(y1, y0)
-            ch -= np.int32(h_lo)
-        cwu = cw.view(np.uint32)
-        chu = ch.view(np.uint32)
-        over = (cwu >= np.uint32(k)) | (chu >= np.uint32(k))
+        w = self._w(n)
+        keys = w.keys
+        cw, ch, ax, ay = w.i32
+        over, tmpb = w.b
+
+        def index_range(lo: int, hi: int) -> None:
+            encode_values(dep[lo:hi], out=keys[lo:hi])
+            c_w, c_h, a_x, a_y = cw[lo:hi], ch[lo:hi], ax[lo:hi], ay[lo:hi]
+            ov, tb = over[lo:hi], tmpb[lo:hi]
+            # size class; anything outside [0, k) -- including the int32 wrap-around of absurd
+            # corners -- is "over" and goes to the overflow slot k*k
+            with np.errstate(over="ignore"):
+                np.subtract(x1[lo:hi], x0[lo:hi], out=c_w)
+                c_w -= np.int32(w_lo)
+                np.subtract(y1[lo:hi], y0[lo:hi], out=c_h)
+                c_h -= np.int32(h_lo)
+            np.greater_equal(c_w.view(np.uint32), np.uint32(k), out=ov)
+            np.greater_equal(c_h.view(np.uint32), np.uint32(k), out=tb)
+            ov |= tb
+            c_h *= np.int32(k)
+            c_h += c_w  # the slot
+            np.putmask(c_h, ov, np.int32(k * k))
+            # anchor = top-left corner in the padded canvas, clamped into the margins
+            np.add(x0[lo:hi], np.int32(self.pad), out=a_x)
+            np.maximum(a_x, w.zero[lo:hi], out=a_x)
+            np.minimum(a_x, w.wmax[lo:hi], out=a_x)
+            np.add(y0[lo:hi], np.int32(self.pad), out=a_y)
+            np.maximum(a_y, w.zero[lo:hi], out=a_y)
+            np.minimum(a_y, w.hmax[lo:hi], out=a_y)
+            a_y *= np.int32(self.wp)
+            a_y += a_x
+            c_h *= np.int32(self.plane)
+            c_h += a_y
+
+        run_ranges(n, threads, index_range)
         slot = ch
-        slot *= np.int32(k)
-        slot += cw
-        slot[over] = k * k
-        # anchor = top-left corner in the padded canvas, clamped into the margins
-        ax = np.add(x0, np.int32(self.pad))
-        np.maximum(ax, c["zero"], out=ax)
-        np.minimum(ax, c["wmax"], out=ax)
-        ay = np.add(y0, np.int32(self.pad))
-        np.maximum(ay, c["zero"], out=ay)
-        np.minimum(ay, c["hmax"], out=ay)
-        ay *= np.int32(self.wp)
-        ay += ax
-        slot *= np.int32(self.plane)
-        slot += ay
-        idx = slot.astype(np.int64)
         nslots = k * k + 1
         if self._canvases is None or self._canvases.shape[0] != nslots * self.plane:
             self._canvases = torch.empty(nslots * self.plane, dtype=torch.int16)
         cv = self._canvases
         cv.numpy().fill(_EMPTY16)
-        _scatter_amin(cv, idx, keys)
+        _scatter_amin(cv, slot, keys, w.idx64)
         planes = cv.numpy().reshape(nslots, self.hp, self.wp)
-        result = None
+        result = self._result
+        first = True
         for hc in range(k):
             for wc in range(k):
                 plane = planes[hc * k + wc]
                 if plane.min() == _EMPTY16:
                     continue
                 kw, kh = wc + w_lo + 1, hc + h_lo + 1
-                if kw == 1 and kh == 1:
-                    spread = plane
+                spread = _spread(plane, kw, kh, self._tmp)
+                if first:
+                    np.copyto(result, spread)
+                    first = False
                 else:
-                    spread = cv2.erode(plane, np.ones((kh, kw), np.uint8), anchor=(kw - 1, kh - 1),
-                                       borderType=cv2.BORDER_CONSTANT, borderValue=int(_EMPTY16))
-                result = spread.copy() if result is None else np.minimum(result, spread, out=result)
-        if result is None:
-            result = np.full((self.hp, self.wp), _EMPTY16, dtype=np.int16)
+                    np.minimum(result, spread, out=result)
+        if first:
+            result.fill(_EMPTY16)
         if planes[k * k].min() != _EMPTY16:
-            sel = np.flatnonzero(over & (dep != 0))
+            np.not_equal(dep, 0, out=tmpb)
+            tmpb &= over
+            sel = np.flatnonzero(tmpb)
             if sel.size:
                 self._expand_into(result, x0[sel], y0[sel], x1[sel], y1[sel], keys[sel])
         return self._finish(result)

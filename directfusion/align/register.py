@@ -45,17 +45,22 @@ class RegisterConfig:
         (the RGB pixels whose centres its projected footprint covers).
     exact_z: w-matrix only: divide by W^-1's third row (exact projection) and carry the depth in
         the RGB frame instead of the paper's d_RGB ≈ d_d.
+    threads: threads splitting one frame's element-wise work (0: up to 2, the cores available;
+        batch workers use 1, they are one process per core already).
     """
 
     method: str = "w-matrix"
     splat: str = "point"
     exact_z: bool = False
+    threads: int = 0  # threads splitting one frame's element-wise work (0: up to 2, the cores available)
 
     def __post_init__(self):
         if self.method not in METHODS:
             raise AlignError(f"unknown method {self.method!r}; expected one of {', '.join(METHODS)}")
         if self.splat not in SPLATS:
             raise AlignError(f"unknown splat {self.splat!r}; expected one of {', '.join(SPLATS)}")
+        if isinstance(self.threads, bool) or not isinstance(self.threads, int) or self.threads < 0:
+            raise AlignError(f"threads must be a non-negative integer (0 = automatic), got {self.threads!r}")
 
 
 def check_rig(rig: Rig, source: str | None = None) -> None:
@@ -90,10 +95,10 @@ class DepthRegistrar:
         self.color_shape = color.shape
         if cfg.method == "exact":
             ext = device_extrinsics or RsExtrinsics.from_T(rig.T_color_depth)
-            self._impl = ExactAligner(depth, color, ext, rig.depth_scale)
+            self._impl = ExactAligner(depth, color, ext, rig.depth_scale, threads=cfg.threads or None)
         else:
             self._impl = WMatrixAligner(depth, color, rig.T_color_depth, rig.depth_scale,
-                                        exact_z=cfg.exact_z, splat=cfg.splat)
+                                        exact_z=cfg.exact_z, splat=cfg.splat, threads=cfg.threads or None)
 
     @property
     def W(self) -> np.ndarray | None:
@@ -131,7 +136,7 @@ def register_depth(depth: np.ndarray, rig: Rig, method: str = "w-matrix", **opti
     frame costs only the per-frame work.
     """
     cfg = RegisterConfig(method=method, **options)
-    key = (threading.get_ident(), cfg.method, cfg.splat, cfg.exact_z)
+    key = (threading.get_ident(), cfg.method, cfg.splat, cfg.exact_z, cfg.threads)
     with _cache_lock:
         per_rig = _cache.setdefault(rig, {})
         reg = per_rig.get(key)

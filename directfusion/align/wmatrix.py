@@ -38,6 +38,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from directfusion.align.parallel import default_threads, run_ranges
 from directfusion.align.raster import ZBuffer, encode_values
 from directfusion.camera import Intrinsics
 
@@ -83,7 +84,8 @@ class WMatrixAligner:
     """
 
     def __init__(self, depth: Intrinsics, color: Intrinsics, T_color_depth: np.ndarray, depth_scale: float,
-                 exact_z: bool = False, splat: str = "point"):
+                 exact_z: bool = False, splat: str = "point", threads: int | None = None):
+        self.threads = default_threads() if threads is None else max(1, int(threads))
         if splat not in SPLATS:
             raise ValueError(f"splat must be one of {SPLATS}, got {splat!r}")
         self.depth = depth
@@ -103,24 +105,27 @@ class WMatrixAligner:
         n = depth.width * depth.height
         self._n = n
         self._buf = [np.empty(n, np.float32) for _ in range(6)]
-        self._ibuf = [np.empty(n, np.int64) for _ in range(4)]
         self._keys = np.empty(n, np.int16)
+        self._idx32 = np.empty(n, np.int32)
         self._buf_extra = [np.empty(n, np.float32) for _ in range(2)]
         self._pad = self._zbuf.pad
+        # plain paper form, no colour distortion: the rounding / padding offset goes into the tables
+        self._fold = not (exact_z or self._color_distorted)
         if splat == "point":
-            self._tables = [self._make_tables(0.0, 0.0)]
+            self._tables = [self._make_tables(0.0, 0.0, offset=0.5 + self._pad if self._fold else 0.0)]
         else:
             # x range from the left / right edge midpoints, y range from the top / bottom ones: a
             # pixel's right edge is its neighbour's left edge (same table value), so equal depths
             # tile the RGB image without gaps or double cover.
-            self._tables = [self._make_tables(-0.5, 0.0), self._make_tables(0.0, -0.5),
-                            self._make_tables(0.5, 0.0), self._make_tables(0.0, 0.5)]
+            off = self._pad if self._fold else 0.0
+            self._tables = [self._make_tables(-0.5, 0.0, off), self._make_tables(0.0, -0.5, off),
+                            self._make_tables(0.5, 0.0, off), self._make_tables(0.0, 0.5, off)]
             self._centre = self._make_tables(0.0, 0.0) if exact_z else None
             if self.W_inv[0, 0] < 0 or self.W_inv[1, 1] < 0:
                 log.warning("w-matrix footprint: the rig flips the image axes; footprints may be empty")
 
-    def _make_tables(self, du: float, dv: float) -> _Tables:
-        """Tables for the sample points ``(u + du, v + dv)`` of every depth pixel."""
+    def _make_tables(self, du: float, dv: float, offset: float = 0.0) -> _Tables:
+        """Tables for the sample points ``(u + du, v + dv)`` of every depth pixel (+ ``offset`` px)."""
         d = self.depth
         v, u = np.mgrid[0 : d.height, 0 : d.width].astype(np.float64)
         pix = np.stack([u + du, v + dv], axis=-1).reshape(-1, 2)
@@ -133,6 +138,7 @@ class WMatrixAligner:
         bu = A[0, 0] * uv[:, 0] + A[0, 1] * uv[:, 1] + A[0, 2]
         bv = A[1, 0] * uv[:, 0] + A[1, 1] * uv[:, 1] + A[1, 2]
         br = A[2, 0] * uv[:, 0] + A[2, 1] * uv[:, 1] + A[2, 2]
+        bu, bv = bu + offset, bv + offset
         return _Tables(bu.astype(np.float32), bv.astype(np.float32), br.astype(np.float32) if self.exact_z else None)
 
     # -- per frame ------------------------------------------------------------------------------
@@ -157,8 +163,9 @@ class WMatrixAligner:
             out_u += f32(c.cx)
             np.multiply(xy[:, 1], c.fy, out=out_v, casting="unsafe")
             out_v += f32(c.cy)
-        out_u += offset
-        out_v += offset
+        if offset:
+            out_u += offset
+            out_v += offset
 
     def _keys_for(self, d: np.ndarray, rho: np.ndarray | None) -> np.ndarray:
         """z-buffer keys of the carried depth: d_d (paper) or d_d ρ rounded (exact_z)."""
@@ -171,11 +178,44 @@ class WMatrixAligner:
         zi[d == 0] = 0
         return encode_values(zi, out=self._keys)
 
+    def _paper_point(self, d: np.ndarray) -> np.ndarray:
+        """The default path (paper's form, point splat, no colour distortion), split over threads."""
+        zb = self._zbuf
+        inv, u, v = self._buf[0], self._buf[1], self._buf[2]
+        t = self._tables[0]
+        idx, keys = self._idx32, self._keys
+        wz = zb._w(d.shape[0])
+        wp = np.int32(zb.wp)
+
+        def part(lo: int, hi: int) -> None:
+            iv, uu, vv = inv[lo:hi], u[lo:hi], v[lo:hi]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                np.divide(self._k, d[lo:hi], out=iv)  # 1/d_d in 1/m; d = 0 gives inf, written as "empty"
+                np.multiply(iv, self._w14, out=uu)
+                uu += t.base_u[lo:hi]  # includes the rounding (+0.5) and canvas padding offsets
+                np.multiply(iv, self._w24, out=vv)
+                vv += t.base_v[lo:hi]
+                xi, yi = wz.i32[0][lo:hi], idx[lo:hi]
+                np.copyto(xi, uu, casting="unsafe")  # truncation = floor for every in-canvas value
+                np.copyto(yi, vv, casting="unsafe")
+            np.maximum(xi, wz.zero[lo:hi], out=xi)
+            np.minimum(xi, wz.wmax[lo:hi], out=xi)
+            np.maximum(yi, wz.zero[lo:hi], out=yi)
+            np.minimum(yi, wz.hmax[lo:hi], out=yi)
+            yi *= wp
+            yi += xi
+            encode_values(d[lo:hi], out=keys[lo:hi])
+
+        run_ranges(d.shape[0], self.threads, part)
+        return zb.points_padded(idx, keys)
+
     def __call__(self, depth: np.ndarray) -> np.ndarray:
         """Register one ``(H_d, W_d)`` uint16 depth image -> ``(H_c, W_c)`` uint16 on the RGB grid."""
         if depth.shape != self.depth.shape or depth.dtype != np.uint16:
             raise ValueError(f"depth must be {self.depth.width}x{self.depth.height} uint16, got {depth.shape} {depth.dtype}")
         d = np.ascontiguousarray(depth).reshape(-1)
+        if self.splat == "point" and self._fold:
+            return self._paper_point(d)
         b = self._buf
         inv = b[0]
         zb, pad = self._zbuf, self._pad
@@ -185,21 +225,19 @@ class WMatrixAligner:
                 u, v = b[1], b[2]
                 rho = b[3] if self.exact_z else None
                 # nearest centre floor(u + 0.5), shifted by the canvas padding so that truncation is floor
-                self._project(inv, self._tables[0], f32(0.5 + pad), u, v, rho)
+                self._project(inv, self._tables[0], f32(0) if self._fold else f32(0.5 + pad), u, v, rho)
                 keys = self._keys_for(d, rho)
-                xi, yi = self._ibuf[0], self._ibuf[1]
-                np.copyto(xi, u, casting="unsafe")
-                np.copyto(yi, v, casting="unsafe")
-                return zb.points_padded(self._padded_index(xi, yi), keys)
+                return zb.points_padded(zb.padded_index(u, v), keys)
             # footprint: the RGB pixels whose centres lie in (u_left, u_right] x (v_top, v_bottom]
             u0, v0, u1, v1 = b[1], b[2], b[3], b[4]
             rho = b[5] if self.exact_z else None
             scratch = self._buf_extra
             t = self._tables
-            self._project(inv, t[0], f32(pad), u0, scratch[0], rho)   # left edge: u
-            self._project(inv, t[1], f32(pad), scratch[1], v0, rho)   # top edge: v
-            self._project(inv, t[2], f32(pad), u1, scratch[0], rho)   # right edge: u
-            self._project(inv, t[3], f32(pad), scratch[1], v1, rho)   # bottom edge: v
+            off = f32(0) if self._fold else f32(pad)
+            self._project(inv, t[0], off, u0, scratch[0], rho)   # left edge: u
+            self._project(inv, t[1], off, scratch[1], v0, rho)   # top edge: v
+            self._project(inv, t[2], off, u1, scratch[0], rho)   # right edge: u
+            self._project(inv, t[3], off, scratch[1], v1, rho)   # bottom edge: v
             if self.exact_z:  # the carried depth: ρ at the pixel centre
                 self._project(inv, self._centre, f32(0), scratch[0], scratch[1], rho)
             keys = self._keys_for(d, rho)
@@ -212,15 +250,6 @@ class WMatrixAligner:
                 corners.append(ai)
             return zb.rects(corners[0], corners[1], corners[2], corners[3], _decode_keys(keys),
                             w_lo=0, h_lo=0, n_classes=2)
-
-    def _padded_index(self, xi: np.ndarray, yi: np.ndarray) -> np.ndarray:
-        """Flat padded-canvas index from padded coordinates (clamped into the margins)."""
-        zb = self._zbuf
-        np.clip(xi, 0, zb.wp - 1, out=xi)
-        np.clip(yi, 0, zb.hp - 1, out=yi)
-        yi *= zb.wp
-        yi += xi
-        return yi
 
 
 def _decode_keys(keys: np.ndarray) -> np.ndarray:
