@@ -70,9 +70,49 @@ def d435_frame():
 def room_frame():
     from directfusion.fixtures.captures import SyntheticCapture
 
-    cap = SyntheticCapture(seed=3, form="d415", frames=30, noise=None)
-    f = cap.frame(10)
-    return "synthetic D415 room", cap.rig, f.depth, cap.depth_in_color(10)
+    cap = SyntheticCapture(seed=2, form="d415", frames=120, noise=None)
+    f = cap.frame(0)  # boxes in front of the walls: occlusions and depth edges
+    return "synthetic D415 room", cap.rig, f.depth, cap.depth_in_color(0)
+
+
+def room_errors(results, frames=(0, 30, 90), noise=False):
+    """Criterion 2 on several synthetic frames: every method against the exact colour-frame depth."""
+    from directfusion.fixtures.captures import SyntheticCapture
+
+    cap = SyntheticCapture(seed=2, form="d415", frames=120, noise=True if noise else None)
+    shown = [k for k in VARIANTS if "thread" not in k]
+    regs = {k: DepthRegistrar(cap.rig, **VARIANTS[k]) for k in shown}
+    acc: dict = {k: {"all": [], "far": []} for k in shown}
+    agree: dict = {k: [] for k in shown if k != "exact"}
+    for i in frames:
+        depth, truth = cap.frame(i).depth, cap.depth_in_color(i)
+        outs = {k: r(depth) for k, r in regs.items()}
+        for k in shown:
+            acc[k]["all"].append(error_against_truth(outs[k], truth, cap.rig.depth_scale))
+            acc[k]["far"].append(error_against_truth(outs[k], truth, cap.rig.depth_scale, edge_px=2))
+            if k != "exact":
+                agree[k].append(agreement(outs[k], outs["exact"]))
+    mean = lambda rows, key: float(np.mean([r[key] for r in rows]))
+    label = "with sensor noise" if noise else "noise-free (1 mm quantisation only)"
+    print(f"\nsynthetic D415 room, frames {list(frames)}, {label}: error against the exact colour-frame depth")
+    print(f"  {'':22s} {'mean mm':>8s} {'median':>7s} {'p95':>6s} {'<=1mm':>7s} {'<=1cm':>7s} {'cover':>6s} | away from edges: {'mean':>5s} {'<=1mm':>6s}")
+    out = {}
+    for k in shown:
+        a, f = acc[k]["all"], acc[k]["far"]
+        out[k] = {m: mean(a, m) for m in ("mean_mm", "median_mm", "p95_mm", "within_1mm", "within_1cm", "coverage")}
+        out[k]["away_from_edges"] = {m: mean(f, m) for m in ("mean_mm", "within_1mm")}
+        print(f"  {k:22s} {out[k]['mean_mm']:8.2f} {out[k]['median_mm']:7.2f} {out[k]['p95_mm']:6.1f} "
+              f"{100 * out[k]['within_1mm']:6.1f}% {100 * out[k]['within_1cm']:6.1f}% {out[k]['coverage']:6.3f} | "
+              f"{out[k]['away_from_edges']['mean_mm']:5.2f} {100 * out[k]['away_from_edges']['within_1mm']:5.1f}%")
+    print(f"  agreement with exact: {'':12s} {'equal':>7s} {'eq|both':>8s} {'1mm|both':>9s} {'<=1px':>7s} {'cover':>6s}")
+    ag = {}
+    for k, rows in agree.items():
+        ag[k] = {m: mean(rows, m) for m in rows[0]}
+        a = ag[k]
+        print(f"    {k:30s} {100 * a['equal']:6.2f}% {100 * a['equal_where_both']:7.2f}% "
+              f"{100 * a['within_1mm_where_both']:8.2f}% {100 * a['within_1px']:6.2f}% {a['coverage_ratio']:6.3f}")
+    results["room_errors_noisy" if noise else "room_errors"] = {"frames": list(frames), "error_vs_truth": out,
+                                                                "agreement_with_exact": ag}
 
 
 def time_frames(name, rig, depth, truth, reps, results):
@@ -160,9 +200,12 @@ def main() -> None:
         item = make()
         if item is not None:
             time_frames(*item, a.reps, results)
+    room_errors(results)
+    room_errors(results, noise=True)
     if not a.quick:
         batch_throughput(a.frames, results)
     first = results.get("D435 recording") or results["synthetic D415 room"]
+    frame_keys = ("D435 recording", "synthetic D415 room")
     summary = {
         "rs_align_ms": first["ms"]["rs.align"],
         "exact_ms": first["ms"]["exact"],
@@ -171,9 +214,11 @@ def main() -> None:
         "w_matrix_speedup": first["ms"]["rs.align"] / first["ms"]["w-matrix"],
         "exact_ratio_best": first["best_ratio_to_rs_align"]["exact"],
         "w_matrix_speedup_best": first["best_ms"]["rs.align"] / first["best_ms"]["w-matrix"],
-        "exact_identical": all(v["exact_identical"] for k, v in results.items() if k != "batch_fps"),
+        "exact_identical": all(results[k]["exact_identical"] for k in frame_keys if k in results),
         "batch_fps": results.get("batch_fps"),
-        "frames": {k: v for k, v in results.items() if k != "batch_fps"},
+        "room_errors": results.get("room_errors"),
+        "room_errors_noisy": results.get("room_errors_noisy"),
+        "frames": {k: results[k] for k in frame_keys if k in results},
     }
     print(json.dumps(summary))
 

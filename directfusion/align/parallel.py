@@ -23,12 +23,22 @@ _MAX = 4
 
 
 def default_threads() -> int:
-    """Cores available to this process, at most 2 (the registration is memory-bound)."""
+    """2 when this process has two cores and one of them is idle (load average), else 1.
+
+    Splitting a frame only pays when the second part really runs at the same time: on a machine
+    whose cores are busy, waiting for the second thread costs more than it saves.
+    """
     try:
         n = len(os.sched_getaffinity(0))
     except AttributeError:  # pragma: no cover - non-Linux
         n = os.cpu_count() or 1
-    return max(1, min(2, n))
+    if n < 2:
+        return 1
+    try:
+        load = os.getloadavg()[0]
+    except OSError:  # pragma: no cover
+        load = 0.0
+    return 2 if load <= n - 1.0 else 1
 
 
 def _executor() -> ThreadPoolExecutor:

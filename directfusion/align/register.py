@@ -45,14 +45,15 @@ class RegisterConfig:
         (the RGB pixels whose centres its projected footprint covers).
     exact_z: w-matrix only: divide by W^-1's third row (exact projection) and carry the depth in
         the RGB frame instead of the paper's d_RGB ≈ d_d.
-    threads: threads splitting one frame's element-wise work (0: up to 2, the cores available;
-        batch workers use 1, they are one process per core already).
+    threads: threads splitting one frame's element-wise work (0: 2 when two cores are available
+        and one is idle, else 1; batch workers use 1, they are one process per core already).
+        Results do not depend on it.
     """
 
     method: str = "w-matrix"
     splat: str = "point"
     exact_z: bool = False
-    threads: int = 0  # threads splitting one frame's element-wise work (0: up to 2, the cores available)
+    threads: int = 0  # threads splitting one frame's element-wise work (0: automatic, 1 or 2)
 
     def __post_init__(self):
         if self.method not in METHODS:
