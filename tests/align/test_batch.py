@@ -169,3 +169,59 @@ def test_changed_arguments_need_force(d415_capture, tmp_path, cli):
     d0 = read_depth(out / "depth" / "000000.png")
     src = open_capture(d415_capture)
     assert np.array_equal(d0, DepthRegistrar(src.rig, method="exact")(src.frame(0).depth))
+
+
+class _Sequential:
+    """A sequential-only view of a capture (like RealSense playback): iteration, no frame(i)."""
+
+    def __init__(self, inner, fail_at=None):
+        from directfusion.frame import Capture
+
+        class Seq(Capture):
+            kind = "sequential test capture"
+
+            def __init__(s):
+                s.path, s.rig, s.metadata = inner.path, inner.rig, {"name": "seq"}
+
+            def __len__(s):
+                return len(inner)
+
+            def timestamps(s):
+                return inner.timestamps()
+
+            def __iter__(s):
+                from directfusion.errors import CaptureError
+
+                for i in range(len(inner)):
+                    if i == fail_at:
+                        raise CaptureError(f"frame {i}: corrupt message", inner.path)
+                    yield inner.frame(i)
+
+        self.capture = Seq()
+
+
+def test_sequential_capture_and_capture_objects_with_a_rig_override(d415_capture, tmp_path):
+    src = open_capture(d415_capture)
+    seq = _Sequential(src).capture
+    assert not seq.random_access
+    a = align_capture(seq, tmp_path / "seq", workers=1)
+    b = align_capture(d415_capture, tmp_path / "ref", workers=1)
+    assert a.frames_out == b.frames_out == 24
+    assert _outputs(tmp_path / "seq") == _outputs(tmp_path / "ref") | {
+        k: v for k, v in _outputs(tmp_path / "seq").items() if k == "capture.yaml"}
+    # two workers fed by the main process (sequential reader), and resume
+    shutil.rmtree(tmp_path / "seq" / "depth")
+    (tmp_path / "seq" / "depth").mkdir()
+    c = align_capture(_Sequential(src).capture, tmp_path / "seq", workers=2)
+    assert (c.written, c.reused) == (24, 0)
+    assert _outputs(tmp_path / "seq")["depth/000005.png"] == _outputs(tmp_path / "ref")["depth/000005.png"]
+    # a read error in a sequential reader ends the recording early: reported, not a silent hole
+    d = align_capture(_Sequential(src, fail_at=20).capture, tmp_path / "cut", workers=1)
+    assert d.frames_out == 20 and [i for i, _ in d.skipped] == [20, 21, 22, 23]
+    # a calibrate-style rig (distortion on both cameras) replaces the capture's own
+    from directfusion.camera import Distortion, Intrinsics
+
+    rig = src.rig.with_camera("rgb", Intrinsics(640, 480, 616.0, 616.0, 309.0, 235.0, Distortion("plumb_bob", (0.01, -0.02, 0, 0, 0))))
+    e = align_capture(src, tmp_path / "rig", rig=rig, workers=1)
+    out_rig = open_capture(tmp_path / "rig").rig
+    assert e.frames_out == 24 and out_rig.depth_camera == "rgb" and out_rig.color.distortion.model == "plumb_bob"
