@@ -14,6 +14,8 @@ import typer
 from directfusion.align import METHODS, ON_BAD_FRAME, SPLATS, AlignConfig, RegisterConfig, align_capture
 from directfusion.align.register import AlignError
 from directfusion.cli import common
+from directfusion.io import open_capture
+from directfusion.rig import resolve_rig
 
 
 def _out_dirs(captures: list[str], out: Path) -> list[Path]:
@@ -50,14 +52,15 @@ def command(
     cfg = AlignConfig(register=RegisterConfig(method=method, splat=splat, exact_z=exact_z), workers=workers,
                       on_bad_frame=on_bad_frame, force=force)
     outs = _out_dirs(captures, out)
+    rig_obj = resolve_rig(rig)
     rows = []
     for cap, o in zip(captures, outs):
-        with common.progress_bar(f"align {Path(cap).name}", None, extra="{state}") as bar:
-            def progress(done: int, total: int, **fields) -> None:
-                bar._prog.update(bar._task, total=total)
-                bar.advance(1, **fields)
+        with open_capture(cap, rig=rig_obj) as capture:
+            with common.progress_bar(f"align {Path(cap).name}", len(capture), extra="{state}") as bar:
+                def progress(done: int, total: int, **fields) -> None:
+                    bar.advance(1, **fields)
 
-            summary = align_capture(cap, o, rig=rig, config=cfg, progress=progress)
+                summary = align_capture(capture, o, rig=rig_obj, config=cfg, progress=progress)
         for idx, reason in summary.skipped:
             common.warn(f"{cap}: frame {idx} skipped: {reason}")
         rows.append(summary)
