@@ -123,22 +123,26 @@ def time_frames(name, rig, depth, truth, reps, results):
         ref = np.asanyarray(sw.align.process(fs).get_depth_frame().get_data()).copy()
         regs = {k: DepthRegistrar(rig, **v) for k, v in VARIANTS.items()}
         outs = {k: r(depth) for k, r in regs.items()}
+        # blocks of 5 runs, rs.align and each method in turn, repeated: every method runs with its
+        # buffers warm, and load from other processes hits all of them alike
         times = {k: [] for k in ["rs.align", *regs]}
-        for _ in range(reps):
-            t = time.perf_counter()
-            sw.align.process(fs)
-            times["rs.align"].append(time.perf_counter() - t)
-            for k, r in regs.items():
+        for _ in range(max(1, reps // 5)):
+            for _ in range(5):
                 t = time.perf_counter()
-                r(depth)
-                times[k].append(time.perf_counter() - t)
+                sw.align.process(fs)
+                times["rs.align"].append(time.perf_counter() - t)
+            for k, r in regs.items():
+                for _ in range(5):
+                    t = time.perf_counter()
+                    r(depth)
+                    times[k].append(time.perf_counter() - t)
     finally:
         sw.close()
     med = {k: 1e3 * float(np.median(v)) for k, v in times.items()}
     best = {k: 1e3 * float(np.min(v)) for k, v in times.items()}
     rs_ms, rs_best = med["rs.align"], best["rs.align"]
     print(f"\n{name} ({rig.depth.width}x{rig.depth.height} depth -> {rig.color.width}x{rig.color.height} colour), "
-          f"{reps} interleaved runs")
+          f"{reps} runs of each, in blocks of 5")
     print(f"  {'':22s} {'median ms':>9s} {'x rs.align':>10s} {'best ms':>8s} {'x rs.align':>10s}")
     for k in med:
         print(f"  {k:22s} {med[k]:9.2f} {med[k] / rs_ms:10.2f} {best[k]:8.2f} {best[k] / rs_best:10.2f}")

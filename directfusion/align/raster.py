@@ -77,31 +77,11 @@ def _scatter_amin(canvas: torch.Tensor, index: np.ndarray, keys: np.ndarray, ind
             torch.set_num_threads(n)
 
 
-def _spread(plane: np.ndarray, kw: int, kh: int, tmp: list[np.ndarray]) -> np.ndarray:
-    """Erosion with a ``kh x kw`` box anchored at its bottom-right: ``out[y, x] = min plane[y-i, x-j]``.
-
-    Separable, in numpy (exact; no threads). Returns ``plane`` itself for 1x1, else ``tmp[1]``.
-    """
-    if kw == 1 and kh == 1:
-        return plane
-    a, b = tmp
-    np.copyto(a, plane)
-    for j in range(1, kw):
-        np.minimum(a[:, j:], plane[:, :-j], out=a[:, j:])
-    np.copyto(b, a)
-    for i in range(1, kh):
-        np.minimum(b[i:], a[:-i], out=b[i:])
-    return b
-
-
 class _Work:
     """Per-length work buffers (allocated once: fresh megabyte-sized temporaries page-fault)."""
 
     def __init__(self, n: int, wp: int, hp: int, pad: int):
         self.n = n
-        self.zero = np.zeros(n, np.int32)
-        self.wmax = np.full(n, wp - 1, np.int32)
-        self.hmax = np.full(n, hp - 1, np.int32)
         self.i32 = [np.empty(n, np.int32) for _ in range(4)]
         self.b = [np.empty(n, bool) for _ in range(2)]
         self.keys = np.empty(n, np.int16)
@@ -127,6 +107,7 @@ class ZBuffer:
         self._canvases: torch.Tensor | None = None
         self._result = np.empty((self.hp, self.wp), np.int16)
         self._tmp = [np.empty((self.hp, self.wp), np.int16) for _ in range(2)]
+        self._scratch = np.empty((self.hp, self.wp), np.int16)
         self._work: _Work | None = None
 
     def _w(self, n: int) -> _Work:
@@ -168,10 +149,8 @@ class ZBuffer:
         with np.errstate(invalid="ignore"):
             np.copyto(xi, u, casting="unsafe")
             np.copyto(yi, v, casting="unsafe")
-        np.maximum(xi, w.zero, out=xi)
-        np.minimum(xi, w.wmax, out=xi)
-        np.maximum(yi, w.zero, out=yi)
-        np.minimum(yi, w.hmax, out=yi)
+        np.clip(xi, np.int32(0), np.int32(self.wp - 1), out=xi)  # typed scalars: one fast pass
+        np.clip(yi, np.int32(0), np.int32(self.hp - 1), out=yi)
         yi *= np.int32(self.wp)
         yi += xi
         return yi
@@ -239,19 +218,21 @@ class ZBuffer:
                 c_w -= np.int32(w_lo)
                 np.subtract(y1[lo:hi], y0[lo:hi], out=c_h)
                 c_h -= np.int32(h_lo)
-            np.greater_equal(c_w.view(np.uint32), np.uint32(k), out=ov)
-            np.greater_equal(c_h.view(np.uint32), np.uint32(k), out=tb)
-            ov |= tb
+            if k & (k - 1) == 0:  # k a power of two: both below k <=> their OR is (unsigned)
+                np.bitwise_or(c_w, c_h, out=a_x)
+                np.greater_equal(a_x.view(np.uint32), np.uint32(k), out=ov)
+            else:
+                np.greater_equal(c_w.view(np.uint32), np.uint32(k), out=ov)
+                np.greater_equal(c_h.view(np.uint32), np.uint32(k), out=tb)
+                ov |= tb
             c_h *= np.int32(k)
             c_h += c_w  # the slot
             np.putmask(c_h, ov, np.int32(k * k))
             # anchor = top-left corner in the padded canvas, clamped into the margins
             np.add(x0[lo:hi], np.int32(self.pad), out=a_x)
-            np.maximum(a_x, w.zero[lo:hi], out=a_x)
-            np.minimum(a_x, w.wmax[lo:hi], out=a_x)
+            np.clip(a_x, np.int32(0), np.int32(self.wp - 1), out=a_x)
             np.add(y0[lo:hi], np.int32(self.pad), out=a_y)
-            np.maximum(a_y, w.zero[lo:hi], out=a_y)
-            np.minimum(a_y, w.hmax[lo:hi], out=a_y)
+            np.clip(a_y, np.int32(0), np.int32(self.hp - 1), out=a_y)
             a_y *= np.int32(self.wp)
             a_y += a_x
             c_h *= np.int32(self.plane)
@@ -266,22 +247,7 @@ class ZBuffer:
         cv.numpy().fill(_EMPTY16)
         _scatter_amin(cv, slot, keys, w.idx64)
         planes = cv.numpy().reshape(nslots, self.hp, self.wp)
-        result = self._result
-        first = True
-        for hc in range(k):
-            for wc in range(k):
-                plane = planes[hc * k + wc]
-                if plane.min() == _EMPTY16:
-                    continue
-                kw, kh = wc + w_lo + 1, hc + h_lo + 1
-                spread = _spread(plane, kw, kh, self._tmp)
-                if first:
-                    np.copyto(result, spread)
-                    first = False
-                else:
-                    np.minimum(result, spread, out=result)
-        if first:
-            result.fill(_EMPTY16)
+        result = self._spread_classes(planes, k, w_lo, h_lo)
         if planes[k * k].min() != _EMPTY16:
             np.not_equal(dep, 0, out=tmpb)
             tmpb &= over
@@ -289,6 +255,67 @@ class ZBuffer:
             if sel.size:
                 self._expand_into(result, x0[sel], y0[sel], x1[sel], y1[sel], keys[sel])
         return self._finish(result)
+
+    def _spread_classes(self, planes: np.ndarray, k: int, w_lo: int, h_lo: int) -> np.ndarray:
+        """``min`` over classes ``(wc, hc)`` of the anchored erosion of plane ``hc * k + wc`` by a
+        ``(h_lo + 1 + hc) x (w_lo + 1 + wc)`` box, evaluated Horner-style.
+
+        With ``S_x`` / ``S_y`` the one-pixel shift-min to the right / down, the box erosion of size
+        ``(h, w)`` is ``S_y^(h-1) S_x^(w-1)``; both distribute over ``min``, so the sum over classes
+        is ``S_x^w_lo (C_0 ∧ S_x (C_1 ∧ ...))`` with ``C_wc = S_y^h_lo (P_0 ∧ S_y (P_1 ∧ ...))``: one
+        shift-min per class step instead of a full erosion per class.
+        """
+        bufs = self._tmp
+        scratch = self._scratch
+
+        def shift(a: np.ndarray | None, axis: int, times: int, out: np.ndarray) -> np.ndarray | None:
+            if a is None:
+                return None
+            for _ in range(times):
+                if axis == 1:
+                    np.minimum(a[:, 1:], a[:, :-1], out=scratch[:, 1:])
+                    scratch[:, 0] = a[:, 0]
+                else:
+                    np.minimum(a[1:], a[:-1], out=scratch[1:])
+                    scratch[0] = a[0]
+                np.copyto(out, scratch)
+                a = out
+            return a
+
+        def meet(a: np.ndarray | None, b: np.ndarray | None, out: np.ndarray) -> np.ndarray | None:
+            if a is None:
+                return b
+            if b is None:
+                return a
+            np.minimum(a, b, out=out)
+            return out
+
+        def nonempty(i: int) -> np.ndarray | None:
+            pl = planes[i]
+            return pl if pl.min() != _EMPTY16 else None
+
+        acc_w = None
+        for wc in reversed(range(k)):
+            acc_h = None
+            for hc in reversed(range(k)):
+                acc_h = shift(acc_h, 0, 1, bufs[0]) if acc_h is not None else None
+                acc_h = meet(nonempty(hc * k + wc), acc_h, bufs[0])
+            col = shift(acc_h, 0, h_lo, bufs[0]) if acc_h is not None else None
+            if col is not None and col is not bufs[0]:
+                np.copyto(bufs[0], col)
+                col = bufs[0]
+            acc_w = shift(acc_w, 1, 1, bufs[1]) if acc_w is not None else None
+            acc_w = meet(col, acc_w, bufs[1])
+            if acc_w is bufs[0]:
+                np.copyto(bufs[1], acc_w)
+                acc_w = bufs[1]
+        result = self._result
+        if acc_w is None:
+            result.fill(_EMPTY16)
+            return result
+        acc_w = shift(acc_w, 1, w_lo, bufs[1])
+        np.copyto(result, acc_w)
+        return result
 
     def _expand_into(self, canvas: np.ndarray, x0, y0, x1, y1, keys) -> None:
         """Fill the (rare) rectangles outside the size classes pixel by pixel, vectorised."""

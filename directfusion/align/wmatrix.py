@@ -198,10 +198,8 @@ class WMatrixAligner:
                 xi, yi = wz.i32[0][lo:hi], idx[lo:hi]
                 np.copyto(xi, uu, casting="unsafe")  # truncation = floor for every in-canvas value
                 np.copyto(yi, vv, casting="unsafe")
-            np.maximum(xi, wz.zero[lo:hi], out=xi)
-            np.minimum(xi, wz.wmax[lo:hi], out=xi)
-            np.maximum(yi, wz.zero[lo:hi], out=yi)
-            np.minimum(yi, wz.hmax[lo:hi], out=yi)
+            np.clip(xi, np.int32(0), np.int32(zb.wp - 1), out=xi)  # typed scalars: one fast pass
+            np.clip(yi, np.int32(0), np.int32(zb.hp - 1), out=yi)
             yi *= wp
             yi += xi
             encode_values(d[lo:hi], out=keys[lo:hi])
