@@ -225,3 +225,13 @@ def test_sequential_capture_and_capture_objects_with_a_rig_override(d415_capture
     e = align_capture(src, tmp_path / "rig", rig=rig, workers=1)
     out_rig = open_capture(tmp_path / "rig").rig
     assert e.frames_out == 24 and out_rig.depth_camera == "rgb" and out_rig.color.distortion.model == "plumb_bob"
+
+
+def test_several_captures_go_to_one_sub_folder_each(d415_capture, tmp_path, cli):
+    other = tmp_path / "room-d415"
+    shutil.copytree(d415_capture, other)
+    r = cli("align", d415_capture, other, "-o", tmp_path / "out", "-j", "1")
+    assert r.code == 0, r.stderr
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["room-d415", "room-d415-2"]
+    for sub in ("room-d415", "room-d415-2"):
+        assert len(open_capture(tmp_path / "out" / sub)) == 24
