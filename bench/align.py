@@ -182,12 +182,17 @@ def batch_throughput(frames: int, results):
         print(f"\nbatch align_capture, synthetic D415 capture folder, {frames} frames, decode + register + encode")
         for method in ("w-matrix", "exact"):
             for w in (1, 2):
+                stamps: list[float] = []
                 t = time.perf_counter()
-                s = align_capture(src, tmp / f"out-{method}-{w}", method=method, workers=w)
+                s = align_capture(src, tmp / f"out-{method}-{w}", method=method, workers=w,
+                                  progress=lambda done, total, **_: stamps.append(time.perf_counter()))
                 dt = time.perf_counter() - t
                 fps = s.written / dt
-                out[f"{method} workers={w}"] = fps
-                print(f"  {method:9s} workers={w}: {fps:6.2f} frames/s ({dt:.1f} s, pool start-up included)")
+                # steady state: from the first finished frame to the last (pool start-up excluded)
+                steady = (len(stamps) - 1) / (stamps[-1] - stamps[0]) if len(stamps) > 1 and stamps[-1] > stamps[0] else 0.0
+                out[f"{method} workers={w}"] = {"fps": fps, "steady_fps": steady, "seconds": dt}
+                print(f"  {method:9s} workers={w}: {fps:6.2f} frames/s overall ({dt:.1f} s incl. pool start-up), "
+                      f"{steady:6.2f} frames/s steady")
         results["batch_fps"] = out
     finally:
         shutil.rmtree(tmp, ignore_errors=True)

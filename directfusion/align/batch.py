@@ -44,9 +44,9 @@ from directfusion.align.register import AlignError, DepthRegistrar, RegisterConf
 from directfusion.config import to_plain, write_config
 from directfusion.errors import DirectFusionError, OutputError
 from directfusion.frame import Capture, Frame
-from directfusion.io.atomic import TMP_PREFIX, prepare_output_dir
+from directfusion.io.atomic import TMP_PREFIX, atomic_write_bytes, prepare_output_dir
 from directfusion.io.capture_folder import CaptureWriter
-from directfusion.io.images import write_color, write_depth
+from directfusion.io.images import read_image_bytes, write_color, write_depth
 from directfusion.rig import Rig, resolve_rig
 
 __all__ = ["AlignConfig", "AlignSummary", "align_capture", "default_workers", "ON_BAD_FRAME"]
@@ -135,6 +135,30 @@ def _init_worker(state: bytes) -> None:
     _W["registrar"] = DepthRegistrar(st["rig"], reg_cfg, device_extrinsics=st.get("device_extrinsics"))
 
 
+def _rgb8_png_source(capture: Capture | None, index: int) -> Path | None:
+    """The input file of frame ``index``'s colour image when it is already an 8-bit RGB PNG.
+
+    Colour passes through ``align`` unchanged, so such a file is copied byte for byte instead of
+    being encoded again (PNG encoding is most of a frame's cost). Only directfusion capture
+    folders are recognised; the frame has been decoded (validated) before.
+    """
+    recs = getattr(capture, "records", None) if capture is not None else None
+    if recs is None or index >= len(recs) or not hasattr(recs[index], "color"):
+        return None
+    p = Path(capture.path) / recs[index].color
+    if p.suffix.lower() != ".png":
+        return None
+    try:
+        with open(p, "rb") as f:
+            head = f.read(26)
+    except OSError:
+        return None
+    # PNG signature, IHDR first; byte 24 = bit depth, byte 25 = colour type (2 = RGB)
+    if len(head) < 26 or head[:8] != b"\x89PNG\r\n\x1a\n" or head[12:16] != b"IHDR" or head[24] != 8 or head[25] != 2:
+        return None
+    return p
+
+
 def _process(index: int, frame: Frame | None) -> tuple[int, str, Any]:
     """Register and write one frame. Returns ``(index, "ok", (ts, dts, valid))`` or ``(index, "bad", reason)``."""
     try:
@@ -149,7 +173,15 @@ def _process(index: int, frame: Frame | None) -> tuple[int, str, Any]:
                               f"{_W['color_shape'][1]}x{_W['color_shape'][0]}")
     out = Path(_W["out"])
     c, d = CaptureWriter.relpaths(index)
-    write_color(out / c, color)
+    src = _rgb8_png_source(_W.get("capture"), index)
+    if src is not None:
+        try:
+            data = read_image_bytes(src)
+        except DirectFusionError as e:
+            return index, "bad", str(e)
+        atomic_write_bytes(out / c, data)
+    else:
+        write_color(out / c, color)
     write_depth(out / d, depth)
     valid = float(np.count_nonzero(depth)) / depth.size
     return index, "ok", (float(frame.timestamp), frame.depth_timestamp, valid)
