@@ -332,9 +332,9 @@ def _align(capture: Capture, out: Path, rig: Rig, cfg: AlignConfig, progress: Pr
         "rig": rig.to_dict(),
         "device_extrinsics": to_plain(device_extrinsics.__dict__) if device_extrinsics else None,
     })
+    _preflight(capture, registrar, rig)  # before anything is created
     out = prepare_output_dir(out, inputs=[capture.path])
     _check_previous_run(out, fingerprint, cfg.force)
-    _preflight(capture, registrar, rig)
     write_config(out, "align", cfg, arguments={"source": src, "rig": rig.name, "fingerprint": fingerprint})
     meta = {
         "aligned_by": "directfusion align",

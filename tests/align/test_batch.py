@@ -56,6 +56,8 @@ def test_align_writes_a_registered_capture_folder(d415_capture, tmp_path):
         f, g = cap.frame(i), src.frame(i)
         assert np.array_equal(f.color, g.color)
         assert np.array_equal(f.depth, reg(g.depth))
+    # colour passes through: the input's 8-bit RGB PNGs are copied byte for byte
+    assert (out / "color" / "000005.png").read_bytes() == (d415_capture / "color" / "000005.png").read_bytes()
     cfg = yaml.safe_load((out / "config.yaml").read_text())
     assert cfg["command"] == "align" and cfg["config"]["register"]["method"] == "w-matrix"
     # a rerun keeps everything and changes nothing
@@ -142,7 +144,7 @@ def test_bad_input_gives_one_line_errors_and_loses_nothing(d415_capture, tmp_pat
     (tmp_path / "big.yaml").write_text(yaml.safe_dump(rig))
     r = cli("align", d415_capture, "-o", tmp_path / "b", "--rig", tmp_path / "big.yaml")
     _one_line_error(r, "640x480", "1280x720")
-    assert not (tmp_path / "b" / "capture.yaml").exists() and not list((tmp_path / "b").rglob("*.png"))
+    assert not (tmp_path / "b").exists()
     # the output folder is the input folder
     r = cli("align", d415_capture, "-o", d415_capture)
     _one_line_error(r, "inside the input")
