@@ -129,3 +129,14 @@ def test_register_depth_checks_shapes_and_rigs(rig):
     batch = np.stack([np.full((480, 640), 1000, np.uint16)] * 2)
     out = register_depth(batch, rig)
     assert out.shape == (2, 480, 640) and np.array_equal(out[0], out[1])
+
+
+@pytest.mark.parametrize("kw", [{"method": "exact"}, {"method": "w-matrix"}, {"method": "w-matrix", "splat": "footprint"},
+                                {"method": "w-matrix", "exact_z": True}])
+def test_splitting_a_frame_over_threads_changes_nothing(rig, kw):
+    rng = np.random.default_rng(5)
+    d = (900 + rng.integers(0, 3000, rig.depth.shape)).astype(np.uint16)
+    d[rng.random(d.shape) < 0.1] = 0
+    one = DepthRegistrar(rig, threads=1, **kw)(d)
+    two = DepthRegistrar(rig, threads=2, **kw)(d)
+    assert np.array_equal(one, two) and np.count_nonzero(one) > 0.5 * one.size
