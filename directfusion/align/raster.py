@@ -18,11 +18,14 @@ Implementation (all vectorised, no Python loop over pixels):
 * One ``torch.scatter_reduce_(..., "amin")`` over a padded canvas does the z-test; coordinates
   outside the image land in the padding (or are clamped into it), which is cropped.
 * Rectangles are grouped by size class ``(w, h)``: each class gets its own canvas where every
-  rectangle is written once at its top-left corner, then a ``w x h`` erosion (a min filter,
-  spreads it over the rectangle, and the classes are combined by ``min``. The minimum
-  over rectangles covering a pixel does not depend on how the rectangles are grouped, so this
+  rectangle is written once at its top-left corner, then a ``w x h`` erosion (a min filter)
+  spreads it over the rectangle, and the classes are combined by ``min`` (evaluated as one
+  nested sequence of one-pixel shift-mins, see :meth:`ZBuffer._spread_classes`). The minimum over
+  the rectangles covering a pixel does not depend on how the rectangles are grouped, so this
   equals filling every rectangle pixel by pixel. The few rectangles outside the common size
   classes (depth edges, absurd projections) are expanded explicitly.
+* The element-wise index arithmetic can be split over threads (``threads``); the scatter runs on
+  one thread.
 
 Buffers are allocated once per :class:`ZBuffer` (per output size), which makes a ``ZBuffer``
 cheap to call per frame but not thread-safe: use one per thread.
