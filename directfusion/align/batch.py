@@ -70,7 +70,7 @@ class AlignConfig:
     """Configuration of ``directfusion align`` (written to ``config.yaml``)."""
 
     register: RegisterConfig = field(default_factory=RegisterConfig)
-    workers: int = 0  # 0: one process per core
+    workers: int = 0  # 0: one process per core (one process for fewer than 64 frames to do)
     on_bad_frame: str = "skip"
     force: bool = False
 
@@ -372,7 +372,10 @@ def _align(capture: Capture, out: Path, rig: Rig, cfg: AlignConfig, progress: Pr
                 times[i] = _times_of(capture, i)
                 report(state="kept")
 
-    nworkers = cfg.workers or default_workers()
+    if cfg.workers:
+        nworkers = cfg.workers
+    else:  # automatic: one per core, but a process pool only pays for itself past a few dozen frames
+        nworkers = max(1, min(default_workers(), len(todo) // 32))
     nworkers = max(1, min(nworkers, len(todo))) if todo else 1
     valid: list[float] = []
 

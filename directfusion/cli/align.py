@@ -37,7 +37,7 @@ def command(
     out: Path = typer.Option(..., "--out", "-o", help="Output capture folder (several captures: one sub-folder each)."),
     rig: Optional[str] = typer.Option(None, "--rig", "-r", help="Rig file or preset; replaces the capture's own calibration (e.g. a calibrate result)."),
     method: str = typer.Option("w-matrix", "--method", "-m", help="w-matrix (the paper's W matrix, default) or exact (bit-identical to rs.align)."),
-    workers: int = typer.Option(0, "--workers", "-j", min=0, help="Worker processes (0: one per core)."),
+    workers: int = typer.Option(0, "--workers", "-j", min=0, help="Worker processes (0: one per core; a single process for short captures)."),
     force: bool = typer.Option(False, "--force", help="Redo every frame instead of resuming."),
     on_bad_frame: str = typer.Option("skip", "--on-bad-frame", help="skip (report and skip unreadable frames) or error (stop)."),
     splat: str = typer.Option("point", "--splat", help="w-matrix: point (nearest pixel, the paper) or footprint (fill covered pixels)."),
