@@ -230,7 +230,7 @@ class ZBuffer:
                 ov |= tb
             c_h *= np.int32(k)
             c_h += c_w  # the slot
-            np.putmask(c_h, ov, np.int32(k * k))
+            np.copyto(c_h, np.int32(k * k), where=ov)  # (cheaper than putmask)
             # anchor = top-left corner in the padded canvas, clamped into the margins
             np.add(x0[lo:hi], np.int32(self.pad), out=a_x)
             np.clip(a_x, np.int32(0), np.int32(self.wp - 1), out=a_x)
