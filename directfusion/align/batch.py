@@ -17,7 +17,7 @@ Bad frames (unreadable, truncated, wrong size in the middle of a capture) are sk
 the run with a one-line error with ``"error"``. Output frames are renumbered 0..N-1 in
 frames.txt; image files keep the input frame number.
 
-Parallelism: a process pool (``spawn``) over frames. Random-access captures that can be pickled
+Parallelism: a process pool over frames (``fork`` when no other thread runs, else ``spawn``). Random-access captures that can be pickled
 are read by the workers themselves; sequential readers (RealSense playback) are read by the main
 process, which hands the decoded frames to the workers.
 """
@@ -30,6 +30,8 @@ import logging
 import multiprocessing as mp
 import os
 import pickle
+import sys
+import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -263,6 +265,15 @@ def _times_of(capture: Capture, index: int) -> tuple[float, float | None]:
     return float(f.timestamp), f.depth_timestamp
 
 
+def _pool_context():
+    """``fork`` when this process runs no other Python thread (workers start in milliseconds and
+    never start OpenMP work: torch runs on one thread there), else ``spawn`` (each worker imports
+    directfusion afresh, a few seconds)."""
+    if sys.platform.startswith("linux") and threading.active_count() == 1:
+        return mp.get_context("fork")
+    return mp.get_context("spawn")
+
+
 def _picklable(obj: Any) -> bytes | None:
     try:
         data = pickle.dumps(obj)
@@ -415,7 +426,7 @@ def _align(capture: Capture, out: Path, rig: Rig, cfg: AlignConfig, progress: Pr
             if cap_bytes is not None:
                 state["capture"] = capture
             payload = pickle.dumps(state)
-            ctx = mp.get_context("spawn")
+            ctx = _pool_context()
             with cf.ProcessPoolExecutor(max_workers=nworkers, mp_context=ctx, initializer=_init_worker,
                                         initargs=(payload,)) as pool:
                 try:
