@@ -21,6 +21,11 @@ the steps below were checked against its output, see tests/align/test_exact.py):
 4. Rectangles are clipped to the image pixel by pixel; overlaps keep the smaller depth. The value
    written is the depth camera's own z (not the z in the colour frame).
 
+The public source we read (librealsense up to 2.57, ``sse-align.cpp``) rounds with
+``_mm_cvtps_epi32`` and uses the x tangential term in y's ``modified_brown_conrady``
+distortion; the 2.59.1 wheel truncates (its binary holds ``cvttps2dq``, no ``cvtps2dq``) and uses
+the y term: that is what is reproduced, and what the tests check against ``rs.align`` itself.
+
 Every float32 operation above is reproduced in the same order with numpy float32 arithmetic
 (IEEE single precision, round to nearest, no fused multiply-add), so the truncations agree bit
 for bit. Bit-identity needs the device's float32 calibration: intrinsics and depth scale survive
