@@ -11,8 +11,6 @@ from typing import List, Optional
 
 import typer
 
-from directfusion.align import METHODS, ON_BAD_FRAME, SPLATS, AlignConfig, RegisterConfig, align_capture
-from directfusion.align.register import AlignError
 from directfusion.cli import common
 from directfusion.io import open_capture
 from directfusion.rig import resolve_rig
@@ -43,6 +41,10 @@ def command(
     splat: str = typer.Option("point", "--splat", help="w-matrix: point (nearest pixel, the paper) or footprint (fill covered pixels)."),
     exact_z: bool = typer.Option(False, "--exact-z", help="w-matrix: exact projection and colour-frame depth instead of d_RGB ≈ d_d."),
 ) -> None:
+    # heavy imports (torch) inside the command keep every other command's start-up fast
+    from directfusion.align import METHODS, ON_BAD_FRAME, SPLATS, AlignConfig, RegisterConfig, align_capture
+    from directfusion.align.register import AlignError
+
     if method not in METHODS:
         raise AlignError(f"--method: expected one of {', '.join(METHODS)}, got {method!r}")
     if on_bad_frame not in ON_BAD_FRAME:

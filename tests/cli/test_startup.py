@@ -1,0 +1,18 @@
+"""The CLI starts fast: importing the command table must not import torch, kornia or open3d.
+
+Each command module imports its stage (and with it torch) inside the command function, so that
+``directfusion info`` or ``--help`` do not pay for the heavy stages (about 3 s for torch).
+"""
+
+import subprocess
+import sys
+
+
+def test_cli_import_pulls_no_heavy_modules():
+    code = (
+        "import sys, directfusion.cli.app as a; "
+        "heavy = [m for m in ('torch', 'kornia', 'open3d', 'scipy.optimize') if m in sys.modules]; "
+        "print(','.join(heavy))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "", f"imported at CLI start-up: {out.stdout.strip()}"
