@@ -1,0 +1,35 @@
+"""Calibration of camera rigs from checkerboard images (issue 3; paper eqs. 1-5).
+
+Public API:
+
+* :func:`calibrate` (images per camera -> :class:`CalibrationResult` with ``.rig``),
+  :func:`calibrate_observations` (from detected corners), :class:`CalibrateConfig`;
+* :func:`write_report` (report.json, report.md, PNG plots) and :func:`export_rig`
+  (OpenCV FileStorage YAML, ORB-SLAM2 settings, mrcal ``.cameramodel``);
+* boards: :class:`Board`, :func:`load_board`.
+"""
+
+from directfusion.calib.board import Board, load_board
+from directfusion.calib.detect import DetectionConfig
+from directfusion.calib.pipeline import (
+    CalibrateConfig,
+    CalibrationResult,
+    CameraObservations,
+    Calibrator,
+    SolverConfig,
+    calibrate,
+    calibrate_observations,
+)
+
+__all__ = [
+    "Board",
+    "load_board",
+    "DetectionConfig",
+    "SolverConfig",
+    "CalibrateConfig",
+    "CalibrationResult",
+    "CameraObservations",
+    "Calibrator",
+    "calibrate",
+    "calibrate_observations",
+]

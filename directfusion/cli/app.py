@@ -47,9 +47,11 @@ def _root(
 
 
 def _register() -> None:
-    from directfusion.cli import info
+    from directfusion.cli import calibrate, info, target
 
     app.command("info", help="Show what a capture, recording or rig holds.")(info.command)
+    app.command("calibrate", help="Calibrate a rig (intrinsics, distortion, extrinsics) from checkerboard images.")(calibrate.command)
+    app.command("target", help="Write a printable checkerboard (SVG/PDF) at exact scale.")(target.command)
 
 
 _register()

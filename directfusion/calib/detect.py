@@ -1,0 +1,250 @@
+"""Checkerboard corner detection with OpenCV, in parallel over images.
+
+Per image: ``cv2.findChessboardCornersSB`` (normalised image), falling back to
+``cv2.findChessboardCorners`` (adaptive threshold); either way the corners are then refined with
+``cv2.cornerSubPix``, whose half window adapts to the corner spacing in the image unless fixed
+(a window reaching the neighbouring corners biases them: OpenCV's tutorial ``(11, 11)`` on 15 px
+squares moves corners by pixels). On rendered boards with exact corners, SB alone is off by
+0.2-0.3 px RMS; SB or the classic detector followed by the adapted ``cornerSubPix`` by 0.05 px.
+
+Corners are returned in the board's canonical order (:func:`~directfusion.calib.board.canonical_corner_order`).
+A detection is refused when the checkerboard visibly continues beyond the corners found (the
+board has more inner corners than the board spec says). When no image shows the board, the
+detector looks for *any* checkerboard so the error can name the size it saw.
+
+OpenCV releases the GIL, so a thread pool parallelises detection.
+"""
+
+from __future__ import annotations
+
+import logging
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Sequence
+
+import cv2
+import numpy as np
+
+from directfusion.calib.board import Board, canonical_corner_order
+from directfusion.errors import DirectFusionError
+from directfusion.io.images import read_gray
+
+log = logging.getLogger(__name__)
+
+__all__ = ["DetectionConfig", "ImageRef", "Detection", "detect_corners", "detect_images", "find_any_board"]
+
+_SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 40, 0.001)
+
+
+@dataclass
+class DetectionConfig:
+    """Corner detection settings.
+
+    Attributes:
+        detector: ``auto`` (SB, then classic), ``sb`` or ``classic``.
+        subpix_window: ``cornerSubPix`` half window in px (the window is ``2 w + 1`` wide); 0 adapts
+            it to the corner spacing (0.3 x the smallest spacing, 3..10 px).
+        workers: threads for detection (0: one per CPU core).
+        check_larger: refuse detections where the checkerboard continues beyond the corners found.
+    """
+
+    detector: str = "auto"
+    subpix_window: int = 0
+    workers: int = 0
+    check_larger: bool = True
+
+    def __post_init__(self):
+        if self.detector not in ("auto", "sb", "classic"):
+            raise ValueError(f"detector must be auto, sb or classic, got {self.detector!r}")
+        if self.subpix_window < 0:
+            raise ValueError(f"subpix_window must be >= 0, got {self.subpix_window}")
+
+
+@dataclass(frozen=True)
+class ImageRef:
+    """One calibration image: its camera, its pairing key (file stem) and its path."""
+
+    camera: str
+    key: str
+    path: Path
+
+
+@dataclass
+class Detection:
+    """The outcome for one image.
+
+    Attributes:
+        ref: the image.
+        size: ``(width, height)``, None when unreadable.
+        corners: ``(N, 2)`` float64 canonical-order corners, None when rejected.
+        method: ``sb`` or ``classic`` when found.
+        problem: why the image gives no corners (unreadable, no board, ...), None when found.
+        subpix_window: the ``cornerSubPix`` half window used.
+    """
+
+    ref: ImageRef
+    size: tuple[int, int] | None = None
+    corners: np.ndarray | None = None
+    method: str | None = None
+    problem: str | None = None
+    subpix_window: int | None = None
+
+    @property
+    def ok(self) -> bool:
+        return self.corners is not None
+
+
+def _min_spacing(corners: np.ndarray, board: Board) -> float:
+    c = corners.reshape(board.rows, board.cols, 2)
+    dx = np.linalg.norm(np.diff(c, axis=1), axis=-1)
+    dy = np.linalg.norm(np.diff(c, axis=0), axis=-1)
+    return float(min(dx.min(), dy.min()))
+
+
+def _continues_beyond(gray: np.ndarray, corners: np.ndarray, board: Board) -> list[str]:
+    """Sides of the corner grid beyond which the checkerboard goes on (more inner corners than declared).
+
+    The first ring of squares outside the inner corners is always checkered; on a board of the
+    declared size the second ring is its white margin. The second ring's square centres are
+    mapped into the image by the board-to-image homography of the corners; where their
+    intensities alternate in phase with the checker pattern, with at least half the board's
+    contrast, the board is larger than declared.
+    """
+    from directfusion.calib.zhang import homographies
+
+    q = board.square
+    obj = board.object_points()[:, :2] / q  # board units = squares
+    H = homographies(obj[None], corners[None])[0]
+    img = cv2.blur(gray, (3, 3)).astype(np.float32)
+    h, w = gray.shape
+
+    def sample(XY: np.ndarray) -> np.ndarray:
+        p = np.column_stack([XY, np.ones(len(XY))]) @ H.T
+        uv = p[:, :2] / p[:, 2:3]
+        u = np.round(uv[:, 0]).astype(int)
+        v = np.round(uv[:, 1]).astype(int)
+        out = np.full(len(XY), np.nan, np.float32)
+        inside = (p[:, 2] > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        out[inside] = img[v[inside], u[inside]]
+        return out
+
+    def dark_sign(XY: np.ndarray) -> np.ndarray:
+        return np.where((np.floor(XY[:, 0]) + np.floor(XY[:, 1])) % 2 == 0, 1.0, -1.0)
+
+    ii, jj = np.meshgrid(np.arange(board.cols - 1) + 0.5, np.arange(board.rows - 1) + 0.5)
+    inner = np.column_stack([ii.ravel(), jj.ravel()])
+    s_in, e_in = sample(inner), dark_sign(inner)
+    ok = np.isfinite(s_in)
+    if ok.sum() < 4:
+        return []
+    # signed: positive when the squares of even parity are dark (always, for an asymmetric board in
+    # canonical order; either sign for a symmetric one); a continuation of the pattern has the same sign
+    contrast = float(np.mean(-(s_in[ok] - s_in[ok].mean()) * e_in[ok]) * 2)
+    if abs(contrast) < 10:
+        return []
+    xs = np.arange(board.cols - 1) + 0.5
+    ys = np.arange(board.rows - 1) + 0.5
+    rings = {
+        "top": np.column_stack([xs, np.full_like(xs, -1.5)]),
+        "bottom": np.column_stack([xs, np.full_like(xs, board.rows + 0.5)]),
+        "left": np.column_stack([np.full_like(ys, -1.5), ys]),
+        "right": np.column_stack([np.full_like(ys, board.cols + 0.5), ys]),
+    }
+    sides = []
+    for name, XY in rings.items():
+        s, e = sample(XY), dark_sign(XY)
+        ok = np.isfinite(s)
+        if ok.sum() < 3:
+            continue
+        amp = float(np.mean(-(s[ok] - s[ok].mean()) * e[ok]) * 2)
+        if amp * np.sign(contrast) > 0.5 * abs(contrast):
+            sides.append(name)
+    return sides
+
+
+def detect_corners(gray: np.ndarray, board: Board, config: DetectionConfig = DetectionConfig()) -> tuple[np.ndarray | None, str | None, str | None, int | None]:
+    """Corners of ``board`` in a grey image ``(H, W)`` uint8.
+
+    Returns ``(corners (N, 2) | None, method, problem, subpix_window)``.
+    """
+    if gray.ndim != 2 or gray.dtype != np.uint8:
+        raise ValueError(f"detect_corners: expected a (H, W) uint8 image, got {gray.shape} {gray.dtype}")
+    found, method = None, None
+    if config.detector in ("auto", "sb"):
+        ok, c = cv2.findChessboardCornersSB(gray, board.pattern_size, flags=cv2.CALIB_CB_NORMALIZE_IMAGE)
+        if ok:
+            found, method = c, "sb"
+    if found is None and config.detector in ("auto", "classic"):
+        ok, c = cv2.findChessboardCorners(gray, board.pattern_size,
+                                          flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
+        if ok:
+            found, method = c, "classic"
+    if found is None:
+        return None, None, f"no {board.cols}x{board.rows} checkerboard found", None
+    corners = found.reshape(-1, 2).astype(np.float32)
+    spacing = _min_spacing(corners.astype(np.float64), board)
+    win = config.subpix_window or int(np.clip(np.floor(0.3 * spacing), 3, 10))
+    refined = cv2.cornerSubPix(gray, corners.reshape(-1, 1, 2).copy(), (win, win), (-1, -1), _SUBPIX_CRITERIA)
+    corners = refined.reshape(-1, 2).astype(np.float64)
+    if not np.all(np.isfinite(corners)):
+        return None, method, "corner refinement failed", win
+    corners = canonical_corner_order(corners, board, gray)
+    if config.check_larger:
+        sides = _continues_beyond(gray, corners, board)
+        if sides:
+            return None, method, (
+                f"the checkerboard continues beyond the {board.cols}x{board.rows} inner corners found "
+                f"({', '.join(sides)}): the board has more inner corners than {board.spec} says"
+            ), win
+    return corners, method, None, win
+
+
+def find_any_board(gray: np.ndarray) -> tuple[int, int] | None:
+    """Inner-corner size ``(cols, rows)`` of whatever checkerboard the image shows, if any."""
+    try:
+        ok, _, meta = cv2.findChessboardCornersSBWithMeta(gray, (3, 3), cv2.CALIB_CB_LARGER | cv2.CALIB_CB_NORMALIZE_IMAGE)
+    except cv2.error:
+        return None
+    if not ok or meta is None:
+        return None
+    rows, cols = meta.shape[:2]
+    return (int(cols), int(rows))
+
+
+def _detect_one(ref: ImageRef, board: Board, config: DetectionConfig) -> Detection:
+    try:
+        gray = read_gray(ref.path)
+    except DirectFusionError as e:
+        return Detection(ref, problem=f"unreadable: {e.problem}")
+    det = Detection(ref, size=(int(gray.shape[1]), int(gray.shape[0])))
+    corners, method, problem, win = detect_corners(gray, board, config)
+    det.corners, det.method, det.problem, det.subpix_window = corners, method, problem, win
+    return det
+
+
+def detect_images(
+    refs: Sequence[ImageRef],
+    board: Board,
+    config: DetectionConfig = DetectionConfig(),
+    progress: Callable[[Detection], None] | None = None,
+) -> list[Detection]:
+    """Detect ``board`` in every image (thread pool); results in the order of ``refs``."""
+    import os
+
+    workers = config.workers or os.cpu_count() or 1
+    workers = max(1, min(workers, len(refs)))
+    out: list[Detection] = []
+    if workers == 1:
+        for r in refs:
+            d = _detect_one(r, board, config)
+            out.append(d)
+            if progress:
+                progress(d)
+        return out
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        for d in pool.map(lambda r: _detect_one(r, board, config), refs):
+            out.append(d)
+            if progress:
+                progress(d)
+    return out
