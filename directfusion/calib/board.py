@@ -180,7 +180,8 @@ def canonical_corner_order(corners: np.ndarray, board: Board, image: np.ndarray 
     c = np.asarray(corners, dtype=np.float64).reshape(board.rows, board.cols, 2)
     ex = c[:, -1] - c[:, 0]  # column axis, per row
     ey = c[-1, :] - c[0, :]  # row axis, per column
-    if float(np.cross(ex.mean(0), ey.mean(0))) < 0:
+    a, b = ex.mean(0), ey.mean(0)
+    if float(a[0] * b[1] - a[1] * b[0]) < 0:
         c = c[:, ::-1]
     if image is not None and not board.symmetric:
         centres = 0.25 * (c[:-1, :-1] + c[1:, :-1] + c[:-1, 1:] + c[1:, 1:])  # (rows-1, cols-1, 2)

@@ -163,32 +163,71 @@ def _continues_beyond(gray: np.ndarray, corners: np.ndarray, board: Board) -> li
     return sides
 
 
-def detect_corners(gray: np.ndarray, board: Board, config: DetectionConfig = DetectionConfig()) -> tuple[np.ndarray | None, str | None, str | None, int | None]:
-    """Corners of ``board`` in a grey image ``(H, W)`` uint8.
+def irregular_corners(corners: np.ndarray, board: Board, tol: float = 0.3) -> np.ndarray:
+    """Indices of corners that break the grid: a second difference along a row or column larger than
+    ``tol`` x the local corner spacing (perspective and lens distortion bend the grid far less)."""
+    c = corners.reshape(board.rows, board.cols, 2)
+    bad = np.zeros((board.rows, board.cols), dtype=bool)
+    for axis in (0, 1):
+        n = c.shape[axis]
+        if n < 3:
+            continue
+        a = np.moveaxis(c, axis, 0)
+        d2 = np.linalg.norm(a[:-2] - 2 * a[1:-1] + a[2:], axis=-1)
+        spacing = 0.5 * (np.linalg.norm(a[1:-1] - a[:-2], axis=-1) + np.linalg.norm(a[2:] - a[1:-1], axis=-1))
+        b = d2 > tol * np.maximum(spacing, 1e-9)
+        m = np.zeros(a.shape[:2], dtype=bool)
+        m[1:-1] |= b
+        m[:-2] |= b
+        m[2:] |= b
+        bad |= np.moveaxis(m, 0, axis)
+    return np.flatnonzero(bad.ravel())
 
-    Returns ``(corners (N, 2) | None, method, problem, subpix_window)``.
-    """
-    if gray.ndim != 2 or gray.dtype != np.uint8:
-        raise ValueError(f"detect_corners: expected a (H, W) uint8 image, got {gray.shape} {gray.dtype}")
-    found, method = None, None
-    if config.detector in ("auto", "sb"):
+
+def _find(gray: np.ndarray, board: Board, method: str):
+    if method == "sb":
         ok, c = cv2.findChessboardCornersSB(gray, board.pattern_size, flags=cv2.CALIB_CB_NORMALIZE_IMAGE)
-        if ok:
-            found, method = c, "sb"
-    if found is None and config.detector in ("auto", "classic"):
+    else:
         ok, c = cv2.findChessboardCorners(gray, board.pattern_size,
                                           flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
-        if ok:
-            found, method = c, "classic"
-    if found is None:
-        return None, None, f"no {board.cols}x{board.rows} checkerboard found", None
+    return c if ok else None
+
+
+def _refine(gray: np.ndarray, found: np.ndarray, board: Board, config: DetectionConfig) -> tuple[np.ndarray, int]:
     corners = found.reshape(-1, 2).astype(np.float32)
     spacing = _min_spacing(corners.astype(np.float64), board)
     win = config.subpix_window or int(np.clip(np.floor(0.3 * spacing), 3, 10))
     refined = cv2.cornerSubPix(gray, corners.reshape(-1, 1, 2).copy(), (win, win), (-1, -1), _SUBPIX_CRITERIA)
-    corners = refined.reshape(-1, 2).astype(np.float64)
-    if not np.all(np.isfinite(corners)):
-        return None, method, "corner refinement failed", win
+    return refined.reshape(-1, 2).astype(np.float64), win
+
+
+def detect_corners(gray: np.ndarray, board: Board, config: DetectionConfig = DetectionConfig()) -> tuple[np.ndarray | None, str | None, str | None, int | None]:
+    """Corners of ``board`` in a grey image ``(H, W)`` uint8.
+
+    Returns ``(corners (N, 2) | None, method, problem, subpix_window)``. A detection whose refined
+    grid is irregular (:func:`irregular_corners`) is replaced by the other detector's, or refused.
+    """
+    if gray.ndim != 2 or gray.dtype != np.uint8:
+        raise ValueError(f"detect_corners: expected a (H, W) uint8 image, got {gray.shape} {gray.dtype}")
+    methods = {"auto": ("sb", "classic"), "sb": ("sb",), "classic": ("classic",)}[config.detector]
+    problem = f"no {board.cols}x{board.rows} checkerboard found"
+    for method in methods:
+        found = _find(gray, board, method)
+        if found is None:
+            continue
+        corners, win = _refine(gray, found, board, config)
+        if not np.all(np.isfinite(corners)):
+            problem = "corner refinement failed"
+            continue
+        bad = irregular_corners(corners, board)
+        if bad.size:
+            problem = f"irregular corner grid after refinement (corner {int(bad[0])} of {board.n_corners} misplaced)"
+            continue
+        return _checked(gray, corners, board, config, method, win)
+    return None, None, problem, None
+
+
+def _checked(gray: np.ndarray, corners: np.ndarray, board: Board, config: DetectionConfig, method: str, win: int):
     corners = canonical_corner_order(corners, board, gray)
     if config.check_larger:
         sides = _continues_beyond(gray, corners, board)
@@ -200,16 +239,21 @@ def detect_corners(gray: np.ndarray, board: Board, config: DetectionConfig = Det
     return corners, method, None, win
 
 
-def find_any_board(gray: np.ndarray) -> tuple[int, int] | None:
-    """Inner-corner size ``(cols, rows)`` of whatever checkerboard the image shows, if any."""
-    try:
-        ok, _, meta = cv2.findChessboardCornersSBWithMeta(gray, (3, 3), cv2.CALIB_CB_LARGER | cv2.CALIB_CB_NORMALIZE_IMAGE)
-    except cv2.error:
-        return None
-    if not ok or meta is None:
-        return None
-    rows, cols = meta.shape[:2]
-    return (int(cols), int(rows))
+def find_any_board(gray: np.ndarray, board: Board) -> tuple[int, int] | None:
+    """Inner-corner size ``(cols, rows)`` of a board near ``board``'s size that the image shows.
+
+    Only used to explain a board that was not found: tries the sizes one corner off in either
+    direction (counting squares instead of inner corners gives ``cols + 1 x rows + 1``), largest
+    first, with OpenCV's classic detector.
+    """
+    c0, r0 = board.cols, board.rows
+    cands = {(c, r) for c in (c0 - 1, c0, c0 + 1) for r in (r0 - 1, r0, r0 + 1) if (c, r) != (c0, r0) and min(c, r) >= 2}
+    flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_FAST_CHECK
+    for c, r in sorted(cands, key=lambda s: (-s[0] * s[1], s)):
+        ok, _ = cv2.findChessboardCorners(gray, (c, r), flags=flags)
+        if ok:
+            return (c, r)
+    return None
 
 
 def _detect_one(ref: ImageRef, board: Board, config: DetectionConfig) -> Detection:

@@ -295,6 +295,22 @@ def coverage(corners: Sequence[np.ndarray], size: tuple[int, int], board: Board)
     return float(mask.mean())
 
 
+def radial_fold(theta: np.ndarray, size: tuple[int, int]) -> float | None:
+    """Smallest normalised radius inside the image where ``r f(r²)`` stops increasing, or None.
+
+    ``theta`` ``(9,)`` intrinsics; the image reaches radius ``max |((u, v) - c) / f|`` over its corners.
+    """
+    fx, fy, cx, cy, k1, k2, _p1, _p2, k3 = theta
+    w, h = size
+    corners = np.array([[-0.5, -0.5], [w - 0.5, -0.5], [-0.5, h - 0.5], [w - 0.5, h - 0.5]])
+    r_c = float(np.max(np.hypot((corners[:, 0] - cx) / fx, (corners[:, 1] - cy) / fy)))
+    r = np.linspace(0.0, r_c, 200)
+    r2 = r * r
+    d = 1 + 3 * k1 * r2 + 5 * k2 * r2**2 + 7 * k3 * r2**3  # d/dr of r (1 + k1 r² + k2 r⁴ + k3 r⁶)
+    bad = np.flatnonzero(d <= 0)
+    return float(r[bad[0]]) if bad.size else None
+
+
 def _inv_pose_cov(p: np.ndarray, cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Covariance of ``inv(T(p))`` as (rotation vector, translation), by a central-difference Jacobian."""
     def f(q):
@@ -429,17 +445,16 @@ class Calibrator:
             from directfusion.io.images import read_gray
 
             try:
-                size = find_any_board(read_gray(d.ref.path))
+                size = find_any_board(read_gray(d.ref.path), b)
             except Exception:  # noqa: BLE001 - only a hint
                 size = None
             if size:
                 seen.append(size)
         if seen:
-            vals, counts = np.unique(np.sort(np.array(seen), axis=1), axis=0, return_counts=True)
+            vals, counts = np.unique(np.array(seen), axis=0, return_counts=True)
             best = vals[np.argmax(counts)]
-            if counts.max() >= 2 or len(seen) == 1:
-                return msg + (f"; the images show a checkerboard of about {best[1]}x{best[0]} inner corners: "
-                              f"wrong --board (it says {b.cols}x{b.rows})?")
+            hint = " (inner corners are one fewer than squares per side)" if best[0] < b.cols and best[1] < b.rows else ""
+            return msg + (f"; the images show a {best[0]}x{best[1]} board: wrong --board (it says {b.cols}x{b.rows})?{hint}")
         if len(readable) < len(dets) and not readable:
             return msg + f" ({dets[0].problem})"
         return msg + f" (wrong --board? it says {b.cols}x{b.rows} inner corners)"
@@ -504,6 +519,7 @@ class Calibrator:
         selection: list[dict[str, Any]] = []
         if cfg.select_distortion and cfg.mode == "joint":
             state, fixed, selection = self.select_distortion(sub, state, fixed)
+            state, fixed = self.require_monotonic(sub, state, fixed, obs.size, selection)
         free = Free.all(sub, fixed)
         cov, _, layout = covariance(sub, state, free)
         std = self._intrinsic_std(cov, layout, 0)
@@ -589,6 +605,27 @@ class Calibrator:
             new.theta[0, INTRINSIC_NAMES.index(n)] = 0.0
         new, _ = solve(prob, new, Free.all(prob, fixed), max_nfev=cfg.max_evaluations)
         return new, fixed, tests
+
+    def require_monotonic(self, prob: Problem, state: State, fixed: tuple[str, ...], size: tuple[int, int],
+                          selection: list[dict[str, Any]]) -> tuple[State, tuple[str, ...]]:
+        """Drop the highest radial terms (k3, then k2) while the fitted radial distortion folds over
+        inside the image (``d(r f(r²))/dr <= 0`` somewhere up to the image corners): such a model is
+        not invertible there, a sign of a polynomial fitted beyond the data (mrcal's "valid
+        intrinsics region" problem)."""
+        cfg = self.config.solver
+        for term in ("k3", "k2"):
+            r_max = radial_fold(state.theta[0], size)
+            if r_max is None or term in fixed:
+                if r_max is None:
+                    break
+                continue
+            selection.append({"terms": [term], "dropped": True,
+                              "reason": f"radial distortion folds over at r = {r_max:.3f} inside the image (not invertible)"})
+            fixed = fixed + (term,)
+            state = state.copy()
+            state.theta[0, INTRINSIC_NAMES.index(term)] = 0.0
+            state, _ = solve(prob, state, Free.all(prob, fixed), max_nfev=cfg.max_evaluations)
+        return state, fixed
 
     def _outlier(self, rms: np.ndarray, keep: np.ndarray, group: np.ndarray | None = None) -> int | None:
         """Index of the worst observation if it is an outlier within its group (camera), else None."""

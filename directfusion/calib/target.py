@@ -4,8 +4,9 @@ The page is A4 or A3, portrait or landscape (whichever fits the board best); SVG
 millimetres (``viewBox`` in mm, ``width``/``height`` with ``mm`` units), so a printer at 100 %
 reproduces the squares exactly. The pattern follows :mod:`directfusion.calib.board`: the
 ``(cols + 1) x (rows + 1)`` squares, the top-left one dark, seen from the front with x to the
-right and y down; a white margin of at least one square surrounds it (detectors need it), and a
-100 mm scale bar lets the user check the print.
+right and y down; a white border of at least ``max(0.25 square, 6 mm)`` surrounds it (the
+detectors need some white around the outer squares), and a 100 mm scale bar under the pattern
+lets the user check the print.
 """
 
 from __future__ import annotations
@@ -19,8 +20,8 @@ from directfusion.errors import OutputError
 __all__ = ["PAPER_SIZES_MM", "Layout", "layout", "board_svg", "board_pdf"]
 
 PAPER_SIZES_MM = {"A4": (210.0, 297.0), "A3": (297.0, 420.0)}
-PRINT_MARGIN_MM = 10.0
-CAPTION_MM = 14.0
+PRINT_MARGIN_MM = 6.0
+CAPTION_MM = 9.0
 
 
 @dataclass(frozen=True)
@@ -59,7 +60,8 @@ def layout(board: Board, paper: str = "A4") -> Layout:
         raise OutputError(f"unknown paper size {paper!r}; choose from {', '.join(PAPER_SIZES_MM)}")
     q = board.square * 1000.0
     pw, ph = (board.cols + 1) * q, (board.rows + 1) * q
-    need_w, need_h = pw + 2 * q + 2 * PRINT_MARGIN_MM, ph + 2 * q + 2 * PRINT_MARGIN_MM + CAPTION_MM
+    border = max(0.25 * q, PRINT_MARGIN_MM)
+    need_w, need_h = pw + 2 * border, ph + 2 * border + CAPTION_MM
     short, long_ = PAPER_SIZES_MM[key]
     for W, H in ((short, long_), (long_, short)) if ph >= pw else ((long_, short), (short, long_)):
         if need_w <= W and need_h <= H:
@@ -67,7 +69,7 @@ def layout(board: Board, paper: str = "A4") -> Layout:
             y0 = (H - CAPTION_MM - ph) / 2
             return Layout(key, W, H, x0, y0, q, board.cols, board.rows)
     raise OutputError(
-        f"board {board.spec} ({pw:.0f} x {ph:.0f} mm of squares plus a {q:.0f} mm white margin) does not fit on {key}; "
+        f"board {board.spec} ({pw:.0f} x {ph:.0f} mm of squares plus a {border:.0f} mm white border and a caption) does not fit on {key}; "
         f"use a larger paper (--paper A3) or smaller squares"
     )
 
@@ -94,9 +96,9 @@ def board_svg(board: Board, paper: str = "A4") -> str:
     for x, y, s in L.squares():
         parts.append(f'<rect x="{_fmt(x)}" y="{_fmt(y)}" width="{_fmt(s)}" height="{_fmt(s)}"/>')
     parts.append("</g>")
-    ty = L.page_h - PRINT_MARGIN_MM - CAPTION_MM + 4
+    ty = L.y0 + L.pattern_h + max(0.25 * L.square, PRINT_MARGIN_MM) + 3.2
     parts.append(f'<text x="{_fmt(PRINT_MARGIN_MM)}" y="{_fmt(ty)}" font-family="sans-serif" font-size="3.2">{_caption(board)}</text>')
-    bar_y = ty + 4
+    bar_y = ty + 1.5
     parts.append(f'<rect id="scale-100mm" x="{_fmt(PRINT_MARGIN_MM)}" y="{_fmt(bar_y)}" width="100" height="2" fill="#000000"/>')
     parts.append("</svg>")
     return "\n".join(parts) + "\n"
@@ -118,9 +120,9 @@ def board_pdf(board: Board, paper: str = "A4") -> bytes:
     ax.axis("off")
     for x, y, s in L.squares():
         ax.add_patch(Rectangle((x, y), s, s, facecolor="black", edgecolor="none", antialiased=False))
-    ty = L.page_h - PRINT_MARGIN_MM - CAPTION_MM + 4
-    ax.text(PRINT_MARGIN_MM, ty, _caption(board), fontsize=9, va="bottom", family="sans-serif")
-    ax.add_patch(Rectangle((PRINT_MARGIN_MM, ty + 4), 100, 2, facecolor="black", edgecolor="none"))
+    ty = L.y0 + L.pattern_h + max(0.25 * L.square, PRINT_MARGIN_MM) + 3.2
+    ax.text(PRINT_MARGIN_MM, ty, _caption(board), fontsize=8, va="baseline", family="sans-serif")
+    ax.add_patch(Rectangle((PRINT_MARGIN_MM, ty + 1.5), 100, 2, facecolor="black", edgecolor="none"))
     buf = io.BytesIO()
     fig.savefig(buf, format="pdf", metadata={"Creator": "directfusion target", "CreationDate": None})
     plt.close(fig)
