@@ -5,7 +5,9 @@ The detections of the views our final solve used are written as a corners cache
 ``cam<i>/frame<NNNN>.png`` (``NNNN`` the same number for the same pairing key in every camera), so
 mrcal pairs views as we do. mrcal solves ``LENSMODEL_OPENCV5`` (our model) from its own seed,
 with its own outlier rejection and regularisation; the result is reported beside ours (intrinsics,
-extrinsics relative to the reference camera, RMS). Both use the pixel-centre convention of
+extrinsics relative to the reference camera, RMS per corner as ours). mrcal fits one lens model for
+every camera and keeps tangential terms our model selection may have dropped, so principal points
+can differ by about their uncertainty. Both use the pixel-centre convention of
 CONVENTIONS.md, so the numbers compare directly.
 """
 
@@ -98,7 +100,9 @@ def cross_check(result: "CalibrationResult", observations: Mapping[str, "CameraO
         "tool": tool,
         "command": " ".join(cmd[:1] + ["..."] + cmd[2:3]),
         "lensmodel": "LENSMODEL_OPENCV5",
-        "rms_px": float(rms[-1]) if rms else None,
+        # mrcal's RMS is over residual coordinates; ours (rms_px) is per corner: x sqrt(2)
+        "rms_px_per_coordinate": float(rms[-1]) if rms else None,
+        "rms_px": float(rms[-1]) * np.sqrt(2.0) if rms else None,
         "outliers": [int(v) for v in outliers[-1]] if outliers else None,
         "cameras": {},
         "extrinsics": {},

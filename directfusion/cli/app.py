@@ -18,6 +18,12 @@ from directfusion import __version__
 from directfusion.cli import common
 from directfusion.errors import DirectFusionError
 
+try:  # typer >= 0.20 vendors click as typer._click: its usage errors are not click's classes
+    from typer._click.exceptions import ClickException as _TyperClickException
+except ImportError:  # pragma: no cover - a typer that uses click itself
+    _TyperClickException = click.ClickException
+_CLICK_ERRORS = (click.ClickException, _TyperClickException)
+
 app = typer.Typer(
     name="directfusion",
     help="RealSense / RGB-D captures to calibrated rigs, aligned frames and dense surfel maps, on a CPU.",
@@ -68,7 +74,7 @@ def main(argv: list[str] | None = None) -> int:
     except click.exceptions.Abort:
         common.err.print("aborted", highlight=False)
         return 130
-    except click.ClickException as e:
+    except _CLICK_ERRORS as e:
         e.show(file=sys.stderr)
         return e.exit_code
     except KeyboardInterrupt:
