@@ -1,11 +1,15 @@
 """Checkerboard corner detection with OpenCV, in parallel over images.
 
-Per image: ``cv2.findChessboardCornersSB`` (normalised image), falling back to
-``cv2.findChessboardCorners`` (adaptive threshold); either way the corners are then refined with
-``cv2.cornerSubPix``, whose half window adapts to the corner spacing in the image unless fixed
-(a window reaching the neighbouring corners biases them: OpenCV's tutorial ``(11, 11)`` on 15 px
-squares moves corners by pixels). On rendered boards with exact corners, SB alone is off by
-0.2-0.3 px RMS; SB or the classic detector followed by the adapted ``cornerSubPix`` by 0.05 px.
+Per image, two OpenCV detectors: ``cv2.findChessboardCornersSB`` (normalised image) and
+``cv2.findChessboardCorners`` (adaptive threshold); whichever finds the board, its corners are
+then refined with ``cv2.cornerSubPix``, whose half window adapts to the corner spacing in the
+image unless fixed (a window reaching the neighbouring corners biases them: OpenCV's tutorial
+``(11, 11)`` on 15 px squares moves corners by pixels). On rendered boards with exact corners, SB
+alone is off by 0.2-0.3 px RMS; either detector followed by the adapted ``cornerSubPix`` by
+0.05 px, and the two refined results agree where both find the board (to 0.001 px on OpenCV's
+sample and the D435i set, to a few hundredths of a pixel on noisy renders). ``detector="auto"`` therefore runs the
+classic detector first (3-10 ms per 640x480 image) and SB (40-300 ms) only where the classic one
+fails or its refined grid is irregular; ``"sb-first"`` is the other order (same corners, slower).
 
 Corners are returned in the board's canonical order (:func:`~directfusion.calib.board.canonical_corner_order`).
 A detection is refused when the checkerboard visibly continues beyond the corners found (the
@@ -35,6 +39,8 @@ log = logging.getLogger(__name__)
 __all__ = ["DetectionConfig", "ImageRef", "Detection", "detect_corners", "detect_images", "find_any_board"]
 
 _SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 40, 0.001)
+#: detector option -> the order in which the OpenCV detectors are tried
+DETECTORS = {"auto": ("classic", "sb"), "sb-first": ("sb", "classic"), "sb": ("sb",), "classic": ("classic",)}
 
 
 @dataclass
@@ -42,7 +48,8 @@ class DetectionConfig:
     """Corner detection settings.
 
     Attributes:
-        detector: ``auto`` (SB, then classic), ``sb`` or ``classic``.
+        detector: ``auto`` (classic, then SB where it fails), ``sb-first`` (SB, then classic),
+            ``sb`` or ``classic`` (one detector only).
         subpix_window: ``cornerSubPix`` half window in px (the window is ``2 w + 1`` wide); 0 adapts
             it to the corner spacing (0.3 x the smallest spacing, 3..10 px).
         workers: threads for detection (0: one per CPU core).
@@ -55,8 +62,8 @@ class DetectionConfig:
     check_larger: bool = True
 
     def __post_init__(self):
-        if self.detector not in ("auto", "sb", "classic"):
-            raise ValueError(f"detector must be auto, sb or classic, got {self.detector!r}")
+        if self.detector not in DETECTORS:
+            raise ValueError(f"detector must be one of {', '.join(DETECTORS)}, got {self.detector!r}")
         if self.subpix_window < 0:
             raise ValueError(f"subpix_window must be >= 0, got {self.subpix_window}")
 
@@ -209,7 +216,7 @@ def detect_corners(gray: np.ndarray, board: Board, config: DetectionConfig = Det
     """
     if gray.ndim != 2 or gray.dtype != np.uint8:
         raise ValueError(f"detect_corners: expected a (H, W) uint8 image, got {gray.shape} {gray.dtype}")
-    methods = {"auto": ("sb", "classic"), "sb": ("sb",), "classic": ("classic",)}[config.detector]
+    methods = DETECTORS[config.detector]
     problem = f"no {board.cols}x{board.rows} checkerboard found"
     for method in methods:
         found = _find(gray, board, method)

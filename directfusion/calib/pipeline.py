@@ -36,7 +36,7 @@ from directfusion.calib.averaging import robust_mean_pose
 from directfusion.calib.board import Board, load_board
 from directfusion.calib.detect import Detection, DetectionConfig, ImageRef, detect_images, find_any_board
 from directfusion.calib.model import INTRINSIC_NAMES
-from directfusion.calib.solver import Free, Problem, State, covariance, observation_rms, residuals, solve
+from directfusion.calib.solver import Free, Problem, State, covariance, lm_solve, observation_rms, residuals, solve
 from directfusion.calib.sources import collect_images
 from directfusion.calib.zhang import homographies, intrinsics_from_homographies, poses_from_homographies
 from directfusion.camera import Distortion, Intrinsics
@@ -497,7 +497,7 @@ class Calibrator:
         prob, items = self._problem([obs.name], {obs.name: obs}, view_of, len(keys))
         state = State(_theta(K)[None], np.zeros((1, 6)), _pose6(T))
         free = Free.all(prob, cfg.fix)
-        state, info = solve(prob, state, free, max_nfev=cfg.max_evaluations)
+        state, info = lm_solve(prob, state, free, max_iterations=cfg.max_evaluations)
         keep = np.ones(prob.n_obs, dtype=bool)
         while cfg.reject_outliers:
             rms = observation_rms(prob, state)
@@ -513,7 +513,7 @@ class Calibrator:
             keep[worst] = False
             sub = prob.subset(keep)
             free = Free.all(sub, cfg.fix)
-            state, info = solve(sub, state, free, max_nfev=cfg.max_evaluations)
+            state, info = lm_solve(sub, state, free, max_iterations=cfg.max_evaluations)
         sub = prob.subset(keep)
         fixed = tuple(cfg.fix)
         selection: list[dict[str, Any]] = []
@@ -603,7 +603,7 @@ class Calibrator:
                 new.theta[0, j] = x[tcol[j]]
         for n in dropped:
             new.theta[0, INTRINSIC_NAMES.index(n)] = 0.0
-        new, _ = solve(prob, new, Free.all(prob, fixed), max_nfev=cfg.max_evaluations)
+        new, _ = lm_solve(prob, new, Free.all(prob, fixed), max_iterations=cfg.max_evaluations)
         return new, fixed, tests
 
     def require_monotonic(self, prob: Problem, state: State, fixed: tuple[str, ...], size: tuple[int, int],
@@ -624,7 +624,7 @@ class Calibrator:
             fixed = fixed + (term,)
             state = state.copy()
             state.theta[0, INTRINSIC_NAMES.index(term)] = 0.0
-            state, _ = solve(prob, state, Free.all(prob, fixed), max_nfev=cfg.max_evaluations)
+            state, _ = lm_solve(prob, state, Free.all(prob, fixed), max_iterations=cfg.max_evaluations)
         return state, fixed
 
     def _outlier(self, rms: np.ndarray, keep: np.ndarray, group: np.ndarray | None = None) -> int | None:
@@ -843,7 +843,7 @@ class Calibrator:
                           _pose6(np.stack([singles[ref].T_cam_board[k] for k in shared])))
             free = Free.all(prob)
             free.theta[:] = False
-            state, info = solve(prob, state, free, max_nfev=cfg.max_evaluations)
+            state, info = lm_solve(prob, state, free, max_iterations=cfg.max_evaluations)
             cov, _, layout = covariance(prob, state, free)
             cols = layout[1][1]
             p_inv, cov_inv = _inv_pose_cov(state.cam_pose[1], cov[np.ix_(cols, cols)])

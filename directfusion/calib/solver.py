@@ -26,7 +26,7 @@ from directfusion.geometry import so3_exp
 
 log = logging.getLogger(__name__)
 
-__all__ = ["Problem", "State", "Free", "SolveInfo", "solve", "residuals", "covariance", "observation_rms"]
+__all__ = ["Problem", "State", "Free", "SolveInfo", "solve", "lm_solve", "residuals", "covariance", "observation_rms"]
 
 
 @dataclass
@@ -186,13 +186,14 @@ def _jacobian(problem: Problem, state: State, free: Free, layout) -> tuple[np.nd
     cam, view, X = _expand(problem, state)
     uv, Jt, Jc, Jv = project_with_jacobians(state.theta, state.cam_pose, state.view_pose, cam, view, X, need_cam=free.cam)
     P = X.shape[0]
-    cols = np.concatenate([tcol[cam], ccol[cam], vcol[view]], axis=1)  # (P, 21)
+    cols = np.concatenate([tcol[cam], ccol[cam], vcol[view]], axis=1)  # (P, 21), ascending within a row
     vals = np.concatenate([Jt, Jc, Jv], axis=2)  # (P, 2, 21)
-    rows = np.arange(2 * P).reshape(P, 2)
-    R = np.broadcast_to(rows[:, :, None], vals.shape)
     C = np.broadcast_to(cols[:, None, :], vals.shape)
     m = C >= 0
-    J = sp.csr_matrix((vals[m], (R[m], C[m])), shape=(2 * P, n))
+    # rows are points x (u, v) in order and columns ascend within each row: the masked entries are
+    # already in CSR order, so the matrix is built without sorting
+    indptr = np.concatenate([[0], np.cumsum(m.reshape(2 * P, -1).sum(axis=1))])
+    J = sp.csr_matrix((vals[m], C[m], indptr), shape=(2 * P, n))
     r = (uv.reshape(problem.obs_uv.shape) - problem.obs_uv).ravel()
     return r, J
 
@@ -228,6 +229,65 @@ def solve(problem: Problem, state: State, free: Free, max_nfev: int = 100, tol: 
                      message=str(res.message), success=bool(res.status > 0))
     log.debug("solve: %d residuals, %d unknowns, rms %.4f px, %d evaluations (%s)", m, n, rms, res.nfev, res.message)
     return out, info
+
+
+def lm_solve(problem: Problem, state: State, free: Free, max_iterations: int = 100, tol: float = 1e-10
+             ) -> tuple[State, SolveInfo]:
+    """Levenberg-Marquardt on the normal equations (``J^T J`` is small and dense: n <= a few hundred).
+
+    Marquardt's diagonal damping with Nielsen's update of the damping factor; stops when the
+    relative decrease of the cost or the relative step falls below ``tol``. Used for the
+    per-camera solves; the joint refinement uses :func:`solve` (scipy).
+    """
+    layout = free.layout()
+    n = layout[3]
+    m = 2 * problem.n_points
+    if n == 0 or m < n:
+        raise ValueError(f"lm_solve: {m} residuals for {n} unknowns")
+    x = _pack(state, free)
+    r, J = _jacobian(problem, _unpack(x, state, free), free, layout)
+    cost = float(r @ r)
+    JtJ = (J.T @ J).toarray()
+    g = J.T @ r
+    mu = 1e-3  # relative to the diagonal (Marquardt scaling)
+    nu = 2.0
+    nfev = 1
+    status, message = 0, "the maximum number of iterations was reached"
+    for _ in range(max_iterations):
+        D = np.maximum(np.diag(JtJ), 1e-12 * max(float(np.max(np.diag(JtJ))), 1e-300))
+        try:
+            dx = -np.linalg.solve(JtJ + mu * np.diag(D), g)
+        except np.linalg.LinAlgError:
+            mu *= nu
+            nu *= 2
+            continue
+        x_new = x + dx
+        r_new, J_new = _jacobian(problem, _unpack(x_new, state, free), free, layout)
+        nfev += 1
+        cost_new = float(r_new @ r_new)
+        predicted = float(dx @ (mu * D * dx - g))  # cost decrease predicted by the damped model
+        rho = (cost - cost_new) / predicted if predicted > 0 else -1.0
+        if rho > 0:
+            small_step = np.linalg.norm(dx) <= tol * (np.linalg.norm(x) + tol)
+            small_gain = cost - cost_new <= tol * cost
+            x, r, J, cost = x_new, r_new, J_new, cost_new
+            JtJ = (J.T @ J).toarray()
+            g = J.T @ r
+            mu *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
+            nu = 2.0
+            if small_step or small_gain:
+                status, message = 1, "converged"
+                break
+        else:
+            mu *= nu
+            nu *= 2.0
+            if nu > 1e12:
+                status, message = 2, "no further decrease"
+                break
+    out = _unpack(x, state, free)
+    rms = float(np.sqrt(cost / problem.n_points))
+    log.debug("lm_solve: %d residuals, %d unknowns, rms %.4f px, %d evaluations (%s)", m, n, rms, nfev, message)
+    return out, SolveInfo(rms=rms, cost=0.5 * cost, nfev=nfev, njev=nfev, status=status, message=message, success=status > 0)
 
 
 def covariance(problem: Problem, state: State, free: Free) -> tuple[np.ndarray, float, tuple]:

@@ -33,6 +33,7 @@ def command(
     all_terms: bool = typer.Option(False, "--all-distortion-terms", help="Estimate k1 k2 p1 p2 k3 even where the data does not support them (no model selection)."),
     depth_scale: float = typer.Option(0.001, "--depth-scale", help="Metres per depth unit of the rig (RealSense: 0.001)."),
     workers: int = typer.Option(0, "--workers", help="Detection threads (0: one per CPU core)."),
+    detector: str = typer.Option("auto", "--detector", help="auto (classic, then SB where it fails), sb-first, sb or classic."),
     no_plots: bool = typer.Option(False, "--no-plots", help="Skip the PNG plots of the report."),
 ) -> None:
     """Calibrate a camera rig (intrinsics, distortion, extrinsics) from checkerboard images."""
@@ -61,7 +62,7 @@ def command(
     try:
         solver = SolverConfig(mode=mode, fix=tuple(fix), select_distortion=not all_terms)
         config = CalibrateConfig(board=board, depth_scale=depth_scale, backend=backend,
-                                 detection=DetectionConfig(workers=workers), solver=solver)
+                                 detection=DetectionConfig(workers=workers, detector=detector), solver=solver)
     except ValueError as e:
         raise typer.BadParameter(str(e)) from None
     b = load_board(board)
@@ -104,7 +105,7 @@ def command(
         write_config(report_dir, "calibrate", config, arguments={
             "board": board, "camera": list(camera), "recording": str(recording) if recording else None, "every": every,
             "out": str(out_file), "report": str(report_dir), "export": list(export), "backend": backend, "mode": mode,
-            "fix": list(fix), "all_distortion_terms": all_terms, "depth_scale": depth_scale, "workers": workers,
+            "fix": list(fix), "all_distortion_terms": all_terms, "depth_scale": depth_scale, "workers": workers, "detector": detector,
         })
     finally:
         if tmp is not None:

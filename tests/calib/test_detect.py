@@ -27,14 +27,14 @@ def _gray(img):
     return img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
 
 
-@pytest.mark.parametrize("detector", ["auto", "sb", "classic"])
+@pytest.mark.parametrize("detector", ["auto", "sb-first", "sb", "classic"])
 def test_detected_corners_match_the_truth(views, detector):
     errs = []
     for cam in ("left", "rgb"):
         for k, img in enumerate(views.images[cam]):
             c, method, problem, win = detect_corners(_gray(img), views.board, DetectionConfig(detector=detector))
             if c is None:
-                assert detector == "sb", problem  # SB alone misses a few low-contrast IR views
+                assert detector in ("sb", "classic"), problem  # one detector alone may miss a view
                 continue
             errs.append(np.linalg.norm(c - views.corners[cam][k], axis=1))
     e = np.concatenate(errs)
@@ -100,3 +100,14 @@ def test_parallel_detection_keeps_order_and_reports_problems(tmp_path, views):
     assert "no 14x9 checkerboard found" in dets[5].problem
     for d, k in zip(dets[:4], range(4)):
         assert np.abs(d.corners - views.corners["left"][k]).max() < 0.35
+
+
+def test_both_detectors_agree_after_refinement(views):
+    """Where both find the board, SB's and the classic detector's refined corners coincide."""
+    for cam in ("left", "rgb"):
+        for img in views.images[cam]:
+            g = _gray(img)
+            a = detect_corners(g, views.board, DetectionConfig(detector="sb"))[0]
+            b = detect_corners(g, views.board, DetectionConfig(detector="classic"))[0]
+            if a is not None and b is not None:
+                assert np.abs(a - b).max() < 0.06  # image noise 2 grey levels; 0.001 px on clean real images
