@@ -11,6 +11,7 @@ Public API:
 
 from directfusion.calib.board import Board, load_board
 from directfusion.calib.detect import DetectionConfig
+from directfusion.calib.export import EXPORT_FORMATS, export_rig
 from directfusion.calib.pipeline import (
     CalibrateConfig,
     CalibrationResult,
@@ -20,6 +21,7 @@ from directfusion.calib.pipeline import (
     calibrate,
     calibrate_observations,
 )
+from directfusion.calib.report import report_dict, write_report
 
 __all__ = [
     "Board",
@@ -32,4 +34,8 @@ __all__ = [
     "Calibrator",
     "calibrate",
     "calibrate_observations",
+    "write_report",
+    "report_dict",
+    "export_rig",
+    "EXPORT_FORMATS",
 ]
