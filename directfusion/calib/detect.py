@@ -1,6 +1,7 @@
 """Checkerboard corner detection with OpenCV, in parallel over images.
 
-Per image, two OpenCV detectors: ``cv2.findChessboardCornersSB`` (normalised image) and
+Per image, two OpenCV detectors: ``cv2.findChessboardCornersSB`` (normalised image, then the
+image as it is: each finds boards the other misses) and
 ``cv2.findChessboardCorners`` (adaptive threshold); whichever finds the board, its corners are
 then refined with ``cv2.cornerSubPix``, whose half window adapts to the corner spacing in the
 image unless fixed (a window reaching the neighbouring corners biases them: OpenCV's tutorial
@@ -193,7 +194,12 @@ def irregular_corners(corners: np.ndarray, board: Board, tol: float = 0.3) -> np
 
 def _find(gray: np.ndarray, board: Board, method: str):
     if method == "sb":
-        ok, c = cv2.findChessboardCornersSB(gray, board.pattern_size, flags=cv2.CALIB_CB_NORMALIZE_IMAGE)
+        # with and without normalisation: each finds boards the other misses (strong tilts, low contrast)
+        for flags in (cv2.CALIB_CB_NORMALIZE_IMAGE, 0):
+            ok, c = cv2.findChessboardCornersSB(gray, board.pattern_size, flags=flags)
+            if ok:
+                return c
+        return None
     else:
         ok, c = cv2.findChessboardCorners(gray, board.pattern_size,
                                           flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)

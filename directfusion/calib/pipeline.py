@@ -32,6 +32,7 @@ from typing import Any, Callable, Mapping, Sequence
 import cv2
 import numpy as np
 
+from directfusion.calib._threads import blas_threads
 from directfusion.calib.averaging import robust_mean_pose
 from directfusion.calib.board import Board, load_board
 from directfusion.calib.detect import Detection, DetectionConfig, ImageRef, detect_images, find_any_board
@@ -82,14 +83,15 @@ class SolverConfig:
             ``k3``, then ``k2``, then ``k1``); off in ``opencv`` mode. A term that is not there
             (a pinhole IR camera's tangential terms) otherwise only adds variance: free ``p1 p2``
             trade off against the principal point and so against the extrinsic rotations.
-        selection_p: significance level of those tests.
+        selection_p: significance level of those tests (0.001: a term that is not there survives one
+            test in a thousand).
         max_evaluations: cap on function evaluations per least-squares solve.
     """
 
     mode: str = "joint"
     fix: tuple[str, ...] = ()
     select_distortion: bool = True
-    selection_p: float = 0.01
+    selection_p: float = 0.001
     reject_outliers: bool = True
     outlier_factor: float = 3.0
     outlier_min_px: float = 0.5
@@ -371,6 +373,10 @@ class Calibrator:
 
     def solve(self, observations: Mapping[str, CameraObservations]) -> CalibrationResult:
         """Calibrate from detected corners (steps 3-6)."""
+        with blas_threads(1):
+            return self._solve(observations)
+
+    def _solve(self, observations: Mapping[str, CameraObservations]) -> CalibrationResult:
         t0 = time.perf_counter()
         self.check_views(observations)
         singles = {name: self.calibrate_alone(obs) for name, obs in observations.items()}
@@ -418,13 +424,13 @@ class Calibrator:
             size = tuple(int(v) for v in values[np.argmax(counts)])
             obs = CameraObservations(cam, size, {}, {})
             for d in dets:
-                if d.size is None or d.problem is not None:
-                    self.rejections.append(Rejection(cam, d.ref.key, d.problem or "unreadable", "detection", str(d.ref.path)))
-                elif tuple(d.size) != size:
+                if d.size is not None and tuple(d.size) != size:
                     self.rejections.append(Rejection(
                         cam, d.ref.key,
                         f"image is {d.size[0]}x{d.size[1]}, the other images of camera {cam} are {size[0]}x{size[1]}",
                         "size", str(d.ref.path)))
+                elif d.size is None or d.problem is not None:
+                    self.rejections.append(Rejection(cam, d.ref.key, d.problem or "unreadable", "detection", str(d.ref.path)))
                 else:
                     obs.corners[d.ref.key] = d.corners
                     obs.paths[d.ref.key] = d.ref.path

@@ -17,7 +17,7 @@ def test_inline_specs():
 
 def test_shipped_boards_load_by_name_and_file():
     shipped = builtin_boards()
-    assert {"checkerboard-9x6-25mm", "checkerboard-7x10-25mm", "checkerboard-14x9-15mm"} <= set(shipped)
+    assert {"checkerboard-9x6-25mm", "checkerboard-7x10-25mm", "checkerboard-14x9-15mm", "checkerboard-17x12-12mm"} <= set(shipped)
     b = load_board("checkerboard-9x6-25mm")
     assert (b.cols, b.rows, b.square) == (9, 6, 0.025)
     assert load_board(shipped["checkerboard-7x10-25mm"]) == Board(7, 10, 0.025, name="checkerboard-7x10-25mm")

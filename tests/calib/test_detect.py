@@ -97,7 +97,7 @@ def test_parallel_detection_keeps_order_and_reports_problems(tmp_path, views):
     assert [d.ref.key for d in dets] == [r.key for r in refs]
     assert all(d.ok for d in dets[:4])
     assert dets[4].problem.startswith("unreadable") and "broken.png" not in dets[4].problem
-    assert "no 14x9 checkerboard found" in dets[5].problem
+    assert "no 17x12 checkerboard found" in dets[5].problem
     for d, k in zip(dets[:4], range(4)):
         assert np.abs(d.corners - views.corners["left"][k]).max() < 0.35
 

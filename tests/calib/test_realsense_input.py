@@ -48,12 +48,12 @@ def test_extracted_views_are_the_recorded_images(recording, tmp_path):
 
 def test_calibrate_from_a_recording(cli, recording, tmp_path):
     path, v = recording
-    r = cli("calibrate", "--board", "checkerboard-14x9-15mm", "--recording", path, "--every", "3", "-o", tmp_path / "rig.yaml")
+    r = cli("calibrate", "--board", "checkerboard-17x12-12mm", "--recording", path, "--every", "3", "-o", tmp_path / "rig.yaml")
     assert r.code == 0, r.stderr
     from directfusion.rig import Rig
 
     rig = Rig.load(tmp_path / "rig.yaml")
     assert list(rig.cameras) == ["left", "right", "rgb"]
     assert abs(rig.T_ref_cam["right"][0, 3] - v.rig.T_ref_cam["right"][0, 3]) < 0.5e-3
-    r = cli("calibrate", "--board", "checkerboard-14x9-15mm", "--recording", tmp_path / "none.db3", "-o", tmp_path / "r2.yaml")
+    r = cli("calibrate", "--board", "checkerboard-17x12-12mm", "--recording", tmp_path / "none.db3", "-o", tmp_path / "r2.yaml")
     assert r.code == 1 and "recording not found" in r.stderr

@@ -15,6 +15,7 @@ NS = {"s": "http://www.w3.org/2000/svg"}
 @pytest.mark.parametrize("spec,paper,page", [
     ("checkerboard-9x6-25mm", "A4", (297, 210)),
     ("checkerboard-14x9-15mm", "A4", (297, 210)),
+    ("checkerboard-17x12-12mm", "A4", (297, 210)),
     ("checkerboard-7x10-25mm", "A3", (297, 420)),
 ])
 def test_svg_geometry(spec, paper, page):
@@ -60,7 +61,7 @@ def test_shipped_printables_are_current():
 
     folder = Path(t.__file__).parent
     svgs = sorted(folder.glob("*.svg"))
-    assert len(svgs) == 3
+    assert len(svgs) == 4
     for p in svgs:
         name, paper = p.stem.rsplit("-", 1)
         assert p.read_text() == board_svg(load_board(name), paper)

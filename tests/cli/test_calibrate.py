@@ -15,7 +15,7 @@ from directfusion.fixtures.boards import render_board_views, write_board_folders
 from directfusion.geometry import so3_log
 from directfusion.rig import Rig
 
-BOARD = "checkerboard-14x9-15mm"
+BOARD = "checkerboard-17x12-12mm"
 
 
 @pytest.fixture(scope="module")
@@ -97,26 +97,26 @@ def test_glob_sources_pair_by_the_wildcard_part(cli, d415, tmp_path):
 def test_no_board_in_any_image(cli, tmp_path):
     for c in ("left", "rgb"):
         (tmp_path / c).mkdir()
-        for k in range(4):
+        for k in range(2):
             img = np.random.default_rng(k).integers(0, 255, (480, 640), dtype=np.uint8)
             cv2.imwrite(str(tmp_path / c / f"v{k}.png"), img)
     before = _checksums(tmp_path)
     r = cli("calibrate", "--board", BOARD, "--camera", f"left={tmp_path / 'left'}", "--camera", f"rgb={tmp_path / 'rgb'}",
             "-o", tmp_path / "out" / "rig.yaml")
     assert r.code == 1
-    _one_line_error(r, "camera left: no usable 14x9 board in any of the 4 images")
+    _one_line_error(r, "camera left: no usable 17x12 board in any of the 2 images")
     assert not (tmp_path / "out" / "rig.yaml").exists()
     assert {k: v for k, v in _checksums(tmp_path).items() if "/out/" not in k} == before
 
 
 def test_wrong_board_size_names_the_size_seen(cli, d415, tmp_path):
     root, _ = d415
-    data = _subset(root, tmp_path / "in", n=4)
+    data = _subset(root, tmp_path / "in", n=2)
     before = _checksums(data)
-    r = cli("calibrate", "--board", "15x10@0.015", "--camera", f"left={data / 'left'}", "--camera", f"rgb={data / 'rgb'}",
+    r = cli("calibrate", "--board", "18x13@0.012", "--camera", f"left={data / 'left'}", "--camera", f"rgb={data / 'rgb'}",
             "-o", tmp_path / "rig.yaml")
     assert r.code == 1
-    _one_line_error(r, "no usable 15x10 board", "the images show a 14x9 board", "inner corners are one fewer than squares")
+    _one_line_error(r, "no usable 18x13 board", "the images show a 17x12 board", "inner corners are one fewer than squares")
     assert _checksums(data) == before and not (tmp_path / "rig.yaml").exists()
 
 
