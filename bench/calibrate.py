@@ -7,7 +7,8 @@ a temporary folder as PNGs. Both sides start from the files:
   selection, the joint solve and the covariance), ``--workers`` threads for detection;
 * OpenCV: ``findChessboardCorners`` + ``cornerSubPix`` (11, 11) per image as OpenCV's tutorial does,
   then ``calibrateCamera`` x3 and ``stereoCalibrate`` (``CALIB_FIX_INTRINSIC``) x2 (left-right,
-  left-rgb), one thread, as a plain script would.
+  left-rgb), one thread, as a plain script would; and the same script with a (5, 5) window
+  (fairer to OpenCV on these 12 mm squares, whose spacing the tutorial window overlaps).
 
 Each side runs ``--repeat`` times (best time kept). The table also shows each side's errors
 against the truth. The last line is one JSON object.
@@ -28,7 +29,7 @@ import cv2
 import numpy as np
 
 
-def opencv_script(folders: dict[str, Path], pattern: tuple[int, int], square: float):
+def opencv_script(folders: dict[str, Path], pattern: tuple[int, int], square: float, win: int = 11):
     """What a plain OpenCV calibration script does (the paper's approach)."""
     crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 30, 0.001)
     obj = np.zeros((pattern[0] * pattern[1], 3), np.float32)
@@ -42,7 +43,7 @@ def opencv_script(folders: dict[str, Path], pattern: tuple[int, int], square: fl
             size = g.shape[::-1]
             ok, c = cv2.findChessboardCorners(g, pattern, None)
             if ok:
-                corners[cam][p.stem] = cv2.cornerSubPix(g, c, (11, 11), (-1, -1), crit)
+                corners[cam][p.stem] = cv2.cornerSubPix(g, c, (win, win), (-1, -1), crit)
     K, D = {}, {}
     for cam, cs in corners.items():
         keys = sorted(cs)
@@ -87,7 +88,7 @@ def main() -> None:
         folders = write_board_folders(Path(tmp) / "boards", views)
         cfg = CalibrateConfig(board=board.spec, detection=DetectionConfig(workers=args.workers))
         calibrate(folders, config=cfg)  # warm-up: imports, caches
-        ours_t, cv_t = [], []
+        ours_t, cv_t, cv5_t = [], [], []
         for _ in range(args.repeat):
             t0 = time.perf_counter()
             res = calibrate(folders, config=cfg)
@@ -96,30 +97,36 @@ def main() -> None:
             t0 = time.perf_counter()
             K_cv, ext_cv, found_cv = opencv_script(folders, board.pattern_size, board.square)
             cv_t.append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            K_cv5, ext_cv5, found_cv5 = opencv_script(folders, board.pattern_size, board.square, win=5)
+            cv5_t.append(time.perf_counter() - t0)
             cv2.setNumThreads(-1)
     K_ours = {c: cr.intrinsics.K for c, cr in res.cameras.items()}
     ext_ours = {c: (inv_T(ex.T_ref_cam)[:3, :3], inv_T(ex.T_ref_cam)[:3, 3]) for c, ex in res.extrinsics.items()}
     e_ours, e_cv = _errors(K_ours, ext_ours, views.rig), _errors(K_cv, ext_cv, views.rig)
-    ours, cv = min(ours_t), min(cv_t)
+    e_cv5 = _errors(K_cv5, ext_cv5, views.rig)
+    ours, cv, cv5 = min(ours_t), min(cv_t), min(cv5_t)
     tm = res.timings
     rows = [
-        ("images", "3 x 12", "3 x 12"),
-        ("boards found", " ".join(str(len(cr.keys)) for cr in res.cameras.values()), " ".join(str(v) for v in found_cv.values())),
-        ("detect + solve, s (best of %d)" % args.repeat, f"{ours:.3f}", f"{cv:.3f}"),
-        ("  detection s", f"{tm['detect_s']:.3f}", "-"),
-        ("  per-camera solves s", f"{tm['alone_s']:.3f}", "-"),
-        ("  joint solve + covariance s", f"{tm['joint_s']:.3f}", "-"),
-        ("max |fx, fy error| %", f"{e_ours['fx_err_pct_max']:.4f}", f"{e_cv['fx_err_pct_max']:.4f}"),
-        ("max baseline error mm", f"{e_ours['baseline_err_mm_max']:.4f}", f"{e_cv['baseline_err_mm_max']:.4f}"),
-        ("max rotation error deg", f"{e_ours['rot_err_deg_max']:.4f}", f"{e_cv['rot_err_deg_max']:.4f}"),
-        ("uncertainty reported", "yes", "no"),
+        ("images", "3 x 12", "3 x 12", "3 x 12"),
+        ("boards found", " ".join(str(len(cr.keys)) for cr in res.cameras.values()), " ".join(str(v) for v in found_cv.values()),
+         " ".join(str(v) for v in found_cv5.values())),
+        ("detect + solve, s (best of %d)" % args.repeat, f"{ours:.3f}", f"{cv:.3f}", f"{cv5:.3f}"),
+        ("  detection s", f"{tm['detect_s']:.3f}", "-", "-"),
+        ("  per-camera solves s", f"{tm['alone_s']:.3f}", "-", "-"),
+        ("  joint solve + covariance s", f"{tm['joint_s']:.3f}", "-", "-"),
+        ("max |fx, fy error| %", f"{e_ours['fx_err_pct_max']:.4f}", f"{e_cv['fx_err_pct_max']:.4f}", f"{e_cv5['fx_err_pct_max']:.4f}"),
+        ("max baseline error mm", f"{e_ours['baseline_err_mm_max']:.4f}", f"{e_cv['baseline_err_mm_max']:.4f}", f"{e_cv5['baseline_err_mm_max']:.4f}"),
+        ("max rotation error deg", f"{e_ours['rot_err_deg_max']:.4f}", f"{e_cv['rot_err_deg_max']:.4f}", f"{e_cv5['rot_err_deg_max']:.4f}"),
+        ("uncertainty reported", "yes", "no", "no"),
     ]
     w0 = max(len(r[0]) for r in rows)
-    print(f"{'':{w0}}  {'directfusion':>14}  {'OpenCV script':>14}")
-    for a, b, c in rows:
-        print(f"{a:{w0}}  {b:>14}  {c:>14}")
+    print(f"{'':{w0}}  {'directfusion':>14}  {'OpenCV (11,11)':>14}  {'OpenCV (5,5)':>14}")
+    for a, b, c, d in rows:
+        print(f"{a:{w0}}  {b:>14}  {c:>14}  {d:>14}")
     print(json.dumps({
-        "ours_s": round(ours, 4), "opencv_s": round(cv, 4), "ratio": round(ours / cv, 3),
+        "ours_s": round(ours, 4), "opencv_s": round(cv, 4), "ratio": round(ours / cv, 3), "opencv_win5_s": round(cv5, 4),
+        "opencv_win5_fx_err_pct_max": round(e_cv5["fx_err_pct_max"], 5), "opencv_win5_rot_err_deg_max": round(e_cv5["rot_err_deg_max"], 5),
         "ours_detect_s": round(tm["detect_s"], 4), "ours_solve_s": round(tm["alone_s"] + tm["joint_s"], 4),
         "target_s": 3.0, "workers": args.workers,
         "ours_fx_err_pct_max": round(e_ours["fx_err_pct_max"], 5), "opencv_fx_err_pct_max": round(e_cv["fx_err_pct_max"], 5),
