@@ -36,7 +36,7 @@ from directfusion.calib._threads import blas_threads
 from directfusion.calib.averaging import robust_mean_pose
 from directfusion.calib.board import Board, load_board
 from directfusion.calib.detect import Detection, DetectionConfig, ImageRef, detect_images, find_any_board
-from directfusion.calib.model import INTRINSIC_NAMES
+from directfusion.calib.model import INTRINSIC_NAMES, project_points
 from directfusion.calib.solver import Free, Problem, State, covariance, lm_solve, observation_rms, residuals, solve
 from directfusion.calib.sources import collect_images
 from directfusion.calib.zhang import homographies, intrinsics_from_homographies, poses_from_homographies
@@ -818,13 +818,10 @@ class Calibrator:
         for c in cams:
             s = singles[c]
             uv = [observations[c].corners[k] for k in s.keys]
-            theta = np.repeat(s.theta[None], len(s.keys), 0)
             r = []
             for k in s.keys:
                 T = s.T_cam_board[k]
                 p = self.board.object_points() @ T[:3, :3].T + T[:3, 3]
-                from directfusion.calib.model import project_points
-
                 r.append(project_points(np.repeat(s.theta[None], len(p), 0), p) - observations[c].corners[k])
             cam_results[c] = CameraResult(
                 name=c, size=observations[c].size, intrinsics=_intrinsics(s.theta, observations[c].size, cfg.fix),
@@ -833,8 +830,8 @@ class Calibrator:
                 residuals=dict(zip(s.keys, r)), coverage=coverage(uv, observations[c].size, self.board), init=s.init,
                 alone={"intrinsics": _intrinsics(s.theta, observations[c].size, cfg.fix).to_dict(),
                        "std": dict(zip(INTRINSIC_NAMES, map(float, s.std))), "rms_px": s.rms},
+                fixed=list(s.fixed),
             )
-            del theta
         extrinsics = {}
         for c in cams[1:]:
             shared = [k for k in singles[c].keys if k in singles[ref].T_cam_board]
