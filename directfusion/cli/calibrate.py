@@ -99,14 +99,16 @@ def command(
         images = collect_images(sources)  # type: ignore[arg-type]
         with common.progress_bar("detecting corners", total=sum(len(v) for v in images.values())) as bar:
             result = Calibrator(config, b, progress=lambda stage, done, total: bar.advance()).run_images(images)
-        result.rig.save(out_file)
-        written = export_rig(result.rig, out_file, export) if export else []
+        # The report, config and exports first, the rig file last: a failure on the way (disk full)
+        # leaves any earlier rig.yaml untouched, and a rig.yaml always comes with its report.
         write_report(result, report_dir, plots=not no_plots)
         write_config(report_dir, "calibrate", config, arguments={
             "board": board, "camera": list(camera), "recording": str(recording) if recording else None, "every": every,
             "out": str(out_file), "report": str(report_dir), "export": list(export), "backend": backend, "mode": mode,
             "fix": list(fix), "all_distortion_terms": all_terms, "depth_scale": depth_scale, "workers": workers, "detector": detector,
         })
+        written = export_rig(result.rig, out_file, export) if export else []
+        result.rig.save(out_file)
     finally:
         if tmp is not None:
             tmp.cleanup()
