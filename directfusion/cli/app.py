@@ -55,8 +55,9 @@ def _root(
 def _register() -> None:
     # Command modules import their stage (torch, scipy, ...) inside the command function, so this
     # table stays cheap to build (tests/cli/test_startup.py).
-    from directfusion.cli import align, calibrate, info, target
+    from directfusion.cli import align, calibrate, demo, info, target
 
+    app.command("demo", help="Run the whole chain on a synthetic D415 capture with exact ground truth (offline).")(demo.command)
     app.command("info", help="Show what a capture, recording or rig holds.")(info.command)
     app.command("calibrate", help="Calibrate a rig (intrinsics, distortion, extrinsics) from checkerboard images.")(calibrate.command)
     app.command("target", help="Write a printable checkerboard (SVG/PDF) at exact scale.")(target.command)

@@ -86,6 +86,32 @@ class ProgressHandle:
         self._prog.update(self._task, advance=n, **kw)
 
 
+class StageProgress:
+    """One progress display with a bar per named stage: ``update(stage, done, total)``.
+
+    For pipelines (the demo) whose stages report ``(done, total)`` through a callback.
+    """
+
+    def __init__(self) -> None:
+        self._prog = Progress(
+            TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+            console=err, transient=False, disable=not progress_enabled() or not err.is_terminal,
+        )
+        self._tasks: dict[str, int] = {}
+
+    def __enter__(self) -> "StageProgress":
+        self._prog.__enter__()
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self._prog.__exit__(*exc)
+
+    def update(self, stage: str, done: int, total: int) -> None:
+        if stage not in self._tasks:
+            self._tasks[stage] = self._prog.add_task(stage, total=total)
+        self._prog.update(self._tasks[stage], completed=done, total=total)
+
+
 def track(iterable: Iterable[T], description: str, total: int | None = None) -> Iterator[T]:
     """Iterate with a progress bar."""
     if total is None and hasattr(iterable, "__len__"):

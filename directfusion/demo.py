@@ -1,0 +1,152 @@
+"""``directfusion demo``: the whole chain on synthetic data with exact ground truth, offline.
+
+:meth:`Demo.run` reads like the product's table of contents: render the synthetic D415's
+checkerboard views and calibrate them; render a room as that D415 records it (depth in the left
+IR camera, colour in the RGB camera); register the depth to colour with the calibrated rig;
+reconstruct (tracking, loop closure, surfel fusion); evaluate everything against the truth.
+Every stage writes its files into the demo folder exactly as the corresponding command would, so
+each step can be rerun by hand on them (the summary lists the commands).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from directfusion.config import write_config
+from directfusion.io.atomic import prepare_output_dir
+
+log = logging.getLogger(__name__)
+
+__all__ = ["DemoConfig", "Demo", "StageResult"]
+
+#: progress callback: (stage name, done, total)
+Progress = Callable[[str, int, int], None]
+
+
+@dataclass
+class DemoConfig:
+    frames: int = 150  # synthetic room frames (30 fps: 5 s of video)
+    board_views: int = 12  # checkerboard views per camera
+    noise: bool = True  # sensor-like depth noise on the room capture
+    seed: int = 0
+    align_method: str = "w-matrix"
+    workers: int = 0  # align worker processes (0: one per core)
+
+
+@dataclass
+class StageResult:
+    name: str
+    seconds: float
+    figures: list[tuple[str, Any]] = field(default_factory=list)
+    outputs: list[str] = field(default_factory=list)
+    command: str = ""
+
+
+class Demo:
+    """The demo pipeline; ``run()`` returns one :class:`StageResult` per stage."""
+
+    def __init__(self, out: str | Path, config: DemoConfig | None = None, progress: Progress | None = None):
+        self.config = config or DemoConfig()
+        self.out = prepare_output_dir(out)
+        self.progress = progress or (lambda stage, done, total: None)
+        self.results: list[StageResult] = []
+        self.rig = None
+        self.truth_rig = None
+        self.raw_capture: Path | None = None
+        self.aligned_capture: Path | None = None
+
+    # -- table of contents ------------------------------------------------------------------
+    def run(self) -> list[StageResult]:
+        write_config(self.out, "demo", self.config, arguments={"out": str(self.out)})
+        self._stage("calibrate", self.calibrate)
+        self._stage("render room", self.render_room)
+        self._stage("align", self.align)
+        return self.results
+
+    # -- stages -----------------------------------------------------------------------------
+    def calibrate(self) -> StageResult:
+        from directfusion.calib.demo import calibrate_synthetic_d415, errors_against_truth
+
+        out = self.out / "calibration"
+        result = calibrate_synthetic_d415(out, seed=self.config.seed, n_views=self.config.board_views)
+        self.rig = result.rig
+        self.truth_rig = result.truth
+        err = errors_against_truth(result, result.truth)
+        figs = [
+            ("views used per camera", ", ".join(f"{n} {len(c.keys)}/{c.images or len(c.keys)}" for n, c in result.cameras.items())),
+            ("reprojection RMS", f"{err['rms_px']:.3f} px"),
+            ("focal length error (max)", f"{err['focal_error_pct']:.3f} %"),
+            ("principal point error (max)", f"{err['principal_point_error_px']:.2f} px"),
+            ("baseline error (max)", f"{err['baseline_error_mm']:.3f} mm"),
+            ("rotation error (max)", f"{err['rotation_error_deg']:.4f} °"),
+        ]
+        return StageResult("calibrate", 0.0, figs, [str(out / "rig.yaml")],
+                           f"directfusion calibrate --board {out}/boards/board.yaml --camera left={out}/boards/left "
+                           f"--camera right={out}/boards/right --camera rgb={out}/boards/rgb -o {out}/rig.yaml")
+
+    def render_room(self) -> StageResult:
+        from directfusion.fixtures import SyntheticCapture, write_synthetic_capture
+
+        out = self.out / "capture_d415"
+        cap = SyntheticCapture(seed=self.config.seed, form="d415", frames=self.config.frames,
+                               noise=self.config.noise, rig=self.truth_rig)
+        self._synthetic = cap
+        write_synthetic_capture(cap, out, progress=lambda d, t: self.progress("render room", d, t))
+        self.raw_capture = out
+        d = cap.rig.depth
+        c = cap.rig.color
+        return StageResult("render room", 0.0, [
+            ("frames", len(cap)),
+            ("depth camera", f"{cap.rig.depth_camera} {d.width}x{d.height}, fx {d.fx:.1f}"),
+            ("colour camera", f"{cap.rig.color_camera} {c.width}x{c.height}, fx {c.fx:.1f}, {c.distortion.model}"),
+            ("depth noise", "sensor-like" if self.config.noise else "none (quantisation only)"),
+        ], [str(out)])
+
+    def align(self) -> StageResult:
+        from directfusion.align import align_capture
+        from directfusion.io import open_capture
+
+        out = self.out / "capture_aligned"
+        with open_capture(self.raw_capture) as cap:
+            summary = align_capture(cap, out, rig=self.rig, method=self.config.align_method,
+                                    workers=self.config.workers or None,
+                                    progress=lambda d, t, **_: self.progress("align", d, t))
+        self.aligned_capture = out
+        err = self._alignment_error(out)
+        return StageResult("align", 0.0, [
+            ("method", self.config.align_method),
+            ("frames", summary.frames_out),
+            ("throughput", f"{summary.fps:.1f} frames/s"),
+            ("colour pixels with depth", f"{100 * summary.valid_share:.1f} %"),
+            ("depth error vs truth (median)", f"{err['median_mm']:.2f} mm"),
+            ("depth within 1 cm of truth", f"{100 * err['within_1cm']:.1f} %"),
+        ], [str(out)], f"directfusion align {self.raw_capture} --rig {self.out}/calibration/rig.yaml -o {out}")
+
+    # -- helpers -----------------------------------------------------------------------------
+    def _alignment_error(self, aligned: Path, samples: int = 5) -> dict[str, float]:
+        """Registered depth against the exact depth in the colour camera, on a few frames."""
+        from directfusion.io import open_capture
+
+        errs = []
+        with open_capture(aligned) as cap:
+            for i in np.linspace(0, len(cap) - 1, min(samples, len(cap))).astype(int):
+                got = cap.frame(int(i)).depth_m()
+                truth = self._synthetic.depth_in_color(int(i))
+                m = (got > 0) & (truth > 0)
+                errs.append(np.abs(got[m] - truth[m]))
+        e = np.concatenate(errs) if errs else np.zeros(1)
+        return {"median_mm": float(np.median(e) * 1000), "within_1cm": float(np.mean(e < 0.01))}
+
+    def _stage(self, name: str, fn: Callable[[], StageResult]) -> StageResult:
+        log.info("demo: %s", name)
+        t0 = time.perf_counter()
+        res = fn()
+        res.seconds = time.perf_counter() - t0
+        self.results.append(res)
+        return res
