@@ -25,8 +25,9 @@ decodes one frame at a time and pairs colour with depth frames:
 * **Formats.** Colour RGB8/BGR8/RGBA8/BGRA8/YUYV becomes ``(H, W, 3)`` uint8 RGB (YUYV with
   librealsense's own decoder, ``rs.yuy_decoder``); depth Z16 stays ``(H, W)`` uint16 in units of
   ``rig.depth_scale`` metres. Timestamps are librealsense's frame timestamps in seconds.
-* **Errors.** A missing file, a file that is not a recording, a truncated or corrupt recording, a
-  recording without a depth or colour stream raise :class:`~directfusion.errors.CaptureError` with
+* **Errors.** A missing file, a file that is not a recording, a truncated or corrupt recording (the
+  file's own index, checked with :func:`stored_frame_counts`, holds more frames than playback
+  delivers; for ``.db3`` also SQLite's ``quick_check``), a recording without a depth or colour stream raise :class:`~directfusion.errors.CaptureError` with
   one line naming the file; playback waits are bounded by ``timeout_s`` (never a hang). Playback
   sensors are always stopped and closed, also when iteration stops early.
 """
@@ -54,7 +55,7 @@ from directfusion.rig import Rig
 
 log = logging.getLogger(__name__)
 
-__all__ = ["RealSenseCapture", "StreamInfo", "StreamFrame", "SUFFIXES"]
+__all__ = ["RealSenseCapture", "StreamInfo", "StreamFrame", "SUFFIXES", "stored_frame_counts"]
 
 SUFFIXES = (".bag", ".db3")
 COLOR_FORMATS = ("rgb8", "bgr8", "rgba8", "bgra8", "yuyv")
@@ -138,6 +139,8 @@ class RealSenseCapture(Capture):
         if self.path.stat().st_size == 0:
             raise CaptureError("empty file (0 bytes), not a RealSense recording", self.path)
         rs = _rs()
+        #: image messages per stream stored in the file (None when the file's index is unreadable)
+        self.stored_frames = stored_frame_counts(self.path)
         ctx = rs.context()
         dev = self._load(ctx)
         try:
@@ -308,6 +311,12 @@ class RealSenseCapture(Capture):
         for sf in self._play(("color", "depth"), decode=False):
             raw[sf.stream].append((sf.frame_number, sf.timestamp))
         self._n_raw = {k: len(v) for k, v in raw.items()}
+        # librealsense stops quietly at data it cannot read: compare with what the file holds
+        for k, n in self._n_raw.items():
+            stored = (self.stored_frames or {}).get(k)
+            if stored is not None and n < stored:
+                raise CaptureError(f"damaged recording: only {n} of its {stored} {'colour' if k == 'color' else k} frames "
+                                   "could be played back (corrupt or truncated data)", self.path)
         if not raw["depth"]:
             raise CaptureError("recording holds no depth frames", self.path)
         if not raw["color"]:
@@ -549,3 +558,99 @@ def _decode(f, name: str, fmt: str, decoder) -> np.ndarray:
     if a.dtype == np.uint16:  # Y16 infrared
         return (a >> 8).astype(np.uint8)
     return a.copy()
+
+
+# -- what the file holds ----------------------------------------------------------------------------
+_TOPIC_STREAM = {"Depth_0": "depth", "Color_0": "color", "Infrared_1": "infrared", "Infrared_0": "infrared",
+                 "Infrared_2": "infrared2"}
+
+
+def _stream_of_topic(topic: str) -> str | None:
+    """``/device_0/sensor_0/Depth_0/image/data[/compressedDepth]`` -> ``depth`` (None for other topics)."""
+    parts = topic.strip("/").split("/")
+    if len(parts) >= 5 and parts[3] == "image" and parts[4] == "data":
+        return _TOPIC_STREAM.get(parts[2])
+    return None
+
+
+def stored_frame_counts(path: str | Path) -> dict[str, int] | None:
+    """Frames per stream (``color``, ``depth``, ...) that a recording's index says it holds.
+
+    ``.db3``: SQLite's ``quick_check`` first (a damaged database raises :class:`CaptureError`),
+    then the messages per image topic. ``.bag``: the message counts of the ROS1 bag's chunk index.
+    None when the counts cannot be read (librealsense's own reader then has the last word).
+    """
+    p = Path(path)
+    try:
+        if p.suffix.lower() == ".db3":
+            return _db3_counts(p)
+        return _bag_counts(p)
+    except CaptureError:
+        raise
+    except Exception as e:  # noqa: BLE001 - a file our small index readers do not understand
+        log.debug("%s: cannot count the stored frames (%s)", p, e)
+        return None
+
+
+def _db3_counts(p: Path) -> dict[str, int]:
+    import sqlite3
+
+    con = sqlite3.connect(f"file:{p}?mode=ro", uri=True)
+    try:
+        try:
+            check = [r[0] for r in con.execute("PRAGMA quick_check").fetchall()]
+        except sqlite3.DatabaseError as e:
+            raise CaptureError(f"corrupt recording: SQLite cannot read it ({e})", p) from None
+        if check != ["ok"]:
+            first = " ".join(str(check[0]).split())[:120]
+            raise CaptureError(f"corrupt recording: SQLite finds it damaged ({first})", p)
+        rows = con.execute("SELECT t.name, COUNT(*) FROM messages m JOIN topics t ON m.topic_id = t.id GROUP BY t.name")
+        out: dict[str, int] = {}
+        for topic, n in rows:
+            name = _stream_of_topic(topic)
+            if name is not None:
+                out[name] = out.get(name, 0) + int(n)
+        return out
+    finally:
+        con.close()
+
+
+def _bag_counts(p: Path) -> dict[str, int]:
+    """Message counts per image stream from a ROS1 bag v2.0 index (connection + chunk-info records)."""
+    import struct
+
+    with open(p, "rb") as f:
+        if f.read(13) != b"#ROSBAG V2.0\n":
+            raise ValueError("not a ROS bag v2.0")
+
+        def record(pos: int | None = None) -> tuple[dict[str, bytes], bytes]:
+            if pos is not None:
+                f.seek(pos)
+            (hl,) = struct.unpack("<I", f.read(4))
+            h, i, fields = f.read(hl), 0, {}
+            while i < len(h):
+                (n,) = struct.unpack_from("<I", h, i)
+                key, _, value = h[i + 4: i + 4 + n].partition(b"=")
+                fields[key.decode()] = value
+                i += 4 + n
+            (dl,) = struct.unpack("<I", f.read(4))
+            return fields, f.read(dl)
+
+        head, _ = record()
+        (index_pos,) = struct.unpack("<Q", head["index_pos"])
+        (conns,) = struct.unpack("<I", head["conn_count"])
+        (chunks,) = struct.unpack("<I", head["chunk_count"])
+        topics: dict[int, str] = {}
+        f.seek(index_pos)
+        for _ in range(conns):
+            h, _ = record()
+            topics[struct.unpack("<I", h["conn"])[0]] = h["topic"].decode()
+        out: dict[str, int] = {}
+        for _ in range(chunks):
+            h, data = record()
+            for k in range(struct.unpack("<I", h["count"])[0]):
+                conn, n = struct.unpack_from("<II", data, 8 * k)
+                name = _stream_of_topic(topics.get(conn, ""))
+                if name is not None:
+                    out[name] = out.get(name, 0) + n
+        return out

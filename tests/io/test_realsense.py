@@ -454,3 +454,39 @@ def test_write_rig_recording_uses_the_rig(tmp_path):
     np.testing.assert_allclose(cap.rig.T_color_depth, rig.T("rgb", "left"), atol=2e-6)
     k = cap.rig.intrinsics("color")
     assert np.array_equal(f32([k.fx, k.fy, k.cx, k.cy]), f32([616.409, 615.933, 309.112, 235.685]))
+
+
+def test_damage_that_librealsense_plays_through_quietly_is_caught(tmp_path, recording):
+    """librealsense stops at data it cannot read as if the file ended: the file's index tells."""
+    import sqlite3
+
+    from directfusion.io.realsense import stored_frame_counts
+
+    good = recording[0]
+    assert stored_frame_counts(good) == {"depth": 6, "color": 6}
+    # bit rot in the middle of the file (4 KiB inverted): SQLite's own check finds it
+    b = bytearray(good.read_bytes())
+    mid = len(b) // 2
+    b[mid: mid + 4096] = bytes(x ^ 0xFF for x in b[mid: mid + 4096])
+    rot = tmp_path / "rot.db3"
+    rot.write_bytes(bytes(b))
+    with pytest.raises(CaptureError, match=r"rot\.db3: corrupt recording: SQLite finds it damaged"):
+        open_capture(rot)
+    # a damaged frame message in an intact database: playback ends there, 3 of 6 colour frames
+    msg = tmp_path / "msg.db3"
+    msg.write_bytes(good.read_bytes())
+    con = sqlite3.connect(msg)
+    ids = [r[0] for r in con.execute("SELECT m.id FROM messages m JOIN topics t ON m.topic_id = t.id "
+                                     "WHERE t.name LIKE '%Color_0/image/data%' ORDER BY m.timestamp")]
+    con.execute("UPDATE messages SET data = ? WHERE id = ?", (b"\x00garbage", ids[3]))
+    con.commit()
+    con.close()
+    with pytest.raises(CaptureError, match=r"msg\.db3: damaged recording: only 3 of its 6 colour frames could be played back"):
+        open_capture(msg)
+
+
+@pytest.mark.realdata
+def test_stored_frame_counts_of_the_d435_bag():
+    from directfusion.io.realsense import stored_frame_counts
+
+    assert stored_frame_counts(data_path(*BAG)) == {"depth": 2, "color": 1}
