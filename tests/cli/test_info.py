@@ -210,7 +210,7 @@ def test_bad_recordings(cli, tmp_path):
     (tmp_path / "text.bag").write_text("not a bag\n")
     before, files = checksums(tmp_path), listing(tmp_path)
     assert_clean_error(cli("info", no_depth), str(no_depth), "recording has no depth (Z16) stream")
-    assert_clean_error(cli("info", tmp_path / "truncated.db3"), "truncated.db3", "not a readable RealSense recording")
+    assert_clean_error(cli("info", tmp_path / "truncated.db3"), "truncated.db3", "corrupt recording")
     assert_clean_error(cli("info", tmp_path / "text.bag"), "text.bag", "not a readable RealSense recording")
     assert_clean_error(cli("info", good, "--rig", "d415-paper"), "good.db3", "colour camera is 640x480 but the recording's colour stream is 32x24")
     assert checksums(tmp_path) == before and listing(tmp_path) == files
