@@ -35,6 +35,10 @@ app = typer.Typer(
 
 _state = {"debug": False}
 
+# typer's own Exit/Abort are not click's classes either
+_EXIT = (click.exceptions.Exit, typer.Exit)
+_ABORT = (click.exceptions.Abort, typer.Abort)
+
 
 def _version(value: bool) -> None:
     if value:
@@ -55,10 +59,11 @@ def _root(
 def _register() -> None:
     # Command modules import their stage (torch, scipy, ...) inside the command function, so this
     # table stays cheap to build (tests/cli/test_startup.py).
-    from directfusion.cli import align, calibrate, demo, info, target
+    from directfusion.cli import align, calibrate, demo, evaluate, info, target
 
     app.command("demo", help="Run the whole chain on a synthetic D415 capture with exact ground truth (offline).")(demo.command)
     app.command("info", help="Show what a capture, recording or rig holds.")(info.command)
+    app.command("evaluate", help="ATE and RPE of an estimated trajectory against a ground truth (as evo).")(evaluate.command)
     app.command("calibrate", help="Calibrate a rig (intrinsics, distortion, extrinsics) from checkerboard images.")(calibrate.command)
     app.command("target", help="Write a printable checkerboard (SVG/PDF) at exact scale.")(target.command)
     app.command("align", help="Register depth to the colour camera (the paper's W matrix, or exactly as rs.align).")(align.command)
@@ -73,9 +78,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         rv = app(args=args, prog_name="directfusion", standalone_mode=False)
         return int(rv) if isinstance(rv, int) else 0
-    except click.exceptions.Exit as e:
+    except _EXIT as e:
         return e.exit_code
-    except click.exceptions.Abort:
+    except _ABORT:
         common.err.print("aborted", highlight=False)
         return 130
     except _CLICK_ERRORS as e:
