@@ -47,9 +47,10 @@ def _root(
 
 
 def _register() -> None:
-    from directfusion.cli import info
+    from directfusion.cli import fuse, info
 
     app.command("info", help="Show what a capture, recording or rig holds.")(info.command)
+    app.command("fuse", help="Fuse a registered capture with given poses into a surfel map (map.ply, preview.png).")(fuse.command)
 
 
 _register()

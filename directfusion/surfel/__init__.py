@@ -1,0 +1,48 @@
+"""Dense surfel maps (paper section 2.5, eq. 18; ElasticFusion-style fusion).
+
+Public API::
+
+    from directfusion.surfel import FusionConfig, SurfelMap, fuse_capture
+
+    smap = SurfelMap(intrinsics, FusionConfig())          # pinhole camera of the frames
+    stats = smap.integrate(depth_m, color, T_world_cam, timestamp, frame_index, anchor=kf_id)
+    cloud = smap.export(stable_only=True)                  # directfusion.io.ply.SurfelCloud
+    smap.apply_anchor_corrections({kf_id: T_new_world @ inv(T_old_world)})
+
+    result = fuse_capture(capture, trajectory, FusionConfig())   # whole capture, skips counted
+    rgb, depth = render_preview(result)                          # splat from an overview pose
+
+Modules: ``config`` (FusionConfig), ``measurement`` (vertex/normal maps, eq. 18 radii, Keller
+confidences), ``store`` (block-structured struct of arrays with frustum-tested block bounds),
+``map`` (SurfelMap), ``pipeline`` (fuse_capture), ``preview`` (splat rendering, viewpoints).
+"""
+
+from directfusion.surfel.config import FusionConfig
+from directfusion.surfel.map import NO_ANCHOR, FrameStats, FusionError, SurfelMap
+from directfusion.surfel.pipeline import SKIP_REASONS, FusionResult, fuse_capture, pose_at
+from directfusion.surfel.preview import (
+    overview_pose,
+    parse_preview_pose,
+    preview_camera,
+    preview_intrinsics,
+    render_preview,
+    splat,
+)
+
+__all__ = [
+    "FusionConfig",
+    "SurfelMap",
+    "FrameStats",
+    "FusionError",
+    "NO_ANCHOR",
+    "FusionResult",
+    "fuse_capture",
+    "pose_at",
+    "SKIP_REASONS",
+    "splat",
+    "overview_pose",
+    "preview_intrinsics",
+    "parse_preview_pose",
+    "preview_camera",
+    "render_preview",
+]

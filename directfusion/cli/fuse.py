@@ -1,0 +1,137 @@
+"""``directfusion fuse CAPTURE --trajectory T.tum [--rig RIG] -o OUT [--all] [--preview-pose P]``.
+
+Fuses a registered capture with given poses into a surfel map and writes ``OUT/map.ply`` (binary
+PLY, stable surfels unless ``--all``), ``OUT/preview.png`` (the map splatted from ``--preview-pose``),
+``OUT/stats.json`` (counts, skipped frames, per-frame timings, memory) and ``OUT/config.yaml``.
+"""
+
+from __future__ import annotations
+
+import json
+import resource
+import shutil
+from pathlib import Path
+from typing import Any, Optional
+
+import typer
+import yaml
+
+from directfusion.cli import common
+from directfusion.config import ConfigError, from_mapping, write_config
+from directfusion.errors import DirectFusionError
+from directfusion.io import open_capture
+from directfusion.io.atomic import atomic_write_text, prepare_output_dir
+from directfusion.io.images import write_color
+from directfusion.io.ply import write_surfel_ply
+from directfusion.io.trajectory import read_tum
+from directfusion.surfel import SKIP_REASONS, FusionConfig, fuse_capture, parse_preview_pose, render_preview
+
+__all__ = ["command", "load_fusion_config"]
+
+
+def load_fusion_config(path: Path | None) -> FusionConfig:
+    """A :class:`FusionConfig` from a YAML file of its fields, or from a ``config.yaml`` that ``fuse``
+    wrote (its ``config`` section); defaults when ``path`` is None."""
+    if path is None:
+        return FusionConfig()
+    try:
+        doc = yaml.safe_load(Path(path).read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ConfigError("config file not found", path) from None
+    except (OSError, UnicodeDecodeError, yaml.YAMLError) as e:
+        raise ConfigError(f"cannot read config: {str(e).splitlines()[0]}", path) from None
+    if doc is None:
+        return FusionConfig()
+    if not isinstance(doc, dict):
+        raise ConfigError("expected a YAML mapping of fusion options", path)
+    if "command" in doc and isinstance(doc.get("config"), dict):
+        doc = doc["config"]
+    return from_mapping(FusionConfig, doc, where=str(path))
+
+
+def _peak_rss_mib() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def command(
+    capture: str = typer.Argument(..., help="Registered capture: TUM folder or capture folder written by `align`."),
+    trajectory: Path = typer.Option(..., "--trajectory", "-t", help="TUM trajectory, T_world_cam of the colour camera (from `track`, or ground truth)."),
+    out: Path = typer.Option(..., "--out", "-o", help="Output folder (map.ply, preview.png, stats.json, config.yaml)."),
+    rig: Optional[str] = typer.Option(None, "--rig", "-r", help="Rig file or preset (tum-fr1|tum-fr2|tum-fr3|d415-paper) to read the capture with."),
+    all_surfels: bool = typer.Option(False, "--all", help="Export every surfel, not only the stable ones."),
+    preview_pose: str = typer.Option("overview", "--preview-pose", help="Preview viewpoint: overview, first, last, frame:N or 'tx,ty,tz,qx,qy,qz,qw' (T_world_cam)."),
+    config_file: Optional[Path] = typer.Option(None, "--config", help="YAML of FusionConfig options (or a config.yaml written by fuse)."),
+    max_frames: Optional[int] = typer.Option(None, "--max-frames", min=1, help="Fuse only the first N frames."),
+) -> None:
+    parse_preview_pose(preview_pose)  # reject a bad value before the long run
+    cfg = load_fusion_config(config_file)
+    traj = read_tum(trajectory)
+    with open_capture(capture, rig=rig) as cap:
+        existed = Path(out).expanduser().exists()
+        out_dir = prepare_output_dir(out, inputs=[capture, trajectory])
+        try:
+            with common.progress_bar("fusing", total=len(cap) if max_frames is None else min(len(cap), max_frames),
+                                     extra="{surfels} surfels, {ms:.1f} ms/frame") as bar:
+                result = fuse_capture(
+                    cap, traj, cfg,
+                    progress=lambda st: bar.advance(1, surfels=st.surfels, ms=st.ms),
+                    stable_only=not all_surfels, max_frames=max_frames,
+                )
+        except DirectFusionError:
+            if not existed and out_dir.is_dir() and not any(out_dir.iterdir()):
+                shutil.rmtree(out_dir, ignore_errors=True)  # leave nothing behind for a failed run
+            raise
+        peak = _peak_rss_mib()
+        cloud = result.cloud
+        if len(cloud) == 0:
+            common.warn(f"the map has no {'' if all_surfels else 'stable '}surfels after {len(result.fused)} fused frames"
+                        + ("" if all_surfels else "; fuse more frames or pass --all"))
+        rgb, _, T_prev, what = render_preview(result, preview_pose)
+
+        write_surfel_ply(out_dir / "map.ply", cloud, comment=f"directfusion surfel map of {cap.path.name}")
+        write_color(out_dir / "preview.png", rgb)
+        summ = result.summary()
+        stats: dict[str, Any] = {
+            "capture": str(cap.path),
+            "trajectory": str(trajectory),
+            "frames": {
+                "total": len(result.frames),
+                "fused": summ["fused"],
+                "skipped": summ["skipped"],
+                "skipped_frames": result.skipped,
+                "skip_reasons": SKIP_REASONS,
+            },
+            "surfels": {
+                "exported": len(cloud),
+                "exported_kind": "all" if all_surfels else "stable",
+                "live": summ["surfels"],
+                "stable": summ["stable"],
+                "map_bytes": summ["map_bytes"],
+            },
+            "timing": {**result.timing(), "wall_s": result.wall_s},
+            "peak_rss_mib": peak,
+            "preview": {"view": what, "spec": preview_pose, "T_world_cam": T_prev.tolist()},
+            "per_frame": [f.to_dict() for f in result.frames],
+        }
+        atomic_write_text(out_dir / "stats.json", json.dumps(stats, indent=1) + "\n")
+        write_config(out_dir, "fuse", cfg, arguments={
+            "capture": capture, "trajectory": trajectory, "rig": rig, "out": out, "all": all_surfels,
+            "preview_pose": preview_pose, "config": config_file, "max_frames": max_frames,
+        })
+
+    t = result.timing()
+    skipped = ", ".join(f"{v} {k}" for k, v in summ["skipped"].items() if v) or "none"
+    common.print_summary(
+        f"fuse: {out_dir}",
+        [
+            ("frames fused", f"{summ['fused']} of {len(result.frames)}"),
+            ("frames skipped", skipped),
+            ("surfels written", f"{len(cloud)} ({'all' if all_surfels else 'stable'}; {summ['surfels']} live, {summ['stable']} stable)"),
+            ("fusion time / frame", f"median {t['median_ms']:.1f} ms, p90 {t['p90_ms']:.1f} ms"),
+            ("wall time", f"{result.wall_s:.1f} s (decoding included)"),
+            ("map memory", f"{summ['map_bytes'] / 2**20:.1f} MiB (peak RSS {peak:.0f} MiB)"),
+            ("preview", f"{what}"),
+            ("outputs", "map.ply, preview.png, stats.json, config.yaml"),
+        ],
+    )
+

@@ -1,0 +1,460 @@
+"""The surfel map: ElasticFusion-style fusion of depth and colour frames with known poses.
+
+Each surfel has a position, normal, colour, radius (paper eq. 18), confidence, the tick (frame
+count) when it was created and last updated, the timestamp it was last seen, and the keyframe it
+is anchored to. Per frame (:meth:`SurfelMap.integrate`):
+
+1. measurements on a strided pixel grid (:func:`directfusion.surfel.measurement.measure`);
+2. the blocks whose bounds meet the view frustum give the surfels that can be visible; they are
+   projected into the grid (the index map: one cell per grid pixel);
+3. surfels whose depth and normal agree with their cell's measurement are candidates; the most
+   confident one per cell is updated by confidence-weighted averaging (position, normal, colour,
+   radius; the radius guard keeps far views from blurring close ones);
+4. cells without a match spawn new unstable surfels;
+5. free-space violators (surfels the measurement sees through) and unstable surfels not updated
+   for ``unstable_timeout`` frames are removed; sparse blocks are compacted.
+
+Every step is vectorised over pixels and surfels, and its cost depends on the surfels in view (plus
+a bounded sweep of ``sweep_blocks`` blocks), not on the size of the map.
+
+Thread safety: every public method takes the map's lock, so a fusion thread and, e.g., a loop
+closing thread calling :meth:`apply_anchor_corrections` or :meth:`export` are serialised. Returned
+arrays are copies.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Mapping
+
+import numpy as np
+
+from directfusion.camera import Intrinsics
+from directfusion.errors import DirectFusionError, RigError
+from directfusion.geometry import as_rigid
+from directfusion.io.ply import SurfelCloud
+from directfusion.surfel.config import FusionConfig
+from directfusion.surfel.measurement import Measurement, check_frame, measure
+from directfusion.surfel.store import SurfelStore
+
+log = logging.getLogger(__name__)
+
+__all__ = ["SurfelMap", "FrameStats", "FusionError", "frustum_planes", "to_camera", "to_world", "NO_ANCHOR"]
+
+NO_ANCHOR = -1
+_LOW32 = np.int64(0xFFFFFFFF)
+
+
+class FusionError(DirectFusionError):
+    """Fusion cannot proceed with the data given (bad pose, no usable depth in any frame, ...)."""
+
+
+@dataclass
+class FrameStats:
+    """What one :meth:`SurfelMap.integrate` call did."""
+
+    index: int
+    timestamp: float
+    status: str = "fused"  # fused | no_depth
+    ms: float = 0.0
+    depth_pixels: int = 0  # pixels with depth in [min_depth, max_depth)
+    cells: int = 0  # grid cells fused (valid measurements)
+    blocks: int = 0  # blocks in the frustum
+    candidates: int = 0  # live surfels in those blocks (what this frame touched)
+    projected: int = 0  # of them, projecting into the image
+    matched: int = 0
+    new: int = 0
+    removed_free_space: int = 0
+    removed_unstable: int = 0
+    compacted: int = 0
+    surfels: int = 0
+    stable: int = 0
+    stage_ms: dict = field(default_factory=dict)  # measure, associate, update, add, maintain
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def frustum_planes(T_world_cam: np.ndarray, intrinsics: Intrinsics, near: float, far: float) -> np.ndarray:
+    """The six planes ``(6, 4)`` ``(n, d)``, inside ``n . x + d >= 0``, of a camera's view in world.
+
+    Side planes pass through the image borders (pixel edges at -0.5 and W - 0.5).
+    """
+    W, H = intrinsics.width, intrinsics.height
+    xl = (-0.5 - intrinsics.cx) / intrinsics.fx
+    xr = (W - 0.5 - intrinsics.cx) / intrinsics.fx
+    yt = (-0.5 - intrinsics.cy) / intrinsics.fy
+    yb = (H - 0.5 - intrinsics.cy) / intrinsics.fy
+    cam = np.array(
+        [
+            [1.0, 0.0, -xl, 0.0],
+            [-1.0, 0.0, xr, 0.0],
+            [0.0, 1.0, -yt, 0.0],
+            [0.0, -1.0, yb, 0.0],
+            [0.0, 0.0, 1.0, -near],
+            [0.0, 0.0, -1.0, far],
+        ]
+    )
+    cam[:, :3] /= np.linalg.norm(cam[:, :3], axis=1, keepdims=True)
+    cam[:4, 3] = 0.0
+    R, t = T_world_cam[:3, :3], T_world_cam[:3, 3]
+    nw = cam[:, :3] @ R.T
+    return np.concatenate([nw, (cam[:, 3] - nw @ t)[:, None]], axis=1)
+
+
+def to_camera(R: np.ndarray, t: np.ndarray | None, P: np.ndarray) -> list[np.ndarray]:
+    """``R^T (P - t)`` for component-first points ``(3, M)``: the world-to-camera map of a pose
+    ``(R, t)`` (``t=None``: rotate only, for normals). float32 in, float32 components out."""
+    if t is not None:
+        x, y, z = P[0] - t[0], P[1] - t[1], P[2] - t[2]
+    else:
+        x, y, z = P[0], P[1], P[2]
+    return [x * R[0, k] + y * R[1, k] + z * R[2, k] for k in range(3)]
+
+
+def to_world(R: np.ndarray, t: np.ndarray | None, P: np.ndarray) -> list[np.ndarray]:
+    """``R P + t`` for component-first points ``(3, M)`` (``t=None``: rotate only)."""
+    out = [R[k, 0] * P[0] + R[k, 1] * P[1] + R[k, 2] * P[2] for k in range(3)]
+    if t is not None:
+        out = [out[k] + t[k] for k in range(3)]
+    return out
+
+
+class SurfelMap:
+    """A surfel map fused from frames of one pinhole camera (see the module doc).
+
+    Args:
+        intrinsics: the pinhole camera of the depth and colour images given to :meth:`integrate`
+            (undistorted, registered).
+        config: fusion parameters.
+    """
+
+    def __init__(self, intrinsics: Intrinsics, config: FusionConfig | None = None):
+        if not isinstance(intrinsics, Intrinsics):
+            raise RigError("SurfelMap needs the camera's Intrinsics")
+        if not intrinsics.distortion.is_identity:
+            raise RigError("SurfelMap fuses undistorted images; pass the pinhole intrinsics (Undistorter.intrinsics)")
+        self.intrinsics = intrinsics
+        self.config = config or FusionConfig()
+        c = self.config
+        self.store = SurfelStore(c.block_size, c.initial_blocks, c.morton_cell)
+        self._lock = threading.RLock()
+        self._tick = 0
+        self._n_stable = 0
+        self._cos_normal = np.float32(math.cos(math.radians(c.max_normal_angle_deg)))
+        self._margin = c.gate_min + c.gate_sigmas * c.noise_sigma(c.max_depth)
+
+    # -- counts ------------------------------------------------------------------------------
+    @property
+    def frames_fused(self) -> int:
+        """Frames integrated so far (the map's clock, in ticks)."""
+        return self._tick
+
+    def __len__(self) -> int:
+        return self.store.n_alive
+
+    def counts(self) -> dict[str, int]:
+        """``surfels`` (live), ``stable``, ``unstable``, ``capacity`` (rows), ``blocks`` in use, ``bytes``."""
+        with self._lock:
+            s = self.store
+            return {
+                "surfels": s.n_alive,
+                "stable": self._n_stable,
+                "unstable": s.n_alive - self._n_stable,
+                "capacity": s.capacity,
+                "blocks": int(s.n_blocks_used - len(s.free_blocks)),
+                "bytes": s.nbytes,
+                "frames": self._tick,
+            }
+
+    # -- fusion ------------------------------------------------------------------------------
+    def integrate(
+        self,
+        depth_m: np.ndarray,
+        color: np.ndarray,
+        T_world_cam: np.ndarray,
+        timestamp: float,
+        frame_index: int,
+        anchor: int | None = None,
+    ) -> FrameStats:
+        """Fuse one frame.
+
+        Args:
+            depth_m: ``(H, W)`` float depth in metres on the map's camera grid, 0 = no measurement.
+            color: ``(H, W, 3)`` uint8 RGB, registered to the depth.
+            T_world_cam: ``(4, 4)`` pose of the camera (``p_world = T @ p_cam``).
+            timestamp: seconds (stored as the surfels' last-seen time).
+            frame_index: the frame's index in its capture (reported in the stats).
+            anchor: keyframe id the new surfels are anchored to (see :meth:`apply_anchor_corrections`).
+
+        Raises :class:`~directfusion.geometry.NonRigidError` for a NaN or non-rigid pose and
+        :class:`~directfusion.errors.ImageError` for images of the wrong shape or type; the map is
+        unchanged then. A frame without usable depth changes nothing and returns
+        ``status == "no_depth"``.
+        """
+        t0 = time.perf_counter()
+        T = as_rigid(T_world_cam, f"frame {frame_index}: T_world_cam")
+        depth, color = check_frame(depth_m, color, self.intrinsics)
+        ts = float(timestamp)
+        if not math.isfinite(ts):
+            raise FusionError(f"frame {frame_index}: timestamp {timestamp!r} is not finite")
+        anchor_id = NO_ANCHOR if anchor is None else int(anchor)
+        with self._lock:
+            cfg = self.config
+            phase = self._tick % cfg.stride
+            m = measure(depth, color, self.intrinsics, cfg, phase)
+            st = FrameStats(index=int(frame_index), timestamp=ts, depth_pixels=m.depth_valid, cells=m.n_valid)
+            st.stage_ms["measure"] = (time.perf_counter() - t0) * 1e3
+            if st.cells == 0:
+                st.status = "no_depth"
+                st.surfels, st.stable = self.store.n_alive, self._n_stable
+                st.ms = (time.perf_counter() - t0) * 1e3
+                log.warning("frame %d: no usable depth (all zero or outside [%g, %g) m); skipped",
+                            frame_index, cfg.min_depth, cfg.max_depth)
+                return st
+            tick = self._tick
+            self._tick += 1
+            self._fuse(m, T, tick, ts, anchor_id, st)
+            st.surfels, st.stable = self.store.n_alive, self._n_stable
+            st.ms = (time.perf_counter() - t0) * 1e3
+            return st
+
+    def _fuse(self, m: Measurement, T: np.ndarray, tick: int, ts: float, anchor: int, st: FrameStats) -> None:
+        cfg, store, intr = self.config, self.store, self.intrinsics
+        F = store.fields
+        clock = [time.perf_counter()]
+
+        def lap(name: str) -> None:
+            now = time.perf_counter()
+            st.stage_ms[name] = st.stage_ms.get(name, 0.0) + (now - clock[0]) * 1e3
+            clock[0] = now
+
+        R = T[:3, :3].astype(np.float32)
+        t = T[:3, 3].astype(np.float32)
+        Hs, Ws = m.grid_shape
+        s, ph = m.stride, m.phase
+        thr = np.float32(cfg.stable_confidence)
+
+        # 1. surfels that can be visible: blocks meeting the frustum, then projection into the grid
+        planes = frustum_planes(T, intr, max(cfg.min_depth * 0.5, 1e-3), cfg.max_depth)
+        blocks = store.blocks_in_frustum(planes, self._margin)
+        rows, _ = store.rows_of(blocks)
+        st.blocks, st.candidates = len(blocks), len(rows)
+        best = np.full(Hs * Ws, -1, np.int64)
+        r_sel = sel = cell = np.zeros(0, np.int64)
+        conf_all = last_all = None
+        viol = np.zeros(0, bool)
+        if len(rows):
+            x, y, z = to_camera(R, t, store.take("position", rows))
+            with np.errstate(divide="ignore", invalid="ignore"):
+                iz = np.float32(1.0) / z
+                fu = (x * iz) * np.float32(intr.fx / s) + np.float32((intr.cx - ph) / s + 0.5)
+                fv = (y * iz) * np.float32(intr.fy / s) + np.float32((intr.cy - ph) / s + 0.5)
+            inb = (z > 1e-6) & (fu >= 0) & (fu < Ws) & (fv >= 0) & (fv < Hs)
+            sel = np.flatnonzero(inb)
+            cell = fv[sel].astype(np.int64) * Ws + fu[sel].astype(np.int64)
+            dm = m.depth[cell]
+            has = np.flatnonzero(dm > 0)
+            sel, cell, dm = sel[has], cell[has], dm[has]
+            st.projected = len(sel)
+            r_sel = rows[sel]
+            zs = z[sel]
+            gate = np.float32(cfg.gate_min) + np.float32(cfg.gate_sigmas) * (
+                np.float32(cfg.noise_sigma0) + np.float32(cfg.noise_sigma2) * (dm - np.float32(cfg.noise_z0)) ** 2
+            )
+            nx, ny, nz = to_camera(R, None, store.take("normal", r_sel))  # surfel normals, camera frame
+            mn = m.normals
+            cosang = nx * mn[0][cell] + ny * mn[1][cell] + nz * mn[2][cell]
+            ok = m.valid[cell] & (np.abs(zs - dm) < gate) & (cosang > self._cos_normal)
+            # 2. one winner per cell: the most confident consistent surfel (the bits of floats >= 0
+            #    order like the floats; the low 32 bits index the projected surfels)
+            conf_all = F["confidence"][rows]
+            last_all = F["last_tick"][rows]
+            key = (conf_all[sel].view(np.int32).astype(np.int64) << 32) | np.arange(len(sel), dtype=np.int64)
+            okc = np.flatnonzero(ok)
+            np.maximum.at(best, cell[okc], key[okc])
+            # free-space violations: in front of everything measured around the cell, facing the camera
+            viol = (zs < m.depth_min[cell] - gate) & (-nz > np.float32(cfg.violation_min_normal_z))
+        lap("associate")
+
+        # 3. update the winners, in row order (flag them among the projected surfels: no sort), so
+        #    that the writes into the map are sequential
+        mcell = np.flatnonzero(best >= 0)
+        won = np.zeros(len(sel), bool)
+        if len(mcell):
+            won[best[mcell] & _LOW32] = True
+            wj = np.flatnonzero(won)
+            self._update(r_sel[wj], m, cell[wj], R, t, tick, ts)
+        st.matched = len(mcell)
+        lap("update")
+
+        # 4. free-space violators: unstable ones go, stable ones lose that measurement's confidence
+        if viol.any():
+            vj = np.flatnonzero(viol)
+            c = conf_all[sel[vj]]
+            unstable = c < thr
+            st.removed_free_space = store.remove(r_sel[vj[unstable]])
+            sj = vj[~unstable]
+            if len(sj):
+                cn = np.maximum(c[~unstable] - m.weight[cell[sj]], np.float32(0))
+                F["confidence"][r_sel[sj]] = cn
+                self._n_stable -= int(np.count_nonzero(cn < thr))
+
+        # 5. new surfels where no surfel matched
+        newc = m.valid & (best < 0)
+        if cfg.coverage > 0 and len(mcell):
+            newc &= ~self._covered(m, best >= 0, cfg.coverage)
+        nc = np.flatnonzero(newc)
+        if len(nc):
+            self._add(m, nc, R, t, tick, ts, anchor)
+        st.new = len(nc)
+        lap("add")
+
+        # 6. maintenance: unstable surfels in view not updated for `unstable_timeout` frames go
+        #    (from the arrays gathered above), plus a bounded sweep of other blocks (timeouts, exact
+        #    bounds); sparse blocks are compacted
+        if conf_all is not None:
+            updated = np.zeros(len(rows), bool)
+            updated[sel[won]] = True
+            old = ((tick - last_all) > cfg.unstable_timeout) & (conf_all < thr) & ~updated
+            st.removed_unstable = store.remove(rows[old])
+        sweep = store.sweep(cfg.sweep_blocks)
+        if len(sweep):
+            srow, sseg = store.rows_of(sweep)
+            if len(srow):
+                old = ((tick - F["last_tick"][srow]) > cfg.unstable_timeout) & (F["confidence"][srow] < thr)
+                st.removed_unstable += store.remove(srow[old])
+            store.refresh_bounds(sweep)
+        st.compacted = store.compact(np.concatenate([blocks, sweep]), cfg.compact_below)
+        lap("maintain")
+
+    def _update(self, rows: np.ndarray, m: Measurement, cells: np.ndarray, R, t, tick: int, ts: float) -> None:
+        """Confidence-weighted averaging of surfels ``rows`` (increasing) with the measurements of ``cells``."""
+        cfg, store, F = self.config, self.store, self.store.fields
+        c = F["confidence"][rows]
+        a = m.weight[cells]
+        cn = c + a
+        r = F["radius"][rows]
+        rm = m.radius[cells]
+        w = np.where(rm <= np.float32(cfg.radius_update_ratio) * r, a / cn, np.float32(0))
+        pw = to_world(R, t, [m.points[k][cells] for k in range(3)])
+        p = store.take("position", rows)
+        newp = [p[k] + w * (pw[k] - p[k]) for k in range(3)]
+        store.put("position", rows, newp)
+        nw = to_world(R, None, [m.normals[k][cells] for k in range(3)])
+        n = store.take("normal", rows)
+        n = [n[k] + w * (nw[k] - n[k]) for k in range(3)]
+        inv = np.float32(1) / np.maximum(np.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2]), np.float32(1e-12))
+        store.put("normal", rows, [n[k] * inv for k in range(3)])
+        col = store.take("color", rows)
+        store.put("color", rows, [col[k] + w * (m.color[k][cells] - col[k]) for k in range(3)])
+        F["radius"][rows] = r + w * (rm - r)
+        F["confidence"][rows] = cn
+        F["last_tick"][rows] = tick
+        F["last_time"][rows] = ts
+        self._n_stable += int(np.count_nonzero((c < cfg.stable_confidence) & (cn >= cfg.stable_confidence)))
+        store.grow_bounds(rows, newp)
+
+    def _add(self, m: Measurement, cells: np.ndarray, R, t, tick: int, ts: float, anchor: int) -> None:
+        """New surfels from the measurements of ``cells``."""
+        n = len(cells)
+        conf = m.weight[cells]
+        values = {
+            "position": np.stack(to_world(R, t, [m.points[k][cells] for k in range(3)])),
+            "normal": np.stack(to_world(R, None, [m.normals[k][cells] for k in range(3)])),
+            "color": np.take(m.color, cells, axis=1),
+            "radius": m.radius[cells],
+            "confidence": conf,
+            "init_tick": np.full(n, tick, np.int32),
+            "last_tick": np.full(n, tick, np.int32),
+            "last_time": np.full(n, ts, np.float64),
+            "anchor": np.full(n, anchor, np.int32),
+        }
+        self._n_stable += int(np.count_nonzero(conf >= self.config.stable_confidence))
+        self.store.append(values)
+
+    def _covered(self, m: Measurement, matched: np.ndarray, radius: int) -> np.ndarray:
+        """Cells whose depth lies within the gate of a matched cell's depth in their neighbourhood."""
+        import cv2
+
+        Hs, Ws = m.grid_shape
+        d = m.depth.reshape(Hs, Ws)
+        mm = matched.reshape(Hs, Ws)
+        k = np.ones((2 * radius + 1, 2 * radius + 1), np.uint8)
+        hi = cv2.dilate(np.where(mm, d, np.float32(0)), k)
+        lo = cv2.erode(np.where(mm, d, np.float32(1e6)), k)
+        gate = self.config.depth_gate(d).astype(np.float32)
+        return ((d <= hi + gate) & (d >= lo - gate)).reshape(-1)
+
+    # -- loop closure -----------------------------------------------------------------------
+    def apply_anchor_corrections(self, corrections: Mapping[int, np.ndarray]) -> int:
+        """Move every surfel anchored to keyframe ``k`` rigidly by ``corrections[k]``.
+
+        ``corrections[k]`` is ``T_new_world @ inv(T_old_world)`` of that keyframe, i.e. the
+        transform taking the keyframe's old world coordinates to its new ones. Positions and normals
+        move; block bounds are refreshed. Returns the number of surfels moved. Touches the whole map
+        (loop closures are rare); vectorised over surfels.
+        """
+        if not corrections:
+            return 0
+        keys = np.array(sorted(int(k) for k in corrections), np.int64)
+        Ts = np.stack([as_rigid(corrections[k], f"anchor correction of keyframe {k}") for k in keys.tolist()])
+        with self._lock:
+            store, F = self.store, self.store.fields
+            rows = store.all_rows()
+            if not len(rows):
+                return 0
+            anc = F["anchor"][rows].astype(np.int64)
+            idx = np.clip(np.searchsorted(keys, anc), 0, len(keys) - 1)
+            hit = keys[idx] == anc
+            rows, idx = rows[hit], idx[hit]
+            if not len(rows):
+                return 0
+            Rk = Ts[idx, :3, :3]  # (n, 3, 3) float64
+            tk = Ts[idx, :3, 3]
+            p = store.take("position", rows).astype(np.float64)
+            n = store.take("normal", rows).astype(np.float64)
+            store.put("position", rows, [(Rk[:, k, 0] * p[0] + Rk[:, k, 1] * p[1] + Rk[:, k, 2] * p[2] + tk[:, k])
+                                         .astype(np.float32) for k in range(3)])
+            store.put("normal", rows, [(Rk[:, k, 0] * n[0] + Rk[:, k, 1] * n[1] + Rk[:, k, 2] * n[2])
+                                       .astype(np.float32) for k in range(3)])
+            store.refresh_all_bounds()
+            return int(len(rows))
+
+    # -- output ------------------------------------------------------------------------------
+    def _select(self, stable_only: bool) -> np.ndarray:
+        rows = self.store.all_rows()
+        if stable_only:
+            rows = rows[self.store.fields["confidence"][rows] >= self.config.stable_confidence]
+        return rows
+
+    def export(self, stable_only: bool = True) -> SurfelCloud:
+        """The map as a :class:`~directfusion.io.ply.SurfelCloud` (world frame; stable surfels only
+        unless ``stable_only=False``). Colours are rounded to uint8."""
+        with self._lock:
+            S = self.store
+            rows = self._select(stable_only)
+            return SurfelCloud(
+                positions=np.ascontiguousarray(S.take("position", rows).T),
+                normals=np.ascontiguousarray(S.take("normal", rows).T),
+                colors=np.ascontiguousarray(np.clip(np.rint(S.take("color", rows)), 0, 255).astype(np.uint8).T),
+                radii=S.take("radius", rows),
+                confidences=S.take("confidence", rows),
+            )
+
+    def surfel_arrays(self, stable_only: bool = False) -> dict[str, np.ndarray]:
+        """Copies of every per-surfel field (``position``, ..., ``init_tick``, ``last_tick``,
+        ``last_time``, ``anchor``) of the live (or stable) surfels, in the order of :meth:`export`;
+        vectors as ``(N, 3)``."""
+        with self._lock:
+            rows = self._select(stable_only)
+            out = {}
+            for k in self.store.fields:
+                if k != "alive":
+                    v = self.store.take(k, rows)
+                    out[k] = np.ascontiguousarray(v.T) if v.ndim == 2 else v
+            return out

@@ -1,0 +1,286 @@
+"""Per-frame surfel measurements: vertex and normal maps, eq. 18 radii and Keller confidences.
+
+All functions are pure numpy (float32 for per-pixel arrays). Depth is in metres with 0 meaning
+"no measurement"; the camera is the pinhole ``Intrinsics`` of the undistorted image; pixel centres
+are at integer coordinates (CONVENTIONS.md). Camera frame: x right, y down, z forward; normals
+point towards the camera (``n . p < 0``).
+
+:func:`measure` builds the :class:`Measurement` of one frame on a strided pixel grid (ElasticFusion
+fuses every other pixel, the phase alternating between frames): grid cell ``(i, j)`` is pixel
+``(u, v) = (phase + stride * j, phase + stride * i)``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from directfusion.camera import Intrinsics
+from directfusion.errors import ImageError
+from directfusion.surfel.config import FusionConfig
+
+__all__ = [
+    "Measurement",
+    "measure",
+    "vertex_map",
+    "normal_map",
+    "normals_from_neighbours",
+    "surfel_radius",
+    "keller_confidence",
+    "check_frame",
+]
+
+SQRT2 = math.sqrt(2.0)
+
+
+def check_frame(depth_m, color, intrinsics: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
+    """Validate one frame at the boundary; returns ``(depth (H, W) float32, color (H, W, 3) uint8)``.
+
+    Non-finite depths are treated as "no measurement" (0), as are negative ones.
+    """
+    depth = np.asarray(depth_m)
+    color = np.asarray(color)
+    H, W = intrinsics.shape
+    if depth.ndim != 2 or depth.shape != (H, W):
+        raise ImageError(f"depth is {'x'.join(map(str, depth.shape[::-1]))}, the camera is {W}x{H}")
+    if not np.issubdtype(depth.dtype, np.floating):
+        raise ImageError(f"depth must be float metres, got {depth.dtype} (use Frame.depth_m())")
+    if color.shape != (H, W, 3) or color.dtype != np.uint8:
+        raise ImageError(f"colour must be ({H}, {W}, 3) uint8 RGB, got {color.shape} {color.dtype}")
+    depth = depth.astype(np.float32, copy=False)
+    if not np.isfinite(depth).all():
+        depth = np.where(np.isfinite(depth), depth, np.float32(0))
+    return depth, color
+
+
+def vertex_map(depth: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:
+    """Camera-frame points ``(H, W, 3)`` float32 of a pinhole depth image ``(H, W)`` (metres)."""
+    H, W = intrinsics.shape
+    if depth.shape != (H, W):
+        raise ImageError(f"depth is {depth.shape[1]}x{depth.shape[0]}, the camera is {W}x{H}")
+    xn = ((np.arange(W, dtype=np.float32) - np.float32(intrinsics.cx)) / np.float32(intrinsics.fx))
+    yn = ((np.arange(H, dtype=np.float32) - np.float32(intrinsics.cy)) / np.float32(intrinsics.fy))
+    d = depth.astype(np.float32, copy=False)
+    return np.stack([xn[None, :] * d, yn[:, None] * d, d], axis=-1)
+
+
+def normals_from_neighbours(pl, pr, pu, pd) -> tuple[np.ndarray, np.ndarray]:
+    """Unit normals from the left/right/up/down neighbour points, **component first** ``(3, ...)``.
+
+    ``n = (p_down - p_up) x (p_right - p_left)`` (central differences), which points towards the
+    camera for a surface seen from it. Returns ``(normals (3, ...) float32, ok (...) bool)``; ``ok``
+    is False where the differences are degenerate (normal undefined), and those normals are zero.
+    """
+    ux, uy, uz = pr[0] - pl[0], pr[1] - pl[1], pr[2] - pl[2]
+    vx, vy, vz = pd[0] - pu[0], pd[1] - pu[1], pd[2] - pu[2]
+    nx = vy * uz - vz * uy
+    ny = vz * ux - vx * uz
+    nz = vx * uy - vy * ux
+    norm = np.sqrt(nx * nx + ny * ny + nz * nz)
+    ok = norm > 1e-12
+    inv = np.where(ok, np.float32(1) / np.where(ok, norm, np.float32(1)), np.float32(0)).astype(np.float32)
+    return np.stack([nx * inv, ny * inv, nz * inv]).astype(np.float32, copy=False), ok
+
+
+def normal_map(depth: np.ndarray, intrinsics: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
+    """Normals ``(H, W, 3)`` by central differences of a depth image, and their validity ``(H, W)``.
+
+    A normal is valid where the pixel and its four neighbours have depth. Borders are invalid.
+    """
+    V = np.moveaxis(vertex_map(depth, intrinsics), -1, 0)  # (3, H, W)
+    valid = depth > 0
+    n = np.zeros_like(V)
+    ok = np.zeros(depth.shape, bool)
+    inner, ok_inner = normals_from_neighbours(V[:, 1:-1, :-2], V[:, 1:-1, 2:], V[:, :-2, 1:-1], V[:, 2:, 1:-1])
+    n[:, 1:-1, 1:-1] = inner
+    ok[1:-1, 1:-1] = (
+        ok_inner & valid[1:-1, 1:-1] & valid[1:-1, :-2] & valid[1:-1, 2:] & valid[:-2, 1:-1] & valid[2:, 1:-1]
+    )
+    n[:, ~ok] = 0
+    return np.moveaxis(n, 0, -1), ok
+
+
+def surfel_radius(depth, normal_z, focal: float, max_factor: float = 2.0) -> np.ndarray:
+    """Paper eq. 18: ``r = d sqrt(2) / (f |n_z|)``, clamped to ``max_factor * d sqrt(2) / f``.
+
+    ``depth`` and ``normal_z`` broadcast (any shape); ``focal`` in pixels. Returns float32 metres.
+    """
+    d = np.asarray(depth, dtype=np.float32)
+    nz = np.maximum(np.abs(np.asarray(normal_z, dtype=np.float32)), np.float32(1.0 / max_factor))
+    return (d * np.float32(SQRT2 / focal)) / nz
+
+
+def keller_confidence(u, v, cx: float, cy: float, half_diagonal: float, sigma: float = 0.6) -> np.ndarray:
+    """Keller et al. 2013 measurement confidence ``exp(-gamma^2 / (2 sigma^2))``.
+
+    ``gamma`` is the distance of pixel ``(u, v)`` (arrays, broadcast) from the principal point
+    divided by ``half_diagonal`` (ElasticFusion: the image's half diagonal). Float32 in (0, 1].
+    """
+    du = np.asarray(u, dtype=np.float32) - np.float32(cx)
+    dv = np.asarray(v, dtype=np.float32) - np.float32(cy)
+    g2 = (du * du + dv * dv) / np.float32(half_diagonal**2)
+    return np.exp(-g2 / np.float32(2 * sigma * sigma)).astype(np.float32)
+
+
+@dataclass
+class Measurement:
+    """One frame's measurements on the stride grid, flattened to ``Ng = Hs * Ws`` cells.
+
+    ``valid`` marks the cells to fuse. ``depth`` (the raw depth in range, 0 = none), ``depth_min``
+    (minimum valid depth around the cell, ``inf`` where none) and ``weight`` are defined at every
+    cell, for association and free-space tests. Vector arrays are component first ``(3, Ng)``.
+    """
+
+    stride: int
+    phase: int
+    grid_shape: tuple[int, int]  # (Hs, Ws)
+    depth: np.ndarray  # (Ng,) float32
+    depth_min: np.ndarray  # (Ng,) float32
+    valid: np.ndarray  # (Ng,) bool
+    points: np.ndarray  # (3, Ng) float32, camera frame (component first)
+    normals: np.ndarray  # (3, Ng) float32, camera frame, unit where valid
+    radius: np.ndarray  # (Ng,) float32, 0 where not valid
+    weight: np.ndarray  # (Ng,) float32, Keller confidence of every cell
+    color: np.ndarray  # (3, Ng) float32 RGB 0..255
+    depth_valid: int = 0  # pixels of the full image with usable depth
+
+    @property
+    def n_cells(self) -> int:
+        return self.grid_shape[0] * self.grid_shape[1]
+
+    @property
+    def n_valid(self) -> int:
+        return int(np.count_nonzero(self.valid))
+
+    def cell_pixels(self, cells: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Pixel coordinates ``(u, v)`` of flattened cell indices."""
+        Ws = self.grid_shape[1]
+        i, j = np.divmod(cells, Ws)
+        return self.phase + self.stride * j, self.phase + self.stride * i
+
+
+class _GridCache:
+    """Per (intrinsics, stride, phase) constant grids: rays and confidences."""
+
+    def __init__(self):
+        self._cache: dict = {}
+
+    def get(self, intr: Intrinsics, stride: int, phase: int, sigma: float):
+        key = (intr.width, intr.height, intr.fx, intr.fy, intr.cx, intr.cy, stride, phase, sigma)
+        hit = self._cache.get(key)
+        if hit is None:
+            H, W = intr.shape
+            us = np.arange(phase, W, stride, dtype=np.float32)
+            vs = np.arange(phase, H, stride, dtype=np.float32)
+            fx, fy, cx, cy = (np.float32(v) for v in (intr.fx, intr.fy, intr.cx, intr.cy))
+            rays = {
+                "xc": (us - cx) / fx, "xl": (us - 1 - cx) / fx, "xr": (us + 1 - cx) / fx,
+                "yc": (vs - cy) / fy, "yu": (vs - 1 - cy) / fy, "yd": (vs + 1 - cy) / fy,
+            }
+            conf = keller_confidence(us[None, :], vs[:, None], intr.cx, intr.cy, math.hypot(W / 2, H / 2), sigma)
+            xc, yc = rays["xc"][None, :], rays["yc"][:, None]
+            inv_len = (1.0 / np.sqrt(xc * xc + yc * yc + 1)).astype(np.float32)
+            hit = (rays, conf.reshape(-1), inv_len)
+            if len(self._cache) > 16:
+                self._cache.clear()
+            self._cache[key] = hit
+        return hit
+
+
+_GRIDS = _GridCache()
+
+
+def measure(depth: np.ndarray, color: np.ndarray, intrinsics: Intrinsics, config: FusionConfig, phase: int = 0) -> Measurement:
+    """Measurements of one frame on the stride grid (see module doc).
+
+    Args:
+        depth: ``(H, W)`` float32 metres, 0 = none (checked by :func:`check_frame`).
+        color: ``(H, W, 3)`` uint8 RGB.
+        intrinsics: pinhole camera of both images.
+        config: fusion parameters (depth range, stride, smoothing, edge and grazing thresholds).
+        phase: grid offset in pixels, ``0 <= phase < stride``.
+
+    Vertices use the raw depth; normals (and hence eq. 18 radii) use depth box-filtered over
+    ``normal_window`` pixels (ElasticFusion filters depth for normals only). Cells are fused when
+    the pixel and its four neighbours have depth, no depth jump above ``edge_jump`` (relative) lies
+    inside the filter window, and the surface is not grazing (``|n . ray| >= min_normal_z``).
+    """
+    s = int(config.stride)
+    if not 0 <= phase < s:
+        raise ValueError(f"phase {phase} outside [0, {s})")
+    H, W = intrinsics.shape
+    d = depth
+    valid_full = (d > config.min_depth) & (d < config.max_depth)
+    n_depth = int(np.count_nonzero(valid_full))
+    dz = np.where(valid_full, d, np.float32(0)).astype(np.float32, copy=False)
+
+    k = int(config.normal_window)
+    vf = valid_full.astype(np.float32)
+    if k > 1:
+        ssum = cv2.boxFilter(dz, -1, (k, k), normalize=False, borderType=cv2.BORDER_CONSTANT)
+        cnt = cv2.boxFilter(vf, -1, (k, k), normalize=False, borderType=cv2.BORDER_CONSTANT)
+        ds = ssum / np.maximum(cnt, np.float32(1))
+    else:
+        ds = dz
+    kern = np.ones((max(k, 3), max(k, 3)), np.uint8)
+    big = np.float32(1e6)
+    dmin = cv2.erode(np.where(valid_full, dz, big), kern, borderType=cv2.BORDER_CONSTANT, borderValue=float(big))
+    dmax = cv2.dilate(dz, kern, borderType=cv2.BORDER_CONSTANT, borderValue=0)
+    edge = (dmax - dmin) > np.float32(config.edge_jump) * dz
+
+    Hs = (H - phase + s - 1) // s
+    Ws = (W - phase + s - 1) // s
+    rays, conf, inv_len = _GRIDS.get(intrinsics, s, phase, config.confidence_sigma)
+
+    def grid(a: np.ndarray, dy: int = 0, dx: int = 0) -> np.ndarray:
+        # a[v + dy, u + dx] at every grid pixel; ``a`` is padded by one pixel when dy or dx != 0
+        pad = 0 if dy == 0 and dx == 0 else 1
+        r0, c0 = phase + dy + pad, phase + dx + pad
+        return a[r0 : r0 + s * (Hs - 1) + 1 : s, c0 : c0 + s * (Ws - 1) + 1 : s]
+
+    vpad = np.pad(valid_full, 1, constant_values=False)
+    dpad = np.pad(ds, 1, constant_values=0)
+    dc = grid(dz)
+    ok = grid(valid_full) & grid(vpad, 0, -1) & grid(vpad, 0, 1) & grid(vpad, -1, 0) & grid(vpad, 1, 0)
+    ok &= ~grid(edge)
+
+    xc, xl, xr = rays["xc"][None, :], rays["xl"][None, :], rays["xr"][None, :]
+    yc, yu, yd = rays["yc"][:, None], rays["yu"][:, None], rays["yd"][:, None]
+    dl, dr, du, dd = grid(dpad, 0, -1), grid(dpad, 0, 1), grid(dpad, -1, 0), grid(dpad, 1, 0)
+    normals, n_ok = normals_from_neighbours(
+        (xl * dl, yc * dl, dl), (xr * dr, yc * dr, dr), (xc * du, yu * du, du), (xc * dd, yd * dd, dd)
+    )
+    ok &= n_ok
+    # cosine between the normal and the direction to the camera (-ray)
+    facing = -(normals[0] * xc + normals[1] * yc + normals[2]) * inv_len
+    ok &= facing >= np.float32(config.min_normal_z)
+
+    f = 0.5 * (intrinsics.fx + intrinsics.fy)
+    radius = surfel_radius(dc, normals[2], f, config.radius_max_factor)
+    Ng = Hs * Ws
+    points = np.empty((3, Ng), np.float32)
+    points[0] = (xc * dc).reshape(Ng)
+    points[1] = (yc * dc).reshape(Ng)
+    points[2] = dc.reshape(Ng)
+    okf = ok.reshape(Ng)
+    col = np.ascontiguousarray(np.moveaxis(grid(color), -1, 0).reshape(3, Ng), dtype=np.float32)
+    dmin_g = grid(dmin).reshape(Ng)
+    dmin_g = np.where(dmin_g >= big, np.float32(np.inf), dmin_g)
+    out = Measurement(
+        stride=s,
+        phase=phase,
+        grid_shape=(Hs, Ws),
+        depth=np.ascontiguousarray(dc.reshape(Ng)),
+        depth_min=dmin_g,
+        valid=okf,
+        points=points,
+        normals=normals.reshape(3, Ng),
+        radius=np.where(okf, radius.reshape(Ng), np.float32(0)),
+        weight=conf,
+        color=col,
+        depth_valid=n_depth,
+    )
+    return out

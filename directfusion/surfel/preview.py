@@ -1,0 +1,231 @@
+"""Splat rendering of surfel maps (previews) and the choice of a viewpoint.
+
+:func:`splat` draws surfels as z-buffered disks of their radius, coloured by the surfels' colours
+with optional Lambertian-like shading by the normal, into a pinhole camera. Back-facing surfels are
+culled, so a room seen from outside shows its inside (its walls face inwards).
+:func:`overview_pose` picks a viewpoint above and behind the trajectory that frames the whole map.
+:func:`parse_preview_pose` reads the ``--preview-pose`` option.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+
+import numpy as np
+
+from directfusion.camera import Intrinsics
+from directfusion.errors import DirectFusionError
+from directfusion.geometry import as_rigid, make_T, quat_to_R
+
+__all__ = [
+    "splat",
+    "overview_pose",
+    "look_at",
+    "preview_intrinsics",
+    "parse_preview_pose",
+    "preview_camera",
+    "render_preview",
+    "PreviewPoseError",
+]
+
+
+class PreviewPoseError(DirectFusionError):
+    """The ``--preview-pose`` value cannot be understood."""
+
+
+def _as_cf(a: np.ndarray, n: int, name: str, dtype=np.float32) -> np.ndarray:
+    """``(N, 3)`` -> component-first ``(3, N)`` with a shape check."""
+    a = np.asarray(a)
+    if a.shape != (n, 3):
+        raise ValueError(f"{name}: expected shape ({n}, 3), got {a.shape}")
+    return np.ascontiguousarray(a.T, dtype=dtype)
+
+
+def splat(
+    positions: np.ndarray,
+    normals: np.ndarray,
+    colors: np.ndarray,
+    radii: np.ndarray,
+    T_world_cam: np.ndarray,
+    intrinsics: Intrinsics,
+    *,
+    background: tuple[int, int, int] = (255, 255, 255),
+    shading: float = 0.35,
+    backface_cull: bool = True,
+    max_splat_px: int = 4,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Render surfels into a pinhole camera.
+
+    Args:
+        positions, normals: ``(N, 3)`` world frame.
+        colors: ``(N, 3)`` RGB (uint8 or float 0..255).
+        radii: ``(N,)`` metres.
+        T_world_cam: ``(4, 4)`` pose of the rendering camera.
+        intrinsics: its pinhole intrinsics (image size).
+        shading: 0 = flat colours; s darkens by ``1 - s (1 - |cos|)`` with the angle to the view ray.
+        max_splat_px: largest disk radius drawn, in pixels.
+
+    Returns ``(rgb (H, W, 3) uint8, depth (H, W) float32 metres, 0 where empty)``. Each surfel is a
+    disk of its radius (at least one pixel) at the depth of its centre; the nearest wins.
+    """
+    n = len(np.asarray(radii).reshape(-1))
+    P = _as_cf(positions, n, "positions")
+    N = _as_cf(normals, n, "normals")
+    C = np.asarray(colors)
+    if C.shape != (n, 3):
+        raise ValueError(f"colors: expected shape ({n}, 3), got {C.shape}")
+    r = np.asarray(radii, np.float32).reshape(n)
+    T = as_rigid(T_world_cam, "preview pose")
+    R = T[:3, :3].astype(np.float32)
+    t = T[:3, 3].astype(np.float32)
+    H, W = intrinsics.shape
+    q = P - t[:, None]
+    pc = [q[0] * R[0, k] + q[1] * R[1, k] + q[2] * R[2, k] for k in range(3)]
+    nc = [N[0] * R[0, k] + N[1] * R[1, k] + N[2] * R[2, k] for k in range(3)]
+    z = pc[2]
+    keep = z > 1e-3
+    dist = np.sqrt(pc[0] ** 2 + pc[1] ** 2 + z**2)
+    cos = -(nc[0] * pc[0] + nc[1] * pc[1] + nc[2] * z) / np.maximum(dist, 1e-9)
+    if backface_cull:
+        keep &= cos > 0
+    idx = np.flatnonzero(keep)
+    zk = z[idx]
+    u = pc[0][idx] / zk * np.float32(intrinsics.fx) + np.float32(intrinsics.cx)
+    v = pc[1][idx] / zk * np.float32(intrinsics.fy) + np.float32(intrinsics.cy)
+    f = 0.5 * (intrinsics.fx + intrinsics.fy)
+    rpx = np.clip(r[idx] * np.float32(f) / zk, 0.5, max_splat_px)
+    ui = np.rint(u).astype(np.int64)
+    vi = np.rint(v).astype(np.int64)
+    key = (zk.astype(np.float32).view(np.int32).astype(np.int64) << 32) | np.arange(len(idx), dtype=np.int64)
+    zbuf = np.full(H * W, np.iinfo(np.int64).max, np.int64)
+    R_max = int(math.ceil(max_splat_px))
+    for dy in range(-R_max, R_max + 1):
+        for dx in range(-R_max, R_max + 1):
+            uu, vv = ui + dx, vi + dy
+            cover = ((uu - u) ** 2 + (vv - v) ** 2 <= rpx**2) if (dx or dy) else np.ones(len(idx), bool)
+            cover &= (uu >= 0) & (uu < W) & (vv >= 0) & (vv < H)
+            s = np.flatnonzero(cover)
+            if len(s):
+                np.minimum.at(zbuf, vv[s] * W + uu[s], key[s])
+    hit = zbuf != np.iinfo(np.int64).max
+    win = (zbuf[hit] & 0xFFFFFFFF).astype(np.int64)
+    src = idx[win]
+    rgb = np.empty((H * W, 3), np.float32)
+    rgb[:] = np.asarray(background, np.float32)
+    col = C[src].astype(np.float32)
+    if shading > 0:
+        col *= (1.0 - shading * (1.0 - np.clip(np.abs(cos[src]), 0, 1)))[:, None]
+    rgb[hit] = col
+    depth = np.zeros(H * W, np.float32)
+    depth[hit] = z[src]
+    return np.clip(np.rint(rgb), 0, 255).astype(np.uint8).reshape(H, W, 3), depth.reshape(H, W)
+
+
+def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:
+    """``T_world_cam`` of a camera at ``eye`` looking at ``target`` with image-up along ``up``."""
+    eye, target, up = (np.asarray(a, np.float64) for a in (eye, target, up))
+    zc = target - eye
+    zc /= np.linalg.norm(zc)
+    yc = -up - np.dot(-up, zc) * zc
+    if np.linalg.norm(yc) < 1e-9:  # looking along up: any perpendicular
+        yc = np.cross(zc, [1.0, 0.0, 0.0] if abs(zc[0]) < 0.9 else [0.0, 1.0, 0.0])
+    yc /= np.linalg.norm(yc)
+    xc = np.cross(yc, zc)
+    return make_T(np.stack([xc, yc, zc], axis=1), eye)
+
+
+def preview_intrinsics(width: int = 640, height: int = 480, hfov_deg: float = 70.0) -> Intrinsics:
+    """A pinhole camera of the given size and horizontal field of view (for overview renders)."""
+    f = (width / 2) / math.tan(math.radians(hfov_deg) / 2)
+    return Intrinsics(width, height, f, f, (width - 1) / 2, (height - 1) / 2)
+
+
+def overview_pose(positions: np.ndarray, cam_poses: np.ndarray, intrinsics: Intrinsics,
+                  elevation_deg: float = 40.0, margin: float = 1.05) -> np.ndarray:
+    """A viewpoint above and behind the cameras, looking down at the map, framing it.
+
+    ``positions`` ``(N, 3)`` surfel centres; ``cam_poses`` ``(K, 4, 4)`` the trajectory (its image
+    up direction gives "up", its mean viewing direction the heading). The map's extent is the 90th
+    percentile of the distances from its median point.
+    """
+    P = np.asarray(positions, np.float64).reshape(-1, 3)
+    Ts = np.asarray(cam_poses, np.float64).reshape(-1, 4, 4)
+    if not len(P) or not len(Ts):
+        raise ValueError("overview_pose needs surfels and camera poses")
+    up = -Ts[:, :3, 1].mean(axis=0)
+    up /= max(np.linalg.norm(up), 1e-12)
+    centre = np.median(P, axis=0)
+    extent = float(np.percentile(np.linalg.norm(P - centre, axis=1), 90)) or 1.0
+    fwd = Ts[:, :3, 2].mean(axis=0)
+    fwd_h = fwd - np.dot(fwd, up) * up
+    if np.linalg.norm(fwd_h) < 0.2:  # cameras look all around (a loop in a room): use the first view
+        fwd = Ts[0, :3, 2]
+        fwd_h = fwd - np.dot(fwd, up) * up
+        if np.linalg.norm(fwd_h) < 1e-6:
+            fwd_h = np.cross(up, [1.0, 0.0, 0.0] if abs(up[0]) < 0.9 else [0.0, 1.0, 0.0])
+    fwd_h /= np.linalg.norm(fwd_h)
+    el = math.radians(elevation_deg)
+    d = fwd_h * math.cos(el) - up * math.sin(el)  # viewing direction
+    half_fov = math.atan(min(intrinsics.width / (2 * intrinsics.fx), intrinsics.height / (2 * intrinsics.fy)))
+    dist = margin * extent / math.sin(half_fov)
+    return look_at(centre - d * dist, centre, up)
+
+
+_NUM = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
+
+
+def parse_preview_pose(spec: str) -> tuple[str, object]:
+    """Read ``--preview-pose``: ``overview``, ``first``, ``last``, ``frame:N`` or a TUM pose
+    ``tx,ty,tz,qx,qy,qz,qw`` (commas or spaces). Returns ``(kind, value)``."""
+    s = spec.strip().lower()
+    if s in ("overview", "first", "last"):
+        return s, None
+    m = re.fullmatch(r"frame[:=](\d+)", s)
+    if m:
+        return "frame", int(m.group(1))
+    parts = [p for p in re.split(r"[,\s]+", s) if p]
+    if len(parts) == 7 and all(re.fullmatch(_NUM, p) for p in parts):
+        vals = np.array([float(p) for p in parts])
+        q = vals[3:]
+        nq = float(np.linalg.norm(q))
+        if not np.all(np.isfinite(vals)) or abs(nq - 1) > 1e-3:
+            raise PreviewPoseError(f"--preview-pose {spec!r}: quaternion norm {nq:.6g} is not 1")
+        return "pose", make_T(quat_to_R(q / nq), vals[:3])
+    raise PreviewPoseError(
+        f"--preview-pose {spec!r}: expected overview, first, last, frame:N or 'tx,ty,tz,qx,qy,qz,qw'"
+    )
+
+
+def preview_camera(result, spec: str = "overview") -> tuple[np.ndarray, Intrinsics, str]:
+    """The pose, camera and a description of the preview view ``spec`` for a fusion result.
+
+    ``result`` is a :class:`directfusion.surfel.FusionResult`. ``first``/``last``/``frame:N`` use a
+    fused frame's pose and the capture's camera; ``overview`` a wider camera above the trajectory.
+    """
+    kind, value = parse_preview_pose(spec)
+    intr = result.intrinsics
+    fused = sorted(result.poses)
+    if kind == "pose":
+        return value, intr, "given pose"
+    if kind in ("first", "last"):
+        i = fused[0] if kind == "first" else fused[-1]
+        return result.poses[i], intr, f"frame {i} ({kind})"
+    if kind == "frame":
+        if value not in result.poses:
+            near = min(fused, key=lambda i: abs(i - value))
+            raise PreviewPoseError(f"--preview-pose frame:{value}: that frame was not fused (nearest fused frame: {near})")
+        return result.poses[value], intr, f"frame {value}"
+    cam = preview_intrinsics(intr.width, intr.height)
+    if len(result.cloud) == 0:
+        return result.poses[fused[0]], intr, f"frame {fused[0]} (empty map)"
+    Ts = np.stack([result.poses[i] for i in fused])
+    return overview_pose(result.cloud.positions, Ts, cam), cam, "overview"
+
+
+def render_preview(result, spec: str = "overview", **kw) -> tuple[np.ndarray, np.ndarray, np.ndarray, str]:
+    """Splat ``result.cloud`` from the view ``spec``; returns ``(rgb, depth, T_world_cam, description)``."""
+    T, intr, what = preview_camera(result, spec)
+    c = result.cloud
+    rgb, depth = splat(c.positions, c.normals, c.colors, c.radii, T, intr, **kw)
+    return rgb, depth, T, what

@@ -1,0 +1,292 @@
+"""Capacity-managed struct of arrays of surfels, grouped into spatially coherent blocks.
+
+Rows of every field array are grouped into blocks of ``block_size`` consecutive rows. New surfels
+are sorted along a Morton (Z-order) curve of their positions and appended to the *open* block
+(then to fresh or recycled blocks), so each block holds surfels of a small region of space. Each
+block keeps the bounding box of its live surfels' centres; :meth:`SurfelStore.blocks_in_frustum`
+tests those boxes against a camera frustum, so finding the surfels that can be visible touches
+block boxes, never the surfels of the rest of the map.
+
+Removal only clears the ``alive`` flag. A full block whose live count falls below a threshold is
+*compacted*: its live surfels are re-appended to the open block and the block goes back on the
+free list. Capacity doubles when the free list is empty (amortised O(1) growth; no per-frame copy
+of the map).
+
+Row indices are only valid until the next :meth:`append` or :meth:`compact` call.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["SurfelStore", "FIELDS", "morton_keys"]
+
+#: field name -> (dtype, leading shape). Vectors are stored component first, ``(3, capacity)``:
+#: per-component arithmetic on contiguous rows is far faster than ``(N, 3)`` matrix products.
+FIELDS: dict[str, tuple[np.dtype, tuple[int, ...]]] = {
+    "position": (np.dtype(np.float32), (3,)),
+    "normal": (np.dtype(np.float32), (3,)),
+    "color": (np.dtype(np.float32), (3,)),
+    "radius": (np.dtype(np.float32), ()),
+    "confidence": (np.dtype(np.float32), ()),
+    "init_tick": (np.dtype(np.int32), ()),
+    "last_tick": (np.dtype(np.int32), ()),
+    "last_time": (np.dtype(np.float64), ()),
+    "anchor": (np.dtype(np.int32), ()),
+    "alive": (np.dtype(bool), ()),
+}
+
+
+def _spread_bits(x: np.ndarray) -> np.ndarray:
+    """Spread the low 21 bits of ``x`` (uint64) so that there are two zero bits between each."""
+    x = x & np.uint64(0x1FFFFF)
+    x = (x | (x << np.uint64(32))) & np.uint64(0x1F00000000FFFF)
+    x = (x | (x << np.uint64(16))) & np.uint64(0x1F0000FF0000FF)
+    x = (x | (x << np.uint64(8))) & np.uint64(0x100F00F00F00F00F)
+    x = (x | (x << np.uint64(4))) & np.uint64(0x10C30C30C30C30C3)
+    x = (x | (x << np.uint64(2))) & np.uint64(0x1249249249249249)
+    return x
+
+
+def morton_keys(points: np.ndarray, cell: float) -> np.ndarray:
+    """Z-order keys ``(N,)`` uint64 of points ``(3, N)`` (component first) in cubes of side ``cell``."""
+    q = np.floor(np.asarray(points, dtype=np.float64) / cell).astype(np.int64) + (1 << 20)
+    q = np.clip(q, 0, (1 << 21) - 1).astype(np.uint64)
+    return _spread_bits(q[0]) | (_spread_bits(q[1]) << np.uint64(1)) | (_spread_bits(q[2]) << np.uint64(2))
+
+
+class SurfelStore:
+    """Struct of arrays (``FIELDS``) in blocks of ``block_size`` rows, with per-block bounds."""
+
+    def __init__(self, block_size: int = 512, initial_blocks: int = 256, morton_cell: float = 0.05):
+        self.B = int(block_size)
+        self.morton_cell = float(morton_cell)
+        self.n_blocks_cap = 0
+        self.n_blocks_used = 0  # blocks ever handed out (ids < this)
+        self.fields: dict[str, np.ndarray] = {}
+        self.fill = np.zeros(0, np.int32)  # rows written in each block
+        self.alive_count = np.zeros(0, np.int32)
+        self.bmin = np.zeros((0, 3), np.float32)
+        self.bmax = np.zeros((0, 3), np.float32)
+        self.free_blocks: list[int] = []
+        self.open_block = -1
+        self.n_alive = 0
+        self._sweep_next = 0
+        self._grow(max(1, int(initial_blocks)))
+
+    # -- capacity ---------------------------------------------------------------------------
+    @property
+    def capacity(self) -> int:
+        return self.n_blocks_cap * self.B
+
+    @property
+    def nbytes(self) -> int:
+        blocks = self.fill.nbytes + self.alive_count.nbytes + self.bmin.nbytes + self.bmax.nbytes
+        return int(sum(a.nbytes for a in self.fields.values()) + blocks)
+
+    def _grow(self, n_blocks: int) -> None:
+        old = self.n_blocks_cap
+        new = max(n_blocks, 2 * old)
+        rows = new * self.B
+        for name, (dt, shape) in FIELDS.items():
+            arr = np.zeros(shape + (rows,), dt)
+            if old:
+                arr[..., : old * self.B] = self.fields[name]
+            self.fields[name] = arr
+        self.fill = np.concatenate([self.fill, np.zeros(new - old, np.int32)])
+        self.alive_count = np.concatenate([self.alive_count, np.zeros(new - old, np.int32)])
+        self.bmin = np.concatenate([self.bmin, np.full((new - old, 3), np.inf, np.float32)])
+        self.bmax = np.concatenate([self.bmax, np.full((new - old, 3), -np.inf, np.float32)])
+        self.n_blocks_cap = new
+
+    def _take_block(self) -> int:
+        if self.free_blocks:
+            b = self.free_blocks.pop()
+        else:
+            if self.n_blocks_used == self.n_blocks_cap:
+                self._grow(self.n_blocks_cap + 1)
+            b = self.n_blocks_used
+            self.n_blocks_used += 1
+        self.fill[b] = 0
+        self.alive_count[b] = 0
+        self.bmin[b] = np.inf
+        self.bmax[b] = -np.inf
+        return b
+
+    def _allocate(self, n: int) -> np.ndarray:
+        """``n`` fresh rows: the rest of the open block, then new blocks (a loop over blocks)."""
+        parts = []
+        while n > 0:
+            if self.open_block < 0 or self.fill[self.open_block] >= self.B:
+                self.open_block = self._take_block()
+            b = self.open_block
+            k = min(n, self.B - int(self.fill[b]))
+            start = b * self.B + int(self.fill[b])
+            parts.append(np.arange(start, start + k, dtype=np.int64))
+            self.fill[b] += k
+            n -= k
+        return np.concatenate(parts) if parts else np.zeros(0, np.int64)
+
+    # -- field access -----------------------------------------------------------------------
+    def take(self, name: str, rows: np.ndarray) -> np.ndarray:
+        """Field values of ``rows``: ``(3, M)`` for vectors, ``(M,)`` for scalars (a copy)."""
+        return np.take(self.fields[name], rows, axis=-1)
+
+    def put(self, name: str, rows: np.ndarray, values: np.ndarray) -> None:
+        """Write field values ``(3, M)`` / ``(M,)`` into ``rows`` (unique)."""
+        a = self.fields[name]
+        if a.ndim == 2:
+            for k in range(a.shape[0]):
+                a[k][rows] = values[k]
+        else:
+            a[rows] = values
+
+    # -- writing ----------------------------------------------------------------------------
+    def append(self, values: dict[str, np.ndarray]) -> np.ndarray:
+        """Append surfels given as field arrays (``(3, n)`` / ``(n,)``; ``alive`` is set); returns rows.
+
+        The new surfels are written in Morton order of their positions.
+        """
+        pos = values["position"]
+        n = pos.shape[1]
+        if n == 0:
+            return np.zeros(0, np.int64)
+        order = np.argsort(morton_keys(pos, self.morton_cell), kind="stable")
+        rows = self._allocate(n)
+        for name in FIELDS:
+            if name != "alive":
+                self.put(name, rows, np.take(values[name], order, axis=-1))
+        self.fields["alive"][rows] = True
+        self.n_alive += n
+        blocks = rows // self.B
+        starts = np.flatnonzero(np.r_[True, blocks[1:] != blocks[:-1]])
+        ub = blocks[starts]
+        counts = np.diff(np.r_[starts, n])
+        self.alive_count[ub] += counts.astype(np.int32)
+        p = self.take("position", rows)
+        self.bmin[ub] = np.minimum(self.bmin[ub], np.minimum.reduceat(p, starts, axis=1).T)
+        self.bmax[ub] = np.maximum(self.bmax[ub], np.maximum.reduceat(p, starts, axis=1).T)
+        return rows
+
+    def remove(self, rows: np.ndarray) -> int:
+        """Mark live ``rows`` dead (rows given twice count once); returns how many died."""
+        rows = np.asarray(rows, np.int64)
+        if not len(rows):
+            return 0
+        rows = np.unique(rows)
+        rows = rows[self.fields["alive"][rows]]
+        self.fields["alive"][rows] = False
+        np.subtract.at(self.alive_count, rows // self.B, 1)
+        self.n_alive -= len(rows)
+        return int(len(rows))
+
+    # -- queries ----------------------------------------------------------------------------
+    def used_blocks(self) -> np.ndarray:
+        """Ids of blocks holding at least one live surfel."""
+        return np.flatnonzero(self.alive_count[: self.n_blocks_used] > 0)
+
+    def blocks_in_frustum(self, planes: np.ndarray, margin: float = 0.0) -> np.ndarray:
+        """Ids of live blocks whose bounds (grown by ``margin``) are not outside any plane.
+
+        ``planes`` ``(P, 4)``: ``(n, d)`` with inside ``n . x + d >= 0`` (world frame).
+        """
+        ids = self.used_blocks()
+        if not len(ids):
+            return ids
+        lo = self.bmin[ids].astype(np.float64) - margin
+        hi = self.bmax[ids].astype(np.float64) + margin
+        n = planes[:, :3]
+        pv = np.where(n[None, :, :] >= 0, hi[:, None, :], lo[:, None, :])  # (k, P, 3) most-inside corner
+        inside = (np.einsum("kpi,pi->kp", pv, n) + planes[None, :, 3] >= 0).all(axis=1)
+        return ids[inside]
+
+    def rows_of(self, blocks: np.ndarray, alive_only: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """Rows of ``blocks`` in block order, and the start of each block's segment in them.
+
+        Returns ``(rows (M,), seg_start (len(blocks),))``; with ``alive_only`` dead rows are dropped
+        (a block without live rows then has an empty segment).
+        """
+        blocks = np.asarray(blocks, np.int64)
+        f = self.fill[blocks].astype(np.int64)
+        total = int(f.sum())
+        if total == 0:
+            return np.zeros(0, np.int64), np.zeros(len(blocks), np.int64)
+        ends = np.cumsum(f)
+        rows = np.arange(total, dtype=np.int64) + np.repeat(blocks * self.B - (ends - f), f)
+        if not alive_only:
+            return rows, ends - f
+        keep = self.fields["alive"][rows]
+        rows = rows[keep]
+        ck = np.concatenate([[0], np.cumsum(keep)])
+        return rows, ck[ends - f]
+
+    def all_rows(self) -> np.ndarray:
+        """Every live row (touches the whole map: for export and corrections, not per frame)."""
+        n = self.n_blocks_used * self.B
+        return np.flatnonzero(self.fields["alive"][:n])
+
+    def sweep(self, k: int) -> np.ndarray:
+        """The next ``k`` block ids in round-robin order (maintenance outside the view)."""
+        if self.n_blocks_used == 0 or k <= 0:
+            return np.zeros(0, np.int64)
+        k = min(k, self.n_blocks_used)
+        ids = (self._sweep_next + np.arange(k)) % self.n_blocks_used
+        self._sweep_next = int((self._sweep_next + k) % self.n_blocks_used)
+        return ids.astype(np.int64)
+
+    # -- bounds and compaction --------------------------------------------------------------
+    def refresh_bounds(self, blocks: np.ndarray, rows: np.ndarray | None = None, seg: np.ndarray | None = None) -> None:
+        """Recompute the bounds of ``blocks`` from their live rows (as :meth:`rows_of` gives them)."""
+        blocks = np.asarray(blocks, np.int64)
+        if not len(blocks):
+            return
+        if rows is None or seg is None:
+            rows, seg = self.rows_of(blocks)
+        counts = np.diff(np.r_[seg, len(rows)])
+        has = counts > 0
+        self.bmin[blocks[~has]] = np.inf
+        self.bmax[blocks[~has]] = -np.inf
+        if has.any():
+            p = self.take("position", rows)
+            st = seg[has]
+            self.bmin[blocks[has]] = np.minimum.reduceat(p, st, axis=1).T
+            self.bmax[blocks[has]] = np.maximum.reduceat(p, st, axis=1).T
+
+    def grow_bounds(self, rows: np.ndarray, positions) -> None:
+        """Extend block bounds to new ``positions`` ``(3, M)`` of increasing ``rows`` (after updates)."""
+        if not len(rows):
+            return
+        blocks = rows // self.B
+        starts = np.flatnonzero(np.r_[True, blocks[1:] != blocks[:-1]])
+        ub = blocks[starts]
+        p = np.stack(positions) if not isinstance(positions, np.ndarray) else positions
+        self.bmin[ub] = np.minimum(self.bmin[ub], np.minimum.reduceat(p, starts, axis=1).T)
+        self.bmax[ub] = np.maximum(self.bmax[ub], np.maximum.reduceat(p, starts, axis=1).T)
+
+    def refresh_all_bounds(self) -> None:
+        self.refresh_bounds(np.arange(self.n_blocks_used))
+
+    def compact(self, blocks: np.ndarray, below: float) -> int:
+        """Empty the full, non-open ``blocks`` with fewer than ``below * block_size`` live surfels.
+
+        Their live surfels move to the open block; the blocks are recycled. Returns surfels moved.
+        """
+        blocks = np.unique(np.asarray(blocks, np.int64))
+        if not len(blocks):
+            return 0
+        sel = blocks[(self.fill[blocks] == self.B) & (self.alive_count[blocks] < below * self.B) & (blocks != self.open_block)]
+        if not len(sel):
+            return 0
+        rows, _ = self.rows_of(sel)
+        values = {name: self.take(name, rows) for name in FIELDS}
+        self.fields["alive"][rows] = False
+        self.n_alive -= len(rows)
+        for b in sel.tolist():
+            self.fill[b] = 0
+            self.alive_count[b] = 0
+            self.bmin[b] = np.inf
+            self.bmax[b] = -np.inf
+            self.free_blocks.append(b)
+        if len(rows):
+            self.append(values)
+        return int(len(rows))

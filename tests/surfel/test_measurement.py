@@ -1,0 +1,137 @@
+"""Per-frame measurements: vertex/normal maps, eq. 18 radii, Keller confidences, the stride grid."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from directfusion.camera import Intrinsics
+from directfusion.errors import ImageError
+from directfusion.surfel import FusionConfig
+from directfusion.surfel.measurement import (
+    check_frame,
+    keller_confidence,
+    measure,
+    normal_map,
+    surfel_radius,
+    vertex_map,
+)
+
+
+def plane_depth(intr: Intrinsics, n: np.ndarray, d: float) -> np.ndarray:
+    """Exact depth of the plane ``n . p = d`` (camera frame) at every pixel centre."""
+    v, u = np.mgrid[0 : intr.height, 0 : intr.width].astype(np.float64)
+    rays = np.stack([(u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy, np.ones_like(u)], -1)
+    return (d / (rays @ n)).astype(np.float32)
+
+
+def test_vertex_map_reprojects_to_pixel_centres(intr):
+    depth = np.full(intr.shape, 2.5, np.float32)
+    V = vertex_map(depth, intr)
+    assert V.shape == intr.shape + (3,)
+    uv = intr.project(V.reshape(-1, 3).astype(np.float64)).reshape(intr.shape + (2,))
+    v, u = np.mgrid[0 : intr.height, 0 : intr.width]
+    assert np.abs(uv[..., 0] - u).max() < 1e-4 and np.abs(uv[..., 1] - v).max() < 1e-4
+    assert V[7, 11, 0] == pytest.approx((11 - intr.cx) / intr.fx * 2.5, rel=1e-6)
+    with pytest.raises(ImageError, match="camera is 160x120"):
+        vertex_map(np.zeros((10, 10), np.float32), intr)
+
+
+def test_normal_map_of_a_tilted_plane_is_exact_and_faces_the_camera(intr):
+    n_true = np.array([0.3, -0.2, -1.0])
+    n_true /= np.linalg.norm(n_true)
+    depth = plane_depth(intr, n_true, -2.0)  # n . p = -2: the plane is in front, normal towards us
+    assert (depth > 0).all()
+    n, ok = normal_map(depth, intr)
+    assert not ok[0].any() and not ok[:, -1].any()  # borders have no central difference
+    assert ok[1:-1, 1:-1].all()
+    err = np.abs(n[ok] - n_true).max()
+    assert err < 2e-3
+    V = vertex_map(depth, intr)
+    assert (np.einsum("...i,...i", n[ok], V[ok]) < 0).all()  # n . p < 0: facing the camera
+    depth[50, 60] = 0  # a hole invalidates its neighbours' normals
+    _, ok2 = normal_map(depth, intr)
+    assert not ok2[50, 60] and not ok2[50, 61] and not ok2[49, 60] and ok2[48, 60]
+
+
+def test_surfel_radius_is_eq18_clamped():
+    f = 500.0
+    assert surfel_radius(2.0, -1.0, f) == pytest.approx(2.0 * math.sqrt(2) / f)
+    assert surfel_radius(2.0, 0.8, f) == pytest.approx(2.0 * math.sqrt(2) / (f * 0.8))
+    # |n_z| = 0.2 would give 5x; clamped to max_factor = 2 (ElasticFusion)
+    assert surfel_radius(2.0, 0.2, f, max_factor=2.0) == pytest.approx(2 * 2.0 * math.sqrt(2) / f)
+    r = surfel_radius(np.array([1.0, 3.0]), np.array([-1.0, -1.0]), f)
+    assert r.dtype == np.float32 and r[1] == pytest.approx(3 * r[0])
+
+
+def test_keller_confidence():
+    c = keller_confidence(np.array([100.0, 100.0 + 300.0]), np.array([50.0, 50.0 + 400.0]), 100.0, 50.0, 500.0, 0.6)
+    assert c[0] == pytest.approx(1.0)
+    assert c[1] == pytest.approx(math.exp(-1.0 / (2 * 0.36)), rel=1e-6)  # gamma = 500 / 500 = 1
+
+
+def test_check_frame_validates_and_cleans(intr):
+    H, W = intr.shape
+    color = np.zeros((H, W, 3), np.uint8)
+    d = np.full((H, W), 2.0, np.float32)
+    d[0, 0] = np.nan
+    d[0, 1] = np.inf
+    out, _ = check_frame(d, color, intr)
+    assert out[0, 0] == 0 and out[0, 1] == 0 and out[1, 1] == 2.0
+    with pytest.raises(ImageError, match="float metres"):
+        check_frame(np.zeros((H, W), np.uint16), color, intr)
+    with pytest.raises(ImageError, match="depth is 10x12"):
+        check_frame(np.zeros((12, 10), np.float32), color, intr)
+    with pytest.raises(ImageError, match="colour must be"):
+        check_frame(d, np.zeros((H, W), np.uint8), intr)
+
+
+@pytest.mark.parametrize("phase", [0, 1])
+def test_measure_on_a_frontal_plane(intr, phase):
+    cfg = FusionConfig(stride=2)
+    depth = np.full(intr.shape, 2.0, np.float32)
+    color = np.zeros(intr.shape + (3,), np.uint8)
+    color[..., 0] = np.arange(intr.width, dtype=np.uint8)[None, :]
+    m = measure(depth, color, intr, cfg, phase)
+    Hs, Ws = m.grid_shape
+    assert (Hs, Ws) == (60, 80)
+    cells = np.flatnonzero(m.valid)
+    u, v = m.cell_pixels(cells)
+    assert ((u - phase) % 2 == 0).all() and ((v - phase) % 2 == 0).all()
+    # every cell whose pixel has four neighbours inside the image is fused
+    inner = (u >= 1) & (u <= intr.width - 2) & (v >= 1) & (v <= intr.height - 2)
+    assert inner.all()
+    assert len(cells) == len(range(max(phase, 1), intr.width - 1, 2)) * len(range(max(phase, 1), intr.height - 1, 2))
+    P = m.points[:, cells]
+    assert np.allclose(P[2], 2.0)
+    assert np.allclose(P[0], (u - intr.cx) / intr.fx * 2.0, atol=1e-6)
+    assert np.allclose(m.normals[:, cells].T, [0, 0, -1], atol=1e-5)
+    f = 0.5 * (intr.fx + intr.fy)
+    assert np.allclose(m.radius[cells], 2.0 * math.sqrt(2) / f, rtol=1e-5)
+    assert np.allclose(m.color[0, cells], u)  # colour sampled at the cell's own pixel
+    w = keller_confidence(u, v, intr.cx, intr.cy, math.hypot(intr.width / 2, intr.height / 2), cfg.confidence_sigma)
+    assert np.allclose(m.weight[cells], w)
+
+
+def test_measure_excludes_out_of_range_edges_and_grazing(intr):
+    cfg = FusionConfig(stride=1, min_depth=0.5, max_depth=3.0)
+    depth = np.full(intr.shape, 2.0, np.float32)
+    depth[:, 100:] = 2.6  # a depth step: pixels within the filter window of it are edges
+    depth[:10] = 3.5  # beyond max_depth
+    color = np.zeros(intr.shape + (3,), np.uint8)
+    m = measure(depth, color, intr, cfg, 0)
+    valid = m.valid.reshape(intr.shape)
+    assert not valid[:10].any()
+    assert m.depth.reshape(intr.shape)[:10].max() == 0  # out of range reads as no depth
+    half = cfg.normal_window // 2
+    assert not valid[20:100, 100 - half : 100 + half].any()  # windows that hold both sides
+    assert valid[20:100, 100 - half - 1].all() and valid[20:100, 100 + half].all()
+    assert valid[20:100, 50].all() and valid[20:100, 130].all()
+    # depth_min sees the nearer side of the step
+    assert m.depth_min.reshape(intr.shape)[50, 101] == pytest.approx(2.0)
+    # a plane seen at 80 degrees is grazing (|n . ray| < min_normal_z = 0.2)
+    n = np.array([math.sin(math.radians(80)), 0.0, -math.cos(math.radians(80))])
+    g = measure(plane_depth(intr, n, -0.3).clip(0, 10), color, intr, FusionConfig(stride=1, max_depth=10.0), 0)
+    assert g.n_valid < 0.2 * intr.width * intr.height

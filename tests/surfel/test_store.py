@@ -1,0 +1,137 @@
+"""The block-structured surfel store: Morton order, growth, removal, frustum culling, compaction."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from directfusion.surfel.map import frustum_planes
+from directfusion.surfel.store import FIELDS, SurfelStore, morton_keys
+
+
+def _values(pos: np.ndarray, tag: int = 0) -> dict[str, np.ndarray]:
+    n = pos.shape[1]
+    return {
+        "position": pos.astype(np.float32),
+        "normal": np.tile(np.float32([[0], [0], [-1]]), (1, n)),
+        "color": np.full((3, n), 7, np.float32),
+        "radius": np.full(n, 0.01, np.float32),
+        "confidence": np.arange(n, dtype=np.float32),
+        "init_tick": np.full(n, tag, np.int32),
+        "last_tick": np.full(n, tag, np.int32),
+        "last_time": np.full(n, 0.5 * tag),
+        "anchor": np.full(n, tag, np.int32),
+    }
+
+
+def _naive_morton(q: np.ndarray) -> np.ndarray:
+    out = np.zeros(len(q), np.uint64)
+    for bit in range(21):
+        for axis in range(3):
+            out |= ((q[:, axis].astype(np.uint64) >> np.uint64(bit)) & np.uint64(1)) << np.uint64(3 * bit + axis)
+    return out
+
+
+def test_morton_keys_interleave_bits():
+    rng = np.random.default_rng(1)
+    pts = rng.uniform(-5, 5, (3, 500))
+    cell = 0.05
+    q = (np.floor(pts / cell).astype(np.int64) + (1 << 20)).T
+    assert np.array_equal(morton_keys(pts, cell), _naive_morton(q))
+    # points in one cell share a key; the order is a Z-curve (x bit lowest)
+    k = morton_keys(np.array([[0.01, 0.02, 0.06, 0.0], [0.0, 0.01, 0.0, 0.06], [0.0, 0.0, 0.0, 0.0]]), cell)
+    assert k[0] == k[1] and k[2] == k[0] + 1 and k[3] == k[0] + 2
+
+
+def test_append_grow_remove_round_trip():
+    rng = np.random.default_rng(2)
+    st = SurfelStore(block_size=64, initial_blocks=2)
+    pos = rng.uniform(-1, 1, (3, 1000))
+    rows = st.append(_values(pos, 3))
+    assert st.n_alive == 1000 and st.capacity >= 1000 and st.n_blocks_cap >= 16  # grew geometrically
+    assert len(np.unique(rows)) == 1000
+    # what went in comes out (in Morton order): compare as sets of rows
+    got = st.take("position", st.all_rows()).T
+    assert np.allclose(np.sort(got, axis=0), np.sort(pos.T.astype(np.float32), axis=0))
+    assert (st.fields["anchor"][st.all_rows()] == 3).all()
+    assert st.alive_count.sum() == 1000
+    # consecutive rows are spatially coherent: blocks are much smaller than the cloud
+    ext = (st.bmax[: st.n_blocks_used] - st.bmin[: st.n_blocks_used]).max(axis=1)
+    assert np.median(ext) < 1.0
+    dead = st.all_rows()[::3]
+    assert st.remove(np.concatenate([dead, dead[:5]])) == len(dead)  # duplicates count once
+    assert st.remove(dead) == 0
+    assert st.n_alive == 1000 - len(dead) and st.alive_count.sum() == st.n_alive
+    blocks = st.used_blocks()
+    r, seg = st.rows_of(blocks)
+    assert len(r) == st.n_alive and st.fields["alive"][r].all()
+    assert np.array_equal(seg, np.r_[0, np.cumsum(st.alive_count[blocks])[:-1]])
+
+
+def test_blocks_in_frustum_never_misses_a_visible_surfel(intr):
+    rng = np.random.default_rng(3)
+    st = SurfelStore(block_size=32, initial_blocks=4)
+    pos = rng.uniform(-6, 6, (3, 20000))
+    st.append(_values(pos))
+    T = np.eye(4)
+    T[:3, 3] = [0.5, -0.2, 0.1]
+    planes = frustum_planes(T, intr, 0.1, 4.0)
+    blocks = st.blocks_in_frustum(planes)
+    rows, _ = st.rows_of(blocks)
+    # brute force: every surfel inside the frustum lies in a returned block
+    P = st.take("position", st.all_rows()).astype(np.float64)
+    inside = (planes[:, :3] @ P + planes[:, 3:4] >= 0).all(axis=0)
+    assert inside.sum() > 100
+    assert set(st.all_rows()[inside].tolist()) <= set(rows.tolist())
+    # and the culling is effective: far fewer candidates than surfels
+    assert len(rows) < 0.5 * st.n_alive
+    # projected pixels of the inside points are in the image (the planes are the image borders)
+    pc = P[:, inside] - T[:3, 3:4]
+    uv = intr.project(pc.T)
+    assert (uv[:, 0] >= -0.5).all() and (uv[:, 0] <= intr.width - 0.5).all()
+
+
+def test_compaction_recycles_sparse_blocks_and_keeps_every_live_surfel():
+    rng = np.random.default_rng(4)
+    st = SurfelStore(block_size=64, initial_blocks=4)
+    st.append(_values(rng.uniform(-1, 1, (3, 640)), 1))
+    used0 = st.n_blocks_used
+    rows = st.all_rows()
+    keep = rng.random(len(rows)) < 0.15
+    st.remove(rows[~keep])
+    before = {tuple(p) for p in st.take("position", st.all_rows()).T.tolist()}
+    moved = st.compact(st.used_blocks(), below=0.25)
+    assert moved > 0
+    after = {tuple(p) for p in st.take("position", st.all_rows()).T.tolist()}
+    assert after == before and st.n_alive == len(before)
+    assert len(st.free_blocks) > 0
+    # new surfels reuse the recycled blocks instead of growing
+    st.append(_values(rng.uniform(-1, 1, (3, 64 * len(st.free_blocks) // 2))))
+    assert st.n_blocks_used == used0
+    for name, (dt, shape) in FIELDS.items():
+        assert st.fields[name].dtype == dt and st.fields[name].shape[:-1] == shape
+
+
+def test_bounds_follow_updates():
+    st = SurfelStore(block_size=16, initial_blocks=2)
+    st.append(_values(np.zeros((3, 16))))
+    rows = st.all_rows()
+    assert np.allclose(st.bmin[0], 0) and np.allclose(st.bmax[0], 0)
+    newp = np.zeros((3, 16), np.float32)
+    newp[0, 3] = 2.0
+    st.put("position", rows, newp)
+    st.grow_bounds(rows, newp)
+    assert st.bmax[0, 0] == pytest.approx(2.0)
+    st.remove(rows[3:4])
+    st.refresh_bounds(np.array([0]))
+    assert st.bmax[0, 0] == pytest.approx(0.0)
+    st.remove(rows)
+    st.refresh_bounds(np.array([0]))
+    assert np.isinf(st.bmin[0]).all() and len(st.used_blocks()) == 0
+
+
+def test_sweep_cycles_through_blocks():
+    st = SurfelStore(block_size=8, initial_blocks=1)
+    st.append(_values(np.random.default_rng(0).uniform(-1, 1, (3, 40))))
+    seen = np.concatenate([st.sweep(2) for _ in range(st.n_blocks_used)])
+    assert set(seen.tolist()) == set(range(st.n_blocks_used))
