@@ -27,7 +27,12 @@ __all__ = [
     "preview_camera",
     "render_preview",
     "PreviewPoseError",
+    "BACKGROUND",
 ]
+
+
+#: preview background (dark grey, as 3-D viewers use)
+BACKGROUND = (40, 40, 40)
 
 
 class PreviewPoseError(DirectFusionError):
@@ -50,7 +55,7 @@ def splat(
     T_world_cam: np.ndarray,
     intrinsics: Intrinsics,
     *,
-    background: tuple[int, int, int] = (255, 255, 255),
+    background: tuple[int, int, int] = BACKGROUND,
     shading: float = 0.35,
     backface_cull: bool = True,
     max_splat_px: int = 4,
@@ -67,7 +72,7 @@ def splat(
         max_splat_px: largest disk radius drawn, in pixels.
 
     Returns ``(rgb (H, W, 3) uint8, depth (H, W) float32 metres, 0 where empty)``. Each surfel is a
-    disk of its radius (at least one pixel) at the depth of its centre; the nearest wins.
+    disk of its radius (at least half a pixel) in its own plane; the nearest disk wins each pixel.
     """
     n = len(np.asarray(radii).reshape(-1))
     P = _as_cf(positions, n, "positions")
@@ -97,8 +102,14 @@ def splat(
     rpx = np.clip(r[idx] * np.float32(f) / zk, 0.5, max_splat_px)
     ui = np.rint(u).astype(np.int64)
     vi = np.rint(v).astype(np.int64)
-    key = (zk.astype(np.float32).view(np.int32).astype(np.int64) << 32) | np.arange(len(idx), dtype=np.int64)
+    # each disk lies in its surfel's plane: depth at a covered pixel is where that pixel's ray meets
+    # the plane (clamped to the disk's extent), so oblique surfaces z-test correctly
+    nck = [nc[k][idx] for k in range(3)]
+    ndotc = nck[0] * pc[0][idx] + nck[1] * pc[1][idx] + nck[2] * zk
+    zspan = r[idx] * np.float32(2.0)
+    ar = np.arange(len(idx), dtype=np.int64)
     zbuf = np.full(H * W, np.iinfo(np.int64).max, np.int64)
+    zval = np.zeros(H * W, np.float32)
     R_max = int(math.ceil(max_splat_px))
     for dy in range(-R_max, R_max + 1):
         for dx in range(-R_max, R_max + 1):
@@ -106,8 +117,22 @@ def splat(
             cover = ((uu - u) ** 2 + (vv - v) ** 2 <= rpx**2) if (dx or dy) else np.ones(len(idx), bool)
             cover &= (uu >= 0) & (uu < W) & (vv >= 0) & (vv < H)
             s = np.flatnonzero(cover)
-            if len(s):
-                np.minimum.at(zbuf, vv[s] * W + uu[s], key[s])
+            if not len(s):
+                continue
+            rx = (uu[s] - np.float32(intrinsics.cx)) / np.float32(intrinsics.fx)
+            ry = (vv[s] - np.float32(intrinsics.cy)) / np.float32(intrinsics.fy)
+            den = nck[0][s] * rx + nck[1][s] * ry + nck[2][s]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                zp = np.where(np.abs(den) > 1e-6, ndotc[s] / den, zk[s])
+            zp = np.clip(zp, zk[s] - zspan[s], zk[s] + zspan[s]).astype(np.float32)
+            ok = zp > 1e-3
+            s, zp = s[ok], zp[ok]
+            pix = vv[s] * W + uu[s]
+            key = (zp.view(np.int32).astype(np.int64) << 32) | ar[s]
+            np.minimum.at(zbuf, pix, key)
+            # remember the depth of the winning disk at this pixel
+            won = zbuf[pix] == key
+            zval[pix[won]] = zp[won]
     hit = zbuf != np.iinfo(np.int64).max
     win = (zbuf[hit] & 0xFFFFFFFF).astype(np.int64)
     src = idx[win]
@@ -117,8 +142,7 @@ def splat(
     if shading > 0:
         col *= (1.0 - shading * (1.0 - np.clip(np.abs(cos[src]), 0, 1)))[:, None]
     rgb[hit] = col
-    depth = np.zeros(H * W, np.float32)
-    depth[hit] = z[src]
+    depth = np.where(hit, zval, np.float32(0))
     return np.clip(np.rint(rgb), 0, 255).astype(np.uint8).reshape(H, W, 3), depth.reshape(H, W)
 
 
@@ -142,21 +166,22 @@ def preview_intrinsics(width: int = 640, height: int = 480, hfov_deg: float = 70
 
 
 def overview_pose(positions: np.ndarray, cam_poses: np.ndarray, intrinsics: Intrinsics,
-                  elevation_deg: float = 40.0, margin: float = 1.05) -> np.ndarray:
+                  elevation_deg: float = 40.0, keep: float = 97.0) -> np.ndarray:
     """A viewpoint above and behind the cameras, looking down at the map, framing it.
 
     ``positions`` ``(N, 3)`` surfel centres; ``cam_poses`` ``(K, 4, 4)`` the trajectory (its image
-    up direction gives "up", its mean viewing direction the heading). The map's extent is the 90th
-    percentile of the distances from its median point.
+    up direction gives "up", its mean viewing direction the heading). The camera looks down by
+    ``elevation_deg`` and backs off until ``keep`` percent of the surfels are inside the image,
+    re-centred on them.
     """
     P = np.asarray(positions, np.float64).reshape(-1, 3)
     Ts = np.asarray(cam_poses, np.float64).reshape(-1, 4, 4)
     if not len(P) or not len(Ts):
         raise ValueError("overview_pose needs surfels and camera poses")
+    if len(P) > 50000:
+        P = P[np.random.default_rng(0).choice(len(P), 50000, replace=False)]
     up = -Ts[:, :3, 1].mean(axis=0)
     up /= max(np.linalg.norm(up), 1e-12)
-    centre = np.median(P, axis=0)
-    extent = float(np.percentile(np.linalg.norm(P - centre, axis=1), 90)) or 1.0
     fwd = Ts[:, :3, 2].mean(axis=0)
     fwd_h = fwd - np.dot(fwd, up) * up
     if np.linalg.norm(fwd_h) < 0.2:  # cameras look all around (a loop in a room): use the first view
@@ -167,9 +192,29 @@ def overview_pose(positions: np.ndarray, cam_poses: np.ndarray, intrinsics: Intr
     fwd_h /= np.linalg.norm(fwd_h)
     el = math.radians(elevation_deg)
     d = fwd_h * math.cos(el) - up * math.sin(el)  # viewing direction
-    half_fov = math.atan(min(intrinsics.width / (2 * intrinsics.fx), intrinsics.height / (2 * intrinsics.fy)))
-    dist = margin * extent / math.sin(half_fov)
-    return look_at(centre - d * dist, centre, up)
+    tx = intrinsics.width / (2 * intrinsics.fx)
+    ty = intrinsics.height / (2 * intrinsics.fy)
+    centre = np.median(P, axis=0)
+    T = look_at(centre - d, centre, up)
+    for _ in range(3):
+        x_ax, y_ax = T[:3, 0], T[:3, 1]
+        q = P - centre
+        a = q @ d
+        # distance behind the centre at which a point's offsets fit the half fields of view
+        need = np.maximum(np.abs(q @ x_ax) / tx, np.abs(q @ y_ax) / ty) - a
+        dist = max(float(np.percentile(need, keep)), 1e-3)
+        T = look_at(centre - d * dist, centre, up)
+        # re-centre on the surfels' image bounding box
+        pc = (P - T[:3, 3]) @ T[:3, :3]
+        front = pc[:, 2] > 1e-3
+        if front.sum() < 10:
+            break
+        xs, ys = pc[front, 0] / pc[front, 2], pc[front, 1] / pc[front, 2]
+        lo, hi = (100 - keep) / 2, 100 - (100 - keep) / 2
+        cx = 0.5 * (np.percentile(xs, lo) + np.percentile(xs, hi))
+        cy = 0.5 * (np.percentile(ys, lo) + np.percentile(ys, hi))
+        centre = centre + dist * (cx * x_ax + cy * y_ax)
+    return T
 
 
 _NUM = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"

@@ -1,0 +1,88 @@
+"""Preview rendering: z-buffered disk splats, back-face culling, viewpoints, --preview-pose parsing."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from directfusion.surfel import FusionConfig, SurfelMap
+from directfusion.surfel.preview import (
+    BACKGROUND,
+    PreviewPoseError,
+    look_at,
+    overview_pose,
+    parse_preview_pose,
+    preview_intrinsics,
+    splat,
+)
+
+
+def _grid(z: float, colour, n=40, spacing=0.02, normal=(0, 0, -1)):
+    x, y = np.meshgrid((np.arange(n) - n / 2) * spacing, (np.arange(n) - n / 2) * spacing)
+    P = np.stack([x.ravel(), y.ravel(), np.full(x.size, z)], 1)
+    N = np.tile(np.asarray(normal, float), (len(P), 1))
+    C = np.tile(np.asarray(colour, np.uint8), (len(P), 1))
+    return P, N, C, np.full(len(P), spacing * 0.8)
+
+
+def test_splat_zbuffer_and_backface_culling(intr):
+    Pa, Na, Ca, ra = _grid(2.0, (255, 0, 0))  # red plane at 2 m, facing the camera
+    Pb, Nb, Cb, rb = _grid(1.5, (0, 0, 255))  # blue plane in front of it
+    P, N, C, r = (np.concatenate(x) for x in ((Pa, Pb), (Na, Nb), (Ca, Cb), (ra, rb)))
+    rgb, depth = splat(P, N, C, r, np.eye(4), intr, shading=0.0)
+    cy, cx = intr.height // 2, intr.width // 2
+    assert tuple(rgb[cy, cx]) == (0, 0, 255) and depth[cy, cx] == pytest.approx(1.5)
+    assert tuple(rgb[0, 0]) == BACKGROUND and depth[0, 0] == 0  # background
+    # disks fill the gaps between surfel centres: a solid patch, no holes
+    filled = depth > 0
+    assert filled[cy - 10 : cy + 10, cx - 10 : cx + 10].all()
+    # turn the blue plane's normals away: it is culled and the red one shows through
+    rgb2, depth2 = splat(P, np.concatenate([Na, -Nb]), C, r, np.eye(4), intr, shading=0.0)
+    assert tuple(rgb2[cy, cx]) == (255, 0, 0) and depth2[cy, cx] == pytest.approx(2.0)
+    rgb3, _ = splat(P, np.concatenate([Na, -Nb]), C, r, np.eye(4), intr, shading=0.0, backface_cull=False)
+    assert tuple(rgb3[cy, cx]) == (0, 0, 255)
+    with pytest.raises(ValueError, match="colors"):
+        splat(P, N, C[:-1], r, np.eye(4), intr)
+
+
+def test_look_at_and_overview_frame_the_map(intr):
+    T = look_at([0, -1, -3.0], [0, 0, 0], up=[0, -1, 0])
+    assert np.allclose(T[:3, 2], np.array([0, 1, 3.0]) / np.sqrt(10))  # looks at the target
+    assert T[:3, 1] @ np.array([0, -1, 0]) < 0  # image down is world down
+    assert np.allclose(T[:3, :3].T @ T[:3, :3], np.eye(3)) and np.linalg.det(T[:3, :3]) > 0
+    P, N, C, r = _grid(2.0, (0, 200, 0), n=60, spacing=0.05)
+    cams = np.stack([np.eye(4)] * 3)
+    K = preview_intrinsics(160, 120)
+    Tov = overview_pose(P, cams, K)
+    rgb, depth = splat(P, N, C, r, Tov, K)
+    assert (depth > 0).mean() > 0.1  # the whole patch is in view and covers the image well
+    uv = K.project((P - Tov[:3, 3]) @ Tov[:3, :3])
+    inside = (uv[:, 0] > -0.5) & (uv[:, 0] < 159.5) & (uv[:, 1] > -0.5) & (uv[:, 1] < 119.5)
+    assert 0.95 <= inside.mean()  # framed: 97 % of the surfels by design
+    assert abs(np.median(uv[:, 0]) - 79.5) < 16 and abs(np.median(uv[:, 1]) - 59.5) < 12  # centred
+
+
+def test_parse_preview_pose():
+    assert parse_preview_pose("overview") == ("overview", None)
+    assert parse_preview_pose(" First ") == ("first", None)
+    assert parse_preview_pose("frame:12") == ("frame", 12)
+    kind, T = parse_preview_pose("1,2,3, 0,0,0,1")
+    assert kind == "pose" and np.allclose(T[:3, 3], [1, 2, 3]) and np.allclose(T[:3, :3], np.eye(3))
+    with pytest.raises(PreviewPoseError, match="quaternion norm 2"):
+        parse_preview_pose("0 0 0 0 0 0 2")
+    with pytest.raises(PreviewPoseError, match="expected overview"):
+        parse_preview_pose("sideways")
+
+
+def test_render_of_a_fused_map_matches_the_input_view(room, intr, scene):
+    m = SurfelMap(intr, FusionConfig(stride=1, stable_confidence=0.5))
+    T = scene.yaw_pose(25)
+    depth, color, _ = room.render(T, intr)
+    for k in range(3):
+        m.integrate(depth, color, T, k, k)
+    c = m.export()
+    rgb, d = splat(c.positions, c.normals, c.colors, c.radii, T, intr, shading=0.0)
+    inner = (slice(4, -4), slice(4, -4))
+    assert (d[inner] > 0).mean() > 0.98
+    assert np.abs(d[inner] - depth[inner])[d[inner] > 0].mean() < 0.01
+    assert np.abs(rgb[inner].astype(int) - color[inner]).mean() < 6
