@@ -59,7 +59,8 @@ def test_look_at_and_overview_frame_the_map(intr):
     uv = K.project((P - Tov[:3, 3]) @ Tov[:3, :3])
     inside = (uv[:, 0] > -0.5) & (uv[:, 0] < 159.5) & (uv[:, 1] > -0.5) & (uv[:, 1] < 119.5)
     assert 0.95 <= inside.mean()  # framed: 97 % of the surfels by design
-    assert abs(np.median(uv[:, 0]) - 79.5) < 16 and abs(np.median(uv[:, 1]) - 59.5) < 12  # centred
+    box_centre = 0.5 * (np.percentile(uv, 1.5, axis=0) + np.percentile(uv, 98.5, axis=0))
+    assert np.allclose(box_centre, [79.5, 59.5], atol=6)  # centred
 
 
 def test_parse_preview_pose():
