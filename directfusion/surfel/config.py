@@ -37,10 +37,11 @@ class FusionConfig:
         Surfels with confidence >= ``stable_confidence`` are stable. An unstable surfel not updated for
         ``unstable_timeout`` frames is removed; so is an unstable surfel that a measurement sees through
         (free-space violation: in front of the measured surface by more than the gate); a stable one
-        loses that measurement's confidence instead. Surfels live in blocks of ``block_size``
-        (spatially sorted, with bounding boxes tested against the view frustum); a block less than
-        ``compact_below`` full is emptied into the open block and recycled; ``sweep_blocks`` blocks are
-        checked per frame outside the view, so maintenance cost per frame is bounded.
+        loses that measurement's confidence instead. Surfels live in blocks of ``block_size`` rows,
+        each block in one cubic chunk of side ``morton_cell * 2**chunk_levels`` (0.4 m), sorted in
+        Morton order, with bounding boxes tested against the view frustum; a block less than
+        ``compact_below`` full is emptied into its chunk's open block and recycled; ``sweep_blocks``
+        blocks are checked per frame outside the view, so maintenance cost per frame is bounded.
     """
 
     min_depth: float = 0.2
@@ -67,6 +68,7 @@ class FusionConfig:
     compact_below: float = 0.25
     sweep_blocks: int = 8
     morton_cell: float = 0.05
+    chunk_levels: int = 3
     interpolate_poses: bool = True
     pose_max_diff: float = 0.02
 
@@ -89,7 +91,7 @@ class FusionConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ConfigError(f"fusion.{name}: must be an integer >= 1, got {v!r}")
-        for name in ("coverage", "sweep_blocks"):
+        for name in ("coverage", "sweep_blocks", "chunk_levels"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise ConfigError(f"fusion.{name}: must be an integer >= 0, got {v!r}")

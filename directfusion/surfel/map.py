@@ -141,7 +141,7 @@ class SurfelMap:
         self.intrinsics = intrinsics
         self.config = config or FusionConfig()
         c = self.config
-        self.store = SurfelStore(c.block_size, c.initial_blocks, c.morton_cell)
+        self.store = SurfelStore(c.block_size, c.initial_blocks, c.morton_cell, c.chunk_levels)
         self._lock = threading.RLock()
         self._tick = 0
         self._n_stable = 0
@@ -267,8 +267,8 @@ class SurfelMap:
                 np.float32(cfg.noise_sigma0) + np.float32(cfg.noise_sigma2) * (dm - np.float32(cfg.noise_z0)) ** 2
             )
             nx, ny, nz = to_camera(R, None, store.take("normal", r_sel))  # surfel normals, camera frame
-            mn = m.normals
-            cosang = nx * mn[0][cell] + ny * mn[1][cell] + nz * mn[2][cell]
+            mn = np.take(m.normals, cell, axis=1)
+            cosang = nx * mn[0] + ny * mn[1] + nz * mn[2]
             ok = m.valid[cell] & (np.abs(zs - dm) < gate) & (cosang > self._cos_normal)
             # 2. one winner per cell: the most confident consistent surfel (the bits of floats >= 0
             #    order like the floats; the low 32 bits index the projected surfels)
@@ -297,7 +297,7 @@ class SurfelMap:
             vj = np.flatnonzero(viol)
             c = conf_all[sel[vj]]
             unstable = c < thr
-            st.removed_free_space = store.remove(r_sel[vj[unstable]])
+            st.removed_free_space = store.remove(r_sel[vj[unstable]], unique=True)
             sj = vj[~unstable]
             if len(sj):
                 cn = np.maximum(c[~unstable] - m.weight[cell[sj]], np.float32(0))
@@ -321,13 +321,13 @@ class SurfelMap:
             updated = np.zeros(len(rows), bool)
             updated[sel[won]] = True
             old = ((tick - last_all) > cfg.unstable_timeout) & (conf_all < thr) & ~updated
-            st.removed_unstable = store.remove(rows[old])
+            st.removed_unstable = store.remove(rows[old], unique=True)
         sweep = store.sweep(cfg.sweep_blocks)
         if len(sweep):
             srow, sseg = store.rows_of(sweep)
             if len(srow):
                 old = ((tick - F["last_tick"][srow]) > cfg.unstable_timeout) & (F["confidence"][srow] < thr)
-                st.removed_unstable += store.remove(srow[old])
+                st.removed_unstable += store.remove(srow[old], unique=True)
             store.refresh_bounds(sweep)
         st.compacted = store.compact(np.concatenate([blocks, sweep]), cfg.compact_below)
         lap("maintain")
@@ -341,17 +341,18 @@ class SurfelMap:
         r = F["radius"][rows]
         rm = m.radius[cells]
         w = np.where(rm <= np.float32(cfg.radius_update_ratio) * r, a / cn, np.float32(0))
-        pw = to_world(R, t, [m.points[k][cells] for k in range(3)])
+        pw = to_world(R, t, np.take(m.points, cells, axis=1))
         p = store.take("position", rows)
         newp = [p[k] + w * (pw[k] - p[k]) for k in range(3)]
         store.put("position", rows, newp)
-        nw = to_world(R, None, [m.normals[k][cells] for k in range(3)])
+        nw = to_world(R, None, np.take(m.normals, cells, axis=1))
         n = store.take("normal", rows)
         n = [n[k] + w * (nw[k] - n[k]) for k in range(3)]
         inv = np.float32(1) / np.maximum(np.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2]), np.float32(1e-12))
         store.put("normal", rows, [n[k] * inv for k in range(3)])
         col = store.take("color", rows)
-        store.put("color", rows, [col[k] + w * (m.color[k][cells] - col[k]) for k in range(3)])
+        mc = np.take(m.color, cells, axis=1)
+        store.put("color", rows, [col[k] + w * (mc[k] - col[k]) for k in range(3)])
         F["radius"][rows] = r + w * (rm - r)
         F["confidence"][rows] = cn
         F["last_tick"][rows] = tick
@@ -364,9 +365,9 @@ class SurfelMap:
         n = len(cells)
         conf = m.weight[cells]
         values = {
-            "position": np.stack(to_world(R, t, [m.points[k][cells] for k in range(3)])),
-            "normal": np.stack(to_world(R, None, [m.normals[k][cells] for k in range(3)])),
-            "color": np.take(m.color, cells, axis=1),
+            "position": np.stack(to_world(R, t, np.take(m.points, cells, axis=1))),
+            "normal": np.stack(to_world(R, None, np.take(m.normals, cells, axis=1))),
+            "color": np.take(m.color, cells, axis=1).astype(np.float32),
             "radius": m.radius[cells],
             "confidence": conf,
             "init_tick": np.full(n, tick, np.int32),
@@ -389,6 +390,36 @@ class SurfelMap:
         lo = cv2.erode(np.where(mm, d, np.float32(1e6)), k)
         gate = self.config.depth_gate(d).astype(np.float32)
         return ((d <= hi + gate) & (d >= lo - gate)).reshape(-1)
+
+    def add_surfels(self, cloud: SurfelCloud, anchor: int | None = None, timestamp: float = 0.0) -> int:
+        """Insert surfels as they are (e.g. a map read back from a PLY); returns how many.
+
+        They count as created and last seen now (the map's current tick), anchored to ``anchor``.
+        """
+        n = len(cloud)
+        if n == 0:
+            return 0
+        P = np.asarray(cloud.positions, np.float32).reshape(n, 3)
+        N = np.asarray(cloud.normals, np.float32).reshape(n, 3)
+        if not (np.isfinite(P).all() and np.isfinite(N).all()):
+            raise FusionError("add_surfels: positions and normals must be finite")
+        N = N / np.maximum(np.linalg.norm(N, axis=1, keepdims=True), np.float32(1e-12))
+        conf = np.asarray(cloud.confidences, np.float32).reshape(n)
+        with self._lock:
+            tick = max(self._tick - 1, 0)
+            self.store.append({
+                "position": np.ascontiguousarray(P.T),
+                "normal": np.ascontiguousarray(N.T),
+                "color": np.ascontiguousarray(np.asarray(cloud.colors, np.float32).reshape(n, 3).T),
+                "radius": np.asarray(cloud.radii, np.float32).reshape(n),
+                "confidence": conf,
+                "init_tick": np.full(n, tick, np.int32),
+                "last_tick": np.full(n, tick, np.int32),
+                "last_time": np.full(n, float(timestamp)),
+                "anchor": np.full(n, NO_ANCHOR if anchor is None else int(anchor), np.int32),
+            })
+            self._n_stable += int(np.count_nonzero(conf >= self.config.stable_confidence))
+        return n
 
     # -- loop closure -----------------------------------------------------------------------
     def apply_anchor_corrections(self, corrections: Mapping[int, np.ndarray]) -> int:

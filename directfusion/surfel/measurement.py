@@ -144,7 +144,7 @@ class Measurement:
     normals: np.ndarray  # (3, Ng) float32, camera frame, unit where valid
     radius: np.ndarray  # (Ng,) float32, 0 where not valid
     weight: np.ndarray  # (Ng,) float32, Keller confidence of every cell
-    color: np.ndarray  # (3, Ng) float32 RGB 0..255
+    color: np.ndarray  # (3, Ng) uint8 RGB
     depth_valid: int = 0  # pixels of the full image with usable depth
 
     @property
@@ -218,10 +218,9 @@ def measure(depth: np.ndarray, color: np.ndarray, intrinsics: Intrinsics, config
     dz = np.where(valid_full, d, np.float32(0)).astype(np.float32, copy=False)
 
     k = int(config.normal_window)
-    vf = valid_full.astype(np.float32)
     if k > 1:
         ssum = cv2.boxFilter(dz, -1, (k, k), normalize=False, borderType=cv2.BORDER_CONSTANT)
-        cnt = cv2.boxFilter(vf, -1, (k, k), normalize=False, borderType=cv2.BORDER_CONSTANT)
+        cnt = cv2.boxFilter(valid_full.view(np.uint8), cv2.CV_32F, (k, k), normalize=False, borderType=cv2.BORDER_CONSTANT)
         ds = ssum / np.maximum(cnt, np.float32(1))
     else:
         ds = dz
@@ -229,44 +228,54 @@ def measure(depth: np.ndarray, color: np.ndarray, intrinsics: Intrinsics, config
     big = np.float32(1e6)
     dmin = cv2.erode(np.where(valid_full, dz, big), kern, borderType=cv2.BORDER_CONSTANT, borderValue=float(big))
     dmax = cv2.dilate(dz, kern, borderType=cv2.BORDER_CONSTANT, borderValue=0)
-    edge = (dmax - dmin) > np.float32(config.edge_jump) * dz
 
     Hs = (H - phase + s - 1) // s
     Ws = (W - phase + s - 1) // s
     rays, conf, inv_len = _GRIDS.get(intrinsics, s, phase, config.confidence_sigma)
 
-    def grid(a: np.ndarray, dy: int = 0, dx: int = 0) -> np.ndarray:
-        # a[v + dy, u + dx] at every grid pixel; ``a`` is padded by one pixel when dy or dx != 0
-        pad = 0 if dy == 0 and dx == 0 else 1
+    def grid(a: np.ndarray, dy: int = 0, dx: int = 0, pad: int = 0) -> np.ndarray:
+        # a[v + dy, u + dx] at every grid pixel (u, v); ``pad``: border width of a padded ``a``
         r0, c0 = phase + dy + pad, phase + dx + pad
         return a[r0 : r0 + s * (Hs - 1) + 1 : s, c0 : c0 + s * (Ws - 1) + 1 : s]
 
-    vpad = np.pad(valid_full, 1, constant_values=False)
-    dpad = np.pad(ds, 1, constant_values=0)
+    vpad = cv2.copyMakeBorder(valid_full.view(np.uint8), 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0).view(bool)
+    dpad = cv2.copyMakeBorder(ds, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
     dc = grid(dz)
-    ok = grid(valid_full) & grid(vpad, 0, -1) & grid(vpad, 0, 1) & grid(vpad, -1, 0) & grid(vpad, 1, 0)
-    ok &= ~grid(edge)
+    ok = grid(valid_full) & grid(vpad, 0, -1, 1) & grid(vpad, 0, 1, 1) & grid(vpad, -1, 0, 1) & grid(vpad, 1, 0, 1)
+    ok &= (grid(dmax) - grid(dmin)) <= np.float32(config.edge_jump) * dc  # no depth jump in the window
 
-    xc, xl, xr = rays["xc"][None, :], rays["xl"][None, :], rays["xr"][None, :]
-    yc, yu, yd = rays["yc"][:, None], rays["yu"][:, None], rays["yd"][:, None]
-    dl, dr, du, dd = grid(dpad, 0, -1), grid(dpad, 0, 1), grid(dpad, -1, 0), grid(dpad, 1, 0)
-    normals, n_ok = normals_from_neighbours(
-        (xl * dl, yc * dl, dl), (xr * dr, yc * dr, dr), (xc * du, yu * du, du), (xc * dd, yd * dd, dd)
-    )
+    # Central differences of the pinhole points p = D (x, y, 1), in closed form: with
+    # a = Dr - Dl, b = Dr + Dl, c = Dd - Du, e = Dd + Du (smoothed depths of the 4 neighbours),
+    # (p_d - p_u) x (p_r - p_l) * fx fy = (a e fx, c b fy, -(x a e fx + y c b fy + e b)), and its
+    # dot product with the direction to the camera -(x, y, 1) is e b.
+    dl, dr = grid(dpad, 0, -1, 1), grid(dpad, 0, 1, 1)
+    du, dd = grid(dpad, -1, 0, 1), grid(dpad, 1, 0, 1)
+    ha, hb, hc, he = dr - dl, dr + dl, dd - du, dd + du
+    xc, yc = rays["xc"][None, :], rays["yc"][:, None]
+    nx = ha * he * np.float32(intrinsics.fx)
+    ny = hc * hb * np.float32(intrinsics.fy)
+    eb = he * hb
+    nz = -(nx * xc + ny * yc + eb)
+    norm = np.sqrt(nx * nx + ny * ny + nz * nz)
+    n_ok = norm > np.float32(1e-20)
+    inv = np.float32(1) / np.where(n_ok, norm, np.float32(1))
     ok &= n_ok
-    # cosine between the normal and the direction to the camera (-ray)
-    facing = -(normals[0] * xc + normals[1] * yc + normals[2]) * inv_len
+    facing = eb * inv * inv_len  # cosine between the normal and the direction to the camera
     ok &= facing >= np.float32(config.min_normal_z)
 
-    f = 0.5 * (intrinsics.fx + intrinsics.fy)
-    radius = surfel_radius(dc, normals[2], f, config.radius_max_factor)
     Ng = Hs * Ws
+    normals = np.empty((3, Ng), np.float32)
+    normals[0] = (nx * inv).reshape(Ng)
+    normals[1] = (ny * inv).reshape(Ng)
+    normals[2] = (nz * inv).reshape(Ng)
+    f = 0.5 * (intrinsics.fx + intrinsics.fy)
+    okf = ok.reshape(Ng)
+    radius = surfel_radius(dc.reshape(Ng), normals[2], f, config.radius_max_factor)
     points = np.empty((3, Ng), np.float32)
     points[0] = (xc * dc).reshape(Ng)
     points[1] = (yc * dc).reshape(Ng)
     points[2] = dc.reshape(Ng)
-    okf = ok.reshape(Ng)
-    col = np.ascontiguousarray(np.moveaxis(grid(color), -1, 0).reshape(3, Ng), dtype=np.float32)
+    col = np.ascontiguousarray(np.moveaxis(grid(color), -1, 0)).reshape(3, Ng)
     dmin_g = grid(dmin).reshape(Ng)
     dmin_g = np.where(dmin_g >= big, np.float32(np.inf), dmin_g)
     out = Measurement(
@@ -277,8 +286,8 @@ def measure(depth: np.ndarray, color: np.ndarray, intrinsics: Intrinsics, config
         depth_min=dmin_g,
         valid=okf,
         points=points,
-        normals=normals.reshape(3, Ng),
-        radius=np.where(okf, radius.reshape(Ng), np.float32(0)),
+        normals=normals,
+        radius=np.where(okf, radius, np.float32(0)),
         weight=conf,
         color=col,
         depth_valid=n_depth,

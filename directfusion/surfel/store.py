@@ -1,16 +1,17 @@
 """Capacity-managed struct of arrays of surfels, grouped into spatially coherent blocks.
 
-Rows of every field array are grouped into blocks of ``block_size`` consecutive rows. New surfels
-are sorted along a Morton (Z-order) curve of their positions and appended to the *open* block
-(then to fresh or recycled blocks), so each block holds surfels of a small region of space. Each
-block keeps the bounding box of its live surfels' centres; :meth:`SurfelStore.blocks_in_frustum`
-tests those boxes against a camera frustum, so finding the surfels that can be visible touches
-block boxes, never the surfels of the rest of the map.
+Rows of every field array are grouped into blocks of ``block_size`` consecutive rows. Space is
+divided into cubic *chunks* (``morton_cell * 2**chunk_levels`` on a side); every block belongs to
+one chunk, and new surfels, sorted along a Morton (Z-order) curve, are appended to the open block
+of their chunk (then to fresh or recycled blocks). So a block's surfels lie in one small region,
+and each block keeps the bounding box of its live surfels' centres:
+:meth:`SurfelStore.blocks_in_frustum` tests those boxes against a camera frustum, so finding the
+surfels that can be visible touches block boxes, never the surfels of the rest of the map.
 
 Removal only clears the ``alive`` flag. A full block whose live count falls below a threshold is
-*compacted*: its live surfels are re-appended to the open block and the block goes back on the
-free list. Capacity doubles when the free list is empty (amortised O(1) growth; no per-frame copy
-of the map).
+*compacted*: its live surfels are re-appended to their chunk's open block and the block goes back
+on the free list. Capacity doubles when the free list is empty (amortised O(1) growth; no
+per-frame copy of the map).
 
 Row indices are only valid until the next :meth:`append` or :meth:`compact` call.
 """
@@ -58,9 +59,13 @@ def morton_keys(points: np.ndarray, cell: float) -> np.ndarray:
 class SurfelStore:
     """Struct of arrays (``FIELDS``) in blocks of ``block_size`` rows, with per-block bounds."""
 
-    def __init__(self, block_size: int = 512, initial_blocks: int = 256, morton_cell: float = 0.05):
+    def __init__(self, block_size: int = 512, initial_blocks: int = 256, morton_cell: float = 0.05,
+                 chunk_levels: int = 3):
         self.B = int(block_size)
         self.morton_cell = float(morton_cell)
+        self.chunk_shift = np.uint64(3 * int(chunk_levels))
+        self.chunk_open: dict[int, int] = {}  # chunk key -> its open block
+        self.block_chunk = np.zeros(0, np.int64)  # chunk key of each block (-1: free)
         self.n_blocks_cap = 0
         self.n_blocks_used = 0  # blocks ever handed out (ids < this)
         self.fields: dict[str, np.ndarray] = {}
@@ -69,7 +74,6 @@ class SurfelStore:
         self.bmin = np.zeros((0, 3), np.float32)
         self.bmax = np.zeros((0, 3), np.float32)
         self.free_blocks: list[int] = []
-        self.open_block = -1
         self.n_alive = 0
         self._sweep_next = 0
         self._grow(max(1, int(initial_blocks)))
@@ -97,6 +101,7 @@ class SurfelStore:
         self.alive_count = np.concatenate([self.alive_count, np.zeros(new - old, np.int32)])
         self.bmin = np.concatenate([self.bmin, np.full((new - old, 3), np.inf, np.float32)])
         self.bmax = np.concatenate([self.bmax, np.full((new - old, 3), -np.inf, np.float32)])
+        self.block_chunk = np.concatenate([self.block_chunk, np.full(new - old, -1, np.int64)])
         self.n_blocks_cap = new
 
     def _take_block(self) -> int:
@@ -113,19 +118,25 @@ class SurfelStore:
         self.bmax[b] = -np.inf
         return b
 
-    def _allocate(self, n: int) -> np.ndarray:
-        """``n`` fresh rows: the rest of the open block, then new blocks (a loop over blocks)."""
+    def _allocate(self, chunk: int, n: int) -> list[np.ndarray]:
+        """``n`` fresh rows in ``chunk``: the rest of its open block, then new blocks (a loop over blocks)."""
         parts = []
+        b = self.chunk_open.get(chunk, -1)
         while n > 0:
-            if self.open_block < 0 or self.fill[self.open_block] >= self.B:
-                self.open_block = self._take_block()
-            b = self.open_block
+            if b < 0 or self.fill[b] >= self.B:
+                b = self._take_block()
+                self.block_chunk[b] = chunk
+                self.chunk_open[chunk] = b
             k = min(n, self.B - int(self.fill[b]))
             start = b * self.B + int(self.fill[b])
             parts.append(np.arange(start, start + k, dtype=np.int64))
             self.fill[b] += k
             n -= k
-        return np.concatenate(parts) if parts else np.zeros(0, np.int64)
+        return parts
+
+    @property
+    def open_blocks(self) -> np.ndarray:
+        return np.fromiter(self.chunk_open.values(), np.int64, len(self.chunk_open))
 
     # -- field access -----------------------------------------------------------------------
     def take(self, name: str, rows: np.ndarray) -> np.ndarray:
@@ -151,8 +162,15 @@ class SurfelStore:
         n = pos.shape[1]
         if n == 0:
             return np.zeros(0, np.int64)
-        order = np.argsort(morton_keys(pos, self.morton_cell), kind="stable")
-        rows = self._allocate(n)
+        keys = morton_keys(pos, self.morton_cell)
+        order = np.argsort(keys, kind="stable")
+        chunks = (keys[order] >> self.chunk_shift).astype(np.int64)
+        starts = np.flatnonzero(np.r_[True, chunks[1:] != chunks[:-1]])
+        counts = np.diff(np.r_[starts, n])
+        parts: list[np.ndarray] = []
+        for c, k in zip(chunks[starts].tolist(), counts.tolist()):  # a loop over chunks
+            parts += self._allocate(c, k)
+        rows = np.concatenate(parts)
         for name in FIELDS:
             if name != "alive":
                 self.put(name, rows, np.take(values[name], order, axis=-1))
@@ -168,12 +186,14 @@ class SurfelStore:
         self.bmax[ub] = np.maximum(self.bmax[ub], np.maximum.reduceat(p, starts, axis=1).T)
         return rows
 
-    def remove(self, rows: np.ndarray) -> int:
-        """Mark live ``rows`` dead (rows given twice count once); returns how many died."""
+    def remove(self, rows: np.ndarray, unique: bool = False) -> int:
+        """Mark live ``rows`` dead (rows given twice count once, unless ``unique`` promises there are
+        no repeats); returns how many died."""
         rows = np.asarray(rows, np.int64)
         if not len(rows):
             return 0
-        rows = np.unique(rows)
+        if not unique:
+            rows = np.unique(rows)
         rows = rows[self.fields["alive"][rows]]
         self.fields["alive"][rows] = False
         np.subtract.at(self.alive_count, rows // self.B, 1)
@@ -269,12 +289,15 @@ class SurfelStore:
     def compact(self, blocks: np.ndarray, below: float) -> int:
         """Empty the full, non-open ``blocks`` with fewer than ``below * block_size`` live surfels.
 
-        Their live surfels move to the open block; the blocks are recycled. Returns surfels moved.
+        Their live surfels move to their chunks' open blocks; the blocks are recycled. Returns
+        surfels moved.
         """
         blocks = np.unique(np.asarray(blocks, np.int64))
         if not len(blocks):
             return 0
-        sel = blocks[(self.fill[blocks] == self.B) & (self.alive_count[blocks] < below * self.B) & (blocks != self.open_block)]
+        sel = blocks[(self.fill[blocks] == self.B) & (self.alive_count[blocks] < below * self.B)]
+        if len(sel):
+            sel = sel[~np.isin(sel, self.open_blocks)]
         if not len(sel):
             return 0
         rows, _ = self.rows_of(sel)
@@ -284,6 +307,7 @@ class SurfelStore:
         for b in sel.tolist():
             self.fill[b] = 0
             self.alive_count[b] = 0
+            self.block_chunk[b] = -1
             self.bmin[b] = np.inf
             self.bmax[b] = -np.inf
             self.free_blocks.append(b)

@@ -55,9 +55,9 @@ def test_append_grow_remove_round_trip():
     assert np.allclose(np.sort(got, axis=0), np.sort(pos.T.astype(np.float32), axis=0))
     assert (st.fields["anchor"][st.all_rows()] == 3).all()
     assert st.alive_count.sum() == 1000
-    # consecutive rows are spatially coherent: blocks are much smaller than the cloud
+    # every block lies in one 0.4 m chunk
     ext = (st.bmax[: st.n_blocks_used] - st.bmin[: st.n_blocks_used]).max(axis=1)
-    assert np.median(ext) < 1.0
+    assert ext.max() < 0.4
     dead = st.all_rows()[::3]
     assert st.remove(np.concatenate([dead, dead[:5]])) == len(dead)  # duplicates count once
     assert st.remove(dead) == 0
@@ -93,8 +93,9 @@ def test_blocks_in_frustum_never_misses_a_visible_surfel(intr):
 
 def test_compaction_recycles_sparse_blocks_and_keeps_every_live_surfel():
     rng = np.random.default_rng(4)
-    st = SurfelStore(block_size=64, initial_blocks=4)
-    st.append(_values(rng.uniform(-1, 1, (3, 640)), 1))
+    st = SurfelStore(block_size=64, initial_blocks=4)  # chunks of 0.4 m: all of these are in one
+    st.append(_values(rng.uniform(0.0, 0.39, (3, 640)), 1))
+    assert len(st.chunk_open) == 1 and st.n_blocks_used == 10
     used0 = st.n_blocks_used
     rows = st.all_rows()
     keep = rng.random(len(rows)) < 0.15
@@ -106,7 +107,7 @@ def test_compaction_recycles_sparse_blocks_and_keeps_every_live_surfel():
     assert after == before and st.n_alive == len(before)
     assert len(st.free_blocks) > 0
     # new surfels reuse the recycled blocks instead of growing
-    st.append(_values(rng.uniform(-1, 1, (3, 64 * len(st.free_blocks) // 2))))
+    st.append(_values(rng.uniform(0.0, 0.39, (3, 64 * len(st.free_blocks) // 2))))
     assert st.n_blocks_used == used0
     for name, (dt, shape) in FIELDS.items():
         assert st.fields[name].dtype == dt and st.fields[name].shape[:-1] == shape

@@ -1,0 +1,194 @@
+"""Benchmark of surfel fusion against Open3D's VoxelBlockGrid TSDF integration (1 cm voxels).
+
+Same frames (TUM fr1_rpy, 640x480, undistorted once with the rig's remap), same ground-truth poses
+(interpolated at the colour timestamps), same depth range. Times only the fusion call of each
+system per frame (decoding and undistortion excluded for both). Open3D runs in child processes,
+once with its default OpenMP threads and once with one thread; the faster is the anchor. The
+surfel map's own figures: per-frame median / p90 (wall and CPU), surfels, map memory, peak RSS of
+this process before Open3D is imported, and per-frame time while copies of the map far away grow
+it to ~2 M surfels (cost follows the view, not the map).
+
+    python bench/fuse.py [--data ../shared/data] [--frames 200]
+
+The last line of output is one JSON object with the figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def peak_rss_mib() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def frames(data: Path, n: int):
+    """Yield ``(index, timestamp, depth_units uint16, colour, T_world_cam, depth_scale, intrinsics)``."""
+    from directfusion.io import open_capture
+    from directfusion.io.trajectory import read_tum
+    from directfusion.preprocess import Undistorter
+    from directfusion.surfel import pose_at
+
+    root = data / "tum_fr1_rpy"
+    cap = open_capture(root, "tum-fr1")
+    gt = read_tum(root / "groundtruth.txt")
+    und = Undistorter(cap.rig)
+    for k, f in enumerate(cap):
+        if k >= n:
+            break
+        T = pose_at(gt, f.timestamp, 0.02, True)
+        if T is None:
+            continue
+        yield f.index, f.timestamp, und.depth(f.depth), und.color(f.color), T, cap.rig.depth_scale, und.intrinsics
+
+
+def run_ours(data: Path, n: int):
+    from directfusion.surfel import FusionConfig, SurfelMap
+
+    cfg = FusionConfig()
+    smap = None
+    wall, cpu, stats = [], [], []
+    for idx, ts, du, col, T, scale, intr in frames(data, n):
+        if smap is None:
+            smap = SurfelMap(intr, cfg)
+        depth = du.astype(np.float32) * np.float32(scale)
+        c0 = time.thread_time()
+        st = smap.integrate(depth, col, T, ts, idx)
+        cpu.append((time.thread_time() - c0) * 1e3)
+        wall.append(st.ms)
+        stats.append(st)
+    return smap, np.array(wall), np.array(cpu), stats
+
+
+def growth(smap, data: Path, copies: int = 10, views: int = 12):
+    """Per-frame time of the first views with the map grown by far-away copies of itself."""
+    from directfusion.io.ply import SurfelCloud
+
+    base = smap.export(stable_only=False)
+    fr = list(frames(data, views))
+    rows = []
+    for k in range(copies + 1):
+        if k:
+            shifted = SurfelCloud(base.positions + np.float32([50.0 * k, 0.0, 0.0]), base.normals, base.colors,
+                                  base.radii, base.confidences)
+            smap.add_surfels(shifted)
+        ms, cand = [], []
+        for idx, ts, du, col, T, scale, _ in fr:
+            st = smap.integrate(du.astype(np.float32) * np.float32(scale), col, T, ts + 1000.0 * (k + 1), idx)
+            ms.append(st.ms)
+            cand.append(st.candidates)
+        if k in (0, 1, copies // 2, copies):
+            rows.append({"surfels": len(smap), "median_ms": float(np.median(ms)), "candidates": int(np.median(cand))})
+    return rows
+
+
+def o3d_worker(data: Path, n: int) -> None:
+    """Child process: Open3D VoxelBlockGrid integration at 1 cm, prints one JSON line."""
+    import open3d as o3d
+    import open3d.core as o3c
+
+    from directfusion.geometry import inv_T
+
+    dev = o3c.Device("CPU:0")
+    vbg = o3d.t.geometry.VoxelBlockGrid(
+        attr_names=("tsdf", "weight", "color"),
+        attr_dtypes=(o3c.float32, o3c.float32, o3c.float32),
+        attr_channels=((1), (1), (3)),
+        voxel_size=0.01,
+        block_resolution=16,
+        block_count=20000,
+        device=dev,
+    )
+    ms = []
+    intr_t = None
+    depth_max = 4.0
+    for idx, ts, du, col, T, scale, intr in frames(data, n):
+        if intr_t is None:
+            intr_t = o3c.Tensor(intr.K, o3c.float64)
+        depth = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(du)))
+        color = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(col)))
+        ext = o3c.Tensor(inv_T(T), o3c.float64)
+        t0 = time.perf_counter()
+        coords = vbg.compute_unique_block_coordinates(depth, intr_t, ext, 1.0 / scale, depth_max)
+        vbg.integrate(coords, depth, color, intr_t, intr_t, ext, 1.0 / scale, depth_max)
+        ms.append((time.perf_counter() - t0) * 1e3)
+    print(json.dumps({"ms": ms, "blocks": int(vbg.hashmap().size()), "peak_rss_mib": peak_rss_mib()}))
+
+
+def run_o3d(data: Path, n: int, threads: int | None) -> dict:
+    env = dict(os.environ)
+    if threads:
+        env["OMP_NUM_THREADS"] = str(threads)
+    else:
+        env.pop("OMP_NUM_THREADS", None)
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--o3d-worker", "--data", str(data), "--frames", str(n)]
+    out = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", type=Path, default=Path(os.environ.get("DIRECTFUSION_DATA", ROOT.parent / "shared" / "data")))
+    ap.add_argument("--frames", type=int, default=200)
+    ap.add_argument("--no-growth", action="store_true", help="skip the map-growth measurement")
+    ap.add_argument("--o3d-worker", action="store_true", help=argparse.SUPPRESS)
+    a = ap.parse_args()
+    if a.o3d_worker:
+        o3d_worker(a.data, a.frames)
+        return
+
+    smap, wall, cpu, stats = run_ours(a.data, a.frames)
+    counts = smap.counts()
+    ours_peak = peak_rss_mib()
+    grow = [] if a.no_growth else growth(smap, a.data)
+    o3d_def = run_o3d(a.data, a.frames, None)
+    o3d_one = run_o3d(a.data, a.frames, 1)
+    med_def, med_one = float(np.median(o3d_def["ms"])), float(np.median(o3d_one["ms"]))
+    anchor = min(med_def, med_one)
+    ours_ms = float(np.median(wall))
+    stage = {k: float(np.median([s.stage_ms.get(k, 0.0) for s in stats[1:]])) for k in stats[-1].stage_ms}
+
+    print(f"fuse benchmark: tum_fr1_rpy, {len(wall)} frames 640x480, ground-truth poses, depth < 4 m")
+    print(f"{'':34s} {'median ms':>10s} {'p90 ms':>8s} {'mean ms':>8s}")
+    print(f"{'ours: SurfelMap.integrate (wall)':34s} {ours_ms:10.2f} {np.percentile(wall, 90):8.2f} {wall.mean():8.2f}")
+    print(f"{'ours: CPU time (thread)':34s} {np.median(cpu):10.2f} {np.percentile(cpu, 90):8.2f} {cpu.mean():8.2f}")
+    for name, r in (("Open3D VBG 1 cm, default threads", o3d_def), ("Open3D VBG 1 cm, 1 thread", o3d_one)):
+        ms = np.array(r["ms"])
+        print(f"{name:34s} {np.median(ms):10.2f} {np.percentile(ms, 90):8.2f} {ms.mean():8.2f}")
+    print(f"speed-up vs the faster Open3D run: {anchor / ours_ms:.2f}x")
+    print("ours per stage (median ms): " + ", ".join(f"{k} {v:.2f}" for k, v in stage.items()))
+    print(f"surfels: {counts['stable']} stable, {counts['surfels']} live; map arrays {counts['bytes'] / 2**20:.1f} MiB; "
+          f"peak RSS {ours_peak:.0f} MiB (ours, before Open3D), Open3D child {o3d_def['peak_rss_mib']:.0f} MiB")
+    for g in grow:
+        print(f"map growth: {g['surfels']:>8d} surfels -> {g['median_ms']:6.2f} ms/frame, {g['candidates']} candidates")
+    print(json.dumps({
+        "frames": int(len(wall)),
+        "ours_ms": ours_ms,
+        "ours_p90_ms": float(np.percentile(wall, 90)),
+        "ours_cpu_ms": float(np.median(cpu)),
+        "anchor_ms": anchor,
+        "anchor": "open3d_vbg_1cm_" + ("default_threads" if med_def <= med_one else "1_thread"),
+        "open3d_default_ms": med_def,
+        "open3d_1thread_ms": med_one,
+        "ratio": anchor / ours_ms,
+        "stable": counts["stable"],
+        "surfels": counts["surfels"],
+        "map_mib": counts["bytes"] / 2**20,
+        "peak_rss_mib": ours_peak,
+        "growth": grow,
+    }))
+
+
+if __name__ == "__main__":
+    main()
