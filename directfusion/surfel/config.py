@@ -42,6 +42,9 @@ class FusionConfig:
         Morton order, with bounding boxes tested against the view frustum; a block less than
         ``compact_below`` full is emptied into its chunk's open block and recycled; ``sweep_blocks``
         blocks are checked per frame outside the view, so maintenance cost per frame is bounded.
+
+    ``threads``: 2 measures a frame in a worker thread while the map's visible surfels are found
+    and projected (1: all in the caller's thread).
     """
 
     min_depth: float = 0.2
@@ -69,6 +72,7 @@ class FusionConfig:
     sweep_blocks: int = 8
     morton_cell: float = 0.05
     chunk_levels: int = 3
+    threads: int = 2
     interpolate_poses: bool = True
     pose_max_diff: float = 0.02
 
@@ -87,7 +91,7 @@ class FusionConfig:
                 raise ConfigError(f"fusion.{name}: must be a number >= 0, got {v!r}")
         if self.min_depth >= self.max_depth:
             raise ConfigError(f"fusion: min_depth {self.min_depth} must be below max_depth {self.max_depth}")
-        for name in ("stride", "normal_window", "block_size", "initial_blocks", "unstable_timeout"):
+        for name in ("stride", "normal_window", "block_size", "initial_blocks", "unstable_timeout", "threads"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ConfigError(f"fusion.{name}: must be an integer >= 1, got {v!r}")

@@ -147,6 +147,8 @@ class SurfelMap:
         self._n_stable = 0
         self._cos_normal = np.float32(math.cos(math.radians(c.max_normal_angle_deg)))
         self._margin = c.gate_min + c.gate_sigmas * c.noise_sigma(c.max_depth)
+        self._pool = None
+        self._tick_time = np.full(1024, np.nan)  # timestamp of each tick (frame fused)
 
     # -- counts ------------------------------------------------------------------------------
     @property
@@ -206,9 +208,17 @@ class SurfelMap:
         with self._lock:
             cfg = self.config
             phase = self._tick % cfg.stride
-            m = measure(depth, color, self.intrinsics, cfg, phase)
+            # the measurement (pure, per pixel) runs in a worker thread while this one finds and
+            # projects the surfels that can be visible (map only): numpy and OpenCV release the GIL
+            pool = self._worker()
+            job = pool.submit(measure, depth, color, self.intrinsics, cfg, phase) if pool else None
+            t1 = time.perf_counter()
+            proj = self._project(T, phase)
+            t_proj = (time.perf_counter() - t1) * 1e3
+            m = job.result() if job else measure(depth, color, self.intrinsics, cfg, phase)
             st = FrameStats(index=int(frame_index), timestamp=ts, depth_pixels=m.depth_valid, cells=m.n_valid)
-            st.stage_ms["measure"] = (time.perf_counter() - t0) * 1e3
+            st.stage_ms["project"] = t_proj
+            st.stage_ms["measure"] = (time.perf_counter() - t0) * 1e3 - t_proj if job is None else 0.0
             if st.cells == 0:
                 st.status = "no_depth"
                 st.surfels, st.stable = self.store.n_alive, self._n_stable
@@ -216,15 +226,81 @@ class SurfelMap:
                 log.warning("frame %d: no usable depth (all zero or outside [%g, %g) m); skipped",
                             frame_index, cfg.min_depth, cfg.max_depth)
                 return st
+            if job is not None:
+                st.stage_ms["measure"] = max((time.perf_counter() - t1) * 1e3 - t_proj, 0.0)  # the wait
             tick = self._tick
             self._tick += 1
-            self._fuse(m, T, tick, ts, anchor_id, st)
+            self._set_tick_time(tick, ts)
+            self._fuse(m, proj, T, tick, ts, anchor_id, st)
             st.surfels, st.stable = self.store.n_alive, self._n_stable
             st.ms = (time.perf_counter() - t0) * 1e3
             return st
 
-    def _fuse(self, m: Measurement, T: np.ndarray, tick: int, ts: float, anchor: int, st: FrameStats) -> None:
+    def _set_tick_time(self, tick: int, ts: float) -> None:
+        if tick >= len(self._tick_time):
+            self._tick_time = np.concatenate([self._tick_time, np.full(max(len(self._tick_time), 1024), np.nan)])
+        self._tick_time[tick] = ts
+
+    def tick_times(self, ticks: np.ndarray) -> np.ndarray:
+        """Timestamps (s) of the frames fused at ``ticks`` (surfels keep ticks, not times)."""
+        return self._tick_time[np.asarray(ticks, np.int64)]
+
+    def _worker(self):
+        """The measurement thread (None when ``config.threads == 1``)."""
+        if self.config.threads <= 1:
+            return None
+        if self._pool is None:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="surfel-measure")
+        return self._pool
+
+    def close(self) -> None:
+        """Stop the measurement thread (also done when the map is garbage collected)."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
+
+    def __getstate__(self):
+        d = self.__dict__.copy()
+        d["_lock"] = None
+        d["_pool"] = None
+        return d
+
+    def __setstate__(self, d):
+        self.__dict__.update(d)
+        self._lock = threading.RLock()
+
+    def _project(self, T: np.ndarray, phase: int) -> dict:
+        """Surfels that can be visible from ``T``: blocks meeting the frustum, projected into the grid.
+
+        Returns the blocks, their live rows, the indices ``sel`` of the rows projecting into the
+        grid, their cells and depths. Reads the map only.
+        """
         cfg, store, intr = self.config, self.store, self.intrinsics
+        R = T[:3, :3].astype(np.float32)
+        t = T[:3, 3].astype(np.float32)
+        s = cfg.stride
+        H, W = intr.shape
+        Hs, Ws = H // s, W // s
+        planes = frustum_planes(T, intr, max(cfg.min_depth * 0.5, 1e-3), cfg.max_depth)
+        blocks = store.blocks_in_frustum(planes, self._margin)
+        rows, _ = store.rows_of(blocks)
+        if not len(rows):
+            e = np.zeros(0, np.int64)
+            return {"blocks": blocks, "rows": rows, "sel": e, "cell": e, "z": np.zeros(0, np.float32)}
+        x, y, z = to_camera(R, t, store.take("position", rows))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            iz = np.float32(1.0) / z
+            fu = (x * iz) * np.float32(intr.fx / s) + np.float32((intr.cx - phase) / s + 0.5)
+            fv = (y * iz) * np.float32(intr.fy / s) + np.float32((intr.cy - phase) / s + 0.5)
+        inb = (z > 1e-6) & (fu >= 0) & (fu < Ws) & (fv >= 0) & (fv < Hs)
+        sel = np.flatnonzero(inb)
+        cell = fv[sel].astype(np.int64) * Ws + fu[sel].astype(np.int64)
+        return {"blocks": blocks, "rows": rows, "sel": sel, "cell": cell, "z": z[sel]}
+
+    def _fuse(self, m: Measurement, proj: dict, T: np.ndarray, tick: int, ts: float, anchor: int, st: FrameStats) -> None:
+        cfg, store = self.config, self.store
         F = store.fields
         clock = [time.perf_counter()]
 
@@ -236,41 +312,27 @@ class SurfelMap:
         R = T[:3, :3].astype(np.float32)
         t = T[:3, 3].astype(np.float32)
         Hs, Ws = m.grid_shape
-        s, ph = m.stride, m.phase
         thr = np.float32(cfg.stable_confidence)
-
-        # 1. surfels that can be visible: blocks meeting the frustum, then projection into the grid
-        planes = frustum_planes(T, intr, max(cfg.min_depth * 0.5, 1e-3), cfg.max_depth)
-        blocks = store.blocks_in_frustum(planes, self._margin)
-        rows, _ = store.rows_of(blocks)
+        blocks, rows = proj["blocks"], proj["rows"]
         st.blocks, st.candidates = len(blocks), len(rows)
         best = np.full(Hs * Ws, -1, np.int64)
         r_sel = sel = cell = np.zeros(0, np.int64)
         conf_all = last_all = None
         viol = np.zeros(0, bool)
         if len(rows):
-            x, y, z = to_camera(R, t, store.take("position", rows))
-            with np.errstate(divide="ignore", invalid="ignore"):
-                iz = np.float32(1.0) / z
-                fu = (x * iz) * np.float32(intr.fx / s) + np.float32((intr.cx - ph) / s + 0.5)
-                fv = (y * iz) * np.float32(intr.fy / s) + np.float32((intr.cy - ph) / s + 0.5)
-            inb = (z > 1e-6) & (fu >= 0) & (fu < Ws) & (fv >= 0) & (fv < Hs)
-            sel = np.flatnonzero(inb)
-            cell = fv[sel].astype(np.int64) * Ws + fu[sel].astype(np.int64)
+            # 2. association: the surfels' cells, gated on depth and normal
+            sel, cell, z = proj["sel"], proj["cell"], proj["z"]
             dm = m.depth[cell]
             has = np.flatnonzero(dm > 0)
-            sel, cell, dm = sel[has], cell[has], dm[has]
+            sel, cell, dm, zs = sel[has], cell[has], dm[has], z[has]
             st.projected = len(sel)
             r_sel = rows[sel]
-            zs = z[sel]
-            gate = np.float32(cfg.gate_min) + np.float32(cfg.gate_sigmas) * (
-                np.float32(cfg.noise_sigma0) + np.float32(cfg.noise_sigma2) * (dm - np.float32(cfg.noise_z0)) ** 2
-            )
+            gate = m.gate[cell]
             nx, ny, nz = to_camera(R, None, store.take("normal", r_sel))  # surfel normals, camera frame
             mn = np.take(m.normals, cell, axis=1)
             cosang = nx * mn[0] + ny * mn[1] + nz * mn[2]
             ok = m.valid[cell] & (np.abs(zs - dm) < gate) & (cosang > self._cos_normal)
-            # 2. one winner per cell: the most confident consistent surfel (the bits of floats >= 0
+            # one winner per cell: the most confident consistent surfel (the bits of floats >= 0
             #    order like the floats; the low 32 bits index the projected surfels)
             conf_all = F["confidence"][rows]
             last_all = F["last_tick"][rows]
@@ -356,7 +418,6 @@ class SurfelMap:
         F["radius"][rows] = r + w * (rm - r)
         F["confidence"][rows] = cn
         F["last_tick"][rows] = tick
-        F["last_time"][rows] = ts
         self._n_stable += int(np.count_nonzero((c < cfg.stable_confidence) & (cn >= cfg.stable_confidence)))
         store.grow_bounds(rows, newp)
 
@@ -372,7 +433,6 @@ class SurfelMap:
             "confidence": conf,
             "init_tick": np.full(n, tick, np.int32),
             "last_tick": np.full(n, tick, np.int32),
-            "last_time": np.full(n, ts, np.float64),
             "anchor": np.full(n, anchor, np.int32),
         }
         self._n_stable += int(np.count_nonzero(conf >= self.config.stable_confidence))
@@ -388,7 +448,7 @@ class SurfelMap:
         k = np.ones((2 * radius + 1, 2 * radius + 1), np.uint8)
         hi = cv2.dilate(np.where(mm, d, np.float32(0)), k)
         lo = cv2.erode(np.where(mm, d, np.float32(1e6)), k)
-        gate = self.config.depth_gate(d).astype(np.float32)
+        gate = m.gate.reshape(Hs, Ws)
         return ((d <= hi + gate) & (d >= lo - gate)).reshape(-1)
 
     def add_surfels(self, cloud: SurfelCloud, anchor: int | None = None, timestamp: float = 0.0) -> int:
@@ -407,6 +467,8 @@ class SurfelMap:
         conf = np.asarray(cloud.confidences, np.float32).reshape(n)
         with self._lock:
             tick = max(self._tick - 1, 0)
+            if self._tick == 0:
+                self._set_tick_time(0, float(timestamp))
             self.store.append({
                 "position": np.ascontiguousarray(P.T),
                 "normal": np.ascontiguousarray(N.T),
@@ -415,7 +477,6 @@ class SurfelMap:
                 "confidence": conf,
                 "init_tick": np.full(n, tick, np.int32),
                 "last_tick": np.full(n, tick, np.int32),
-                "last_time": np.full(n, float(timestamp)),
                 "anchor": np.full(n, NO_ANCHOR if anchor is None else int(anchor), np.int32),
             })
             self._n_stable += int(np.count_nonzero(conf >= self.config.stable_confidence))
@@ -479,8 +540,8 @@ class SurfelMap:
 
     def surfel_arrays(self, stable_only: bool = False) -> dict[str, np.ndarray]:
         """Copies of every per-surfel field (``position``, ..., ``init_tick``, ``last_tick``,
-        ``last_time``, ``anchor``) of the live (or stable) surfels, in the order of :meth:`export`;
-        vectors as ``(N, 3)``."""
+        ``anchor``) of the live (or stable) surfels, in the order of :meth:`export`, plus
+        ``last_time`` (the timestamp of ``last_tick``); vectors as ``(N, 3)``."""
         with self._lock:
             rows = self._select(stable_only)
             out = {}
@@ -488,4 +549,5 @@ class SurfelMap:
                 if k != "alive":
                     v = self.store.take(k, rows)
                     out[k] = np.ascontiguousarray(v.T) if v.ndim == 2 else v
+            out["last_time"] = self.tick_times(out["last_tick"])
             return out

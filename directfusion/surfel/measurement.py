@@ -145,6 +145,7 @@ class Measurement:
     radius: np.ndarray  # (Ng,) float32, 0 where not valid
     weight: np.ndarray  # (Ng,) float32, Keller confidence of every cell
     color: np.ndarray  # (3, Ng) uint8 RGB
+    gate: np.ndarray  # (Ng,) float32 association / free-space gate at the cell's depth (m)
     depth_valid: int = 0  # pixels of the full image with usable depth
 
     @property
@@ -163,7 +164,7 @@ class Measurement:
 
 
 class _GridCache:
-    """Per (intrinsics, stride, phase) constant grids: rays and confidences."""
+    """Per (intrinsics, stride, phase) constant grids: rays of the cells and blocks, confidences."""
 
     def __init__(self):
         self._cache: dict = {}
@@ -173,17 +174,22 @@ class _GridCache:
         hit = self._cache.get(key)
         if hit is None:
             H, W = intr.shape
-            us = np.arange(phase, W, stride, dtype=np.float32)
-            vs = np.arange(phase, H, stride, dtype=np.float32)
+            Hs, Ws = H // stride, W // stride
             fx, fy, cx, cy = (np.float32(v) for v in (intr.fx, intr.fy, intr.cx, intr.cy))
-            rays = {
-                "xc": (us - cx) / fx, "xl": (us - 1 - cx) / fx, "xr": (us + 1 - cx) / fx,
-                "yc": (vs - cy) / fy, "yu": (vs - 1 - cy) / fy, "yd": (vs + 1 - cy) / fy,
+            us = phase + stride * np.arange(Ws, dtype=np.float32)  # cell pixels
+            vs = phase + stride * np.arange(Hs, dtype=np.float32)
+            ub = stride * np.arange(Ws, dtype=np.float32) + np.float32((stride - 1) / 2)  # block centres
+            vb = stride * np.arange(Hs, dtype=np.float32) + np.float32((stride - 1) / 2)
+            xb, yb = ((ub - cx) / fx)[None, :], ((vb - cy) / fy)[:, None]
+            hit = {
+                "xc": ((us - cx) / fx)[None, :],
+                "yc": ((vs - cy) / fy)[:, None],
+                "xb": xb,
+                "yb": yb,
+                "inv_len_b": (1.0 / np.sqrt(xb * xb + yb * yb + 1)).astype(np.float32),
+                "conf": keller_confidence(us[None, :], vs[:, None], intr.cx, intr.cy, math.hypot(W / 2, H / 2),
+                                          sigma).reshape(-1),
             }
-            conf = keller_confidence(us[None, :], vs[:, None], intr.cx, intr.cy, math.hypot(W / 2, H / 2), sigma)
-            xc, yc = rays["xc"][None, :], rays["yc"][:, None]
-            inv_len = (1.0 / np.sqrt(xc * xc + yc * yc + 1)).astype(np.float32)
-            hit = (rays, conf.reshape(-1), inv_len)
             if len(self._cache) > 16:
                 self._cache.clear()
             self._cache[key] = hit
@@ -191,6 +197,11 @@ class _GridCache:
 
 
 _GRIDS = _GridCache()
+
+
+def _odd(k: float) -> int:
+    k = max(1, int(round(k)))
+    return k if k % 2 else k + 1
 
 
 def measure(depth: np.ndarray, color: np.ndarray, intrinsics: Intrinsics, config: FusionConfig, phase: int = 0) -> Measurement:
@@ -203,93 +214,101 @@ def measure(depth: np.ndarray, color: np.ndarray, intrinsics: Intrinsics, config
         config: fusion parameters (depth range, stride, smoothing, edge and grazing thresholds).
         phase: grid offset in pixels, ``0 <= phase < stride``.
 
-    Vertices use the raw depth; normals (and hence eq. 18 radii) use depth box-filtered over
-    ``normal_window`` pixels (ElasticFusion filters depth for normals only). Cells are fused when
-    the pixel and its four neighbours have depth, no depth jump above ``edge_jump`` (relative) lies
-    inside the filter window, and the surface is not grazing (``|n . ray| >= min_normal_z``).
+    The grid has ``(H // s, W // s)`` cells for every phase; cell ``(i, j)`` lies in the ``s x s``
+    block of pixels ``[s j, s j + s) x [s i, s i + s)``. Vertices (and colours) are the raw depth
+    at the cell's pixel. Normals (and hence eq. 18 radii) come from central differences of the
+    block-mean depth box-filtered over about ``normal_window`` pixels (ElasticFusion filters depth
+    for normals only), ``s`` pixels either side. A cell is fused when its pixel has depth, the four
+    neighbouring blocks have some, no relative depth jump above ``edge_jump`` lies within the
+    filter window, and the surface is not grazing (``|n . ray| >= min_normal_z``).
     """
     s = int(config.stride)
     if not 0 <= phase < s:
         raise ValueError(f"phase {phase} outside [0, {s})")
     H, W = intrinsics.shape
+    Hs, Ws = H // s, W // s
     d = depth
     valid_full = (d > config.min_depth) & (d < config.max_depth)
     n_depth = int(np.count_nonzero(valid_full))
     dz = np.where(valid_full, d, np.float32(0)).astype(np.float32, copy=False)
+    g = _GRIDS.get(intrinsics, s, phase, config.confidence_sigma)
 
-    k = int(config.normal_window)
+    # block means of the valid depth (the grid's resolution), then a box filter over them
+    if s > 1:
+        area = cv2.resize(dz[: Hs * s, : Ws * s], (Ws, Hs), interpolation=cv2.INTER_AREA)
+        frac = cv2.resize(valid_full[: Hs * s, : Ws * s].astype(np.float32), (Ws, Hs), interpolation=cv2.INTER_AREA)
+        bvalid = frac > 0
+        bmean = np.where(bvalid, area / np.where(bvalid, frac, np.float32(1)), np.float32(0))
+    else:
+        bvalid, bmean = valid_full, dz
+    k = _odd(config.normal_window / s)
     if k > 1:
-        ssum = cv2.boxFilter(dz, -1, (k, k), normalize=False, borderType=cv2.BORDER_CONSTANT)
-        cnt = cv2.boxFilter(valid_full.view(np.uint8), cv2.CV_32F, (k, k), normalize=False, borderType=cv2.BORDER_CONSTANT)
+        ssum = cv2.boxFilter(bmean, -1, (k, k), normalize=False, borderType=cv2.BORDER_CONSTANT)
+        cnt = cv2.boxFilter(bvalid.view(np.uint8), cv2.CV_32F, (k, k), normalize=False, borderType=cv2.BORDER_CONSTANT)
+        svalid = cnt > 0
         ds = ssum / np.maximum(cnt, np.float32(1))
     else:
-        ds = dz
+        svalid, ds = bvalid, bmean
     kern = np.ones((max(k, 3), max(k, 3)), np.uint8)
     big = np.float32(1e6)
-    dmin = cv2.erode(np.where(valid_full, dz, big), kern, borderType=cv2.BORDER_CONSTANT, borderValue=float(big))
-    dmax = cv2.dilate(dz, kern, borderType=cv2.BORDER_CONSTANT, borderValue=0)
+    dmin = cv2.erode(np.where(bvalid, bmean, big), kern, borderType=cv2.BORDER_CONSTANT, borderValue=float(big))
+    dmax = cv2.dilate(bmean, kern, borderType=cv2.BORDER_CONSTANT, borderValue=0)
 
-    Hs = (H - phase + s - 1) // s
-    Ws = (W - phase + s - 1) // s
-    rays, conf, inv_len = _GRIDS.get(intrinsics, s, phase, config.confidence_sigma)
-
-    def grid(a: np.ndarray, dy: int = 0, dx: int = 0, pad: int = 0) -> np.ndarray:
-        # a[v + dy, u + dx] at every grid pixel (u, v); ``pad``: border width of a padded ``a``
-        r0, c0 = phase + dy + pad, phase + dx + pad
-        return a[r0 : r0 + s * (Hs - 1) + 1 : s, c0 : c0 + s * (Ws - 1) + 1 : s]
-
-    vpad = cv2.copyMakeBorder(valid_full.view(np.uint8), 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0).view(bool)
+    dc = dz[phase : phase + s * Hs : s, phase : phase + s * Ws : s]
+    vpad = cv2.copyMakeBorder(svalid.view(np.uint8), 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0).view(bool)
     dpad = cv2.copyMakeBorder(ds, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
-    dc = grid(dz)
-    ok = grid(valid_full) & grid(vpad, 0, -1, 1) & grid(vpad, 0, 1, 1) & grid(vpad, -1, 0, 1) & grid(vpad, 1, 0, 1)
-    ok &= (grid(dmax) - grid(dmin)) <= np.float32(config.edge_jump) * dc  # no depth jump in the window
+    L, C, Rr = slice(0, Ws), slice(1, Ws + 1), slice(2, Ws + 2)
+    U, M, D = slice(0, Hs), slice(1, Hs + 1), slice(2, Hs + 2)
+    ok = valid_full[phase : phase + s * Hs : s, phase : phase + s * Ws : s].copy()
+    ok &= vpad[M, L] & vpad[M, Rr] & vpad[U, C] & vpad[D, C]
+    ok &= (dmax - dmin) <= np.float32(config.edge_jump) * dc  # no depth jump in the window
 
-    # Central differences of the pinhole points p = D (x, y, 1), in closed form: with
-    # a = Dr - Dl, b = Dr + Dl, c = Dd - Du, e = Dd + Du (smoothed depths of the 4 neighbours),
-    # (p_d - p_u) x (p_r - p_l) * fx fy = (a e fx, c b fy, -(x a e fx + y c b fy + e b)), and its
-    # dot product with the direction to the camera -(x, y, 1) is e b.
-    dl, dr = grid(dpad, 0, -1, 1), grid(dpad, 0, 1, 1)
-    du, dd = grid(dpad, -1, 0, 1), grid(dpad, 1, 0, 1)
+    # Central differences, s pixels either side, of the pinhole points p = D (x, y, 1) around the
+    # block centre (x, y), in closed form: with a = Dr - Dl, b = Dr + Dl, c = Dd - Du, e = Dd + Du,
+    # (p_d - p_u) x (p_r - p_l) * fx fy / s = (a e fx, c b fy, -(x a e fx + y c b fy + s e b)),
+    # whose dot product with the direction to the camera -(x, y, 1) is s e b > 0.
+    dl, dr, du, dd = dpad[M, L], dpad[M, Rr], dpad[U, C], dpad[D, C]
     ha, hb, hc, he = dr - dl, dr + dl, dd - du, dd + du
-    xc, yc = rays["xc"][None, :], rays["yc"][:, None]
     nx = ha * he * np.float32(intrinsics.fx)
     ny = hc * hb * np.float32(intrinsics.fy)
-    eb = he * hb
-    nz = -(nx * xc + ny * yc + eb)
+    eb = he * hb * np.float32(s)
+    nz = -(nx * g["xb"] + ny * g["yb"] + eb)
     norm = np.sqrt(nx * nx + ny * ny + nz * nz)
     n_ok = norm > np.float32(1e-20)
     inv = np.float32(1) / np.where(n_ok, norm, np.float32(1))
     ok &= n_ok
-    facing = eb * inv * inv_len  # cosine between the normal and the direction to the camera
-    ok &= facing >= np.float32(config.min_normal_z)
+    ok &= eb * inv * g["inv_len_b"] >= np.float32(config.min_normal_z)  # not grazing
 
     Ng = Hs * Ws
     normals = np.empty((3, Ng), np.float32)
     normals[0] = (nx * inv).reshape(Ng)
     normals[1] = (ny * inv).reshape(Ng)
     normals[2] = (nz * inv).reshape(Ng)
-    f = 0.5 * (intrinsics.fx + intrinsics.fy)
     okf = ok.reshape(Ng)
-    radius = surfel_radius(dc.reshape(Ng), normals[2], f, config.radius_max_factor)
+    dcf = np.ascontiguousarray(dc).reshape(Ng)
+    radius = surfel_radius(dcf, normals[2], 0.5 * (intrinsics.fx + intrinsics.fy), config.radius_max_factor)
     points = np.empty((3, Ng), np.float32)
-    points[0] = (xc * dc).reshape(Ng)
-    points[1] = (yc * dc).reshape(Ng)
-    points[2] = dc.reshape(Ng)
-    col = np.ascontiguousarray(np.moveaxis(grid(color), -1, 0)).reshape(3, Ng)
-    dmin_g = grid(dmin).reshape(Ng)
+    points[0] = (g["xc"] * dc).reshape(Ng)
+    points[1] = (g["yc"] * dc).reshape(Ng)
+    points[2] = dcf
+    col = np.ascontiguousarray(np.moveaxis(color[phase : phase + s * Hs : s, phase : phase + s * Ws : s], -1, 0)).reshape(3, Ng)
+    dmin_g = dmin.reshape(Ng)
     dmin_g = np.where(dmin_g >= big, np.float32(np.inf), dmin_g)
-    out = Measurement(
+    gate = np.float32(config.gate_min) + np.float32(config.gate_sigmas) * (
+        np.float32(config.noise_sigma0) + np.float32(config.noise_sigma2) * (dcf - np.float32(config.noise_z0)) ** 2
+    )
+    return Measurement(
         stride=s,
         phase=phase,
         grid_shape=(Hs, Ws),
-        depth=np.ascontiguousarray(dc.reshape(Ng)),
+        depth=dcf,
         depth_min=dmin_g,
         valid=okf,
         points=points,
         normals=normals,
         radius=np.where(okf, radius, np.float32(0)),
-        weight=conf,
+        weight=g["conf"],
         color=col,
+        gate=gate,
         depth_valid=n_depth,
     )
-    return out

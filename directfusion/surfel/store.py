@@ -32,7 +32,6 @@ FIELDS: dict[str, tuple[np.dtype, tuple[int, ...]]] = {
     "confidence": (np.dtype(np.float32), ()),
     "init_tick": (np.dtype(np.int32), ()),
     "last_tick": (np.dtype(np.int32), ()),
-    "last_time": (np.dtype(np.float64), ()),
     "anchor": (np.dtype(np.int32), ()),
     "alive": (np.dtype(bool), ()),
 }
@@ -273,15 +272,16 @@ class SurfelStore:
             self.bmax[blocks[has]] = np.maximum.reduceat(p, st, axis=1).T
 
     def grow_bounds(self, rows: np.ndarray, positions) -> None:
-        """Extend block bounds to new ``positions`` ``(3, M)`` of increasing ``rows`` (after updates)."""
+        """Extend block bounds to new ``positions`` (3 component arrays) of increasing ``rows``."""
         if not len(rows):
             return
         blocks = rows // self.B
-        starts = np.flatnonzero(np.r_[True, blocks[1:] != blocks[:-1]])
+        starts = np.flatnonzero(blocks[1:] != blocks[:-1]) + 1
+        starts = np.concatenate([[0], starts])
         ub = blocks[starts]
-        p = np.stack(positions) if not isinstance(positions, np.ndarray) else positions
-        self.bmin[ub] = np.minimum(self.bmin[ub], np.minimum.reduceat(p, starts, axis=1).T)
-        self.bmax[ub] = np.maximum(self.bmax[ub], np.maximum.reduceat(p, starts, axis=1).T)
+        for k in range(3):
+            self.bmin[ub, k] = np.minimum(self.bmin[ub, k], np.minimum.reduceat(positions[k], starts))
+            self.bmax[ub, k] = np.maximum(self.bmax[ub, k], np.maximum.reduceat(positions[k], starts))
 
     def refresh_all_bounds(self) -> None:
         self.refresh_bounds(np.arange(self.n_blocks_used))

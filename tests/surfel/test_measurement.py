@@ -100,10 +100,10 @@ def test_measure_on_a_frontal_plane(intr, phase):
     cells = np.flatnonzero(m.valid)
     u, v = m.cell_pixels(cells)
     assert ((u - phase) % 2 == 0).all() and ((v - phase) % 2 == 0).all()
-    # every cell whose pixel has four neighbours inside the image is fused
-    inner = (u >= 1) & (u <= intr.width - 2) & (v >= 1) & (v <= intr.height - 2)
-    assert inner.all()
-    assert len(cells) == len(range(max(phase, 1), intr.width - 1, 2)) * len(range(max(phase, 1), intr.height - 1, 2))
+    # every cell whose four neighbouring blocks are inside the grid is fused
+    i, j = np.divmod(cells, Ws)
+    assert len(cells) == (Hs - 2) * (Ws - 2)
+    assert i.min() == 1 and i.max() == Hs - 2 and j.min() == 1 and j.max() == Ws - 2
     P = m.points[:, cells]
     assert np.allclose(P[2], 2.0)
     assert np.allclose(P[0], (u - intr.cx) / intr.fx * 2.0, atol=1e-6)

@@ -19,7 +19,6 @@ def _values(pos: np.ndarray, tag: int = 0) -> dict[str, np.ndarray]:
         "confidence": np.arange(n, dtype=np.float32),
         "init_tick": np.full(n, tag, np.int32),
         "last_tick": np.full(n, tag, np.int32),
-        "last_time": np.full(n, 0.5 * tag),
         "anchor": np.full(n, tag, np.int32),
     }
 
