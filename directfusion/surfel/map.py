@@ -395,27 +395,60 @@ class SurfelMap:
         lap("maintain")
 
     def _update(self, rows: np.ndarray, m: Measurement, cells: np.ndarray, R, t, tick: int, ts: float) -> None:
-        """Confidence-weighted averaging of surfels ``rows`` (increasing) with the measurements of ``cells``."""
+        """Confidence-weighted averaging of surfels ``rows`` (increasing) with the measurements of ``cells``.
+
+        ``x <- x + w (x_meas - x)`` with ``w = a / (c + a)`` (``c`` the surfel's confidence, ``a``
+        the measurement's), for position, normal (renormalised), colour and radius; ``w = 0``
+        when the measurement's radius exceeds ``radius_update_ratio`` times the surfel's. In place,
+        one component at a time (the gathers and scatters dominate the cost).
+        """
         cfg, store, F = self.config, self.store, self.store.fields
         c = F["confidence"][rows]
         a = m.weight[cells]
         cn = c + a
         r = F["radius"][rows]
         rm = m.radius[cells]
-        w = np.where(rm <= np.float32(cfg.radius_update_ratio) * r, a / cn, np.float32(0))
-        pw = to_world(R, t, np.take(m.points, cells, axis=1))
-        p = store.take("position", rows)
-        newp = [p[k] + w * (pw[k] - p[k]) for k in range(3)]
-        store.put("position", rows, newp)
-        nw = to_world(R, None, np.take(m.normals, cells, axis=1))
-        n = store.take("normal", rows)
-        n = [n[k] + w * (nw[k] - n[k]) for k in range(3)]
-        inv = np.float32(1) / np.maximum(np.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2]), np.float32(1e-12))
-        store.put("normal", rows, [n[k] * inv for k in range(3)])
-        col = store.take("color", rows)
-        mc = np.take(m.color, cells, axis=1)
-        store.put("color", rows, [col[k] + w * (mc[k] - col[k]) for k in range(3)])
-        F["radius"][rows] = r + w * (rm - r)
+        w = a / cn
+        w[rm > np.float32(cfg.radius_update_ratio) * r] = 0
+        Pm = np.take(m.points, cells, axis=1)
+        Nm = np.take(m.normals, cells, axis=1)
+        Cm = np.take(m.color, cells, axis=1)
+        pos, nor, col = F["position"], F["normal"], F["color"]
+        tmp = np.empty(len(rows), np.float32)
+        newp = []
+        for k in range(3):  # position: world point of the measurement, blended in
+            pk = pos[k][rows]
+            np.multiply(Pm[0], R[k, 0], out=tmp)
+            tmp += Pm[1] * R[k, 1]
+            tmp += Pm[2] * R[k, 2]
+            tmp += t[k]
+            tmp -= pk
+            tmp *= w
+            pk += tmp
+            pos[k][rows] = pk
+            newp.append(pk)
+        nn = []
+        for k in range(3):  # normal: world normal of the measurement, blended in
+            nk = nor[k][rows]
+            np.multiply(Nm[0], R[k, 0], out=tmp)
+            tmp += Nm[1] * R[k, 1]
+            tmp += Nm[2] * R[k, 2]
+            tmp -= nk
+            tmp *= w
+            nk += tmp
+            nn.append(nk)
+        inv = np.float32(1) / np.maximum(np.sqrt(nn[0] * nn[0] + nn[1] * nn[1] + nn[2] * nn[2]), np.float32(1e-12))
+        for k in range(3):
+            nn[k] *= inv
+            nor[k][rows] = nn[k]
+        for k in range(3):
+            ck = col[k][rows]
+            np.subtract(Cm[k], ck, out=tmp)
+            tmp *= w
+            ck += tmp
+            col[k][rows] = ck
+        r += w * (rm - r)
+        F["radius"][rows] = r
         F["confidence"][rows] = cn
         F["last_tick"][rows] = tick
         self._n_stable += int(np.count_nonzero((c < cfg.stable_confidence) & (cn >= cfg.stable_confidence)))
