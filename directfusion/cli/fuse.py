@@ -7,11 +7,9 @@ PLY, stable surfels unless ``--all``), ``OUT/preview.png`` (the map splatted fro
 
 from __future__ import annotations
 
-import json
-import resource
 import shutil
 from pathlib import Path
-from typing import Any, Optional
+from typing import Optional
 
 import typer
 import yaml
@@ -20,11 +18,10 @@ from directfusion.cli import common
 from directfusion.config import ConfigError, from_mapping, write_config
 from directfusion.errors import DirectFusionError
 from directfusion.io import open_capture
-from directfusion.io.atomic import atomic_write_text, prepare_output_dir
-from directfusion.io.images import write_color
-from directfusion.io.ply import write_surfel_ply
+from directfusion.io.atomic import prepare_output_dir
 from directfusion.io.trajectory import read_tum
-from directfusion.surfel import SKIP_REASONS, FusionConfig, fuse_capture, parse_preview_pose, render_preview
+from directfusion.surfel import FusionConfig, fuse_capture, parse_preview_pose
+from directfusion.surfel.pipeline import write_outputs
 
 __all__ = ["command", "load_fusion_config"]
 
@@ -47,10 +44,6 @@ def load_fusion_config(path: Path | None) -> FusionConfig:
     if "command" in doc and isinstance(doc.get("config"), dict):
         doc = doc["config"]
     return from_mapping(FusionConfig, doc, where=str(path))
-
-
-def _peak_rss_mib() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
 def command(
@@ -77,47 +70,21 @@ def command(
                     progress=lambda st: bar.advance(1, surfels=st.surfels, ms=st.ms),
                     stable_only=not all_surfels, max_frames=max_frames,
                 )
+            cloud = result.cloud
+            if len(cloud) == 0:
+                common.warn(f"the map has no {'' if all_surfels else 'stable '}surfels after {len(result.fused)} "
+                            "fused frames" + ("" if all_surfels else "; fuse more frames or pass --all"))
+            stats = write_outputs(result, out_dir, preview_pose, name=cap.path.name,
+                                  extra={"capture": str(cap.path), "trajectory": str(trajectory)})
+            write_config(out_dir, "fuse", cfg, arguments={
+                "capture": capture, "trajectory": trajectory, "rig": rig, "out": out, "all": all_surfels,
+                "preview_pose": preview_pose, "config": config_file, "max_frames": max_frames,
+            })
         except DirectFusionError:
             if not existed and out_dir.is_dir() and not any(out_dir.iterdir()):
                 shutil.rmtree(out_dir, ignore_errors=True)  # leave nothing behind for a failed run
             raise
-        peak = _peak_rss_mib()
-        cloud = result.cloud
-        if len(cloud) == 0:
-            common.warn(f"the map has no {'' if all_surfels else 'stable '}surfels after {len(result.fused)} fused frames"
-                        + ("" if all_surfels else "; fuse more frames or pass --all"))
-        rgb, _, T_prev, what = render_preview(result, preview_pose)
-
-        write_surfel_ply(out_dir / "map.ply", cloud, comment=f"directfusion surfel map of {cap.path.name}")
-        write_color(out_dir / "preview.png", rgb)
-        summ = result.summary()
-        stats: dict[str, Any] = {
-            "capture": str(cap.path),
-            "trajectory": str(trajectory),
-            "frames": {
-                "total": len(result.frames),
-                "fused": summ["fused"],
-                "skipped": summ["skipped"],
-                "skipped_frames": result.skipped,
-                "skip_reasons": SKIP_REASONS,
-            },
-            "surfels": {
-                "exported": len(cloud),
-                "exported_kind": "all" if all_surfels else "stable",
-                "live": summ["surfels"],
-                "stable": summ["stable"],
-                "map_bytes": summ["map_bytes"],
-            },
-            "timing": {**result.timing(), "wall_s": result.wall_s},
-            "peak_rss_mib": peak,
-            "preview": {"view": what, "spec": preview_pose, "T_world_cam": T_prev.tolist()},
-            "per_frame": [f.to_dict() for f in result.frames],
-        }
-        atomic_write_text(out_dir / "stats.json", json.dumps(stats, indent=1) + "\n")
-        write_config(out_dir, "fuse", cfg, arguments={
-            "capture": capture, "trajectory": trajectory, "rig": rig, "out": out, "all": all_surfels,
-            "preview_pose": preview_pose, "config": config_file, "max_frames": max_frames,
-        })
+        summ, peak, what = result.summary(), stats["peak_rss_mib"], stats["preview"]["view"]
 
     t = result.timing()
     skipped = ", ".join(f"{v} {k}" for k, v in summ["skipped"].items() if v) or "none"
@@ -129,7 +96,7 @@ def command(
             ("surfels written", f"{len(cloud)} ({'all' if all_surfels else 'stable'}; {summ['surfels']} live, {summ['stable']} stable)"),
             ("fusion time / frame", f"median {t['median_ms']:.1f} ms, p90 {t['p90_ms']:.1f} ms"),
             ("wall time", f"{result.wall_s:.1f} s (decoding included)"),
-            ("map memory", f"{summ['map_bytes'] / 2**20:.1f} MiB (peak RSS {peak:.0f} MiB)"),
+            ("map memory", f"{summ['map_bytes'] / 2**20:.1f} MiB" + (f" (peak RSS {peak:.0f} MiB)" if peak else "")),
             ("preview", f"{what}"),
             ("outputs", "map.ply, preview.png, stats.json, config.yaml"),
         ],

@@ -27,7 +27,7 @@ from directfusion.surfel.map import FrameStats, FusionError, SurfelMap
 
 log = logging.getLogger(__name__)
 
-__all__ = ["FusionResult", "fuse_capture", "pose_at", "SKIP_REASONS"]
+__all__ = ["FusionResult", "fuse_capture", "pose_at", "write_outputs", "peak_rss_mib", "SKIP_REASONS"]
 
 #: why a frame was not fused
 SKIP_REASONS = {
@@ -87,6 +87,7 @@ class FusionResult:
     intrinsics: Intrinsics
     wall_s: float = 0.0
     config: FusionConfig = field(default_factory=FusionConfig)
+    stable_only: bool = True
 
     @property
     def fused(self) -> list[FrameStats]:
@@ -189,4 +190,60 @@ def fuse_capture(
         intrinsics=intr,
         wall_s=wall,
         config=cfg,
+        stable_only=stable_only,
     )
+
+
+def peak_rss_mib() -> float | None:
+    """Peak resident memory of this process so far (MiB), where the platform tells it."""
+    try:
+        import resource
+    except ImportError:  # pragma: no cover - not on POSIX
+        return None
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def write_outputs(result: FusionResult, out_dir, preview_pose: str = "overview", extra: dict | None = None,
+                  name: str = "") -> dict:
+    """Write ``map.ply``, ``preview.png`` and ``stats.json`` of a fusion into ``out_dir`` (atomically).
+
+    ``preview_pose`` as for :func:`directfusion.surfel.preview.preview_camera`; ``extra`` entries
+    are added to the stats (e.g. the input paths). Returns the stats written.
+    """
+    import json
+    from pathlib import Path
+
+    from directfusion.io.atomic import atomic_write_text
+    from directfusion.io.images import write_color
+    from directfusion.io.ply import write_surfel_ply
+    from directfusion.surfel.preview import render_preview
+
+    out = Path(out_dir)
+    cloud = result.cloud
+    rgb, _, T_prev, what = render_preview(result, preview_pose)
+    write_surfel_ply(out / "map.ply", cloud, comment=f"directfusion surfel map{' of ' + name if name else ''}")
+    write_color(out / "preview.png", rgb)
+    summ = result.summary()
+    stats = {
+        **(extra or {}),
+        "frames": {
+            "total": len(result.frames),
+            "fused": summ["fused"],
+            "skipped": summ["skipped"],
+            "skipped_frames": result.skipped,
+            "skip_reasons": SKIP_REASONS,
+        },
+        "surfels": {
+            "exported": len(cloud),
+            "exported_kind": "stable" if result.stable_only else "all",
+            "live": summ["surfels"],
+            "stable": summ["stable"],
+            "map_bytes": summ["map_bytes"],
+        },
+        "timing": {**result.timing(), "wall_s": result.wall_s},
+        "peak_rss_mib": peak_rss_mib(),
+        "preview": {"view": what, "spec": preview_pose, "T_world_cam": T_prev.tolist()},
+        "per_frame": [f.to_dict() for f in result.frames],
+    }
+    atomic_write_text(out / "stats.json", json.dumps(stats, indent=1) + "\n")
+    return stats

@@ -13,7 +13,7 @@ import yaml
 from conftest import data_path
 from directfusion.frame import Frame
 from directfusion.io.capture_folder import write_capture
-from directfusion.io.images import read_color
+from directfusion.io.images import read_color, write_depth
 from directfusion.io.ply import SURFEL_DTYPE, read_surfel_ply
 from directfusion.io.trajectory import Trajectory, write_tum
 from directfusion.rig import load_rig
@@ -121,6 +121,12 @@ def test_bad_inputs_give_one_line_errors_and_no_output(cli, tmp_path, scene, roo
     assert r.code == 1 and "--preview-pose" in r.stderr
     r = cli("fuse", cap, "-t", traj, "-o", tmp_path / "o5", "--preview-pose", "frame:99")
     assert r.code == 1 and "frame:99: that frame was not fused" in r.stderr
+    assert not (tmp_path / "o5").exists()
+    # a pose that is not a rotation (unnormalised quaternion) is refused with its line
+    scaled = tmp_path / "scaled.tum"
+    scaled.write_text("50.0 0 0 0 0 0 0 1.5\n")
+    r = cli("fuse", cap, "-t", scaled, "-o", tmp_path / "o7")
+    assert r.code == 1 and "scaled.tum: line 1: quaternion norm 1.5" in r.stderr
     # a raw (unregistered) capture needs `align` first
     raw = tmp_path / "raw"
     rig = load_rig("d415-paper")
@@ -129,6 +135,24 @@ def test_bad_inputs_give_one_line_errors_and_no_output(cli, tmp_path, scene, roo
     r = cli("fuse", raw, "-t", traj, "-o", tmp_path / "o6")
     assert r.code == 1 and "directfusion align" in r.stderr
     assert _digest(cap) == before
+
+
+def test_depth_all_zero(cli, tmp_path, scene, room, intr):
+    """Frames without depth are skipped and counted; a capture without any depth fails clearly."""
+    cap, traj = _write_scene(tmp_path, scene, room, intr, n=12)
+    for k in (3, 4):  # two frames lose their depth
+        p = cap / "depth" / f"{k:06d}.png"
+        write_depth(p, np.zeros((intr.height, intr.width), np.uint16))
+    r = cli("fuse", cap, "-t", traj, "-o", tmp_path / "out")
+    assert r.code == 0, r.stderr
+    stats = json.loads((tmp_path / "out" / "stats.json").read_text())
+    assert stats["frames"]["skipped_frames"]["no_depth"] == [3, 4] and stats["frames"]["fused"] == 10
+    assert "2 no_depth" in r.stdout
+    for k in range(12):
+        write_depth(cap / "depth" / f"{k:06d}.png", np.zeros((intr.height, intr.width), np.uint16))
+    r = cli("fuse", cap, "-t", traj, "-o", tmp_path / "none")
+    assert r.code == 1 and "no frame could be fused (12 no usable depth" in r.stderr
+    assert not (tmp_path / "none").exists()
 
 
 @pytest.mark.realdata
