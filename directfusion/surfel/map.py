@@ -73,7 +73,9 @@ class FrameStats:
     compacted: int = 0
     surfels: int = 0
     stable: int = 0
-    stage_ms: dict = field(default_factory=dict)  # measure, associate, update, add, maintain
+    #: milliseconds per stage: project, measure (with threads=2: the wait for the measurement
+    #: thread after projecting), associate, update, add (incl. coverage), maintain
+    stage_ms: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -570,6 +572,29 @@ class SurfelMap:
                 radii=S.take("radius", rows),
                 confidences=S.take("confidence", rows),
             )
+
+    def render(self, T_world_cam: np.ndarray, intrinsics: Intrinsics | None = None, stable_only: bool = True,
+               **splat_options) -> tuple[np.ndarray, np.ndarray]:
+        """Splat the map as seen from ``T_world_cam`` (default camera: the map's): ``(rgb, depth)``.
+
+        Only the blocks meeting the view frustum are read (see :func:`directfusion.surfel.preview.splat`
+        for the rendering and its options).
+        """
+        from directfusion.surfel.preview import splat
+
+        K = intrinsics or self.intrinsics
+        T = as_rigid(T_world_cam, "render pose")
+        with self._lock:
+            S = self.store
+            planes = frustum_planes(T, K, 1e-3, 1e3)
+            rows, _ = S.rows_of(S.blocks_in_frustum(planes, self._margin))
+            if stable_only:
+                rows = rows[S.fields["confidence"][rows] >= self.config.stable_confidence]
+            P = np.ascontiguousarray(S.take("position", rows).T)
+            N = np.ascontiguousarray(S.take("normal", rows).T)
+            C = np.ascontiguousarray(np.clip(np.rint(S.take("color", rows)), 0, 255).astype(np.uint8).T)
+            r = S.take("radius", rows)
+        return splat(P, N, C, r, T, K, **splat_options)
 
     def surfel_arrays(self, stable_only: bool = False) -> dict[str, np.ndarray]:
         """Copies of every per-surfel field (``position``, ..., ``init_tick``, ``last_tick``,

@@ -84,6 +84,8 @@ def test_render_of_a_fused_map_matches_the_input_view(room, intr, scene):
     c = m.export()
     rgb, d = splat(c.positions, c.normals, c.colors, c.radii, T, intr, shading=0.0)
     inner = (slice(4, -4), slice(4, -4))
+    rgb2, d2 = m.render(T, shading=0.0)  # the map's own renderer (frustum-culled blocks)
+    assert np.array_equal(d2, d) and np.array_equal(rgb2, rgb)
     assert (d[inner] > 0).mean() > 0.98
     assert np.abs(d[inner] - depth[inner])[d[inner] > 0].mean() < 0.01
     assert np.abs(rgb[inner].astype(int) - color[inner]).mean() < 6

@@ -24,6 +24,9 @@ def noisy_room():
 def test_stable_surfels_lie_on_the_surface_and_cover_what_was_seen(noisy_room):
     cap, res = noisy_room
     assert not any(res.skipped.values())
+    # the incrementally kept stable count is exact
+    conf = res.map.surfel_arrays()["confidence"]
+    assert res.map.counts()["stable"] == int(np.count_nonzero(conf >= res.config.stable_confidence)) == len(res.cloud)
     ev = evaluate_synthetic(res, cap)
     assert ev["surfels"] > 50000
     assert ev["mean_mm"] <= 5.0
