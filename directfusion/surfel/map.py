@@ -65,7 +65,7 @@ class FrameStats:
     cells: int = 0  # grid cells fused (valid measurements)
     blocks: int = 0  # blocks in the frustum
     candidates: int = 0  # live surfels in those blocks (what this frame touched)
-    projected: int = 0  # of them, projecting into the image
+    projected: int = 0  # of them, projecting into a grid cell with depth
     matched: int = 0
     new: int = 0
     removed_free_space: int = 0
@@ -325,11 +325,12 @@ class SurfelMap:
             # 2. association: the surfels' cells, gated on depth and normal
             sel, cell, z = proj["sel"], proj["cell"], proj["z"]
             dm = m.depth[cell]
-            has = np.flatnonzero(dm > 0)
-            sel, cell, dm, zs = sel[has], cell[has], dm[has], z[has]
-            st.projected = len(sel)
-            r_sel = rows[sel]
             gate = m.gate[cell]
+            st.projected = int(np.count_nonzero(dm > 0))
+            # surfels behind the measured surface (occluded) neither match nor violate free space
+            keep = np.flatnonzero((dm > 0) & (z < dm + gate))
+            sel, cell, dm, zs, gate = sel[keep], cell[keep], dm[keep], z[keep], gate[keep]
+            r_sel = rows[sel]
             nx, ny, nz = to_camera(R, None, store.take("normal", r_sel))  # surfel normals, camera frame
             mn = np.take(m.normals, cell, axis=1)
             cosang = nx * mn[0] + ny * mn[1] + nz * mn[2]
