@@ -225,7 +225,7 @@ class SurfelMap:
                 st.status = "no_depth"
                 st.surfels, st.stable = self.store.n_alive, self._n_stable
                 st.ms = (time.perf_counter() - t0) * 1e3
-                log.warning("frame %d: no usable depth (all zero or outside [%g, %g) m); skipped",
+                log.info("frame %d: no usable depth (all zero or outside [%g, %g) m); skipped",
                             frame_index, cfg.min_depth, cfg.max_depth)
                 return st
             if job is not None:

@@ -37,6 +37,20 @@ SKIP_REASONS = {
 }
 
 
+def _ranges(ix: list[int], limit: int = 6) -> str:
+    """``[1, 2, 3, 7]`` -> ``"1-3, 7"`` (at most ``limit`` ranges)."""
+    out: list[str] = []
+    start = prev = ix[0]
+    for i in ix[1:] + [None]:
+        if i is not None and i == prev + 1:
+            prev = i
+            continue
+        out.append(f"{start}" if start == prev else f"{start}-{prev}")
+        if i is not None:
+            start = prev = i
+    return ", ".join(out[:limit]) + (", ..." if len(out) > limit else "")
+
+
 def pose_at(trajectory: Trajectory, timestamp: float, max_diff: float = 0.02, interpolate: bool = True) -> np.ndarray | None:
     """The pose ``T_world_cam`` of ``trajectory`` at ``timestamp``, or None when none is within ``max_diff``.
 
@@ -162,7 +176,7 @@ def fuse_capture(
             try:
                 T = as_rigid(T, f"pose of frame {frame.index} (t={frame.timestamp:.6f})")
             except NonRigidError as e:
-                log.warning("%s; frame skipped", e)
+                log.info("%s; frame skipped", e)
                 st = FrameStats(index=frame.index, timestamp=frame.timestamp, status="bad_pose")
             else:
                 depth = und.depth(frame.depth).astype(np.float32) * scale
@@ -180,7 +194,7 @@ def fuse_capture(
         raise FusionError(f"no frame could be fused ({why}); does the trajectory belong to this capture?", capture.path)
     for k, v in skipped.items():
         if v:
-            log.warning("%d frame(s) skipped: %s (first: %d)", len(v), SKIP_REASONS[k], v[0])
+            log.warning("%d frame(s) skipped: %s (frames %s)", len(v), SKIP_REASONS[k], _ranges(v))
     return FusionResult(
         map=smap,
         cloud=smap.export(stable_only=stable_only),
