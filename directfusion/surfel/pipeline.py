@@ -17,6 +17,7 @@ from typing import Callable
 import numpy as np
 
 from directfusion.camera import Intrinsics
+from directfusion.errors import CaptureError
 from directfusion.frame import Capture
 from directfusion.geometry import NonRigidError, as_rigid, make_T, so3_exp, so3_log
 from directfusion.io.ply import SurfelCloud
@@ -156,7 +157,12 @@ def fuse_capture(
     Raises :class:`FusionError` when no frame at all could be fused (the message counts why).
     """
     cfg = config or FusionConfig()
-    und = Undistorter(capture.rig)
+    try:
+        und = Undistorter(capture.rig)
+    except CaptureError as e:
+        if e.path is not None:
+            raise
+        raise CaptureError(e.problem, capture.path) from None
     intr = und.intrinsics
     smap = surfel_map if surfel_map is not None else SurfelMap(intr, cfg)
     if smap.intrinsics.shape != intr.shape:

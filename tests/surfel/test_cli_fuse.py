@@ -133,7 +133,7 @@ def test_bad_inputs_give_one_line_errors_and_no_output(cli, tmp_path, scene, roo
     frames = [Frame(0, 50.0, np.zeros(rig.color.shape + (3,), np.uint8), np.zeros(rig.depth.shape, np.uint16), rig.depth_scale)]
     write_capture(raw, rig, frames)
     r = cli("fuse", raw, "-t", traj, "-o", tmp_path / "o6")
-    assert r.code == 1 and "directfusion align" in r.stderr
+    assert r.code == 1 and "directfusion align" in r.stderr and "raw: depth (camera 'left')" in r.stderr
     assert _digest(cap) == before
 
 
