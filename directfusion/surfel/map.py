@@ -1,10 +1,12 @@
 """The surfel map: ElasticFusion-style fusion of depth and colour frames with known poses.
 
 Each surfel has a position, normal, colour, radius (paper eq. 18), confidence, the tick (frame
-count) when it was created and last updated, the timestamp it was last seen, and the keyframe it
-is anchored to. Per frame (:meth:`SurfelMap.integrate`):
+count) when it was created and last updated (the map keeps each tick's timestamp, so the last-seen
+time of every surfel is known), and the keyframe it is anchored to. Per frame
+(:meth:`SurfelMap.integrate`):
 
-1. measurements on a strided pixel grid (:func:`directfusion.surfel.measurement.measure`);
+1. measurements on a strided pixel grid (:func:`directfusion.surfel.measurement.measure`), in a
+   worker thread while
 2. the blocks whose bounds meet the view frustum give the surfels that can be visible; they are
    projected into the grid (the index map: one cell per grid pixel);
 3. surfels whose depth and normal agree with their cell's measurement are candidates; the most
@@ -17,9 +19,10 @@ is anchored to. Per frame (:meth:`SurfelMap.integrate`):
 Every step is vectorised over pixels and surfels, and its cost depends on the surfels in view (plus
 a bounded sweep of ``sweep_blocks`` blocks), not on the size of the map.
 
-Thread safety: every public method takes the map's lock, so a fusion thread and, e.g., a loop
-closing thread calling :meth:`apply_anchor_corrections` or :meth:`export` are serialised. Returned
-arrays are copies.
+Thread safety: every public method (``integrate``, ``export``, ``render``, ``surfel_arrays``,
+``counts``, ``add_surfels``, ``apply_anchor_corrections``) takes the map's lock, so a fusion thread
+and, e.g., a loop closing thread are serialised; returned arrays are copies. Do not touch
+``store`` from another thread.
 """
 
 from __future__ import annotations
@@ -191,7 +194,7 @@ class SurfelMap:
             depth_m: ``(H, W)`` float depth in metres on the map's camera grid, 0 = no measurement.
             color: ``(H, W, 3)`` uint8 RGB, registered to the depth.
             T_world_cam: ``(4, 4)`` pose of the camera (``p_world = T @ p_cam``).
-            timestamp: seconds (stored as the surfels' last-seen time).
+            timestamp: seconds (the last-seen time of the surfels this frame updates or creates).
             frame_index: the frame's index in its capture (reported in the stats).
             anchor: keyframe id the new surfels are anchored to (see :meth:`apply_anchor_corrections`).
 
