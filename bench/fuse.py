@@ -9,6 +9,11 @@ this process before Open3D is imported, and per-frame time while copies of the m
 it to ~2 M surfels (cost follows the view, not the map).
 
     python bench/fuse.py [--data ../shared/data] [--frames 200]
+    python bench/fuse.py --quality [--room-frames 300]   # done-when 1: the synthetic room
+
+``--quality`` instead fuses the noisy synthetic room (``directfusion.fixtures``, registered form,
+true poses) and reports the stable surfels' distance to the true surface, the coverage of the
+surface seen (within 1 cm) and the growth when the same frames are fused a second time.
 
 The last line of output is one JSON object with the figures.
 """
@@ -63,9 +68,9 @@ def run_ours(data: Path, n: int):
         if smap is None:
             smap = SurfelMap(intr, cfg)
         depth = du.astype(np.float32) * np.float32(scale)
-        c0 = time.thread_time()
+        c0 = time.process_time()
         st = smap.integrate(depth, col, T, ts, idx)
-        cpu.append((time.thread_time() - c0) * 1e3)
+        cpu.append((time.process_time() - c0) * 1e3)
         wall.append(st.ms)
         stats.append(st)
     return smap, np.array(wall), np.array(cpu), stats
@@ -137,15 +142,47 @@ def run_o3d(data: Path, n: int, threads: int | None) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+def quality(frames: int, seed: int = 0) -> None:
+    from directfusion.fixtures import SyntheticCapture
+    from directfusion.surfel import FusionConfig, evaluate_synthetic, fuse_capture, surface_error
+
+    cap = SyntheticCapture(seed=seed, form="registered", frames=frames, noise=True)
+    res = fuse_capture(cap, cap.groundtruth, FusionConfig())
+    ev = evaluate_synthetic(res, cap)
+    before = res.map.counts()
+    again = fuse_capture(cap, cap.groundtruth, FusionConfig(), surfel_map=res.map)
+    after = again.map.counts()
+    ev2 = surface_error(again.cloud, cap.room.distance_to_surface)
+    grow_live = after["surfels"] / before["surfels"] - 1
+    grow_stable = after["stable"] / before["stable"] - 1
+    print(f"fuse quality: synthetic room seed {seed}, {frames} frames 640x480, true poses, D415-like depth noise")
+    print(f"stable surfels           {ev['surfels']:>10d}")
+    print(f"distance to the surface  mean {ev['mean_mm']:.2f} mm, median {ev['median_mm']:.2f}, p95 {ev['p95_mm']:.2f}")
+    print(f"surface seen covered     {100 * ev['coverage']:.2f} % within {100 * ev['coverage_within_m']:.0f} cm "
+          f"({ev['seen_points']} points)")
+    print(f"same frames fused twice  live {before['surfels']} -> {after['surfels']} ({100 * grow_live:+.2f} %), "
+          f"stable {before['stable']} -> {after['stable']} ({100 * grow_stable:+.2f} %); mean distance {ev2['mean_mm']:.2f} mm")
+    print(json.dumps({
+        "frames": frames, "stable": ev["surfels"], "mean_mm": ev["mean_mm"], "median_mm": ev["median_mm"],
+        "p95_mm": ev["p95_mm"], "coverage": ev["coverage"], "twice_live_growth": grow_live,
+        "twice_stable_growth": grow_stable, "twice_mean_mm": ev2["mean_mm"],
+    }))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path, default=Path(os.environ.get("DIRECTFUSION_DATA", ROOT.parent / "shared" / "data")))
     ap.add_argument("--frames", type=int, default=200)
     ap.add_argument("--no-growth", action="store_true", help="skip the map-growth measurement")
+    ap.add_argument("--quality", action="store_true", help="measure accuracy on the synthetic room instead")
+    ap.add_argument("--room-frames", type=int, default=300)
     ap.add_argument("--o3d-worker", action="store_true", help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.o3d_worker:
         o3d_worker(a.data, a.frames)
+        return
+    if a.quality:
+        quality(a.room_frames)
         return
 
     smap, wall, cpu, stats = run_ours(a.data, a.frames)
@@ -162,7 +199,7 @@ def main() -> None:
     print(f"fuse benchmark: tum_fr1_rpy, {len(wall)} frames 640x480, ground-truth poses, depth < 4 m")
     print(f"{'':34s} {'median ms':>10s} {'p90 ms':>8s} {'mean ms':>8s}")
     print(f"{'ours: SurfelMap.integrate (wall)':34s} {ours_ms:10.2f} {np.percentile(wall, 90):8.2f} {wall.mean():8.2f}")
-    print(f"{'ours: CPU time (thread)':34s} {np.median(cpu):10.2f} {np.percentile(cpu, 90):8.2f} {cpu.mean():8.2f}")
+    print(f"{'ours: CPU time (both threads)':34s} {np.median(cpu):10.2f} {np.percentile(cpu, 90):8.2f} {cpu.mean():8.2f}")
     for name, r in (("Open3D VBG 1 cm, default threads", o3d_def), ("Open3D VBG 1 cm, 1 thread", o3d_one)):
         ms = np.array(r["ms"])
         print(f"{name:34s} {np.median(ms):10.2f} {np.percentile(ms, 90):8.2f} {ms.mean():8.2f}")
