@@ -88,18 +88,18 @@ def test_check_frame_validates_and_cleans(intr):
         check_frame(d, np.zeros((H, W), np.uint8), intr)
 
 
-@pytest.mark.parametrize("phase", [0, 1])
-def test_measure_on_a_frontal_plane(intr, phase):
-    cfg = FusionConfig(stride=2)
+@pytest.mark.parametrize("stride, phase", [(2, 0), (2, 1), (1, 0), (3, 2)])
+def test_measure_on_a_frontal_plane(intr, stride, phase):
+    cfg = FusionConfig(stride=stride)
     depth = np.full(intr.shape, 2.0, np.float32)
     color = np.zeros(intr.shape + (3,), np.uint8)
     color[..., 0] = np.arange(intr.width, dtype=np.uint8)[None, :]
     m = measure(depth, color, intr, cfg, phase)
     Hs, Ws = m.grid_shape
-    assert (Hs, Ws) == (60, 80)
+    assert (Hs, Ws) == (intr.height // stride, intr.width // stride)
     cells = np.flatnonzero(m.valid)
     u, v = m.cell_pixels(cells)
-    assert ((u - phase) % 2 == 0).all() and ((v - phase) % 2 == 0).all()
+    assert ((u - phase) % stride == 0).all() and ((v - phase) % stride == 0).all()
     # every cell whose four neighbouring blocks are inside the grid is fused
     i, j = np.divmod(cells, Ws)
     assert len(cells) == (Hs - 2) * (Ws - 2)
