@@ -5,8 +5,10 @@ Same frames (TUM fr1_rpy, 640x480, undistorted once with the rig's remap), same 
 system per frame (decoding and undistortion excluded for both). Open3D runs in child processes,
 once with its default OpenMP threads and once with one thread; the faster is the anchor. The
 surfel map's own figures: per-frame median / p90 (wall and CPU), surfels, map memory, peak RSS of
-this process before Open3D is imported, and per-frame time while copies of the map far away grow
-it to ~2 M surfels (cost follows the view, not the map).
+this process (Open3D never loads in it), and per-frame time while copies of the map far away grow
+it to ~2.7 M surfels (cost follows the view, not the map). The Open3D children also run ours on
+every frame, interleaved, and the speed-up is the ratio of the medians within a child (the
+machine's load is the same for both); the headline ratio is the smaller of the two.
 
     python bench/fuse.py [--data ../shared/data] [--frames 200]
     python bench/fuse.py --quality [--room-frames 300]   # done-when 1: the synthetic room
@@ -99,11 +101,14 @@ def growth(smap, data: Path, copies: int = 10, views: int = 12):
 
 
 def o3d_worker(data: Path, n: int) -> None:
-    """Child process: Open3D VoxelBlockGrid integration at 1 cm, prints one JSON line."""
+    """Child process: Open3D VoxelBlockGrid integration at 1 cm and ours, interleaved frame by
+    frame (alternating which goes first), so that both see the same machine load. Prints one JSON
+    line with both per-frame times."""
     import open3d as o3d
     import open3d.core as o3c
 
     from directfusion.geometry import inv_T
+    from directfusion.surfel import FusionConfig, SurfelMap
 
     dev = o3c.Device("CPU:0")
     vbg = o3d.t.geometry.VoxelBlockGrid(
@@ -115,20 +120,31 @@ def o3d_worker(data: Path, n: int) -> None:
         block_count=20000,
         device=dev,
     )
-    ms = []
-    intr_t = None
+    o3d_ms, our_ms = [], []
+    intr_t = smap = None
     depth_max = 4.0
-    for idx, ts, du, col, T, scale, intr in frames(data, n):
+    for k, (idx, ts, du, col, T, scale, intr) in enumerate(frames(data, n)):
         if intr_t is None:
             intr_t = o3c.Tensor(intr.K, o3c.float64)
+            smap = SurfelMap(intr, FusionConfig(max_depth=depth_max))
         depth = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(du)))
         color = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(col)))
         ext = o3c.Tensor(inv_T(T), o3c.float64)
-        t0 = time.perf_counter()
-        coords = vbg.compute_unique_block_coordinates(depth, intr_t, ext, 1.0 / scale, depth_max)
-        vbg.integrate(coords, depth, color, intr_t, intr_t, ext, 1.0 / scale, depth_max)
-        ms.append((time.perf_counter() - t0) * 1e3)
-    print(json.dumps({"ms": ms, "blocks": int(vbg.hashmap().size()), "peak_rss_mib": peak_rss_mib()}))
+        depth_m = du.astype(np.float32) * np.float32(scale)
+
+        def ours():
+            our_ms.append(smap.integrate(depth_m, col, T, ts, idx).ms)
+
+        def theirs():
+            t0 = time.perf_counter()
+            coords = vbg.compute_unique_block_coordinates(depth, intr_t, ext, 1.0 / scale, depth_max)
+            vbg.integrate(coords, depth, color, intr_t, intr_t, ext, 1.0 / scale, depth_max)
+            o3d_ms.append((time.perf_counter() - t0) * 1e3)
+
+        for f in ((ours, theirs) if k % 2 else (theirs, ours)):
+            f()
+    print(json.dumps({"ms": o3d_ms, "ours_ms": our_ms, "blocks": int(vbg.hashmap().size()),
+                      "peak_rss_mib": peak_rss_mib()}))
 
 
 def run_o3d(data: Path, n: int, threads: int | None) -> dict:
@@ -191,22 +207,27 @@ def main() -> None:
     grow = [] if a.no_growth else growth(smap, a.data)
     o3d_def = run_o3d(a.data, a.frames, None)
     o3d_one = run_o3d(a.data, a.frames, 1)
-    med_def, med_one = float(np.median(o3d_def["ms"])), float(np.median(o3d_one["ms"]))
-    anchor = min(med_def, med_one)
+    # each Open3D run is timed against ours in the same child, frame by frame: the ratio of the
+    # medians there is immune to the load changing between runs
+    runs = {"default_threads": o3d_def, "1_thread": o3d_one}
+    ratios = {k: float(np.median(r["ms"]) / np.median(r["ours_ms"])) for k, r in runs.items()}
+    anchor_name = min(ratios, key=ratios.get)  # the harder comparison
+    anchor = float(np.median(runs[anchor_name]["ms"]))
     ours_ms = float(np.median(wall))
     stage = {k: float(np.median([s.stage_ms.get(k, 0.0) for s in stats[1:]])) for k in stats[-1].stage_ms}
 
     print(f"fuse benchmark: tum_fr1_rpy, {len(wall)} frames 640x480, ground-truth poses, depth < 4 m")
-    print(f"{'':34s} {'median ms':>10s} {'p90 ms':>8s} {'mean ms':>8s}")
-    print(f"{'ours: SurfelMap.integrate (wall)':34s} {ours_ms:10.2f} {np.percentile(wall, 90):8.2f} {wall.mean():8.2f}")
-    print(f"{'ours: CPU time (both threads)':34s} {np.median(cpu):10.2f} {np.percentile(cpu, 90):8.2f} {cpu.mean():8.2f}")
-    for name, r in (("Open3D VBG 1 cm, default threads", o3d_def), ("Open3D VBG 1 cm, 1 thread", o3d_one)):
-        ms = np.array(r["ms"])
-        print(f"{name:34s} {np.median(ms):10.2f} {np.percentile(ms, 90):8.2f} {ms.mean():8.2f}")
-    print(f"speed-up vs the faster Open3D run: {anchor / ours_ms:.2f}x")
+    print(f"{'':44s} {'median ms':>10s} {'p90 ms':>8s} {'mean ms':>8s}")
+    print(f"{'ours alone: SurfelMap.integrate (wall)':44s} {ours_ms:10.2f} {np.percentile(wall, 90):8.2f} {wall.mean():8.2f}")
+    print(f"{'ours alone: CPU time (both threads)':44s} {np.median(cpu):10.2f} {np.percentile(cpu, 90):8.2f} {cpu.mean():8.2f}")
+    for k, r in runs.items():
+        for name, ms in ((f"Open3D VBG 1 cm, {k.replace('_', ' ')}", r["ms"]), ("  ours, interleaved with it", r["ours_ms"])):
+            ms = np.array(ms)
+            print(f"{name:44s} {np.median(ms):10.2f} {np.percentile(ms, 90):8.2f} {ms.mean():8.2f}")
+        print(f"{'  speed-up (median Open3D / median ours)':44s} {ratios[k]:10.2f}x")
     print("ours per stage (median ms): " + ", ".join(f"{k} {v:.2f}" for k, v in stage.items()))
     print(f"surfels: {counts['stable']} stable, {counts['surfels']} live; map arrays {counts['bytes'] / 2**20:.1f} MiB; "
-          f"peak RSS {ours_peak:.0f} MiB (ours, before Open3D), Open3D child {o3d_def['peak_rss_mib']:.0f} MiB")
+          f"peak RSS {ours_peak:.0f} MiB (ours alone), Open3D child {o3d_def['peak_rss_mib']:.0f} MiB")
     for g in grow:
         print(f"map growth: {g['surfels']:>8d} surfels -> {g['median_ms']:6.2f} ms/frame, {g['candidates']} candidates")
     print(json.dumps({
@@ -215,10 +236,13 @@ def main() -> None:
         "ours_p90_ms": float(np.percentile(wall, 90)),
         "ours_cpu_ms": float(np.median(cpu)),
         "anchor_ms": anchor,
-        "anchor": "open3d_vbg_1cm_" + ("default_threads" if med_def <= med_one else "1_thread"),
-        "open3d_default_ms": med_def,
-        "open3d_1thread_ms": med_one,
-        "ratio": anchor / ours_ms,
+        "anchor": "open3d_vbg_1cm_" + anchor_name,
+        "open3d_default_ms": float(np.median(o3d_def["ms"])),
+        "open3d_1thread_ms": float(np.median(o3d_one["ms"])),
+        "ours_interleaved_ms": float(np.median(runs[anchor_name]["ours_ms"])),
+        "ratio": ratios[anchor_name],
+        "ratio_default_threads": ratios["default_threads"],
+        "ratio_1_thread": ratios["1_thread"],
         "stable": counts["stable"],
         "surfels": counts["surfels"],
         "map_mib": counts["bytes"] / 2**20,

@@ -290,7 +290,7 @@ class SurfelMap:
         Hs, Ws = H // s, W // s
         planes = frustum_planes(T, intr, max(cfg.min_depth * 0.5, 1e-3), cfg.max_depth)
         blocks = store.blocks_in_frustum(planes, self._margin)
-        rows, _ = store.rows_of(blocks)
+        rows, _ = store.rows_of(blocks, segments=False)
         if not len(rows):
             e = np.zeros(0, np.int64)
             return {"blocks": blocks, "rows": rows, "sel": e, "cell": e, "z": np.zeros(0, np.float32)}
@@ -392,7 +392,7 @@ class SurfelMap:
             st.removed_unstable = store.remove(rows[old], unique=True)
         sweep = store.sweep(cfg.sweep_blocks)
         if len(sweep):
-            srow, sseg = store.rows_of(sweep)
+            srow, _ = store.rows_of(sweep, segments=False)
             if len(srow):
                 old = ((tick - F["last_tick"][srow]) > cfg.unstable_timeout) & (F["confidence"][srow] < thr)
                 st.removed_unstable += store.remove(srow[old], unique=True)
@@ -591,7 +591,7 @@ class SurfelMap:
         with self._lock:
             S = self.store
             planes = frustum_planes(T, K, 1e-3, 1e3)
-            rows, _ = S.rows_of(S.blocks_in_frustum(planes, self._margin))
+            rows, _ = S.rows_of(S.blocks_in_frustum(planes, self._margin), segments=False)
             if stable_only:
                 rows = rows[S.fields["confidence"][rows] >= self.config.stable_confidence]
             P = np.ascontiguousarray(S.take("position", rows).T)

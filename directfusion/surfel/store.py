@@ -219,23 +219,27 @@ class SurfelStore:
         inside = (np.einsum("kpi,pi->kp", pv, n) + planes[None, :, 3] >= 0).all(axis=1)
         return ids[inside]
 
-    def rows_of(self, blocks: np.ndarray, alive_only: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    def rows_of(self, blocks: np.ndarray, alive_only: bool = True, segments: bool = True):
         """Rows of ``blocks`` in block order, and the start of each block's segment in them.
 
-        Returns ``(rows (M,), seg_start (len(blocks),))``; with ``alive_only`` dead rows are dropped
-        (a block without live rows then has an empty segment).
+        Returns ``(rows (M,), seg_start (len(blocks),))`` (``seg_start`` is None unless
+        ``segments``); with ``alive_only`` dead rows are dropped (a block without live rows then has
+        an empty segment).
         """
         blocks = np.asarray(blocks, np.int64)
         f = self.fill[blocks].astype(np.int64)
         total = int(f.sum())
         if total == 0:
-            return np.zeros(0, np.int64), np.zeros(len(blocks), np.int64)
+            return np.zeros(0, np.int64), (np.zeros(len(blocks), np.int64) if segments else None)
         ends = np.cumsum(f)
-        rows = np.arange(total, dtype=np.int64) + np.repeat(blocks * self.B - (ends - f), f)
+        rows = np.arange(total, dtype=np.int64)
+        rows += np.repeat(blocks * self.B - (ends - f), f)
         if not alive_only:
-            return rows, ends - f
+            return rows, (ends - f if segments else None)
         keep = self.fields["alive"][rows]
         rows = rows[keep]
+        if not segments:
+            return rows, None
         ck = np.concatenate([[0], np.cumsum(keep)])
         return rows, ck[ends - f]
 
