@@ -6,8 +6,9 @@ are at integer coordinates (CONVENTIONS.md). Camera frame: x right, y down, z fo
 point towards the camera (``n . p < 0``).
 
 :func:`measure` builds the :class:`Measurement` of one frame on a strided pixel grid (ElasticFusion
-fuses every other pixel, the phase alternating between frames): grid cell ``(i, j)`` is pixel
-``(u, v) = (phase + stride * j, phase + stride * i)``.
+fuses every other pixel, the phase alternating between frames): the grid has ``(H // s, W // s)``
+cells, cell ``(i, j)`` is pixel ``(u, v) = (phase + s j, phase + s i)``, and the per-frame filters
+(smoothing for normals, edges, minimum depth) run at that resolution on ``s x s`` block means.
 """
 
 from __future__ import annotations
