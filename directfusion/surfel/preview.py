@@ -232,9 +232,11 @@ def parse_preview_pose(spec: str) -> tuple[str, object]:
     parts = [p for p in re.split(r"[,\s]+", s) if p]
     if len(parts) == 7 and all(re.fullmatch(_NUM, p) for p in parts):
         vals = np.array([float(p) for p in parts])
+        if not np.all(np.isfinite(vals)) or np.abs(vals).max() > 1e6:
+            raise PreviewPoseError(f"--preview-pose {spec!r}: values must be finite (metres, unit quaternion)")
         q = vals[3:]
         nq = float(np.linalg.norm(q))
-        if not np.all(np.isfinite(vals)) or abs(nq - 1) > 1e-3:
+        if abs(nq - 1) > 1e-3:
             raise PreviewPoseError(f"--preview-pose {spec!r}: quaternion norm {nq:.6g} is not 1")
         return "pose", make_T(quat_to_R(q / nq), vals[:3])
     raise PreviewPoseError(

@@ -89,3 +89,23 @@ def test_render_of_a_fused_map_matches_the_input_view(room, intr, scene):
     assert (d[inner] > 0).mean() > 0.98
     assert np.abs(d[inner] - depth[inner])[d[inner] > 0].mean() < 0.01
     assert np.abs(rgb[inner].astype(int) - color[inner]).mean() < 6
+
+
+def test_parse_preview_pose_never_fails_unexpectedly():
+    from hypothesis import given, settings
+    from hypothesis import strategies as st
+
+    @settings(max_examples=200, deadline=None)
+    @given(st.one_of(st.text(max_size=40), st.lists(st.floats(allow_nan=True), min_size=7, max_size=7).map(
+        lambda v: ",".join(repr(x) for x in v))))
+    def check(spec):
+        try:
+            kind, value = parse_preview_pose(spec)
+        except PreviewPoseError as e:
+            assert "--preview-pose" in str(e) and "\n" not in str(e)
+        else:
+            assert kind in ("overview", "first", "last", "frame", "pose")
+            if kind == "pose":
+                assert np.all(np.isfinite(value)) and np.allclose(value[:3, :3] @ value[:3, :3].T, np.eye(3))
+
+    check()
