@@ -345,20 +345,30 @@ class SurfelMap:
             key = (conf_all[sel].view(np.int32).astype(np.int64) << 32) | np.arange(len(sel), dtype=np.int64)
             okc = np.flatnonzero(ok)
             np.maximum.at(best, cell[okc], key[okc])
-            # free-space violations: in front of everything measured around the cell, facing the camera
-            viol = (zs < m.depth_min[cell] - gate) & (-nz > np.float32(cfg.violation_min_normal_z))
+            # free-space violations: in front of everything measured around the cell (and of the
+            # cell's own depth), facing the camera, and not a match
+            front = np.minimum(m.depth_min[cell], dm) - gate
+            viol = (zs < front) & (-nz > np.float32(cfg.violation_min_normal_z)) & ~ok
         lap("associate")
 
         # 3. update the winners, in row order (flag them among the projected surfels: no sort), so
         #    that the writes into the map are sequential
         mcell = np.flatnonzero(best >= 0)
         won = np.zeros(len(sel), bool)
+        job = blended = None
         if len(mcell):
             won[best[mcell] & _LOW32] = True
             wj = np.flatnonzero(won)
-            self._update(r_sel[wj], m, cell[wj], R, t, tick, ts)
+            urows, ucells = r_sel[wj], cell[wj]
+            # the averaging runs in the worker thread while this one handles violations and new
+            # surfels: they write other rows (and the store waits for it before it would grow)
+            pool = self._worker()
+            if pool is not None:
+                job = pool.submit(self._blend, urows, m, ucells, R, t, tick)
+                store.before_grow = job.result
+            else:
+                blended = self._blend(urows, m, ucells, R, t, tick)
         st.matched = len(mcell)
-        lap("update")
 
         # 4. free-space violators: unstable ones go, stable ones lose that measurement's confidence
         if viol.any():
@@ -381,6 +391,13 @@ class SurfelMap:
             self._add(m, nc, R, t, tick, ts, anchor)
         st.new = len(nc)
         lap("add")
+        if job is not None:
+            store.before_grow = None
+            blended = job.result()
+        if blended is not None:
+            self._n_stable += blended[0]
+            store.grow_bounds(urows, blended[1])
+        lap("update")  # with threads=2: the wait for the averaging after the new surfels
 
         # 6. maintenance: unstable surfels in view not updated for `unstable_timeout` frames go
         #    (from the arrays gathered above), plus a bounded sweep of other blocks (timeouts, exact
@@ -400,13 +417,15 @@ class SurfelMap:
         st.compacted = store.compact(np.concatenate([blocks, sweep]), cfg.compact_below)
         lap("maintain")
 
-    def _update(self, rows: np.ndarray, m: Measurement, cells: np.ndarray, R, t, tick: int, ts: float) -> None:
+    def _blend(self, rows: np.ndarray, m: Measurement, cells: np.ndarray, R, t, tick: int):
         """Confidence-weighted averaging of surfels ``rows`` (increasing) with the measurements of ``cells``.
 
         ``x <- x + w (x_meas - x)`` with ``w = a / (c + a)`` (``c`` the surfel's confidence, ``a``
         the measurement's), for position, normal (renormalised), colour and radius; ``w = 0``
         when the measurement's radius exceeds ``radius_update_ratio`` times the surfel's. In place,
-        one component at a time (the gathers and scatters dominate the cost).
+        one component at a time (the gathers and scatters dominate the cost). Writes only ``rows``
+        of the per-surfel arrays (it may run in the worker thread); returns the number of surfels
+        that became stable and the new positions, for the caller to apply to the counts and bounds.
         """
         cfg, store, F = self.config, self.store, self.store.fields
         c = F["confidence"][rows]
@@ -457,8 +476,7 @@ class SurfelMap:
         F["radius"][rows] = r
         F["confidence"][rows] = cn
         F["last_tick"][rows] = tick
-        self._n_stable += int(np.count_nonzero((c < cfg.stable_confidence) & (cn >= cfg.stable_confidence)))
-        store.grow_bounds(rows, newp)
+        return int(np.count_nonzero((c < cfg.stable_confidence) & (cn >= cfg.stable_confidence))), newp
 
     def _add(self, m: Measurement, cells: np.ndarray, R, t, tick: int, ts: float, anchor: int) -> None:
         """New surfels from the measurements of ``cells``."""

@@ -75,6 +75,8 @@ class SurfelStore:
         self.free_blocks: list[int] = []
         self.n_alive = 0
         self._sweep_next = 0
+        #: called before the arrays are reallocated (a writer in another thread must finish first)
+        self.before_grow = None
         self._grow(max(1, int(initial_blocks)))
 
     # -- capacity ---------------------------------------------------------------------------
@@ -88,6 +90,8 @@ class SurfelStore:
         return int(sum(a.nbytes for a in self.fields.values()) + blocks)
 
     def _grow(self, n_blocks: int) -> None:
+        if self.before_grow is not None:
+            self.before_grow()
         old = self.n_blocks_cap
         new = max(n_blocks, 2 * old)
         rows = new * self.B

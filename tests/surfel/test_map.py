@@ -238,3 +238,18 @@ def test_concurrent_export_and_corrections_are_safe(room, intr, scene):
     th.join()
     assert not errors
     assert m.counts()["surfels"] == len(m.export(stable_only=False))
+
+
+def test_worker_thread_gives_the_same_map(room, intr, scene):
+    """threads=2 (measurement and averaging in a worker) is bit-identical to threads=1."""
+    poses = [scene.yaw_pose(-20 + 3 * k, (0.03 * k, 0.0, 0.0)) for k in range(25)]
+    maps = []
+    for th in (1, 2):
+        m = SurfelMap(intr, FusionConfig(threads=th, stable_confidence=3.0))
+        stats = _fuse(m, room, poses, intr, noise=0.01, seed=5)
+        maps.append((m.surfel_arrays(), [(s.matched, s.new, s.removed_free_space, s.removed_unstable, s.stable)
+                                         for s in stats]))
+        m.close()
+    (a1, s1), (a2, s2) = maps
+    assert s1 == s2 and sum(x[2] for x in s1) > 0  # violations happened
+    assert all(np.array_equal(a1[k], a2[k]) for k in a1)
