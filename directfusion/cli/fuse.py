@@ -17,18 +17,15 @@ import yaml
 from directfusion.cli import common
 from directfusion.config import ConfigError, from_mapping, write_config
 from directfusion.errors import DirectFusionError
-from directfusion.io import open_capture
-from directfusion.io.atomic import prepare_output_dir
-from directfusion.io.trajectory import read_tum
-from directfusion.surfel import FusionConfig, fuse_capture, parse_preview_pose
-from directfusion.surfel.pipeline import write_outputs
 
 __all__ = ["command", "load_fusion_config"]
 
 
-def load_fusion_config(path: Path | None) -> FusionConfig:
+def load_fusion_config(path: Path | None):
     """A :class:`FusionConfig` from a YAML file of its fields, or from a ``config.yaml`` that ``fuse``
     wrote (its ``config`` section); defaults when ``path`` is None."""
+    from directfusion.surfel import FusionConfig
+
     if path is None:
         return FusionConfig()
     try:
@@ -56,6 +53,13 @@ def command(
     config_file: Optional[Path] = typer.Option(None, "--config", help="YAML of FusionConfig options (or a config.yaml written by fuse)."),
     max_frames: Optional[int] = typer.Option(None, "--max-frames", min=1, help="Fuse only the first N frames."),
 ) -> None:
+    # the stage is imported here, not at the top, so that building the command table stays cheap
+    from directfusion.io import open_capture
+    from directfusion.io.atomic import prepare_output_dir
+    from directfusion.io.trajectory import read_tum
+    from directfusion.surfel import fuse_capture, parse_preview_pose
+    from directfusion.surfel.pipeline import write_outputs
+
     parse_preview_pose(preview_pose)  # reject a bad value before the long run
     cfg = load_fusion_config(config_file)
     traj = read_tum(trajectory)

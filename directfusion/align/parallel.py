@@ -1,0 +1,64 @@
+"""Splitting one frame's element-wise work over a few threads.
+
+numpy releases the GIL inside its loops, so the element-wise stages of registration (corner
+projection, z-buffer indices) run in parallel when the pixel range is split into contiguous
+parts, one per thread, with a single join per stage. Unlike per-operation parallelism (OpenMP in
+torch), a busy core only slows its own part: there is no barrier after every operation.
+
+``threads`` is the number of parts; 1 runs inline.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+from concurrent.futures import ThreadPoolExecutor
+from typing import Callable
+
+__all__ = ["default_threads", "run_ranges"]
+
+_pool: ThreadPoolExecutor | None = None
+_pool_lock = threading.Lock()
+_MAX = 4
+
+
+def default_threads() -> int:
+    """2 when this process has two cores and one of them is idle (load average), else 1.
+
+    Splitting a frame only pays when the second part really runs at the same time: on a machine
+    whose cores are busy, waiting for the second thread costs more than it saves.
+    """
+    try:
+        n = len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - non-Linux
+        n = os.cpu_count() or 1
+    if n < 2:
+        return 1
+    try:
+        load = os.getloadavg()[0]
+    except OSError:  # pragma: no cover
+        load = 0.0
+    return 2 if load <= n - 1.0 else 1
+
+
+def _executor() -> ThreadPoolExecutor:
+    global _pool
+    with _pool_lock:
+        if _pool is None:
+            _pool = ThreadPoolExecutor(max_workers=_MAX, thread_name_prefix="directfusion-align")
+        return _pool
+
+
+def run_ranges(n: int, threads: int, fn: Callable[[int, int], None], align: int = 64) -> None:
+    """Call ``fn(lo, hi)`` over ``threads`` contiguous parts of ``range(n)`` (parts aligned to ``align``)."""
+    threads = max(1, min(int(threads), _MAX))
+    if threads == 1 or n < 4096:
+        fn(0, n)
+        return
+    step = -(-n // threads)
+    step = -(-step // align) * align
+    bounds = [(lo, min(lo + step, n)) for lo in range(0, n, step)]
+    futs = [_executor().submit(fn, lo, hi) for lo, hi in bounds[1:]]
+    fn(*bounds[0])
+    for f in futs:
+        f.result()
