@@ -1,6 +1,6 @@
 """Long synthetic run (3,000 frames, 5 laps of the room): memory follows the surface, not the frames.
 
-Excluded by default (minutes of rendering); select with ``-m longrun``.
+Deselected by default (about 6 minutes of rendering, tests/conftest.py); select with ``-m longrun``.
 """
 
 from __future__ import annotations
@@ -12,12 +12,6 @@ from directfusion.fixtures import SyntheticCapture, TrajectoryConfig
 from directfusion.preprocess import Undistorter
 from directfusion.surfel import FusionConfig, SurfelMap, fuse_capture
 from directfusion.surfel.evaluate import surface_error
-
-
-@pytest.fixture(autouse=True)
-def _only_when_selected(request):
-    if "longrun" not in (request.config.getoption("-m") or ""):
-        pytest.skip("long run: select with -m longrun")
 
 
 @pytest.mark.longrun
