@@ -39,17 +39,18 @@ def seen_surface_points(capture, indices: Iterable[int], step: int = 4, min_dept
                         max_depth: float = 4.0) -> np.ndarray:
     """World points ``(N, 3)`` of the true surface seen by frames ``indices`` of a synthetic capture.
 
-    ``capture`` provides ``frame(i)`` (the sensor's depth: pixels with a measurement count as seen),
-    ``depth_in_color(i)`` (exact depth on the colour grid), ``T_world_color(i)`` and a registered
-    pinhole ``rig.color``. Every ``step``-th pixel in both directions, depth in ``[min, max)``.
+    ``capture`` provides ``depth_in_color(i)`` (exact depth on the colour grid), ``T_world_color(i)``,
+    a pinhole ``rig.color`` and, for a registered capture, ``frame(i)``: then only the pixels the
+    sensor measured count as seen (for a D415-form capture, every pixel with a surface in range).
+    Every ``step``-th pixel in both directions, depth in ``[min, max)``.
     """
     K = capture.rig.color
     if not K.distortion.is_identity:
         raise ValueError("seen_surface_points expects a pinhole colour camera")
     out = []
     for i in indices:
-        measured = capture.frame(i).depth[::step, ::step] > 0
         z = capture.depth_in_color(i)[::step, ::step].astype(np.float64)
+        measured = capture.frame(i).depth[::step, ::step] > 0 if capture.rig.registered else z > 0
         v, u = np.mgrid[0 : K.height : step, 0 : K.width : step]
         ok = measured & (z >= min_depth) & (z < max_depth)
         zz = z[ok]
