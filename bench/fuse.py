@@ -217,13 +217,16 @@ def main() -> None:
     stage = {k: float(np.median([s.stage_ms.get(k, 0.0) for s in stats[1:]])) for k in stats[-1].stage_ms}
 
     print(f"fuse benchmark: tum_fr1_rpy, {len(wall)} frames 640x480, ground-truth poses, depth < 4 m")
-    print(f"{'':44s} {'median ms':>10s} {'p90 ms':>8s} {'mean ms':>8s}")
-    print(f"{'ours alone: SurfelMap.integrate (wall)':44s} {ours_ms:10.2f} {np.percentile(wall, 90):8.2f} {wall.mean():8.2f}")
-    print(f"{'ours alone: CPU time (both threads)':44s} {np.median(cpu):10.2f} {np.percentile(cpu, 90):8.2f} {cpu.mean():8.2f}")
+    def row(name: str, ms) -> None:
+        ms = np.asarray(ms)
+        print(f"{name:44s} {np.median(ms):10.2f} {np.percentile(ms, 10):7.2f} {np.percentile(ms, 90):8.2f} {ms.mean():8.2f}")
+
+    print(f"{'':44s} {'median ms':>10s} {'p10 ms':>7s} {'p90 ms':>8s} {'mean ms':>8s}")
+    row("ours alone: SurfelMap.integrate (wall)", wall)
+    row("ours alone: CPU time (both threads)", cpu)
     for k, r in runs.items():
-        for name, ms in ((f"Open3D VBG 1 cm, {k.replace('_', ' ')}", r["ms"]), ("  ours, interleaved with it", r["ours_ms"])):
-            ms = np.array(ms)
-            print(f"{name:44s} {np.median(ms):10.2f} {np.percentile(ms, 90):8.2f} {ms.mean():8.2f}")
+        row(f"Open3D VBG 1 cm, {k.replace('_', ' ')}", r["ms"])
+        row("  ours, interleaved with it", r["ours_ms"])
         print(f"{'  speed-up (median Open3D / median ours)':44s} {ratios[k]:10.2f}x")
     print("ours per stage (median ms): " + ", ".join(f"{k} {v:.2f}" for k, v in stage.items()))
     print(f"surfels: {counts['stable']} stable, {counts['surfels']} live; map arrays {counts['bytes'] / 2**20:.1f} MiB; "
@@ -233,6 +236,7 @@ def main() -> None:
     print(json.dumps({
         "frames": int(len(wall)),
         "ours_ms": ours_ms,
+        "ours_p10_ms": float(np.percentile(wall, 10)),
         "ours_p90_ms": float(np.percentile(wall, 90)),
         "ours_cpu_ms": float(np.median(cpu)),
         "anchor_ms": anchor,
