@@ -1,0 +1,633 @@
+"""The surfel map: ElasticFusion-style fusion of depth and colour frames with known poses.
+
+Each surfel has a position, normal, colour, radius (paper eq. 18), confidence, the tick (frame
+count) when it was created and last updated (the map keeps each tick's timestamp, so the last-seen
+time of every surfel is known), and the keyframe it is anchored to. Per frame
+(:meth:`SurfelMap.integrate`):
+
+1. measurements on a strided pixel grid (:func:`directfusion.surfel.measurement.measure`), in a
+   worker thread while
+2. the blocks whose bounds meet the view frustum give the surfels that can be visible; they are
+   projected into the grid (the index map: one cell per grid pixel);
+3. surfels whose depth and normal agree with their cell's measurement are candidates; the most
+   confident one per cell is updated by confidence-weighted averaging (position, normal, colour,
+   radius; the radius guard keeps far views from blurring close ones);
+4. cells without a match spawn new unstable surfels;
+5. free-space violators (surfels the measurement sees through) and unstable surfels not updated
+   for ``unstable_timeout`` frames are removed; sparse blocks are compacted.
+
+Every step is vectorised over pixels and surfels, and its cost depends on the surfels in view (plus
+a bounded sweep of ``sweep_blocks`` blocks), not on the size of the map.
+
+Thread safety: every public method (``integrate``, ``export``, ``render``, ``surfel_arrays``,
+``counts``, ``add_surfels``, ``apply_anchor_corrections``) takes the map's lock, so a fusion thread
+and, e.g., a loop closing thread are serialised; returned arrays are copies. Do not touch
+``store`` from another thread.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Mapping
+
+import numpy as np
+
+from directfusion.camera import Intrinsics
+from directfusion.errors import DirectFusionError, RigError
+from directfusion.geometry import as_rigid
+from directfusion.io.ply import SurfelCloud
+from directfusion.surfel.config import FusionConfig
+from directfusion.surfel.measurement import Measurement, check_frame, measure
+from directfusion.surfel.store import SurfelStore
+
+log = logging.getLogger(__name__)
+
+__all__ = ["SurfelMap", "FrameStats", "FusionError", "frustum_planes", "to_camera", "to_world", "NO_ANCHOR"]
+
+NO_ANCHOR = -1
+_LOW32 = np.int64(0xFFFFFFFF)
+
+
+class FusionError(DirectFusionError):
+    """Fusion cannot proceed with the data given (bad pose, no usable depth in any frame, ...)."""
+
+
+@dataclass
+class FrameStats:
+    """What one :meth:`SurfelMap.integrate` call did."""
+
+    index: int
+    timestamp: float
+    status: str = "fused"  # fused | no_depth
+    ms: float = 0.0
+    depth_pixels: int = 0  # pixels with depth in [min_depth, max_depth)
+    cells: int = 0  # grid cells fused (valid measurements)
+    blocks: int = 0  # blocks in the frustum
+    candidates: int = 0  # live surfels in those blocks (what this frame touched)
+    projected: int = 0  # of them, projecting into a grid cell with depth
+    matched: int = 0
+    new: int = 0
+    removed_free_space: int = 0
+    removed_unstable: int = 0
+    compacted: int = 0
+    surfels: int = 0
+    stable: int = 0
+    #: milliseconds per stage: project, measure (with threads=2: the wait for the measurement
+    #: thread after projecting), associate, update, add (incl. coverage), maintain
+    stage_ms: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def frustum_planes(T_world_cam: np.ndarray, intrinsics: Intrinsics, near: float, far: float) -> np.ndarray:
+    """The six planes ``(6, 4)`` ``(n, d)``, inside ``n . x + d >= 0``, of a camera's view in world.
+
+    Side planes pass through the image borders (pixel edges at -0.5 and W - 0.5).
+    """
+    W, H = intrinsics.width, intrinsics.height
+    xl = (-0.5 - intrinsics.cx) / intrinsics.fx
+    xr = (W - 0.5 - intrinsics.cx) / intrinsics.fx
+    yt = (-0.5 - intrinsics.cy) / intrinsics.fy
+    yb = (H - 0.5 - intrinsics.cy) / intrinsics.fy
+    cam = np.array(
+        [
+            [1.0, 0.0, -xl, 0.0],
+            [-1.0, 0.0, xr, 0.0],
+            [0.0, 1.0, -yt, 0.0],
+            [0.0, -1.0, yb, 0.0],
+            [0.0, 0.0, 1.0, -near],
+            [0.0, 0.0, -1.0, far],
+        ]
+    )
+    cam[:, :3] /= np.linalg.norm(cam[:, :3], axis=1, keepdims=True)
+    cam[:4, 3] = 0.0
+    R, t = T_world_cam[:3, :3], T_world_cam[:3, 3]
+    nw = cam[:, :3] @ R.T
+    return np.concatenate([nw, (cam[:, 3] - nw @ t)[:, None]], axis=1)
+
+
+def to_camera(R: np.ndarray, t: np.ndarray | None, P: np.ndarray) -> list[np.ndarray]:
+    """``R^T (P - t)`` for component-first points ``(3, M)``: the world-to-camera map of a pose
+    ``(R, t)`` (``t=None``: rotate only, for normals). float32 in, float32 components out."""
+    if t is not None:
+        x, y, z = P[0] - t[0], P[1] - t[1], P[2] - t[2]
+    else:
+        x, y, z = P[0], P[1], P[2]
+    return [x * R[0, k] + y * R[1, k] + z * R[2, k] for k in range(3)]
+
+
+def to_world(R: np.ndarray, t: np.ndarray | None, P: np.ndarray) -> list[np.ndarray]:
+    """``R P + t`` for component-first points ``(3, M)`` (``t=None``: rotate only)."""
+    out = [R[k, 0] * P[0] + R[k, 1] * P[1] + R[k, 2] * P[2] for k in range(3)]
+    if t is not None:
+        out = [out[k] + t[k] for k in range(3)]
+    return out
+
+
+class SurfelMap:
+    """A surfel map fused from frames of one pinhole camera (see the module doc).
+
+    Args:
+        intrinsics: the pinhole camera of the depth and colour images given to :meth:`integrate`
+            (undistorted, registered).
+        config: fusion parameters.
+    """
+
+    def __init__(self, intrinsics: Intrinsics, config: FusionConfig | None = None):
+        if not isinstance(intrinsics, Intrinsics):
+            raise RigError("SurfelMap needs the camera's Intrinsics")
+        if not intrinsics.distortion.is_identity:
+            raise RigError("SurfelMap fuses undistorted images; pass the pinhole intrinsics (Undistorter.intrinsics)")
+        self.intrinsics = intrinsics
+        self.config = config or FusionConfig()
+        c = self.config
+        self.store = SurfelStore(c.block_size, c.initial_blocks, c.morton_cell, c.chunk_levels)
+        self._lock = threading.RLock()
+        self._tick = 0
+        self._n_stable = 0
+        self._cos_normal = np.float32(math.cos(math.radians(c.max_normal_angle_deg)))
+        self._margin = c.gate_min + c.gate_sigmas * c.noise_sigma(c.max_depth)
+        self._pool = None
+        self._tick_time = np.full(1024, np.nan)  # timestamp of each tick (frame fused)
+
+    # -- counts ------------------------------------------------------------------------------
+    @property
+    def frames_fused(self) -> int:
+        """Frames integrated so far (the map's clock, in ticks)."""
+        return self._tick
+
+    def __len__(self) -> int:
+        return self.store.n_alive
+
+    def counts(self) -> dict[str, int]:
+        """``surfels`` (live), ``stable``, ``unstable``, ``capacity`` (rows), ``blocks`` in use, ``bytes``."""
+        with self._lock:
+            s = self.store
+            return {
+                "surfels": s.n_alive,
+                "stable": self._n_stable,
+                "unstable": s.n_alive - self._n_stable,
+                "capacity": s.capacity,
+                "blocks": int(s.n_blocks_used - len(s.free_blocks)),
+                "bytes": s.nbytes,
+                "frames": self._tick,
+            }
+
+    # -- fusion ------------------------------------------------------------------------------
+    def integrate(
+        self,
+        depth_m: np.ndarray,
+        color: np.ndarray,
+        T_world_cam: np.ndarray,
+        timestamp: float,
+        frame_index: int,
+        anchor: int | None = None,
+    ) -> FrameStats:
+        """Fuse one frame.
+
+        Args:
+            depth_m: ``(H, W)`` float depth in metres on the map's camera grid, 0 = no measurement.
+            color: ``(H, W, 3)`` uint8 RGB, registered to the depth.
+            T_world_cam: ``(4, 4)`` pose of the camera (``p_world = T @ p_cam``).
+            timestamp: seconds (the last-seen time of the surfels this frame updates or creates).
+            frame_index: the frame's index in its capture (reported in the stats).
+            anchor: keyframe id the new surfels are anchored to (see :meth:`apply_anchor_corrections`).
+
+        Raises :class:`~directfusion.geometry.NonRigidError` for a NaN or non-rigid pose and
+        :class:`~directfusion.errors.ImageError` for images of the wrong shape or type; the map is
+        unchanged then. A frame without usable depth changes nothing and returns
+        ``status == "no_depth"``.
+        """
+        t0 = time.perf_counter()
+        T = as_rigid(T_world_cam, f"frame {frame_index}: T_world_cam")
+        depth, color = check_frame(depth_m, color, self.intrinsics)
+        ts = float(timestamp)
+        if not math.isfinite(ts):
+            raise FusionError(f"frame {frame_index}: timestamp {timestamp!r} is not finite")
+        anchor_id = NO_ANCHOR if anchor is None else int(anchor)
+        with self._lock:
+            cfg = self.config
+            phase = self._tick % cfg.stride
+            # the measurement (pure, per pixel) runs in a worker thread while this one finds and
+            # projects the surfels that can be visible (map only): numpy and OpenCV release the GIL
+            pool = self._worker()
+            job = pool.submit(measure, depth, color, self.intrinsics, cfg, phase) if pool else None
+            t1 = time.perf_counter()
+            proj = self._project(T, phase)
+            t_proj = (time.perf_counter() - t1) * 1e3
+            m = job.result() if job else measure(depth, color, self.intrinsics, cfg, phase)
+            st = FrameStats(index=int(frame_index), timestamp=ts, depth_pixels=m.depth_valid, cells=m.n_valid)
+            st.stage_ms["project"] = t_proj
+            st.stage_ms["measure"] = (time.perf_counter() - t0) * 1e3 - t_proj if job is None else 0.0
+            if st.cells == 0:
+                st.status = "no_depth"
+                st.surfels, st.stable = self.store.n_alive, self._n_stable
+                st.ms = (time.perf_counter() - t0) * 1e3
+                log.info("frame %d: no usable depth (all zero or outside [%g, %g) m); skipped",
+                            frame_index, cfg.min_depth, cfg.max_depth)
+                return st
+            if job is not None:
+                st.stage_ms["measure"] = max((time.perf_counter() - t1) * 1e3 - t_proj, 0.0)  # the wait
+            tick = self._tick
+            self._tick += 1
+            self._set_tick_time(tick, ts)
+            self._fuse(m, proj, T, tick, ts, anchor_id, st)
+            st.surfels, st.stable = self.store.n_alive, self._n_stable
+            st.ms = (time.perf_counter() - t0) * 1e3
+            return st
+
+    def _set_tick_time(self, tick: int, ts: float) -> None:
+        if tick >= len(self._tick_time):
+            self._tick_time = np.concatenate([self._tick_time, np.full(max(len(self._tick_time), 1024), np.nan)])
+        self._tick_time[tick] = ts
+
+    def tick_times(self, ticks: np.ndarray) -> np.ndarray:
+        """Timestamps (s) of the frames fused at ``ticks`` (surfels keep ticks, not times)."""
+        return self._tick_time[np.asarray(ticks, np.int64)]
+
+    def _worker(self):
+        """The measurement thread (None when ``config.threads == 1``)."""
+        if self.config.threads <= 1:
+            return None
+        if self._pool is None:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="surfel-measure")
+        return self._pool
+
+    def close(self) -> None:
+        """Stop the measurement thread (also done when the map is garbage collected)."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
+
+    def __getstate__(self):
+        d = self.__dict__.copy()
+        d["_lock"] = None
+        d["_pool"] = None
+        return d
+
+    def __setstate__(self, d):
+        self.__dict__.update(d)
+        self._lock = threading.RLock()
+
+    def _project(self, T: np.ndarray, phase: int) -> dict:
+        """Surfels that can be visible from ``T``: blocks meeting the frustum, projected into the grid.
+
+        Returns the blocks, their live rows, the indices ``sel`` of the rows projecting into the
+        grid, their cells and depths. Reads the map only.
+        """
+        cfg, store, intr = self.config, self.store, self.intrinsics
+        R = T[:3, :3].astype(np.float32)
+        t = T[:3, 3].astype(np.float32)
+        s = cfg.stride
+        H, W = intr.shape
+        Hs, Ws = H // s, W // s
+        planes = frustum_planes(T, intr, max(cfg.min_depth * 0.5, 1e-3), cfg.max_depth)
+        blocks = store.blocks_in_frustum(planes, self._margin)
+        rows, _ = store.rows_of(blocks, segments=False)
+        if not len(rows):
+            e = np.zeros(0, np.int64)
+            return {"blocks": blocks, "rows": rows, "sel": e, "cell": e, "z": np.zeros(0, np.float32)}
+        x, y, z = to_camera(R, t, store.take("position", rows))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            iz = np.float32(1.0) / z
+            fu = (x * iz) * np.float32(intr.fx / s) + np.float32((intr.cx - phase) / s + 0.5)
+            fv = (y * iz) * np.float32(intr.fy / s) + np.float32((intr.cy - phase) / s + 0.5)
+        inb = (z > 1e-6) & (fu >= 0) & (fu < Ws) & (fv >= 0) & (fv < Hs)
+        sel = np.flatnonzero(inb)
+        cell = fv[sel].astype(np.int64) * Ws + fu[sel].astype(np.int64)
+        return {"blocks": blocks, "rows": rows, "sel": sel, "cell": cell, "z": z[sel]}
+
+    def _fuse(self, m: Measurement, proj: dict, T: np.ndarray, tick: int, ts: float, anchor: int, st: FrameStats) -> None:
+        cfg, store = self.config, self.store
+        F = store.fields
+        clock = [time.perf_counter()]
+
+        def lap(name: str) -> None:
+            now = time.perf_counter()
+            st.stage_ms[name] = st.stage_ms.get(name, 0.0) + (now - clock[0]) * 1e3
+            clock[0] = now
+
+        R = T[:3, :3].astype(np.float32)
+        t = T[:3, 3].astype(np.float32)
+        Hs, Ws = m.grid_shape
+        thr = np.float32(cfg.stable_confidence)
+        blocks, rows = proj["blocks"], proj["rows"]
+        st.blocks, st.candidates = len(blocks), len(rows)
+        best = np.full(Hs * Ws, -1, np.int64)
+        r_sel = sel = cell = np.zeros(0, np.int64)
+        conf_all = last_all = None
+        viol = np.zeros(0, bool)
+        if len(rows):
+            # 2. association: the surfels' cells, gated on depth and normal
+            sel, cell, z = proj["sel"], proj["cell"], proj["z"]
+            dm = m.depth[cell]
+            gate = m.gate[cell]
+            st.projected = int(np.count_nonzero(dm > 0))
+            # surfels behind the measured surface (occluded) neither match nor violate free space
+            keep = np.flatnonzero((dm > 0) & (z < dm + gate))
+            sel, cell, dm, zs, gate = sel[keep], cell[keep], dm[keep], z[keep], gate[keep]
+            r_sel = rows[sel]
+            nx, ny, nz = to_camera(R, None, store.take("normal", r_sel))  # surfel normals, camera frame
+            mn = np.take(m.normals, cell, axis=1)
+            cosang = nx * mn[0] + ny * mn[1] + nz * mn[2]
+            ok = m.valid[cell] & (np.abs(zs - dm) < gate) & (cosang > self._cos_normal)
+            # one winner per cell: the most confident consistent surfel (the bits of floats >= 0
+            #    order like the floats; the low 32 bits index the projected surfels)
+            conf_all = F["confidence"][rows]
+            last_all = F["last_tick"][rows]
+            key = (conf_all[sel].view(np.int32).astype(np.int64) << 32) | np.arange(len(sel), dtype=np.int64)
+            okc = np.flatnonzero(ok)
+            np.maximum.at(best, cell[okc], key[okc])
+            # free-space violations: in front of everything measured around the cell (and of the
+            # cell's own depth), facing the camera, and not a match
+            front = np.minimum(m.depth_min[cell], dm) - gate
+            viol = (zs < front) & (-nz > np.float32(cfg.violation_min_normal_z)) & ~ok
+        lap("associate")
+
+        # 3. update the winners, in row order (flag them among the projected surfels: no sort), so
+        #    that the writes into the map are sequential
+        mcell = np.flatnonzero(best >= 0)
+        won = np.zeros(len(sel), bool)
+        job = blended = None
+        if len(mcell):
+            won[best[mcell] & _LOW32] = True
+            wj = np.flatnonzero(won)
+            urows, ucells = r_sel[wj], cell[wj]
+            # the averaging runs in the worker thread while this one handles violations and new
+            # surfels: they write other rows (and the store waits for it before it would grow)
+            pool = self._worker()
+            if pool is not None:
+                job = pool.submit(self._blend, urows, m, ucells, R, t, tick)
+                store.before_grow = job.result
+            else:
+                blended = self._blend(urows, m, ucells, R, t, tick)
+        st.matched = len(mcell)
+
+        # 4. free-space violators: unstable ones go, stable ones lose that measurement's confidence
+        if viol.any():
+            vj = np.flatnonzero(viol)
+            c = conf_all[sel[vj]]
+            unstable = c < thr
+            st.removed_free_space = store.remove(r_sel[vj[unstable]], unique=True)
+            sj = vj[~unstable]
+            if len(sj):
+                cn = np.maximum(c[~unstable] - m.weight[cell[sj]], np.float32(0))
+                F["confidence"][r_sel[sj]] = cn
+                self._n_stable -= int(np.count_nonzero(cn < thr))
+
+        # 5. new surfels where no surfel matched
+        newc = m.valid & (best < 0)
+        if cfg.coverage > 0 and len(mcell):
+            newc &= ~self._covered(m, best >= 0, cfg.coverage)
+        nc = np.flatnonzero(newc)
+        if len(nc):
+            self._add(m, nc, R, t, tick, ts, anchor)
+        st.new = len(nc)
+        lap("add")
+        if job is not None:
+            store.before_grow = None
+            blended = job.result()
+        if blended is not None:
+            self._n_stable += blended[0]
+            store.grow_bounds(urows, blended[1])
+        lap("update")  # with threads=2: the wait for the averaging after the new surfels
+
+        # 6. maintenance: unstable surfels in view not updated for `unstable_timeout` frames go
+        #    (from the arrays gathered above), plus a bounded sweep of other blocks (timeouts, exact
+        #    bounds); sparse blocks are compacted
+        if conf_all is not None:
+            updated = np.zeros(len(rows), bool)
+            updated[sel[won]] = True
+            old = ((tick - last_all) > cfg.unstable_timeout) & (conf_all < thr) & ~updated
+            st.removed_unstable = store.remove(rows[old], unique=True)
+        sweep = store.sweep(cfg.sweep_blocks)
+        if len(sweep):
+            srow, _ = store.rows_of(sweep, segments=False)
+            if len(srow):
+                old = ((tick - F["last_tick"][srow]) > cfg.unstable_timeout) & (F["confidence"][srow] < thr)
+                st.removed_unstable += store.remove(srow[old], unique=True)
+            store.refresh_bounds(sweep)
+        st.compacted = store.compact(np.concatenate([blocks, sweep]), cfg.compact_below)
+        lap("maintain")
+
+    def _blend(self, rows: np.ndarray, m: Measurement, cells: np.ndarray, R, t, tick: int):
+        """Confidence-weighted averaging of surfels ``rows`` (increasing) with the measurements of ``cells``.
+
+        ``x <- x + w (x_meas - x)`` with ``w = a / (c + a)`` (``c`` the surfel's confidence, ``a``
+        the measurement's), for position, normal (renormalised), colour and radius; ``w = 0``
+        when the measurement's radius exceeds ``radius_update_ratio`` times the surfel's. In place,
+        one component at a time (the gathers and scatters dominate the cost). Writes only ``rows``
+        of the per-surfel arrays (it may run in the worker thread); returns the number of surfels
+        that became stable and the new positions, for the caller to apply to the counts and bounds.
+        """
+        cfg, store, F = self.config, self.store, self.store.fields
+        c = F["confidence"][rows]
+        a = m.weight[cells]
+        cn = c + a
+        r = F["radius"][rows]
+        rm = m.radius[cells]
+        w = a / cn
+        w[rm > np.float32(cfg.radius_update_ratio) * r] = 0
+        Pm = np.take(m.points, cells, axis=1)
+        Nm = np.take(m.normals, cells, axis=1)
+        Cm = np.take(m.color, cells, axis=1)
+        pos, nor, col = F["position"], F["normal"], F["color"]
+        tmp = np.empty(len(rows), np.float32)
+        newp = []
+        for k in range(3):  # position: world point of the measurement, blended in
+            pk = pos[k][rows]
+            np.multiply(Pm[0], R[k, 0], out=tmp)
+            tmp += Pm[1] * R[k, 1]
+            tmp += Pm[2] * R[k, 2]
+            tmp += t[k]
+            tmp -= pk
+            tmp *= w
+            pk += tmp
+            pos[k][rows] = pk
+            newp.append(pk)
+        nn = []
+        for k in range(3):  # normal: world normal of the measurement, blended in
+            nk = nor[k][rows]
+            np.multiply(Nm[0], R[k, 0], out=tmp)
+            tmp += Nm[1] * R[k, 1]
+            tmp += Nm[2] * R[k, 2]
+            tmp -= nk
+            tmp *= w
+            nk += tmp
+            nn.append(nk)
+        inv = np.float32(1) / np.maximum(np.sqrt(nn[0] * nn[0] + nn[1] * nn[1] + nn[2] * nn[2]), np.float32(1e-12))
+        for k in range(3):
+            nn[k] *= inv
+            nor[k][rows] = nn[k]
+        for k in range(3):
+            ck = col[k][rows]
+            np.subtract(Cm[k], ck, out=tmp)
+            tmp *= w
+            ck += tmp
+            col[k][rows] = ck
+        r += w * (rm - r)
+        F["radius"][rows] = r
+        F["confidence"][rows] = cn
+        F["last_tick"][rows] = tick
+        return int(np.count_nonzero((c < cfg.stable_confidence) & (cn >= cfg.stable_confidence))), newp
+
+    def _add(self, m: Measurement, cells: np.ndarray, R, t, tick: int, ts: float, anchor: int) -> None:
+        """New surfels from the measurements of ``cells``."""
+        n = len(cells)
+        conf = m.weight[cells]
+        values = {
+            "position": np.stack(to_world(R, t, np.take(m.points, cells, axis=1))),
+            "normal": np.stack(to_world(R, None, np.take(m.normals, cells, axis=1))),
+            "color": np.take(m.color, cells, axis=1).astype(np.float32),
+            "radius": m.radius[cells],
+            "confidence": conf,
+            "init_tick": np.full(n, tick, np.int32),
+            "last_tick": np.full(n, tick, np.int32),
+            "anchor": np.full(n, anchor, np.int32),
+        }
+        self._n_stable += int(np.count_nonzero(conf >= self.config.stable_confidence))
+        self.store.append(values)
+
+    def _covered(self, m: Measurement, matched: np.ndarray, radius: int) -> np.ndarray:
+        """Cells whose depth lies within the gate of a matched cell's depth in their neighbourhood."""
+        import cv2
+
+        Hs, Ws = m.grid_shape
+        d = m.depth.reshape(Hs, Ws)
+        mm = matched.reshape(Hs, Ws)
+        k = np.ones((2 * radius + 1, 2 * radius + 1), np.uint8)
+        hi = cv2.dilate(np.where(mm, d, np.float32(0)), k)
+        lo = cv2.erode(np.where(mm, d, np.float32(1e6)), k)
+        gate = m.gate.reshape(Hs, Ws)
+        return ((d <= hi + gate) & (d >= lo - gate)).reshape(-1)
+
+    def add_surfels(self, cloud: SurfelCloud, anchor: int | None = None, timestamp: float = 0.0) -> int:
+        """Insert surfels as they are (e.g. a map read back from a PLY); returns how many.
+
+        They count as created and last seen now (the map's current tick), anchored to ``anchor``.
+        """
+        n = len(cloud)
+        if n == 0:
+            return 0
+        P = np.asarray(cloud.positions, np.float32).reshape(n, 3)
+        N = np.asarray(cloud.normals, np.float32).reshape(n, 3)
+        if not (np.isfinite(P).all() and np.isfinite(N).all()):
+            raise FusionError("add_surfels: positions and normals must be finite")
+        N = N / np.maximum(np.linalg.norm(N, axis=1, keepdims=True), np.float32(1e-12))
+        conf = np.asarray(cloud.confidences, np.float32).reshape(n)
+        with self._lock:
+            tick = max(self._tick - 1, 0)
+            if self._tick == 0:
+                self._set_tick_time(0, float(timestamp))
+            self.store.append({
+                "position": np.ascontiguousarray(P.T),
+                "normal": np.ascontiguousarray(N.T),
+                "color": np.ascontiguousarray(np.asarray(cloud.colors, np.float32).reshape(n, 3).T),
+                "radius": np.asarray(cloud.radii, np.float32).reshape(n),
+                "confidence": conf,
+                "init_tick": np.full(n, tick, np.int32),
+                "last_tick": np.full(n, tick, np.int32),
+                "anchor": np.full(n, NO_ANCHOR if anchor is None else int(anchor), np.int32),
+            })
+            self._n_stable += int(np.count_nonzero(conf >= self.config.stable_confidence))
+        return n
+
+    # -- loop closure -----------------------------------------------------------------------
+    def apply_anchor_corrections(self, corrections: Mapping[int, np.ndarray]) -> int:
+        """Move every surfel anchored to keyframe ``k`` rigidly by ``corrections[k]``.
+
+        ``corrections[k]`` is ``T_new_world @ inv(T_old_world)`` of that keyframe, i.e. the
+        transform taking the keyframe's old world coordinates to its new ones. Positions and normals
+        move; block bounds are refreshed. Returns the number of surfels moved. Touches the whole map
+        (loop closures are rare); vectorised over surfels.
+        """
+        if not corrections:
+            return 0
+        keys = np.array(sorted(int(k) for k in corrections), np.int64)
+        Ts = np.stack([as_rigid(corrections[k], f"anchor correction of keyframe {k}") for k in keys.tolist()])
+        with self._lock:
+            store, F = self.store, self.store.fields
+            rows = store.all_rows()
+            if not len(rows):
+                return 0
+            anc = F["anchor"][rows].astype(np.int64)
+            idx = np.clip(np.searchsorted(keys, anc), 0, len(keys) - 1)
+            hit = keys[idx] == anc
+            rows, idx = rows[hit], idx[hit]
+            if not len(rows):
+                return 0
+            Rk = Ts[idx, :3, :3]  # (n, 3, 3) float64
+            tk = Ts[idx, :3, 3]
+            p = store.take("position", rows).astype(np.float64)
+            n = store.take("normal", rows).astype(np.float64)
+            store.put("position", rows, [(Rk[:, k, 0] * p[0] + Rk[:, k, 1] * p[1] + Rk[:, k, 2] * p[2] + tk[:, k])
+                                         .astype(np.float32) for k in range(3)])
+            store.put("normal", rows, [(Rk[:, k, 0] * n[0] + Rk[:, k, 1] * n[1] + Rk[:, k, 2] * n[2])
+                                       .astype(np.float32) for k in range(3)])
+            store.refresh_all_bounds()
+            return int(len(rows))
+
+    # -- output ------------------------------------------------------------------------------
+    def _select(self, stable_only: bool) -> np.ndarray:
+        rows = self.store.all_rows()
+        if stable_only:
+            rows = rows[self.store.fields["confidence"][rows] >= self.config.stable_confidence]
+        return rows
+
+    def export(self, stable_only: bool = True) -> SurfelCloud:
+        """The map as a :class:`~directfusion.io.ply.SurfelCloud` (world frame; stable surfels only
+        unless ``stable_only=False``). Colours are rounded to uint8."""
+        with self._lock:
+            S = self.store
+            rows = self._select(stable_only)
+            return SurfelCloud(
+                positions=np.ascontiguousarray(S.take("position", rows).T),
+                normals=np.ascontiguousarray(S.take("normal", rows).T),
+                colors=np.ascontiguousarray(np.clip(np.rint(S.take("color", rows)), 0, 255).astype(np.uint8).T),
+                radii=S.take("radius", rows),
+                confidences=S.take("confidence", rows),
+            )
+
+    def render(self, T_world_cam: np.ndarray, intrinsics: Intrinsics | None = None, stable_only: bool = True,
+               **splat_options) -> tuple[np.ndarray, np.ndarray]:
+        """Splat the map as seen from ``T_world_cam`` (default camera: the map's): ``(rgb, depth)``.
+
+        Only the blocks meeting the view frustum are read (see :func:`directfusion.surfel.preview.splat`
+        for the rendering and its options).
+        """
+        from directfusion.surfel.preview import splat
+
+        K = intrinsics or self.intrinsics
+        T = as_rigid(T_world_cam, "render pose")
+        with self._lock:
+            S = self.store
+            planes = frustum_planes(T, K, 1e-3, 1e3)
+            rows, _ = S.rows_of(S.blocks_in_frustum(planes, self._margin), segments=False)
+            if stable_only:
+                rows = rows[S.fields["confidence"][rows] >= self.config.stable_confidence]
+            P = np.ascontiguousarray(S.take("position", rows).T)
+            N = np.ascontiguousarray(S.take("normal", rows).T)
+            C = np.ascontiguousarray(np.clip(np.rint(S.take("color", rows)), 0, 255).astype(np.uint8).T)
+            r = S.take("radius", rows)
+        return splat(P, N, C, r, T, K, **splat_options)
+
+    def surfel_arrays(self, stable_only: bool = False) -> dict[str, np.ndarray]:
+        """Copies of every per-surfel field (``position``, ..., ``init_tick``, ``last_tick``,
+        ``anchor``) of the live (or stable) surfels, in the order of :meth:`export`, plus
+        ``last_time`` (the timestamp of ``last_tick``); vectors as ``(N, 3)``."""
+        with self._lock:
+            rows = self._select(stable_only)
+            out = {}
+            for k in self.store.fields:
+                if k != "alive":
+                    v = self.store.take(k, rows)
+                    out[k] = np.ascontiguousarray(v.T) if v.ndim == 2 else v
+            out["last_time"] = self.tick_times(out["last_tick"])
+            return out
