@@ -1,0 +1,269 @@
+"""Keyframes: a tracked frame kept as the reference that later frames are aligned against.
+
+Everything that depends only on the keyframe is computed once, when it is made: per pyramid
+level, the selected pixels (:mod:`directfusion.slam.select`), their 3-D points and intensities,
+surface normals (for the geometric term) and the inverse-compositional Jacobian
+(:func:`directfusion.slam.photometric.inverse_compositional_jacobian`), stored in the layout the
+Gauss-Newton loop multiplies directly. The keyframe also keeps its undistorted intensity and depth
+images, for relocalisation and for a back end that verifies loop closures; ORB features are
+computed only when relocalisation first needs them.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+
+from directfusion.camera import Intrinsics
+from directfusion.slam.pyramid import ImagePyramid, block_spread, depth_pyramid, image_gradients
+from directfusion.slam.select import select_pixels
+
+log = logging.getLogger(__name__)
+
+__all__ = ["KeyframeLevel", "Keyframe", "grid_matrix", "build_levels", "surface_normals", "ic_jacobian"]
+
+
+def grid_matrix(intrinsics: Intrinsics) -> np.ndarray:
+    """``(3, 3)`` float64 ``A K``: maps camera points to homogeneous ``grid_sample`` coordinates.
+
+    ``A`` takes pixels (centres at integers) to ``[-1, 1]`` with ``align_corners=False``. Because
+    the pyramid levels share the pixel-centre convention (``c' = (c + 0.5) / 2 - 0.5``), ``A K`` is
+    the same matrix for every level: one warp addresses them all.
+    """
+    w, h = intrinsics.width, intrinsics.height
+    A = np.array([[2.0 / w, 0.0, 1.0 / w - 1.0], [0.0, 2.0 / h, 1.0 / h - 1.0], [0.0, 0.0, 1.0]])
+    return A @ intrinsics.K
+
+
+@dataclass
+class KeyframeLevel:
+    """Reference data of one pyramid level (``N`` selected pixels), stored channel-first.
+
+    Attributes (numpy; ``torch.from_numpy`` views them without a copy):
+        intrinsics: pinhole intrinsics of the level.
+        uv: ``(N, 2)`` int64 selected pixels.
+        points: ``(4, N)`` float32 homogeneous keyframe points ``(X, Y, Z, 1)``.
+        intensity: ``(N,)`` float32 keyframe intensities.
+        system: ``(9, N)`` float32 ``[J_pose (6), I_ref, 1, r]``: the inverse-compositional
+            Jacobian, the brightness rows and a row the solver fills with residuals.
+        normals: ``(3, N)`` float32 unit surface normals (NaN where unknown or not computed,
+            so that the geometric term drops those points without a test).
+    """
+
+    intrinsics: Intrinsics
+    uv: np.ndarray
+    points: np.ndarray
+    intensity: np.ndarray
+    system: np.ndarray
+    normals: np.ndarray
+
+    @property
+    def n(self) -> int:
+        return int(self.points.shape[1])
+
+    def points_tensor(self) -> torch.Tensor:
+        """``(1, N, 3)`` float32 torch view-copy of the points, batch-first for :mod:`.photometric`."""
+        return torch.from_numpy(np.ascontiguousarray(self.points[:3].T))[None]
+
+
+def surface_normals(points: np.ndarray, uv: np.ndarray, depth: np.ndarray, intrinsics: Intrinsics, step: int = 1) -> np.ndarray:
+    """Unit normals ``(N, 3)`` at pixels ``uv`` from central differences of the depth map.
+
+    With ``z(u, v)`` the depth, the tangents ``dP/du``, ``dP/dv`` of the back-projected surface
+    give (up to a positive factor ``z / (fx fy)``) the camera-facing normal
+    ``n = (fx z_u, fy z_v, -(z + (u - cx) z_u + (v - cy) z_v))``, for which ``n . P = -z^2 < 0``.
+    Zero where a neighbour has no depth or the neighbours disagree strongly (a depth edge).
+    ``points`` ``(N, 3)`` are the points at ``uv`` (only their depth is used).
+    """
+    h, w = depth.shape
+    u, v = uv[:, 0], uv[:, 1]
+    ul, ur = np.clip(u - step, 0, w - 1), np.clip(u + step, 0, w - 1)
+    vu, vd = np.clip(v - step, 0, h - 1), np.clip(v + step, 0, h - 1)
+    zl, zr, zu, zd = depth[v, ul], depth[v, ur], depth[vu, u], depth[vd, u]
+    z = np.asarray(points[:, 2], dtype=np.float32)
+    zx = (zr - zl) * np.float32(0.5 / step)
+    zy = (zd - zu) * np.float32(0.5 / step)
+    n = np.empty((len(uv), 3), np.float32)
+    n[:, 0] = np.float32(intrinsics.fx) * zx
+    n[:, 1] = np.float32(intrinsics.fy) * zy
+    n[:, 2] = -(z + (u - np.float32(intrinsics.cx)) * zx + (v - np.float32(intrinsics.cy)) * zy)
+    norm = np.sqrt((n * n).sum(1))
+    lim = np.float32(0.1) * z
+    ok = (zl > 0) & (zr > 0) & (zu > 0) & (zd > 0) & (np.abs(zr - zl) < lim) & (np.abs(zd - zu) < lim) & (norm > 0)
+    n /= np.where(ok, norm, np.float32(1.0))[:, None]
+    n[~ok] = 0.0
+    return n
+
+
+def ic_jacobian(P: np.ndarray, gx: np.ndarray, gy: np.ndarray, K: Intrinsics) -> np.ndarray:
+    """Numpy twin of :func:`directfusion.slam.photometric.inverse_compositional_jacobian`.
+
+    ``P`` ``(3, N)`` points, ``gx, gy`` ``(N,)`` image gradients -> ``(6, N)`` float32 (channel
+    first, as the solver multiplies it). The tests check it against the torch function.
+    """
+    x, y, z = P[0], P[1], P[2]
+    iz = 1.0 / np.maximum(z, 1e-6)
+    gu = gx * np.float32(K.fx)
+    gv = gy * np.float32(K.fy)
+    J = np.empty((6, P.shape[1]), np.float32)
+    J[0] = gu * iz
+    J[1] = gv * iz
+    J[2] = -(gu * x + gv * y) * iz * iz
+    # rotation part: P x a
+    J[3] = y * J[2] - z * J[1]
+    J[4] = z * J[0] - x * J[2]
+    J[5] = x * J[1] - y * J[0]
+    return J
+
+
+def _level_data(K: Intrinsics, uv: np.ndarray, z: np.ndarray, inten: np.ndarray, gx: np.ndarray, gy: np.ndarray,
+                depth: np.ndarray, with_normals: bool) -> KeyframeLevel:
+    n = len(uv)
+    u, v = uv[:, 0], uv[:, 1]
+    P = np.empty((4, n), np.float32)
+    P[0] = (u - np.float32(K.cx)) * np.float32(1.0 / K.fx) * z
+    P[1] = (v - np.float32(K.cy)) * np.float32(1.0 / K.fy) * z
+    P[2] = z
+    P[3] = 1.0
+    system = np.empty((9, n), np.float32)
+    if n:
+        system[:6] = ic_jacobian(P, gx, gy, K)
+        system[6] = inten
+    system[7] = 1.0
+    system[8] = 0.0
+    if with_normals and n:
+        normals = surface_normals(P[:3].T.astype(np.float64), uv, depth, K).T
+        normals[:, ~np.any(normals != 0, axis=0)] = np.nan
+    else:
+        normals = np.full((3, n), np.nan, np.float32)
+    return KeyframeLevel(
+        intrinsics=K,
+        uv=uv,
+        points=P,
+        intensity=system[6].copy(),
+        system=system,
+        normals=np.ascontiguousarray(normals, dtype=np.float32),
+    )
+
+
+def refine_children(parent_uv: np.ndarray, gray: np.ndarray, depth: np.ndarray, per_parent: int, min_depth: float,
+                    max_depth: float, margin: int = 2) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pixels of a level chosen among the 2x2 children of the coarser level's selected pixels.
+
+    Each parent pixel ``(x, y)`` covers ``(2x + i, 2y + j)``, ``i, j in {0, 1}``; the
+    ``per_parent`` (1 or 2) children with the strongest central-difference gradient and valid
+    depth win. This gives the full-resolution level a well-spread, high-gradient selection for the
+    cost of a few thousand gathers instead of a pass over the whole image. Returns ``uv (N, 2)``
+    and the gradients ``gx, gy (N,)`` there.
+    """
+    h, w = gray.shape
+    if len(parent_uv) == 0:
+        return np.zeros((0, 2), np.int64), np.zeros(0, np.float32), np.zeros(0, np.float32)
+    base_u = parent_uv[:, 0:1] * 2 + np.array([[0, 1, 0, 1]])
+    base_v = parent_uv[:, 1:2] * 2 + np.array([[0, 0, 1, 1]])
+    u, v = base_u.reshape(-1), base_v.reshape(-1)
+    inside = (u >= margin) & (u < w - margin) & (v >= margin) & (v < h - margin)
+    uc, vc = np.clip(u, 1, w - 2), np.clip(v, 1, h - 2)
+    gx = (gray[vc, uc + 1] - gray[vc, uc - 1]) * np.float32(0.5)
+    gy = (gray[vc + 1, uc] - gray[vc - 1, uc]) * np.float32(0.5)
+    z = depth[vc, uc]
+    score = np.where(inside & (z > min_depth) & (z < max_depth), gx * gx + gy * gy, np.float32(-1.0)).reshape(-1, 4)
+    first = score.argmax(1)
+    rows = [np.arange(len(parent_uv)) * 4 + first]
+    if per_parent >= 2:
+        sc2 = score.copy()
+        sc2[np.arange(len(parent_uv)), first] = -2.0
+        rows.append(np.arange(len(parent_uv)) * 4 + sc2.argmax(1))
+    rows = np.concatenate(rows)
+    rows = rows[score.reshape(-1)[rows] > 0]
+    rows.sort()
+    return np.stack([u[rows], v[rows]], 1).astype(np.int64), gx[rows], gy[rows]
+
+
+def build_levels(
+    pyramid: ImagePyramid,
+    budgets: tuple[int, ...],
+    min_gradient: float,
+    min_depth: float,
+    max_depth: float,
+    normal_levels: int = 0,
+    max_spread: float = 0.05,
+    first_level: int = 0,
+    refine_finest: bool = True,
+) -> list[KeyframeLevel]:
+    """Select pixels and precompute the reference data of every level of ``pyramid``.
+
+    Args:
+        budgets: points per level (level 0 first; the last value repeats).
+        min_gradient: weakest gradient (intensity per pixel) a selected pixel may have.
+        min_depth, max_depth: depth range of selected pixels (metres).
+        normal_levels: surface normals are computed on the finest that many levels (the
+            geometric term's); elsewhere they are NaN.
+        max_spread: on coarse levels a pixel is dropped when the four depths under it (next finer
+            level) differ by more than this fraction (a depth edge: its mean is on no surface).
+        first_level: levels finer than this are left empty (the tracker does not use them).
+        refine_finest: level 0 takes the best children of level 1's pixels
+            (:func:`refine_children`) instead of its own full-resolution selection.
+    """
+    depths = depth_pyramid(pyramid.depth, pyramid.levels)
+    L = pyramid.levels
+    out: list[KeyframeLevel | None] = [None] * L
+    for lvl in range(L - 1, -1, -1):
+        gray, depth, K = pyramid.gray[lvl], depths[lvl], pyramid.intrinsics[lvl]
+        budget = budgets[min(lvl, len(budgets) - 1)] if lvl >= first_level else 0
+        if budget <= 0:
+            uv = np.zeros((0, 2), np.int64)
+            gxs = gys = np.zeros(0, np.float32)
+        elif lvl == 0 and refine_finest and L > 1 and out[1] is not None and out[1].n:
+            per = int(round(budget / max(out[1].n, 1)))
+            uv, gxs, gys = refine_children(out[1].uv, gray, depth, per, min_depth, max_depth)
+            keep = np.hypot(gxs, gys) >= min_gradient
+            uv, gxs, gys = uv[keep], gxs[keep], gys[keep]
+        else:
+            gx, gy = image_gradients(gray)
+            mag = cv2.magnitude(gx, gy)
+            valid = cv2.inRange(depth, float(min_depth), float(max_depth))
+            uv = select_pixels(mag, valid, budget, min_grad=min_gradient)
+            if lvl > 0 and len(uv):
+                uv = uv[block_spread(depths[lvl - 1], uv) <= max_spread]
+            gxs, gys = gx[uv[:, 1], uv[:, 0]], gy[uv[:, 1], uv[:, 0]]
+        u, v = uv[:, 0], uv[:, 1]
+        out[lvl] = _level_data(K, uv, depth[v, u], gray[v, u], gxs, gys, depth, lvl < normal_levels)
+    return out  # type: ignore[return-value]
+
+
+@dataclass
+class Keyframe:
+    """A reference frame of the tracker.
+
+    Attributes:
+        id: keyframe number, from 0, in creation order.
+        frame_index: index of the frame it was made from.
+        timestamp: that frame's timestamp (seconds).
+        T_world_kf: ``(4, 4)`` float64 pose of the keyframe (colour camera) in the world;
+            a back end may correct it (:meth:`Tracker.set_keyframe_poses`).
+        levels: per-level reference data (level 0 first).
+        gray: ``(H, W)`` uint8 undistorted intensities (None once evicted to save memory).
+        depth: ``(H, W)`` float32 undistorted depth in metres (None once evicted).
+        intrinsics: level-0 pinhole intrinsics.
+        features: cache for relocalisation (ORB keypoints, descriptors, 3-D points).
+    """
+
+    id: int
+    frame_index: int
+    timestamp: float
+    T_world_kf: np.ndarray
+    levels: list[KeyframeLevel]
+    gray: np.ndarray | None
+    depth: np.ndarray | None
+    intrinsics: Intrinsics
+    features: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def n_points(self) -> int:
+        return sum(l.n for l in self.levels)

@@ -1,0 +1,497 @@
+"""The direct RGB-D tracker: photometric (+ geometric) Gauss-Newton tracking (paper eqs. 15-17).
+
+``Tracker.track(frame)`` reads like the method:
+
+1. prepare the frame once: grey, undistort, pyramid, metric depth (:mod:`.prepare`);
+2. predict its pose with the constant-velocity motion prior;
+3. align it to the reference coarse to fine (:func:`.align.align`);
+4. judge the result OK / weak / lost from inlier share, residual, Hessian conditioning and the
+   size of the correction; when lost, relocalise against earlier keyframes (:mod:`.relocalise`),
+   refine directly, and otherwise hold the last pose (never a NaN or an exploding pose);
+5. make the frame a keyframe when overlap, inliers or motion cross their thresholds; prepare it
+   as the next reference.
+
+The reference is, by default (``reference="previous"``), the previous tracked frame: its
+reference data (selected pixels, points, Jacobians) are built once, right after it is tracked.
+On the TUM fr1/rpy benchmark this is markedly more accurate than aligning to a keyframe up to
+several degrees away (motion blur and rolling shutter differ less between neighbours; figures in
+``bench/track.py``). With ``reference="keyframe"`` frames are aligned to the last keyframe, as in
+DVO-SLAM. Keyframes are selected by the same thresholds in both modes and kept, with their
+images, for relocalisation and for a back end.
+
+Poses: ``T_world_cam`` of the colour camera, world = the first keyframe's camera (CONVENTIONS.md).
+A back end can move keyframes (:meth:`Tracker.set_keyframe_poses`); tracking continues from the
+corrected map.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import cv2
+import numpy as np
+import torch
+
+from directfusion.camera import Intrinsics
+from directfusion.errors import CaptureError, TrackingError
+from directfusion.frame import Capture, Frame
+from directfusion.geometry import as_rigid, inv_T
+from directfusion.io.trajectory import Trajectory
+from directfusion.rig import Rig
+from directfusion.slam.align import AlignOptions, AlignResult, align
+from directfusion.slam.keyframe import Keyframe, build_levels
+from directfusion.slam.photometric import photometric_jacobian, photometric_residuals
+from directfusion.slam.prepare import FramePreparer, PreparedFrame
+from directfusion.slam.pyramid import PYRAMID_METHODS
+from directfusion.slam.relocalise import Relocaliser
+from directfusion.slam.se3 import orthonormalise, pose_delta
+
+log = logging.getLogger(__name__)
+
+__all__ = ["TrackerConfig", "TrackResult", "TrackOutput", "Tracker", "track_capture", "STATES", "OK", "WEAK", "LOST"]
+
+OK, WEAK, LOST = "ok", "weak", "lost"
+STATES = (OK, WEAK, LOST)
+
+
+@dataclass
+class TrackerConfig:
+    """Everything the tracker does, as one typed configuration (written to ``config.yaml``).
+
+    Levels are numbered from 0 (full resolution); per-level tuples list level 0 first.
+    """
+
+    # pyramid and pixel selection
+    levels: int = 4
+    finest_level: int = 0
+    pyramid: str = "opencv"
+    points_per_level: tuple[int, ...] = (3000, 1500, 800, 400)
+    min_gradient: float = 0.01
+    min_depth: float = 0.1
+    max_depth: float = 8.0
+    # Gauss-Newton
+    iterations: tuple[int, ...] = (3, 4, 5, 8)
+    robust: str = "student_t"
+    student_t_nu: float = 5.0
+    huber_k: float = 1.345
+    brightness: bool = True
+    geometric_weight: float = 3.0
+    geometric_levels: int = 2
+    motion_prior: str = "constant_velocity"
+    # reference and keyframes
+    reference: str = "previous"
+    keyframe_min_overlap: float = 0.7
+    keyframe_min_inliers: float = 0.6
+    keyframe_max_translation: float = 0.1
+    keyframe_max_rotation_deg: float = 8.0
+    keyframe_images: int = 100
+    # tracking quality
+    inlier_threshold: float = 0.1
+    ok_inlier_share: float = 0.5
+    lost_inlier_share: float = 0.25
+    max_condition: float = 1e6
+    max_correction_m: float = 0.3
+    max_correction_deg: float = 30.0
+    # relocalisation
+    relocalise: bool = True
+    relocalise_candidates: int = 30
+    orb_features: int = 1000
+    relocalise_min_inliers: int = 25
+    # runtime
+    threads: int = 1
+
+    def __post_init__(self):
+        if self.levels < 1 or not 0 <= self.finest_level < self.levels:
+            raise TrackingError(f"tracker config: need 0 <= finest_level < levels, got {self.finest_level} and {self.levels}")
+        if self.pyramid not in PYRAMID_METHODS:
+            raise TrackingError(f"tracker config: pyramid must be one of {', '.join(PYRAMID_METHODS)}, got {self.pyramid!r}")
+        if self.robust not in ("student_t", "huber", "none"):
+            raise TrackingError(f"tracker config: robust must be student_t, huber or none, got {self.robust!r}")
+        if self.motion_prior not in ("constant_velocity", "none"):
+            raise TrackingError(f"tracker config: motion_prior must be constant_velocity or none, got {self.motion_prior!r}")
+        if self.reference not in ("previous", "keyframe"):
+            raise TrackingError(f"tracker config: reference must be previous or keyframe, got {self.reference!r}")
+        self.points_per_level = tuple(int(v) for v in self.points_per_level)
+        self.iterations = tuple(int(v) for v in self.iterations)
+        if not self.points_per_level or not self.iterations:
+            raise TrackingError("tracker config: points_per_level and iterations need at least one value")
+
+    def align_options(self) -> AlignOptions:
+        return AlignOptions(
+            iterations=self.iterations, finest_level=self.finest_level, robust=self.robust,
+            student_t_nu=self.student_t_nu, huber_k=self.huber_k, brightness=self.brightness,
+            inlier_threshold=self.inlier_threshold, geometric_weight=self.geometric_weight,
+            geometric_levels=self.geometric_levels,
+        )
+
+
+@dataclass
+class TrackResult:
+    """What :meth:`Tracker.track` reports for one frame.
+
+    ``keyframe_id`` is the keyframe the pose is anchored to (the reference keyframe, or the last
+    keyframe when tracking frame to frame); ``relocalised`` marks a frame whose direct tracking
+    was lost and whose pose comes from relocalisation against that keyframe.
+    """
+
+    index: int
+    timestamp: float
+    T_world_cam: np.ndarray
+    state: str
+    is_keyframe: bool
+    keyframe_id: int
+    iterations: list[int]
+    rms: float
+    inlier_share: float
+    valid_share: float
+    condition: float
+    brightness: tuple[float, float]
+    time_ms: float
+    relocalised: bool = False
+    depth_valid_share: float = 0.0
+
+    def stats(self) -> dict[str, Any]:
+        """JSON-ready per-frame record (``stats.json``)."""
+
+        def num(x: float) -> float | None:
+            return None if not math.isfinite(x) else round(float(x), 6)
+
+        return {
+            "index": self.index,
+            "timestamp": self.timestamp,
+            "time_ms": round(self.time_ms, 4),
+            "iterations": list(self.iterations),
+            "rms": num(self.rms),
+            "inlier_share": num(self.inlier_share),
+            "valid_share": num(self.valid_share),
+            "condition": num(self.condition),
+            "brightness": [num(self.brightness[0]), num(self.brightness[1])],
+            "keyframe": self.is_keyframe,
+            "keyframe_id": self.keyframe_id,
+            "state": self.state,
+            "relocalised": self.relocalised,
+            "depth_valid_share": num(self.depth_valid_share),
+        }
+
+
+@dataclass
+class TrackOutput:
+    """Result of :func:`track_capture`."""
+
+    trajectory: Trajectory
+    keyframes: Trajectory
+    stats: list[dict[str, Any]]
+    results: list[TrackResult] = field(default_factory=list, repr=False)
+    tracker: "Tracker | None" = field(default=None, repr=False)
+
+    def summary(self) -> dict[str, Any]:
+        t = np.array([r.time_ms for r in self.results]) if self.results else np.zeros(1)
+        states = [r.state for r in self.results]
+        return {
+            "frames": len(self.results),
+            "keyframes": len(self.keyframes),
+            "ok": states.count(OK),
+            "weak": states.count(WEAK),
+            "lost": states.count(LOST),
+            "relocalised": sum(r.relocalised for r in self.results),
+            "median_ms": float(np.median(t)),
+            "p95_ms": float(np.percentile(t, 95)),
+            "max_ms": float(t.max()),
+        }
+
+
+class Tracker:
+    """Direct RGB-D tracker (see the module docstring).
+
+    Args:
+        camera: the colour camera (:class:`Intrinsics`, distortion allowed) or a registered
+            :class:`Rig` (its colour camera).
+        config: :class:`TrackerConfig`. ``config.threads > 0`` sets torch's and OpenCV's thread
+            counts for the process (the per-frame tensors are small: one thread is fastest).
+    """
+
+    def __init__(self, camera: Intrinsics | Rig, config: TrackerConfig | None = None):
+        if isinstance(camera, Rig):
+            if not camera.registered:
+                raise TrackingError(
+                    f"rig {camera.name or ''}: depth (camera {camera.depth_camera!r}) is not registered to colour "
+                    f"(camera {camera.color_camera!r}); run `directfusion align` on the capture first"
+                )
+            camera = camera.color
+        self.config = config or TrackerConfig()
+        c = self.config
+        if c.threads > 0:
+            torch.set_num_threads(c.threads)
+            cv2.setNumThreads(c.threads)
+        self.prepare = FramePreparer(camera, c.levels, c.pyramid, c.min_depth, c.max_depth)
+        self.intrinsics = self.prepare.intrinsics
+        self.options = c.align_options()
+        self.relocaliser = Relocaliser(self.intrinsics, c.orb_features, min_inliers=c.relocalise_min_inliers)
+        self.keyframes: list[Keyframe] = []
+        self.reference: Keyframe | None = None  # what the next frame is aligned to
+        self._T_wc: np.ndarray | None = None  # last good pose
+        self._T_wc_prev: np.ndarray | None = None  # the good pose before it (velocity)
+        self._brightness = (1.0, 0.0)
+        self._lost_run = 0
+
+    # -- public API --------------------------------------------------------------------------
+    @property
+    def initialised(self) -> bool:
+        return self.reference is not None
+
+    @property
+    def last_keyframe(self) -> Keyframe | None:
+        return self.keyframes[-1] if self.keyframes else None
+
+    def track(self, frame: Frame) -> TrackResult:
+        """Track one frame; returns its pose, state and statistics. Never raises on bad images."""
+        t0 = time.process_time()
+        prepared = self.prepare(frame.color, frame.depth, frame.depth_scale)
+        result = self._track_prepared(prepared, frame.index, frame.timestamp)
+        result.time_ms = (time.process_time() - t0) * 1e3
+        return result
+
+    def track_prepared(self, prepared: PreparedFrame, index: int, timestamp: float) -> TrackResult:
+        """:meth:`track` for a frame already prepared (``tracker.prepare(color, depth, scale)``)."""
+        t0 = time.process_time()
+        result = self._track_prepared(prepared, index, timestamp)
+        result.time_ms = (time.process_time() - t0) * 1e3
+        return result
+
+    def set_keyframe_poses(self, poses: dict[int, np.ndarray]) -> None:
+        """Replace keyframe poses ``{kf_id: T_world_kf}`` (e.g. after pose-graph optimisation).
+
+        The tracker's current pose, velocity and reference move rigidly with the correction of the
+        keyframe they are anchored to (the reference keyframe, or the last keyframe when tracking
+        frame to frame), so that tracking continues from the corrected map.
+        """
+        by_id = {kf.id: kf for kf in self.keyframes}
+        for kf_id in poses:
+            if kf_id not in by_id:
+                raise TrackingError(f"set_keyframe_poses: no keyframe with id {kf_id}")
+        anchor = self.reference if (self.reference is not None and self.reference.id in by_id) else self.last_keyframe
+        C = None
+        if anchor is not None and anchor.id in poses:
+            new = as_rigid(poses[anchor.id], f"T_world_kf of keyframe {anchor.id}")
+            C = new @ inv_T(anchor.T_world_kf)  # world correction of the anchor
+        for kf_id, T in poses.items():
+            by_id[kf_id].T_world_kf = as_rigid(T, f"T_world_kf of keyframe {kf_id}")
+        if C is not None:
+            if self._T_wc is not None:
+                self._T_wc = orthonormalise(C @ self._T_wc)
+            if self._T_wc_prev is not None:
+                self._T_wc_prev = orthonormalise(C @ self._T_wc_prev)
+            if self.reference is not None and self.reference.id not in by_id:
+                self.reference.T_world_kf = orthonormalise(C @ self.reference.T_world_kf)
+
+    def residuals(self, prepared: PreparedFrame, T_cur_ref: np.ndarray, level: int = 0,
+                  xi: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Photometric residuals of the reference against a prepared frame, and ``d r / d xi``.
+
+        Returns ``r (N,)``, ``valid (N,)`` and the analytic Jacobian ``(N, 6)`` with respect to a
+        left increment of ``T_cur_ref`` (translation first) at ``xi = 0``, in float64; pass ``xi``
+        (``(1, 6)`` float64, requires_grad) to differentiate ``r`` with autograd instead.
+        """
+        if self.reference is None:
+            raise TrackingError("residuals: the tracker has no reference frame yet")
+        lv = self.reference.levels[level]
+        P = lv.points_tensor().double()
+        I = torch.from_numpy(lv.intensity)[None].double()
+        img = torch.from_numpy(prepared.pyramid.gray[level])[None, None].double()
+        K = torch.from_numpy(lv.intrinsics.K)[None]
+        T = torch.from_numpy(np.asarray(T_cur_ref, dtype=np.float64))[None]
+        r, valid = photometric_residuals(xi, T, P, I, img, K)
+        J = photometric_jacobian(T, P, img, K)
+        return r[0], valid[0], J[0]
+
+    # -- the method --------------------------------------------------------------------------
+    def _track_prepared(self, f: PreparedFrame, index: int, timestamp: float) -> TrackResult:
+        if self.reference is None:
+            return self._initialise(f, index, timestamp)
+        ref = self.reference
+        T_init = inv_T(self._predict()) @ ref.T_world_kf
+        res = self._align(ref, f, T_init)
+        state = self._judge(res, T_init)
+        if state == LOST and self._T_wc_prev is not None:
+            # a sudden stop breaks the constant-velocity prior: retry from the last pose
+            T0 = inv_T(self._T_wc) @ ref.T_world_kf
+            res0 = self._align(ref, f, T0)
+            if self._judge(res0, T0) != LOST:
+                res, T_init = res0, T0
+                state = self._judge(res, T_init)
+        relocalised = False
+        if state == LOST and self.config.relocalise and self.keyframes:
+            got = self._relocalise(f)
+            if got is not None:
+                ref, res, state = got
+                relocalised = True
+        if state == LOST:
+            return self._lost(f, index, timestamp, res)
+        self._lost_run = 0
+        T_cur_ref = orthonormalise(res.T_cur_ref)
+        T_wc = orthonormalise(ref.T_world_kf @ inv_T(T_cur_ref))
+        self._T_wc_prev = None if relocalised else self._T_wc
+        self._T_wc = T_wc
+        self._brightness = res.brightness
+        is_kf = state == OK and f.depth_valid_share >= 0.05 and self._needs_keyframe(res, T_wc)
+        if is_kf:
+            self._make_reference(f, index, timestamp, T_wc, keyframe=True)
+        elif self.config.reference == "previous" and state == OK and f.depth_valid_share >= 0.05:
+            self._make_reference(f, index, timestamp, T_wc, keyframe=False)
+        elif relocalised:
+            self.reference = ref  # continue from the keyframe we relocalised against
+        anchor = self.last_keyframe.id if self.config.reference == "previous" else self.reference.id
+        return TrackResult(index, timestamp, T_wc.copy(), state, is_kf, anchor, res.iterations, res.rms,
+                           res.inlier_share, res.valid_share, res.condition, res.brightness, 0.0, relocalised,
+                           f.depth_valid_share)
+
+    def _predict(self) -> np.ndarray:
+        T = self._T_wc
+        if self.config.motion_prior == "constant_velocity" and self._T_wc_prev is not None:
+            return orthonormalise(T @ (inv_T(self._T_wc_prev) @ T))
+        return T
+
+    def _align(self, ref: Keyframe, f: PreparedFrame, T_init: np.ndarray) -> AlignResult:
+        depth = f.depth_nan() if self.options.geometric_weight > 0 else None
+        return align(ref.levels, f.pyramid.gray, T_init, self._brightness, self.options, depth)
+
+    def _judge(self, res: AlignResult, T_init: np.ndarray) -> str:
+        c = self.config
+        if not res.finite or not np.all(np.isfinite(res.T_cur_ref)):
+            return LOST
+        dt, dr = pose_delta(res.T_cur_ref @ inv_T(T_init))
+        if dt > c.max_correction_m or dr > c.max_correction_deg:
+            return LOST
+        if res.inlier_share < c.lost_inlier_share or res.condition > c.max_condition:
+            return LOST
+        g = res.brightness[0]
+        if g <= self.options.gain_range[0] * 1.001 or g >= self.options.gain_range[1] * 0.999:
+            return LOST  # the brightness model hit its bounds: not the same scene (a black frame)
+        if res.inlier_share < c.ok_inlier_share or res.condition > c.max_condition * 0.1:
+            return WEAK
+        return OK
+
+    def _relocalise(self, f: PreparedFrame):
+        c = self.config
+        cands = [kf for kf in self.keyframes[::-1] if kf.gray is not None or "orb" in kf.features][: c.relocalise_candidates]
+        if not cands:
+            return None
+        found = self.relocaliser.relocalise(f.gray8(), cands)
+        if found is None:
+            return None
+        kf = found.keyframe
+        saved = self._brightness
+        self._brightness = (1.0, 0.0)
+        res = self._align(kf, f, found.T_cur_kf)
+        self._brightness = saved
+        state = self._judge(res, found.T_cur_kf)
+        if state == LOST:
+            log.info("relocalisation against keyframe %d not confirmed by direct alignment", kf.id)
+            return None
+        return kf, res, state
+
+    def _lost(self, f: PreparedFrame, index: int, timestamp: float, res: AlignResult) -> TrackResult:
+        self._lost_run += 1
+        self._T_wc_prev = None  # no velocity across a loss
+        self._brightness = (1.0, 0.0)
+        if self.config.reference == "previous" and self.last_keyframe is not None:
+            self.reference = self.last_keyframe  # the last frame may be the one that went wrong
+        T = self._T_wc.copy() if self._T_wc is not None else np.eye(4)
+        anchor = self.last_keyframe.id if self.last_keyframe is not None else -1
+        return TrackResult(index, timestamp, T, LOST, False, anchor, res.iterations, res.rms, res.inlier_share,
+                           res.valid_share, res.condition, res.brightness, 0.0, False, f.depth_valid_share)
+
+    def _initialise(self, f: PreparedFrame, index: int, timestamp: float) -> TrackResult:
+        T = self._T_wc if self._T_wc is not None else np.eye(4)
+        kf = self._make_reference(f, index, timestamp, T, keyframe=True, check=True)
+        n_levels = self.config.levels
+        if kf is None:
+            self._lost_run += 1
+            return TrackResult(index, timestamp, T.copy(), LOST, False, -1, [0] * n_levels, math.inf, 0.0, 0.0,
+                               math.inf, (1.0, 0.0), 0.0, False, f.depth_valid_share)
+        self._T_wc, self._T_wc_prev = T, None
+        self._lost_run = 0
+        return TrackResult(index, timestamp, T.copy(), OK, True, kf.id, [0] * n_levels, 0.0, 1.0, 1.0, 1.0,
+                           (1.0, 0.0), 0.0, False, f.depth_valid_share)
+
+    def _needs_keyframe(self, res: AlignResult, T_wc: np.ndarray) -> bool:
+        c = self.config
+        last = self.last_keyframe
+        if last is None:
+            return True
+        if c.reference == "keyframe" and (res.valid_share < c.keyframe_min_overlap or res.inlier_share < c.keyframe_min_inliers):
+            return True
+        dt, dr = pose_delta(inv_T(last.T_world_kf) @ T_wc)
+        lvl = min(1, len(last.levels) - 1)
+        zmed = float(np.median(last.levels[lvl].points[2])) if last.levels[lvl].n else 1.0
+        if dt > c.keyframe_max_translation * zmed or dr > c.keyframe_max_rotation_deg:
+            return True
+        if c.reference == "previous":
+            # overlap with the last keyframe, from its points' projections (cheap: one level)
+            return self._overlap(last, T_wc) < c.keyframe_min_overlap
+        return False
+
+    def _overlap(self, kf: Keyframe, T_wc: np.ndarray) -> float:
+        lv = kf.levels[-1]
+        if lv.n == 0:
+            return 0.0
+        T = inv_T(T_wc) @ kf.T_world_kf
+        K = lv.intrinsics
+        X = T[:3, :3] @ lv.points[:3] + T[:3, 3:4]
+        z = X[2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = K.fx * X[0] / z + K.cx
+            v = K.fy * X[1] / z + K.cy
+        inside = (z > 0) & (u >= 0) & (u <= K.width - 1) & (v >= 0) & (v <= K.height - 1)
+        return float(inside.mean())
+
+    def _make_reference(self, f: PreparedFrame, index: int, timestamp: float, T_wc: np.ndarray, keyframe: bool,
+                        check: bool = False) -> Keyframe | None:
+        c = self.config
+        normal_levels = c.finest_level + c.geometric_levels if c.geometric_weight > 0 else 0
+        levels = build_levels(f.pyramid, c.points_per_level, c.min_gradient, c.min_depth, c.max_depth, normal_levels,
+                              first_level=c.finest_level)
+        if check:
+            # a usable first keyframe has points on every level it is tracked on
+            need = [max(20, c.points_per_level[min(l, len(c.points_per_level) - 1)] // 10) for l in range(c.levels)]
+            if any(levels[l].n < need[l] for l in range(c.finest_level, c.levels)):
+                return None
+        ref = Keyframe(len(self.keyframes) if keyframe else -1, index, timestamp, T_wc.copy(), levels,
+                       f.gray8() if keyframe else None, f.pyramid.depth if keyframe else None, self.intrinsics)
+        self.reference = ref
+        if keyframe:
+            self.keyframes.append(ref)
+            if c.keyframe_images > 0 and len(self.keyframes) > c.keyframe_images:
+                old = self.keyframes[-c.keyframe_images - 1]
+                if old.gray is not None:
+                    self.relocaliser.keyframe_features(old)  # keep what relocalisation needs
+                    old.gray, old.depth = None, None
+        return ref
+
+
+def track_capture(capture: Capture, config: TrackerConfig | None = None,
+                  progress: Callable[[TrackResult], None] | None = None, tracker: Tracker | None = None) -> TrackOutput:
+    """Track every frame of a registered capture; ``progress(result)`` is called after each frame."""
+    rig = capture.rig
+    if not rig.registered:
+        raise CaptureError(
+            f"depth (camera {rig.depth_camera!r}) is not registered to colour (camera {rig.color_camera!r}); "
+            "run `directfusion align` on the capture first", capture.path,
+        )
+    tracker = tracker or Tracker(rig, config)
+    results: list[TrackResult] = []
+    for frame in capture:
+        r = tracker.track(frame)
+        results.append(r)
+        if progress is not None:
+            progress(r)
+    if not results:
+        raise TrackingError("the capture holds no frames", capture.path)
+    traj = Trajectory.from_poses([r.timestamp for r in results], [r.T_world_cam for r in results])
+    kfs = tracker.keyframes
+    kf_traj = Trajectory.from_poses([k.timestamp for k in kfs], [k.T_world_kf for k in kfs])
+    return TrackOutput(traj, kf_traj, [r.stats() for r in results], results, tracker)
