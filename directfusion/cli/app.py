@@ -51,6 +51,10 @@ def _register() -> None:
 
     app.command("info", help="Show what a capture, recording or rig holds.")(info.command)
 
+    from directfusion.cli import track
+
+    app.command("track", help="Track a registered capture with direct photometric Gauss-Newton: trajectory, keyframes, stats.")(track.command)
+
 
 _register()
 

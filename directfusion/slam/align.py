@@ -122,11 +122,16 @@ def _initial_scale2(r: np.ndarray, opt: AlignOptions) -> tuple[float, float]:
     if opt.robust == "huber":
         s = float(np.median(np.sqrt(rr))) * 1.4826
         return max(s * s, 1e-10), n
-    nu = opt.student_t_nu
+    return _t_scale2(rr, opt.student_t_nu), n
+
+
+def _t_scale2(rr: np.ndarray, nu: float, iterations: int = 5) -> float:
+    """DVO's fixed point for the Student-t scale: ``s^2 = mean((nu + 1) r^2 / (nu + r^2 / s^2))``."""
+    n = max(float(rr.size), 1.0)
     s2 = max(rr.sum() / n, 1e-10)
-    for _ in range(5):  # DVO's fixed point for the t-distribution's scale
+    for _ in range(iterations):
         s2 = max(((nu + 1.0) * rr / (nu + rr / s2)).sum() / n, 1e-10)
-    return s2, n
+    return s2
 
 
 def _weights(r: np.ndarray, sigma2: float, opt: AlignOptions) -> np.ndarray:
@@ -135,13 +140,13 @@ def _weights(r: np.ndarray, sigma2: float, opt: AlignOptions) -> np.ndarray:
         k = np.float32(opt.huber_k * math.sqrt(sigma2))
         w = np.float32(1.0) / np.maximum(np.abs(r), k)
     elif opt.robust == "none":
-        w = np.where(np.isnan(r), np.float32(_NAN), np.float32(1.0))
+        w = np.where(np.isnan(r), np.float32(0.0), np.float32(1.0))
     else:
         w = r * r
         w *= np.float32(1.0 / sigma2)
         w += np.float32(opt.student_t_nu)
         np.reciprocal(w, out=w)
-    return np.nan_to_num(w, copy=False, nan=0.0)
+    return np.fmax(w, np.float32(0.0), out=w)  # fmax drops NaN: weight 0
 
 
 def align(
@@ -160,8 +165,9 @@ def align(
         T_init: ``(4, 4)`` initial ``T_cur_ref`` (e.g. from the motion prior).
         brightness: initial affine brightness ``(g, b)``.
         opt: solver options.
-        depth: ``(H, W)`` float32 level-0 depth of the current frame with NaN where invalid,
-            needed when ``opt.geometric_weight > 0``.
+        depth: ``(H, W)`` float32 level-0 depth of the current frame, NaN where invalid
+            (:class:`directfusion.slam.prepare.FramePreparer`), needed when
+            ``opt.geometric_weight > 0``.
     """
     opt = opt or AlignOptions()
     T = np.array(T_init, dtype=np.float64)
@@ -202,8 +208,8 @@ def align(
                 if n_valid < 10:
                     break
             w = _weights(r, sigma2, opt)
-            S[8] = r
-            np.nan_to_num(S[8], copy=False, nan=0.0)
+            np.copyto(S[8], r)
+            np.copyto(S[8], np.float32(0.0), where=np.isnan(r))
             HH = ((S * w) @ S.T).astype(np.float64)
             H = HH[:nb, :nb] + damp * (HH[0, 0] + HH[3, 3] + 1e-12)
             gvec = HH[:nb, 8]
@@ -242,7 +248,7 @@ def align(
     rms = math.sqrt(float(r @ r) / max(n_valid, 1.0))
     inliers = float(np.count_nonzero(np.abs(r) <= opt.inlier_threshold)) - (N - n_valid)
     Hp = HH[:6, :6] / max(HH[7, 7], 1e-12)
-    zmed = float(np.median(levels[lvl].points[2]))
+    zmed = levels[lvl].median_depth
     D = np.array([zmed, zmed, zmed, 1.0, 1.0, 1.0])
     cond = math.inf
     if np.all(np.isfinite(Hp)):
@@ -300,15 +306,15 @@ class _GeoLevel:
         if self.sigma2 is None:
             rr = r[~np.isnan(r)].astype(np.float64)
             self.n_ok = float(rr.size)
-            self.sigma2 = max(float(np.median(rr * rr)) * 2.198, 1e-8) if rr.size >= 20 else math.inf  # (1.4826 MAD)^2
+            self.sigma2 = _t_scale2(rr * rr, self.nu) if rr.size >= 20 else math.inf
         if not math.isfinite(self.sigma2):
             return None, None, 0.0
         w = r * r
         w *= np.float32(1.0 / self.sigma2)
         w += np.float32(self.nu)
         np.reciprocal(w, out=w)
-        np.nan_to_num(w, copy=False, nan=0.0)
-        np.nan_to_num(G[3:], copy=False, nan=0.0)
+        np.fmax(w, np.float32(0.0), out=w)
+        np.copyto(G[3:], np.float32(0.0), where=np.isnan(G[3:]))
         HH = ((G * w) @ G.T).astype(np.float64)
         used = self.sigma2
         self.sigma2 = max((self.nu + 1.0) * HH[6, 6] / self.n_ok, 1e-10)

@@ -53,6 +53,7 @@ class KeyframeLevel:
             Jacobian, the brightness rows and a row the solver fills with residuals.
         normals: ``(3, N)`` float32 unit surface normals (NaN where unknown or not computed,
             so that the geometric term drops those points without a test).
+        median_depth: median depth of the points (metres).
     """
 
     intrinsics: Intrinsics
@@ -61,6 +62,7 @@ class KeyframeLevel:
     intensity: np.ndarray
     system: np.ndarray
     normals: np.ndarray
+    median_depth: float = 1.0
 
     @property
     def n(self) -> int:
@@ -77,7 +79,7 @@ def surface_normals(points: np.ndarray, uv: np.ndarray, depth: np.ndarray, intri
     With ``z(u, v)`` the depth, the tangents ``dP/du``, ``dP/dv`` of the back-projected surface
     give (up to a positive factor ``z / (fx fy)``) the camera-facing normal
     ``n = (fx z_u, fy z_v, -(z + (u - cx) z_u + (v - cy) z_v))``, for which ``n . P = -z^2 < 0``.
-    Zero where a neighbour has no depth or the neighbours disagree strongly (a depth edge).
+    Zero where a neighbour has no depth (NaN or 0) or the neighbours disagree strongly (an edge).
     ``points`` ``(N, 3)`` are the points at ``uv`` (only their depth is used).
     """
     h, w = depth.shape
@@ -138,7 +140,7 @@ def _level_data(K: Intrinsics, uv: np.ndarray, z: np.ndarray, inten: np.ndarray,
     system[8] = 0.0
     if with_normals and n:
         normals = surface_normals(P[:3].T.astype(np.float64), uv, depth, K).T
-        normals[:, ~np.any(normals != 0, axis=0)] = np.nan
+        normals[:, (normals[0] == 0) & (normals[1] == 0) & (normals[2] == 0)] = np.nan
     else:
         normals = np.full((3, n), np.nan, np.float32)
     return KeyframeLevel(
@@ -148,6 +150,7 @@ def _level_data(K: Intrinsics, uv: np.ndarray, z: np.ndarray, inten: np.ndarray,
         intensity=system[6].copy(),
         system=system,
         normals=np.ascontiguousarray(normals, dtype=np.float32),
+        median_depth=float(np.partition(z, n // 2)[n // 2]) if n else 1.0,
     )
 
 
@@ -249,7 +252,7 @@ class Keyframe:
             a back end may correct it (:meth:`Tracker.set_keyframe_poses`).
         levels: per-level reference data (level 0 first).
         gray: ``(H, W)`` uint8 undistorted intensities (None once evicted to save memory).
-        depth: ``(H, W)`` float32 undistorted depth in metres (None once evicted).
+        depth: ``(H, W)`` float32 undistorted depth in metres, NaN where invalid (None once evicted).
         intrinsics: level-0 pinhole intrinsics.
         features: cache for relocalisation (ORB keypoints, descriptors, 3-D points).
     """

@@ -26,20 +26,10 @@ class PreparedFrame:
 
     pyramid: ImagePyramid
     depth_valid_share: float
-    _depth_nan: np.ndarray | None = None
 
     def gray8(self) -> np.ndarray:
         """The undistorted level-0 intensities as ``(H, W)`` uint8 (for ORB features)."""
         return cv2.convertScaleAbs(self.pyramid.gray[0], alpha=255.0)
-
-    def depth_nan(self) -> np.ndarray:
-        """``(H, W)`` float32 level-0 depth with NaN where invalid (bilinear samples touching a
-        hole come out NaN, so the geometric term needs no validity test). Computed once."""
-        if self._depth_nan is None:
-            z = self.pyramid.depth
-            self._depth_nan = np.where(z > 0, z, np.float32(np.nan))
-        return self._depth_nan
-
 
 class FramePreparer:
     """Turns raw frames of one (registered) camera into :class:`PreparedFrame` objects.
@@ -59,6 +49,7 @@ class FramePreparer:
         self.method = method
         self.min_depth, self.max_depth = float(min_depth), float(max_depth)
         self.identity = intrinsics.distortion.is_identity
+        self._luts: dict[float, np.ndarray] = {}
         if not self.identity:
             self._mx, self._my = intrinsics.undistort_maps()
             self._nx = np.rint(self._mx).astype(np.float32)
@@ -83,12 +74,25 @@ class FramePreparer:
         return g
 
     def depth(self, depth: np.ndarray, depth_scale: float) -> np.ndarray:
-        """Raw depth (units of ``depth_scale``) -> undistorted float32 metres, 0 = invalid."""
+        """Raw depth (units of ``depth_scale``) -> undistorted float32 metres, **NaN = invalid**.
+
+        Zero and out-of-range depths become NaN, so that bilinear samples, area averages and
+        comparisons touching a hole are invalid without a separate mask. uint16 depth goes
+        through a 65536-entry lookup table (one gather, cheaper than scaling and masking).
+        """
         d = depth
         if not self.identity:
             d = cv2.remap(d, self._nx, self._ny, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        if d.dtype == np.uint16:
+            lut = self._luts.get(depth_scale)
+            if lut is None:
+                lut = np.arange(65536, dtype=np.float64) * depth_scale
+                lut[(lut < self.min_depth) | (lut > self.max_depth)] = np.nan
+                lut = self._luts.setdefault(depth_scale, lut.astype(np.float32))
+            return np.take(lut, d)
         z = d.astype(np.float32) * np.float32(depth_scale)
-        z[(z < self.min_depth) | (z > self.max_depth) | ~np.isfinite(z)] = 0.0
+        with np.errstate(invalid="ignore"):
+            z[~((z >= self.min_depth) & (z <= self.max_depth))] = np.nan
         return z
 
     def __call__(self, color: np.ndarray, depth: np.ndarray, depth_scale: float) -> PreparedFrame:
@@ -103,4 +107,6 @@ class FramePreparer:
         g = self.gray(color)
         z = self.depth(depth, depth_scale)
         pyr = ImagePyramid.build(g, z, self.levels, self.method)
-        return PreparedFrame(pyr, float(np.count_nonzero(z)) / z.size)
+        valid = z.size - int(np.count_nonzero(np.isnan(z))) if depth.dtype != np.uint16 else cv2.countNonZero(
+            cv2.inRange(z, self.min_depth, self.max_depth))
+        return PreparedFrame(pyr, float(valid) / z.size)

@@ -14,9 +14,9 @@ Three interchangeable implementations build the intensity pyramid (``method``):
 * ``"kornia"``: ``kornia.geometry.transform.build_pyramid`` (5x5 binomial blur + bilinear
   halving, centre-consistent too); about 5 ms, above the 5 ms per-frame budget on its own.
 
-(Figures from ``bench/track.py --pyramids`` on the 2-core development machine.) Depth pyramids
-average the valid depths of each 2x2 block and reject blocks whose depths disagree (a depth edge),
-so that no surface is invented between foreground and background.
+(Figures from ``bench/track.py --pyramids`` on the 2-core development machine.) Depth is float32
+metres with NaN where invalid throughout the tracker: area averages, bilinear samples and
+comparisons that touch a hole are then invalid by themselves, without masks.
 """
 
 from __future__ import annotations
@@ -38,7 +38,6 @@ __all__ = [
     "intensity_pyramid_torch",
     "depth_pyramid",
     "block_spread",
-    "downsample_depth",
     "image_gradients",
     "ImagePyramid",
 ]
@@ -106,45 +105,19 @@ def intensity_pyramid_torch(images: torch.Tensor, levels: int) -> list[torch.Ten
     return out
 
 
-def downsample_depth(depth: np.ndarray, max_rel_spread: float = 0.05) -> np.ndarray:
-    """Halve a ``(H, W)`` float32 depth image (metres, 0 = invalid).
+def depth_pyramid(depth: np.ndarray, levels: int) -> list[np.ndarray]:
+    """``levels`` depth images (level 0 is ``depth``, float32 metres, **NaN = invalid**).
 
-    Each output pixel is the mean of its 2x2 block when all four depths are valid and agree to
-    within ``max_rel_spread`` of their mean; otherwise 0 (a hole or a depth edge).
+    A pixel of level ``l`` is the mean of its ``2^l x 2^l`` block of level 0 (OpenCV area
+    resize); a block with any invalid depth is NaN (NaN propagates through the average).
+    :func:`block_spread` tells blocks that straddle a depth edge.
     """
-    h, w = depth.shape[0] // 2, depth.shape[1] // 2
-    a = depth[0 : 2 * h : 2, 0 : 2 * w : 2]
-    b = depth[0 : 2 * h : 2, 1 : 2 * w : 2]
-    c = depth[1 : 2 * h : 2, 0 : 2 * w : 2]
-    d = depth[1 : 2 * h : 2, 1 : 2 * w : 2]
-    big = np.maximum(np.maximum(a, b), np.maximum(c, d))
-    small = np.minimum(np.minimum(a, b), np.minimum(c, d))
-    mean = (a + b + c + d) * np.float32(0.25)
-    ok = (small > 0) & ((big - small) <= np.float32(max_rel_spread) * mean)
-    return np.where(ok, mean, np.float32(0.0))
-
-
-def depth_pyramid(depth: np.ndarray, levels: int, max_rel_spread: float | None = None) -> list[np.ndarray]:
-    """``levels`` depth images (level 0 is ``depth``, metres, 0 = invalid).
-
-    A pixel of level ``l`` is the mean of its ``2^l x 2^l`` block of level 0 when every depth of
-    the block is valid, else 0 (two OpenCV area resizes per level, of the depth and of its
-    validity). With ``max_rel_spread`` the blocks must also agree in depth (slower; the tracker
-    instead checks the spread at the pixels it selects, :func:`block_spread`).
-    """
-    if max_rel_spread is not None:
-        out = [np.ascontiguousarray(depth, dtype=np.float32)]
-        for _ in range(1, levels):
-            out.append(downsample_depth(out[-1], max_rel_spread))
-        return out
     d = np.ascontiguousarray(depth, dtype=np.float32)
-    m = (d > 0).astype(np.float32)
     out = [d]
     for _ in range(1, levels):
         h, w = d.shape[0] // 2, d.shape[1] // 2
         d = cv2.resize(d[: 2 * h, : 2 * w], (w, h), interpolation=cv2.INTER_AREA)
-        m = cv2.resize(m[: 2 * h, : 2 * w], (w, h), interpolation=cv2.INTER_AREA)
-        out.append(np.where(m >= 0.9999, d, np.float32(0.0)))
+        out.append(d)
     return out
 
 
@@ -188,7 +161,7 @@ class ImagePyramid:
 
     Attributes:
         gray: per level ``(H_l, W_l)`` float32 intensities in [0, 1].
-        depth: ``(H, W)`` float32 metres at level 0 (0 = invalid).
+        depth: ``(H, W)`` float32 metres at level 0, NaN where invalid.
         intrinsics: per level pinhole intrinsics.
     """
 
@@ -202,7 +175,7 @@ class ImagePyramid:
 
     @classmethod
     def build(cls, gray: np.ndarray, depth: np.ndarray, intrinsics: list[Intrinsics], method: str = "opencv") -> "ImagePyramid":
-        """From an undistorted ``(H, W)`` float32 intensity image and ``(H, W)`` depth in metres."""
+        """From an undistorted ``(H, W)`` float32 intensity image and ``(H, W)`` depth in metres (NaN = invalid)."""
         return cls(intensity_pyramid(gray, len(intrinsics), method), depth, intrinsics)
 
     def tensors(self) -> list[torch.Tensor]:

@@ -3,8 +3,9 @@
 Each candidate keyframe's ORB keypoints (computed the first time they are needed and cached on the
 keyframe) carry 3-D points from its depth; the current frame's descriptors are matched to them
 (brute-force Hamming, Lowe ratio test and mutual check) and ``cv2.solvePnPRansac`` estimates
-``T_cur_kf``. The keyframe with the most RANSAC inliers wins if it has enough of them; the tracker
-then refines that pose by direct alignment before trusting it.
+``T_cur_kf``. Among the keyframes with enough RANSAC inliers, the most recent one with nearly the
+best support wins (the nearest view refines best); the tracker then refines that pose by direct
+alignment before trusting it.
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ def orb_features(gray8: np.ndarray, depth: np.ndarray | None, intrinsics: Intrin
                  orb: "cv2.ORB | None" = None) -> OrbFeatures:
     """Detect and describe ORB features of an undistorted ``(H, W)`` uint8 image.
 
-    ``depth`` (metres, same grid, 0 = invalid) gives each keypoint its 3-D point in the camera
+    ``depth`` (metres, same grid, 0 or NaN = invalid) gives each keypoint its 3-D point in the camera
     frame (nearest pixel); without depth the points are NaN.
     """
     orb = orb or cv2.ORB_create(nfeatures=n_features)
@@ -112,12 +113,13 @@ class Relocaliser:
     """ORB + PnP relocalisation against a set of keyframes (see the module docstring)."""
 
     def __init__(self, intrinsics: Intrinsics, n_features: int = 1000, ratio: float = 0.8, min_inliers: int = 25,
-                 reprojection_px: float = 3.0):
+                 reprojection_px: float = 3.0, prefer_share: float = 0.6):
         self.intrinsics = intrinsics
         self.n_features = n_features
         self.ratio = ratio
         self.min_inliers = min_inliers
         self.reprojection_px = reprojection_px
+        self.prefer_share = prefer_share
         self._orb = cv2.ORB_create(nfeatures=n_features)
 
     def keyframe_features(self, kf) -> OrbFeatures | None:
@@ -131,11 +133,15 @@ class Relocaliser:
         return f
 
     def relocalise(self, gray8: np.ndarray, keyframes: Iterable) -> RelocalisationResult | None:
-        """The best ``(keyframe, T_cur_kf)`` for the current undistorted image, or None."""
+        """The best ``(keyframe, T_cur_kf)`` for the current undistorted image, or None.
+
+        ``keyframes`` are tried in the order given (the tracker lists the most recent first); among
+        those with at least ``prefer_share`` of the best inlier count the first one wins.
+        """
         cur = orb_features(gray8, None, self.intrinsics, self.n_features, self._orb)
         if len(cur.descriptors) < self.min_inliers:
             return None
-        best = None
+        found: list[RelocalisationResult] = []
         for kf in keyframes:
             f = self.keyframe_features(kf)
             if f is None:
@@ -148,8 +154,14 @@ class Relocaliser:
             if len(pairs) < self.min_inliers:
                 continue
             T, n_in = pnp_pose(f.points[idx3d[pairs[:, 1]]], cur.keypoints[pairs[:, 0]], self.intrinsics, self.reprojection_px)
-            if T is not None and n_in >= self.min_inliers and (best is None or n_in > best.inliers):
-                best = RelocalisationResult(kf, T, n_in, len(pairs))
+            if T is not None and n_in >= self.min_inliers:
+                found.append(RelocalisationResult(kf, T, n_in, len(pairs)))
+        best = None
+        if found:
+            # the earliest-listed (most recent) keyframe that is nearly as well supported as the best:
+            # the nearest view gives the most accurate direct refinement afterwards
+            most = max(r.inliers for r in found)
+            best = next(r for r in found if r.inliers >= self.prefer_share * most)
         if best is not None:
             log.info("relocalised against keyframe %d (%d PnP inliers of %d matches)", best.keyframe.id, best.inliers, best.matches)
         return best

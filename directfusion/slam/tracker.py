@@ -74,7 +74,7 @@ class TrackerConfig:
     min_depth: float = 0.1
     max_depth: float = 8.0
     # Gauss-Newton
-    iterations: tuple[int, ...] = (3, 4, 5, 8)
+    iterations: tuple[int, ...] = (2, 3, 4, 6)
     robust: str = "student_t"
     student_t_nu: float = 5.0
     huber_k: float = 1.345
@@ -96,6 +96,8 @@ class TrackerConfig:
     max_condition: float = 1e6
     max_correction_m: float = 0.3
     max_correction_deg: float = 30.0
+    max_gain_change: float = 1.5
+    max_bias_change: float = 0.25
     # relocalisation
     relocalise: bool = True
     relocalise_candidates: int = 30
@@ -249,17 +251,17 @@ class Tracker:
 
     def track(self, frame: Frame) -> TrackResult:
         """Track one frame; returns its pose, state and statistics. Never raises on bad images."""
-        t0 = time.process_time()
+        t0 = time.perf_counter()
         prepared = self.prepare(frame.color, frame.depth, frame.depth_scale)
         result = self._track_prepared(prepared, frame.index, frame.timestamp)
-        result.time_ms = (time.process_time() - t0) * 1e3
+        result.time_ms = (time.perf_counter() - t0) * 1e3
         return result
 
     def track_prepared(self, prepared: PreparedFrame, index: int, timestamp: float) -> TrackResult:
         """:meth:`track` for a frame already prepared (``tracker.prepare(color, depth, scale)``)."""
-        t0 = time.process_time()
+        t0 = time.perf_counter()
         result = self._track_prepared(prepared, index, timestamp)
-        result.time_ms = (time.process_time() - t0) * 1e3
+        result.time_ms = (time.perf_counter() - t0) * 1e3
         return result
 
     def set_keyframe_poses(self, poses: dict[int, np.ndarray]) -> None:
@@ -337,10 +339,15 @@ class Tracker:
         self._T_wc_prev = None if relocalised else self._T_wc
         self._T_wc = T_wc
         self._brightness = res.brightness
-        is_kf = state == OK and f.depth_valid_share >= 0.05 and self._needs_keyframe(res, T_wc)
+        # a relocalised frame becomes a reference only when its refinement is a confident fit; a
+        # weak one would pass its error on to every later frame
+        has_depth = f.depth_valid_share >= 0.05 and not (relocalised and state == WEAK)
+        # weak frames may become references too: waiting for an ok one while the view moves away
+        # from the reference would only lose tracking
+        is_kf = has_depth and self._needs_keyframe(res, T_wc)
         if is_kf:
             self._make_reference(f, index, timestamp, T_wc, keyframe=True)
-        elif self.config.reference == "previous" and state == OK and f.depth_valid_share >= 0.05:
+        elif self.config.reference == "previous" and has_depth:
             self._make_reference(f, index, timestamp, T_wc, keyframe=False)
         elif relocalised:
             self.reference = ref  # continue from the keyframe we relocalised against
@@ -356,7 +363,7 @@ class Tracker:
         return T
 
     def _align(self, ref: Keyframe, f: PreparedFrame, T_init: np.ndarray) -> AlignResult:
-        depth = f.depth_nan() if self.options.geometric_weight > 0 else None
+        depth = f.pyramid.depth if self.options.geometric_weight > 0 else None
         return align(ref.levels, f.pyramid.gray, T_init, self._brightness, self.options, depth)
 
     def _judge(self, res: AlignResult, T_init: np.ndarray) -> str:
@@ -368,9 +375,9 @@ class Tracker:
             return LOST
         if res.inlier_share < c.lost_inlier_share or res.condition > c.max_condition:
             return LOST
-        g = res.brightness[0]
-        if g <= self.options.gain_range[0] * 1.001 or g >= self.options.gain_range[1] * 0.999:
-            return LOST  # the brightness model hit its bounds: not the same scene (a black frame)
+        g, b = res.brightness
+        if not (c.max_gain_change ** -1 <= g <= c.max_gain_change) or abs(b) > c.max_bias_change:
+            return LOST  # only a brightness change no camera makes explains the image: not the same scene
         if res.inlier_share < c.ok_inlier_share or res.condition > c.max_condition * 0.1:
             return WEAK
         return OK
@@ -427,7 +434,7 @@ class Tracker:
             return True
         dt, dr = pose_delta(inv_T(last.T_world_kf) @ T_wc)
         lvl = min(1, len(last.levels) - 1)
-        zmed = float(np.median(last.levels[lvl].points[2])) if last.levels[lvl].n else 1.0
+        zmed = last.levels[lvl].median_depth
         if dt > c.keyframe_max_translation * zmed or dr > c.keyframe_max_rotation_deg:
             return True
         if c.reference == "previous":

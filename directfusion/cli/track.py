@@ -1,0 +1,132 @@
+"""``directfusion track CAPTURE [--rig RIG] -o OUT``: direct RGB-D tracking of a registered capture.
+
+Writes ``OUT/trajectory.tum`` (``T_world_cam`` of the colour camera at every frame's timestamp),
+``OUT/keyframes.tum``, ``OUT/stats.json`` (a summary and, per frame, time in ms, iterations per
+pyramid level, final photometric RMS, inlier share, keyframe flag and tracking state) and
+``OUT/config.yaml``.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Any, Optional
+
+import typer
+import yaml
+
+from directfusion.cli import common
+from directfusion.config import ConfigError, from_mapping, write_config
+from directfusion.errors import CaptureError
+from directfusion.io import open_capture
+from directfusion.io.atomic import atomic_write_text, prepare_output_dir
+from directfusion.io.trajectory import write_tum
+from directfusion.slam.tracker import TrackerConfig, TrackOutput, TrackResult, track_capture
+
+__all__ = ["command", "load_tracker_config", "write_outputs"]
+
+
+def load_tracker_config(path: str | Path | None, overrides: dict[str, Any] | None = None) -> TrackerConfig:
+    """A :class:`TrackerConfig` from an optional YAML file (a mapping of options, or a ``config.yaml``
+    written by ``track``, whose ``config`` section is used) and explicit overrides."""
+    data: dict[str, Any] = {}
+    if path is not None:
+        p = Path(path)
+        try:
+            doc = yaml.safe_load(p.read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            raise ConfigError("tracker config file not found", p) from None
+        except (OSError, UnicodeDecodeError, yaml.YAMLError) as e:
+            raise ConfigError(f"cannot read tracker config: {e}".splitlines()[0], p) from None
+        if doc is None:
+            doc = {}
+        if not isinstance(doc, dict):
+            raise ConfigError("expected a YAML mapping of tracker options", p)
+        if doc.get("command") == "track" and isinstance(doc.get("config"), dict):
+            doc = doc["config"]
+        data.update(doc)
+    data.update(overrides or {})
+    try:
+        return from_mapping(TrackerConfig, data, "tracker")
+    except ConfigError:
+        raise
+    except Exception as e:  # TrackingError from __post_init__ (already one line)
+        raise ConfigError(str(e)) from None
+
+
+def write_outputs(out: Path, result: TrackOutput, source: str) -> dict[str, Path]:
+    """Write ``trajectory.tum``, ``keyframes.tum`` and ``stats.json`` into ``out``."""
+    paths = {"trajectory": out / "trajectory.tum", "keyframes": out / "keyframes.tum", "stats": out / "stats.json"}
+    header = f"directfusion track: T_world_cam of the colour camera\nsource: {source}"
+    write_tum(paths["trajectory"], result.trajectory, header)
+    write_tum(paths["keyframes"], result.keyframes, header + "\nkeyframes only")
+    # one frame per line: readable, diffable, and json.load()-able
+    frames = ",\n  ".join(json.dumps(s, allow_nan=False) for s in result.stats)
+    text = '{"summary": ' + json.dumps(result.summary(), allow_nan=False) + ',\n "frames": [\n  ' + frames + "\n ]}\n"
+    atomic_write_text(paths["stats"], text)
+    return paths
+
+
+def command(
+    capture: str = typer.Argument(..., help="Registered capture: capture folder (align output), TUM folder or image folder."),
+    out: Path = typer.Option(..., "--out", "-o", help="Output folder (created if needed)."),
+    rig: Optional[str] = typer.Option(None, "--rig", "-r", help="Rig file or preset (tum-fr1|tum-fr2|tum-fr3|d415-paper)."),
+    config: Optional[Path] = typer.Option(None, "--config", "-c", help="YAML file of tracker options (see config.yaml of a run)."),
+    reference: Optional[str] = typer.Option(None, "--reference", help="Align each frame to the 'previous' frame (default) or the last 'keyframe'."),
+    max_frames: Optional[int] = typer.Option(None, "--max-frames", min=1, help="Track only the first N frames."),
+) -> None:
+    overrides = {"reference": reference} if reference else {}
+    cfg = load_tracker_config(config, overrides)
+    with open_capture(capture, rig=rig) as cap:
+        if not cap.rig.registered:
+            raise CaptureError(
+                f"depth (camera {cap.rig.depth_camera!r}) is not registered to colour (camera {cap.rig.color_camera!r}); "
+                "run `directfusion align` on it first and track the aligned capture folder", cap.path,
+            )
+        out_dir = prepare_output_dir(out, inputs=[cap.path])
+        n = len(cap) if max_frames is None else min(max_frames, len(cap))
+        view = _Limited(cap, n)
+        t0 = time.perf_counter()
+        with common.progress_bar("track", n, "{fps:.1f} fps  {state}") as bar:
+            def progress(r: TrackResult) -> None:
+                elapsed = max(time.perf_counter() - t0, 1e-9)
+                bar.advance(1, fps=(r.index + 1) / elapsed, state=r.state)
+
+            result = track_capture(view, cfg, progress)
+        wall = time.perf_counter() - t0
+        paths = write_outputs(out_dir, result, str(cap.path))
+        write_config(out_dir, "track", cfg, {"capture": str(cap.path), "rig": rig, "out": str(out_dir),
+                                             "config": str(config) if config else None, "max_frames": max_frames})
+    s = result.summary()
+    common.print_summary(
+        f"track: {cap.path}",
+        [
+            ("frames", s["frames"]),
+            ("keyframes", s["keyframes"]),
+            ("states ok / weak / lost", f"{s['ok']} / {s['weak']} / {s['lost']}"),
+            ("relocalised", s["relocalised"]),
+            ("tracking ms median / p95 / max", f"{s['median_ms']:.2f} / {s['p95_ms']:.2f} / {s['max_ms']:.2f}"),
+            ("wall time s (decode included)", f"{wall:.2f}"),
+            ("trajectory", str(paths["trajectory"])),
+            ("keyframes file", str(paths["keyframes"])),
+            ("stats", str(paths["stats"])),
+        ],
+    )
+
+
+class _Limited:
+    """The first ``n`` frames of a capture, with the capture's rig and path (for track_capture)."""
+
+    def __init__(self, cap, n: int):
+        self._cap, self._n = cap, n
+        self.rig, self.path = cap.rig, cap.path
+
+    def __len__(self) -> int:
+        return self._n
+
+    def __iter__(self):
+        for i, frame in enumerate(self._cap):
+            if i >= self._n:
+                break
+            yield frame
