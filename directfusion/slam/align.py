@@ -49,7 +49,7 @@ _NAN = float("nan")
 class AlignOptions:
     """Solver settings (a subset of :class:`directfusion.slam.tracker.TrackerConfig`)."""
 
-    iterations: tuple[int, ...] = (3, 4, 5, 8)  # per level, level 0 first
+    iterations: tuple[int, ...] = (2, 3, 4)  # per level, level 0 first
     finest_level: int = 0
     robust: str = "student_t"
     student_t_nu: float = 5.0

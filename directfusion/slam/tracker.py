@@ -66,15 +66,15 @@ class TrackerConfig:
     """
 
     # pyramid and pixel selection
-    levels: int = 4
+    levels: int = 3
     finest_level: int = 0
     pyramid: str = "opencv"
-    points_per_level: tuple[int, ...] = (3000, 1500, 800, 400)
+    points_per_level: tuple[int, ...] = (3000, 1500, 800)
     min_gradient: float = 0.01
     min_depth: float = 0.1
     max_depth: float = 8.0
     # Gauss-Newton
-    iterations: tuple[int, ...] = (2, 3, 4, 6)
+    iterations: tuple[int, ...] = (2, 3, 4)
     robust: str = "student_t"
     student_t_nu: float = 5.0
     huber_k: float = 1.345
@@ -104,7 +104,7 @@ class TrackerConfig:
     orb_features: int = 1000
     relocalise_min_inliers: int = 25
     # runtime
-    threads: int = 1
+    threads: int = 2
 
     def __post_init__(self):
         if self.levels < 1 or not 0 <= self.finest_level < self.levels:
@@ -212,8 +212,9 @@ class Tracker:
     Args:
         camera: the colour camera (:class:`Intrinsics`, distortion allowed) or a registered
             :class:`Rig` (its colour camera).
-        config: :class:`TrackerConfig`. ``config.threads > 0`` sets torch's and OpenCV's thread
-            counts for the process (the per-frame tensors are small: one thread is fastest).
+        config: :class:`TrackerConfig`. ``config.threads > 0`` sets OpenCV's and torch's thread
+            counts for the process (OpenCV's image-wide operations, undistortion and pyramid,
+            gain from the second core; the per-point work is single-threaded numpy).
     """
 
     def __init__(self, camera: Intrinsics | Rig, config: TrackerConfig | None = None):

@@ -56,7 +56,7 @@ def test_track_writes_trajectory_keyframes_stats_and_config(cli, room_folder, tm
     f = stats["frames"][5]
     for key in ("time_ms", "iterations", "rms", "inlier_share", "keyframe", "state"):
         assert key in f
-    assert len(f["iterations"]) == 4 and f["state"] == "ok" and f["rms"] < 0.02
+    assert len(f["iterations"]) == 3 and f["state"] == "ok" and f["rms"] < 0.02
     assert sum(s["keyframe"] for s in stats["frames"]) == len(kfs)
     cfg = yaml.safe_load((out / "config.yaml").read_text())
     assert cfg["command"] == "track" and cfg["config"]["reference"] == "previous"
@@ -65,19 +65,19 @@ def test_track_writes_trajectory_keyframes_stats_and_config(cli, room_folder, tm
 
 def test_track_options_config_file_and_max_frames(cli, room_folder, tmp_path):
     conf = tmp_path / "tracker.yaml"
-    conf.write_text("levels: 3\niterations: [2, 3, 4]\npoints_per_level: [1000, 500, 250]\n")
+    conf.write_text("levels: 4\niterations: [2, 3, 4, 6]\npoints_per_level: [1000, 500, 250, 120]\n")
     out = tmp_path / "out"
     res = cli("track", room_folder, "-o", out, "--config", conf, "--max-frames", "10", "--reference", "keyframe")
     assert res.code == 0, res.stderr
     assert len(read_tum(out / "trajectory.tum")) == 10
     stats = json.loads((out / "stats.json").read_text())
-    assert len(stats["frames"][3]["iterations"]) == 3
+    assert len(stats["frames"][3]["iterations"]) == 4
     cfg = yaml.safe_load((out / "config.yaml").read_text())
-    assert cfg["config"]["levels"] == 3 and cfg["config"]["reference"] == "keyframe"
+    assert cfg["config"]["levels"] == 4 and cfg["config"]["reference"] == "keyframe"
     # a config.yaml written by a previous run is accepted as --config
     out2 = tmp_path / "out2"
     assert cli("track", room_folder, "-o", out2, "--config", out / "config.yaml", "--max-frames", "3").code == 0
-    assert yaml.safe_load((out2 / "config.yaml").read_text())["config"]["levels"] == 3
+    assert yaml.safe_load((out2 / "config.yaml").read_text())["config"]["levels"] == 4
 
 
 def test_unregistered_capture_asks_for_align(cli, tmp_path):
