@@ -6,12 +6,15 @@ All frames are decoded before timing (image decode excluded); every method's per
 includes its own preprocessing of the decoded frame (grey conversion, undistortion, and for
 directfusion the pyramid). Methods:
 
-* ``directfusion``: :class:`directfusion.slam.Tracker`, default configuration (frame-to-previous
-  reference), and the frame-to-keyframe variant (``reference="keyframe"``);
+* ``directfusion``: :class:`directfusion.slam.Tracker`, default configuration (frame to keyframe,
+  OpenCV on two threads), its frame-to-previous-frame variant (``reference="previous"``) and the
+  default on one thread;
 * ``orb+pnp``: ORB (1000 features) + BF Hamming ratio/mutual matching + PnP RANSAC, frame to
   frame (``bench/orb_pnp.py``, OpenCV);
 * ``open3d``: ``open3d.t.pipelines.odometry.rgbd_odometry_multi_scale`` (hybrid photometric +
-  geometric, its default), frame to frame from the identity, when open3d is installed.
+  geometric, its default; depth up to 8 m like directfusion), frame to frame, initialised with the
+  previous relative motion (the constant-velocity prior directfusion uses; from the identity it is
+  2.5x less accurate on these frames), when open3d is installed.
 
 Accuracy uses evo's conventions: per-frame RPE (delta = 1 frame, translation and rotation-angle
 RMSE) and ATE RMSE after SE(3) Umeyama alignment, ground truth associated by nearest timestamp
@@ -121,6 +124,7 @@ def run_open3d(frames, rig):
     K = o3c.Tensor(prep.intrinsics.K, o3c.float64)
     scale = 1.0 / rig.depth_scale
     T = np.eye(4)
+    rel = np.eye(4)  # constant-velocity initialisation, the prior directfusion uses too
     prev = None
     poses, times, fails = [], [], 0
     crit = [o3d.t.pipelines.odometry.OdometryConvergenceCriteria(i) for i in (10, 5, 3)]
@@ -136,13 +140,14 @@ def run_open3d(frames, rig):
         if prev is not None:
             try:
                 r = o3d.t.pipelines.odometry.rgbd_odometry_multi_scale(
-                    cur, prev, K, o3c.Tensor(np.eye(4)), scale, 8.0, crit, o3d.t.pipelines.odometry.Method.Hybrid)
+                    cur, prev, K, o3c.Tensor(rel), scale, 8.0, crit, o3d.t.pipelines.odometry.Method.Hybrid)
                 T_prev_cur = r.transformation.numpy()
                 if not np.all(np.isfinite(T_prev_cur)):
                     raise RuntimeError("non-finite")
             except RuntimeError:
-                T_prev_cur = np.eye(4)
+                T_prev_cur = rel
                 fails += 1
+            rel = T_prev_cur
             T = T @ T_prev_cur
         prev = cur
         poses.append(T.copy())
@@ -171,8 +176,8 @@ def main(argv=None) -> int:
 
     results = {}
     runs = [("directfusion", lambda: run_ours(frames, rig, TrackerConfig())),
-            ("directfusion-kf", lambda: run_ours(frames, rig, TrackerConfig(reference="keyframe", keyframe_max_rotation_deg=3.0))),
-            ("directfusion-2thr", lambda: run_ours(frames, rig, TrackerConfig(threads=2))),
+            ("directfusion-prev", lambda: run_ours(frames, rig, TrackerConfig(reference="previous"))),
+            ("directfusion-1thr", lambda: run_ours(frames, rig, TrackerConfig(threads=1))),
             ("orb+pnp", lambda: run_orb(frames, rig))]
     if not args.no_open3d:
         try:
@@ -181,16 +186,15 @@ def main(argv=None) -> int:
             runs.append(("open3d", lambda: run_open3d(frames, rig)))
         except ImportError:
             print("open3d not installed (pip install -e '.[bench]'): skipped", file=sys.stderr)
-    torch.set_num_threads(1)
     for name, fn in runs:
+        torch.set_num_threads(2)
+        cv2.setNumThreads(2)  # every method gets the two cores (the trackers set their own)
         ts, poses, times, extra = fn()
         acc = evaluate(ts, poses, gt)
         results[name] = {**stats_ms(times), **acc, **extra}
         if args.out:
             args.out.mkdir(parents=True, exist_ok=True)
             write_tum(args.out / f"{name}.tum", Trajectory.from_poses(ts, poses))
-        torch.set_num_threads(1)
-        cv2.setNumThreads(1)
 
     print(f"tracking benchmark: {args.data} ({n} frames, rig {args.rig}); times in ms per frame, decode excluded")
     print(f"{'method':20s} {'median':>8s} {'p95':>8s} {'max':>8s} {'RPE mm':>8s} {'RPE deg':>8s} {'ATE mm':>8s}  notes")
@@ -198,15 +202,15 @@ def main(argv=None) -> int:
         notes = ", ".join(f"{k}={v}" for k, v in r.items() if k in ("keyframes", "lost", "weak", "failures"))
         print(f"{name:20s} {r['median_ms']:8.2f} {r['p95_ms']:8.2f} {r['max_ms']:8.2f} {r['rpe_t_mm']:8.2f} "
               f"{r['rpe_r_deg']:8.3f} {r['ate_mm']:8.1f}  {notes}")
-    print("pyramid (4 levels, 640x480, median ms): " + ", ".join(f"{k} {v:.3f}" for k, v in pyr.items()))
+    print(f"pyramid ({cfg.levels} levels, 640x480, median ms): " + ", ".join(f"{k} {v:.3f}" for k, v in pyr.items()))
     ours = results["directfusion"]
     summary = {
         "frames": n,
         "ours_median_ms": ours["median_ms"], "ours_p95_ms": ours["p95_ms"], "ours_max_ms": ours["max_ms"],
         "ours_rpe_t_mm": ours["rpe_t_mm"], "ours_rpe_r_deg": ours["rpe_r_deg"], "ours_ate_mm": ours["ate_mm"],
-        "kf_median_ms": results["directfusion-kf"]["median_ms"], "kf_rpe_t_mm": results["directfusion-kf"]["rpe_t_mm"],
-        "kf_rpe_r_deg": results["directfusion-kf"]["rpe_r_deg"],
-        "ours_2threads_median_ms": results["directfusion-2thr"]["median_ms"],
+        "prev_median_ms": results["directfusion-prev"]["median_ms"], "prev_rpe_t_mm": results["directfusion-prev"]["rpe_t_mm"],
+        "prev_rpe_r_deg": results["directfusion-prev"]["rpe_r_deg"],
+        "ours_1thread_median_ms": results["directfusion-1thr"]["median_ms"],
         "orb_median_ms": results["orb+pnp"]["median_ms"], "orb_rpe_t_mm": results["orb+pnp"]["rpe_t_mm"],
         "orb_rpe_r_deg": results["orb+pnp"]["rpe_r_deg"], "orb_ate_mm": results["orb+pnp"]["ate_mm"],
         "ratio_orb": results["orb+pnp"]["median_ms"] / ours["median_ms"],

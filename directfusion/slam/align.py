@@ -260,49 +260,52 @@ def align(
 class _GeoLevel:
     """Point-to-plane normal equations ``(6, 6), (6,)`` of one level, in the solver's ``delta``.
 
-    The measured point ``Q`` (current level-0 depth, bilinear, at the warped position, along the
-    ray of that pixel) is moved into the reference, ``q = T^-1 Q``; the residual is ``n . (q - P)``
-    with the reference normal ``n``. Under ``T <- T exp(-delta)``, ``q <- exp(delta) q``, so
-    ``d r / d delta = [n, q x n]``; minimising ``(r + J delta)^2`` is the solver's
+    The measured point ``Q = z ray(u, v)`` (current level-0 depth ``z``, bilinear, at the warped
+    position, along the ray of that pixel) is compared with the reference tangent plane
+    ``n . X = n . P`` in the reference frame: ``r = n . (T^-1 Q - P)``. With ``n' = R n`` this is
+    ``r = z (n' . ray) - n' . t - n . P``, one ``(4, 3) x (3, N)`` product and a few vector
+    operations per iteration. Under ``T <- T exp(-delta)``, ``T^-1 Q <- exp(delta) T^-1 Q``, so
+    ``d r / d delta = [n, q x n]`` with ``q = T^-1 Q``; it is linearised at the reference point
+    (``q ~ P`` at convergence), ``[n, P x n]``, which the reference precomputes
+    (``KeyframeLevel.geo_system``). Minimising ``(r + J delta)^2`` is the solver's
     ``(r - J' delta)^2`` with ``J' = -J``, hence the sign of the gradient. Points without depth,
     without a normal or outside the image are NaN and drop out.
     """
 
     def __init__(self, lv: KeyframeLevel, level: int, opt: AlignOptions):
         self.lv = lv
-        n = lv.n
-        self.G = np.empty((7, n), np.float32)
-        self.G[:3] = np.nan_to_num(lv.normals, nan=0.0)  # points without a normal get all-zero rows
+        self.G = lv.geo_system
         K = lv.intrinsics
-        self.scale = float(1 << level)  # level pixel -> level-0 pixel: u0 = (u + 0.5) 2^l - 0.5
-        self.off = 0.5 * self.scale - 0.5
-        self.ix, self.iy = np.float32(1.0 / K.fx), np.float32(1.0 / K.fy)
-        self.cx, self.cy = np.float32(K.cx), np.float32(K.cy)
+        self.scale = np.float32(1 << level)  # level pixel -> level-0 pixel: u0 = (u + 0.5) 2^l - 0.5
+        self.off = np.float32(0.5 * (1 << level) - 0.5)
+        self.fx, self.fy, self.cx, self.cy = K.fx, K.fy, K.cx, K.cy
         self.nu = opt.student_t_nu
         self.sigma2: float | None = None
         self.n_ok = 0.0
 
     def system(self, T: np.ndarray, u: np.ndarray, v: np.ndarray, depth: np.ndarray):
         lv, G = self.lv, self.G
-        z = cv2.remap(depth, u[None] * np.float32(self.scale) + np.float32(self.off),
-                      v[None] * np.float32(self.scale) + np.float32(self.off),
-                      cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=_NAN)[0]
+        if G is None:
+            return None, None, 0.0
+        if self.scale != 1:
+            z = cv2.remap(depth, u[None] * self.scale + self.off, v[None] * self.scale + self.off,
+                          cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=_NAN)[0]
+        else:
+            z = cv2.remap(depth, u[None], v[None], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=_NAN)[0]
         R, t = T[:3, :3], T[:3, 3]
-        Rt = R.T.astype(np.float32)
-        Q = np.empty((3, lv.n), np.float32)
-        Q[0] = (u - self.cx) * self.ix * z
-        Q[1] = (v - self.cy) * self.iy * z
-        Q[2] = z
-        q = Rt @ Q
-        q -= (R.T @ t).astype(np.float32)[:, None]
-        n = lv.normals
-        d = q - lv.points[:3]
-        d *= n
-        r = d.sum(0)  # NaN without depth or normal
-        G[3] = q[1] * n[2] - q[2] * n[1]
-        G[4] = q[2] * n[0] - q[0] * n[2]
-        G[5] = q[0] * n[1] - q[1] * n[0]
-        G[6] = r
+        # rows: n'.ray = a u + b v + e, and f = n'.t, with n' = R n
+        M = np.empty((4, 3))
+        M[0] = R[0] / self.fx
+        M[1] = R[1] / self.fy
+        M[2] = R[2] - self.cx * M[0] - self.cy * M[1]
+        M[3] = t @ R
+        abef = M.astype(np.float32) @ lv.normals
+        r = abef[0] * u
+        r += abef[1] * v
+        r += abef[2]
+        r *= z
+        r -= abef[3]
+        r -= lv.plane_offset  # NaN without depth or normal
         if self.sigma2 is None:
             rr = r[~np.isnan(r)].astype(np.float64)
             self.n_ok = float(rr.size)
@@ -310,12 +313,12 @@ class _GeoLevel:
         if not math.isfinite(self.sigma2):
             return None, None, 0.0
         w = r * r
-        w *= np.float32(1.0 / self.sigma2)
-        w += np.float32(self.nu)
+        w += np.float32(self.nu * self.sigma2)
         np.reciprocal(w, out=w)
         np.fmax(w, np.float32(0.0), out=w)
-        np.copyto(G[3:], np.float32(0.0), where=np.isnan(G[3:]))
-        HH = ((G * w) @ G.T).astype(np.float64)
+        np.copyto(G[6], r)
+        np.copyto(G[6], np.float32(0.0), where=np.isnan(r))
+        HH = ((G * w) @ G.T).astype(np.float64) * self.sigma2  # weights 1 / (nu + r^2 / s^2)
         used = self.sigma2
         self.sigma2 = max((self.nu + 1.0) * HH[6, 6] / self.n_ok, 1e-10)
         return HH[:6, :6], -HH[:6, 6], used

@@ -54,6 +54,10 @@ class KeyframeLevel:
         normals: ``(3, N)`` float32 unit surface normals (NaN where unknown or not computed,
             so that the geometric term drops those points without a test).
         median_depth: median depth of the points (metres).
+        geo_system: ``(7, N)`` float32 ``[n, P x n, r]`` where normals are known: the point-to-plane
+            Jacobian rows (linearised at the reference point) and a row for residuals; zero
+            columns where the normal is unknown. None on levels without normals.
+        plane_offset: ``(N,)`` float32 ``n . P`` (NaN where the normal is unknown).
     """
 
     intrinsics: Intrinsics
@@ -63,6 +67,8 @@ class KeyframeLevel:
     system: np.ndarray
     normals: np.ndarray
     median_depth: float = 1.0
+    geo_system: np.ndarray | None = None
+    plane_offset: np.ndarray | None = None
 
     @property
     def n(self) -> int:
@@ -80,13 +86,15 @@ def surface_normals(points: np.ndarray, uv: np.ndarray, depth: np.ndarray, intri
     give (up to a positive factor ``z / (fx fy)``) the camera-facing normal
     ``n = (fx z_u, fy z_v, -(z + (u - cx) z_u + (v - cy) z_v))``, for which ``n . P = -z^2 < 0``.
     Zero where a neighbour has no depth (NaN or 0) or the neighbours disagree strongly (an edge).
-    ``points`` ``(N, 3)`` are the points at ``uv`` (only their depth is used).
+    ``points`` ``(N, 3)`` are the points at ``uv`` (only their depth is used); pixels within
+    ``step`` of the border get zero normals.
     """
     h, w = depth.shape
     u, v = uv[:, 0], uv[:, 1]
-    ul, ur = np.clip(u - step, 0, w - 1), np.clip(u + step, 0, w - 1)
-    vu, vd = np.clip(v - step, 0, h - 1), np.clip(v + step, 0, h - 1)
-    zl, zr, zu, zd = depth[v, ul], depth[v, ur], depth[vu, u], depth[vd, u]
+    inside = (u >= step) & (u < w - step) & (v >= step) & (v < h - step)
+    if not inside.all():  # selections keep a margin; only direct callers get here
+        u, v = np.clip(u, step, w - 1 - step), np.clip(v, step, h - 1 - step)
+    zl, zr, zu, zd = depth[v, u - step], depth[v, u + step], depth[v - step, u], depth[v + step, u]
     z = np.asarray(points[:, 2], dtype=np.float32)
     zx = (zr - zl) * np.float32(0.5 / step)
     zy = (zd - zu) * np.float32(0.5 / step)
@@ -96,7 +104,9 @@ def surface_normals(points: np.ndarray, uv: np.ndarray, depth: np.ndarray, intri
     n[:, 2] = -(z + (u - np.float32(intrinsics.cx)) * zx + (v - np.float32(intrinsics.cy)) * zy)
     norm = np.sqrt((n * n).sum(1))
     lim = np.float32(0.1) * z
-    ok = (zl > 0) & (zr > 0) & (zu > 0) & (zd > 0) & (np.abs(zr - zl) < lim) & (np.abs(zd - zu) < lim) & (norm > 0)
+    with np.errstate(invalid="ignore"):
+        ok = (np.minimum(np.minimum(zl, zr), np.minimum(zu, zd)) > 0) & (np.abs(zr - zl) < lim) & (np.abs(zd - zu) < lim)
+    ok &= (norm > 0) & inside
     n /= np.where(ok, norm, np.float32(1.0))[:, None]
     n[~ok] = 0.0
     return n
@@ -138,9 +148,18 @@ def _level_data(K: Intrinsics, uv: np.ndarray, z: np.ndarray, inten: np.ndarray,
         system[6] = inten
     system[7] = 1.0
     system[8] = 0.0
+    geo = offset = None
     if with_normals and n:
         normals = surface_normals(P[:3].T.astype(np.float64), uv, depth, K).T
-        normals[:, (normals[0] == 0) & (normals[1] == 0) & (normals[2] == 0)] = np.nan
+        unknown = (normals[0] == 0) & (normals[1] == 0) & (normals[2] == 0)
+        geo = np.zeros((7, n), np.float32)
+        geo[:3] = normals
+        geo[3] = P[1] * normals[2] - P[2] * normals[1]
+        geo[4] = P[2] * normals[0] - P[0] * normals[2]
+        geo[5] = P[0] * normals[1] - P[1] * normals[0]
+        offset = (normals * P[:3]).sum(0)
+        offset[unknown] = np.nan
+        normals[:, unknown] = np.nan
     else:
         normals = np.full((3, n), np.nan, np.float32)
     return KeyframeLevel(
@@ -151,6 +170,8 @@ def _level_data(K: Intrinsics, uv: np.ndarray, z: np.ndarray, inten: np.ndarray,
         system=system,
         normals=np.ascontiguousarray(normals, dtype=np.float32),
         median_depth=float(np.partition(z, n // 2)[n // 2]) if n else 1.0,
+        geo_system=geo,
+        plane_offset=offset,
     )
 
 
@@ -167,22 +188,31 @@ def refine_children(parent_uv: np.ndarray, gray: np.ndarray, depth: np.ndarray, 
     h, w = gray.shape
     if len(parent_uv) == 0:
         return np.zeros((0, 2), np.int64), np.zeros(0, np.float32), np.zeros(0, np.float32)
-    base_u = parent_uv[:, 0:1] * 2 + np.array([[0, 1, 0, 1]])
-    base_v = parent_uv[:, 1:2] * 2 + np.array([[0, 0, 1, 1]])
-    u, v = base_u.reshape(-1), base_v.reshape(-1)
+    n = len(parent_uv)
+    u = (parent_uv[:, 0:1] * 2 + np.array([[0, 1, 0, 1]])).reshape(-1)
+    v = (parent_uv[:, 1:2] * 2 + np.array([[0, 0, 1, 1]])).reshape(-1)
     inside = (u >= margin) & (u < w - margin) & (v >= margin) & (v < h - margin)
-    uc, vc = np.clip(u, 1, w - 2), np.clip(v, 1, h - 2)
-    gx = (gray[vc, uc + 1] - gray[vc, uc - 1]) * np.float32(0.5)
-    gy = (gray[vc + 1, uc] - gray[vc - 1, uc]) * np.float32(0.5)
-    z = depth[vc, uc]
-    score = np.where(inside & (z > min_depth) & (z < max_depth), gx * gx + gy * gy, np.float32(-1.0)).reshape(-1, 4)
-    first = score.argmax(1)
-    rows = [np.arange(len(parent_uv)) * 4 + first]
+    if not inside.all():
+        u, v = np.clip(u, 1, w - 2), np.clip(v, 1, h - 2)
+    gx = (gray[v, u + 1] - gray[v, u - 1]) * np.float32(0.5)
+    gy = (gray[v + 1, u] - gray[v - 1, u]) * np.float32(0.5)
+    z = depth[v, u]
+    with np.errstate(invalid="ignore"):
+        ok = inside & (z > min_depth) & (z < max_depth)
+    score = np.where(ok, gx * gx + gy * gy, np.float32(-1.0)).reshape(n, 4)
+    # argmax over the four children without a per-row loop
+    a01 = score[:, 1] > score[:, 0]
+    a23 = score[:, 3] > score[:, 2]
+    m01 = np.where(a01, score[:, 1], score[:, 0])
+    m23 = np.where(a23, score[:, 3], score[:, 2])
+    first = np.where(m23 > m01, 2 + a23, a01.astype(np.int64))
+    base = np.arange(n) * 4
+    rows = [base + first]
     if per_parent >= 2:
         sc2 = score.copy()
-        sc2[np.arange(len(parent_uv)), first] = -2.0
-        rows.append(np.arange(len(parent_uv)) * 4 + sc2.argmax(1))
-    rows = np.concatenate(rows)
+        sc2[np.arange(n), first] = -2.0
+        rows.append(base + sc2.argmax(1))
+    rows = np.concatenate(rows) if len(rows) > 1 else rows[0]
     rows = rows[score.reshape(-1)[rows] > 0]
     rows.sort()
     return np.stack([u[rows], v[rows]], 1).astype(np.int64), gx[rows], gy[rows]

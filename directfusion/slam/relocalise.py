@@ -3,9 +3,9 @@
 Each candidate keyframe's ORB keypoints (computed the first time they are needed and cached on the
 keyframe) carry 3-D points from its depth; the current frame's descriptors are matched to them
 (brute-force Hamming, Lowe ratio test and mutual check) and ``cv2.solvePnPRansac`` estimates
-``T_cur_kf``. Among the keyframes with enough RANSAC inliers, the most recent one with nearly the
-best support wins (the nearest view refines best); the tracker then refines that pose by direct
-alignment before trusting it.
+``T_cur_kf``. Among the keyframes with enough RANSAC inliers, the one nearly as well supported as
+the best and closest in viewpoint wins (the nearest view refines best); the tracker then refines
+that pose by direct alignment before trusting it.
 """
 
 from __future__ import annotations
@@ -101,6 +101,11 @@ def pnp_pose(points: np.ndarray, pixels: np.ndarray, intrinsics: Intrinsics, rep
     return make_T(R, tvec.reshape(3)), len(idx)
 
 
+def _angle_deg(T: np.ndarray) -> float:
+    c = (np.trace(T[:3, :3]) - 1.0) * 0.5
+    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+
+
 @dataclass
 class RelocalisationResult:
     keyframe: object
@@ -135,8 +140,8 @@ class Relocaliser:
     def relocalise(self, gray8: np.ndarray, keyframes: Iterable) -> RelocalisationResult | None:
         """The best ``(keyframe, T_cur_kf)`` for the current undistorted image, or None.
 
-        ``keyframes`` are tried in the order given (the tracker lists the most recent first); among
-        those with at least ``prefer_share`` of the best inlier count the first one wins.
+        Among the keyframes with at least ``prefer_share`` of the best inlier count, the one whose
+        view is closest in rotation to the current one wins.
         """
         cur = orb_features(gray8, None, self.intrinsics, self.n_features, self._orb)
         if len(cur.descriptors) < self.min_inliers:
@@ -158,10 +163,11 @@ class Relocaliser:
                 found.append(RelocalisationResult(kf, T, n_in, len(pairs)))
         best = None
         if found:
-            # the earliest-listed (most recent) keyframe that is nearly as well supported as the best:
-            # the nearest view gives the most accurate direct refinement afterwards
+            # among the keyframes nearly as well supported as the best, the one seen from the most
+            # similar viewpoint: the direct refinement that follows is most accurate for it
             most = max(r.inliers for r in found)
-            best = next(r for r in found if r.inliers >= self.prefer_share * most)
+            good = [r for r in found if r.inliers >= self.prefer_share * most]
+            best = min(good, key=lambda r: _angle_deg(r.T_cur_kf))
         if best is not None:
             log.info("relocalised against keyframe %d (%d PnP inliers of %d matches)", best.keyframe.id, best.inliers, best.matches)
         return best

@@ -11,13 +11,14 @@
 5. make the frame a keyframe when overlap, inliers or motion cross their thresholds; prepare it
    as the next reference.
 
-The reference is, by default (``reference="previous"``), the previous tracked frame: its
-reference data (selected pixels, points, Jacobians) are built once, right after it is tracked.
-On the TUM fr1/rpy benchmark this is markedly more accurate than aligning to a keyframe up to
-several degrees away (motion blur and rolling shutter differ less between neighbours; figures in
-``bench/track.py``). With ``reference="keyframe"`` frames are aligned to the last keyframe, as in
-DVO-SLAM. Keyframes are selected by the same thresholds in both modes and kept, with their
-images, for relocalisation and for a back end.
+By default (``reference="keyframe"``) frames are aligned to the last keyframe, as in DVO-SLAM, and
+a frame becomes a keyframe when the rotation (3 deg) or translation (10 % of the scene depth) from
+that keyframe, or the overlap or inlier share, crosses a threshold; only keyframes pay for building
+reference data (selected pixels, points, Jacobians). ``reference="previous"`` aligns every frame
+to the previous one instead (reference data built for every frame; keyframes are still selected,
+for relocalisation and a back end). On TUM fr1/rpy both give the same per-frame accuracy with these
+thresholds; larger keyframe spacing loses accuracy (motion blur and rolling shutter differ more
+between distant views); figures in ``bench/track.py``.
 
 Poses: ``T_world_cam`` of the colour camera, world = the first keyframe's camera (CONVENTIONS.md).
 A back end can move keyframes (:meth:`Tracker.set_keyframe_poses`); tracking continues from the
@@ -69,7 +70,7 @@ class TrackerConfig:
     levels: int = 3
     finest_level: int = 0
     pyramid: str = "opencv"
-    points_per_level: tuple[int, ...] = (3000, 1500, 800)
+    points_per_level: tuple[int, ...] = (1500, 1500, 800)
     min_gradient: float = 0.01
     min_depth: float = 0.1
     max_depth: float = 8.0
@@ -83,11 +84,11 @@ class TrackerConfig:
     geometric_levels: int = 2
     motion_prior: str = "constant_velocity"
     # reference and keyframes
-    reference: str = "previous"
+    reference: str = "keyframe"
     keyframe_min_overlap: float = 0.7
     keyframe_min_inliers: float = 0.6
     keyframe_max_translation: float = 0.1
-    keyframe_max_rotation_deg: float = 8.0
+    keyframe_max_rotation_deg: float = 3.0
     keyframe_images: int = 100
     # tracking quality
     inlier_threshold: float = 0.1

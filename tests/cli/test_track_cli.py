@@ -59,7 +59,7 @@ def test_track_writes_trajectory_keyframes_stats_and_config(cli, room_folder, tm
     assert len(f["iterations"]) == 3 and f["state"] == "ok" and f["rms"] < 0.02
     assert sum(s["keyframe"] for s in stats["frames"]) == len(kfs)
     cfg = yaml.safe_load((out / "config.yaml").read_text())
-    assert cfg["command"] == "track" and cfg["config"]["reference"] == "previous"
+    assert cfg["command"] == "track" and cfg["config"]["reference"] == "keyframe"
     assert checksum(room_folder) == before  # inputs untouched
 
 
