@@ -7,8 +7,8 @@ includes its own preprocessing of the decoded frame (grey conversion, undistorti
 directfusion the pyramid). Methods:
 
 * ``directfusion``: :class:`directfusion.slam.Tracker`, default configuration (frame to keyframe,
-  OpenCV on two threads), its frame-to-previous-frame variant (``reference="previous"``) and the
-  default on one thread;
+  one thread), its frame-to-previous-frame variant (``reference="previous"``) and the default with
+  OpenCV on two threads;
 * ``orb+pnp``: ORB (1000 features) + BF Hamming ratio/mutual matching + PnP RANSAC, frame to
   frame (``bench/orb_pnp.py``, OpenCV);
 * ``open3d``: ``open3d.t.pipelines.odometry.rgbd_odometry_multi_scale`` (hybrid photometric +
@@ -88,6 +88,69 @@ def time_pyramids(gray: np.ndarray, levels: int, n: int = 30) -> dict:
             ts.append((time.perf_counter() - t) * 1e3)
         out[method] = float(np.median(ts))
     return out
+
+
+def time_kornia_parts(gray: np.ndarray, n: int = 20) -> dict:
+    """What the issue suggests doing with kornia, against what the tracker uses (median ms)."""
+    import kornia
+
+    from directfusion.slam.pyramid import image_gradients
+    from directfusion.slam.se3 import exp6
+
+    t = torch.from_numpy(gray)[None, None]
+    xi = torch.tensor([[0.01, -0.02, 0.03, 0.01, 0.02, -0.01]], dtype=torch.float64)
+
+    def med(fn, k=n):
+        fn()
+        ts = []
+        for _ in range(k):
+            t0 = time.perf_counter()
+            fn()
+            ts.append((time.perf_counter() - t0) * 1e3)
+        return float(np.median(ts))
+
+    return {
+        "kornia_spatial_gradient_ms": med(lambda: kornia.filters.spatial_gradient(t)),
+        "opencv_central_difference_ms": med(lambda: image_gradients(gray)),
+        "kornia_se3_exp_ms": med(lambda: kornia.geometry.liegroup.Se3.exp(xi).matrix()),
+        "exp6_ms": med(lambda: exp6(xi[0].numpy()), 200),
+    }
+
+
+def timing_analysis(ts, poses, gt_path: Path) -> dict:
+    """How much of the per-frame rotation RPE the data's timing explains.
+
+    (a) the floor of evo's nearest-timestamp association: the ground truth itself, interpolated
+    (SLERP) at the image timestamps, scored against the raw 100 Hz ground truth; (b) the same for
+    a perfect tracker whose images were exposed ``dt`` before their timestamps; (c) this
+    trajectory's RPE with its timestamps shifted by ``dt`` (evo's ``offset_2``).
+    """
+    from scipy.spatial.transform import Rotation, Slerp
+
+    from directfusion.io.trajectory import read_tum
+
+    gt = read_tum(gt_path)
+    ts = np.asarray(ts)
+
+    def gt_at(tq):
+        i = np.clip(np.searchsorted(gt.timestamps, tq), 1, len(gt) - 1)
+        out = []
+        for k, t in enumerate(tq):
+            a, b = i[k] - 1, i[k]
+            s = (t - gt.timestamps[a]) / (gt.timestamps[b] - gt.timestamps[a])
+            R = Slerp([0.0, 1.0], Rotation.from_matrix(gt.poses[[a, b], :3, :3]))(s).as_matrix()
+            T = np.eye(4)
+            T[:3, :3] = R
+            T[:3, 3] = (1 - s) * gt.poses[a, :3, 3] + s * gt.poses[b, :3, 3]
+            out.append(T)
+        return out
+
+    res = {"gt_interpolated_rpe_r_deg": evaluate(ts, gt_at(ts), gt_path)["rpe_r_deg"]}
+    for dt in (0.005, 0.010, 0.015):
+        res[f"perfect_latency_{int(dt * 1000)}ms_rpe_r_deg"] = evaluate(ts, gt_at(ts - dt), gt_path)["rpe_r_deg"]
+    for dt in (-0.015, -0.010, -0.005):
+        res[f"ours_shifted_{int(dt * 1000)}ms_rpe_r_deg"] = evaluate(ts + dt, poses, gt_path)["rpe_r_deg"]
+    return res
 
 
 def run_ours(frames, rig, config: TrackerConfig):
@@ -172,12 +235,16 @@ def main(argv=None) -> int:
     rig = cap.rig
 
     cfg = TrackerConfig()
-    pyr = time_pyramids(FramePreparer(rig.color, cfg.levels).gray(frames[0].color), cfg.levels)
+    torch.set_num_threads(1)  # small tensors: one thread is torch's best case
+    gray0 = FramePreparer(rig.color, cfg.levels).gray(frames[0].color)
+    pyr = time_pyramids(gray0, cfg.levels)
+    kparts = time_kornia_parts(gray0)
+    traj_ours = None
 
     results = {}
     runs = [("directfusion", lambda: run_ours(frames, rig, TrackerConfig())),
             ("directfusion-prev", lambda: run_ours(frames, rig, TrackerConfig(reference="previous"))),
-            ("directfusion-1thr", lambda: run_ours(frames, rig, TrackerConfig(threads=1))),
+            ("directfusion-2thr", lambda: run_ours(frames, rig, TrackerConfig(threads=2))),
             ("orb+pnp", lambda: run_orb(frames, rig))]
     if not args.no_open3d:
         try:
@@ -188,8 +255,10 @@ def main(argv=None) -> int:
             print("open3d not installed (pip install -e '.[bench]'): skipped", file=sys.stderr)
     for name, fn in runs:
         torch.set_num_threads(2)
-        cv2.setNumThreads(2)  # every method gets the two cores (the trackers set their own)
+        cv2.setNumThreads(2)  # the baselines get both cores (directfusion's tracker sets its own)
         ts, poses, times, extra = fn()
+        if name == "directfusion":
+            traj_ours = (ts, poses)
         acc = evaluate(ts, poses, gt)
         results[name] = {**stats_ms(times), **acc, **extra}
         if args.out:
@@ -203,6 +272,13 @@ def main(argv=None) -> int:
         print(f"{name:20s} {r['median_ms']:8.2f} {r['p95_ms']:8.2f} {r['max_ms']:8.2f} {r['rpe_t_mm']:8.2f} "
               f"{r['rpe_r_deg']:8.3f} {r['ate_mm']:8.1f}  {notes}")
     print(f"pyramid ({cfg.levels} levels, 640x480, median ms): " + ", ".join(f"{k} {v:.3f}" for k, v in pyr.items()))
+    print("kornia vs used (median ms): " + ", ".join(f"{k[:-3]} {v:.3f}" for k, v in kparts.items()))
+    timing = timing_analysis(*traj_ours, gt)
+    print("timing: rotation RPE of the ground truth interpolated at the image timestamps "
+          f"{timing['gt_interpolated_rpe_r_deg']:.3f} deg; of a perfect tracker whose images lag their timestamps "
+          f"by 10/15 ms {timing['perfect_latency_10ms_rpe_r_deg']:.3f}/{timing['perfect_latency_15ms_rpe_r_deg']:.3f} deg; "
+          f"ours with timestamps shifted -10/-15 ms {timing['ours_shifted_-10ms_rpe_r_deg']:.3f}/"
+          f"{timing['ours_shifted_-15ms_rpe_r_deg']:.3f} deg")
     ours = results["directfusion"]
     summary = {
         "frames": n,
@@ -210,11 +286,13 @@ def main(argv=None) -> int:
         "ours_rpe_t_mm": ours["rpe_t_mm"], "ours_rpe_r_deg": ours["rpe_r_deg"], "ours_ate_mm": ours["ate_mm"],
         "prev_median_ms": results["directfusion-prev"]["median_ms"], "prev_rpe_t_mm": results["directfusion-prev"]["rpe_t_mm"],
         "prev_rpe_r_deg": results["directfusion-prev"]["rpe_r_deg"],
-        "ours_1thread_median_ms": results["directfusion-1thr"]["median_ms"],
+        "ours_2threads_median_ms": results["directfusion-2thr"]["median_ms"],
         "orb_median_ms": results["orb+pnp"]["median_ms"], "orb_rpe_t_mm": results["orb+pnp"]["rpe_t_mm"],
         "orb_rpe_r_deg": results["orb+pnp"]["rpe_r_deg"], "orb_ate_mm": results["orb+pnp"]["ate_mm"],
         "ratio_orb": results["orb+pnp"]["median_ms"] / ours["median_ms"],
         "pyramid_ms": pyr,
+        **kparts,
+        **timing,
     }
     if "open3d" in results:
         o = results["open3d"]

@@ -105,7 +105,7 @@ class TrackerConfig:
     orb_features: int = 1000
     relocalise_min_inliers: int = 25
     # runtime
-    threads: int = 2
+    threads: int = 1
 
     def __post_init__(self):
         if self.levels < 1 or not 0 <= self.finest_level < self.levels:
@@ -214,8 +214,9 @@ class Tracker:
         camera: the colour camera (:class:`Intrinsics`, distortion allowed) or a registered
             :class:`Rig` (its colour camera).
         config: :class:`TrackerConfig`. ``config.threads > 0`` sets OpenCV's and torch's thread
-            counts for the process (OpenCV's image-wide operations, undistortion and pyramid,
-            gain from the second core; the per-point work is single-threaded numpy).
+            counts for the process. One thread is the default: the per-point work is small, and on
+            a shared two-core machine a second OpenCV thread for the image-wide operations gains
+            nothing measurable (``bench/track.py``) while it competes with the other stages.
     """
 
     def __init__(self, camera: Intrinsics | Rig, config: TrackerConfig | None = None):
