@@ -8,7 +8,6 @@ pyramid level, final photometric RMS, inlier share, keyframe flag and tracking s
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 from typing import Any, Optional
@@ -20,8 +19,7 @@ from directfusion.cli import common
 from directfusion.config import ConfigError, from_mapping, write_config
 from directfusion.errors import CaptureError
 from directfusion.io import open_capture
-from directfusion.io.atomic import atomic_write_text, prepare_output_dir
-from directfusion.io.trajectory import write_tum
+from directfusion.io.atomic import prepare_output_dir
 from directfusion.slam.tracker import TrackerConfig, TrackOutput, TrackResult, track_capture
 
 __all__ = ["command", "load_tracker_config", "write_outputs"]
@@ -56,16 +54,8 @@ def load_tracker_config(path: str | Path | None, overrides: dict[str, Any] | Non
 
 
 def write_outputs(out: Path, result: TrackOutput, source: str) -> dict[str, Path]:
-    """Write ``trajectory.tum``, ``keyframes.tum`` and ``stats.json`` into ``out``."""
-    paths = {"trajectory": out / "trajectory.tum", "keyframes": out / "keyframes.tum", "stats": out / "stats.json"}
-    header = f"directfusion track: T_world_cam of the colour camera\nsource: {source}"
-    write_tum(paths["trajectory"], result.trajectory, header)
-    write_tum(paths["keyframes"], result.keyframes, header + "\nkeyframes only")
-    # one frame per line: readable, diffable, and json.load()-able
-    frames = ",\n  ".join(json.dumps(s, allow_nan=False) for s in result.stats)
-    text = '{"summary": ' + json.dumps(result.summary(), allow_nan=False) + ',\n "frames": [\n  ' + frames + "\n ]}\n"
-    atomic_write_text(paths["stats"], text)
-    return paths
+    """Write ``trajectory.tum``, ``keyframes.tum`` and ``stats.json`` into ``out`` (:meth:`TrackOutput.write`)."""
+    return result.write(out, source)
 
 
 def command(

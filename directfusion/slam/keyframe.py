@@ -281,7 +281,8 @@ class Keyframe:
         T_world_kf: ``(4, 4)`` float64 pose of the keyframe (colour camera) in the world;
             a back end may correct it (:meth:`Tracker.set_keyframe_poses`).
         levels: per-level reference data (level 0 first).
-        gray: ``(H, W)`` uint8 undistorted intensities (None once evicted to save memory).
+        gray: ``(H, W)`` uint8 undistorted intensities (None once evicted to save memory, see
+            :meth:`evict`).
         depth: ``(H, W)`` float32 undistorted depth in metres, NaN where invalid (None once evicted).
         intrinsics: level-0 pinhole intrinsics.
         features: cache for relocalisation (ORB keypoints, descriptors, 3-D points).
@@ -300,3 +301,23 @@ class Keyframe:
     @property
     def n_points(self) -> int:
         return sum(l.n for l in self.levels)
+
+    @property
+    def evicted(self) -> bool:
+        return self.gray is None
+
+    def evict(self, relocaliser) -> None:
+        """Keep only what relocalisation needs, to bound memory on long runs.
+
+        The ORB features are computed (and cached) first; the images and every level but the
+        coarsest are dropped (about 130 kB stay instead of ~2 MB). A relocalisation against this
+        keyframe is refined on its coarsest level only.
+        """
+        relocaliser.keyframe_features(self)
+        self.gray = self.depth = None
+        coarse = len(self.levels) - 1
+        for i in range(coarse):
+            lv = self.levels[i]
+            self.levels[i] = KeyframeLevel(lv.intrinsics, np.zeros((0, 2), np.int64), np.zeros((4, 0), np.float32),
+                                           np.zeros(0, np.float32), np.zeros((9, 0), np.float32),
+                                           np.zeros((3, 0), np.float32), lv.median_depth)

@@ -27,10 +27,12 @@ corrected map.
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Callable
 
 import cv2
@@ -41,7 +43,8 @@ from directfusion.camera import Intrinsics
 from directfusion.errors import CaptureError, TrackingError
 from directfusion.frame import Capture, Frame
 from directfusion.geometry import as_rigid, inv_T
-from directfusion.io.trajectory import Trajectory
+from directfusion.io.atomic import atomic_write_text
+from directfusion.io.trajectory import Trajectory, write_tum
 from directfusion.rig import Rig
 from directfusion.slam.align import AlignOptions, AlignResult, align
 from directfusion.slam.keyframe import Keyframe, build_levels
@@ -89,7 +92,7 @@ class TrackerConfig:
     keyframe_min_inliers: float = 0.6
     keyframe_max_translation: float = 0.1
     keyframe_max_rotation_deg: float = 3.0
-    keyframe_images: int = 100
+    keyframe_images: int = 100  # the most recent keyframes keeping images and all levels
     # tracking quality
     inlier_threshold: float = 0.1
     ok_inlier_share: float = 0.5
@@ -190,6 +193,22 @@ class TrackOutput:
     stats: list[dict[str, Any]]
     results: list[TrackResult] = field(default_factory=list, repr=False)
     tracker: "Tracker | None" = field(default=None, repr=False)
+
+    def write(self, out_dir, source: str = "") -> dict[str, Path]:
+        """Write ``trajectory.tum``, ``keyframes.tum`` and ``stats.json`` into ``out_dir`` (atomically).
+
+        ``stats.json`` holds ``{"summary": ..., "frames": [...]}``, one frame per line.
+        Returns the paths by name (``trajectory``, ``keyframes``, ``stats``).
+        """
+        out = Path(out_dir)
+        paths = {"trajectory": out / "trajectory.tum", "keyframes": out / "keyframes.tum", "stats": out / "stats.json"}
+        header = "directfusion track: T_world_cam of the colour camera" + (f"\nsource: {source}" if source else "")
+        write_tum(paths["trajectory"], self.trajectory, header)
+        write_tum(paths["keyframes"], self.keyframes, header + "\nkeyframes only")
+        frames = ",\n  ".join(json.dumps(st, allow_nan=False) for st in self.stats)
+        text = '{"summary": ' + json.dumps(self.summary(), allow_nan=False) + ',\n "frames": [\n  ' + frames + "\n ]}\n"
+        atomic_write_text(paths["stats"], text)
+        return paths
 
     def summary(self) -> dict[str, Any]:
         t = np.array([r.time_ms for r in self.results]) if self.results else np.zeros(1)
@@ -478,8 +497,7 @@ class Tracker:
             if c.keyframe_images > 0 and len(self.keyframes) > c.keyframe_images:
                 old = self.keyframes[-c.keyframe_images - 1]
                 if old.gray is not None:
-                    self.relocaliser.keyframe_features(old)  # keep what relocalisation needs
-                    old.gray, old.depth = None, None
+                    old.evict(self.relocaliser)
         return ref
 
 

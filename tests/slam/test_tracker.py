@@ -217,3 +217,16 @@ def test_config_validation():
         TrackerConfig(levels=2, finest_level=2)
     with pytest.raises(TrackingError, match="pyramid"):
         TrackerConfig(pyramid="gpu")
+
+
+def test_old_keyframes_are_evicted_to_bound_memory(room):
+    cap, frames = room
+    tr = Tracker(cap.rig, TrackerConfig(keyframe_images=2))
+    res = [tr.track(f) for f in frames[:40]]
+    kfs = tr.keyframes
+    assert len(kfs) >= 5
+    for kf in kfs[:-2]:
+        assert kf.evicted and "orb" in kf.features
+        assert all(lv.n == 0 for lv in kf.levels[:-1]) and kf.levels[-1].n > 100
+    assert all(not kf.evicted for kf in kfs[-2:])
+    assert all(r.state == "ok" for r in res)
