@@ -1,10 +1,12 @@
 """Tracking benchmark: directfusion's direct tracker against ORB + PnP and Open3D, same frames, one run.
 
-    .venv/bin/python bench/track.py [--data ../shared/data/tum_fr1_rpy] [--frames 200] [--no-open3d]
+    .venv/bin/python bench/track.py [--data ../shared/data/tum_fr1_rpy] [--frames 200] [--no-open3d] [--synthetic 300]
 
 All frames are decoded before timing (image decode excluded); every method's per-frame time
 includes its own preprocessing of the decoded frame (grey conversion, undistortion, and for
-directfusion the pyramid). Methods:
+directfusion the pyramid). Each method runs ``--repeats`` times, interleaved with the others, and
+a frame's time is its best over the repeats (the load of a shared machine comes in bursts).
+Methods:
 
 * ``directfusion``: :class:`directfusion.slam.Tracker`, default configuration (frame to keyframe,
   one thread), its frame-to-previous-frame variant (``reference="previous"``) and the default with
@@ -218,6 +220,30 @@ def run_open3d(frames, rig):
     return [f.timestamp for f in frames], poses, times, {"failures": fails}
 
 
+def synthetic(n: int) -> dict:
+    """Track the synthetic room (registered form, the full loop in ``n`` frames) with and without
+    sensor noise; ATE/RPE against its exact ground truth (evo, SE(3) alignment)."""
+    import tempfile
+
+    from directfusion.fixtures import SyntheticCapture
+
+    out = {}
+    for noise in (False, True):
+        cap = SyntheticCapture(seed=0, form="registered", frames=n, noise=True if noise else None)
+        frames = [cap.frame(i) for i in range(len(cap))]
+        ts, poses, times, extra = run_ours(frames, cap.rig, TrackerConfig())
+        with tempfile.TemporaryDirectory() as tmp:
+            gt = Path(tmp) / "gt.tum"
+            write_tum(gt, cap.groundtruth)
+            acc = evaluate(ts, poses, gt)
+        tag = "noisy" if noise else "noise_free"
+        print(f"synthetic room ({n} frames, {tag}): ATE {acc['ate_mm']:.3f} mm, RPE {acc['rpe_t_mm']:.3f} mm / "
+              f"{acc['rpe_r_deg']:.4f} deg, lost {extra['lost']}, median {np.median(times):.2f} ms")
+        out.update({f"synthetic_{tag}_ate_mm": acc["ate_mm"], f"synthetic_{tag}_rpe_t_mm": acc["rpe_t_mm"],
+                    f"synthetic_{tag}_rpe_r_deg": acc["rpe_r_deg"]})
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     default_data = Path(os.environ.get("DIRECTFUSION_DATA", HERE.parent.parent / "shared" / "data")) / "tum_fr1_rpy"
@@ -225,7 +251,10 @@ def main(argv=None) -> int:
     ap.add_argument("--rig", default="tum-fr1")
     ap.add_argument("--frames", type=int, default=200)
     ap.add_argument("--no-open3d", action="store_true")
+    ap.add_argument("--repeats", type=int, default=2, help="runs per method; per-frame best time is reported")
     ap.add_argument("--out", type=Path, default=None, help="write the trajectories here (TUM files)")
+    ap.add_argument("--synthetic", type=int, default=0, metavar="N",
+                    help="also track N frames of the synthetic room (noise-free and noisy) and report ATE")
     args = ap.parse_args(argv)
 
     cap = open_capture(args.data, args.rig)
@@ -253,19 +282,29 @@ def main(argv=None) -> int:
             runs.append(("open3d", lambda: run_open3d(frames, rig)))
         except ImportError:
             print("open3d not installed (pip install -e '.[bench]'): skipped", file=sys.stderr)
-    for name, fn in runs:
-        torch.set_num_threads(2)
-        cv2.setNumThreads(2)  # the baselines get both cores (directfusion's tracker sets its own)
-        ts, poses, times, extra = fn()
-        if name == "directfusion":
-            traj_ours = (ts, poses)
-        acc = evaluate(ts, poses, gt)
-        results[name] = {**stats_ms(times), **acc, **extra}
-        if args.out:
-            args.out.mkdir(parents=True, exist_ok=True)
-            write_tum(args.out / f"{name}.tum", Trajectory.from_poses(ts, poses))
+    # every method runs `repeats` times, interleaved; a frame's time is its best over the repeats
+    # (the shared machine's load comes in bursts), accuracy is that of the first run (all are
+    # deterministic)
+    times_all: dict[str, list] = {name: [] for name, _ in runs}
+    for rep in range(args.repeats):
+        for name, fn in runs:
+            torch.set_num_threads(2)
+            cv2.setNumThreads(2)  # the baselines get both cores (directfusion's tracker sets its own)
+            ts, poses, times, extra = fn()
+            times_all[name].append(times)
+            if rep:
+                continue
+            if name == "directfusion":
+                traj_ours = (ts, poses)
+            results[name] = {**evaluate(ts, poses, gt), **extra}
+            if args.out:
+                args.out.mkdir(parents=True, exist_ok=True)
+                write_tum(args.out / f"{name}.tum", Trajectory.from_poses(ts, poses))
+    for name, t in times_all.items():
+        results[name].update(stats_ms(np.min(np.array(t), axis=0)))
 
-    print(f"tracking benchmark: {args.data} ({n} frames, rig {args.rig}); times in ms per frame, decode excluded")
+    print(f"tracking benchmark: {args.data} ({n} frames, rig {args.rig}); ms per frame (best of {args.repeats} "
+          "interleaved runs), decode excluded")
     print(f"{'method':20s} {'median':>8s} {'p95':>8s} {'max':>8s} {'RPE mm':>8s} {'RPE deg':>8s} {'ATE mm':>8s}  notes")
     for name, r in results.items():
         notes = ", ".join(f"{k}={v}" for k, v in r.items() if k in ("keyframes", "lost", "weak", "failures"))
@@ -299,6 +338,8 @@ def main(argv=None) -> int:
         summary.update({"open3d_median_ms": o["median_ms"], "open3d_rpe_t_mm": o["rpe_t_mm"],
                         "open3d_rpe_r_deg": o["rpe_r_deg"], "open3d_ate_mm": o["ate_mm"],
                         "ratio_open3d": o["median_ms"] / ours["median_ms"]})
+    if args.synthetic:
+        summary.update(synthetic(args.synthetic))
     print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in summary.items()}))
     return 0
 
