@@ -7,16 +7,19 @@ it covers. That is what OpenCV's ``INTER_AREA`` resize computes for a factor of 
 uses); OpenCV's ``pyrDown`` instead keeps a Gaussian-blurred *even* pixel, which shifts the
 centre by a quarter pixel per level, so it is not used.
 
-Three interchangeable implementations build the intensity pyramid (``method``):
+Three interchangeable implementations build the intensity pyramid (``method``); medians for
+three 640x480 levels on the shared 2-core development machine (``bench/track.py``):
 
-* ``"opencv"`` (default): ``cv2.resize(..., INTER_AREA)``; about 0.06 ms for four 640x480 levels.
-* ``"torch"``: ``F.avg_pool2d(x, 2)``, the same numbers, batch-first; about 0.7 ms.
+* ``"opencv"`` (default): ``cv2.resize(..., INTER_AREA)``, 0.05 ms;
+* ``"torch"``: ``F.avg_pool2d(x, 2)``, the same numbers, batch-first, 0.9 ms (one thread);
 * ``"kornia"``: ``kornia.geometry.transform.build_pyramid`` (5x5 binomial blur + bilinear
-  halving, centre-consistent too); about 5 ms, above the 5 ms per-frame budget on its own.
+  halving, centre-consistent too), 5.5 ms: above the whole per-frame budget on its own.
 
-(Figures from ``bench/track.py --pyramids`` on the 2-core development machine.) Depth is float32
-metres with NaN where invalid throughout the tracker: area averages, bilinear samples and
-comparisons that touch a hole are then invalid by themselves, without masks.
+Likewise kornia's ``spatial_gradient`` (2.4 ms at 640x480) is replaced by OpenCV central
+differences (0.18 ms, :func:`image_gradients`), computed only for reference frames.
+
+Depth is float32 metres with NaN where invalid throughout the tracker: area averages, bilinear
+samples and comparisons that touch a hole are then invalid by themselves, without masks.
 """
 
 from __future__ import annotations
