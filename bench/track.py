@@ -12,7 +12,8 @@ Methods:
   one thread), its frame-to-previous-frame variant (``reference="previous"``) and the default with
   OpenCV on two threads;
 * ``orb+pnp``: ORB (1000 features) + BF Hamming ratio/mutual matching + PnP RANSAC, frame to
-  frame (``bench/orb_pnp.py``, OpenCV);
+  frame (``bench/orb_pnp.py``, OpenCV), with OpenCV on two threads and on one; the ratio uses
+  the faster;
 * ``open3d``: ``open3d.t.pipelines.odometry.rgbd_odometry_multi_scale`` (hybrid photometric +
   geometric, its default; depth up to 8 m like directfusion), frame to frame, initialised with the
   previous relative motion (the constant-velocity prior directfusion uses; from the identity it is
@@ -30,7 +31,6 @@ import argparse
 import copy
 import json
 import os
-import statistics
 import sys
 import time
 from pathlib import Path
@@ -163,9 +163,10 @@ def run_ours(frames, rig, config: TrackerConfig):
             {"keyframes": len(tr.keyframes), "lost": states.count("lost"), "weak": states.count("weak")})
 
 
-def run_orb(frames, rig):
+def run_orb(frames, rig, threads: int = 2):
     from orb_pnp import OrbPnpTracker
 
+    cv2.setNumThreads(threads)
     prep = FramePreparer(rig.color, 1)
     maps = (prep._mx, prep._my) if not prep.identity else None
     tr = OrbPnpTracker(prep.intrinsics.K)
@@ -274,7 +275,8 @@ def main(argv=None) -> int:
     runs = [("directfusion", lambda: run_ours(frames, rig, TrackerConfig())),
             ("directfusion-prev", lambda: run_ours(frames, rig, TrackerConfig(reference="previous"))),
             ("directfusion-2thr", lambda: run_ours(frames, rig, TrackerConfig(threads=2))),
-            ("orb+pnp", lambda: run_orb(frames, rig))]
+            ("orb+pnp", lambda: run_orb(frames, rig, 2)),
+            ("orb+pnp-1thr", lambda: run_orb(frames, rig, 1))]
     if not args.no_open3d:
         try:
             import open3d  # noqa: F401
@@ -319,6 +321,7 @@ def main(argv=None) -> int:
           f"ours with timestamps shifted -10/-15 ms {timing['ours_shifted_-10ms_rpe_r_deg']:.3f}/"
           f"{timing['ours_shifted_-15ms_rpe_r_deg']:.3f} deg")
     ours = results["directfusion"]
+    orb_ms = min(results["orb+pnp"]["median_ms"], results["orb+pnp-1thr"]["median_ms"])  # its better thread count
     summary = {
         "frames": n,
         "ours_median_ms": ours["median_ms"], "ours_p95_ms": ours["p95_ms"], "ours_max_ms": ours["max_ms"],
@@ -326,9 +329,9 @@ def main(argv=None) -> int:
         "prev_median_ms": results["directfusion-prev"]["median_ms"], "prev_rpe_t_mm": results["directfusion-prev"]["rpe_t_mm"],
         "prev_rpe_r_deg": results["directfusion-prev"]["rpe_r_deg"],
         "ours_2threads_median_ms": results["directfusion-2thr"]["median_ms"],
-        "orb_median_ms": results["orb+pnp"]["median_ms"], "orb_rpe_t_mm": results["orb+pnp"]["rpe_t_mm"],
+        "orb_median_ms": orb_ms, "orb_rpe_t_mm": results["orb+pnp"]["rpe_t_mm"],
         "orb_rpe_r_deg": results["orb+pnp"]["rpe_r_deg"], "orb_ate_mm": results["orb+pnp"]["ate_mm"],
-        "ratio_orb": results["orb+pnp"]["median_ms"] / ours["median_ms"],
+        "ratio_orb": orb_ms / ours["median_ms"],
         "pyramid_ms": pyr,
         **kparts,
         **timing,

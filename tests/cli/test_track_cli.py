@@ -111,7 +111,7 @@ def test_missing_capture_and_output_inside_input(cli, room_folder, tmp_path):
 
 
 def test_tum_folder_needs_no_rig_flag_when_headers_name_it(cli, tmp_path):
-    from tests.conftest import data_path
+    from conftest import data_path
 
     path = data_path("tum_fr1_xyz_pair")
     res = cli("track", path, "-o", tmp_path / "out")

@@ -16,7 +16,7 @@ from directfusion.io.trajectory import read_tum
 from directfusion.rig import load_rig
 from directfusion.slam import Tracker, TrackerConfig, track_capture
 from directfusion.slam.se3 import pose_delta
-from tests.conftest import data_path
+from conftest import data_path
 
 
 def evo_metrics(ts, poses, gt_ts, gt_poses, max_diff=0.01):
