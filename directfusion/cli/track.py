@@ -63,7 +63,7 @@ def command(
     out: Path = typer.Option(..., "--out", "-o", help="Output folder (created if needed)."),
     rig: Optional[str] = typer.Option(None, "--rig", "-r", help="Rig file or preset (tum-fr1|tum-fr2|tum-fr3|d415-paper)."),
     config: Optional[Path] = typer.Option(None, "--config", "-c", help="YAML file of tracker options (see config.yaml of a run)."),
-    reference: Optional[str] = typer.Option(None, "--reference", help="Align each frame to the 'previous' frame (default) or the last 'keyframe'."),
+    reference: Optional[str] = typer.Option(None, "--reference", help="Align each frame to the last 'keyframe' (default) or to the 'previous' frame."),
     max_frames: Optional[int] = typer.Option(None, "--max-frames", min=1, help="Track only the first N frames."),
 ) -> None:
     overrides = {"reference": reference} if reference else {}
