@@ -18,6 +18,12 @@ from directfusion import __version__
 from directfusion.cli import common
 from directfusion.errors import DirectFusionError
 
+try:  # typer >= 0.20 vendors click as typer._click: its usage errors are not click's classes
+    from typer._click.exceptions import ClickException as _TyperClickException
+except ImportError:  # pragma: no cover - a typer that uses click itself
+    _TyperClickException = click.ClickException
+_CLICK_ERRORS = (click.ClickException, _TyperClickException)
+
 app = typer.Typer(
     name="directfusion",
     help="RealSense / RGB-D captures to calibrated rigs, aligned frames and dense surfel maps, on a CPU.",
@@ -47,9 +53,15 @@ def _root(
 
 
 def _register() -> None:
-    from directfusion.cli import info
+    # Command modules import their stage (torch, scipy, ...) inside the command function, so this
+    # table stays cheap to build (tests/cli/test_startup.py).
+    from directfusion.cli import align, calibrate, demo, info, target
 
+    app.command("demo", help="Run the whole chain on a synthetic D415 capture with exact ground truth (offline).")(demo.command)
     app.command("info", help="Show what a capture, recording or rig holds.")(info.command)
+    app.command("calibrate", help="Calibrate a rig (intrinsics, distortion, extrinsics) from checkerboard images.")(calibrate.command)
+    app.command("target", help="Write a printable checkerboard (SVG/PDF) at exact scale.")(target.command)
+    app.command("align", help="Register depth to the colour camera (the paper's W matrix, or exactly as rs.align).")(align.command)
 
     from directfusion.cli import track
 
@@ -70,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
     except click.exceptions.Abort:
         common.err.print("aborted", highlight=False)
         return 130
-    except click.ClickException as e:
+    except _CLICK_ERRORS as e:
         e.show(file=sys.stderr)
         return e.exit_code
     except KeyboardInterrupt:

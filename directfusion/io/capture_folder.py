@@ -39,11 +39,22 @@ class FrameRecord(tuple):
     def __new__(cls, index: int, timestamp: float, color: str, depth: str, depth_timestamp: float | None = None):
         return super().__new__(cls, (index, timestamp, color, depth, depth_timestamp))
 
+    def __getnewargs__(self):  # picklable (process pools): tuple's default passes one argument
+        return tuple(self)
+
     index = property(lambda s: s[0])
     timestamp = property(lambda s: s[1])
     color = property(lambda s: s[2])
     depth = property(lambda s: s[3])
     depth_timestamp = property(lambda s: s[4])
+
+
+def _is_file(p: Path) -> bool:
+    """``Path.is_file()`` that treats unusable names (too long, ...) from an index as absent files."""
+    try:
+        return p.is_file()
+    except (OSError, ValueError):
+        return False
 
 
 def is_capture_folder(path: str | Path) -> bool:
@@ -99,13 +110,15 @@ class CaptureFolder(Capture):
             raise CaptureError("expected a YAML mapping", meta_path)
         if meta.get("schema") != CAPTURE_SCHEMA:
             raise CaptureError(f"schema: expected {CAPTURE_SCHEMA!r}, got {meta.get('schema')!r}", meta_path)
+        if not isinstance(meta.get("metadata") or {}, dict):
+            raise CaptureError("metadata: expected a mapping", meta_path)
         self.metadata: dict[str, Any] = dict(meta.get("metadata") or {})
         self.metadata["name"] = meta.get("name", self.path.name)
         if "source" in meta:
             self.metadata["source"] = meta["source"]
         rig_file = self.path / str(meta.get("rig", "rig.yaml"))
         if rig is None:
-            if not rig_file.is_file():
+            if not _is_file(rig_file):
                 raise CaptureError(f"rig file {rig_file.name} is missing", self.path)
             rig = Rig.load(rig_file)
         self.rig = rig
@@ -122,7 +135,7 @@ class CaptureFolder(Capture):
             raise CaptureError(f"frames: capture.yaml says {n_meta}, {index_file.name} lists {len(self.records)}", meta_path)
         for r in self.records:
             for rel in (r.color, r.depth):
-                if not (self.path / rel).is_file():
+                if not _is_file(self.path / rel):
                     raise CaptureError(f"frame {r.index}: file {rel} named in {index_file.name} is missing", self.path)
 
     def __len__(self) -> int:
@@ -163,6 +176,10 @@ class CaptureWriter:
         meta = self.path / "capture.yaml"
         if meta.exists():
             meta.unlink()
+        # Mark the folder as an unfinished capture folder (finish() replaces this index), so that
+        # readers report "incomplete" instead of taking color/ + depth/ for a plain image folder.
+        atomic_write_text(self.path / "frames.txt", "# incomplete capture folder: frames are being written; "
+                                                    "capture.yaml is written last\n")
 
     @staticmethod
     def relpaths(index: int) -> tuple[str, str]:
@@ -192,17 +209,23 @@ class CaptureWriter:
         write_depth(self.path / d, frame.depth)
 
     def finish(self, records: Iterable[tuple[int, float] | tuple[int, float, float | None]]) -> Path:
-        """Write the index and metadata for frames ``(index, timestamp[, depth_timestamp])``."""
+        """Write the index and metadata for frames ``(index, timestamp[, depth_timestamp[, file_index]])``.
+
+        ``file_index`` (default: ``index``) names the images written by :meth:`write_frame` for a
+        frame whose ``Frame.index`` was ``file_index``: a writer that skips bad input frames keeps
+        the input numbering in its file names while frames.txt indices run 0..N-1.
+        """
         lines = ["# index timestamp color_path depth_path [depth_timestamp]"]
         n = 0
         for rec in records:
             idx, ts = int(rec[0]), float(rec[1])
             dts = rec[2] if len(rec) > 2 else None
+            fidx = int(rec[3]) if len(rec) > 3 and rec[3] is not None else idx
             if idx != n:
                 raise CaptureError(f"frame indices must run 0..N-1, got {idx} at position {n}")
-            c, d = self.relpaths(idx)
-            if not self.has_frame(idx, verify=False):
-                raise CaptureError(f"frame {idx} was not written", self.path)
+            c, d = self.relpaths(fidx)
+            if not self.has_frame(fidx, verify=False):
+                raise CaptureError(f"frame {fidx} was not written", self.path)
             line = f"{idx} {ts:.6f} {c} {d}"
             if dts is not None:
                 line += f" {float(dts):.6f}"
