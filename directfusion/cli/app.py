@@ -55,16 +55,13 @@ def _root(
 def _register() -> None:
     # Command modules import their stage (torch, scipy, ...) inside the command function, so this
     # table stays cheap to build (tests/cli/test_startup.py).
-    from directfusion.cli import align, calibrate, demo, info, target
+    from directfusion.cli import align, calibrate, demo, info, target, track
 
     app.command("demo", help="Run the whole chain on a synthetic D415 capture with exact ground truth (offline).")(demo.command)
     app.command("info", help="Show what a capture, recording or rig holds.")(info.command)
     app.command("calibrate", help="Calibrate a rig (intrinsics, distortion, extrinsics) from checkerboard images.")(calibrate.command)
     app.command("target", help="Write a printable checkerboard (SVG/PDF) at exact scale.")(target.command)
     app.command("align", help="Register depth to the colour camera (the paper's W matrix, or exactly as rs.align).")(align.command)
-
-    from directfusion.cli import track
-
     app.command("track", help="Track a registered capture with direct photometric Gauss-Newton: trajectory, keyframes, stats.")(track.command)
 
 

@@ -3,7 +3,7 @@
 Writes ``OUT/trajectory.tum`` (``T_world_cam`` of the colour camera at every frame's timestamp),
 ``OUT/keyframes.tum``, ``OUT/stats.json`` (a summary and, per frame, time in ms, iterations per
 pyramid level, final photometric RMS, inlier share, keyframe flag and tracking state) and
-``OUT/config.yaml``.
+``OUT/config.yaml``. ``trajectory.tum`` is written last: a folder without it is an incomplete run.
 """
 
 from __future__ import annotations
@@ -20,14 +20,18 @@ from directfusion.config import ConfigError, from_mapping, write_config
 from directfusion.errors import CaptureError
 from directfusion.io import open_capture
 from directfusion.io.atomic import prepare_output_dir
-from directfusion.slam.tracker import TrackerConfig, TrackOutput, TrackResult, track_capture
+
+# The tracker (torch, kornia) is imported inside the functions: the command table stays cheap to
+# build (tests/cli/test_startup.py).
 
 __all__ = ["command", "load_tracker_config", "write_outputs"]
 
 
-def load_tracker_config(path: str | Path | None, overrides: dict[str, Any] | None = None) -> TrackerConfig:
-    """A :class:`TrackerConfig` from an optional YAML file (a mapping of options, or a ``config.yaml``
-    written by ``track``, whose ``config`` section is used) and explicit overrides."""
+def load_tracker_config(path: str | Path | None, overrides: dict[str, Any] | None = None):
+    """A :class:`~directfusion.slam.TrackerConfig` from an optional YAML file (a mapping of options,
+    or a ``config.yaml`` written by ``track``, whose ``config`` section is used) and explicit overrides."""
+    from directfusion.slam.tracker import TrackerConfig
+
     data: dict[str, Any] = {}
     if path is not None:
         p = Path(path)
@@ -53,8 +57,8 @@ def load_tracker_config(path: str | Path | None, overrides: dict[str, Any] | Non
         raise ConfigError(str(e)) from None
 
 
-def write_outputs(out: Path, result: TrackOutput, source: str) -> dict[str, Path]:
-    """Write ``trajectory.tum``, ``keyframes.tum`` and ``stats.json`` into ``out`` (:meth:`TrackOutput.write`)."""
+def write_outputs(out: Path, result, source: str) -> dict[str, Path]:
+    """Write ``trajectory.tum``, ``keyframes.tum`` and ``stats.json`` into ``out`` (``TrackOutput.write``)."""
     return result.write(out, source)
 
 
@@ -66,6 +70,8 @@ def command(
     reference: Optional[str] = typer.Option(None, "--reference", help="Align each frame to the last 'keyframe' (default) or to the 'previous' frame."),
     max_frames: Optional[int] = typer.Option(None, "--max-frames", min=1, help="Track only the first N frames."),
 ) -> None:
+    from directfusion.slam.tracker import track_capture
+
     overrides = {"reference": reference} if reference else {}
     cfg = load_tracker_config(config, overrides)
     with open_capture(capture, rig=rig) as cap:
@@ -79,15 +85,15 @@ def command(
         view = _Limited(cap, n)
         t0 = time.perf_counter()
         with common.progress_bar("track", n, "{fps:.1f} fps  {state}") as bar:
-            def progress(r: TrackResult) -> None:
+            def progress(r) -> None:
                 elapsed = max(time.perf_counter() - t0, 1e-9)
                 bar.advance(1, fps=(r.index + 1) / elapsed, state=r.state)
 
             result = track_capture(view, cfg, progress)
         wall = time.perf_counter() - t0
-        paths = write_outputs(out_dir, result, str(cap.path))
         write_config(out_dir, "track", cfg, {"capture": str(cap.path), "rig": rig, "out": str(out_dir),
                                              "config": str(config) if config else None, "max_frames": max_frames})
+        paths = write_outputs(out_dir, result, str(cap.path))  # trajectory.tum last: marks completion
     s = result.summary()
     common.print_summary(
         f"track: {cap.path}",

@@ -195,19 +195,20 @@ class TrackOutput:
     tracker: "Tracker | None" = field(default=None, repr=False)
 
     def write(self, out_dir, source: str = "") -> dict[str, Path]:
-        """Write ``trajectory.tum``, ``keyframes.tum`` and ``stats.json`` into ``out_dir`` (atomically).
+        """Write ``keyframes.tum``, ``stats.json`` and, last, ``trajectory.tum`` into ``out_dir``.
 
-        ``stats.json`` holds ``{"summary": ..., "frames": [...]}``, one frame per line.
+        Every file is written atomically; ``trajectory.tum`` comes last, so its presence marks a
+        complete run. ``stats.json`` holds ``{"summary": ..., "frames": [...]}``, one frame per line.
         Returns the paths by name (``trajectory``, ``keyframes``, ``stats``).
         """
         out = Path(out_dir)
         paths = {"trajectory": out / "trajectory.tum", "keyframes": out / "keyframes.tum", "stats": out / "stats.json"}
         header = "directfusion track: T_world_cam of the colour camera" + (f"\nsource: {source}" if source else "")
-        write_tum(paths["trajectory"], self.trajectory, header)
         write_tum(paths["keyframes"], self.keyframes, header + "\nkeyframes only")
         frames = ",\n  ".join(json.dumps(st, allow_nan=False) for st in self.stats)
         text = '{"summary": ' + json.dumps(self.summary(), allow_nan=False) + ',\n "frames": [\n  ' + frames + "\n ]}\n"
         atomic_write_text(paths["stats"], text)
+        write_tum(paths["trajectory"], self.trajectory, header)  # last: its presence marks a complete run
         return paths
 
     def summary(self) -> dict[str, Any]:
