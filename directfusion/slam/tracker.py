@@ -12,13 +12,14 @@
    as the next reference.
 
 By default (``reference="keyframe"``) frames are aligned to the last keyframe, as in DVO-SLAM, and
-a frame becomes a keyframe when the rotation (3 deg) or translation (10 % of the scene depth) from
-that keyframe, or the overlap or inlier share, crosses a threshold; only keyframes pay for building
-reference data (selected pixels, points, Jacobians). ``reference="previous"`` aligns every frame
-to the previous one instead (reference data built for every frame; keyframes are still selected,
-for relocalisation and a back end). On TUM fr1/rpy both give the same per-frame accuracy with these
-thresholds; larger keyframe spacing loses accuracy (motion blur and rolling shutter differ more
-between distant views); figures in ``bench/track.py``.
+a frame becomes a keyframe when the rotation (3.5 deg) or translation (10 % of the scene depth)
+from that keyframe, or the overlap or inlier share, crosses a threshold; only keyframes pay for
+building reference data (selected pixels, points, Jacobians). ``reference="previous"`` aligns every
+frame to the previous one instead (reference data built for every frame; keyframes are still
+selected, for relocalisation and a back end). On TUM fr1/rpy (per-frame RPE): previous frame
+4.50 mm / 0.429 deg, keyframes at 3 deg 4.53 / 0.430 (46 % of the frames are keyframes), at 3.5 deg
+4.67 / 0.439 (40 %, the default: a cheaper median frame), at 5 deg 5.14 / 0.456; distant views
+differ more in motion blur and rolling shutter. Timings in ``bench/track.py``.
 
 Poses: ``T_world_cam`` of the colour camera, world = the first keyframe's camera (CONVENTIONS.md).
 A back end can move keyframes (:meth:`Tracker.set_keyframe_poses`); tracking continues from the
@@ -91,7 +92,7 @@ class TrackerConfig:
     keyframe_min_overlap: float = 0.7
     keyframe_min_inliers: float = 0.6
     keyframe_max_translation: float = 0.1
-    keyframe_max_rotation_deg: float = 3.0
+    keyframe_max_rotation_deg: float = 3.5
     keyframe_images: int = 100  # the most recent keyframes keeping images and all levels
     # tracking quality
     inlier_threshold: float = 0.1
