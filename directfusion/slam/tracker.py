@@ -257,7 +257,8 @@ class Tracker:
         self.intrinsics = self.prepare.intrinsics
         self.options = c.align_options()
         self.relocaliser = Relocaliser(self.intrinsics, c.orb_features, min_inliers=c.relocalise_min_inliers)
-        self.keyframes: list[Keyframe] = []
+        self.keyframes: list[Keyframe] = []  # a back end may drop old entries (ids come from a counter)
+        self._next_keyframe_id = 0
         self.reference: Keyframe | None = None  # what the next frame is aligned to
         self._T_wc: np.ndarray | None = None  # last good pose
         self._T_wc_prev: np.ndarray | None = None  # the good pose before it (velocity)
@@ -491,7 +492,10 @@ class Tracker:
             need = [max(20, c.points_per_level[min(l, len(c.points_per_level) - 1)] // 10) for l in range(c.levels)]
             if any(levels[l].n < need[l] for l in range(c.finest_level, c.levels)):
                 return None
-        ref = Keyframe(len(self.keyframes) if keyframe else -1, index, timestamp, T_wc.copy(), levels,
+        kf_id = -1
+        if keyframe:
+            kf_id, self._next_keyframe_id = self._next_keyframe_id, self._next_keyframe_id + 1
+        ref = Keyframe(kf_id, index, timestamp, T_wc.copy(), levels,
                        f.gray8() if keyframe else None, f.pyramid.depth if keyframe else None, self.intrinsics)
         self.reference = ref
         if keyframe:
