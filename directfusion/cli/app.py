@@ -59,7 +59,7 @@ def _root(
 def _register() -> None:
     # Command modules import their stage (torch, scipy, ...) inside the command function, so this
     # table stays cheap to build (tests/cli/test_startup.py).
-    from directfusion.cli import align, calibrate, demo, evaluate, fuse, info, target, track
+    from directfusion.cli import align, calibrate, demo, evaluate, fuse, info, reconstruct, target, track
 
     # in the order of the chain: calibrate -> align -> track / fuse / reconstruct -> evaluate
     app.command("demo", help="Run the whole chain on a synthetic D415 capture with exact ground truth (offline).")(demo.command)
@@ -68,6 +68,7 @@ def _register() -> None:
     app.command("align", help="Register depth to the colour camera (the paper's W matrix, or exactly as rs.align).")(align.command)
     app.command("track", help="Track a registered capture with direct photometric Gauss-Newton: trajectory, keyframes, stats.")(track.command)
     app.command("fuse", help="Fuse a registered capture with given poses into a surfel map (map.ply, preview.png).")(fuse.command)
+    app.command("reconstruct", help="The full real-time system (tracking, local mapping, loop closing, dense map): trajectory and surfel map.")(reconstruct.command)
     app.command("evaluate", help="ATE and RPE of an estimated trajectory against a ground truth (as evo).")(evaluate.command)
     app.command("info", help="Show what a capture, recording or rig holds.")(info.command)
 

@@ -1,0 +1,373 @@
+"""Loop closing: place recognition over keyframes, ORB + PnP verification, loop constraints, global optimisation.
+
+Each keyframe (:meth:`LoopCloser.process`):
+
+1. gets its ORB features (keypoints with 3-D points from its depth,
+   :func:`directfusion.slam.relocalise.orb_features`) and a compact global descriptor: its
+   intensity image reduced to a ``thumbnail`` (area average), blurred, zero-mean and unit-norm
+   (:func:`thumbnail_descriptor`). No vocabulary is trained or downloaded: the database is the
+   descriptors of the keyframes seen so far (:class:`PlaceDatabase`, a matrix product per query);
+2. candidates are old keyframes (older than ``min_age_keyframes`` keyframes and ``min_age_s``
+   seconds, i.e. outside the local-mapping window) whose descriptor is similar (cosine at least
+   ``min_similarity``, best ``candidates``), plus the old keyframe nearest to it in the current
+   pose estimate when it is within ``pose_radius_m`` / ``pose_radius_deg`` (drift is small between
+   loops, so this catches revisits seen from a slightly different angle);
+3. each candidate is verified geometrically: ORB matches (ratio test + mutual check) between the
+   keyframe and the candidate's 3-D keypoints, PnP RANSAC (:func:`~directfusion.slam.relocalise.pnp_pose`)
+   with at least ``min_inliers`` inliers making up ``min_inlier_ratio`` of the matches, and the
+   inliers' own 3-D points (the keyframe's depth) agreeing with the candidate's transformed points
+   (``max_point_error_m``) for at least ``min_3d_agreement`` of them. The PnP pose is then
+   refined by direct alignment against the candidate's coarsest pyramid level, and kept only when
+   both agree (``max_refine_disagreement_*``): two independent methods (features, and photometry +
+   depth) have to tell the same story;
+4. the verified constraint enters the graph as a robust (Cauchy) ``loop`` edge; when it disagrees
+   with the current poses by more than ``optimise_above_m`` / ``optimise_above_deg``, the whole
+   graph is optimised (:meth:`~directfusion.slam.mapping.MapGraph.optimize`), which moves the
+   tracker's keyframes and, through the anchors, the dense map.
+
+Memory stays bounded on long runs: when a keyframe leaves the window and an older kept keyframe is
+within ``cull_translation`` (of the scene depth) and ``cull_rotation_deg`` of it, its features,
+descriptor and coarse level are dropped (its pose stays in the graph: frames and surfels are
+anchored to it), so what the loop closer keeps grows with the places seen, not with time.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from directfusion.camera import Intrinsics
+from directfusion.errors import TrackingError
+from directfusion.geometry import inv_T
+from directfusion.slam.align import AlignOptions, align
+from directfusion.slam.keyframe import KeyframeLevel
+from directfusion.slam.mapping import KeyframeRecord, MapGraph, information
+from directfusion.geometry import make_T
+from directfusion.slam.relocalise import match_descriptors, orb_features
+from directfusion.slam.se3 import pose_delta
+
+log = logging.getLogger(__name__)
+
+__all__ = ["LoopConfig", "LoopClosure", "PlaceDatabase", "LoopCloser", "thumbnail_descriptor"]
+
+
+@dataclass
+class LoopConfig:
+    """Loop closing (see the module docstring)."""
+
+    enabled: bool = True
+    min_age_keyframes: int = 25
+    min_age_s: float = 2.0
+    thumbnail: tuple[int, int] = (32, 24)
+    min_similarity: float = 0.75
+    candidates: int = 3
+    pose_radius_m: float = 0.5
+    pose_radius_deg: float = 25.0
+    orb_features: int = 1000
+    ratio: float = 0.8
+    min_inliers: int = 40
+    min_inlier_ratio: float = 0.3
+    reprojection_px: float = 3.0
+    ransac_iterations: int = 100
+    max_point_error_m: float = 0.05
+    min_3d_agreement: float = 0.6
+    refine: bool = True
+    min_refine_inliers: float = 0.5
+    max_refine_disagreement_m: float = 0.05
+    max_refine_disagreement_deg: float = 3.0
+    sigma_translation: float = 0.01
+    sigma_rotation_deg: float = 0.5
+    robust_scale: float = 3.0
+    optimise_above_m: float = 0.03
+    optimise_above_deg: float = 1.5
+    iterations: int = 20
+    cull_translation: float = 0.1  # fraction of the scene depth
+    cull_rotation_deg: float = 10.0
+
+    def __post_init__(self):
+        self.thumbnail = tuple(int(v) for v in self.thumbnail)
+        if len(self.thumbnail) != 2 or min(self.thumbnail) < 4:
+            raise TrackingError(f"loop config: thumbnail must be two sizes >= 4, got {self.thumbnail}")
+        if not -1.0 <= self.min_similarity <= 1.0:
+            raise TrackingError(f"loop config: min_similarity must be in [-1, 1], got {self.min_similarity}")
+        if self.min_inliers < 6:
+            raise TrackingError(f"loop config: min_inliers must be at least 6 (PnP), got {self.min_inliers}")
+
+
+@dataclass
+class LoopClosure:
+    """One verified loop constraint (``stats.json``)."""
+
+    keyframe: int
+    candidate: int
+    similarity: float
+    matches: int
+    inliers: int
+    agreement_3d: float
+    refined: bool
+    error_m: float  # disagreement with the pose graph before it was added
+    error_deg: float
+    optimised: bool
+    correction_m: float = 0.0  # largest keyframe correction of the optimisation
+    correction_deg: float = 0.0
+    ms: float = 0.0
+
+    def to_dict(self) -> dict:
+        def num(v):
+            if isinstance(v, (float, np.floating)):
+                return round(float(v), 6) if math.isfinite(v) else None
+            return v.item() if isinstance(v, np.generic) else v
+
+        return {k: num(v) for k, v in self.__dict__.items() if not k.startswith("_")}
+
+
+def thumbnail_descriptor(gray8: np.ndarray, size: tuple[int, int] = (32, 24)) -> np.ndarray:
+    """Global descriptor ``(w*h,)`` float32 of a ``(H, W)`` uint8 image: area-reduced to ``size``
+    (width, height), blurred, zero mean, unit norm (cosine similarity = dot product)."""
+    if gray8.ndim != 2:
+        raise TrackingError(f"thumbnail_descriptor: expected an (H, W) image, got shape {gray8.shape}")
+    t = cv2.resize(gray8, tuple(size), interpolation=cv2.INTER_AREA).astype(np.float32)
+    t = cv2.GaussianBlur(t, (3, 3), 0.8)
+    t -= t.mean()
+    n = float(np.linalg.norm(t))
+    return (t / n if n > 1e-6 else t).ravel()
+
+
+class PlaceDatabase:
+    """Descriptors of keyframes, queried by cosine similarity (one matrix-vector product)."""
+
+    def __init__(self, dim: int):
+        self.dim = dim
+        self._D = np.zeros((64, dim), np.float32)
+        self._ids = np.full(64, -1, np.int64)
+        self._n = 0
+
+    def __len__(self) -> int:
+        return int(np.count_nonzero(self._ids[: self._n] >= 0))
+
+    def add(self, kf_id: int, descriptor: np.ndarray) -> None:
+        if self._n == len(self._ids):
+            live = self._ids[: self._n] >= 0  # compact removed rows before growing
+            D, ids = self._D[: self._n][live], self._ids[: self._n][live]
+            cap = max(64, 2 * len(ids))
+            self._D = np.zeros((cap, self.dim), np.float32)
+            self._ids = np.full(cap, -1, np.int64)
+            self._D[: len(ids)], self._ids[: len(ids)] = D, ids
+            self._n = len(ids)
+        self._D[self._n] = descriptor
+        self._ids[self._n] = kf_id
+        self._n += 1
+
+    def remove(self, kf_id: int) -> None:
+        self._ids[: self._n][self._ids[: self._n] == kf_id] = -1
+
+    def query(self, descriptor: np.ndarray, max_id: int, k: int, min_similarity: float) -> list[tuple[int, float]]:
+        """The ``k`` most similar keyframes with id ``<= max_id`` and similarity ``>= min_similarity``."""
+        if self._n == 0:
+            return []
+        ids = self._ids[: self._n]
+        sim = self._D[: self._n] @ descriptor
+        ok = np.flatnonzero((ids >= 0) & (ids <= max_id) & (sim >= min_similarity))
+        best = ok[np.argsort(-sim[ok])[:k]]
+        return [(int(ids[b]), float(sim[b])) for b in best]
+
+
+def _coarse_levels(level: KeyframeLevel, n_levels: int) -> list[KeyframeLevel]:
+    """A level list with only the coarsest level filled (the finer ones empty: skipped by align)."""
+    empty = KeyframeLevel(level.intrinsics, np.zeros((0, 2), np.int64), np.zeros((4, 0), np.float32),
+                          np.zeros(0, np.float32), np.zeros((9, 0), np.float32), np.zeros((3, 0), np.float32))
+    return [empty] * (n_levels - 1) + [level]
+
+
+class LoopCloser:
+    """Detects and closes loops over the keyframes given to :meth:`process` (module docstring)."""
+
+    def __init__(self, graph: MapGraph, config: LoopConfig, intrinsics: Intrinsics, align_options: AlignOptions):
+        self.graph = graph
+        self.config = config
+        self.intrinsics = intrinsics
+        opts = AlignOptions(**{k: getattr(align_options, k) for k in align_options.__dataclass_fields__})
+        opts.iterations = tuple(max(4, int(i)) for i in opts.iterations)
+        self.options = opts
+        self.records: dict[int, KeyframeRecord] = {}
+        self.order: list[int] = []
+        self.db = PlaceDatabase(config.thumbnail[0] * config.thumbnail[1])
+        self.closures: list[LoopClosure] = []
+        self.rejected = 0
+        self.culled = 0
+        self.stats: list[dict] = []
+        self._orb = cv2.ORB_create(nfeatures=config.orb_features)
+
+    # -- per keyframe ------------------------------------------------------------------------
+    def process(self, rec: KeyframeRecord) -> LoopClosure | None:
+        t0 = time.perf_counter()
+        c = self.config
+        if rec.gray8 is not None:
+            rec.orb = orb_features(rec.gray8, rec.depth, self.intrinsics, c.orb_features, self._orb)
+            rec.descriptor = thumbnail_descriptor(rec.gray8, c.thumbnail)
+        rec.gray8 = rec.depth = None
+        t_feat = time.perf_counter() - t0
+        found = None
+        tried = 0
+        if rec.orb is not None and rec.id in self.graph:
+            for cand, sim in self._candidates(rec):
+                tried += 1
+                found = self._verify(rec, self.records[cand], sim)
+                if found is not None:
+                    break
+        if found is not None:
+            self._close(found, rec)
+        self.records[rec.id] = rec
+        self.order.append(rec.id)
+        if rec.descriptor is not None:
+            self.db.add(rec.id, rec.descriptor)
+        self._cull()
+        if found is not None:
+            found.ms = (time.perf_counter() - t0) * 1e3
+        self.stats.append({"keyframe": rec.id, "candidates": tried, "loop": found is not None,
+                           "features_ms": t_feat * 1e3, "ms": (time.perf_counter() - t0) * 1e3})
+        return found
+
+    def _candidates(self, rec: KeyframeRecord) -> list[tuple[int, float]]:
+        c = self.config
+        old = [k for k in self.order[: max(0, len(self.order) - c.min_age_keyframes + 1)]
+               if rec.timestamp - self.records[k].timestamp >= c.min_age_s and not self.records[k].culled]
+        if not old:
+            return []
+        max_id = max(old)
+        old_set = set(old)
+        out = [(k, s) for k, s in self.db.query(rec.descriptor, max_id, c.candidates, c.min_similarity) if k in old_set]
+        # the old keyframe nearest in the current estimate
+        P = self.graph.poses(old + [rec.id])
+        if rec.id in P:
+            Tj = P[rec.id]
+            best, best_d = None, None
+            for k in old:
+                if k not in P:
+                    continue
+                dt, dr = pose_delta(inv_T(Tj) @ P[k])
+                if dt < c.pose_radius_m and dr < c.pose_radius_deg and (best_d is None or dr + 100 * dt < best_d):
+                    best, best_d = k, dr + 100 * dt
+            if best is not None and best not in [k for k, _ in out]:
+                d = self.records[best].descriptor
+                out.append((best, float(d @ rec.descriptor) if d is not None else float("nan")))
+        return out
+
+    def _verify(self, rec: KeyframeRecord, cand: KeyframeRecord, sim: float) -> LoopClosure | None:
+        c = self.config
+        f, g = rec.orb, cand.orb
+        if f is None or g is None:
+            return None
+        has3d = np.flatnonzero(np.isfinite(g.points[:, 2]))
+        if len(has3d) < c.min_inliers or len(f.descriptors) < c.min_inliers:
+            self.rejected += 1
+            return None
+        pairs = match_descriptors(f.descriptors, g.descriptors[has3d], c.ratio)
+        if len(pairs) < c.min_inliers:
+            self.rejected += 1
+            return None
+        P_cand = g.points[has3d[pairs[:, 1]]]
+        T_rec_cand, n_in = self._pnp(P_cand, f.keypoints[pairs[:, 0]])
+        if T_rec_cand is None or n_in < c.min_inliers or n_in < c.min_inlier_ratio * len(pairs):
+            self.rejected += 1
+            return None
+        # 3-D agreement: the keyframe's own depth at the matched keypoints
+        Q = f.points[pairs[:, 0]]
+        X = P_cand @ T_rec_cand[:3, :3].T + T_rec_cand[:3, 3]
+        pix = (X[:, :2] / np.maximum(X[:, 2:3], 1e-6)) * [self.intrinsics.fx, self.intrinsics.fy] + [self.intrinsics.cx, self.intrinsics.cy]
+        reproj = np.linalg.norm(pix - f.keypoints[pairs[:, 0]], axis=1) < c.reprojection_px
+        with_depth = reproj & np.isfinite(Q[:, 2])
+        agree = float(np.mean(np.linalg.norm(X[with_depth] - Q[with_depth], axis=1) < c.max_point_error_m)) if with_depth.sum() >= 10 else 0.0
+        if agree < c.min_3d_agreement:
+            self.rejected += 1
+            return None
+        refined = False
+        T = T_rec_cand
+        pyr, coarse = rec.pyramid, cand.loop_level  # read once: local mapping may drop them meanwhile
+        if c.refine and coarse is not None and coarse.n >= 20 and pyr is not None:
+            levels = _coarse_levels(coarse, pyr.levels)
+            res = align(levels, pyr.gray, T_rec_cand, (1.0, 0.0), self.options, None)
+            if res.finite and res.inlier_share >= c.min_refine_inliers:
+                dt, dr = pose_delta(res.T_cur_ref @ inv_T(T_rec_cand))
+                if dt > c.max_refine_disagreement_m or dr > c.max_refine_disagreement_deg:
+                    log.info("loop %d-%d: PnP and direct alignment disagree (%.3f m, %.2f deg); rejected",
+                             cand.id, rec.id, dt, dr)
+                    self.rejected += 1
+                    return None
+                T, refined = res.T_cur_ref, True
+        T_cand_rec = inv_T(T)
+        err_m, err_deg = self.graph.measurement_error(cand.id, rec.id, T_cand_rec)
+        lc = LoopClosure(rec.id, cand.id, sim, int(len(pairs)), int(n_in), agree, refined, err_m, err_deg, False)
+        lc._T = T_cand_rec  # type: ignore[attr-defined]
+        return lc
+
+    def _pnp(self, points: np.ndarray, pixels: np.ndarray) -> tuple[np.ndarray | None, int]:
+        """``T_cam_points`` by EPnP RANSAC (``ransac_iterations``) and Levenberg-Marquardt on the inliers."""
+        c = self.config
+        ok, rvec, tvec, inl = cv2.solvePnPRansac(
+            points.astype(np.float64), pixels.astype(np.float64), self.intrinsics.K, None,
+            iterationsCount=c.ransac_iterations, reprojectionError=c.reprojection_px, confidence=0.999,
+            flags=cv2.SOLVEPNP_EPNP)
+        if not ok or inl is None or len(inl) < 6:
+            return None, 0
+        idx = inl[:, 0]
+        rvec, tvec = cv2.solvePnPRefineLM(points[idx].astype(np.float64), pixels[idx].astype(np.float64),
+                                          self.intrinsics.K, None, rvec, tvec)
+        if not (np.all(np.isfinite(rvec)) and np.all(np.isfinite(tvec))):
+            return None, 0
+        return make_T(cv2.Rodrigues(rvec)[0], tvec.reshape(3)), int(len(idx))
+
+    def _close(self, lc: LoopClosure, rec: KeyframeRecord) -> None:
+        c = self.config
+        T = lc.__dict__.pop("_T")
+        self.graph.add_edge(lc.candidate, lc.keyframe, T, information(c.sigma_translation, c.sigma_rotation_deg), "loop",
+                            robust=True)
+        if lc.error_m > c.optimise_above_m or lc.error_deg > c.optimise_above_deg:
+            self.graph.optimize(kind="loop", iterations=c.iterations, loop_scale=c.robust_scale)
+            last = self.graph.log[-1]
+            lc.optimised = True
+            lc.correction_m, lc.correction_deg = last["max_correction_m"], last["max_correction_deg"]
+        self.closures.append(lc)
+        log.info("loop closed: keyframe %d with %d (%d inliers, %.3f m / %.2f deg off%s)", lc.keyframe, lc.candidate,
+                 lc.inliers, lc.error_m, lc.error_deg, ", graph optimised" if lc.optimised else "")
+
+    def _cull(self) -> None:
+        """Drop the place data of the keyframe that just aged out when an older kept one covers it."""
+        c = self.config
+        if len(self.order) <= c.min_age_keyframes:
+            return
+        k = self.order[-c.min_age_keyframes - 1]
+        rec = self.records[k]
+        if rec.culled:
+            return
+        older = [o for o in self.order[: -c.min_age_keyframes - 1] if not self.records[o].culled]
+        if not older:
+            return
+        P = self.graph.poses(older + [k])
+        if k not in P:
+            return
+        Tk = P[k]
+        lim = c.cull_translation * max(rec.median_depth, 0.3)
+        for o in older:
+            if o in P:
+                dt, dr = pose_delta(inv_T(Tk) @ P[o])
+                if dt < lim and dr < c.cull_rotation_deg:
+                    rec.orb = rec.descriptor = rec.loop_level = None
+                    rec.culled = True
+                    self.db.remove(k)
+                    self.culled += 1
+                    return
+
+    def summary(self) -> dict:
+        return {
+            "closures": len(self.closures),
+            "optimised": sum(lc.optimised for lc in self.closures),
+            "rejected_candidates": self.rejected,
+            "culled_keyframes": self.culled,
+            "kept_keyframes": sum(1 for r in self.records.values() if not r.culled),
+        }

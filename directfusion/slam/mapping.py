@@ -1,0 +1,316 @@
+"""Local mapping: the keyframe pose graph and the thread that refines the recent keyframes.
+
+:class:`MapGraph` is the back end's one source of truth for keyframe poses: a thread-safe SE(3)
+pose graph (:class:`~directfusion.slam.posegraph.PoseGraph` nodes and edges) that
+
+* the tracking thread extends with every new keyframe (node placed after its parent keyframe by
+  the tracker's relative pose, plus that odometry edge),
+* local mapping and loop closing extend with constraints and optimise (one optimisation at a
+  time; nodes added meanwhile move with their parent's correction, as ORB-SLAM corrects keyframes
+  created during a loop correction),
+* the tracker, the dense map and the output read (versioned: ``changed_since(version)`` lists
+  the nodes an optimisation moved).
+
+:class:`LocalMapper` handles one new keyframe at a time (``process``): it aligns it by direct
+photometric + geometric Gauss-Newton (:func:`directfusion.slam.align.align`, the tracker's engine)
+against up to ``neighbours`` recent keyframes seen from nearby (rotation below
+``max_rotation_deg``, translation below ``max_translation`` of the scene depth), adds each
+alignment that converges as a relative-pose edge, and optimises a window of the most recent
+keyframes with the older ones they reach held fixed (:func:`~directfusion.slam.optimize.optimize_pose_graph`).
+Direct alignment is used only between nearby views: across wide baselines it is biased (tracker
+notes), which is why loop closures are verified with ORB + PnP first (:mod:`directfusion.slam.loop`).
+
+On TUM fr1/rpy (200 frames, 79 keyframes) the extra constraints and windowed optimisation take the
+tracker's ATE from 32 mm to about 20 mm (``bench/reconstruct.py``); the remaining error is
+systematic: the pair constraints agree with each other to 5 mm / 0.3 deg after optimisation, but
+differ from the ground truth by amounts that the keyframes' angular velocities explain (rolling
+shutter of the Kinect at 60-110 deg/s), see the report in ``bench/reconstruct.py``.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from directfusion.errors import TrackingError
+from directfusion.geometry import inv_T
+from directfusion.slam.align import AlignOptions, align
+from directfusion.slam.keyframe import KeyframeLevel
+from directfusion.slam.optimize import optimize_pose_graph
+from directfusion.slam.posegraph import Edge, PoseGraph, PoseGraphResult
+from directfusion.slam.pyramid import ImagePyramid
+from directfusion.slam.se3 import pose_delta
+
+log = logging.getLogger(__name__)
+
+__all__ = ["MappingConfig", "KeyframeRecord", "MapGraph", "LocalMapper", "information"]
+
+
+@dataclass
+class MappingConfig:
+    """Local mapping (see the module docstring).
+
+    ``window``: recent keyframes that keep their reference data (pixels, Jacobians, image pyramid)
+    for constraints; ``optimise_window``: the most recent keyframes an optimisation moves.
+    ``sigma_translation`` (m) / ``sigma_rotation_deg``: standard deviations of one relative-pose
+    constraint (information ``diag(1/σ²)``); odometry edges of relocalised keyframes get
+    ``relocalised_weight`` of that. Alignment: ``geometric_weight`` (stronger than the tracker's:
+    keyframe pairs are farther apart, where the depth term resolves the rotation-translation
+    ambiguity better), ``iterations`` per level; a pair is accepted when the result is finite, its
+    inlier share is at least ``min_inlier_share`` and it moved the initial guess by less than
+    ``max_correction_m`` / ``max_correction_deg``.
+    """
+
+    enabled: bool = True
+    window: int = 25
+    neighbours: int = 8
+    max_rotation_deg: float = 10.0
+    max_translation: float = 0.15  # fraction of the keyframe's median depth
+    geometric_weight: float = 10.0
+    iterations: tuple[int, ...] = (3, 3, 4)
+    min_inlier_share: float = 0.5
+    max_correction_m: float = 0.1
+    max_correction_deg: float = 5.0
+    sigma_translation: float = 0.01
+    sigma_rotation_deg: float = 0.5
+    relocalised_weight: float = 0.01
+    optimise_window: int = 15
+    optimise_iterations: int = 5
+    robust_scale: float = 3.0
+
+    def __post_init__(self):
+        if self.window < 2 or self.optimise_window < 1 or self.neighbours < 0:
+            raise TrackingError("mapping config: window >= 2, optimise_window >= 1 and neighbours >= 0 are needed")
+        if not (self.sigma_translation > 0 and self.sigma_rotation_deg > 0):
+            raise TrackingError("mapping config: sigma_translation and sigma_rotation_deg must be positive")
+        self.iterations = tuple(int(v) for v in self.iterations)
+
+    def information(self, weight: float = 1.0) -> np.ndarray:
+        return information(self.sigma_translation, self.sigma_rotation_deg, weight)
+
+
+def information(sigma_t: float, sigma_r_deg: float, weight: float = 1.0) -> np.ndarray:
+    """``(6, 6)`` diagonal information of a relative pose with these standard deviations."""
+    return np.diag([1.0 / sigma_t**2] * 3 + [1.0 / math.radians(sigma_r_deg) ** 2] * 3) * float(weight)
+
+
+@dataclass
+class KeyframeRecord:
+    """What the back end keeps of a keyframe (the tracker's :class:`~directfusion.slam.keyframe.Keyframe`
+    may be evicted or dropped meanwhile).
+
+    ``levels`` (the reference data) and ``pyramid`` (its own image pyramid, to be aligned against
+    older keyframes) live while the keyframe is in the local window; ``loop_level`` (the coarsest
+    level) and ``orb``/``descriptor`` (place recognition) until the keyframe is culled; ``gray8``
+    and ``depth`` until the loop closer has computed its features.
+    """
+
+    id: int
+    frame_index: int
+    timestamp: float
+    parent: int
+    T_parent_kf: np.ndarray
+    relocalised: bool = False
+    levels: list[KeyframeLevel] | None = None
+    pyramid: ImagePyramid | None = None
+    loop_level: KeyframeLevel | None = None
+    gray8: np.ndarray | None = None
+    depth: np.ndarray | None = None
+    orb: Any = None
+    descriptor: np.ndarray | None = None
+    median_depth: float = 1.0
+    culled: bool = False
+
+    def drop_reference(self) -> None:
+        """Leave the local window: only the coarsest level (``loop_level``) stays, for loop verification."""
+        self.levels = None
+        self.pyramid = None
+
+
+class MapGraph:
+    """Thread-safe keyframe pose graph (see the module docstring)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.RLock()
+        self._opt_lock = threading.Lock()
+        self._graph = PoseGraph()
+        self._parent: dict[int, int] = {}
+        self._changed: dict[int, int] = {}
+        self.version = 0
+        self.loop_version = 0  # version of the last loop-closure optimisation
+        self.log: list[dict] = []  # one entry per optimisation
+
+    # -- building ----------------------------------------------------------------------------
+    def add_keyframe(self, kf_id: int, parent: int, T_parent_kf: np.ndarray, T_world_kf: np.ndarray,
+                     information: np.ndarray | None) -> np.ndarray:
+        """Insert keyframe ``kf_id``: after ``parent`` by ``T_parent_kf`` when the parent is known,
+        else at ``T_world_kf`` (the tracker's pose); with the odometry edge when ``information``
+        is given. Returns the pose inserted."""
+        with self._lock:
+            if kf_id in self._graph.nodes:
+                raise TrackingError(f"keyframe {kf_id} is already in the map")
+            if parent in self._graph.nodes:
+                T = self._graph.nodes[parent] @ np.asarray(T_parent_kf, np.float64)
+            else:
+                T = np.array(T_world_kf, dtype=np.float64)
+            self._graph.add_node(kf_id, T)
+            self._parent[kf_id] = parent
+            self._changed[kf_id] = self.version
+            if parent in self._graph.nodes and information is not None:
+                self._graph.add_edge(parent, kf_id, T_parent_kf, information, "odometry")
+            return T.copy()
+
+    def add_edge(self, i: int, j: int, T_i_j: np.ndarray, information: np.ndarray, kind: str, robust: bool = False) -> None:
+        with self._lock:
+            self._graph.add_edge(i, j, T_i_j, information, kind, robust)
+
+    # -- reading -----------------------------------------------------------------------------
+    def __contains__(self, kf_id: int) -> bool:
+        with self._lock:
+            return kf_id in self._graph.nodes
+
+    def __len__(self) -> int:
+        with self._lock:
+            return len(self._graph.nodes)
+
+    def pose(self, kf_id: int) -> np.ndarray:
+        with self._lock:
+            return self._graph.nodes[kf_id].copy()
+
+    def poses(self, ids=None) -> dict[int, np.ndarray]:
+        with self._lock:
+            keys = self._graph.nodes.keys() if ids is None else [i for i in ids if i in self._graph.nodes]
+            return {k: self._graph.nodes[k].copy() for k in keys}
+
+    def changed_since(self, version: int) -> tuple[dict[int, np.ndarray], int]:
+        """Poses of the nodes changed after ``version`` (new nodes included) and the current version."""
+        with self._lock:
+            moved = {k: self._graph.nodes[k].copy() for k, v in self._changed.items() if v > version}
+            return moved, self.version
+
+    def edges(self, kind: str | None = None) -> list[Edge]:
+        with self._lock:
+            return [e for e in self._graph.edges if kind is None or e.kind == kind]
+
+    def edge_counts(self) -> dict[str, int]:
+        with self._lock:
+            out: dict[str, int] = {}
+            for e in self._graph.edges:
+                out[e.kind] = out.get(e.kind, 0) + 1
+            return out
+
+    def measurement_error(self, i: int, j: int, T_i_j: np.ndarray) -> tuple[float, float]:
+        """``(m, deg)`` by which a measurement of ``T_i_j`` disagrees with the current poses."""
+        with self._lock:
+            Ti, Tj = self._graph.nodes[i], self._graph.nodes[j]
+        return pose_delta(inv_T(T_i_j) @ inv_T(Ti) @ Tj)
+
+    # -- optimising --------------------------------------------------------------------------
+    def optimize(self, free=None, fixed=None, kind: str = "local", iterations: int = 10,
+                 loop_scale: float = 3.0) -> PoseGraphResult:
+        """Optimise a snapshot of the graph (``free`` nodes, or all but ``fixed``/the first one) and
+        apply the result; nodes inserted meanwhile move with their parent's correction."""
+        with self._opt_lock:
+            t0 = time.perf_counter()
+            with self._lock:
+                snap = PoseGraph()
+                snap.nodes = {k: v.copy() for k, v in self._graph.nodes.items()}
+                snap.edges = list(self._graph.edges)
+                before = {k: v.copy() for k, v in snap.nodes.items()}
+            first = min(snap.nodes) if snap.nodes else None
+            if free is not None:
+                free = [k for k in free if k != first]  # the gauge: the first keyframe never moves
+            elif fixed is None:
+                fixed = [first] if first is not None else []
+            res = optimize_pose_graph(snap, fixed=fixed, free=free, iterations=iterations, loop_scale=loop_scale)
+            with self._lock:
+                self.version += 1
+                if kind == "loop":
+                    self.loop_version = self.version
+                corr: dict[int, np.ndarray] = {}
+                moved = 0
+                for k, T in res.poses.items():
+                    if k in before and not np.array_equal(T, before[k]):
+                        corr[k] = T @ inv_T(before[k])
+                        self._graph.nodes[k] = T.copy()
+                        self._changed[k] = self.version
+                        moved += 1
+                for k in sorted(set(self._graph.nodes) - set(before)):  # inserted during the optimisation
+                    C = corr.get(self._parent.get(k, -1))
+                    if C is not None:
+                        self._graph.nodes[k] = C @ self._graph.nodes[k]
+                        corr[k] = C
+                        self._changed[k] = self.version
+                biggest = max((pose_delta(C) for C in corr.values()), default=(0.0, 0.0), key=lambda d: d[0])
+                self.log.append({"kind": kind, "version": self.version, "nodes": len(before), "moved": moved,
+                                 "edges": len(snap.edges), "solves": res.iterations,
+                                 "cost": [res.initial_cost, res.final_cost], "ms": (time.perf_counter() - t0) * 1e3,
+                                 "max_correction_m": biggest[0], "max_correction_deg": biggest[1]})
+            return res
+
+
+class LocalMapper:
+    """Extra constraints for each new keyframe and a windowed optimisation (module docstring)."""
+
+    def __init__(self, graph: MapGraph, config: MappingConfig, align_options: AlignOptions):
+        self.graph = graph
+        self.config = config
+        opts = AlignOptions(**{k: getattr(align_options, k) for k in align_options.__dataclass_fields__})
+        opts.geometric_weight = config.geometric_weight
+        opts.iterations = config.iterations
+        self.options = opts
+        self.window: list[KeyframeRecord] = []
+        self.stats: list[dict] = []
+
+    def process(self, rec: KeyframeRecord) -> dict:
+        """Constrain ``rec`` against nearby recent keyframes, optimise the window; returns stats."""
+        t0 = time.perf_counter()
+        c = self.config
+        added, tried = 0, 0
+        if rec.pyramid is not None and rec.id in self.graph:
+            P = self.graph.poses([r.id for r in self.window] + [rec.id])
+            Pj = P[rec.id]
+            cands = []
+            for r in self.window:
+                if r.id == rec.parent or r.levels is None or r.id not in P:
+                    continue
+                dt, dr = pose_delta(inv_T(Pj) @ P[r.id])
+                if dr < c.max_rotation_deg and dt < c.max_translation * max(r.median_depth, 0.3):
+                    cands.append((dr, r))
+            cands.sort(key=lambda x: x[0])
+            for _, r in cands[: c.neighbours]:
+                tried += 1
+                T_init = inv_T(Pj) @ P[r.id]
+                res = align(r.levels, rec.pyramid.gray, T_init, (1.0, 0.0), self.options, rec.pyramid.depth)
+                if not res.finite or res.inlier_share < c.min_inlier_share:
+                    continue
+                ddt, ddr = pose_delta(res.T_cur_ref @ inv_T(T_init))
+                if ddt > c.max_correction_m or ddr > c.max_correction_deg:
+                    continue
+                self.graph.add_edge(r.id, rec.id, inv_T(res.T_cur_ref), c.information(), "local", robust=True)
+                added += 1
+        t_align = time.perf_counter() - t0
+        self.window.append(rec)
+        while len(self.window) > c.window:
+            self.window.pop(0).drop_reference()
+        opt_ms = 0.0
+        if added:
+            t1 = time.perf_counter()
+            free = [r.id for r in self.window[-c.optimise_window:]]
+            self.graph.optimize(free=free, kind="local", iterations=c.optimise_iterations, loop_scale=c.robust_scale)
+            opt_ms = (time.perf_counter() - t1) * 1e3
+        st = {"keyframe": rec.id, "tried": tried, "constraints": added, "align_ms": t_align * 1e3, "optimise_ms": opt_ms,
+              "ms": (time.perf_counter() - t0) * 1e3}
+        self.stats.append(st)
+        return st
+
+    def finish(self) -> None:
+        """Release the reference data of the window (end of the run)."""
+        for r in self.window:
+            r.drop_reference()
