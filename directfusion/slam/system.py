@@ -69,7 +69,11 @@ class ReconstructConfig:
     surfel 2 m away by more than this (smaller ones wait; loop closures and the end of the run move
     everything). ``keep_tracker_keyframes``: the tracker keeps at most this many keyframes (it
     relocalises against the 30 most recent; older ones live on in the pose graph), which bounds its
-    memory. ``on_bad_frame``: ``skip`` (reported) or ``error``.
+    memory. ``on_bad_frame``: ``skip`` (reported) or ``error``. ``map_lag_frames``: the dense map
+    fuses a frame only once tracking is that many frames further and local mapping and loop closing
+    have handled every keyframe made until then, so that a loop found a few frames later is closed
+    before the frames that revisit the old surface are fused (fusing them with the drifted pose
+    would blend the drift into the old surfels); ``map_queue`` must exceed it.
     """
 
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
@@ -80,10 +84,11 @@ class ReconstructConfig:
     realtime: bool = False
     realtime_speed: float = 1.0
     reader_queue: int = 4
-    map_queue: int = 8
+    map_queue: int = 16
     backend_queue: int = 32
     final_optimisation: bool = True
     map_correction_mm: float = 10.0
+    map_lag_frames: int = 10
     keep_tracker_keyframes: int = 150
     on_bad_frame: str = "skip"
     export_all: bool = False
@@ -97,6 +102,8 @@ class ReconstructConfig:
         for name in ("reader_queue", "map_queue", "backend_queue"):
             if int(getattr(self, name)) < 1:
                 raise TrackingError(f"reconstruct config: {name} must be at least 1")
+        if self.map_lag_frames < 0 or self.map_queue <= self.map_lag_frames:
+            raise TrackingError("reconstruct config: map_queue must be larger than map_lag_frames (>= 0)")
         if self.keep_tracker_keyframes < self.tracker.relocalise_candidates:
             raise TrackingError("reconstruct config: keep_tracker_keyframes must cover the tracker's relocalise_candidates")
 
@@ -125,6 +132,7 @@ class FrameRecord:
 
 @dataclass
 class _FuseItem:
+    position: int  # order of the frame among the tracked frames
     index: int
     timestamp: float
     color: np.ndarray
@@ -147,6 +155,13 @@ class _Worker(threading.Thread):
         self.cpu_s = 0.0
         self.busy_s = 0.0
         self.items = 0
+        self.done = 0  # items handled or skipped (in queue order)
+        self.progress = threading.Condition()
+
+    def mark_done(self, n: int = 1) -> None:
+        with self.progress:
+            self.done += n
+            self.progress.notify_all()
 
     def run(self) -> None:
         try:
@@ -158,11 +173,15 @@ class _Worker(threading.Thread):
                 self.step(item)
                 self.busy_s += time.perf_counter() - t0
                 self.items += 1
+                self.mark_done()
         except BaseException as e:  # noqa: BLE001 - handed to the pipeline
             self.error = e
             self.stop_event.set()
         finally:
             self.cpu_s = time.thread_time()
+            with self.progress:
+                self.done = 1 << 60  # nothing more will come: nobody waits on this worker
+                self.progress.notify_all()
 
     def put(self, item: Any, block: bool = True) -> bool:
         """Queue ``item``; False when it was dropped (non-blocking and full) or the run stops."""
@@ -411,10 +430,14 @@ class Reconstruction:
         self._map_loop_seen = 0
         self.corrections: list[dict] = []
         self.fuse_dropped = 0
+        self.map_wait_s = 0.0
         self.backend_skipped = 0
         self.fusion_frames: list = []
         self.fused_poses: dict[int, np.ndarray] = {}
         self.track_cpu_s = 0.0
+        self._tracked = threading.Condition()
+        self._kf_counts: list[int] = []  # keyframes in the graph after each tracked frame
+        self._tracking_done = False
 
     def _start_threads(self, capture: Capture, max_frames: int | None) -> None:
         cfg = self.config
@@ -450,6 +473,9 @@ class Reconstruction:
                                "dropped": len(self.reader.dropped)})
         self.track_wall_s = time.perf_counter() - t0
         self.track_cpu_s = time.thread_time() - cpu0
+        with self._tracked:
+            self._tracking_done = True
+            self._tracked.notify_all()
         self.reader.join()
         if self.reader.error is not None:
             raise self.reader.error
@@ -520,8 +546,11 @@ class Reconstruction:
         rec = FrameRecord(frame.index, frame.timestamp, res.keyframe_id, T_kf_cam, res.state, res.is_keyframe,
                           res.relocalised, (t1 - t0) * 1e3, (t2 - t1) * 1e3)
         self.frames.append(rec)
+        with self._tracked:
+            self._kf_counts.append(len(self.graph))
+            self._tracked.notify_all()
         if self.smap is not None and res.state != LOST and res.keyframe_id in self.graph:
-            item = _FuseItem(frame.index, frame.timestamp, frame.color, prepared.pyramid.depth, res.keyframe_id,
+            item = _FuseItem(len(self.frames) - 1, frame.index, frame.timestamp, frame.color, prepared.pyramid.depth, res.keyframe_id,
                              T_kf_cam, rec)
             if not self.map_thread.put(item, block=not self.config.realtime):
                 self.fuse_dropped += 1
@@ -543,8 +572,10 @@ class Reconstruction:
         block = not self.config.realtime
         if self.config.mapping.enabled and not self.mapping_thread.put(rec, block=block):
             self.backend_skipped += 1
+            self.mapping_thread.mark_done()
         if self.config.loop.enabled and not self.loop_thread.put(rec, block=block):
             self.backend_skipped += 1
+            self.loop_thread.mark_done()
         if not self.config.mapping.enabled:
             rec.levels = rec.pyramid = None
         if not self.config.loop.enabled:
@@ -566,8 +597,26 @@ class Reconstruction:
         self.closer.process(rec)
 
     # -- dense-map thread --------------------------------------------------------------------
+    def _wait_for_backend(self, position: int) -> None:
+        """Block until tracking is ``map_lag_frames`` past ``position`` (or done) and the back end has
+        handled every keyframe made until then (see :class:`ReconstructConfig`)."""
+        lag = self.config.map_lag_frames
+        with self._tracked:
+            while not self._tracking_done and len(self._kf_counts) <= position + lag and not self.stop.is_set():
+                self._tracked.wait(0.1)
+            k = self._kf_counts[min(position + lag, len(self._kf_counts) - 1)]
+        for w, on in ((self.mapping_thread, self.config.mapping.enabled), (self.loop_thread, self.config.loop.enabled)):
+            if not on:
+                continue
+            with w.progress:
+                while w.done < k and not self.stop.is_set():
+                    w.progress.wait(0.1)
+
     def _fuse(self, item: _FuseItem) -> None:
+        t_wait = time.perf_counter()
+        self._wait_for_backend(item.position)
         t0 = time.perf_counter()
+        self.map_wait_s += t0 - t_wait
         self._correct_map()
         anchor = item.anchor
         A = self._applied.get(anchor)
@@ -658,7 +707,8 @@ class Reconstruction:
             "tracking": {"cpu_s": self.track_cpu_s, "wall_s": getattr(self, "track_wall_s", 0.0)},
             "local_mapping": {"cpu_s": self.mapping_thread.cpu_s, "busy_s": self.mapping_thread.busy_s},
             "loop_closing": {"cpu_s": self.loop_thread.cpu_s, "busy_s": self.loop_thread.busy_s},
-            "dense_map": {"cpu_s": self.map_thread.cpu_s, "busy_s": self.map_thread.busy_s},
+            "dense_map": {"cpu_s": self.map_thread.cpu_s, "busy_s": self.map_thread.busy_s,
+                          "waiting_for_backend_s": self.map_wait_s},
         }
         named = sum(t["cpu_s"] for t in threads.values())
         threads["other"] = {"cpu_s": max(cpu - named, 0.0), "note": "OpenCV/numpy helper threads, surfel measurement worker, final steps"}

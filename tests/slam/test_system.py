@@ -1,0 +1,227 @@
+"""The full system on a synthetic room whose trajectory returns to its start (exact ground truth).
+
+One lap of the room (150 frames at 15 fps, 320x240, sensor-like depth noise) is rendered once per
+module and replayed from memory, so each run measures the system, not the renderer.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from directfusion.evaluation import Evaluator, EvaluationConfig
+from directfusion.frame import Capture
+from directfusion.geometry import inv_T, se3_exp
+from directfusion.slam.se3 import pose_delta
+from directfusion.slam.system import Reconstruction, ReconstructConfig, reconstruct
+
+
+class Replay(Capture):
+    """Frames decoded once, replayed (random access, like a capture folder)."""
+
+    kind = "replay"
+
+    def __init__(self, source, frames):
+        self.rig, self.path, self.metadata = source.rig, source.path, {}
+        self._frames, self._ts = frames, source.timestamps()[: len(frames)]
+
+    def __len__(self):
+        return len(self._frames)
+
+    def timestamps(self):
+        return self._ts.copy()
+
+    def frame(self, index):
+        return self._frames[index]
+
+
+@pytest.fixture(scope="module")
+def lap():
+    from directfusion.fixtures import SyntheticCapture, TrajectoryConfig
+    from directfusion.fixtures.captures import registered_rig
+    from directfusion.rig import Rig
+
+    base = registered_rig()
+    rig = Rig({"rgb": base.color.scaled(0.5)}, depth_camera="rgb", color_camera="rgb", depth_scale=base.depth_scale,
+              name="synthetic 320x240")
+    cap = SyntheticCapture(seed=0, form="registered", rig=rig, trajectory=TrajectoryConfig(frames=150, fps=15.0),
+                           noise=True)
+    return cap, Replay(cap, [cap.frame(i) for i in range(len(cap))])
+
+
+def _ate(result, cap) -> float:
+    return Evaluator(EvaluationConfig()).run(result.trajectory, cap.groundtruth).ate["rmse"]
+
+
+def _end_error(result, cap) -> tuple[float, float]:
+    P, G = result.trajectory.poses, cap.groundtruth.poses
+    return pose_delta(inv_T(inv_T(G[0]) @ G[-1]) @ (inv_T(P[0]) @ P[-1]))
+
+
+def _surface_error_mm(result, cap) -> np.ndarray:
+    T0 = cap.groundtruth.poses[0]  # the estimate's world is the first camera
+    P = result.fusion.cloud.positions.astype(np.float64) @ T0[:3, :3].T + T0[:3, 3]
+    return cap.room.distance_to_surface(P) * 1e3
+
+
+def test_synthetic_loop_is_detected_closed_and_the_map_stays_single(lap):
+    cap, replay = lap
+    res = reconstruct(replay, ReconstructConfig())
+    s = res.stats
+    assert s["summary"]["frames"] == 150 and s["summary"]["lost"] == 0
+    # the end of the lap is matched to its beginning (features + PnP, refined, verified)
+    first_kfs = {k for k, f in ((f.anchor, f) for f in res.frames if f.keyframe) if f.index < 20}
+    late = [lc for lc in s["loop_closures"] if lc["candidate"] in first_kfs and lc["keyframe"] > 20]
+    assert late, s["loop_closures"]
+    assert all(lc["inliers"] >= 40 and lc["agreement_3d"] >= 0.6 for lc in late)
+    assert s["graph"]["edges"]["loop"] >= len(late)
+    ate = _ate(res, cap)
+    assert ate < 0.003  # criterion: <= 1 cm with noise (measured ~0.7 mm)
+    dt, dr = _end_error(res, cap)
+    assert dt < 0.003 and dr < 0.1
+    # the map: within the fuse bound (mean <= 5 mm), and no second layer: as many surfels as fusing
+    # the same frames with the true poses gives
+    d = _surface_error_mm(res, cap)
+    assert d.mean() < 2.0 and np.percentile(d, 95) < 5.0
+    from directfusion.io.trajectory import Trajectory
+    from directfusion.surfel import FusionConfig, fuse_capture
+
+    T0 = cap.groundtruth.poses[0]
+    truth = Trajectory(cap.groundtruth.timestamps, np.stack([inv_T(T0) @ G for G in cap.groundtruth.poses]))
+    ref = fuse_capture(replay, truth, FusionConfig())
+    assert abs(len(res.fusion.cloud) - len(ref.cloud)) < 0.05 * len(ref.cloud)
+    # every frame was fused, relative to its keyframe
+    assert s["summary"]["fused"] == 150
+    assert all(f.anchor >= 0 for f in res.frames)
+
+
+def test_loop_closure_removes_drift_and_moves_the_map(lap, monkeypatch):
+    """Local mapping made to drift (a 0.2 deg bias on each of its constraints): without loop closing
+    the lap does not close; with it the loop edge pulls the graph back and the map follows."""
+    import directfusion.slam.mapping as mapping
+
+    cap, replay = lap
+    real = mapping.align
+    bias = se3_exp(np.array([0.0005, 0.0, 0.0, 0.0, np.radians(0.2), 0.0]))
+
+    def biased(*args, **kw):
+        r = real(*args, **kw)
+        r.T_cur_ref = bias @ r.T_cur_ref
+        return r
+
+    monkeypatch.setattr(mapping, "align", biased)
+    runs = {}
+    for loop in (False, True):
+        cfg = ReconstructConfig()
+        cfg.loop.enabled = loop
+        runs[loop] = reconstruct(replay, cfg)
+    off, on = runs[False], runs[True]
+    assert off.stats["summary"]["loop_closures"] == 0
+    assert _end_error(off, cap)[0] > 0.015  # the drift: ~2.5 cm and 3 deg over the lap
+    assert on.stats["loop"]["optimised"] >= 1
+    assert _ate(on, cap) < 0.25 * _ate(off, cap)
+    assert _end_error(on, cap)[0] < 0.005
+    assert on.stats["map_corrections"]["count"] >= 1 and on.stats["map_corrections"]["surfels_moved"] > 0
+    d_on, d_off = _surface_error_mm(on, cap), _surface_error_mm(off, cap)
+    assert d_on.mean() < 0.3 * d_off.mean()
+    assert len(on.fusion.cloud) < len(off.fusion.cloud)  # the drifted second pass added a layer
+
+
+def test_stats_report_threads_stages_and_states(lap):
+    cap, replay = lap
+    res = Reconstruction(replay.rig, ReconstructConfig()).run(replay, max_frames=40)
+    s = res.stats
+    assert s["summary"]["frames"] == 40 and s["summary"]["frames_in_capture"] == 40
+    for name in ("reader", "tracking", "local_mapping", "loop_closing", "dense_map", "other"):
+        assert s["threads"][name]["cpu_s"] >= 0
+    assert s["threads"]["tracking"]["cpu_s"] > 0 and s["threads"]["dense_map"]["cpu_s"] > 0
+    assert s["threads"]["local_mapping"]["cpu_s"] > 0 and s["threads"]["loop_closing"]["cpu_s"] > 0
+    for stage in ("decode", "prepare", "track", "fuse", "local_mapping", "loop_closing"):
+        assert s["stages"][stage]["n"] > 0 and s["stages"][stage]["median_ms"] > 0
+    assert s["stages"]["decode"]["n"] == 40 and s["stages"]["fuse"]["n"] == 40
+    assert s["summary"]["keyframes"] == len(res.keyframes) == sum(f.keyframe for f in res.frames)
+    assert s["summary"]["ok"] + s["summary"]["weak"] + s["summary"]["lost"] == 40
+    assert s["summary"]["cpu_s"] > 0 and s["summary"]["wall_s"] > 0
+    json.dumps(s, allow_nan=False)  # stats.json material
+
+
+def test_trajectory_follows_the_final_keyframe_poses(lap):
+    cap, replay = lap
+    res = reconstruct(replay, ReconstructConfig(map=False), max_frames=60)
+    P = res.graph.poses()
+    for f, T in zip(res.frames, res.trajectory.poses):
+        np.testing.assert_allclose(T, P[f.anchor] @ f.T_kf_cam, atol=1e-12)
+    kf_frames = [f for f in res.frames if f.keyframe]
+    for f, T in zip(kf_frames, res.keyframes.poses):
+        np.testing.assert_allclose(T, P[f.anchor], atol=1e-12)
+        np.testing.assert_allclose(f.T_kf_cam, np.eye(4), atol=1e-9)  # a keyframe is its own anchor
+    assert res.fusion is None and res.stats["summary"]["fused"] == 0
+
+
+def test_realtime_drops_frames_it_has_no_time_for(lap):
+    cap, replay = lap
+    cfg = ReconstructConfig(realtime=True, realtime_speed=8.0)  # a camera 8x faster than the data
+    res = reconstruct(replay, cfg, max_frames=80)
+    s = res.stats["summary"]
+    assert s["dropped_realtime"] > 0
+    assert s["frames"] + s["dropped_realtime"] == 80
+    kept = [f.index for f in res.frames]
+    assert kept == sorted(kept) and not set(kept) & set(res.stats["dropped_frames"])
+    assert len(res.trajectory) == s["frames"]
+    assert _ate(res, cap) < 0.02 or s["lost"] > 0  # fewer frames, larger motions: still tracked
+
+
+def test_bad_frames_are_skipped_and_reported_or_stop_the_run(lap):
+    from directfusion.errors import DirectFusionError, ImageError
+
+    cap, replay = lap
+
+    class Broken(Replay):
+        def frame(self, index):
+            if index in (3, 4):
+                raise ImageError("not a readable image (corrupt)", f"color/{index:06d}.png")
+            return super().frame(index)
+
+    bad = Broken(cap, replay._frames[:20])
+    res = reconstruct(bad, ReconstructConfig(map=False))
+    assert res.stats["summary"]["skipped_unreadable"] == 2
+    assert [s["index"] for s in res.stats["skipped_frames"]] == [3, 4]
+    assert "color/000003.png" in res.stats["skipped_frames"][0]["reason"]
+    assert len(res.trajectory) == 18
+    with pytest.raises(DirectFusionError, match="color/000003.png"):
+        reconstruct(bad, ReconstructConfig(map=False, on_bad_frame="error"))
+
+
+def test_tracker_keyframes_are_bounded_and_ids_stay_unique(lap):
+    cap, replay = lap
+    cfg = ReconstructConfig(map=False, keep_tracker_keyframes=30)
+    sysm = Reconstruction(replay.rig, cfg)
+    res = sysm.run(replay)
+    assert len(sysm.tracker.keyframes) <= 30
+    ids = [f.anchor for f in res.frames if f.keyframe]
+    assert len(ids) == len(set(ids)) == res.stats["summary"]["keyframes"] > 30
+    assert _ate(res, cap) < 0.005
+
+
+def test_unregistered_capture_is_refused():
+    from directfusion.errors import CaptureError
+    from directfusion.fixtures import SyntheticCapture
+
+    raw = SyntheticCapture(seed=0, form="d415", frames=3)
+    with pytest.raises(CaptureError, match="directfusion align"):
+        Reconstruction(raw.rig)
+    with pytest.raises(CaptureError, match="directfusion align"):
+        reconstruct(raw)
+
+
+def test_config_checks():
+    from directfusion.errors import DirectFusionError
+
+    with pytest.raises(DirectFusionError, match="on_bad_frame"):
+        ReconstructConfig(on_bad_frame="ignore")
+    with pytest.raises(DirectFusionError, match="map_queue"):
+        ReconstructConfig(map_queue=4, map_lag_frames=10)
+    with pytest.raises(DirectFusionError, match="realtime_speed"):
+        ReconstructConfig(realtime_speed=0)
