@@ -10,7 +10,6 @@ from __future__ import annotations
 import sys
 import traceback
 
-import click
 import typer
 from rich.markup import escape
 
@@ -18,11 +17,10 @@ from directfusion import __version__
 from directfusion.cli import common
 from directfusion.errors import DirectFusionError
 
-try:  # typer >= 0.20 vendors click as typer._click: its usage errors are not click's classes
-    from typer._click.exceptions import ClickException as _TyperClickException
-except ImportError:  # pragma: no cover - a typer that uses click itself
-    _TyperClickException = click.ClickException
-_CLICK_ERRORS = (click.ClickException, _TyperClickException)
+try:  # typer >= 0.20 vendors click as typer._click (click itself need not be installed)
+    from typer._click.exceptions import ClickException as _ClickException
+except ImportError:  # pragma: no cover - older typer builds on click itself
+    from click import ClickException as _ClickException
 
 app = typer.Typer(
     name="directfusion",
@@ -35,9 +33,10 @@ app = typer.Typer(
 
 _state = {"debug": False}
 
-# typer's own Exit/Abort are not click's classes either
-_EXIT = (click.exceptions.Exit, typer.Exit)
-_ABORT = (click.exceptions.Abort, typer.Abort)
+# usage errors (exit 2), typer.Exit / typer.Abort (click's own classes in older typer)
+_CLICK_ERRORS = (_ClickException,)
+_EXIT = (typer.Exit,)
+_ABORT = (typer.Abort,)
 
 
 def _version(value: bool) -> None:
