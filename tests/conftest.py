@@ -14,7 +14,15 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-DATA = Path(os.environ.get("DIRECTFUSION_DATA", ROOT.parent / "shared" / "data")).expanduser()
+def _data_root() -> Path:
+    """DIRECTFUSION_DATA (a relative path counts from the working directory, else the project root)."""
+    p = Path(os.environ.get("DIRECTFUSION_DATA", ROOT.parent / "shared" / "data")).expanduser()
+    if not p.is_absolute():
+        p = Path.cwd() / p if (Path.cwd() / p).exists() else ROOT / p
+    return p.resolve()
+
+
+DATA = _data_root()
 REQUIRE_DATA = os.environ.get("DIRECTFUSION_REQUIRE_DATA", "") == "1"
 
 os.environ.setdefault("DIRECTFUSION_NO_PROGRESS", "1")
