@@ -115,7 +115,7 @@ class Demo:
         out = self.out / "capture_aligned"
         with open_capture(self.raw_capture) as cap:
             summary = align_capture(cap, out, rig=self.rig, method=self.config.align_method,
-                                    workers=self.config.workers or None,
+                                    workers=self.config.workers or None, force=True,
                                     progress=lambda d, t, **_: self.progress("align", d, t))
         self.aligned_capture = out
         err = self._alignment_error(out)

@@ -2,17 +2,14 @@
 
 from __future__ import annotations
 
-import tempfile
 from pathlib import Path
-from typing import Optional
-
 import typer
 
 from directfusion.cli import common
 
 
 def command(
-    out: Optional[Path] = typer.Option(None, "--out", "-o", help="Folder for the demo's files (default: a temporary folder, removed at the end)."),
+    out: Path = typer.Option(Path("directfusion-demo"), "--out", "-o", help="Folder for the demo's files (boards, rig, captures, map)."),
     frames: int = typer.Option(150, "--frames", "-n", min=10, help="Frames of the synthetic room capture (30 fps)."),
     noise: bool = typer.Option(True, "--noise/--no-noise", help="Sensor-like depth noise on the room capture."),
     seed: int = typer.Option(0, "--seed", help="Seed of the synthetic scene and board poses."),
@@ -21,28 +18,19 @@ def command(
     from directfusion.demo import Demo, DemoConfig
 
     cfg = DemoConfig(frames=frames, noise=noise, seed=seed, workers=workers)
-    tmp = None
-    if out is None:
-        tmp = tempfile.TemporaryDirectory(prefix="directfusion-demo-")
-        out = Path(tmp.name)
-    try:
-        with common.StageProgress() as bars:
-            results = Demo(out, cfg, progress=bars.update).run()
-        rows = []
-        for r in results:
-            first = True
-            for k, v in r.figures:
-                rows.append((r.name if first else "", f"{r.seconds:.1f} s" if first else "", k, v))
-                first = False
-        common.print_summary("directfusion demo: synthetic D415, exact ground truth", rows, ("stage", "time", "figure", "value"))
-        total = sum(r.seconds for r in results)
-        common.out.print(f"total {total:.1f} s; files in {out}" + (" (temporary, removed)" if tmp else ""))
-        if tmp is None:
-            cmds = [r.command for r in results if r.command]
-            if cmds:
-                common.out.print("rerun a stage by hand:")
-                for c in cmds:
-                    common.out.print(f"  {c}", highlight=False)
-    finally:
-        if tmp is not None:
-            tmp.cleanup()
+    with common.StageProgress() as bars:
+        results = Demo(out, cfg, progress=bars.update).run()
+    rows = []
+    for r in results:
+        first = True
+        for k, v in r.figures:
+            rows.append((r.name if first else "", f"{r.seconds:.1f} s" if first else "", k, v))
+            first = False
+    common.print_summary("directfusion demo: synthetic D415, exact ground truth", rows, ("stage", "time", "figure", "value"))
+    total = sum(r.seconds for r in results)
+    common.out.print(f"total {total:.1f} s; files in {out}")
+    cmds = [r.command for r in results if r.command]
+    if cmds:
+        common.out.print("rerun a stage by hand:")
+        for c in cmds:
+            common.out.print(f"  {c}", highlight=False)
