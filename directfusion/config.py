@@ -101,11 +101,6 @@ def write_config(out_dir: str | Path, command: str, config: Any, arguments: Mapp
 
 
 def read_config(path: str | Path) -> dict[str, Any]:
-    p = Path(path)
-    try:
-        doc = yaml.safe_load(p.read_text(encoding="utf-8"))
-    except (OSError, yaml.YAMLError, UnicodeDecodeError) as e:
-        raise ConfigError(f"cannot read config: {e}".splitlines()[0], p) from None
-    if not isinstance(doc, dict):
-        raise ConfigError("expected a YAML mapping", p)
-    return doc
+    from directfusion.io.yamlfile import read_yaml_mapping
+
+    return read_yaml_mapping(path, ConfigError, "config file")

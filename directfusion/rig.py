@@ -205,17 +205,9 @@ class Rig:
                 path = path / "rig.yaml"
             else:
                 raise RigError("is a folder without rig.yaml", path)
-        try:
-            text = path.read_text(encoding="utf-8")
-        except (OSError, UnicodeDecodeError) as e:
-            raise RigError(f"cannot read rig file: {e}", path) from None
-        try:
-            d = yaml.safe_load(text)
-        except yaml.YAMLError as e:
-            mark = getattr(e, "problem_mark", None)
-            where = f" at line {mark.line + 1}" if mark is not None else ""
-            raise RigError(f"not valid YAML{where}: {getattr(e, 'problem', None) or e}", path) from None
-        return cls.from_dict(d, str(path))
+        from directfusion.io.yamlfile import read_yaml_mapping
+
+        return cls.from_dict(read_yaml_mapping(path, RigError, "rig file"), str(path))
 
     def __repr__(self) -> str:
         return (

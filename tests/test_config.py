@@ -77,10 +77,10 @@ def test_write_and_read_config(tmp_path):
 
 
 def test_read_config_errors(tmp_path):
-    with pytest.raises(ConfigError, match="cannot read config"):
+    with pytest.raises(ConfigError, match=r"missing\.yaml: config file not found"):
         read_config(tmp_path / "missing.yaml")
     (tmp_path / "bad.yaml").write_text("a: [1, 2\n")
-    with pytest.raises(ConfigError, match=r"bad\.yaml: cannot read config") as e:
+    with pytest.raises(ConfigError, match=r"bad\.yaml: not valid YAML at line 2") as e:
         read_config(tmp_path / "bad.yaml")
     assert "\n" not in str(e.value)
     (tmp_path / "list.yaml").write_text("- 1\n")

@@ -21,7 +21,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
 
 from directfusion.errors import CalibrationError, InputError
 
@@ -117,14 +116,9 @@ def builtin_boards() -> dict[str, Path]:
 
 
 def _board_from_file(path: Path) -> Board:
-    try:
-        doc = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError) as e:
-        raise BoardError(f"cannot read board file: {e}", path) from None
-    except yaml.YAMLError as e:
-        raise BoardError(f"not valid YAML: {getattr(e, 'problem', None) or e}", path) from None
-    if not isinstance(doc, dict):
-        raise BoardError("not a board file: expected a YAML mapping", path)
+    from directfusion.io.yamlfile import read_yaml_mapping
+
+    doc = read_yaml_mapping(path, BoardError, "board file")
     if doc.get("schema") != BOARD_SCHEMA:
         raise BoardError(f"schema: expected {BOARD_SCHEMA!r}, got {doc.get('schema')!r}", path)
     unknown = set(doc) - _BOARD_KEYS

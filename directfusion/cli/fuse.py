@@ -12,7 +12,6 @@ from pathlib import Path
 from typing import Optional
 
 import typer
-import yaml
 
 from directfusion.cli import common
 from directfusion.config import ConfigError, from_mapping, write_config
@@ -28,16 +27,9 @@ def load_fusion_config(path: Path | None):
 
     if path is None:
         return FusionConfig()
-    try:
-        doc = yaml.safe_load(Path(path).read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ConfigError("config file not found", path) from None
-    except (OSError, UnicodeDecodeError, yaml.YAMLError) as e:
-        raise ConfigError(f"cannot read config: {str(e).splitlines()[0]}", path) from None
-    if doc is None:
-        return FusionConfig()
-    if not isinstance(doc, dict):
-        raise ConfigError("expected a YAML mapping of fusion options", path)
+    from directfusion.io.yamlfile import read_yaml_mapping
+
+    doc = read_yaml_mapping(path, ConfigError, "config file of fusion options", empty_ok=True)
     if "command" in doc and isinstance(doc.get("config"), dict):
         doc = doc["config"]
     return from_mapping(FusionConfig, doc, where=str(path))

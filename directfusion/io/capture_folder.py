@@ -21,6 +21,7 @@ import yaml
 from directfusion.errors import CaptureError, ImageError
 from directfusion.frame import Capture, Frame
 from directfusion.io.atomic import atomic_write_text, clean_stale_temporaries, prepare_output_dir
+from directfusion.io.yamlfile import read_yaml_mapping
 from directfusion.io.images import read_color, read_depth, write_color, write_depth
 from directfusion.rig import Rig
 
@@ -102,12 +103,7 @@ class CaptureFolder(Capture):
             raise CaptureError("capture folder not found", self.path)
         if not meta_path.is_file():
             raise CaptureError("not a complete capture folder: capture.yaml is missing (interrupted run? rerun it)", self.path)
-        try:
-            meta = yaml.safe_load(meta_path.read_text(encoding="utf-8"))
-        except (yaml.YAMLError, OSError, UnicodeDecodeError) as e:
-            raise CaptureError(f"cannot parse: {e}".splitlines()[0], meta_path) from None
-        if not isinstance(meta, dict):
-            raise CaptureError("expected a YAML mapping", meta_path)
+        meta = read_yaml_mapping(meta_path, CaptureError, "capture file")
         if meta.get("schema") != CAPTURE_SCHEMA:
             raise CaptureError(f"schema: expected {CAPTURE_SCHEMA!r}, got {meta.get('schema')!r}", meta_path)
         extra = meta.get("metadata") or {}

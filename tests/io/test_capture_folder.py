@@ -166,8 +166,8 @@ def _break(path: Path, what: str):
     [
         ("schema", CaptureError, r"capture\.yaml: schema: expected 'directfusion\.capture/1', got 'directfusion\.capture/9'"),
         ("count", CaptureError, r"capture\.yaml: frames: capture\.yaml says 7, frames\.txt lists 4"),
-        ("yaml", CaptureError, r"capture\.yaml: cannot parse"),
-        ("list", CaptureError, r"capture\.yaml: expected a YAML mapping"),
+        ("yaml", CaptureError, r"capture\.yaml: not valid YAML at line \d+"),
+        ("list", CaptureError, r"capture\.yaml: not a capture file: expected a YAML mapping"),
         ("rig", CaptureError, r"rig file rig\.yaml is missing"),
         ("rigbad", RigError, r"rig\.yaml: cameras: must be a non-empty mapping"),
         ("index", CaptureError, r"frames\.txt: frame index is missing"),
