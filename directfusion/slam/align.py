@@ -38,7 +38,8 @@ import cv2
 import numpy as np
 
 from directfusion.slam.keyframe import KeyframeLevel
-from directfusion.slam.se3 import exp6
+from directfusion.geometry import inv_T
+from directfusion.slam.se3 import adjoint, exp6
 
 __all__ = ["AlignOptions", "AlignResult", "align", "warp_residuals"]
 
@@ -156,6 +157,7 @@ def align(
     brightness: tuple[float, float] = (1.0, 0.0),
     opt: AlignOptions | None = None,
     depth: np.ndarray | None = None,
+    geo_pose: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> AlignResult:
     """Align the current frame to a reference, coarse to fine.
 
@@ -168,6 +170,8 @@ def align(
         depth: ``(H, W)`` float32 level-0 depth of the current frame, NaN where invalid
             (:class:`directfusion.slam.prepare.FramePreparer`), needed when
             ``opt.geometric_weight > 0``.
+        geo_pose: ``(L, R)``, ``(4, 4)`` each: the geometric term constrains ``L T R`` instead of
+            ``T`` (the depth images' own times, see :meth:`directfusion.slam.tracker.Tracker`).
     """
     opt = opt or AlignOptions()
     T = np.array(T_init, dtype=np.float64)
@@ -192,7 +196,7 @@ def align(
         image = images[lvl]
         K = lv.intrinsics.K
         max_it = opt.iterations[min(lvl, len(opt.iterations) - 1)]
-        geo = _GeoLevel(lv, lvl, opt) if use_geo and lvl < opt.finest_level + opt.geometric_levels else None
+        geo = _GeoLevel(lv, lvl, opt, geo_pose) if use_geo and lvl < opt.finest_level + opt.geometric_levels else None
         sigma2 = None
         n_valid = 0.0
         for it in range(max_it):
@@ -272,8 +276,12 @@ class _GeoLevel:
     without a normal or outside the image are NaN and drop out.
     """
 
-    def __init__(self, lv: KeyframeLevel, level: int, opt: AlignOptions):
+    def __init__(self, lv: KeyframeLevel, level: int, opt: AlignOptions, geo_pose=None):
         self.lv = lv
+        self.pose = None
+        if geo_pose is not None:
+            L, R = geo_pose
+            self.pose = (np.asarray(L, np.float64), np.asarray(R, np.float64), adjoint(inv_T(R)))
         self.G = lv.geo_system
         K = lv.intrinsics
         self.scale = np.float32(1 << level)  # level pixel -> level-0 pixel: u0 = (u + 0.5) 2^l - 0.5
@@ -287,6 +295,14 @@ class _GeoLevel:
         lv, G = self.lv, self.G
         if G is None:
             return None, None, 0.0
+        Ad = None
+        if self.pose is not None:
+            L, Rt, Ad = self.pose
+            T = L @ T @ Rt
+            uvw = (lv.intrinsics.K @ T[:3, :]).astype(np.float32) @ lv.points
+            z = np.maximum(uvw[2], np.float32(0.05))
+            u = uvw[0] / z
+            v = uvw[1] / z
         if self.scale != 1:
             z = cv2.remap(depth, u[None] * self.scale + self.off, v[None] * self.scale + self.off,
                           cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=_NAN)[0]
@@ -321,4 +337,7 @@ class _GeoLevel:
         HH = ((G * w) @ G.T).astype(np.float64) * self.sigma2  # weights 1 / (nu + r^2 / s^2)
         used = self.sigma2
         self.sigma2 = max((self.nu + 1.0) * HH[6, 6] / self.n_ok, 1e-10)
-        return HH[:6, :6], -HH[:6, 6], used
+        H, g = HH[:6, :6], -HH[:6, 6]
+        if Ad is not None:  # delta_geo = Ad delta
+            H, g = Ad.T @ H @ Ad, Ad.T @ g
+        return H, g, used

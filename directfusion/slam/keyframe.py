@@ -286,6 +286,11 @@ class Keyframe:
         depth: ``(H, W)`` float32 undistorted depth in metres, NaN where invalid (None once evicted).
         intrinsics: level-0 pinhole intrinsics.
         features: cache for relocalisation (ORB keypoints, descriptors, 3-D points).
+        T_color_depth: ``(4, 4)`` float64 pose of the camera at the depth image's time in the
+            camera at the colour image's time (identity when both were taken together): the
+            reference points live in the depth time's frame.
+        T_exposure_stamp: ``(4, 4)`` float64 pose of the camera at the frame's timestamp in the
+            camera at its colour exposure time (:mod:`.clock`; identity when they agree).
     """
 
     id: int
@@ -297,6 +302,8 @@ class Keyframe:
     depth: np.ndarray | None
     intrinsics: Intrinsics
     features: dict[str, Any] = field(default_factory=dict)
+    T_color_depth: np.ndarray = field(default_factory=lambda: np.eye(4))
+    T_exposure_stamp: np.ndarray = field(default_factory=lambda: np.eye(4))
 
     @property
     def n_points(self) -> int:

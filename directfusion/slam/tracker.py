@@ -43,17 +43,18 @@ import torch
 from directfusion.camera import Intrinsics
 from directfusion.errors import CaptureError, TrackingError
 from directfusion.frame import Capture, Frame
-from directfusion.geometry import as_rigid, inv_T
+from directfusion.geometry import as_rigid, inv_T, se3_log
 from directfusion.io.atomic import atomic_write_text
 from directfusion.io.trajectory import Trajectory, write_tum
 from directfusion.rig import Rig
 from directfusion.slam.align import AlignOptions, AlignResult, align
+from directfusion.slam.clock import FrameClock
 from directfusion.slam.keyframe import Keyframe, build_levels
 from directfusion.slam.photometric import photometric_jacobian, photometric_residuals
 from directfusion.slam.prepare import FramePreparer, PreparedFrame
 from directfusion.slam.pyramid import PYRAMID_METHODS
 from directfusion.slam.relocalise import Relocaliser
-from directfusion.slam.se3 import orthonormalise, pose_delta
+from directfusion.slam.se3 import exp6, orthonormalise, pose_delta
 
 log = logging.getLogger(__name__)
 
@@ -87,6 +88,9 @@ class TrackerConfig:
     geometric_weight: float = 3.0
     geometric_levels: int = 2
     motion_prior: str = "constant_velocity"
+    # timing: "regular" estimates each stream's exposure clock from its timestamps (clock.py)
+    frame_clock: str = "regular"
+    depth_time: str = "none"
     # reference and keyframes
     reference: str = "keyframe"
     keyframe_min_overlap: float = 0.7
@@ -120,6 +124,10 @@ class TrackerConfig:
             raise TrackingError(f"tracker config: robust must be student_t, huber or none, got {self.robust!r}")
         if self.motion_prior not in ("constant_velocity", "none"):
             raise TrackingError(f"tracker config: motion_prior must be constant_velocity or none, got {self.motion_prior!r}")
+        if self.frame_clock not in ("regular", "none"):
+            raise TrackingError(f"tracker config: frame_clock must be regular or none, got {self.frame_clock!r}")
+        if self.depth_time not in ("constant_velocity", "none"):
+            raise TrackingError(f"tracker config: depth_time must be constant_velocity or none, got {self.depth_time!r}")
         if self.reference not in ("previous", "keyframe"):
             raise TrackingError(f"tracker config: reference must be previous or keyframe, got {self.reference!r}")
         self.points_per_level = tuple(int(v) for v in self.points_per_level)
@@ -160,6 +168,8 @@ class TrackResult:
     time_ms: float
     relocalised: bool = False
     depth_valid_share: float = 0.0
+    exposure_time: float = math.nan
+    T_world_depth: np.ndarray | None = field(default=None, repr=False)
 
     def stats(self) -> dict[str, Any]:
         """JSON-ready per-frame record (``stats.json``)."""
@@ -182,6 +192,7 @@ class TrackResult:
             "state": self.state,
             "relocalised": self.relocalised,
             "depth_valid_share": num(self.depth_valid_share),
+            "exposure_offset_ms": num((self.exposure_time - self.timestamp) * 1e3),
         }
 
 
@@ -261,6 +272,13 @@ class Tracker:
         self.reference: Keyframe | None = None  # what the next frame is aligned to
         self._T_wc: np.ndarray | None = None  # last good pose
         self._T_wc_prev: np.ndarray | None = None  # the good pose before it (velocity)
+        self._t_wc = self._t_wc_prev = 0.0  # their exposure times
+        regular = self.config.frame_clock == "regular"
+        self.color_clock = FrameClock() if regular else None
+        self.depth_clock = FrameClock() if regular else None
+        self._T_out: np.ndarray | None = None  # last reported pose (at its frame's timestamp)
+        self._t_exp = 0.0  # exposure time of the frame being tracked (s)
+        self._depth_offset = 0.0  # its depth image's exposure time - colour exposure time (s)
         self._brightness = (1.0, 0.0)
         self._lost_run = 0
 
@@ -277,14 +295,15 @@ class Tracker:
         """Track one frame; returns its pose, state and statistics. Never raises on bad images."""
         t0 = time.perf_counter()
         prepared = self.prepare(frame.color, frame.depth, frame.depth_scale)
-        result = self._track_prepared(prepared, frame.index, frame.timestamp)
+        result = self._track_prepared(prepared, frame.index, frame.timestamp, frame.depth_timestamp)
         result.time_ms = (time.perf_counter() - t0) * 1e3
         return result
 
-    def track_prepared(self, prepared: PreparedFrame, index: int, timestamp: float) -> TrackResult:
+    def track_prepared(self, prepared: PreparedFrame, index: int, timestamp: float,
+                       depth_timestamp: float | None = None) -> TrackResult:
         """:meth:`track` for a frame already prepared (``tracker.prepare(color, depth, scale)``)."""
         t0 = time.perf_counter()
-        result = self._track_prepared(prepared, index, timestamp)
+        result = self._track_prepared(prepared, index, timestamp, depth_timestamp)
         result.time_ms = (time.perf_counter() - t0) * 1e3
         return result
 
@@ -311,6 +330,8 @@ class Tracker:
                 self._T_wc = orthonormalise(C @ self._T_wc)
             if self._T_wc_prev is not None:
                 self._T_wc_prev = orthonormalise(C @ self._T_wc_prev)
+            if self._T_out is not None:
+                self._T_out = orthonormalise(C @ self._T_out)
             if self.reference is not None and self.reference.id not in by_id:
                 self.reference.T_world_kf = orthonormalise(C @ self.reference.T_world_kf)
 
@@ -335,7 +356,9 @@ class Tracker:
         return r[0], valid[0], J[0]
 
     # -- the method --------------------------------------------------------------------------
-    def _track_prepared(self, f: PreparedFrame, index: int, timestamp: float) -> TrackResult:
+    def _track_prepared(self, f: PreparedFrame, index: int, timestamp: float,
+                        depth_timestamp: float | None = None) -> TrackResult:
+        self._t_exp, self._depth_offset = self._exposure_times(timestamp, depth_timestamp)
         if self.reference is None:
             return self._initialise(f, index, timestamp)
         ref = self.reference
@@ -361,7 +384,8 @@ class Tracker:
         T_cur_ref = orthonormalise(res.T_cur_ref)
         T_wc = orthonormalise(ref.T_world_kf @ inv_T(T_cur_ref))
         self._T_wc_prev = None if relocalised else self._T_wc
-        self._T_wc = T_wc
+        self._t_wc_prev = self._t_wc
+        self._T_wc, self._t_wc = T_wc, self._t_exp
         self._brightness = res.brightness
         # a relocalised frame becomes a reference only when its refinement is a confident fit; a
         # weak one would pass its error on to every later frame
@@ -376,19 +400,61 @@ class Tracker:
         elif relocalised:
             self.reference = ref  # continue from the keyframe we relocalised against
         anchor = self.last_keyframe.id if self.config.reference == "previous" else self.reference.id
-        return TrackResult(index, timestamp, T_wc.copy(), state, is_kf, anchor, res.iterations, res.rms,
-                           res.inlier_share, res.valid_share, res.condition, res.brightness, 0.0, relocalised,
-                           f.depth_valid_share)
+        return self._result(index, timestamp, T_wc, state, is_kf, anchor, res, relocalised, f.depth_valid_share)
+
+    def _result(self, index, timestamp, T_wc, state, is_kf, anchor, res, relocalised, depth_share) -> TrackResult:
+        """The frame's result: its pose moved from the exposure time to its timestamp."""
+        T_stamp = orthonormalise(T_wc @ self._motion(timestamp - self._t_exp))
+        T_depth = orthonormalise(T_wc @ self._color_depth(self._depth_offset))
+        self._T_out = T_stamp
+        return TrackResult(index, timestamp, T_stamp, state, is_kf, anchor, res.iterations, res.rms, res.inlier_share,
+                           res.valid_share, res.condition, res.brightness, 0.0, relocalised, depth_share,
+                           self._t_exp, T_depth)
+
+    def _exposure_times(self, timestamp: float, depth_timestamp: float | None) -> tuple[float, float]:
+        """``(colour exposure time, depth - colour exposure offset)`` of a frame (:mod:`.clock`)."""
+        t = float(timestamp)
+        if self.color_clock is not None:
+            t = self.color_clock(t)
+        if depth_timestamp is None or not math.isfinite(float(depth_timestamp)):
+            return t, 0.0
+        td = float(depth_timestamp)
+        if self.depth_clock is not None:
+            td = self.depth_clock(td)
+        offset = td - t
+        return t, (offset if abs(offset) < 0.1 else 0.0)  # beyond 0.1 s the pairing is not a pair
 
     def _predict(self) -> np.ndarray:
         T = self._T_wc
-        if self.config.motion_prior == "constant_velocity" and self._T_wc_prev is not None:
-            return orthonormalise(T @ (inv_T(self._T_wc_prev) @ T))
+        if self.config.motion_prior == "constant_velocity":
+            return orthonormalise(T @ self._motion(self._t_exp - self._t_wc))
         return T
 
-    def _align(self, ref: Keyframe, f: PreparedFrame, T_init: np.ndarray) -> AlignResult:
+    def _velocity(self) -> np.ndarray | None:
+        """Body-frame twist per second of the last good motion (``T(t + s) = T(t) exp(s v)``), or None."""
+        if self._T_wc_prev is None:
+            return None
+        dt = self._t_wc - self._t_wc_prev
+        if not 1e-4 < dt < 1.0:
+            return None
+        return se3_log(inv_T(self._T_wc_prev) @ self._T_wc) / dt
+
+    def _motion(self, dt: float) -> np.ndarray:
+        """``T(t) ^-1 T(t + dt)`` of the last good pose under constant velocity (identity without one)."""
+        v = self._velocity() if dt else None
+        return np.eye(4) if v is None else exp6(v * dt)
+
+    def _color_depth(self, offset: float) -> np.ndarray:
+        """``T_color_depth`` of a frame whose depth was taken ``offset`` s after its colour image."""
+        return self._motion(offset) if self.config.depth_time == "constant_velocity" else np.eye(4)
+
+    def _align(self, ref: Keyframe, f: PreparedFrame, T_init: np.ndarray, moving: bool = True) -> AlignResult:
         depth = f.pyramid.depth if self.options.geometric_weight > 0 else None
-        return align(ref.levels, f.pyramid.gray, T_init, self._brightness, self.options, depth)
+        geo_pose = None
+        if self.config.depth_time != "none":
+            A = self._color_depth(self._depth_offset) if moving else np.eye(4)
+            geo_pose = (inv_T(A), ref.T_color_depth)
+        return align(ref.levels, f.pyramid.gray, T_init, self._brightness, self.options, depth, geo_pose)
 
     def _judge(self, res: AlignResult, T_init: np.ndarray) -> str:
         c = self.config
@@ -417,7 +483,7 @@ class Tracker:
         kf = found.keyframe
         saved = self._brightness
         self._brightness = (1.0, 0.0)
-        res = self._align(kf, f, found.T_cur_kf)
+        res = self._align(kf, f, found.T_cur_kf, moving=False)
         self._brightness = saved
         state = self._judge(res, found.T_cur_kf)
         if state == LOST:
@@ -431,10 +497,12 @@ class Tracker:
         self._brightness = (1.0, 0.0)
         if self.config.reference == "previous" and self.last_keyframe is not None:
             self.reference = self.last_keyframe  # the last frame may be the one that went wrong
-        T = self._T_wc.copy() if self._T_wc is not None else np.eye(4)
+        # the pose is held where it was last reported (the frame's own pose is unknown)
+        T = self._T_out.copy() if self._T_out is not None else np.eye(4)
         anchor = self.last_keyframe.id if self.last_keyframe is not None else -1
         return TrackResult(index, timestamp, T, LOST, False, anchor, res.iterations, res.rms, res.inlier_share,
-                           res.valid_share, res.condition, res.brightness, 0.0, False, f.depth_valid_share)
+                           res.valid_share, res.condition, res.brightness, 0.0, False, f.depth_valid_share,
+                           self._t_exp, T.copy())
 
     def _initialise(self, f: PreparedFrame, index: int, timestamp: float) -> TrackResult:
         T = self._T_wc if self._T_wc is not None else np.eye(4)
@@ -443,11 +511,12 @@ class Tracker:
         if kf is None:
             self._lost_run += 1
             return TrackResult(index, timestamp, T.copy(), LOST, False, -1, [0] * n_levels, math.inf, 0.0, 0.0,
-                               math.inf, (1.0, 0.0), 0.0, False, f.depth_valid_share)
-        self._T_wc, self._T_wc_prev = T, None
+                               math.inf, (1.0, 0.0), 0.0, False, f.depth_valid_share, self._t_exp, T.copy())
+        self._T_wc, self._T_wc_prev, self._t_wc = T, None, self._t_exp
+        self._T_out = T.copy()
         self._lost_run = 0
         return TrackResult(index, timestamp, T.copy(), OK, True, kf.id, [0] * n_levels, 0.0, 1.0, 1.0, 1.0,
-                           (1.0, 0.0), 0.0, False, f.depth_valid_share)
+                           (1.0, 0.0), 0.0, False, f.depth_valid_share, self._t_exp, T.copy())
 
     def _needs_keyframe(self, res: AlignResult, T_wc: np.ndarray) -> bool:
         c = self.config
@@ -492,7 +561,9 @@ class Tracker:
             if any(levels[l].n < need[l] for l in range(c.finest_level, c.levels)):
                 return None
         ref = Keyframe(len(self.keyframes) if keyframe else -1, index, timestamp, T_wc.copy(), levels,
-                       f.gray8() if keyframe else None, f.pyramid.depth if keyframe else None, self.intrinsics)
+                       f.gray8() if keyframe else None, f.pyramid.depth if keyframe else None, self.intrinsics,
+                       T_color_depth=self._color_depth(self._depth_offset),
+                       T_exposure_stamp=self._motion(timestamp - self._t_exp))
         self.reference = ref
         if keyframe:
             self.keyframes.append(ref)
@@ -523,5 +594,5 @@ def track_capture(capture: Capture, config: TrackerConfig | None = None,
         raise TrackingError("the capture holds no frames", capture.path)
     traj = Trajectory.from_poses([r.timestamp for r in results], [r.T_world_cam for r in results])
     kfs = tracker.keyframes
-    kf_traj = Trajectory.from_poses([k.timestamp for k in kfs], [k.T_world_kf for k in kfs])
+    kf_traj = Trajectory.from_poses([k.timestamp for k in kfs], [orthonormalise(k.T_world_kf @ k.T_exposure_stamp) for k in kfs])
     return TrackOutput(traj, kf_traj, [r.stats() for r in results], results, tracker)
