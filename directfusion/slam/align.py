@@ -163,13 +163,14 @@ def align(
 
     Args:
         levels: the reference's per-level data (level 0 first).
-        images: the current frame's per-level ``(H_l, W_l)`` float32 intensities.
+        images: the current frame's per-level ``(H_l, W_l)`` float32 intensities; level 0 may be
+            a :class:`directfusion.slam.prepare.DistortedImage` (sampled through the lens).
         T_init: ``(4, 4)`` initial ``T_cur_ref`` (e.g. from the motion prior).
         brightness: initial affine brightness ``(g, b)``.
         opt: solver options.
-        depth: ``(H, W)`` float32 level-0 depth of the current frame, NaN where invalid
-            (:class:`directfusion.slam.prepare.FramePreparer`), needed when
-            ``opt.geometric_weight > 0``.
+        depth: ``(H, W)`` float32 level-0 depth of the current frame, NaN where invalid, or a
+            :class:`directfusion.slam.prepare.DistortedImage` (:class:`directfusion.slam.prepare.FramePreparer`),
+            needed when ``opt.geometric_weight > 0``.
         geo_pose: ``(L, R)``, ``(4, 4)`` each: the geometric term constrains ``L T R`` instead of
             ``T`` (the depth images' own times, see :meth:`directfusion.slam.tracker.Tracker`).
     """
@@ -194,6 +195,7 @@ def align(
             continue
         P, S, Iref = lv.points, lv.system, lv.intensity
         image = images[lvl]
+        lensed = not isinstance(image, np.ndarray)  # a DistortedImage: sample through the lens
         K = lv.intrinsics.K
         max_it = opt.iterations[min(lvl, len(opt.iterations) - 1)]
         geo = _GeoLevel(lv, lvl, opt, geo_pose) if use_geo and lvl < opt.finest_level + opt.geometric_levels else None
@@ -204,7 +206,12 @@ def align(
             z = np.maximum(uvw[2], min_z)
             u = uvw[0] / z
             v = uvw[1] / z
-            s = cv2.remap(image, u[None], v[None], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=_NAN)[0]
+            if lensed:
+                lens_uv = image.lens(u[None], v[None])
+                s = image.sample(None, None, lens_uv)
+            else:
+                lens_uv = None
+                s = cv2.remap(image, u[None], v[None], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=_NAN)[0]
             r = s - Iref * np.float32(g)
             r -= np.float32(b)  # NaN where the point left the image
             if sigma2 is None:
@@ -220,7 +227,7 @@ def align(
             if student:
                 sigma2 = max(nu1 * HH[8, 8] / n_valid, 1e-10)
             if geo is not None:
-                Hg, gg, gs2 = geo.system(T, u, v, depth)
+                Hg, gg, gs2 = geo.system(T, u, v, depth, lens_uv)
                 if Hg is not None:
                     scale = opt.geometric_weight * sigma2 / gs2
                     H[:6, :6] += scale * Hg
@@ -291,23 +298,27 @@ class _GeoLevel:
         self.sigma2: float | None = None
         self.n_ok = 0.0
 
-    def system(self, T: np.ndarray, u: np.ndarray, v: np.ndarray, depth: np.ndarray):
+    def system(self, T: np.ndarray, u: np.ndarray, v: np.ndarray, depth, lens_uv=None):
+        """Normal equations at pose ``T`` for the points' warped level pixels ``u, v``; ``depth`` is
+        the level-0 depth (an array, or a :class:`~directfusion.slam.prepare.DistortedImage`) and
+        ``lens_uv`` its recorded positions when the caller has them (level 0, same pose)."""
         lv, G = self.lv, self.G
         if G is None:
             return None, None, 0.0
         Ad = None
         if self.pose is not None:
+            lens_uv = None
             L, Rt, Ad = self.pose
             T = L @ T @ Rt
             uvw = (lv.intrinsics.K @ T[:3, :]).astype(np.float32) @ lv.points
             z = np.maximum(uvw[2], np.float32(0.05))
             u = uvw[0] / z
             v = uvw[1] / z
-        if self.scale != 1:
-            z = cv2.remap(depth, u[None] * self.scale + self.off, v[None] * self.scale + self.off,
-                          cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=_NAN)[0]
+        u0, v0 = (u * self.scale + self.off, v * self.scale + self.off) if self.scale != 1 else (u, v)
+        if isinstance(depth, np.ndarray):
+            z = cv2.remap(depth, u0[None], v0[None], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=_NAN)[0]
         else:
-            z = cv2.remap(depth, u[None], v[None], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=_NAN)[0]
+            z = depth.sample(u0[None], v0[None], lens_uv if self.scale == 1 else None)
         R, t = T[:3, :3], T[:3, 3]
         # rows: n'.ray = a u + b v + e, and f = n'.t, with n' = R n
         M = np.empty((4, 3))

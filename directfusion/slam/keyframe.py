@@ -259,12 +259,16 @@ def build_levels(
             uv, gxs, gys = uv[keep], gxs[keep], gys[keep]
         else:
             gx, gy = image_gradients(gray)
-            mag = cv2.magnitude(gx, gy)
+            mag = cv2.patchNaNs(cv2.magnitude(gx, gy), 0.0)  # NaN: pixels the camera does not see
             valid = cv2.inRange(depth, float(min_depth), float(max_depth))
             uv = select_pixels(mag, valid, budget, min_grad=min_gradient)
             if lvl > 0 and len(uv):
                 uv = uv[block_spread(depths[lvl - 1], uv) <= max_spread]
             gxs, gys = gx[uv[:, 1], uv[:, 0]], gy[uv[:, 1], uv[:, 0]]
+        if len(uv):
+            ok = np.isfinite(gray[uv[:, 1], uv[:, 0]]) & np.isfinite(gxs) & np.isfinite(gys)
+            if not ok.all():
+                uv, gxs, gys = uv[ok], gxs[ok], gys[ok]
         u, v = uv[:, 0], uv[:, 1]
         out[lvl] = _level_data(K, uv, depth[v, u], gray[v, u], gxs, gys, depth, lvl < normal_levels)
     return out  # type: ignore[return-value]

@@ -1,35 +1,120 @@
 """Per-frame preparation for tracking: intensity, undistortion, pyramid, metric depth.
 
-Equivalent to :class:`directfusion.preprocess.Undistorter` followed by a grey conversion, but in
-the cheaper order (grey first, then one single-channel float remap; depth by nearest neighbour
-through the same maps rounded), which matters at a 5 ms per-frame budget: about 0.5 ms for a
-640x480 frame on two cores, pyramid included.
+A frame of a distorted camera (TUM fr1) is *not* resampled as a whole unless it becomes a
+keyframe. What every frame needs is cheap:
+
+* the coarse levels (1 and up) of the undistorted intensity pyramid: the recorded grey image is
+  halved (2x2 means) and resampled once at level 1 through the lens (a 320x240 remap, a quarter
+  of the full one), then halved again;
+* level 0 and the depth are sampled *through the lens* where the solver needs them: the pinhole
+  pixels of the warped points are mapped to the recorded image by bilinear lookups in the
+  undistortion maps (:class:`Lens`, 1.4e-4 px RMS from the exact model) and the recorded image is
+  sampled there. One bilinear interpolation of the recorded pixels, as the reference's own
+  intensities (the undistorted keyframe image samples the same recorded pixels at the same kind
+  of positions), instead of two.
+
+The full undistorted level 0 and depth (:attr:`PreparedFrame.pyramid`) are made on first use:
+for keyframes (pixel selection, points, normals), relocalisation and users of the pyramid. On
+TUM fr1 this takes the preparation of a frame from ~1.2 ms to ~0.4 ms (one thread,
+``bench/track.py``). Pixels of the pinhole image that see no recorded pixel (the corners of a
+barrel-undistorted image) are NaN, never black: they are neither selected nor matched.
+
+Cameras without distortion use the recorded images directly.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
 
 from directfusion.camera import Intrinsics
 from directfusion.errors import TrackingError
-from directfusion.slam.pyramid import ImagePyramid, pyramid_intrinsics
+from directfusion.slam.pyramid import ImagePyramid, intensity_pyramid, pyramid_intrinsics
 
-__all__ = ["PreparedFrame", "FramePreparer"]
+__all__ = ["Lens", "DistortedImage", "PreparedFrame", "FramePreparer"]
+
+_NAN = float("nan")
+
+
+class Lens:
+    """Pinhole pixel -> recorded (distorted) pixel of one camera, for points.
+
+    ``(u, v)`` ``(1, N)`` float32 pinhole pixels give ``(ud, vd)`` ``(1, N)`` in the recorded image:
+    bilinear lookups in the undistortion maps (exact at pixel centres, 1.4e-4 px RMS between them
+    on TUM fr1's strong distortion); NaN outside the pinhole image.
+    """
+
+    def __init__(self, map_x: np.ndarray, map_y: np.ndarray):
+        self.map_x = np.ascontiguousarray(map_x, dtype=np.float32)
+        self.map_y = np.ascontiguousarray(map_y, dtype=np.float32)
+
+    def __call__(self, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        ud = cv2.remap(self.map_x, u, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=_NAN)
+        vd = cv2.remap(self.map_y, u, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=_NAN)
+        return ud, vd
+
+
+@dataclass
+class DistortedImage:
+    """A recorded level-0 image (intensity or depth, float32, NaN = invalid) and its lens.
+
+    :meth:`sample` returns the bilinear samples ``(N,)`` at pinhole pixels ``(1, N)`` (NaN outside);
+    the solver (:func:`directfusion.slam.align.align`) takes it wherever it takes a pinhole level-0
+    image.
+    """
+
+    image: np.ndarray
+    lens: Lens
+
+    def sample(self, u: np.ndarray, v: np.ndarray, lens_uv: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+        ud, vd = lens_uv if lens_uv is not None else self.lens(u, v)
+        return cv2.remap(self.image, ud, vd, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=_NAN)[0]
 
 
 @dataclass
 class PreparedFrame:
-    """A frame ready for the tracker: its pyramid and the share of pixels with valid depth."""
+    """A frame ready for the tracker.
 
-    pyramid: ImagePyramid
+    Attributes:
+        images: per-level intensities the solver samples: level 0 is the pinhole image, or a
+            :class:`DistortedImage` when the camera is distorted (no full undistortion per frame).
+        depth: level-0 depth in metres (NaN = invalid), pinhole or :class:`DistortedImage`.
+        depth_valid_share: share of the recorded pixels with valid depth.
+        intrinsics: pinhole intrinsics per level.
+    """
+
+    images: list
+    depth: "np.ndarray | DistortedImage"
     depth_valid_share: float
+    intrinsics: list[Intrinsics]
+    _preparer: "FramePreparer | None" = field(default=None, repr=False)
+    _pyramid: ImagePyramid | None = field(default=None, repr=False)
+
+    @property
+    def pyramid(self) -> ImagePyramid:
+        """The undistorted pyramid (level 0 and depth resampled on first use, then kept)."""
+        if self._pyramid is None:
+            g0, d0 = self.images[0], self.depth
+            if isinstance(g0, DistortedImage):
+                g0 = self._preparer.undistort(g0.image, linear=True)
+            if isinstance(d0, DistortedImage):
+                d0 = self._preparer.undistort(d0.image, linear=False)
+            self._pyramid = ImagePyramid([g0] + list(self.images[1:]), d0, self.intrinsics)
+        return self._pyramid
+
+    @property
+    def distorted(self) -> bool:
+        return isinstance(self.images[0], DistortedImage)
 
     def gray8(self) -> np.ndarray:
-        """The undistorted level-0 intensities as ``(H, W)`` uint8 (for ORB features)."""
-        return cv2.convertScaleAbs(self.pyramid.gray[0], alpha=255.0)
+        """The undistorted level-0 intensities as ``(H, W)`` uint8 (for ORB features; 0 where unseen)."""
+        g = self.pyramid.gray[0]
+        if self.distorted:
+            g = cv2.patchNaNs(g.copy(), 0.0)  # convertScaleAbs would make NaN white
+        return cv2.convertScaleAbs(g, alpha=255.0)
+
 
 class FramePreparer:
     """Turns raw frames of one (registered) camera into :class:`PreparedFrame` objects.
@@ -38,7 +123,8 @@ class FramePreparer:
         intrinsics: the colour camera as recorded (distortion included); depth must lie on the
             same pixel grid (a registered capture).
         levels: pyramid levels.
-        method: pyramid implementation (see :mod:`directfusion.slam.pyramid`).
+        method: pyramid implementation (see :mod:`directfusion.slam.pyramid`), used for the
+            levels below the first resampled one.
         min_depth, max_depth: depths outside this range (metres) are treated as invalid.
     """
 
@@ -54,9 +140,20 @@ class FramePreparer:
             self._mx, self._my = intrinsics.undistort_maps()
             self._nx = np.rint(self._mx).astype(np.float32)
             self._ny = np.rint(self._my).astype(np.float32)
+            self.lens = Lens(self._mx, self._my)
+            if levels > 1:
+                # level-1 pinhole pixel (u1, v1) is centred on level-0 pixel (2 u1 + 0.5, 2 v1 + 0.5);
+                # its recorded position, in the halved recorded image: (x + 0.5) / 2 - 0.5
+                k1 = self.levels[1]
+                v1, u1 = np.mgrid[0 : k1.height, 0 : k1.width].astype(np.float64)
+                xy = np.stack([(2 * u1 + 0.5 - intrinsics.cx) / intrinsics.fx, (2 * v1 + 0.5 - intrinsics.cy) / intrinsics.fy], -1)
+                xy = intrinsics.distortion.distort(xy)
+                self._m1x = ((xy[..., 0] * intrinsics.fx + intrinsics.cx + 0.5) * 0.5 - 0.5).astype(np.float32)
+                self._m1y = ((xy[..., 1] * intrinsics.fy + intrinsics.cy + 0.5) * 0.5 - 0.5).astype(np.float32)
 
-    def gray(self, color: np.ndarray) -> np.ndarray:
-        """``(H, W, 3)`` uint8 RGB (or ``(H, W)`` grey) -> undistorted ``(H, W)`` float32 in [0, 1]."""
+    # -- whole images ------------------------------------------------------------------------
+    def gray_raw(self, color: np.ndarray) -> np.ndarray:
+        """``(H, W, 3)`` uint8 RGB (or ``(H, W)`` grey) -> recorded ``(H, W)`` float32 in [0, 1] (not undistorted)."""
         if color.ndim == 3:
             if color.shape[2] != 3:
                 raise TrackingError(f"expected an RGB image, got {color.shape[2]} channels")
@@ -66,35 +163,46 @@ class FramePreparer:
         else:
             raise TrackingError(f"expected an (H, W, 3) colour image, got shape {color.shape}")
         if g8.dtype == np.uint8:
-            g = g8.astype(np.float32) * np.float32(1 / 255.0)
-        else:
-            g = g8.astype(np.float32)
-        if not self.identity:
-            g = cv2.remap(g, self._mx, self._my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-        return g
+            return g8.astype(np.float32) * np.float32(1 / 255.0)
+        return g8.astype(np.float32)
 
-    def depth(self, depth: np.ndarray, depth_scale: float) -> np.ndarray:
-        """Raw depth (units of ``depth_scale``) -> undistorted float32 metres, **NaN = invalid**.
+    def depth_raw(self, depth: np.ndarray, depth_scale: float) -> np.ndarray:
+        """Raw depth (units of ``depth_scale``) -> recorded float32 metres, **NaN = invalid**.
 
         Zero and out-of-range depths become NaN, so that bilinear samples, area averages and
         comparisons touching a hole are invalid without a separate mask. uint16 depth goes
         through a 65536-entry lookup table (one gather, cheaper than scaling and masking).
         """
-        d = depth
-        if not self.identity:
-            d = cv2.remap(d, self._nx, self._ny, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-        if d.dtype == np.uint16:
+        if depth.dtype == np.uint16:
             lut = self._luts.get(depth_scale)
             if lut is None:
                 lut = np.arange(65536, dtype=np.float64) * depth_scale
                 lut[(lut < self.min_depth) | (lut > self.max_depth)] = np.nan
                 lut = self._luts.setdefault(depth_scale, lut.astype(np.float32))
-            return np.take(lut, d)
-        z = d.astype(np.float32) * np.float32(depth_scale)
+            return np.take(lut, depth)
+        z = depth.astype(np.float32) * np.float32(depth_scale)
         with np.errstate(invalid="ignore"):
             z[~((z >= self.min_depth) & (z <= self.max_depth))] = np.nan
         return z
 
+    def undistort(self, image: np.ndarray, linear: bool = True) -> np.ndarray:
+        """Resample a recorded float32 image into the pinhole camera (bilinear, or nearest for
+        depth); NaN where the pinhole pixel sees no recorded pixel."""
+        if self.identity:
+            return image
+        if linear:
+            return cv2.remap(image, self._mx, self._my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=_NAN)
+        return cv2.remap(image, self._nx, self._ny, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=_NAN)
+
+    def gray(self, color: np.ndarray) -> np.ndarray:
+        """Undistorted ``(H, W)`` float32 intensities in [0, 1] (NaN where no recorded pixel is seen)."""
+        return self.undistort(self.gray_raw(color), linear=True)
+
+    def depth(self, depth: np.ndarray, depth_scale: float) -> np.ndarray:
+        """Undistorted float32 metres, NaN = invalid (nearest neighbour through the maps)."""
+        return self.undistort(self.depth_raw(depth, depth_scale), linear=False)
+
+    # -- per frame ---------------------------------------------------------------------------
     def __call__(self, color: np.ndarray, depth: np.ndarray, depth_scale: float) -> PreparedFrame:
         k = self.intrinsics
         if color.shape[:2] != k.shape:
@@ -104,9 +212,23 @@ class FramePreparer:
                 f"depth image is {depth.shape[1]}x{depth.shape[0]}, colour camera is {k.width}x{k.height}; "
                 "is the capture registered? run `directfusion align` first"
             )
-        g = self.gray(color)
-        z = self.depth(depth, depth_scale)
-        pyr = ImagePyramid.build(g, z, self.levels, self.method)
-        valid = z.size - int(np.count_nonzero(np.isnan(z))) if depth.dtype != np.uint16 else cv2.countNonZero(
-            cv2.inRange(z, self.min_depth, self.max_depth))
-        return PreparedFrame(pyr, float(valid) / z.size)
+        g = self.gray_raw(color)
+        z = self.depth_raw(depth, depth_scale)
+        n_levels = len(self.levels)
+        if depth.dtype == np.uint16:
+            lo = int(np.ceil(self.min_depth / depth_scale - 1e-9))
+            hi = int(np.floor(self.max_depth / depth_scale + 1e-9))
+            valid = cv2.countNonZero(cv2.inRange(depth, lo, hi)) if lo <= hi else 0
+        else:
+            valid = z.size - int(np.count_nonzero(np.isnan(z)))
+        share = float(valid) / z.size
+        if self.identity or n_levels == 1:
+            if not self.identity:
+                g, z = self.undistort(g, True), self.undistort(z, False)
+            pyr = ImagePyramid.build(g, z, self.levels, self.method)
+            return PreparedFrame(list(pyr.gray), z, share, self.levels, self, pyr)
+        h, w = g.shape
+        half = cv2.resize(g[: h // 2 * 2, : w // 2 * 2], (w // 2, h // 2), interpolation=cv2.INTER_AREA)
+        g1 = cv2.remap(half, self._m1x, self._m1y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=_NAN)
+        images = [DistortedImage(g, self.lens)] + intensity_pyramid(g1, n_levels - 1, self.method)
+        return PreparedFrame(images, DistortedImage(z, self.lens), share, self.levels, self)

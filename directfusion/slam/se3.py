@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 
-__all__ = ["exp6", "adjoint", "pose_delta", "orthonormalise"]
+__all__ = ["exp6", "log6", "adjoint", "pose_delta", "orthonormalise"]
 
 
 def exp6(xi) -> np.ndarray:
@@ -40,6 +40,48 @@ def exp6(xi) -> np.ndarray:
         [r10, r11, r12, v10 * vx + v11 * vy + v12 * vz],
         [r20, r21, r22, v20 * vx + v21 * vy + v22 * vz],
         [0.0, 0.0, 0.0, 1.0],
+    ])
+
+
+def log6(T: np.ndarray) -> np.ndarray:
+    """``(6,)`` float64 twist ``(v, w)`` of a pose ``(4, 4)``: the inverse of :func:`exp6`.
+
+    About 10 us (``directfusion.geometry.se3_log``, batched through quaternions, about 300 us);
+    rotations within 1e-3 rad of pi go to the latter (the axis needs the symmetric part there).
+    """
+    R = T[:3, :3]
+    c = (R[0, 0] + R[1, 1] + R[2, 2] - 1.0) * 0.5
+    c = min(1.0, max(-1.0, c))
+    th = math.acos(c)
+    if th > math.pi - 1e-3:
+        from directfusion.geometry import se3_log
+
+        return se3_log(np.asarray(T, dtype=np.float64))
+    a = R[2, 1] - R[1, 2]
+    b = R[0, 2] - R[2, 0]
+    d = R[1, 0] - R[0, 1]
+    if th < 1e-6:
+        k = 0.5 + th * th / 12.0
+    else:
+        k = th / (2.0 * math.sin(th))
+    wx, wy, wz = k * a, k * b, k * d
+    th2 = wx * wx + wy * wy + wz * wz
+    # V^-1 = I - W / 2 + D W^2, D = (1 - A / (2 B)) / th^2 (A = sin th / th, B = (1 - cos th) / th^2)
+    if th2 < 1e-8:
+        D = 1.0 / 12.0 + th2 / 720.0
+    else:
+        A = math.sin(th) / th
+        B = (1.0 - math.cos(th)) / th2
+        D = (1.0 - A / (2.0 * B)) / th2
+    tx, ty, tz = float(T[0, 3]), float(T[1, 3]), float(T[2, 3])
+    # W t = w x t; W^2 t = w (w . t) - th2 t
+    cx, cy, cz = wy * tz - wz * ty, wz * tx - wx * tz, wx * ty - wy * tx
+    wt = wx * tx + wy * ty + wz * tz
+    return np.array([
+        tx - 0.5 * cx + D * (wx * wt - th2 * tx),
+        ty - 0.5 * cy + D * (wy * wt - th2 * ty),
+        tz - 0.5 * cz + D * (wz * wt - th2 * tz),
+        wx, wy, wz,
     ])
 
 

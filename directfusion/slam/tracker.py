@@ -43,7 +43,7 @@ import torch
 from directfusion.camera import Intrinsics
 from directfusion.errors import CaptureError, TrackingError
 from directfusion.frame import Capture, Frame
-from directfusion.geometry import as_rigid, inv_T, se3_log
+from directfusion.geometry import as_rigid, inv_T
 from directfusion.io.atomic import atomic_write_text
 from directfusion.io.trajectory import Trajectory, write_tum
 from directfusion.rig import Rig
@@ -54,7 +54,7 @@ from directfusion.slam.photometric import photometric_jacobian, photometric_resi
 from directfusion.slam.prepare import FramePreparer, PreparedFrame
 from directfusion.slam.pyramid import PYRAMID_METHODS
 from directfusion.slam.relocalise import Relocaliser
-from directfusion.slam.se3 import exp6, orthonormalise, pose_delta
+from directfusion.slam.se3 import exp6, log6, orthonormalise, pose_delta
 
 log = logging.getLogger(__name__)
 
@@ -273,6 +273,7 @@ class Tracker:
         self._T_wc: np.ndarray | None = None  # last good pose
         self._T_wc_prev: np.ndarray | None = None  # the good pose before it (velocity)
         self._t_wc = self._t_wc_prev = 0.0  # their exposure times
+        self._v: np.ndarray | None = None  # body-frame velocity between them (twist per second)
         regular = self.config.frame_clock == "regular"
         self.color_clock = FrameClock() if regular else None
         self.depth_clock = FrameClock() if regular else None
@@ -383,9 +384,7 @@ class Tracker:
         self._lost_run = 0
         T_cur_ref = orthonormalise(res.T_cur_ref)
         T_wc = orthonormalise(ref.T_world_kf @ inv_T(T_cur_ref))
-        self._T_wc_prev = None if relocalised else self._T_wc
-        self._t_wc_prev = self._t_wc
-        self._T_wc, self._t_wc = T_wc, self._t_exp
+        self._set_pose(T_wc, self._t_exp, keep_velocity=not relocalised)
         self._brightness = res.brightness
         # a relocalised frame becomes a reference only when its refinement is a confident fit; a
         # weak one would pass its error on to every later frame
@@ -430,14 +429,21 @@ class Tracker:
             return orthonormalise(T @ self._motion(self._t_exp - self._t_wc))
         return T
 
+    def _set_pose(self, T_wc: np.ndarray, t: float, keep_velocity: bool) -> None:
+        """Make ``T_wc`` (exposure time ``t``) the last good pose; the velocity follows from the one before."""
+        self._T_wc_prev, self._t_wc_prev = (self._T_wc, self._t_wc) if keep_velocity else (None, 0.0)
+        self._T_wc, self._t_wc = T_wc, t
+        self._v = None
+        if self._T_wc_prev is not None and 1e-4 < t - self._t_wc_prev < 1.0:
+            self._v = log6(inv_T(self._T_wc_prev) @ T_wc) / (t - self._t_wc_prev)
+
     def _velocity(self) -> np.ndarray | None:
-        """Body-frame twist per second of the last good motion (``T(t + s) = T(t) exp(s v)``), or None."""
-        if self._T_wc_prev is None:
-            return None
-        dt = self._t_wc - self._t_wc_prev
-        if not 1e-4 < dt < 1.0:
-            return None
-        return se3_log(inv_T(self._T_wc_prev) @ self._T_wc) / dt
+        """Body-frame twist per second of the last good motion (``T(t + s) = T(t) exp(s v)``), or None.
+
+        A back end's correction (:meth:`set_keyframe_poses`) moves both poses by the same
+        world transform, which leaves this body-frame velocity unchanged.
+        """
+        return self._v
 
     def _motion(self, dt: float) -> np.ndarray:
         """``T(t) ^-1 T(t + dt)`` of the last good pose under constant velocity (identity without one)."""
@@ -449,12 +455,12 @@ class Tracker:
         return self._motion(offset) if self.config.depth_time == "constant_velocity" else np.eye(4)
 
     def _align(self, ref: Keyframe, f: PreparedFrame, T_init: np.ndarray, moving: bool = True) -> AlignResult:
-        depth = f.pyramid.depth if self.options.geometric_weight > 0 else None
+        depth = f.depth if self.options.geometric_weight > 0 else None
         geo_pose = None
         if self.config.depth_time != "none":
             A = self._color_depth(self._depth_offset) if moving else np.eye(4)
             geo_pose = (inv_T(A), ref.T_color_depth)
-        return align(ref.levels, f.pyramid.gray, T_init, self._brightness, self.options, depth, geo_pose)
+        return align(ref.levels, f.images, T_init, self._brightness, self.options, depth, geo_pose)
 
     def _judge(self, res: AlignResult, T_init: np.ndarray) -> str:
         c = self.config
@@ -493,7 +499,7 @@ class Tracker:
 
     def _lost(self, f: PreparedFrame, index: int, timestamp: float, res: AlignResult) -> TrackResult:
         self._lost_run += 1
-        self._T_wc_prev = None  # no velocity across a loss
+        self._T_wc_prev, self._v = None, None  # no velocity across a loss
         self._brightness = (1.0, 0.0)
         if self.config.reference == "previous" and self.last_keyframe is not None:
             self.reference = self.last_keyframe  # the last frame may be the one that went wrong
@@ -512,7 +518,8 @@ class Tracker:
             self._lost_run += 1
             return TrackResult(index, timestamp, T.copy(), LOST, False, -1, [0] * n_levels, math.inf, 0.0, 0.0,
                                math.inf, (1.0, 0.0), 0.0, False, f.depth_valid_share, self._t_exp, T.copy())
-        self._T_wc, self._T_wc_prev, self._t_wc = T, None, self._t_exp
+        self._T_wc = None
+        self._set_pose(T, self._t_exp, keep_velocity=False)
         self._T_out = T.copy()
         self._lost_run = 0
         return TrackResult(index, timestamp, T.copy(), OK, True, kf.id, [0] * n_levels, 0.0, 1.0, 1.0, 1.0,

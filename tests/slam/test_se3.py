@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from directfusion.geometry import inv_T, se3_exp
+from directfusion.geometry import inv_T, se3_exp, se3_log
 from directfusion.slam.photometric import se3_exp as se3_exp_torch
-from directfusion.slam.se3 import adjoint, exp6, orthonormalise, pose_delta
+from directfusion.slam.se3 import adjoint, exp6, log6, orthonormalise, pose_delta
 
 
 @pytest.mark.parametrize("xi", [
@@ -50,3 +50,16 @@ def test_pose_delta_hand_computed():
     dt, dr = pose_delta(T)
     assert dr == pytest.approx(10.0, abs=1e-9)
     assert dt == pytest.approx(np.linalg.norm(T[:3, 3]))
+
+
+@pytest.mark.parametrize("angle", [0.0, 1e-9, 1e-5, 1e-3, 0.1, 1.0, 3.0, np.pi - 1e-4])
+def test_log6_inverts_exp6_and_matches_geometry(angle):
+    rng = np.random.default_rng(7)
+    for _ in range(10):
+        xi = rng.normal(size=6)
+        w = rng.normal(size=3)
+        xi[3:] = w / np.linalg.norm(w) * angle
+        T = exp6(xi)
+        np.testing.assert_allclose(log6(T), se3_log(T), atol=1e-9)
+        if angle < np.pi - 1e-3:
+            np.testing.assert_allclose(log6(T), xi, atol=1e-9)
