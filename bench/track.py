@@ -1,6 +1,7 @@
 """Tracking benchmark: directfusion's direct tracker against ORB + PnP and Open3D, same frames, one run.
 
     .venv/bin/python bench/track.py [--data ../shared/data/tum_fr1_rpy] [--frames 200] [--no-open3d] [--synthetic 300]
+                                    [--torch-compile]
 
 All frames are decoded before timing (image decode excluded); every method's per-frame time
 includes its own preprocessing of the decoded frame (grey conversion, undistortion, and for
@@ -8,16 +9,21 @@ directfusion the pyramid). Each method runs ``--repeats`` times, interleaved wit
 a frame's time is its best over the repeats (the load of a shared machine comes in bursts).
 Methods:
 
-* ``directfusion``: :class:`directfusion.slam.Tracker`, default configuration (frame to keyframe,
-  one thread), its frame-to-previous-frame variant (``reference="previous"``) and the default with
-  OpenCV on two threads;
+* ``directfusion``: :class:`directfusion.slam.Tracker`, default configuration (frame to keyframe),
+  on one thread and on two (``TrackerConfig.threads``: OpenCV's and torch's thread counts), and
+  its frame-to-previous-frame variant (``reference="previous"``, one thread);
 * ``orb+pnp``: ORB (1000 features) + BF Hamming ratio/mutual matching + PnP RANSAC, frame to
-  frame (``bench/orb_pnp.py``, OpenCV), with OpenCV on two threads and on one; the ratio uses
-  the faster;
+  frame (``bench/orb_pnp.py``, OpenCV), on one thread and on two;
 * ``open3d``: ``open3d.t.pipelines.odometry.rgbd_odometry_multi_scale`` (hybrid photometric +
   geometric, its default; depth up to 8 m like directfusion), frame to frame, initialised with the
   previous relative motion (the constant-velocity prior directfusion uses; from the identity it is
-  2.5x less accurate on these frames), when open3d is installed.
+  2.5x less accurate on these frames), when open3d is installed; Open3D's own thread pool (all
+  cores).
+
+The speed-ups compare the same thread setting (``ratio_orb_1thread``: both on one thread,
+``ratio_orb_2threads``: both on two). A table of torch against numpy for one Gauss-Newton
+iteration (the reason the solver's hot path is numpy, see :mod:`directfusion.slam`) and the split
+of directfusion's time into preparation, alignment and keyframe building follow.
 
 Accuracy uses evo's conventions: per-frame RPE (delta = 1 frame, translation and rotation-angle
 RMSE) and ATE RMSE after SE(3) Umeyama alignment, ground truth associated by nearest timestamp
@@ -159,8 +165,121 @@ def run_ours(frames, rig, config: TrackerConfig):
     tr = Tracker(rig, config)
     res = [tr.track(f) for f in frames]
     states = [r.state for r in res]
+    kf = np.array([r.is_keyframe for r in res])
+    t = np.array([r.time_ms for r in res])
     return ([r.timestamp for r in res], [r.T_world_cam for r in res], [r.time_ms for r in res],
-            {"keyframes": len(tr.keyframes), "lost": states.count("lost"), "weak": states.count("weak")})
+            {"keyframes": len(tr.keyframes), "lost": states.count("lost"), "weak": states.count("weak"),
+             "keyframe_median_ms": float(np.median(t[kf])), "other_median_ms": float(np.median(t[~kf]))})
+
+
+def time_stages(frames, rig, n: int = 2) -> dict:
+    """Median ms of the tracker's stages over the sequence (one thread): preparation (grey,
+    lens, pyramid, depth), alignment (Gauss-Newton, all levels) and keyframe building."""
+    import directfusion.slam.tracker as trk
+
+    acc: dict[str, list] = {"prepare": [], "align": [], "build_keyframe": []}
+
+    def timed(fn, key):
+        def w(*a, **k):
+            t = time.perf_counter()
+            out = fn(*a, **k)
+            acc[key].append((time.perf_counter() - t) * 1e3)
+            return out
+        return w
+
+    align0, build0 = trk.align, trk.Tracker._make_reference
+    trk.align = timed(align0, "align")
+    trk.Tracker._make_reference = timed(build0, "build_keyframe")
+    try:
+        for _ in range(n):
+            tr = Tracker(rig, TrackerConfig())
+            tr.prepare = timed(tr.prepare, "prepare")
+            for f in frames:
+                tr.track(f)
+    finally:
+        trk.align, trk.Tracker._make_reference = align0, build0
+    return {f"stage_{k}_ms": float(np.median(v)) for k, v in acc.items() if v}
+
+
+def time_gn_iteration(frames, rig, compile_torch: bool = False, n: int = 300) -> dict:
+    """One photometric Gauss-Newton iteration on a real keyframe's level 0 (warp, bilinear
+    sample, residuals, Student-t weights, the 9x9 normal equations, the 8x8 solve), median us:
+    numpy + cv2.remap (what :func:`directfusion.slam.align.align` runs) against torch (eager,
+    ``inference_mode``, tensors made once) and, with ``--torch-compile``, ``torch.compile``."""
+    import torch.nn.functional as F
+
+    tr = Tracker(rig, TrackerConfig(threads=1))
+    for f in frames[:12]:
+        tr.track(f)
+    lv = tr.reference.levels[0]
+    img = tr.prepare(frames[12].color, frames[12].depth, frames[12].depth_scale).pyramid.gray[0]
+    img = np.nan_to_num(img)
+    K = lv.intrinsics.K
+    T = np.eye(4)
+    T[:3, 3] = (0.002, -0.001, 0.003)
+    P, S, I = lv.points, lv.system.copy(), lv.intensity
+    h, w = img.shape
+    N = lv.n
+
+    def numpy_iter():
+        uvw = (K @ T[:3, :]).astype(np.float32) @ P
+        z = np.maximum(uvw[2], np.float32(0.05))
+        u = uvw[0] / z
+        v = uvw[1] / z
+        s = cv2.remap(img, u[None], v[None], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)[0]
+        r = s - I
+        wt = r * r
+        wt *= np.float32(100.0)
+        wt += np.float32(5.0)
+        np.reciprocal(wt, out=wt)
+        S[8] = r
+        HH = ((S * wt) @ S.T).astype(np.float64)
+        return np.linalg.solve(HH[:8, :8] + np.eye(8) * 1e-6, HH[:8, 8])
+
+    Pt, St, It = torch.from_numpy(P), torch.from_numpy(S.copy()), torch.from_numpy(I)
+    imt = torch.from_numpy(img)[None, None]
+    Mt = torch.from_numpy((K @ T[:3, :]).astype(np.float32))
+    scale = torch.tensor([2.0 / w, 2.0 / h])[:, None]
+    offset = torch.tensor([1.0 / w - 1.0, 1.0 / h - 1.0])[:, None]
+    eye8 = torch.eye(8, dtype=torch.float64) * 1e-6
+
+    def torch_iter(Mt, Pt, St, It, imt):
+        uvw = Mt @ Pt
+        uv = uvw[:2] / uvw[2:3].clamp_min(0.05)
+        grid = (uv * scale + offset).T[None, None]
+        s = F.grid_sample(imt, grid, mode="bilinear", padding_mode="zeros", align_corners=False)[0, 0, 0]
+        r = s - It
+        wt = 1.0 / (5.0 + 100.0 * r * r)
+        S2 = torch.cat([St[:8], r[None]], 0)
+        HH = ((S2 * wt) @ S2.T).double()
+        return torch.linalg.solve(HH[:8, :8] + eye8, HH[:8, 8])
+
+    def med(fn, k=n):
+        fn()
+        ts = []
+        for _ in range(k):
+            t0 = time.perf_counter()
+            fn()
+            ts.append((time.perf_counter() - t0) * 1e6)
+        return float(np.median(ts))
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    cv2.setNumThreads(1)
+    out = {"gn_points": N}
+    try:
+        out["gn_iteration_numpy_us"] = med(numpy_iter)
+        with torch.inference_mode():
+            out["gn_iteration_torch_us"] = med(lambda: torch_iter(Mt, Pt, St, It, imt))
+            if compile_torch:
+                t0 = time.perf_counter()
+                fc = torch.compile(torch_iter, dynamic=False)
+                fc(Mt, Pt, St, It, imt)
+                out["torch_compile_s"] = time.perf_counter() - t0
+                out["gn_iteration_torch_compiled_us"] = med(lambda: fc(Mt, Pt, St, It, imt))
+    finally:
+        torch.set_num_threads(threads)
+    return out
 
 
 def run_orb(frames, rig, threads: int = 2):
@@ -254,6 +373,8 @@ def main(argv=None) -> int:
     ap.add_argument("--no-open3d", action="store_true")
     ap.add_argument("--repeats", type=int, default=2, help="runs per method; per-frame best time is reported")
     ap.add_argument("--out", type=Path, default=None, help="write the trajectories here (TUM files)")
+    ap.add_argument("--torch-compile", action="store_true",
+                    help="also time the Gauss-Newton iteration under torch.compile (compiles for ~30 s)")
     ap.add_argument("--synthetic", type=int, default=0, metavar="N",
                     help="also track N frames of the synthetic room (noise-free and noisy) and report ATE")
     args = ap.parse_args(argv)
@@ -266,17 +387,20 @@ def main(argv=None) -> int:
 
     cfg = TrackerConfig()
     torch.set_num_threads(1)  # small tensors: one thread is torch's best case
-    gray0 = FramePreparer(rig.color, cfg.levels).gray(frames[0].color)
+    gray0 = np.nan_to_num(FramePreparer(rig.color, cfg.levels).gray(frames[0].color))
     pyr = time_pyramids(gray0, cfg.levels)
     kparts = time_kornia_parts(gray0)
+    gn = time_gn_iteration(frames, rig, args.torch_compile)
     traj_ours = None
 
     results = {}
-    runs = [("directfusion", lambda: run_ours(frames, rig, TrackerConfig())),
-            ("directfusion-prev", lambda: run_ours(frames, rig, TrackerConfig(reference="previous"))),
+    threads = {"directfusion": 1, "directfusion-2thr": 2, "directfusion-prev": 1, "orb+pnp-1thr": 1, "orb+pnp": 2,
+               "open3d": "all"}
+    runs = [("directfusion", lambda: run_ours(frames, rig, TrackerConfig(threads=1))),
             ("directfusion-2thr", lambda: run_ours(frames, rig, TrackerConfig(threads=2))),
-            ("orb+pnp", lambda: run_orb(frames, rig, 2)),
-            ("orb+pnp-1thr", lambda: run_orb(frames, rig, 1))]
+            ("directfusion-prev", lambda: run_ours(frames, rig, TrackerConfig(reference="previous", threads=1))),
+            ("orb+pnp-1thr", lambda: run_orb(frames, rig, 1)),
+            ("orb+pnp", lambda: run_orb(frames, rig, 2))]
     if not args.no_open3d:
         try:
             import open3d  # noqa: F401
@@ -291,7 +415,7 @@ def main(argv=None) -> int:
     for rep in range(args.repeats):
         for name, fn in runs:
             torch.set_num_threads(2)
-            cv2.setNumThreads(2)  # the baselines get both cores (directfusion's tracker sets its own)
+            cv2.setNumThreads(2)  # open3d's run; directfusion's tracker and the ORB run set their own
             ts, poses, times, extra = fn()
             times_all[name].append(times)
             if rep:
@@ -304,14 +428,27 @@ def main(argv=None) -> int:
                 write_tum(args.out / f"{name}.tum", Trajectory.from_poses(ts, poses))
     for name, t in times_all.items():
         results[name].update(stats_ms(np.min(np.array(t), axis=0)))
+    stages = time_stages(frames, rig)
 
     print(f"tracking benchmark: {args.data} ({n} frames, rig {args.rig}); ms per frame (best of {args.repeats} "
           "interleaved runs), decode excluded")
-    print(f"{'method':20s} {'median':>8s} {'p95':>8s} {'max':>8s} {'RPE mm':>8s} {'RPE deg':>8s} {'ATE mm':>8s}  notes")
+    print(f"{'method':20s} {'threads':>7s} {'median':>8s} {'p95':>8s} {'max':>8s} {'RPE mm':>8s} {'RPE deg':>8s} "
+          f"{'ATE mm':>8s}  notes")
     for name, r in results.items():
         notes = ", ".join(f"{k}={v}" for k, v in r.items() if k in ("keyframes", "lost", "weak", "failures"))
-        print(f"{name:20s} {r['median_ms']:8.2f} {r['p95_ms']:8.2f} {r['max_ms']:8.2f} {r['rpe_t_mm']:8.2f} "
-              f"{r['rpe_r_deg']:8.3f} {r['ate_mm']:8.1f}  {notes}")
+        print(f"{name:20s} {str(threads[name]):>7s} {r['median_ms']:8.2f} {r['p95_ms']:8.2f} {r['max_ms']:8.2f} "
+              f"{r['rpe_t_mm']:8.2f} {r['rpe_r_deg']:8.3f} {r['ate_mm']:8.1f}  {notes}")
+    ours1, ours2 = results["directfusion"], results["directfusion-2thr"]
+    r1 = results["orb+pnp-1thr"]["median_ms"] / ours1["median_ms"]
+    r2 = results["orb+pnp"]["median_ms"] / ours2["median_ms"]
+    print(f"speed-up over orb+pnp at the same thread setting (median): 1 thread {r1:.2f}x, 2 threads {r2:.2f}x")
+    print(f"directfusion (1 thread): keyframe frames median {ours1['keyframe_median_ms']:.2f} ms, other frames "
+          f"{ours1['other_median_ms']:.2f} ms; stages (median ms): " + ", ".join(
+              f"{k[6:-3]} {v:.3f}" for k, v in stages.items()))
+    print(f"one Gauss-Newton iteration ({gn['gn_points']} points, one thread, median us): numpy + cv2.remap "
+          f"{gn['gn_iteration_numpy_us']:.1f}, torch eager {gn['gn_iteration_torch_us']:.1f}" + (
+              f", torch.compile {gn['gn_iteration_torch_compiled_us']:.1f} (compiled in {gn['torch_compile_s']:.1f} s)"
+              if "torch_compile_s" in gn else ""))
     print(f"pyramid ({cfg.levels} levels, 640x480, median ms): " + ", ".join(f"{k} {v:.3f}" for k, v in pyr.items()))
     print("kornia vs used (median ms): " + ", ".join(f"{k[:-3]} {v:.3f}" for k, v in kparts.items()))
     timing = timing_analysis(*traj_ours, gt)
@@ -321,26 +458,30 @@ def main(argv=None) -> int:
           f"ours with timestamps shifted -10/-15 ms {timing['ours_shifted_-10ms_rpe_r_deg']:.3f}/"
           f"{timing['ours_shifted_-15ms_rpe_r_deg']:.3f} deg")
     ours = results["directfusion"]
-    orb_ms = min(results["orb+pnp"]["median_ms"], results["orb+pnp-1thr"]["median_ms"])  # its better thread count
     summary = {
+        "ratio_orb_1thread": r1, "ratio_orb_2threads": r2,
+        "orb_1thread_median_ms": results["orb+pnp-1thr"]["median_ms"], "orb_2threads_median_ms": results["orb+pnp"]["median_ms"],
+        "ours_keyframe_median_ms": ours["keyframe_median_ms"], "ours_other_median_ms": ours["other_median_ms"],
         "frames": n,
         "ours_median_ms": ours["median_ms"], "ours_p95_ms": ours["p95_ms"], "ours_max_ms": ours["max_ms"],
         "ours_rpe_t_mm": ours["rpe_t_mm"], "ours_rpe_r_deg": ours["rpe_r_deg"], "ours_ate_mm": ours["ate_mm"],
         "prev_median_ms": results["directfusion-prev"]["median_ms"], "prev_rpe_t_mm": results["directfusion-prev"]["rpe_t_mm"],
         "prev_rpe_r_deg": results["directfusion-prev"]["rpe_r_deg"],
         "ours_2threads_median_ms": results["directfusion-2thr"]["median_ms"],
-        "orb_median_ms": orb_ms, "orb_rpe_t_mm": results["orb+pnp"]["rpe_t_mm"],
+        "orb_rpe_t_mm": results["orb+pnp"]["rpe_t_mm"],
         "orb_rpe_r_deg": results["orb+pnp"]["rpe_r_deg"], "orb_ate_mm": results["orb+pnp"]["ate_mm"],
-        "ratio_orb": orb_ms / ours["median_ms"],
+        "ratio_orb": min(r1, r2),  # the smaller of the two same-thread speed-ups
         "pyramid_ms": pyr,
         **kparts,
+        **stages,
+        **gn,
         **timing,
     }
     if "open3d" in results:
         o = results["open3d"]
         summary.update({"open3d_median_ms": o["median_ms"], "open3d_rpe_t_mm": o["rpe_t_mm"],
                         "open3d_rpe_r_deg": o["rpe_r_deg"], "open3d_ate_mm": o["ate_mm"],
-                        "ratio_open3d": o["median_ms"] / ours["median_ms"]})
+                        "ratio_open3d": o["median_ms"] / ours2["median_ms"]})  # both on both cores
     if args.synthetic:
         summary.update(synthetic(args.synthetic))
     print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in summary.items()}))

@@ -94,7 +94,9 @@ def surface_normals(points: np.ndarray, uv: np.ndarray, depth: np.ndarray, intri
     inside = (u >= step) & (u < w - step) & (v >= step) & (v < h - step)
     if not inside.all():  # selections keep a margin; only direct callers get here
         u, v = np.clip(u, step, w - 1 - step), np.clip(v, step, h - 1 - step)
-    zl, zr, zu, zd = depth[v, u - step], depth[v, u + step], depth[v - step, u], depth[v + step, u]
+    m = len(u)
+    taps = depth[np.concatenate([v, v, v - step, v + step]), np.concatenate([u - step, u + step, u, u])]
+    zl, zr, zu, zd = taps[:m], taps[m : 2 * m], taps[2 * m : 3 * m], taps[3 * m :]
     z = np.asarray(points[:, 2], dtype=np.float32)
     zx = (zr - zl) * np.float32(0.5 / step)
     zy = (zd - zu) * np.float32(0.5 / step)
@@ -176,26 +178,31 @@ def _level_data(K: Intrinsics, uv: np.ndarray, z: np.ndarray, inten: np.ndarray,
 
 
 def refine_children(parent_uv: np.ndarray, gray: np.ndarray, depth: np.ndarray, per_parent: int, min_depth: float,
-                    max_depth: float, margin: int = 2) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                    max_depth: float, margin: int = 2, with_intensity: bool = False):
     """Pixels of a level chosen among the 2x2 children of the coarser level's selected pixels.
 
     Each parent pixel ``(x, y)`` covers ``(2x + i, 2y + j)``, ``i, j in {0, 1}``; the
     ``per_parent`` (1 or 2) children with the strongest central-difference gradient and valid
     depth win. This gives the full-resolution level a well-spread, high-gradient selection for the
     cost of a few thousand gathers instead of a pass over the whole image. Returns ``uv (N, 2)``
-    and the gradients ``gx, gy (N,)`` there.
+    and the gradients ``gx, gy (N,)`` there (and the intensities ``(N,)`` with ``with_intensity``).
+    ``gray`` may be any object indexed as ``gray[v, u]`` with integer arrays (a
+    :class:`directfusion.slam.prepare.LensView`).
     """
     h, w = gray.shape
     if len(parent_uv) == 0:
-        return np.zeros((0, 2), np.int64), np.zeros(0, np.float32), np.zeros(0, np.float32)
+        empty = (np.zeros((0, 2), np.int64), np.zeros(0, np.float32), np.zeros(0, np.float32))
+        return empty + (np.zeros(0, np.float32),) if with_intensity else empty
     n = len(parent_uv)
     u = (parent_uv[:, 0:1] * 2 + np.array([[0, 1, 0, 1]])).reshape(-1)
     v = (parent_uv[:, 1:2] * 2 + np.array([[0, 0, 1, 1]])).reshape(-1)
     inside = (u >= margin) & (u < w - margin) & (v >= margin) & (v < h - margin)
     if not inside.all():
         u, v = np.clip(u, 1, w - 2), np.clip(v, 1, h - 2)
-    gx = (gray[v, u + 1] - gray[v, u - 1]) * np.float32(0.5)
-    gy = (gray[v + 1, u] - gray[v - 1, u]) * np.float32(0.5)
+    m = len(u)
+    taps = gray[np.concatenate([v, v, v + 1, v - 1, v]), np.concatenate([u + 1, u - 1, u, u, u])]  # one gather
+    gx = (taps[:m] - taps[m : 2 * m]) * np.float32(0.5)
+    gy = (taps[2 * m : 3 * m] - taps[3 * m : 4 * m]) * np.float32(0.5)
     z = depth[v, u]
     with np.errstate(invalid="ignore"):
         ok = inside & (z > min_depth) & (z < max_depth)
@@ -215,7 +222,8 @@ def refine_children(parent_uv: np.ndarray, gray: np.ndarray, depth: np.ndarray, 
     rows = np.concatenate(rows) if len(rows) > 1 else rows[0]
     rows = rows[score.reshape(-1)[rows] > 0]
     rows.sort()
-    return np.stack([u[rows], v[rows]], 1).astype(np.int64), gx[rows], gy[rows]
+    out = np.stack([u[rows], v[rows]], 1).astype(np.int64), gx[rows], gy[rows]
+    return out + (taps[4 * m :][rows],) if with_intensity else out
 
 
 def build_levels(
@@ -230,6 +238,9 @@ def build_levels(
     refine_finest: bool = True,
 ) -> list[KeyframeLevel]:
     """Select pixels and precompute the reference data of every level of ``pyramid``.
+
+    ``pyramid.gray[0]`` may be a :class:`directfusion.slam.prepare.LensView` (level 0 read
+    through the lens where :func:`refine_children` needs it).
 
     Args:
         budgets: points per level (level 0 first; the last value repeats).
@@ -249,15 +260,18 @@ def build_levels(
     for lvl in range(L - 1, -1, -1):
         gray, depth, K = pyramid.gray[lvl], depths[lvl], pyramid.intrinsics[lvl]
         budget = budgets[min(lvl, len(budgets) - 1)] if lvl >= first_level else 0
+        inten = None
         if budget <= 0:
             uv = np.zeros((0, 2), np.int64)
             gxs = gys = np.zeros(0, np.float32)
         elif lvl == 0 and refine_finest and L > 1 and out[1] is not None and out[1].n:
             per = int(round(budget / max(out[1].n, 1)))
-            uv, gxs, gys = refine_children(out[1].uv, gray, depth, per, min_depth, max_depth)
+            uv, gxs, gys, inten = refine_children(out[1].uv, gray, depth, per, min_depth, max_depth, with_intensity=True)
             keep = np.hypot(gxs, gys) >= min_gradient
-            uv, gxs, gys = uv[keep], gxs[keep], gys[keep]
+            uv, gxs, gys, inten = uv[keep], gxs[keep], gys[keep], inten[keep]
         else:
+            if not isinstance(gray, np.ndarray):  # a LensView: this level needs the whole image
+                gray = gray.full()
             gx, gy = image_gradients(gray)
             mag = cv2.patchNaNs(cv2.magnitude(gx, gy), 0.0)  # NaN: pixels the camera does not see
             valid = cv2.inRange(depth, float(min_depth), float(max_depth))
@@ -265,12 +279,13 @@ def build_levels(
             if lvl > 0 and len(uv):
                 uv = uv[block_spread(depths[lvl - 1], uv) <= max_spread]
             gxs, gys = gx[uv[:, 1], uv[:, 0]], gy[uv[:, 1], uv[:, 0]]
-        if len(uv):
-            ok = np.isfinite(gray[uv[:, 1], uv[:, 0]]) & np.isfinite(gxs) & np.isfinite(gys)
-            if not ok.all():
-                uv, gxs, gys = uv[ok], gxs[ok], gys[ok]
+        if inten is None:
+            inten = gray[uv[:, 1], uv[:, 0]]
+        ok = np.isfinite(inten) & np.isfinite(gxs) & np.isfinite(gys)
+        if not ok.all():
+            uv, gxs, gys, inten = uv[ok], gxs[ok], gys[ok], inten[ok]
         u, v = uv[:, 0], uv[:, 1]
-        out[lvl] = _level_data(K, uv, depth[v, u], gray[v, u], gxs, gys, depth, lvl < normal_levels)
+        out[lvl] = _level_data(K, uv, depth[v, u], inten, gxs, gys, depth, lvl < normal_levels)
     return out  # type: ignore[return-value]
 
 
@@ -286,7 +301,8 @@ class Keyframe:
             a back end may correct it (:meth:`Tracker.set_keyframe_poses`).
         levels: per-level reference data (level 0 first).
         gray: ``(H, W)`` uint8 undistorted intensities (None once evicted to save memory, see
-            :meth:`evict`).
+            :meth:`evict`). May be given as a function that makes them: they are made on first
+            use (relocalisation, eviction, a back end), not for every keyframe.
         depth: ``(H, W)`` float32 undistorted depth in metres, NaN where invalid (None once evicted).
         intrinsics: level-0 pinhole intrinsics.
         features: cache for relocalisation (ORB keypoints, descriptors, 3-D points).
@@ -302,8 +318,8 @@ class Keyframe:
     timestamp: float
     T_world_kf: np.ndarray
     levels: list[KeyframeLevel]
-    gray: np.ndarray | None
-    depth: np.ndarray | None
+    gray: np.ndarray | None = field(repr=False)
+    depth: np.ndarray | None = field(repr=False)
     intrinsics: Intrinsics
     features: dict[str, Any] = field(default_factory=dict)
     T_color_depth: np.ndarray = field(default_factory=lambda: np.eye(4))
@@ -315,7 +331,7 @@ class Keyframe:
 
     @property
     def evicted(self) -> bool:
-        return self.gray is None
+        return self.__dict__.get("gray") is None
 
     def evict(self, relocaliser) -> None:
         """Keep only what relocalisation needs, to bound memory on long runs.
@@ -332,3 +348,17 @@ class Keyframe:
             self.levels[i] = KeyframeLevel(lv.intrinsics, np.zeros((0, 2), np.int64), np.zeros((4, 0), np.float32),
                                            np.zeros(0, np.float32), np.zeros((9, 0), np.float32),
                                            np.zeros((3, 0), np.float32), lv.median_depth)
+
+
+def _keyframe_gray(self) -> np.ndarray | None:
+    g = self.__dict__.get("gray")
+    if callable(g):
+        g = self.__dict__["gray"] = g()
+    return g
+
+
+def _set_keyframe_gray(self, value) -> None:
+    self.__dict__["gray"] = value
+
+
+Keyframe.gray = property(_keyframe_gray, _set_keyframe_gray, doc="``(H, W)`` uint8 undistorted intensities, or None.")

@@ -33,7 +33,7 @@ from directfusion.camera import Intrinsics
 from directfusion.errors import TrackingError
 from directfusion.slam.pyramid import ImagePyramid, intensity_pyramid, pyramid_intrinsics
 
-__all__ = ["Lens", "DistortedImage", "PreparedFrame", "FramePreparer"]
+__all__ = ["Lens", "DistortedImage", "LensView", "PreparedFrame", "FramePreparer"]
 
 _NAN = float("nan")
 
@@ -73,6 +73,36 @@ class DistortedImage:
         return cv2.remap(self.image, ud, vd, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=_NAN)[0]
 
 
+class LensView:
+    """The pinhole level 0 of a recorded image, read at integer pixels through the lens.
+
+    ``view[v, u]`` (integer index arrays) equals ``undistort(image)[v, u]``: the undistortion
+    maps' recorded positions of those pixels, sampled bilinearly. Keyframe building reads a few
+    thousand level-0 pixels (:func:`directfusion.slam.keyframe.refine_children`) and never needs
+    the whole resampled image; :meth:`full` makes it when it does.
+    """
+
+    def __init__(self, image: np.ndarray, map_x: np.ndarray, map_y: np.ndarray):
+        self.image, self.map_x, self.map_y = image, map_x, map_y
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.map_x.shape
+
+    def __getitem__(self, key) -> np.ndarray:
+        v, u = key
+        v, u = np.asarray(v), np.asarray(u)
+        shape = np.broadcast(v, u).shape
+        idx = (v * self.map_x.shape[1] + u).reshape(1, -1)
+        ud = np.take(self.map_x.reshape(-1), idx)
+        vd = np.take(self.map_y.reshape(-1), idx)
+        out = cv2.remap(self.image, ud, vd, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=_NAN)
+        return out.reshape(shape)
+
+    def full(self) -> np.ndarray:
+        return cv2.remap(self.image, self.map_x, self.map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=_NAN)
+
+
 @dataclass
 class PreparedFrame:
     """A frame ready for the tracker.
@@ -91,6 +121,7 @@ class PreparedFrame:
     intrinsics: list[Intrinsics]
     _preparer: "FramePreparer | None" = field(default=None, repr=False)
     _pyramid: ImagePyramid | None = field(default=None, repr=False)
+    _depth0: np.ndarray | None = field(default=None, repr=False)
 
     @property
     def pyramid(self) -> ImagePyramid:
@@ -100,13 +131,36 @@ class PreparedFrame:
             if isinstance(g0, DistortedImage):
                 g0 = self._preparer.undistort(g0.image, linear=True)
             if isinstance(d0, DistortedImage):
-                d0 = self._preparer.undistort(d0.image, linear=False)
+                d0 = self._undistorted_depth()
             self._pyramid = ImagePyramid([g0] + list(self.images[1:]), d0, self.intrinsics)
         return self._pyramid
 
     @property
     def distorted(self) -> bool:
         return isinstance(self.images[0], DistortedImage)
+
+    def keyframe_pyramid(self) -> ImagePyramid:
+        """What keyframe building reads: the pyramid with the undistorted depth, and level 0 as a
+        :class:`LensView` unless the undistorted image exists already (it reads few pixels)."""
+        if self._pyramid is not None or not self.distorted:
+            return self.pyramid
+        d0 = self._undistorted_depth() if isinstance(self.depth, DistortedImage) else self.depth
+        view = LensView(self.images[0].image, self._preparer._mx, self._preparer._my)
+        return ImagePyramid([view] + list(self.images[1:]), d0, self.intrinsics)
+
+    def _undistorted_depth(self) -> np.ndarray:
+        if self._depth0 is None:
+            self._depth0 = self._preparer.undistort(self.depth.image, linear=False)
+        return self._depth0
+
+    def gray8_loader(self):
+        """A function that makes :meth:`gray8` later, keeping only the recorded uint8 image."""
+        if not self.distorted:
+            g8 = self.gray8()
+            return lambda: g8
+        raw8 = cv2.convertScaleAbs(self.images[0].image, alpha=255.0)
+        mx, my = self._preparer._mx, self._preparer._my
+        return lambda: cv2.remap(raw8, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
     def gray8(self) -> np.ndarray:
         """The undistorted level-0 intensities as ``(H, W)`` uint8 (for ORB features; 0 where unseen)."""

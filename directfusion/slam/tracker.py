@@ -480,7 +480,7 @@ class Tracker:
 
     def _relocalise(self, f: PreparedFrame):
         c = self.config
-        cands = [kf for kf in self.keyframes[::-1] if kf.gray is not None or "orb" in kf.features][: c.relocalise_candidates]
+        cands = [kf for kf in self.keyframes[::-1] if not kf.evicted or "orb" in kf.features][: c.relocalise_candidates]
         if not cands:
             return None
         found = self.relocaliser.relocalise(f.gray8(), cands)
@@ -560,7 +560,8 @@ class Tracker:
                         check: bool = False) -> Keyframe | None:
         c = self.config
         normal_levels = c.finest_level + c.geometric_levels if c.geometric_weight > 0 else 0
-        levels = build_levels(f.pyramid, c.points_per_level, c.min_gradient, c.min_depth, c.max_depth, normal_levels,
+        pyr = f.keyframe_pyramid()
+        levels = build_levels(pyr, c.points_per_level, c.min_gradient, c.min_depth, c.max_depth, normal_levels,
                               first_level=c.finest_level)
         if check:
             # a usable first keyframe has points on every level it is tracked on
@@ -568,7 +569,8 @@ class Tracker:
             if any(levels[l].n < need[l] for l in range(c.finest_level, c.levels)):
                 return None
         ref = Keyframe(len(self.keyframes) if keyframe else -1, index, timestamp, T_wc.copy(), levels,
-                       f.gray8() if keyframe else None, f.pyramid.depth if keyframe else None, self.intrinsics,
+                       f.gray8_loader() if keyframe else None, pyr.depth if keyframe else None,
+                       self.intrinsics,
                        T_color_depth=self._color_depth(self._depth_offset),
                        T_exposure_stamp=self._motion(timestamp - self._t_exp))
         self.reference = ref
@@ -576,7 +578,7 @@ class Tracker:
             self.keyframes.append(ref)
             if c.keyframe_images > 0 and len(self.keyframes) > c.keyframe_images:
                 old = self.keyframes[-c.keyframe_images - 1]
-                if old.gray is not None:
+                if not old.evicted:
                     old.evict(self.relocaliser)
         return ref
 

@@ -104,3 +104,51 @@ def test_prepare_rejects_mismatched_images():
         prep(color, depth[:, :320], 0.0002)
     with pytest.raises(TrackingError, match="channels"):
         prep.gray_raw(np.zeros((480, 640, 4), np.uint8))
+
+
+def test_lens_view_reads_the_undistorted_pixels():
+    color, depth = smooth_scene()
+    prep = FramePreparer(FR1, 3)
+    f = prep(color, depth, 0.0002)
+    view = f.keyframe_pyramid().gray[0]
+    assert view.shape == (480, 640) and f._pyramid is None  # nothing resampled as a whole yet
+    rng = np.random.default_rng(2)
+    v, u = rng.integers(0, 480, (2, 7)), rng.integers(0, 640, (2, 7))
+    full = prep.gray(color)
+    np.testing.assert_allclose(view[v, u], full[v, u], atol=1e-6)
+    np.testing.assert_allclose(view.full(), full, atol=1e-6, equal_nan=True)
+
+
+def test_keyframe_levels_from_the_lens_view_equal_those_of_the_full_image():
+    from directfusion.slam.keyframe import build_levels
+
+    color, depth = smooth_scene()
+    prep = FramePreparer(FR1, 3)
+    f = prep(color, depth, 0.0002)
+    a = build_levels(f.keyframe_pyramid(), (1500, 1500, 800), 0.01, 0.1, 8.0, 2)
+    b = build_levels(f.pyramid, (1500, 1500, 800), 0.01, 0.1, 8.0, 2)
+    for la, lb in zip(a, b):
+        np.testing.assert_array_equal(la.uv, lb.uv)
+        np.testing.assert_allclose(la.system[:8], lb.system[:8], atol=1e-5)
+        np.testing.assert_allclose(la.points, lb.points, atol=1e-6)
+    assert a[0].n > 500
+
+
+def test_keyframe_gray_is_made_on_first_use():
+    from directfusion.slam.keyframe import Keyframe
+
+    color, depth = smooth_scene()
+    prep = FramePreparer(FR1, 3)
+    f = prep(color, depth, 0.0002)
+    calls = []
+    loader = f.gray8_loader()
+    kf = Keyframe(0, 0, 0.0, np.eye(4), [], lambda: calls.append(1) or loader(), None, prep.intrinsics)
+    assert not kf.evicted and not calls
+    g = kf.gray
+    assert calls == [1] and g.dtype == np.uint8 and g.shape == (480, 640)
+    assert kf.gray is g and calls == [1]
+    # the same image as the undistorted frame's (uint8 remap of the recorded uint8 image)
+    seen = np.isfinite(f.pyramid.gray[0])  # the uint8 remap blends the image's edge with black
+    assert np.abs(g.astype(int) - f.gray8().astype(int))[seen].max() <= 2
+    kf.gray = None
+    assert kf.evicted and kf.gray is None
