@@ -102,6 +102,8 @@ def command(
             ("keyframes", s["keyframes"]),
             ("states ok / weak / lost", f"{s['ok']} / {s['weak']} / {s['lost']}"),
             ("relocalised", s["relocalised"]),
+            ("frame clock", "timestamps as recorded" if s["frame_period_ms"] is None else
+             f"{s['frame_period_ms']:.3f} ms per frame; stamps up to {s['max_exposure_offset_ms']:.1f} ms off it"),
             ("tracking ms median / p95 / max", f"{s['median_ms']:.2f} / {s['p95_ms']:.2f} / {s['max_ms']:.2f}"),
             ("wall time s (decode included)", f"{wall:.2f}"),
             ("trajectory", str(paths["trajectory"])),

@@ -16,13 +16,14 @@ reference's (inverse-compositional, :func:`directfusion.slam.keyframe.build_leve
 left-multiplicative update ``exp(xi) T_cur_ref`` of CONVENTIONS.md with
 ``xi = -Ad(T_cur_ref) delta``.
 
-Why numpy/OpenCV here and not torch: the loop runs ~20 times per frame on a few thousand
-points, where per-call overhead dominates. Measured on the development machine (one thread,
-2600 points, best of 200), one photometric iteration costs 82 us in torch (``mm`` + ``grid_sample``
-+ 8 elementwise ops; 50 us TorchScript-compiled) and 35 us in numpy + ``cv2.remap`` (which is also
-exact bilinear interpolation, 8e-8 from float64, where ``grid_sample`` is 3e-6). The same
-residuals and Jacobians are implemented in torch, batch-first and differentiable, in
-:mod:`directfusion.slam.photometric`; the tests check that both agree.
+Why numpy/OpenCV here and not torch: the loop runs ~9 times per frame on ~1500 points, where
+per-call overhead dominates. One photometric iteration on 1858 points of a TUM keyframe (one
+thread, median, ``bench/track.py``) costs 37 us in numpy + ``cv2.remap`` (which is also exact
+bilinear interpolation, 1e-7 from float64) and 87 us in torch (eager, ``inference_mode``, tensors
+made once; ``torch.compile`` is slower still, see :mod:`directfusion.slam`). The same residuals
+and Jacobians are implemented in torch, batch-first and differentiable, in
+:mod:`directfusion.slam.photometric`; the tests check that both agree. Level 0 of a distorted
+camera is sampled through the lens (:class:`directfusion.slam.prepare.DistortedImage`).
 
 An optional geometric term (projective point-to-plane distance of the current depth to the
 reference surface: the joint RGB-D cost of DVO-SLAM / ElasticFusion) joins on the finest levels;

@@ -2,28 +2,48 @@
 
 ``Tracker.track(frame)`` reads like the method:
 
-1. prepare the frame once: grey, undistort, pyramid, metric depth (:mod:`.prepare`);
+1. prepare the frame once: grey, pyramid, metric depth, the lens for sampling level 0 and depth
+   without undistorting the whole frame (:mod:`.prepare`); its exposure time from the colour
+   stream's frame clock (:mod:`.clock`);
 2. predict its pose with the constant-velocity motion prior;
 3. align it to the reference coarse to fine (:func:`.align.align`);
 4. judge the result OK / weak / lost from inlier share, residual, Hessian conditioning and the
    size of the correction; when lost, relocalise against earlier keyframes (:mod:`.relocalise`),
    refine directly, and otherwise hold the last pose (never a NaN or an exploding pose);
 5. make the frame a keyframe when overlap, inliers or motion cross their thresholds; prepare it
-   as the next reference.
+   as the next reference;
+6. report the pose at the frame's timestamp: the aligned pose is the camera's at the image's
+   exposure, moved to the timestamp by the tracked velocity (``T(t_stamp) = T(t_exp)
+   exp((t_stamp - t_exp) v)``).
+
+Timing (step 1 and 6). A Kinect's images are exposed on a regular 30 Hz clock, but TUM's
+timestamps are arrival times with +-4 ms of jitter (a 32 / 32 / 36 ms pattern of intervals); at
+60 deg/s that is 0.24 deg between a pose and its stamp. ``frame_clock="regular"`` (default)
+recovers the exposure clock from the stamps alone (a line through them, no free offset: on
+average the exposure times equal the stamps). The geometric term may also model that the depth
+image is taken at its own time (``depth_time="constant_velocity"``: it then constrains the pose
+``exp(-v dt_cur) T exp(v dt_ref)``); on synthetic frames with depth taken 0-13 ms after colour
+this removes most of the error (tests/slam/test_clock.py), but on TUM fr1 the depth stream's
+stamps do not tell its exposure (regularised, the depth - colour offset drifts from 0.5 to 10 ms
+over 200 frames), and modelling them costs 0.006 deg, so it is off by default.
 
 By default (``reference="keyframe"``) frames are aligned to the last keyframe, as in DVO-SLAM, and
-a frame becomes a keyframe when the rotation (3.5 deg) or translation (10 % of the scene depth)
+a frame becomes a keyframe when the rotation (3 deg) or translation (10 % of the scene depth)
 from that keyframe, or the overlap or inlier share, crosses a threshold; only keyframes pay for
 building reference data (selected pixels, points, Jacobians). ``reference="previous"`` aligns every
 frame to the previous one instead (reference data built for every frame; keyframes are still
-selected, for relocalisation and a back end). On TUM fr1/rpy (per-frame RPE): previous frame
-4.50 mm / 0.429 deg, keyframes at 3 deg 4.53 / 0.430 (46 % of the frames are keyframes), at 3.5 deg
-4.67 / 0.439 (40 %, the default: a cheaper median frame), at 5 deg 5.14 / 0.456; distant views
-differ more in motion blur and rolling shutter. Timings in ``bench/track.py``.
+selected, for relocalisation and a back end). On TUM fr1/rpy, 200 frames (per-frame RPE, evo's
+association): keyframes at 3 deg 4.61 mm / 0.355 deg, ATE 27 mm (46 % of the frames are
+keyframes; the default), at 3.5 deg 4.83 / 0.375 (40 %), at 5 deg 5.12 / 0.386; previous frame
+4.59 / 0.354; the default without the frame clock 4.56 / 0.431, with the depth-time model
+4.78 / 0.361. Distant views differ more in motion blur and rolling shutter. Timings in
+``bench/track.py``.
 
 Poses: ``T_world_cam`` of the colour camera, world = the first keyframe's camera (CONVENTIONS.md).
 A back end can move keyframes (:meth:`Tracker.set_keyframe_poses`); tracking continues from the
-corrected map.
+corrected map. Keyframe poses (``Keyframe.T_world_kf``) are exposure poses; ``keyframes.tum``
+reports them at their stamps, as ``trajectory.tum`` does; ``TrackResult.T_world_depth`` is the
+pose at the depth image's exposure (what fusion should use).
 """
 
 from __future__ import annotations
@@ -88,7 +108,9 @@ class TrackerConfig:
     geometric_weight: float = 3.0
     geometric_levels: int = 2
     motion_prior: str = "constant_velocity"
-    # timing: "regular" estimates each stream's exposure clock from its timestamps (clock.py)
+    # timing (module docstring): "regular" estimates each stream's exposure clock from its
+    # timestamps (clock.py); "constant_velocity" makes the geometric term constrain the pose at
+    # the depth image's time
     frame_clock: str = "regular"
     depth_time: str = "none"
     # reference and keyframes
@@ -96,7 +118,7 @@ class TrackerConfig:
     keyframe_min_overlap: float = 0.7
     keyframe_min_inliers: float = 0.6
     keyframe_max_translation: float = 0.1
-    keyframe_max_rotation_deg: float = 3.5
+    keyframe_max_rotation_deg: float = 3.0
     keyframe_images: int = 100  # the most recent keyframes keeping images and all levels
     # tracking quality
     inlier_threshold: float = 0.1
@@ -150,7 +172,10 @@ class TrackResult:
 
     ``keyframe_id`` is the keyframe the pose is anchored to (the reference keyframe, or the last
     keyframe when tracking frame to frame); ``relocalised`` marks a frame whose direct tracking
-    was lost and whose pose comes from relocalisation against that keyframe.
+    was lost and whose pose comes from relocalisation against that keyframe. ``T_world_cam`` is
+    the pose at ``timestamp``; ``exposure_time`` is the colour image's exposure time from the frame
+    clock (the timestamp itself without one) and ``T_world_depth`` the pose at the depth image's
+    exposure (the colour exposure pose unless ``depth_time`` models the offset).
     """
 
     index: int
@@ -223,6 +248,10 @@ class TrackOutput:
         write_tum(paths["trajectory"], self.trajectory, header)  # last: its presence marks a complete run
         return paths
 
+    def _period_ms(self) -> float | None:
+        clock = self.tracker.color_clock if self.tracker is not None else None
+        return None if clock is None or clock.period is None else clock.period * 1e3
+
     def summary(self) -> dict[str, Any]:
         t = np.array([r.time_ms for r in self.results]) if self.results else np.zeros(1)
         states = [r.state for r in self.results]
@@ -233,6 +262,9 @@ class TrackOutput:
             "weak": states.count(WEAK),
             "lost": states.count(LOST),
             "relocalised": sum(r.relocalised for r in self.results),
+            "frame_period_ms": self._period_ms(),
+            "max_exposure_offset_ms": float(max((abs(r.exposure_time - r.timestamp) * 1e3 for r in self.results
+                                                 if math.isfinite(r.exposure_time)), default=0.0)),
             "median_ms": float(np.median(t)),
             "p95_ms": float(np.percentile(t, 95)),
             "max_ms": float(t.max()),

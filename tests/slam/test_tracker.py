@@ -57,18 +57,22 @@ def run(frames, config=None):
 
 @pytest.mark.realdata
 def test_tum_fr1_rpy_accuracy(tum):
-    """Issue 5, done-when 1: per-frame RPE <= 5.0 mm (DVO's CPU reference: 6.1 mm / 0.46 deg)."""
+    """Issue 5, done-when 1: per-frame RPE <= 5.0 mm and <= 0.40 deg (DVO's CPU reference: 6.1 mm /
+    0.46 deg), evo's association (nearest ground truth within 10 ms). Measured 4.61 mm / 0.355 deg,
+    ATE 27 mm; without the frame clock (poses at the exposure times reported at the jittery
+    stamps) 4.56 mm / 0.431 deg."""
     cap, frames, gt = tum
     tr, res = run(frames)
     assert [r.state for r in res].count("ok") == len(res)
     m = evo_metrics([r.timestamp for r in res], [r.T_world_cam for r in res], gt.timestamps, gt.poses)
     assert m["t"] <= 5.0e-3
-    # 0.40 deg is the issue's target; the data's image/ground-truth timing alone costs ~0.34-0.38 deg
-    # (see bench/track.py), so this test holds the measured figure with a small margin.
-    assert m["r"] <= 0.45
+    assert m["r"] <= 0.40
     assert m["ate"] < 0.05
-    assert 10 <= len(tr.keyframes) <= 100
+    assert 10 <= len(tr.keyframes) <= 110
     assert all(r.iterations[0] > 0 for r in res[1:])
+    # the poses are the exposure poses moved to the stamps: by the stamps' jitter (+-4 ms on fr1)
+    offsets = np.array([r.exposure_time - r.timestamp for r in res[10:]])
+    assert np.abs(offsets).max() < 6e-3 and np.abs(offsets).mean() > 1e-3
 
 
 @pytest.mark.realdata
