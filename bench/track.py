@@ -11,7 +11,9 @@ Methods:
 
 * ``directfusion``: :class:`directfusion.slam.Tracker`, default configuration (frame to keyframe),
   on one thread and on two (``TrackerConfig.threads``: OpenCV's and torch's thread counts), and
-  its frame-to-previous-frame variant (``reference="previous"``, one thread);
+  its frame-to-previous-frame variant (``reference="previous"``, one thread) and the default
+  without the frame clock (``frame_clock="none"``: poses at the exposure times reported at the
+  jittery stamps, what the timing analysis below is about);
 * ``orb+pnp``: ORB (1000 features) + BF Hamming ratio/mutual matching + PnP RANSAC, frame to
   frame (``bench/orb_pnp.py``, OpenCV), on one thread and on two;
 * ``open3d``: ``open3d.t.pipelines.odometry.rgbd_odometry_multi_scale`` (hybrid photometric +
@@ -394,11 +396,12 @@ def main(argv=None) -> int:
     traj_ours = None
 
     results = {}
-    threads = {"directfusion": 1, "directfusion-2thr": 2, "directfusion-prev": 1, "orb+pnp-1thr": 1, "orb+pnp": 2,
-               "open3d": "all"}
+    threads = {"directfusion": 1, "directfusion-2thr": 2, "directfusion-prev": 1, "directfusion-noclock": 1,
+               "orb+pnp-1thr": 1, "orb+pnp": 2, "open3d": "all"}
     runs = [("directfusion", lambda: run_ours(frames, rig, TrackerConfig(threads=1))),
             ("directfusion-2thr", lambda: run_ours(frames, rig, TrackerConfig(threads=2))),
             ("directfusion-prev", lambda: run_ours(frames, rig, TrackerConfig(reference="previous", threads=1))),
+            ("directfusion-noclock", lambda: run_ours(frames, rig, TrackerConfig(frame_clock="none", threads=1))),
             ("orb+pnp-1thr", lambda: run_orb(frames, rig, 1)),
             ("orb+pnp", lambda: run_orb(frames, rig, 2))]
     if not args.no_open3d:
@@ -459,14 +462,17 @@ def main(argv=None) -> int:
           f"{timing['ours_shifted_-15ms_rpe_r_deg']:.3f} deg")
     ours = results["directfusion"]
     summary = {
+        "frames": n,
+        "ours_median_ms": ours["median_ms"], "ours_p95_ms": ours["p95_ms"], "ours_max_ms": ours["max_ms"],
+        "ours_2threads_p95_ms": ours2["p95_ms"], "ours_2threads_max_ms": ours2["max_ms"],
         "ratio_orb_1thread": r1, "ratio_orb_2threads": r2,
         "orb_1thread_median_ms": results["orb+pnp-1thr"]["median_ms"], "orb_2threads_median_ms": results["orb+pnp"]["median_ms"],
         "ours_keyframe_median_ms": ours["keyframe_median_ms"], "ours_other_median_ms": ours["other_median_ms"],
-        "frames": n,
-        "ours_median_ms": ours["median_ms"], "ours_p95_ms": ours["p95_ms"], "ours_max_ms": ours["max_ms"],
         "ours_rpe_t_mm": ours["rpe_t_mm"], "ours_rpe_r_deg": ours["rpe_r_deg"], "ours_ate_mm": ours["ate_mm"],
         "prev_median_ms": results["directfusion-prev"]["median_ms"], "prev_rpe_t_mm": results["directfusion-prev"]["rpe_t_mm"],
         "prev_rpe_r_deg": results["directfusion-prev"]["rpe_r_deg"],
+        "noclock_rpe_t_mm": results["directfusion-noclock"]["rpe_t_mm"],
+        "noclock_rpe_r_deg": results["directfusion-noclock"]["rpe_r_deg"],
         "ours_2threads_median_ms": results["directfusion-2thr"]["median_ms"],
         "orb_rpe_t_mm": results["orb+pnp"]["rpe_t_mm"],
         "orb_rpe_r_deg": results["orb+pnp"]["rpe_r_deg"], "orb_ate_mm": results["orb+pnp"]["ate_mm"],

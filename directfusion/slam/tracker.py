@@ -414,8 +414,7 @@ class Tracker:
         if state == LOST:
             return self._lost(f, index, timestamp, res)
         self._lost_run = 0
-        T_cur_ref = orthonormalise(res.T_cur_ref)
-        T_wc = orthonormalise(ref.T_world_kf @ inv_T(T_cur_ref))
+        T_wc = orthonormalise(ref.T_world_kf @ inv_T(res.T_cur_ref))  # the pose the tracker keeps
         self._set_pose(T_wc, self._t_exp, keep_velocity=not relocalised)
         self._brightness = res.brightness
         # a relocalised frame becomes a reference only when its refinement is a confident fit; a
@@ -435,8 +434,9 @@ class Tracker:
 
     def _result(self, index, timestamp, T_wc, state, is_kf, anchor, res, relocalised, depth_share) -> TrackResult:
         """The frame's result: its pose moved from the exposure time to its timestamp."""
-        T_stamp = orthonormalise(T_wc @ self._motion(timestamp - self._t_exp))
-        T_depth = orthonormalise(T_wc @ self._color_depth(self._depth_offset))
+        # products of two rigid transforms (rigid to 1e-15): reported, not chained
+        T_stamp = T_wc @ self._motion(timestamp - self._t_exp)
+        T_depth = T_wc @ self._color_depth(self._depth_offset)
         self._T_out = T_stamp
         return TrackResult(index, timestamp, T_stamp, state, is_kf, anchor, res.iterations, res.rms, res.inlier_share,
                            res.valid_share, res.condition, res.brightness, 0.0, relocalised, depth_share,
@@ -458,7 +458,7 @@ class Tracker:
     def _predict(self) -> np.ndarray:
         T = self._T_wc
         if self.config.motion_prior == "constant_velocity":
-            return orthonormalise(T @ self._motion(self._t_exp - self._t_wc))
+            return T @ self._motion(self._t_exp - self._t_wc)
         return T
 
     def _set_pose(self, T_wc: np.ndarray, t: float, keep_velocity: bool) -> None:
