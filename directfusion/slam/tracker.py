@@ -458,6 +458,9 @@ class Tracker:
     def _predict(self) -> np.ndarray:
         T = self._T_wc
         if self.config.motion_prior == "constant_velocity":
+            if self._v is None and self._T_wc_prev is not None:
+                # timestamps that give no velocity (not seconds, a long gap): the last frame's motion
+                return orthonormalise(T @ (inv_T(self._T_wc_prev) @ T))
             return T @ self._motion(self._t_exp - self._t_wc)
         return T
 

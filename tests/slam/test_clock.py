@@ -148,3 +148,16 @@ def test_depth_time_model(timed):
         got = inv_T(res[k].T_world_cam) @ res[k].T_world_depth
         want = inv_T(G[idx[k]]) @ G[idx[k] + DELAY_MS[k]]
         assert pose_delta(inv_T(want) @ got)[1] < 0.3 * pose_delta(want)[1] + 0.03
+
+
+def test_motion_prior_without_usable_timestamps(timed):
+    """Stamps in milliseconds (or frame numbers) give no velocity in seconds: the prior falls back
+    to the last frame's motion and the poses are reported as aligned (no extrapolation)."""
+    cap, idx, _, delayed = timed
+    frames = [Frame(f.index, f.index * 33.3, f.color, f.depth, f.depth_scale) for f in delayed[:20]]
+    res = _track(cap, frames)
+    t, r = rpe(cap, idx[:20], res)
+    want_t, want_r = rpe(cap, idx[:20], _track(cap, [Frame(f.index, f.timestamp, f.color, f.depth, f.depth_scale)
+                                                       for f in delayed[:20]]))
+    assert r < want_r + 0.02 and t < want_t + 1e-3
+    assert all(r_.exposure_time == r_.timestamp for r_ in res)
