@@ -167,25 +167,24 @@ def run_ours(frames, rig, config: TrackerConfig):
     tr = Tracker(rig, config)
     res = [tr.track(f) for f in frames]
     states = [r.state for r in res]
-    kf = np.array([r.is_keyframe for r in res])
-    t = np.array([r.time_ms for r in res])
     return ([r.timestamp for r in res], [r.T_world_cam for r in res], [r.time_ms for r in res],
             {"keyframes": len(tr.keyframes), "lost": states.count("lost"), "weak": states.count("weak"),
-             "keyframe_median_ms": float(np.median(t[kf])), "other_median_ms": float(np.median(t[~kf]))})
+             "_keyframe_mask": np.array([r.is_keyframe for r in res])})
 
 
 def time_stages(frames, rig, n: int = 2) -> dict:
-    """Median ms of the tracker's stages over the sequence (one thread): preparation (grey,
-    lens, pyramid, depth), alignment (Gauss-Newton, all levels) and keyframe building."""
+    """Median ms of the tracker's stages over the sequence (one thread, best of ``n`` passes per
+    call): preparation (grey, lens, pyramid, depth), alignment (Gauss-Newton, all levels) and
+    keyframe building."""
     import directfusion.slam.tracker as trk
 
-    acc: dict[str, list] = {"prepare": [], "align": [], "build_keyframe": []}
+    passes: list[dict[str, list]] = []
 
     def timed(fn, key):
         def w(*a, **k):
             t = time.perf_counter()
             out = fn(*a, **k)
-            acc[key].append((time.perf_counter() - t) * 1e3)
+            passes[-1][key].append((time.perf_counter() - t) * 1e3)
             return out
         return w
 
@@ -194,13 +193,18 @@ def time_stages(frames, rig, n: int = 2) -> dict:
     trk.Tracker._make_reference = timed(build0, "build_keyframe")
     try:
         for _ in range(n):
-            tr = Tracker(rig, TrackerConfig())
+            passes.append({"prepare": [], "align": [], "build_keyframe": []})
+            tr = Tracker(rig, TrackerConfig(threads=1))
             tr.prepare = timed(tr.prepare, "prepare")
             for f in frames:
                 tr.track(f)
     finally:
         trk.align, trk.Tracker._make_reference = align0, build0
-    return {f"stage_{k}_ms": float(np.median(v)) for k, v in acc.items() if v}
+    out = {}
+    for k in passes[0]:  # the passes are deterministic: the same calls in the same order
+        v = np.min(np.array([p[k] for p in passes]), axis=0)
+        out[f"stage_{k}_ms"] = float(np.median(v))
+    return out
 
 
 def time_gn_iteration(frames, rig, compile_torch: bool = False, n: int = 300) -> dict:
@@ -373,7 +377,7 @@ def main(argv=None) -> int:
     ap.add_argument("--rig", default="tum-fr1")
     ap.add_argument("--frames", type=int, default=200)
     ap.add_argument("--no-open3d", action="store_true")
-    ap.add_argument("--repeats", type=int, default=2, help="runs per method; per-frame best time is reported")
+    ap.add_argument("--repeats", type=int, default=3, help="runs per method; per-frame best time is reported")
     ap.add_argument("--out", type=Path, default=None, help="write the trajectories here (TUM files)")
     ap.add_argument("--torch-compile", action="store_true",
                     help="also time the Gauss-Newton iteration under torch.compile (compiles for ~30 s)")
@@ -430,7 +434,11 @@ def main(argv=None) -> int:
                 args.out.mkdir(parents=True, exist_ok=True)
                 write_tum(args.out / f"{name}.tum", Trajectory.from_poses(ts, poses))
     for name, t in times_all.items():
-        results[name].update(stats_ms(np.min(np.array(t), axis=0)))
+        best = np.min(np.array(t), axis=0)
+        results[name].update(stats_ms(best))
+        kf = results[name].pop("_keyframe_mask", None)
+        if kf is not None:
+            results[name].update(keyframe_median_ms=float(np.median(best[kf])), other_median_ms=float(np.median(best[~kf])))
     stages = time_stages(frames, rig)
 
     print(f"tracking benchmark: {args.data} ({n} frames, rig {args.rig}); ms per frame (best of {args.repeats} "
