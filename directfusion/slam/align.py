@@ -16,13 +16,14 @@ reference's (inverse-compositional, :func:`directfusion.slam.keyframe.build_leve
 left-multiplicative update ``exp(xi) T_cur_ref`` of CONVENTIONS.md with
 ``xi = -Ad(T_cur_ref) delta``.
 
-Why numpy/OpenCV here and not torch: the loop runs ~20 times per frame on a few thousand
-points, where per-call overhead dominates. Measured on the development machine (one thread,
-2600 points, best of 200), one photometric iteration costs 82 us in torch (``mm`` + ``grid_sample``
-+ 8 elementwise ops; 50 us TorchScript-compiled) and 35 us in numpy + ``cv2.remap`` (which is also
-exact bilinear interpolation, 8e-8 from float64, where ``grid_sample`` is 3e-6). The same
-residuals and Jacobians are implemented in torch, batch-first and differentiable, in
-:mod:`directfusion.slam.photometric`; the tests check that both agree.
+Why numpy/OpenCV here and not torch: the loop runs ~9 times per frame on ~1500 points, where
+per-call overhead dominates. One photometric iteration on 1858 points of a TUM keyframe (one
+thread, median, ``bench/track.py``) costs 37 us in numpy + ``cv2.remap`` (which is also exact
+bilinear interpolation, 1e-7 from float64) and 87 us in torch (eager, ``inference_mode``, tensors
+made once; ``torch.compile`` is slower still, see :mod:`directfusion.slam`). The same residuals
+and Jacobians are implemented in torch, batch-first and differentiable, in
+:mod:`directfusion.slam.photometric`; the tests check that both agree. Level 0 of a distorted
+camera is sampled through the lens (:class:`directfusion.slam.prepare.DistortedImage`).
 
 An optional geometric term (projective point-to-plane distance of the current depth to the
 reference surface: the joint RGB-D cost of DVO-SLAM / ElasticFusion) joins on the finest levels;
@@ -38,7 +39,8 @@ import cv2
 import numpy as np
 
 from directfusion.slam.keyframe import KeyframeLevel
-from directfusion.slam.se3 import exp6
+from directfusion.geometry import inv_T
+from directfusion.slam.se3 import adjoint, exp6
 
 __all__ = ["AlignOptions", "AlignResult", "align", "warp_residuals"]
 
@@ -156,18 +158,22 @@ def align(
     brightness: tuple[float, float] = (1.0, 0.0),
     opt: AlignOptions | None = None,
     depth: np.ndarray | None = None,
+    geo_pose: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> AlignResult:
     """Align the current frame to a reference, coarse to fine.
 
     Args:
         levels: the reference's per-level data (level 0 first).
-        images: the current frame's per-level ``(H_l, W_l)`` float32 intensities.
+        images: the current frame's per-level ``(H_l, W_l)`` float32 intensities; level 0 may be
+            a :class:`directfusion.slam.prepare.DistortedImage` (sampled through the lens).
         T_init: ``(4, 4)`` initial ``T_cur_ref`` (e.g. from the motion prior).
         brightness: initial affine brightness ``(g, b)``.
         opt: solver options.
-        depth: ``(H, W)`` float32 level-0 depth of the current frame, NaN where invalid
-            (:class:`directfusion.slam.prepare.FramePreparer`), needed when
-            ``opt.geometric_weight > 0``.
+        depth: ``(H, W)`` float32 level-0 depth of the current frame, NaN where invalid, or a
+            :class:`directfusion.slam.prepare.DistortedImage` (:class:`directfusion.slam.prepare.FramePreparer`),
+            needed when ``opt.geometric_weight > 0``.
+        geo_pose: ``(L, R)``, ``(4, 4)`` each: the geometric term constrains ``L T R`` instead of
+            ``T`` (the depth images' own times, see :meth:`directfusion.slam.tracker.Tracker`).
     """
     opt = opt or AlignOptions()
     T = np.array(T_init, dtype=np.float64)
@@ -190,9 +196,10 @@ def align(
             continue
         P, S, Iref = lv.points, lv.system, lv.intensity
         image = images[lvl]
+        lensed = not isinstance(image, np.ndarray)  # a DistortedImage: sample through the lens
         K = lv.intrinsics.K
         max_it = opt.iterations[min(lvl, len(opt.iterations) - 1)]
-        geo = _GeoLevel(lv, lvl, opt) if use_geo and lvl < opt.finest_level + opt.geometric_levels else None
+        geo = _GeoLevel(lv, lvl, opt, geo_pose) if use_geo and lvl < opt.finest_level + opt.geometric_levels else None
         sigma2 = None
         n_valid = 0.0
         for it in range(max_it):
@@ -200,7 +207,12 @@ def align(
             z = np.maximum(uvw[2], min_z)
             u = uvw[0] / z
             v = uvw[1] / z
-            s = cv2.remap(image, u[None], v[None], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=_NAN)[0]
+            if lensed:
+                lens_uv = image.lens(u[None], v[None])
+                s = image.sample(None, None, lens_uv)
+            else:
+                lens_uv = None
+                s = cv2.remap(image, u[None], v[None], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=_NAN)[0]
             r = s - Iref * np.float32(g)
             r -= np.float32(b)  # NaN where the point left the image
             if sigma2 is None:
@@ -216,7 +228,7 @@ def align(
             if student:
                 sigma2 = max(nu1 * HH[8, 8] / n_valid, 1e-10)
             if geo is not None:
-                Hg, gg, gs2 = geo.system(T, u, v, depth)
+                Hg, gg, gs2 = geo.system(T, u, v, depth, lens_uv)
                 if Hg is not None:
                     scale = opt.geometric_weight * sigma2 / gs2
                     H[:6, :6] += scale * Hg
@@ -272,8 +284,12 @@ class _GeoLevel:
     without a normal or outside the image are NaN and drop out.
     """
 
-    def __init__(self, lv: KeyframeLevel, level: int, opt: AlignOptions):
+    def __init__(self, lv: KeyframeLevel, level: int, opt: AlignOptions, geo_pose=None):
         self.lv = lv
+        self.pose = None
+        if geo_pose is not None:
+            L, R = geo_pose
+            self.pose = (np.asarray(L, np.float64), np.asarray(R, np.float64), adjoint(inv_T(R)))
         self.G = lv.geo_system
         K = lv.intrinsics
         self.scale = np.float32(1 << level)  # level pixel -> level-0 pixel: u0 = (u + 0.5) 2^l - 0.5
@@ -283,15 +299,27 @@ class _GeoLevel:
         self.sigma2: float | None = None
         self.n_ok = 0.0
 
-    def system(self, T: np.ndarray, u: np.ndarray, v: np.ndarray, depth: np.ndarray):
+    def system(self, T: np.ndarray, u: np.ndarray, v: np.ndarray, depth, lens_uv=None):
+        """Normal equations at pose ``T`` for the points' warped level pixels ``u, v``; ``depth`` is
+        the level-0 depth (an array, or a :class:`~directfusion.slam.prepare.DistortedImage`) and
+        ``lens_uv`` its recorded positions when the caller has them (level 0, same pose)."""
         lv, G = self.lv, self.G
         if G is None:
             return None, None, 0.0
-        if self.scale != 1:
-            z = cv2.remap(depth, u[None] * self.scale + self.off, v[None] * self.scale + self.off,
-                          cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=_NAN)[0]
+        Ad = None
+        if self.pose is not None:
+            lens_uv = None
+            L, Rt, Ad = self.pose
+            T = L @ T @ Rt
+            uvw = (lv.intrinsics.K @ T[:3, :]).astype(np.float32) @ lv.points
+            z = np.maximum(uvw[2], np.float32(0.05))
+            u = uvw[0] / z
+            v = uvw[1] / z
+        u0, v0 = (u * self.scale + self.off, v * self.scale + self.off) if self.scale != 1 else (u, v)
+        if isinstance(depth, np.ndarray):
+            z = cv2.remap(depth, u0[None], v0[None], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=_NAN)[0]
         else:
-            z = cv2.remap(depth, u[None], v[None], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=_NAN)[0]
+            z = depth.sample(u0[None], v0[None], lens_uv if self.scale == 1 else None)
         R, t = T[:3, :3], T[:3, 3]
         # rows: n'.ray = a u + b v + e, and f = n'.t, with n' = R n
         M = np.empty((4, 3))
@@ -321,4 +349,7 @@ class _GeoLevel:
         HH = ((G * w) @ G.T).astype(np.float64) * self.sigma2  # weights 1 / (nu + r^2 / s^2)
         used = self.sigma2
         self.sigma2 = max((self.nu + 1.0) * HH[6, 6] / self.n_ok, 1e-10)
-        return HH[:6, :6], -HH[:6, 6], used
+        H, g = HH[:6, :6], -HH[:6, 6]
+        if Ad is not None:  # delta_geo = Ad delta
+            H, g = Ad.T @ H @ Ad, Ad.T @ g
+        return H, g, used

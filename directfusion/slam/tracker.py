@@ -2,28 +2,48 @@
 
 ``Tracker.track(frame)`` reads like the method:
 
-1. prepare the frame once: grey, undistort, pyramid, metric depth (:mod:`.prepare`);
+1. prepare the frame once: grey, pyramid, metric depth, the lens for sampling level 0 and depth
+   without undistorting the whole frame (:mod:`.prepare`); its exposure time from the colour
+   stream's frame clock (:mod:`.clock`);
 2. predict its pose with the constant-velocity motion prior;
 3. align it to the reference coarse to fine (:func:`.align.align`);
 4. judge the result OK / weak / lost from inlier share, residual, Hessian conditioning and the
    size of the correction; when lost, relocalise against earlier keyframes (:mod:`.relocalise`),
    refine directly, and otherwise hold the last pose (never a NaN or an exploding pose);
 5. make the frame a keyframe when overlap, inliers or motion cross their thresholds; prepare it
-   as the next reference.
+   as the next reference;
+6. report the pose at the frame's timestamp: the aligned pose is the camera's at the image's
+   exposure, moved to the timestamp by the tracked velocity (``T(t_stamp) = T(t_exp)
+   exp((t_stamp - t_exp) v)``).
+
+Timing (step 1 and 6). A Kinect's images are exposed on a regular 30 Hz clock, but TUM's
+timestamps are arrival times with +-4 ms of jitter (a 32 / 32 / 36 ms pattern of intervals); at
+60 deg/s that is 0.24 deg between a pose and its stamp. ``frame_clock="regular"`` (default)
+recovers the exposure clock from the stamps alone (a line through them, no free offset: on
+average the exposure times equal the stamps). The geometric term may also model that the depth
+image is taken at its own time (``depth_time="constant_velocity"``: it then constrains the pose
+``exp(-v dt_cur) T exp(v dt_ref)``); on synthetic frames with depth taken 0-13 ms after colour
+this removes most of the error (tests/slam/test_clock.py), but on TUM fr1 the depth stream's
+stamps do not tell its exposure (regularised, the depth - colour offset drifts from 0.5 to 10 ms
+over 200 frames), and modelling them costs 0.006 deg, so it is off by default.
 
 By default (``reference="keyframe"``) frames are aligned to the last keyframe, as in DVO-SLAM, and
-a frame becomes a keyframe when the rotation (3.5 deg) or translation (10 % of the scene depth)
+a frame becomes a keyframe when the rotation (3 deg) or translation (10 % of the scene depth)
 from that keyframe, or the overlap or inlier share, crosses a threshold; only keyframes pay for
 building reference data (selected pixels, points, Jacobians). ``reference="previous"`` aligns every
 frame to the previous one instead (reference data built for every frame; keyframes are still
-selected, for relocalisation and a back end). On TUM fr1/rpy (per-frame RPE): previous frame
-4.50 mm / 0.429 deg, keyframes at 3 deg 4.53 / 0.430 (46 % of the frames are keyframes), at 3.5 deg
-4.67 / 0.439 (40 %, the default: a cheaper median frame), at 5 deg 5.14 / 0.456; distant views
-differ more in motion blur and rolling shutter. Timings in ``bench/track.py``.
+selected, for relocalisation and a back end). On TUM fr1/rpy, 200 frames (per-frame RPE, evo's
+association): keyframes at 3 deg 4.61 mm / 0.355 deg, ATE 27 mm (46 % of the frames are
+keyframes; the default), at 3.5 deg 4.83 / 0.375 (40 %), at 5 deg 5.12 / 0.386; previous frame
+4.59 / 0.354; the default without the frame clock 4.56 / 0.431, with the depth-time model
+4.78 / 0.361. Distant views differ more in motion blur and rolling shutter. Timings in
+``bench/track.py``.
 
 Poses: ``T_world_cam`` of the colour camera, world = the first keyframe's camera (CONVENTIONS.md).
 A back end can move keyframes (:meth:`Tracker.set_keyframe_poses`); tracking continues from the
-corrected map.
+corrected map. Keyframe poses (``Keyframe.T_world_kf``) are exposure poses; ``keyframes.tum``
+reports them at their stamps, as ``trajectory.tum`` does; ``TrackResult.T_world_depth`` is the
+pose at the depth image's exposure (what fusion should use).
 """
 
 from __future__ import annotations
@@ -48,12 +68,13 @@ from directfusion.io.atomic import atomic_write_text
 from directfusion.io.trajectory import Trajectory, write_tum
 from directfusion.rig import Rig
 from directfusion.slam.align import AlignOptions, AlignResult, align
+from directfusion.slam.clock import FrameClock
 from directfusion.slam.keyframe import Keyframe, build_levels
 from directfusion.slam.photometric import photometric_jacobian, photometric_residuals
 from directfusion.slam.prepare import FramePreparer, PreparedFrame
 from directfusion.slam.pyramid import PYRAMID_METHODS
 from directfusion.slam.relocalise import Relocaliser
-from directfusion.slam.se3 import orthonormalise, pose_delta
+from directfusion.slam.se3 import exp6, log6, orthonormalise, pose_delta
 
 log = logging.getLogger(__name__)
 
@@ -87,12 +108,17 @@ class TrackerConfig:
     geometric_weight: float = 3.0
     geometric_levels: int = 2
     motion_prior: str = "constant_velocity"
+    # timing (module docstring): "regular" estimates each stream's exposure clock from its
+    # timestamps (clock.py); "constant_velocity" makes the geometric term constrain the pose at
+    # the depth image's time
+    frame_clock: str = "regular"
+    depth_time: str = "none"
     # reference and keyframes
     reference: str = "keyframe"
     keyframe_min_overlap: float = 0.7
     keyframe_min_inliers: float = 0.6
     keyframe_max_translation: float = 0.1
-    keyframe_max_rotation_deg: float = 3.5
+    keyframe_max_rotation_deg: float = 3.0
     keyframe_images: int = 100  # the most recent keyframes keeping images and all levels
     # tracking quality
     inlier_threshold: float = 0.1
@@ -120,6 +146,10 @@ class TrackerConfig:
             raise TrackingError(f"tracker config: robust must be student_t, huber or none, got {self.robust!r}")
         if self.motion_prior not in ("constant_velocity", "none"):
             raise TrackingError(f"tracker config: motion_prior must be constant_velocity or none, got {self.motion_prior!r}")
+        if self.frame_clock not in ("regular", "none"):
+            raise TrackingError(f"tracker config: frame_clock must be regular or none, got {self.frame_clock!r}")
+        if self.depth_time not in ("constant_velocity", "none"):
+            raise TrackingError(f"tracker config: depth_time must be constant_velocity or none, got {self.depth_time!r}")
         if self.reference not in ("previous", "keyframe"):
             raise TrackingError(f"tracker config: reference must be previous or keyframe, got {self.reference!r}")
         self.points_per_level = tuple(int(v) for v in self.points_per_level)
@@ -142,7 +172,10 @@ class TrackResult:
 
     ``keyframe_id`` is the keyframe the pose is anchored to (the reference keyframe, or the last
     keyframe when tracking frame to frame); ``relocalised`` marks a frame whose direct tracking
-    was lost and whose pose comes from relocalisation against that keyframe.
+    was lost and whose pose comes from relocalisation against that keyframe. ``T_world_cam`` is
+    the pose at ``timestamp``; ``exposure_time`` is the colour image's exposure time from the frame
+    clock (the timestamp itself without one) and ``T_world_depth`` the pose at the depth image's
+    exposure (the colour exposure pose unless ``depth_time`` models the offset).
     """
 
     index: int
@@ -160,6 +193,8 @@ class TrackResult:
     time_ms: float
     relocalised: bool = False
     depth_valid_share: float = 0.0
+    exposure_time: float = math.nan
+    T_world_depth: np.ndarray | None = field(default=None, repr=False)
 
     def stats(self) -> dict[str, Any]:
         """JSON-ready per-frame record (``stats.json``)."""
@@ -182,6 +217,7 @@ class TrackResult:
             "state": self.state,
             "relocalised": self.relocalised,
             "depth_valid_share": num(self.depth_valid_share),
+            "exposure_offset_ms": num((self.exposure_time - self.timestamp) * 1e3),
         }
 
 
@@ -212,6 +248,10 @@ class TrackOutput:
         write_tum(paths["trajectory"], self.trajectory, header)  # last: its presence marks a complete run
         return paths
 
+    def _period_ms(self) -> float | None:
+        clock = self.tracker.color_clock if self.tracker is not None else None
+        return None if clock is None or clock.period is None else clock.period * 1e3
+
     def summary(self) -> dict[str, Any]:
         t = np.array([r.time_ms for r in self.results]) if self.results else np.zeros(1)
         states = [r.state for r in self.results]
@@ -222,6 +262,9 @@ class TrackOutput:
             "weak": states.count(WEAK),
             "lost": states.count(LOST),
             "relocalised": sum(r.relocalised for r in self.results),
+            "frame_period_ms": self._period_ms(),
+            "max_exposure_offset_ms": float(max((abs(r.exposure_time - r.timestamp) * 1e3 for r in self.results
+                                                 if math.isfinite(r.exposure_time)), default=0.0)),
             "median_ms": float(np.median(t)),
             "p95_ms": float(np.percentile(t, 95)),
             "max_ms": float(t.max()),
@@ -261,6 +304,14 @@ class Tracker:
         self.reference: Keyframe | None = None  # what the next frame is aligned to
         self._T_wc: np.ndarray | None = None  # last good pose
         self._T_wc_prev: np.ndarray | None = None  # the good pose before it (velocity)
+        self._t_wc = self._t_wc_prev = 0.0  # their exposure times
+        self._v: np.ndarray | None = None  # body-frame velocity between them (twist per second)
+        regular = self.config.frame_clock == "regular"
+        self.color_clock = FrameClock() if regular else None
+        self.depth_clock = FrameClock() if regular else None
+        self._T_out: np.ndarray | None = None  # last reported pose (at its frame's timestamp)
+        self._t_exp = 0.0  # exposure time of the frame being tracked (s)
+        self._depth_offset = 0.0  # its depth image's exposure time - colour exposure time (s)
         self._brightness = (1.0, 0.0)
         self._lost_run = 0
 
@@ -277,14 +328,15 @@ class Tracker:
         """Track one frame; returns its pose, state and statistics. Never raises on bad images."""
         t0 = time.perf_counter()
         prepared = self.prepare(frame.color, frame.depth, frame.depth_scale)
-        result = self._track_prepared(prepared, frame.index, frame.timestamp)
+        result = self._track_prepared(prepared, frame.index, frame.timestamp, frame.depth_timestamp)
         result.time_ms = (time.perf_counter() - t0) * 1e3
         return result
 
-    def track_prepared(self, prepared: PreparedFrame, index: int, timestamp: float) -> TrackResult:
+    def track_prepared(self, prepared: PreparedFrame, index: int, timestamp: float,
+                       depth_timestamp: float | None = None) -> TrackResult:
         """:meth:`track` for a frame already prepared (``tracker.prepare(color, depth, scale)``)."""
         t0 = time.perf_counter()
-        result = self._track_prepared(prepared, index, timestamp)
+        result = self._track_prepared(prepared, index, timestamp, depth_timestamp)
         result.time_ms = (time.perf_counter() - t0) * 1e3
         return result
 
@@ -311,6 +363,8 @@ class Tracker:
                 self._T_wc = orthonormalise(C @ self._T_wc)
             if self._T_wc_prev is not None:
                 self._T_wc_prev = orthonormalise(C @ self._T_wc_prev)
+            if self._T_out is not None:
+                self._T_out = orthonormalise(C @ self._T_out)
             if self.reference is not None and self.reference.id not in by_id:
                 self.reference.T_world_kf = orthonormalise(C @ self.reference.T_world_kf)
 
@@ -335,7 +389,9 @@ class Tracker:
         return r[0], valid[0], J[0]
 
     # -- the method --------------------------------------------------------------------------
-    def _track_prepared(self, f: PreparedFrame, index: int, timestamp: float) -> TrackResult:
+    def _track_prepared(self, f: PreparedFrame, index: int, timestamp: float,
+                        depth_timestamp: float | None = None) -> TrackResult:
+        self._t_exp, self._depth_offset = self._exposure_times(timestamp, depth_timestamp)
         if self.reference is None:
             return self._initialise(f, index, timestamp)
         ref = self.reference
@@ -358,10 +414,8 @@ class Tracker:
         if state == LOST:
             return self._lost(f, index, timestamp, res)
         self._lost_run = 0
-        T_cur_ref = orthonormalise(res.T_cur_ref)
-        T_wc = orthonormalise(ref.T_world_kf @ inv_T(T_cur_ref))
-        self._T_wc_prev = None if relocalised else self._T_wc
-        self._T_wc = T_wc
+        T_wc = orthonormalise(ref.T_world_kf @ inv_T(res.T_cur_ref))  # the pose the tracker keeps
+        self._set_pose(T_wc, self._t_exp, keep_velocity=not relocalised)
         self._brightness = res.brightness
         # a relocalised frame becomes a reference only when its refinement is a confident fit; a
         # weak one would pass its error on to every later frame
@@ -376,19 +430,72 @@ class Tracker:
         elif relocalised:
             self.reference = ref  # continue from the keyframe we relocalised against
         anchor = self.last_keyframe.id if self.config.reference == "previous" else self.reference.id
-        return TrackResult(index, timestamp, T_wc.copy(), state, is_kf, anchor, res.iterations, res.rms,
-                           res.inlier_share, res.valid_share, res.condition, res.brightness, 0.0, relocalised,
-                           f.depth_valid_share)
+        return self._result(index, timestamp, T_wc, state, is_kf, anchor, res, relocalised, f.depth_valid_share)
+
+    def _result(self, index, timestamp, T_wc, state, is_kf, anchor, res, relocalised, depth_share) -> TrackResult:
+        """The frame's result: its pose moved from the exposure time to its timestamp."""
+        # products of two rigid transforms (rigid to 1e-15): reported, not chained
+        T_stamp = T_wc @ self._motion(timestamp - self._t_exp)
+        T_depth = T_wc @ self._color_depth(self._depth_offset)
+        self._T_out = T_stamp
+        return TrackResult(index, timestamp, T_stamp, state, is_kf, anchor, res.iterations, res.rms, res.inlier_share,
+                           res.valid_share, res.condition, res.brightness, 0.0, relocalised, depth_share,
+                           self._t_exp, T_depth)
+
+    def _exposure_times(self, timestamp: float, depth_timestamp: float | None) -> tuple[float, float]:
+        """``(colour exposure time, depth - colour exposure offset)`` of a frame (:mod:`.clock`)."""
+        t = float(timestamp)
+        if self.color_clock is not None:
+            t = self.color_clock(t)
+        if depth_timestamp is None or not math.isfinite(float(depth_timestamp)):
+            return t, 0.0
+        td = float(depth_timestamp)
+        if self.depth_clock is not None:
+            td = self.depth_clock(td)
+        offset = td - t
+        return t, (offset if abs(offset) < 0.1 else 0.0)  # beyond 0.1 s the pairing is not a pair
 
     def _predict(self) -> np.ndarray:
         T = self._T_wc
-        if self.config.motion_prior == "constant_velocity" and self._T_wc_prev is not None:
-            return orthonormalise(T @ (inv_T(self._T_wc_prev) @ T))
+        if self.config.motion_prior == "constant_velocity":
+            if self._v is None and self._T_wc_prev is not None:
+                # timestamps that give no velocity (not seconds, a long gap): the last frame's motion
+                return orthonormalise(T @ (inv_T(self._T_wc_prev) @ T))
+            return T @ self._motion(self._t_exp - self._t_wc)
         return T
 
-    def _align(self, ref: Keyframe, f: PreparedFrame, T_init: np.ndarray) -> AlignResult:
-        depth = f.pyramid.depth if self.options.geometric_weight > 0 else None
-        return align(ref.levels, f.pyramid.gray, T_init, self._brightness, self.options, depth)
+    def _set_pose(self, T_wc: np.ndarray, t: float, keep_velocity: bool) -> None:
+        """Make ``T_wc`` (exposure time ``t``) the last good pose; the velocity follows from the one before."""
+        self._T_wc_prev, self._t_wc_prev = (self._T_wc, self._t_wc) if keep_velocity else (None, 0.0)
+        self._T_wc, self._t_wc = T_wc, t
+        self._v = None
+        if self._T_wc_prev is not None and 1e-4 < t - self._t_wc_prev < 1.0:
+            self._v = log6(inv_T(self._T_wc_prev) @ T_wc) / (t - self._t_wc_prev)
+
+    def _velocity(self) -> np.ndarray | None:
+        """Body-frame twist per second of the last good motion (``T(t + s) = T(t) exp(s v)``), or None.
+
+        A back end's correction (:meth:`set_keyframe_poses`) moves both poses by the same
+        world transform, which leaves this body-frame velocity unchanged.
+        """
+        return self._v
+
+    def _motion(self, dt: float) -> np.ndarray:
+        """``T(t) ^-1 T(t + dt)`` of the last good pose under constant velocity (identity without one)."""
+        v = self._velocity() if dt else None
+        return np.eye(4) if v is None else exp6(v * dt)
+
+    def _color_depth(self, offset: float) -> np.ndarray:
+        """``T_color_depth`` of a frame whose depth was taken ``offset`` s after its colour image."""
+        return self._motion(offset) if self.config.depth_time == "constant_velocity" else np.eye(4)
+
+    def _align(self, ref: Keyframe, f: PreparedFrame, T_init: np.ndarray, moving: bool = True) -> AlignResult:
+        depth = f.depth if self.options.geometric_weight > 0 else None
+        geo_pose = None
+        if self.config.depth_time != "none":
+            A = self._color_depth(self._depth_offset) if moving else np.eye(4)
+            geo_pose = (inv_T(A), ref.T_color_depth)
+        return align(ref.levels, f.images, T_init, self._brightness, self.options, depth, geo_pose)
 
     def _judge(self, res: AlignResult, T_init: np.ndarray) -> str:
         c = self.config
@@ -408,7 +515,7 @@ class Tracker:
 
     def _relocalise(self, f: PreparedFrame):
         c = self.config
-        cands = [kf for kf in self.keyframes[::-1] if kf.gray is not None or "orb" in kf.features][: c.relocalise_candidates]
+        cands = [kf for kf in self.keyframes[::-1] if not kf.evicted or "orb" in kf.features][: c.relocalise_candidates]
         if not cands:
             return None
         found = self.relocaliser.relocalise(f.gray8(), cands)
@@ -417,7 +524,7 @@ class Tracker:
         kf = found.keyframe
         saved = self._brightness
         self._brightness = (1.0, 0.0)
-        res = self._align(kf, f, found.T_cur_kf)
+        res = self._align(kf, f, found.T_cur_kf, moving=False)
         self._brightness = saved
         state = self._judge(res, found.T_cur_kf)
         if state == LOST:
@@ -427,14 +534,16 @@ class Tracker:
 
     def _lost(self, f: PreparedFrame, index: int, timestamp: float, res: AlignResult) -> TrackResult:
         self._lost_run += 1
-        self._T_wc_prev = None  # no velocity across a loss
+        self._T_wc_prev, self._v = None, None  # no velocity across a loss
         self._brightness = (1.0, 0.0)
         if self.config.reference == "previous" and self.last_keyframe is not None:
             self.reference = self.last_keyframe  # the last frame may be the one that went wrong
-        T = self._T_wc.copy() if self._T_wc is not None else np.eye(4)
+        # the pose is held where it was last reported (the frame's own pose is unknown)
+        T = self._T_out.copy() if self._T_out is not None else np.eye(4)
         anchor = self.last_keyframe.id if self.last_keyframe is not None else -1
         return TrackResult(index, timestamp, T, LOST, False, anchor, res.iterations, res.rms, res.inlier_share,
-                           res.valid_share, res.condition, res.brightness, 0.0, False, f.depth_valid_share)
+                           res.valid_share, res.condition, res.brightness, 0.0, False, f.depth_valid_share,
+                           self._t_exp, T.copy())
 
     def _initialise(self, f: PreparedFrame, index: int, timestamp: float) -> TrackResult:
         T = self._T_wc if self._T_wc is not None else np.eye(4)
@@ -443,11 +552,13 @@ class Tracker:
         if kf is None:
             self._lost_run += 1
             return TrackResult(index, timestamp, T.copy(), LOST, False, -1, [0] * n_levels, math.inf, 0.0, 0.0,
-                               math.inf, (1.0, 0.0), 0.0, False, f.depth_valid_share)
-        self._T_wc, self._T_wc_prev = T, None
+                               math.inf, (1.0, 0.0), 0.0, False, f.depth_valid_share, self._t_exp, T.copy())
+        self._T_wc = None
+        self._set_pose(T, self._t_exp, keep_velocity=False)
+        self._T_out = T.copy()
         self._lost_run = 0
         return TrackResult(index, timestamp, T.copy(), OK, True, kf.id, [0] * n_levels, 0.0, 1.0, 1.0, 1.0,
-                           (1.0, 0.0), 0.0, False, f.depth_valid_share)
+                           (1.0, 0.0), 0.0, False, f.depth_valid_share, self._t_exp, T.copy())
 
     def _needs_keyframe(self, res: AlignResult, T_wc: np.ndarray) -> bool:
         c = self.config
@@ -484,7 +595,8 @@ class Tracker:
                         check: bool = False) -> Keyframe | None:
         c = self.config
         normal_levels = c.finest_level + c.geometric_levels if c.geometric_weight > 0 else 0
-        levels = build_levels(f.pyramid, c.points_per_level, c.min_gradient, c.min_depth, c.max_depth, normal_levels,
+        pyr = f.keyframe_pyramid()
+        levels = build_levels(pyr, c.points_per_level, c.min_gradient, c.min_depth, c.max_depth, normal_levels,
                               first_level=c.finest_level)
         if check:
             # a usable first keyframe has points on every level it is tracked on
@@ -492,13 +604,16 @@ class Tracker:
             if any(levels[l].n < need[l] for l in range(c.finest_level, c.levels)):
                 return None
         ref = Keyframe(len(self.keyframes) if keyframe else -1, index, timestamp, T_wc.copy(), levels,
-                       f.gray8() if keyframe else None, f.pyramid.depth if keyframe else None, self.intrinsics)
+                       f.gray8_loader() if keyframe else None, pyr.depth if keyframe else None,
+                       self.intrinsics,
+                       T_color_depth=self._color_depth(self._depth_offset),
+                       T_exposure_stamp=self._motion(timestamp - self._t_exp))
         self.reference = ref
         if keyframe:
             self.keyframes.append(ref)
             if c.keyframe_images > 0 and len(self.keyframes) > c.keyframe_images:
                 old = self.keyframes[-c.keyframe_images - 1]
-                if old.gray is not None:
+                if not old.evicted:
                     old.evict(self.relocaliser)
         return ref
 
@@ -523,5 +638,5 @@ def track_capture(capture: Capture, config: TrackerConfig | None = None,
         raise TrackingError("the capture holds no frames", capture.path)
     traj = Trajectory.from_poses([r.timestamp for r in results], [r.T_world_cam for r in results])
     kfs = tracker.keyframes
-    kf_traj = Trajectory.from_poses([k.timestamp for k in kfs], [k.T_world_kf for k in kfs])
+    kf_traj = Trajectory.from_poses([k.timestamp for k in kfs], [orthonormalise(k.T_world_kf @ k.T_exposure_stamp) for k in kfs])
     return TrackOutput(traj, kf_traj, [r.stats() for r in results], results, tracker)
