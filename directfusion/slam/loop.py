@@ -207,6 +207,8 @@ class LoopCloser:
     def process(self, rec: KeyframeRecord) -> LoopClosure | None:
         t0 = time.perf_counter()
         c = self.config
+        if callable(rec.gray8):  # made on first use (the tracker makes keyframe images lazily)
+            rec.gray8 = rec.gray8()
         if rec.gray8 is not None:
             rec.orb = orb_features(rec.gray8, rec.depth, self.intrinsics, c.orb_features, self._orb)
             rec.descriptor = thumbnail_descriptor(rec.gray8, c.thumbnail)

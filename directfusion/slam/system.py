@@ -14,7 +14,8 @@
 * **loop closing** (:class:`~.loop.LoopCloser`): place recognition, ORB + PnP verification, loop
   constraint, global optimisation;
 * **dense map** thread: fuses every tracked frame into the surfel map
-  (:class:`~directfusion.surfel.SurfelMap`) at ``T_world_kf(anchor) @ T_kf_cam``, with its surfels
+  (:class:`~directfusion.surfel.SurfelMap`) at ``T_world_kf(anchor) @ T_kf_depth`` (the pose of
+  its depth image; the trajectory reports ``T_kf_cam``, the pose at the frame's timestamp), with its surfels
   anchored to the frame's keyframe; when optimisations move keyframes, the map's surfels move with
   their anchors (:meth:`~directfusion.surfel.SurfelMap.apply_anchor_corrections`) before the next
   frame is fused, so a closed loop does not leave doubled walls.
@@ -123,6 +124,7 @@ class FrameRecord:
     track_ms: float
     fused: bool = False
     fuse_ms: float = 0.0
+    T_kf_depth: np.ndarray | None = field(default=None, repr=False)  # the depth image's pose (fusion)
 
     def to_dict(self) -> dict:
         return {"index": self.index, "timestamp": self.timestamp, "state": self.state, "keyframe": self.keyframe,
@@ -136,9 +138,10 @@ class _FuseItem:
     index: int
     timestamp: float
     color: np.ndarray
-    depth: np.ndarray  # undistorted metres, NaN = invalid
+    depth: np.ndarray  # as recorded (units of depth_scale; undistorted in the map thread)
+    depth_scale: float
     anchor: int
-    T_kf_cam: np.ndarray
+    T_kf_depth: np.ndarray  # pose of the depth measurement relative to the anchor keyframe
     record: FrameRecord
 
 
@@ -291,14 +294,19 @@ class _Reader(threading.Thread):
 
     def _put(self, item: Any, final: bool = False) -> None:
         if self.realtime and final:
-            with self._lock:
-                while True:
+            while True:
+                with self._lock:
                     try:
                         self.q.put_nowait(item)
                         return
-                    except queue.Full:  # let the last frame be consumed first
+                    except queue.Full:  # let the last frame be consumed first (lock released)
                         pass
-                    time.sleep(0.002)
+                if self.stop_event.is_set():
+                    try:
+                        self.q.get_nowait()
+                    except queue.Empty:
+                        pass
+                time.sleep(0.002)
         while not self.stop_event.is_set() or final:
             try:
                 self.q.put(item, timeout=0.1)
@@ -537,21 +545,24 @@ class Reconstruction:
         if res.is_keyframe:
             self._new_keyframe(res, parent, prepared)
         anchor_kf = self._tracker_kf(res.keyframe_id) if res.keyframe_id >= 0 else None
+        T_wd = res.T_world_depth if res.T_world_depth is not None else res.T_world_cam
         if anchor_kf is not None:
-            T_kf_cam = inv_T(anchor_kf.T_world_kf) @ res.T_world_cam
+            T_kf_w = inv_T(anchor_kf.T_world_kf)
         elif res.keyframe_id in self.graph:
-            T_kf_cam = inv_T(self.graph.pose(res.keyframe_id)) @ res.T_world_cam
+            T_kf_w = inv_T(self.graph.pose(res.keyframe_id))
         else:
-            T_kf_cam = res.T_world_cam.copy()
+            T_kf_w = np.eye(4)
+        T_kf_cam = T_kf_w @ res.T_world_cam  # the pose at the timestamp (trajectory)
+        T_kf_depth = T_kf_w @ T_wd  # the pose of the depth image (fusion)
         rec = FrameRecord(frame.index, frame.timestamp, res.keyframe_id, T_kf_cam, res.state, res.is_keyframe,
-                          res.relocalised, (t1 - t0) * 1e3, (t2 - t1) * 1e3)
+                          res.relocalised, (t1 - t0) * 1e3, (t2 - t1) * 1e3, T_kf_depth=T_kf_depth)
         self.frames.append(rec)
         with self._tracked:
             self._kf_counts.append(len(self.graph))
             self._tracked.notify_all()
         if self.smap is not None and res.state != LOST and res.keyframe_id in self.graph:
-            item = _FuseItem(len(self.frames) - 1, frame.index, frame.timestamp, frame.color, prepared.pyramid.depth, res.keyframe_id,
-                             T_kf_cam, rec)
+            item = _FuseItem(len(self.frames) - 1, frame.index, frame.timestamp, frame.color, frame.depth,
+                             frame.depth_scale, res.keyframe_id, T_kf_depth, rec)
             if not self.map_thread.put(item, block=not self.config.realtime):
                 self.fuse_dropped += 1
         return rec
@@ -565,7 +576,7 @@ class Reconstruction:
         lvl = min(1, len(kf.levels) - 1)
         rec = KeyframeRecord(kf.id, res.index, res.timestamp, parent if pkf is not None else -1, T_parent_kf,
                              res.relocalised, levels=list(kf.levels), pyramid=prepared.pyramid,
-                             loop_level=kf.levels[-1], gray8=kf.gray, depth=kf.depth,
+                             loop_level=kf.levels[-1], gray8=lambda kf=kf: kf.gray, depth=kf.depth,
                              median_depth=float(kf.levels[lvl].median_depth))
         info = c.information(c.relocalised_weight if res.relocalised else 1.0)
         self.graph.add_keyframe(kf.id, rec.parent, T_parent_kf, kf.T_world_kf, info)
@@ -623,9 +634,10 @@ class Reconstruction:
         if A is None:
             A = self.graph.pose(anchor)
             self._applied[anchor] = A
-        T = A @ item.T_kf_cam
+        T = A @ item.T_kf_depth
         color = self.undistort.color(item.color)
-        st = self.smap.integrate(item.depth, color, T, item.timestamp, item.index, anchor=anchor)
+        depth = self.undistort.depth(item.depth).astype(np.float32) * np.float32(item.depth_scale)
+        st = self.smap.integrate(depth, color, T, item.timestamp, item.index, anchor=anchor)
         item.record.fused = st.status == "fused"
         item.record.fuse_ms = (time.perf_counter() - t0) * 1e3
         if item.record.fused:
@@ -678,13 +690,14 @@ class Reconstruction:
             base = P.get(f.anchor)
             poses.append(base @ f.T_kf_cam if base is not None else f.T_kf_cam)
         traj = Trajectory.from_poses([f.timestamp for f in self.frames], poses)
-        kf_ids = sorted(P)
-        kf_ts = {f.anchor: f.timestamp for f in self.frames if f.keyframe}
-        kf_ids = [k for k in kf_ids if k in kf_ts]
-        kfs = Trajectory.from_poses([kf_ts[k] for k in kf_ids], [P[k] for k in kf_ids])
+        # keyframes at their stamps (graph nodes are exposure poses; a keyframe's T_kf_cam moves
+        # its exposure pose to its stamp, CONVENTIONS.md)
+        kf_rec = {f.anchor: f for f in self.frames if f.keyframe}
+        kf_ids = [k for k in sorted(P) if k in kf_rec]
+        kfs = Trajectory.from_poses([kf_rec[k].timestamp for k in kf_ids], [P[k] @ kf_rec[k].T_kf_cam for k in kf_ids])
         fusion = None
         if self.smap is not None:
-            final = {f.index: P[f.anchor] @ f.T_kf_cam for f in self.frames if f.fused and f.anchor in P}
+            final = {f.index: P[f.anchor] @ f.T_kf_depth for f in self.frames if f.fused and f.anchor in P}
             fusion = FusionResult(map=self.smap, cloud=self.smap.export(stable_only=not cfg.export_all),
                                   frames=self.fusion_frames, skipped={}, poses=final, intrinsics=self.intrinsics,
                                   wall_s=wall, config=cfg.fusion, stable_only=not cfg.export_all)

@@ -155,8 +155,9 @@ def test_trajectory_follows_the_final_keyframe_poses(lap):
         np.testing.assert_allclose(T, P[f.anchor] @ f.T_kf_cam, atol=1e-12)
     kf_frames = [f for f in res.frames if f.keyframe]
     for f, T in zip(kf_frames, res.keyframes.poses):
-        np.testing.assert_allclose(T, P[f.anchor], atol=1e-12)
-        np.testing.assert_allclose(f.T_kf_cam, np.eye(4), atol=1e-9)  # a keyframe is its own anchor
+        np.testing.assert_allclose(T, P[f.anchor] @ f.T_kf_cam, atol=1e-12)  # at its stamp
+        dt, dr = pose_delta(f.T_kf_cam)  # a keyframe is its own anchor: only exposure -> stamp
+        assert dt < 0.005 and dr < 0.5
     assert res.fusion is None and res.stats["summary"]["fused"] == 0
 
 
