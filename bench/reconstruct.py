@@ -60,9 +60,11 @@ def evaluate(traj: Trajectory, gt: Trajectory) -> dict:
             "matched": r.matched}
 
 
-def run_ours(data: Path, rig: str, n: int, out: Path | None) -> dict:
+def run_ours(data: Path, rig: str, n: int, out: Path | None, map_max_hz: float | None = None) -> dict:
     cap = open_capture(data, rig=rig)
     cfg = ReconstructConfig()
+    if map_max_hz is not None:
+        cfg.map_max_hz = map_max_hz
     t0 = time.perf_counter()
     res = Reconstruction(cap.rig, cfg).run(cap, max_frames=n)
     wall = time.perf_counter() - t0
@@ -73,10 +75,26 @@ def run_ours(data: Path, rig: str, n: int, out: Path | None) -> dict:
     return {"result": res, "wall_s": wall, "write_s": write_s, "capture": cap}
 
 
-def lazy_frames(cap, n: int):
-    """Frames decoded as the consumer asks for them (the anchors' timing includes decoding)."""
-    for i in range(n):
-        yield cap.frame(i)
+class LazyFrames:
+    """Frames decoded as the consumer iterates (the anchors' timing includes decoding); iterated
+    again, it gives the frames' timestamps without decoding them."""
+
+    def __init__(self, cap, n: int):
+        self.cap, self.n, self.done = cap, n, False
+        self.ts = cap.timestamps()[:n]
+
+    def __iter__(self):
+        if self.done:
+            yield from (_Stamp(t) for t in self.ts)
+            return
+        for i in range(self.n):
+            yield self.cap.frame(i)
+        self.done = True
+
+
+class _Stamp:
+    def __init__(self, t: float):
+        self.timestamp = float(t)
 
 
 def run_anchor(name: str, data: Path, rig: str, n: int) -> dict:
@@ -86,7 +104,7 @@ def run_anchor(name: str, data: Path, rig: str, n: int) -> dict:
     cv2.setNumThreads(2)
     t0 = time.perf_counter()
     fn = track_bench.run_orb if name == "orb+pnp" else track_bench.run_open3d
-    ts, poses, _, extra = fn(lazy_frames(cap, n), cap.rig) if name == "open3d" else fn(lazy_frames(cap, n), cap.rig, 2)
+    ts, poses, _, extra = fn(LazyFrames(cap, n), cap.rig) if name == "open3d" else fn(LazyFrames(cap, n), cap.rig, 2)
     wall = time.perf_counter() - t0
     return {"wall_s": wall, "trajectory": Trajectory.from_poses(ts, poses), **extra}
 
@@ -98,6 +116,7 @@ def main(argv=None) -> int:
     ap.add_argument("--rig", default="tum-fr1")
     ap.add_argument("--frames", type=int, default=200)
     ap.add_argument("--repeats", type=int, default=1, help="runs of ours; the fastest is reported (all are listed)")
+    ap.add_argument("--map-max-hz", type=float, default=None, help="frames fused per second of video at most (0: all; default: the config's 15)")
     ap.add_argument("--no-open3d", action="store_true")
     ap.add_argument("--no-anchor", action="store_true", help="skip both anchors")
     ap.add_argument("--out", type=Path, default=None, help="write our outputs here (else a temporary folder)")
@@ -107,7 +126,7 @@ def main(argv=None) -> int:
     gt = read_tum(args.data / "groundtruth.txt")
     runs = []
     for rep in range(max(1, args.repeats)):
-        r = run_ours(args.data, args.rig, args.frames, args.out if rep == 0 else None)
+        r = run_ours(args.data, args.rig, args.frames, args.out if rep == 0 else None, args.map_max_hz)
         runs.append(r)
         print(f"  ours run {rep + 1}: {r['wall_s']:.2f} s (load {load()})")
     best = min(runs, key=lambda r: r["wall_s"])
@@ -143,7 +162,7 @@ def main(argv=None) -> int:
                "fps": s["frames"] / wall, "ate_m": ev["ate_m"], "rpe_t_m": ev["rpe_t_m"], "rpe_r_deg": ev["rpe_r_deg"],
                "loop_closures": s["loop_closures"], "keyframes": s["keyframes"], "peak_rss_mib": peak,
                "overlap": overlap, "thread_cpu_s": {k: v["cpu_s"] for k, v in named.items()},
-               "ours_runs_s": [r["wall_s"] for r in runs], "load_avg": load()}
+               "ours_runs_s": [r["wall_s"] for r in runs], "fused": s["fused"], "load_avg": load()}
 
     if not args.no_anchor:
         names = ["orb+pnp"]

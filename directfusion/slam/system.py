@@ -74,7 +74,11 @@ class ReconstructConfig:
     fuses a frame only once tracking is that many frames further and local mapping and loop closing
     have handled every keyframe made until then, so that a loop found a few frames later is closed
     before the frames that revisit the old surface are fused (fusing them with the drifted pose
-    would blend the drift into the old surfels); ``map_queue`` must exceed it.
+    would blend the drift into the old surfels); ``map_queue`` must exceed it. ``map_max_hz``: the
+    dense map integrates at most this many frames per second of the capture's clock (a frame is
+    fused when it comes at least 3/4 of ``1 / map_max_hz`` after the last fused one; 0: every
+    frame). At 15 Hz a 30 Hz camera has every second frame fused, a 15 Hz one every frame: the
+    map is the dominant cost per frame, and consecutive 30 Hz frames see nearly the same surface.
     """
 
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
@@ -90,6 +94,7 @@ class ReconstructConfig:
     final_optimisation: bool = True
     map_correction_mm: float = 10.0
     map_lag_frames: int = 10
+    map_max_hz: float = 15.0
     keep_tracker_keyframes: int = 150
     on_bad_frame: str = "skip"
     export_all: bool = False
@@ -103,6 +108,8 @@ class ReconstructConfig:
         for name in ("reader_queue", "map_queue", "backend_queue"):
             if int(getattr(self, name)) < 1:
                 raise TrackingError(f"reconstruct config: {name} must be at least 1")
+        if not (self.map_max_hz >= 0 and math.isfinite(self.map_max_hz)):
+            raise TrackingError(f"reconstruct config: map_max_hz must be >= 0 (0: every frame), got {self.map_max_hz}")
         if self.map_lag_frames < 0 or self.map_queue <= self.map_lag_frames:
             raise TrackingError("reconstruct config: map_queue must be larger than map_lag_frames (>= 0)")
         if self.keep_tracker_keyframes < self.tracker.relocalise_candidates:
@@ -446,6 +453,7 @@ class Reconstruction:
         self._tracked = threading.Condition()
         self._kf_counts: list[int] = []  # keyframes in the graph after each tracked frame
         self._tracking_done = False
+        self._last_map_t: float | None = None
 
     def _start_threads(self, capture: Capture, max_frames: int | None) -> None:
         cfg = self.config
@@ -540,7 +548,7 @@ class Reconstruction:
         t0 = time.perf_counter()
         prepared = tr.prepare(frame.color, frame.depth, frame.depth_scale)
         t1 = time.perf_counter()
-        res = tr.track_prepared(prepared, frame.index, frame.timestamp)
+        res = tr.track_prepared(prepared, frame.index, frame.timestamp, frame.depth_timestamp)
         t2 = time.perf_counter()
         if res.is_keyframe:
             self._new_keyframe(res, parent, prepared)
@@ -560,12 +568,21 @@ class Reconstruction:
         with self._tracked:
             self._kf_counts.append(len(self.graph))
             self._tracked.notify_all()
-        if self.smap is not None and res.state != LOST and res.keyframe_id in self.graph:
+        if (self.smap is not None and res.state != LOST and res.keyframe_id in self.graph
+                and self._map_due(frame.timestamp)):
             item = _FuseItem(len(self.frames) - 1, frame.index, frame.timestamp, frame.color, frame.depth,
                              frame.depth_scale, res.keyframe_id, T_kf_depth, rec)
             if not self.map_thread.put(item, block=not self.config.realtime):
                 self.fuse_dropped += 1
         return rec
+
+    def _map_due(self, timestamp: float) -> bool:
+        """Whether a tracked frame at ``timestamp`` goes to the dense map (``map_max_hz``)."""
+        hz = self.config.map_max_hz
+        if hz > 0 and self._last_map_t is not None and timestamp - self._last_map_t < 0.75 / hz:
+            return False
+        self._last_map_t = timestamp
+        return True
 
     def _new_keyframe(self, res: TrackResult, parent: int, prepared) -> None:
         tr = self.tracker
