@@ -67,6 +67,8 @@ class Demo:
         self._stage("calibrate", self.calibrate)
         self._stage("render room", self.render_room)
         self._stage("align", self.align)
+        self._stage("reconstruct", self.reconstruct)
+        self._stage("evaluate", self.evaluate)
         return self.results
 
     # -- stages -----------------------------------------------------------------------------
@@ -128,6 +130,61 @@ class Demo:
             ("depth within 1 cm of truth", f"{100 * err['within_1cm']:.1f} %"),
         ], [str(out)], f"directfusion align {self.raw_capture} --rig {self.out}/calibration/rig.yaml -o {out}")
 
+    def reconstruct(self) -> StageResult:
+        from directfusion.io import open_capture
+        from directfusion.slam.system import Reconstruction, ReconstructConfig
+
+        out = self.out / "reconstruction"
+        cfg = ReconstructConfig()
+        with open_capture(self.aligned_capture) as cap:
+            n = len(cap)
+            out_dir = prepare_output_dir(out, inputs=[cap.path])
+            done = [0]
+
+            def progress(rec, info) -> None:
+                done[0] += 1
+                self.progress("reconstruct", done[0], n)
+
+            result = Reconstruction(cap.rig, cfg).run(cap, progress)
+            write_config(out_dir, "reconstruct", cfg, {"capture": str(cap.path), "out": str(out_dir)})
+            result.write(out_dir, str(cap.path))
+        self._reconstruction = result
+        s = result.summary
+        return StageResult("reconstruct", 0.0, [
+            ("frames tracked", f"{s['frames']} ({s['ok']} ok, {s['weak']} weak, {s['lost']} lost)"),
+            ("keyframes", s["keyframes"]),
+            ("loop closures", s["loop_closures"]),
+            ("frames fused", s["fused"]),
+            ("surfels written", s.get("surfels_exported", 0)),
+            ("throughput", f"{s['fps']:.1f} frames/s (CPU/wall {s['cpu_per_wall']:.2f})"),
+        ], [str(out / n) for n in ("trajectory.tum", "keyframes.tum", "map.ply", "preview.png", "stats.json")],
+            f"directfusion reconstruct {self.aligned_capture} -o {out}")
+
+    def evaluate(self) -> StageResult:
+        """ATE/RPE against the synthetic ground truth (as ``directfusion evaluate``) and the map's
+        distance to the true room surfaces, the map taken into the room frame by the ATE's SE(3)
+        alignment."""
+        from directfusion.evaluation import EvaluationConfig, Evaluator
+
+        res = self._reconstruction
+        truth = self._synthetic.groundtruth
+        ev = Evaluator(EvaluationConfig()).run(res.trajectory, truth, "reconstruction", "ground truth")
+        figs = [
+            ("ATE (RMSE)", f"{ev.ate['rmse'] * 1e3:.2f} mm"),
+            ("RPE per frame (RMSE)", f"{ev.rpe_translation['rmse'] * 1e3:.2f} mm, {ev.rpe_rotation['rmse']:.3f} °"),
+        ]
+        surf = self._surface_error(ev)
+        if surf is not None:
+            figs += [("surface error (mean)", f"{surf['mean_mm']:.2f} mm"),
+                     ("surface error (95 %)", f"{surf['p95_mm']:.2f} mm"),
+                     ("surfels within 1 cm", f"{100 * surf['within_1cm']:.1f} %")]
+        else:
+            figs.append(("surface error", f"n/a: no stable surfels after {res.summary['fused']} fused frames"))
+        figs.append(("fps (reconstruct)", f"{res.summary['fps']:.1f} frames/s"))
+        gt = self.raw_capture / "groundtruth.tum"
+        return StageResult("evaluate", 0.0, figs, [],
+                           f"directfusion evaluate {self.out}/reconstruction/trajectory.tum --gt {gt}")
+
     # -- helpers -----------------------------------------------------------------------------
     def _alignment_error(self, aligned: Path, samples: int = 5) -> dict[str, float]:
         """Registered depth against the exact depth in the colour camera, on a few frames."""
@@ -142,6 +199,17 @@ class Demo:
                 errs.append(np.abs(got[m] - truth[m]))
         e = np.concatenate(errs) if errs else np.zeros(1)
         return {"median_mm": float(np.median(e) * 1000), "within_1cm": float(np.mean(e < 0.01))}
+
+    def _surface_error(self, ev) -> dict[str, float] | None:
+        """Distance of the map's (stable) surfels to the room, in the ground-truth frame."""
+        fusion = self._reconstruction.fusion
+        if fusion is None or not len(fusion.cloud):
+            return None
+        P = fusion.cloud.positions.astype(np.float64)
+        P = ev.scale * P @ ev.rotation.T + ev.translation
+        d = self._synthetic.room.distance_to_surface(P)
+        return {"mean_mm": float(d.mean() * 1e3), "p95_mm": float(np.percentile(d, 95) * 1e3),
+                "within_1cm": float(np.mean(d < 0.01))}
 
     def _stage(self, name: str, fn: Callable[[], StageResult]) -> StageResult:
         log.info("demo: %s", name)

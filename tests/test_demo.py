@@ -26,11 +26,13 @@ def _num(text):
 
 def test_demo_runs_every_stage_and_writes_their_files(demo_results):
     out, results = demo_results
-    assert [r.name for r in results][:3] == ["calibrate", "render room", "align"]
+    assert [r.name for r in results] == ["calibrate", "render room", "align", "reconstruct", "evaluate"]
     assert (out / "calibration" / "rig.yaml").is_file()
     assert (out / "capture_d415" / "capture.yaml").is_file()
     assert (out / "capture_aligned" / "capture.yaml").is_file()
     assert (out / "config.yaml").is_file()
+    for name in ("trajectory.tum", "keyframes.tum", "map.ply", "preview.png", "stats.json", "config.yaml"):
+        assert (out / "reconstruction" / name).is_file(), name
 
 
 def test_demo_calibration_recovers_the_synthetic_rig(demo_results):
@@ -48,7 +50,32 @@ def test_demo_alignment_lands_depth_on_the_true_colour_depth(demo_results):
     assert _num(_figure(results, "align", "depth within 1 cm of truth")) > 55
 
 
+def test_demo_reconstruction_follows_the_true_trajectory_and_surfaces(demo_results):
+    _, results = demo_results
+    rec = dict(next(r for r in results if r.name == "reconstruct").figures)
+    assert rec["frames tracked"].startswith("20 (20 ok")
+    assert _num(rec["frames fused"]) >= 10
+    # criterion 3's bounds (ATE <= 1 cm with noise; the fuse bound: stable surfels within 5 mm on average)
+    assert _num(_figure(results, "evaluate", "ATE (RMSE)")) < 10
+    assert _num(_figure(results, "evaluate", "surface error (mean)")) < 5
+    assert _num(_figure(results, "evaluate", "surfels within 1 cm")) > 90
+    assert _num(_figure(results, "evaluate", "fps (reconstruct)")) > 0
+
+
+def test_demo_evaluation_matches_directfusion_evaluate(demo_results, cli):
+    import json
+
+    out, results = demo_results
+    r = cli("evaluate", out / "reconstruction" / "trajectory.tum", "--gt", out / "capture_d415" / "groundtruth.tum", "--json",
+            out / "eval.json")
+    assert r.code == 0, r.stderr
+    ate_mm = json.loads((out / "eval.json").read_text())["ate_m"]["rmse"] * 1e3
+    assert abs(ate_mm - _num(_figure(results, "evaluate", "ATE (RMSE)"))) < 0.01
+
+
 def test_demo_cli_prints_the_summary_table(cli, tmp_path):
     r = cli("demo", "-o", tmp_path / "d", "--frames", "10", "--no-noise")
     assert r.code == 0, r.stderr
     assert "directfusion demo" in r.stdout and "focal length error" in r.stdout
+    for figure in ("ATE", "surface error", "fps"):
+        assert figure in r.stdout
