@@ -81,6 +81,7 @@ COMMANDS: list[Command] = [
         "reconstruct",
         (Variant("", ("reconstruct", "{capture}", "-o", "{out}")),),
         frame_faults="skip-or-error",
+        markers=("{out}/trajectory.tum",),  # written last
         issue="issue 7",
     ),
     Command(

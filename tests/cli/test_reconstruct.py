@@ -1,0 +1,121 @@
+"""``directfusion reconstruct``: outputs, stats, config, the errors a user can cause, and fr1/rpy."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from conftest import data_path
+from directfusion.fixtures import SyntheticCapture, write_synthetic_capture
+from directfusion.io.ply import read_surfel_ply
+from directfusion.io.trajectory import Trajectory, read_tum
+
+
+def _subcapture(form: str, n: int) -> SyntheticCapture:
+    full = SyntheticCapture(seed=0, form=form, frames=300)
+    gt = full.groundtruth
+    return SyntheticCapture(seed=0, form=form, trajectory=Trajectory(gt.timestamps[:n], gt.poses[:n]))
+
+
+@pytest.fixture(scope="module")
+def room_folder(tmp_path_factory) -> Path:
+    return write_synthetic_capture(_subcapture("registered", 40), tmp_path_factory.mktemp("cap") / "room")
+
+
+def checksum(folder: Path) -> str:
+    h = hashlib.sha256()
+    for p in sorted(folder.rglob("*")):
+        if p.is_file():
+            h.update(p.name.encode())
+            h.update(p.read_bytes())
+    return h.hexdigest()
+
+
+def test_reconstruct_writes_every_output_and_leaves_the_input_alone(cli, room_folder, tmp_path):
+    before = checksum(room_folder)
+    out = tmp_path / "out"
+    res = cli("reconstruct", room_folder, "-o", out)
+    assert res.code == 0, res.stderr
+    for row in ("frames tracked", "keyframes", "loop closures", "wall time", "CPU time per thread", "surfels written"):
+        assert row in res.stdout
+    assert checksum(room_folder) == before
+    traj, kfs = read_tum(out / "trajectory.tum"), read_tum(out / "keyframes.tum")
+    assert len(traj) == 40 and 1 <= len(kfs) < 40
+    gt = read_tum(room_folder / "groundtruth.tum")
+    rel_gt = np.linalg.inv(gt.poses[0]) @ gt.poses[-1]
+    rel = np.linalg.inv(traj.poses[0]) @ traj.poses[-1]
+    assert np.linalg.norm((np.linalg.inv(rel_gt) @ rel)[:3, 3]) < 3e-3
+    cloud = read_surfel_ply(out / "map.ply")
+    assert len(cloud) > 1000 and np.isfinite(cloud.positions).all()
+    assert (out / "preview.png").stat().st_size > 1000
+    stats = json.loads((out / "stats.json").read_text())
+    s = stats["summary"]
+    assert s["frames"] == 40 and s["lost"] == 0 and s["keyframes"] == len(kfs)
+    assert s["fused"] == len([f for f in stats["frames"] if f["fused"]]) > 0
+    for name in ("reader", "tracking", "local_mapping", "loop_closing", "dense_map"):
+        assert stats["threads"][name]["cpu_s"] >= 0
+    for stage in ("decode", "track", "fuse", "local_mapping"):
+        assert stats["stages"][stage]["n"] > 0
+    assert isinstance(stats["loop_closures"], list) and len(stats["frames"]) == 40
+    assert stats["frames"][0]["state"] == "ok" and "anchor" in stats["frames"][0]
+    cfg = yaml.safe_load((out / "config.yaml").read_text())
+    assert cfg["command"] == "reconstruct" and cfg["config"]["map_max_hz"] == 15.0
+    # a rerun into the same folder rewrites everything
+    again = cli("reconstruct", room_folder, "-o", out, "--no-map", "--max-frames", "10")
+    assert again.code == 0, again.stderr
+    assert len(read_tum(out / "trajectory.tum")) == 10
+
+
+def test_reconstruct_reuses_a_config_file(cli, room_folder, tmp_path):
+    out = tmp_path / "a"
+    conf = tmp_path / "c.yaml"
+    conf.write_text("map: false\nloop:\n  enabled: false\ntracker:\n  keyframe_max_rotation_deg: 5.0\n")
+    res = cli("reconstruct", room_folder, "-o", out, "-c", conf, "--max-frames", "12")
+    assert res.code == 0, res.stderr
+    cfg = yaml.safe_load((out / "config.yaml").read_text())["config"]
+    assert cfg["map"] is False and cfg["loop"]["enabled"] is False
+    assert not (out / "map.ply").exists() and len(read_tum(out / "trajectory.tum")) == 12
+    # the config.yaml of that run reproduces it
+    res2 = cli("reconstruct", room_folder, "-o", tmp_path / "b", "-c", out / "config.yaml", "--max-frames", "12")
+    assert res2.code == 0, res2.stderr
+    np.testing.assert_allclose(read_tum(tmp_path / "b" / "trajectory.tum").poses, read_tum(out / "trajectory.tum").poses,
+                               atol=1e-9)
+
+
+def test_reconstruct_errors_are_one_line(cli, tmp_path):
+    raw = write_synthetic_capture(_subcapture("d415", 3), tmp_path / "raw")
+    res = cli("reconstruct", raw, "-o", tmp_path / "o")
+    assert res.code == 1
+    err = [ln for ln in res.stderr.splitlines() if ln.startswith("error:")]
+    assert len(err) == 1 and "directfusion align" in err[0] and str(raw) in err[0]
+    assert not (tmp_path / "o").exists()
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("map_queue: 2\nmap_lag_frames: 5\n")
+    res = cli("reconstruct", raw, "-o", tmp_path / "o2", "-c", bad)
+    assert res.code == 1 and "map_queue" in res.stderr
+    res = cli("reconstruct", tmp_path / "missing", "-o", tmp_path / "o3")
+    assert res.code == 1 and res.stderr.count("error:") == 1
+
+
+@pytest.mark.realdata
+def test_fr1_rpy_full_system_beats_chained_odometry(tmp_path, cli):
+    """200 frames of TUM fr1/rpy (the issue's criterion 1 data): every frame tracked, loops closed,
+    ATE well below chained ORB+PnP (64 mm) and Open3D (76 mm) odometry on the same frames
+    (bench/reconstruct.py). Measured 22.5-23.7 mm; the issue's target is 15 mm (not met yet)."""
+    from directfusion.evaluation import EvaluationConfig, Evaluator
+
+    data = data_path("tum_fr1_rpy")
+    out = tmp_path / "o"
+    res = cli("reconstruct", data, "--rig", "tum-fr1", "-o", out, "--max-frames", "200")
+    assert res.code == 0, res.stderr
+    s = json.loads((out / "stats.json").read_text())["summary"]
+    assert s["frames"] == 200 and s["lost"] == 0 and s["loop_closures"] >= 5
+    ev = Evaluator(EvaluationConfig()).run(read_tum(out / "trajectory.tum"), read_tum(data / "groundtruth.txt"))
+    assert ev.matched == 200
+    assert ev.ate["rmse"] < 0.026
+    assert ev.rpe_rotation["rmse"] < 0.40
