@@ -66,6 +66,7 @@ class LoopConfig:
     thumbnail: tuple[int, int] = (32, 24)
     min_similarity: float = 0.75
     candidates: int = 3
+    max_loops: int = 1  # verified loop constraints added per keyframe (the best candidates first)
     pose_radius_m: float = 0.5
     pose_radius_deg: float = 25.0
     orb_features: int = 1000
@@ -214,26 +215,28 @@ class LoopCloser:
             rec.descriptor = thumbnail_descriptor(rec.gray8, c.thumbnail)
         rec.gray8 = rec.depth = None
         t_feat = time.perf_counter() - t0
-        found = None
+        found: list[LoopClosure] = []
         tried = 0
         if rec.orb is not None and rec.id in self.graph:
             for cand, sim in self._candidates(rec):
                 tried += 1
-                found = self._verify(rec, self.records[cand], sim)
-                if found is not None:
-                    break
-        if found is not None:
+                lc = self._verify(rec, self.records[cand], sim)
+                if lc is not None:
+                    found.append(lc)
+                    if len(found) >= max(1, c.max_loops):
+                        break
+        if found:
             self._close(found, rec)
         self.records[rec.id] = rec
         self.order.append(rec.id)
         if rec.descriptor is not None:
             self.db.add(rec.id, rec.descriptor)
         self._cull()
-        if found is not None:
-            found.ms = (time.perf_counter() - t0) * 1e3
-        self.stats.append({"keyframe": rec.id, "candidates": tried, "loop": found is not None,
+        for lc in found:
+            lc.ms = (time.perf_counter() - t0) * 1e3
+        self.stats.append({"keyframe": rec.id, "candidates": tried, "loop": bool(found), "loops": len(found),
                            "features_ms": t_feat * 1e3, "ms": (time.perf_counter() - t0) * 1e3})
-        return found
+        return found[0] if found else None
 
     def _candidates(self, rec: KeyframeRecord) -> list[tuple[int, float]]:
         c = self.config
@@ -324,17 +327,26 @@ class LoopCloser:
             return None, 0
         return make_T(cv2.Rodrigues(rvec)[0], tvec.reshape(3)), int(len(idx))
 
-    def _close(self, lc: LoopClosure, rec: KeyframeRecord) -> None:
+    def _close(self, found: list[LoopClosure], rec: KeyframeRecord) -> None:
+        """Add the verified constraints of one keyframe; optimise the whole graph once when one of
+        them disagrees with the current poses enough."""
         c = self.config
-        T = lc.__dict__.pop("_T")
-        self.graph.add_edge(lc.candidate, lc.keyframe, T, information(c.sigma_translation, c.sigma_rotation_deg), "loop",
-                            robust=True)
-        if lc.error_m > c.optimise_above_m or lc.error_deg > c.optimise_above_deg:
+        for lc in found:
+            T = lc.__dict__.pop("_T")
+            self.graph.add_edge(lc.candidate, lc.keyframe, T, information(c.sigma_translation, c.sigma_rotation_deg),
+                                "loop", robust=True)
+        over = [l for l in found if l.error_m > c.optimise_above_m or l.error_deg > c.optimise_above_deg]
+        if over:
+            lc = max(over, key=lambda l: l.error_m + math.radians(l.error_deg))
             self.graph.optimize(kind="loop", iterations=c.iterations, loop_scale=c.robust_scale)
             last = self.graph.log[-1]
             lc.optimised = True
             lc.correction_m, lc.correction_deg = last["max_correction_m"], last["max_correction_deg"]
-        self.closures.append(lc)
+        self.closures.extend(found)
+        for lc in found:
+            self._log(lc)
+
+    def _log(self, lc: LoopClosure) -> None:
         log.info("loop closed: keyframe %d with %d (%d inliers, %.3f m / %.2f deg off%s)", lc.keyframe, lc.candidate,
                  lc.inliers, lc.error_m, lc.error_deg, ", graph optimised" if lc.optimised else "")
 
