@@ -20,9 +20,11 @@ keyframes with the older ones they reach held fixed (:func:`~directfusion.slam.o
 Direct alignment is used only between nearby views: across wide baselines it is biased (tracker
 notes), which is why loop closures are verified with ORB + PnP first (:mod:`directfusion.slam.loop`).
 
-On TUM fr1/rpy (200 frames, 79 keyframes) the extra constraints and windowed optimisation take the
-tracker's ATE from 32 mm to about 20 mm (``bench/reconstruct.py``); the remaining error is
-systematic: the pair constraints agree with each other to 5 mm / 0.3 deg after optimisation, but
+On TUM fr1/rpy (200 frames, 93 keyframes at the tracker's 3 deg) the tracker alone has an ATE of
+27.3 mm; the extra constraints and windowed optimisation take it to 26.1 mm, and with loop
+closing (24 closures) the system reaches 22.5-23.7 mm (``bench/reconstruct.py``). More loop
+constraints (``LoopConfig.max_loops`` 3, younger candidates: 42 closures) do not lower it
+(22.1-22.9 mm): the remaining error is systematic, common to all constraints. Earlier analysis: the pair constraints agree with each other to 5 mm / 0.3 deg after optimisation, but
 differ from the ground truth by amounts that the keyframes' angular velocities explain (rolling
 shutter of the Kinect at 60-110 deg/s), see the report in ``bench/reconstruct.py``.
 """
