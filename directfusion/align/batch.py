@@ -41,7 +41,6 @@ from typing import Any, Callable, Iterator
 import numpy as np
 import yaml
 
-from directfusion.align.exact import RsExtrinsics
 from directfusion.align.register import AlignError, DepthRegistrar, RegisterConfig, check_rig
 from directfusion.config import to_plain, write_config
 from directfusion.errors import DirectFusionError, OutputError
@@ -134,7 +133,7 @@ def _init_worker(state: bytes) -> None:
     _W.clear()
     _W.update(st)
     reg_cfg = RegisterConfig(**{**st["register"].__dict__, "threads": 1})  # one process per core already
-    _W["registrar"] = DepthRegistrar(st["rig"], reg_cfg, device_extrinsics=st.get("device_extrinsics"))
+    _W["registrar"] = DepthRegistrar(st["rig"], reg_cfg)
 
 
 def _rgb8_png_source(capture: Capture | None, index: int) -> Path | None:
@@ -294,7 +293,6 @@ def align_capture(
     on_bad_frame: str | None = None,
     progress: ProgressFn | None = None,
     config: AlignConfig | None = None,
-    device_extrinsics: RsExtrinsics | None = None,
 ) -> AlignSummary:
     """Register every frame of ``capture`` to its colour camera and write a capture folder to ``out_dir``.
 
@@ -317,21 +315,17 @@ def align_capture(
 
         capture = open_capture(capture, rig=rig_obj)
     try:
-        return _align(capture, Path(out_dir), rig_obj or capture.rig, cfg, progress, device_extrinsics,
-                      rig_overridden=rig_obj is not None)
+        return _align(capture, Path(out_dir), rig_obj or capture.rig, cfg, progress)
     finally:
         if owns_capture:
             capture.close()
 
 
-def _align(capture: Capture, out: Path, rig: Rig, cfg: AlignConfig, progress: ProgressFn | None,
-           device_extrinsics: RsExtrinsics | None, rig_overridden: bool) -> AlignSummary:
+def _align(capture: Capture, out: Path, rig: Rig, cfg: AlignConfig, progress: ProgressFn | None) -> AlignSummary:
     t0 = time.perf_counter()
     src = str(capture.path)
     check_rig(rig, src)
-    if device_extrinsics is None and not rig_overridden:
-        device_extrinsics = getattr(capture, "device_depth_to_color", None)
-    registrar = DepthRegistrar(rig, cfg.register, device_extrinsics=device_extrinsics)
+    registrar = DepthRegistrar(rig, cfg.register)
     n = len(capture)
     if n == 0:
         raise AlignError("capture has no frames", capture.path)
@@ -341,7 +335,6 @@ def _align(capture: Capture, out: Path, rig: Rig, cfg: AlignConfig, progress: Pr
         "frames": n,
         "register": to_plain(cfg.register),
         "rig": rig.to_dict(),
-        "device_extrinsics": to_plain(device_extrinsics.__dict__) if device_extrinsics else None,
     })
     _preflight(capture, registrar, rig)  # before anything is created
     out = prepare_output_dir(out, inputs=[capture.path])
@@ -350,7 +343,7 @@ def _align(capture: Capture, out: Path, rig: Rig, cfg: AlignConfig, progress: Pr
     meta = {
         "aligned_by": "directfusion align",
         "method": cfg.register.method,
-        "splat": cfg.register.splat if cfg.register.method == "w-matrix" else None,
+        "splat": registrar.splat,
         "exact_z": cfg.register.exact_z if cfg.register.method == "w-matrix" else None,
         "input_frames": n,
         "input_rig": rig.name,
@@ -404,10 +397,7 @@ def _align(capture: Capture, out: Path, rig: Rig, cfg: AlignConfig, progress: Pr
             skipped[idx] = payload
             report(state="skipped")
 
-    state = {
-        "rig": rig, "register": cfg.register, "device_extrinsics": device_extrinsics,
-        "out": str(out), "color_shape": rig.color.shape,
-    }
+    state = {"rig": rig, "register": cfg.register, "out": str(out), "color_shape": rig.color.shape}
     if todo:
         if nworkers == 1:
             _W.clear()

@@ -26,12 +26,36 @@ The public source we read (librealsense up to 2.57, ``sse-align.cpp``) rounds wi
 distortion; the 2.59.1 wheel truncates (its binary holds ``cvttps2dq``, no ``cvtps2dq``) and uses
 the y term: that is what is reproduced, and what the tests check against ``rs.align`` itself.
 
-Every float32 operation above is reproduced in the same order with numpy float32 arithmetic
-(IEEE single precision, round to nearest, no fused multiply-add), so the truncations agree bit
-for bit. Bit-identity needs the device's float32 calibration: intrinsics and depth scale survive
-a rig file exactly; the extrinsic can pick up 1-ulp differences through the rig's
-re-orthonormalisation and inversion, so :class:`ExactAligner` also accepts the device's own
-``depth_to_color`` extrinsic (``RsExtrinsics``), as RealSense captures carry it.
+How it is fast and still exact (the *guard band*)
+-------------------------------------------------
+Reproducing every float32 operation costs about 55 passes over the pixels. Most of that work
+depends on the pixel only, not on its depth: with ``A, B, C`` the corner's ray turned into the
+colour frame, ``u' + 0.5 = Pu + Qu / (z + E)`` with per-pixel constants ``Pu, Qu, E`` (float64,
+stored as float32), and likewise ``v'``. The fast path evaluates that (one add, one divide, one
+add per coordinate) in *fixed point*: the tables are scaled by ``S = 2^k`` and offset by the
+"magic" constant ``1.5 * 2^23``, so the float32 result's bit pattern *is* the integer
+``round(S * (u' + 0.5)) + m`` (no conversion pass), its high bits ``floor(u' + 0.5)`` and its low
+bits the fraction.
+
+Re-association changes float32 rounding, so the fast coordinate differs from librealsense's by
+a few 1e-4 px. Where that matters is exactly where ``u' + 0.5`` lies close to an integer: a pixel
+is *flagged* when any of its coordinates lies within ``m / S`` of an integer, ``m / S`` bounding
+(per depth bucket, from the tables: :meth:`ExactAligner.error_bound`) the sum of both
+computations' worst-case float32 errors with a 1.5x margin. Flagged pixels (about 1-2%) and
+rectangles outside the size classes are recomputed with librealsense's exact operation order
+(:func:`rs_corners`). Elsewhere the fast floor equals librealsense's truncation: exact by
+construction. The one place where floor and truncation differ (``-1 < p < 0``) is the row and
+column just before the image, handled by folding them into the first row and column
+(:meth:`~directfusion.align.raster.ZBuffer.compose`). Rectangles are then drawn with one
+scatter-min (:mod:`directfusion.align.raster`), and only the depth pixels that can reach the
+colour image are processed (:mod:`directfusion.align.crop`).
+
+The colour camera's ``modified_brown_conrady`` distortion does not fit the fast form: with it,
+every corner takes the exact operation order (slower, equally exact).
+
+Bit-identity needs the device's float32 calibration: intrinsics, depth scale and the
+``depth_to_color`` extrinsic survive a rig file exactly when the rig keeps the extrinsic as given
+(colour camera as reference, as the RealSense reader builds it); see CONVENTIONS.md.
 """
 
 from __future__ import annotations
@@ -41,15 +65,20 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from directfusion.align.crop import MAX_DEPTH, Crop, Domain, PlanCache, crop_of, depth_bucket
 from directfusion.align.parallel import default_threads, run_ranges
-from directfusion.align.raster import INT32_MIN, ZBuffer
+from directfusion.align.raster import EMPTY_KEY, INT32_MIN, SlotLayout, ZBuffer, decode_keys, encode_values
 from directfusion.camera import Intrinsics
 
-__all__ = ["RsExtrinsics", "ExactAligner", "rs_fov", "uses_both_corners"]
+__all__ = ["RsExtrinsics", "ExactAligner", "rs_fov", "uses_both_corners", "rs_corners"]
 
 log = logging.getLogger(__name__)
 
 f32 = np.float32
+_U32 = 2.0 ** -24  # float32 unit roundoff
+_MAGIC = 1.5 * 2.0 ** 23  # float32 values in [2^23, 2^24) are integers: adding this rounds to one
+_MAGIC_BITS = 0x4B400000  # the bit pattern of _MAGIC (low 22 bits zero)
+_MARGIN_PX = 4.0  # depth pixels whose rectangles stay this far outside the image are skipped
 
 
 @dataclass(frozen=True)
@@ -99,9 +128,14 @@ def uses_both_corners(depth: Intrinsics, color: Intrinsics) -> bool:
     return bool(ppa_d[0] < ppa_c[0] or ppa_d[1] < ppa_c[1] or special)
 
 
-def _corner_maps(depth: Intrinsics, offset: float) -> tuple[np.ndarray, np.ndarray]:
-    """librealsense ``pre_compute_x_y_map`` for one corner: ``(N,)`` float32 x and y."""
-    H, W = depth.height, depth.width
+def _corner_maps(depth: Intrinsics, offset: float, grid: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """librealsense ``pre_compute_x_y_map`` for one corner: ``(N,)`` float32 x and y.
+
+    ``grid``: on the ``(H + 1) x (W + 1)`` grid of pixel positions (one more row and column),
+    where the ``-0.5`` corner of pixel ``(u + 1, v + 1)`` is, value for value, the ``+0.5`` corner
+    of pixel ``(u, v)`` (``(float)(u + 1) - 0.5 == (float)u + 0.5``).
+    """
+    H, W = depth.height + int(grid), depth.width + int(grid)
     u = np.arange(W, dtype=np.float32) + f32(offset)
     v = np.arange(H, dtype=np.float32) + f32(offset)
     x1 = (u - f32(depth.cx)) / f32(depth.fx)
@@ -146,8 +180,10 @@ def _check_trunc_semantics() -> bool:
 _FAST_TRUNC = _check_trunc_semantics()
 
 
-def _trunc_i32(a: np.ndarray, out: np.ndarray) -> np.ndarray:
+def _trunc_i32(a: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
     """C-style ``cvttps2dq``: truncation toward zero, INT32_MIN for NaN and |a| >= 2^31."""
+    if out is None:
+        out = np.empty(a.shape, np.int32)
     with np.errstate(invalid="ignore"):
         np.copyto(out, a, casting="unsafe")
     if not _FAST_TRUNC:  # pragma: no cover - non-x86 platforms
@@ -156,41 +192,93 @@ def _trunc_i32(a: np.ndarray, out: np.ndarray) -> np.ndarray:
     return out
 
 
+def rs_corners(z: np.ndarray, maps: list[tuple[np.ndarray, np.ndarray]], depth_to_color: RsExtrinsics,
+               depth_scale: float, color: Intrinsics) -> list[tuple[np.ndarray, np.ndarray]]:
+    """librealsense's integer corners, operation for operation (float32).
+
+    ``z``: ``(N,)`` uint16 depth; ``maps``: per corner the ``(N,)`` float32 ``x, y`` of those
+    pixels (:func:`_corner_maps`). Returns per corner ``(x, y)`` int32 ``trunc(u' + 0.5)``.
+    """
+    r, t = depth_to_color.as_float32()
+    mbc = color.distortion.model == "modified_brown_conrady" and not color.distortion.is_identity
+    coeffs = _coeffs32(color)
+    fx, fy, ppx, ppy, half = f32(color.fx), f32(color.fy), f32(color.cx), f32(color.cy), f32(0.5)
+    out = []
+    with np.errstate(all="ignore"):
+        dd = z.astype(np.float32) * f32(depth_scale)
+        zr = [dd * r[6] + t[0], dd * r[7] + t[1], dd * r[8] + t[2]]
+        for mx, my in maps:
+            px = dd * mx
+            py = dd * my
+            X = (py * r[3] + zr[0]) + px * r[0]
+            Y = (py * r[4] + zr[1]) + px * r[1]
+            Z = (py * r[5] + zr[2]) + px * r[2]
+            X = X / Z
+            Y = Y / Z
+            if mbc:
+                X, Y = _distort_modified_bc(X, Y, coeffs)
+            X = (X * fx + ppx) + half
+            Y = (Y * fy + ppy) + half
+            out.append((_trunc_i32(X), _trunc_i32(Y)))
+    return out
+
+
+@dataclass
+class _Plan:
+    """Everything the fast path needs for one depth bucket (see :mod:`directfusion.align.crop`)."""
+
+    crop: Crop | None  # None: no depth pixel can reach the image
+    fast: bool  # False: the error bound is too large here; take the exact operation order
+    domain: Domain | None = None
+    bound_px: float = 0.0
+    bits: int = 0  # fixed point: S = 2^bits units per pixel
+    m: int = 0  # guard band half-width, in units of 1/S
+    classes_ok: bool = False  # every rectangle's size is in the classes, for every depth (proved)
+    tables: tuple[np.ndarray, ...] | None = None  # (E, Qu, Pu, Qv, Pv) float32 on the domain (both corners)
+    bias: tuple[int, int] = (0, 0)  # (x, y): the fast integer coordinate is pixel + bias
+
+
 class ExactAligner:
     """``rs.align``-identical registration for one (depth, colour, extrinsic, depth scale) set.
 
     Built once; :meth:`__call__` registers one depth image ``(H_d, W_d)`` uint16 to the colour grid
-    ``(H_c, W_c)`` uint16. Not thread-safe (it reuses buffers): one instance per thread.
+    ``(H_c, W_c)`` uint16. ``fast=False`` takes librealsense's operation order for every pixel
+    (the reference the fast path is tested against). Not thread-safe (it reuses buffers): one
+    instance per thread.
     """
 
     def __init__(self, depth: Intrinsics, color: Intrinsics, depth_to_color: RsExtrinsics, depth_scale: float,
-                 threads: int | None = None):
+                 threads: int | None = None, fast: bool = True):
         self.threads = default_threads() if threads is None else max(1, int(threads))
         self.depth = depth
         self.color = color
         self.extrinsics = depth_to_color
         self.depth_scale = float(depth_scale)
         self.both_corners = uses_both_corners(depth, color)
-        self._r, self._t = depth_to_color.as_float32()
-        self._scale = f32(depth_scale)
-        self._cfx, self._cfy = f32(color.fx), f32(color.fy)
-        self._cppx, self._cppy = f32(color.cx), f32(color.cy)
         self._mbc = color.distortion.model == "modified_brown_conrady" and not color.distortion.is_identity
-        self._ccoef = _coeffs32(color)
         self._maps = [_corner_maps(depth, -0.5)]
+        self._maps_grid = None
         if self.both_corners:
             self._maps.append(_corner_maps(depth, 0.5))
+            self._maps_grid = _corner_maps(depth, -0.5, grid=True)
+            g = [m.reshape(depth.height + 1, depth.width + 1) for m in self._maps_grid]
+            H, W = depth.height, depth.width
+            if not all(np.array_equal(g[i][1:, 1:].reshape(-1), self._maps[1][i]) and
+                       np.array_equal(g[i][:H, :W].reshape(-1), self._maps[0][i]) for i in (0, 1)):
+                log.warning("exact: corner maps do not repeat on the pixel grid; exact operation order only")
+                fast = False
         n = depth.width * depth.height
         self._n = n
-        self._buf = [np.empty(n, np.float32) for _ in range(10)]
-        self._ibuf = [np.empty(n, np.int32) for _ in range(4)]
-        # Rectangle size classes for the z-buffer's fast path: the corners of a depth pixel lie
-        # about s = fx_colour / fx_depth colour pixels apart, so x1 - x0 is floor(s) or ceil(s)
-        # (rarely another value: those take the z-buffer's slow path).
+        # Rectangle size classes: the corners of a depth pixel lie about s = fx_colour / fx_depth
+        # colour pixels apart, so x1 - x0 is floor(s) or ceil(s) (another value: explicit fill).
         s = min(color.fx / depth.fx, color.fy / depth.fy)
-        self._w_lo = max(0, int(np.floor(s))) if self.both_corners else 0
+        self._lo = max(0, int(np.floor(s))) if self.both_corners else 0
         self._k = 2 if self.both_corners else 1
-        self._zbuf = ZBuffer(color.height, color.width, max_class=self._w_lo + self._k)
+        self._zbuf = ZBuffer(color.height, color.width, max_class=self._lo + self._k)
+        # guard planes: a flagged pixel's fast class may be off by one in each axis
+        self._layout = self._zbuf.slot_layout(self._k, self._lo, self._lo, fold=True,
+                                              guard=self._k + 1 if self.both_corners else 0)
+        self._reference_layout = self._zbuf.slot_layout(self._k, self._lo, self._lo)
         ignored = []
         if depth.distortion.model != "inverse_brown_conrady" and not depth.distortion.is_identity:
             ignored.append(f"depth {depth.distortion.model}")
@@ -200,76 +288,323 @@ class ExactAligner:
         if ignored:
             log.warning("exact (rs.align) mode ignores the %s distortion coefficients, as rs.align does; "
                         "use method w-matrix to apply them", " and ".join(ignored))
+        self.fast = bool(fast) and not self._mbc
+        self._plans = PlanCache(4)
+        self._geometry: list[dict[str, np.ndarray]] | None = None
+        self._grid: dict[str, np.ndarray] | None = None
+        self._keys_full = np.empty(n, np.int16)
+        lay = self._layout
+        self._slot_weights = np.array([1, lay.wp, lay.plane, lay.k * lay.plane], np.uint32)
+        self._bufs: dict[str, np.ndarray] | None = None
+        self.last_stats: dict[str, float] = {}
 
-    # -- per frame ------------------------------------------------------------------------------
-    def _corner(self, lo: int, hi: int, maps, ox: np.ndarray, oy: np.ndarray) -> None:
-        """Integer colour-pixel coordinates ``trunc(u + 0.5)`` of one corner, pixels ``lo:hi``."""
-        mx, my = maps[0][lo:hi], maps[1][lo:hi]
-        b = [q[lo:hi] for q in self._buf]
-        dd, zr = b[0], (b[1], b[2], b[3])
-        px, py, X, Y, Z, tmp = b[4], b[5], b[6], b[7], b[8], b[9]
-        r = self._r
-        np.multiply(dd, mx, out=px)
-        np.multiply(dd, my, out=py)
-        # X = r0*px + (r3*py + zr0)   (float addition is commutative, so the order of adding is free)
-        np.multiply(py, r[3], out=X)
-        X += zr[0]
-        np.multiply(px, r[0], out=tmp)
-        X += tmp
-        np.multiply(py, r[4], out=Y)
-        Y += zr[1]
-        np.multiply(px, r[1], out=tmp)
-        Y += tmp
-        np.multiply(py, r[5], out=Z)
-        Z += zr[2]
-        np.multiply(px, r[2], out=tmp)
-        Z += tmp
-        np.divide(X, Z, out=X)
-        np.divide(Y, Z, out=Y)
-        if self._mbc:
-            dx, dy = _distort_modified_bc(X, Y, self._ccoef)
-            X[...] = dx
-            Y[...] = dy
-        X *= self._cfx
-        X += self._cppx
-        X += f32(0.5)
-        Y *= self._cfy
-        Y += self._cppy
-        Y += f32(0.5)
-        _trunc_i32(X, ox[lo:hi])
-        _trunc_i32(Y, oy[lo:hi])
+    # -- per-bucket plans -------------------------------------------------------------------------
+    def _geometry_of(self, mx32: np.ndarray, my32: np.ndarray) -> dict[str, np.ndarray]:
+        """Per sample point, float64: the colour-frame ray ``A, B, C``, ``E, Qu, Pu, Qv, Pv``."""
+        r, t = (np.asarray(v, np.float64) for v in self.extrinsics.as_float32())
+        s = float(f32(self.depth_scale))
+        c = self.color
+        fx, fy, ppx, ppy = (float(f32(v)) for v in (c.fx, c.fy, c.cx, c.cy))
+        mx, my = mx32.astype(np.float64), my32.astype(np.float64)
+        A = r[0] * mx + r[3] * my + r[6]
+        B = r[1] * mx + r[4] * my + r[7]
+        C = r[2] * mx + r[5] * my + r[8]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            E = t[2] / (s * C)
+            Pu = fx * A / C + ppx + 0.5
+            Qu = fx * (t[0] - t[2] * A / C) / (s * C)
+            Pv = fy * B / C + ppy + 0.5
+            Qv = fy * (t[1] - t[2] * B / C) / (s * C)
+        return dict(A=A, B=B, C=C, E=E, Pu=Pu, Qu=Qu, Pv=Pv, Qv=Qv,
+                    aX=np.abs(r[0] * mx) + np.abs(r[3] * my) + abs(r[6]),
+                    aY=np.abs(r[1] * mx) + np.abs(r[4] * my) + abs(r[7]),
+                    aZ=np.abs(r[2] * mx) + np.abs(r[5] * my) + abs(r[8]))
 
-    def _corners_range(self, d: np.ndarray, lo: int, hi: int) -> None:
-        b = self._buf
-        dd = b[0][lo:hi]
-        np.multiply(d[lo:hi], self._scale, out=dd)
-        r, t = self._r, self._t
-        for q, ri, ti in ((b[1], r[6], t[0]), (b[2], r[7], t[1]), (b[3], r[8], t[2])):
-            z = q[lo:hi]
-            np.multiply(dd, ri, out=z)
-            z += ti
-        x0, y0, x1, y1 = self._ibuf
-        with np.errstate(all="ignore"):
-            self._corner(lo, hi, self._maps[0], x0, y0)
-            if self.both_corners:
-                self._corner(lo, hi, self._maps[1], x1, y1)
-            else:
-                x1[lo:hi] = x0[lo:hi]
-                y1[lo:hi] = y0[lo:hi]
+    def _rays(self) -> list[dict[str, np.ndarray]]:
+        """Per corner, per depth pixel (flat ``(H * W,)``): :meth:`_geometry_of` of its corner."""
+        if self._geometry is not None:
+            return self._geometry
+        if self._maps_grid is None:
+            self._geometry = [self._geometry_of(*self._maps[0])]
+            return self._geometry
+        H, W = self.depth.height, self.depth.width
+        grid = self._geometry_of(*self._maps_grid)
+        self._grid = grid
+        corners = []
+        for sl in ((slice(0, H), slice(0, W)), (slice(1, H + 1), slice(1, W + 1))):
+            corners.append({k: np.ascontiguousarray(v.reshape(H + 1, W + 1)[sl]).reshape(-1) for k, v in grid.items()})
+        self._geometry = corners
+        return corners
 
-    def corners(self, depth: np.ndarray) -> tuple[np.ndarray, ...]:
-        """``(x0, y0, x1, y1)`` int32 ``(N,)``: the integer rectangle of every depth pixel (work buffers)."""
-        d = np.ascontiguousarray(depth).reshape(-1)
-        run_ranges(d.shape[0], self.threads, lambda lo, hi: self._corners_range(d, lo, hi))
-        return tuple(self._ibuf)
+    def error_bound(self, z_lo: float, relevant: np.ndarray | None = None, bits: int = 12) -> float:
+        """Worst-case |fast - librealsense| of ``u' + 0.5``, ``v' + 0.5`` (px) for depths in
+        ``[z_lo, 65536]``, over the ``relevant`` pixels (first-order float32 error analysis).
 
+        librealsense's float32 chain rounds each term of a product sum at most five times, so its
+        error is at most ``6u fx (sum|terms of X| + |x'| sum|terms of Z|) / |Z| + u (fx |x'| + 2 |u'|
+        + 1)`` (one u of margin per term);
+        the fast path's is the table and result roundings (``1 / S``), ``|parallax| (4u + u |E| /
+        |z + E|)``, and for the second corner, which shares the first corner's denominator
+        ``z + E_0``, ``|Q| |E_1 - E_0| / |(z + E_0)(z + E_1)|``. Every term is monotonic in ``z``,
+        so the extremes sit at the interval's ends.
+        """
+        r, t = (np.asarray(v, np.float64) for v in self.extrinsics.as_float32())
+        s = float(f32(self.depth_scale))
+        c = self.color
+        S = 2.0 ** bits
+        rays = self._rays()
+        E0 = rays[0]["E"]
+        worst = 0.0
+        for g in rays:
+            for axis, P, Q, a, tc, focal in (("u", g["Pu"], g["Qu"], g["aX"], t[0], c.fx),
+                                             ("v", g["Pv"], g["Qv"], g["aY"], t[1], c.fy)):
+                terms = []
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    for z in (z_lo, MAX_DEPTH):
+                        d = z * s
+                        Z = d * g["C"] + t[2]
+                        N = d * (g["A"] if axis == "u" else g["B"]) + tc
+                        xq = np.abs(N / Z)
+                        ratio = (d * a + abs(tc)) / np.abs(Z) + xq * (d * g["aZ"] + abs(t[2])) / np.abs(Z)
+                        U = np.abs(P + Q / (z + g["E"]))
+                        e_exact = 6 * _U32 * focal * ratio + _U32 * (focal * xq + 2 * U + 1)
+                        e_fast = 1.0 / S + np.abs(Q / (z + g["E"])) * (4 * _U32 + _U32 * np.abs(g["E"] / (z + g["E"])))
+                        if g is not rays[0]:
+                            e_fast = e_fast + np.abs(Q) * np.abs(g["E"] - E0) / np.abs((z + E0) * (z + g["E"]))
+                        terms.append(e_exact + e_fast)
+                e = np.maximum(terms[0], terms[1])
+                if relevant is not None:
+                    e = e[relevant.reshape(-1)]
+                if e.size:
+                    m = float(np.max(e))
+                    worst = max(worst, m if np.isfinite(m) else np.inf)
+        return worst
+
+    def _ranges(self, z_lo: float) -> tuple[dict[str, np.ndarray], bool]:
+        """Per depth pixel, over both corners and depths ``[z_lo, 65536]``: the ranges of
+        ``u' + 0.5`` and ``v' + 0.5`` (``lo_u, hi_u, lo_v, hi_v``) and of the corner distances
+        ``U_1 - U_0``, ``V_1 - V_0`` (``lo_du ... hi_dv``); and whether the projection is regular
+        there (``z + E`` and ``C`` positive)."""
+        n = self._n
+        rays = self._rays()
+        r = {k: np.full(n, v) for k, v in (("lo_u", np.inf), ("hi_u", -np.inf), ("lo_v", np.inf), ("hi_v", -np.inf))}
+        regular = True
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            for g in rays:
+                if not (np.all(z_lo + g["E"] > 0) and np.all(g["C"] > 0)):
+                    regular = False
+                for z in (z_lo, MAX_DEPTH):
+                    u = g["Pu"] + g["Qu"] / (z + g["E"])
+                    v = g["Pv"] + g["Qv"] / (z + g["E"])
+                    np.minimum(r["lo_u"], u, out=r["lo_u"])
+                    np.maximum(r["hi_u"], u, out=r["hi_u"])
+                    np.minimum(r["lo_v"], v, out=r["lo_v"])
+                    np.maximum(r["hi_v"], v, out=r["hi_v"])
+            if len(rays) == 2:
+                # U_1 - U_0 = dP + (Q_1 - Q_0) q_0 + Q_1 (q_1 - q_0), q = 1 / (z + E): the middle
+                # term is monotonic in z, the last one is bounded by its value at z_lo
+                g0, g1 = rays
+                q0 = [1.0 / (z + g0["E"]) for z in (z_lo, MAX_DEPTH)]
+                small = np.abs(g1["E"] - g0["E"]) / ((z_lo + g0["E"]) * (z_lo + g1["E"]))
+                for a in ("u", "v"):
+                    dP = g1["P" + a] - g0["P" + a]
+                    mid = [(g1["Q" + a] - g0["Q" + a]) * q for q in q0]
+                    err = np.abs(g1["Q" + a]) * small
+                    r["lo_d" + a] = dP + np.minimum(mid[0], mid[1]) - err
+                    r["hi_d" + a] = dP + np.maximum(mid[0], mid[1]) + err
+        return r, regular
+
+    def _build_plan(self, z_lo: float) -> _Plan:
+        H, W = self.depth.height, self.depth.width
+        rng, regular = self._ranges(z_lo)
+        if not regular:  # a pixel's ray meets the colour camera's focal plane in this depth range
+            return _Plan(Crop(H, W, 0, H, 0, W), fast=False)
+        c = self.color
+        mg = _MARGIN_PX
+        rel = (rng["hi_u"] >= -mg) & (rng["lo_u"] <= c.width + mg) & (rng["hi_v"] >= -mg) & (rng["lo_v"] <= c.height + mg)
+        crop = crop_of(rel.reshape(H, W), min_saving=0.02)
+        if crop is None:
+            return _Plan(None, fast=True)
+        take = {k: crop.take(v) for k, v in rng.items()}
+        # fixed point: the largest S = 2^bits whose magic window (|S (p - centre)| < 2^22) holds
+        # every crop pixel's coordinates at every depth
+        cx, cy = c.width // 2, c.height // 2
+        reach = max(np.max(np.abs(take["lo_u"] - cx)), np.max(np.abs(take["hi_u"] - cx)),
+                    np.max(np.abs(take["lo_v"] - cy)), np.max(np.abs(take["hi_v"] - cy)))
+        if not np.isfinite(reach):
+            return _Plan(crop, fast=False)
+        bits = int(np.floor(np.log2(2.0 ** 22 / (reach + 8.0))))
+        bits = min(bits, 14)
+        if bits < 6:
+            return _Plan(crop, fast=False)
+        S = 2 ** bits
+        bound = self.error_bound(z_lo, rel, bits)
+        # not flagged: the fraction of round(S p) + m is at least 2m, so p is at least
+        # (m - 1/2) / S from an integer; that must exceed the bound (with a 1.5x margin)
+        m = int(np.ceil(1.5 * bound * S + 0.5)) if np.isfinite(bound) else S
+        if 2 * m > S // 8:
+            log.debug("exact: error bound %.2g px at depth >= %g: exact operation order", bound, z_lo)
+            return _Plan(crop, fast=False, bound_px=bound)
+        classes_ok = True
+        if self.both_corners:  # every rectangle's size in the classes (0.01 px from the class edges)
+            lo, eps = self._lo, 0.01
+            classes_ok = bool(np.all(take["lo_du"] >= lo + eps) and np.all(take["hi_du"] <= lo + 1 - eps)
+                              and np.all(take["lo_dv"] >= lo + eps) and np.all(take["hi_dv"] <= lo + 1 - eps))
+        # one table per quantity for both corners: corner 1 of a pixel is corner 0 of the pixel
+        # below right, one domain row and one element further
+        if self.both_corners:
+            domain = Domain(crop, extra=1)
+            g, take = self._grid, domain.take_grid
+        else:
+            domain = Domain(crop)
+            g, take = self._rays()[0], domain.take
+        tables = tuple(take(a).astype(np.float32) for a in (
+            g["E"], S * g["Qu"], _MAGIC + S * (g["Pu"] - cx) + m, S * g["Qv"], _MAGIC + S * (g["Pv"] - cy) + m))
+        b = _MAGIC_BITS >> bits
+        return _Plan(crop, fast=True, domain=domain, bound_px=bound, bits=bits, m=m, classes_ok=classes_ok,
+                     tables=tables, bias=(b - cx, b - cy))
+
+    def plan(self, z_min: int) -> _Plan:
+        """The plan for frames whose smallest valid depth is ``z_min`` (cached per bucket)."""
+        b, z_lo = depth_bucket(z_min)
+        return self._plans.get(b, lambda: self._build_plan(z_lo))
+
+    # -- per frame --------------------------------------------------------------------------------
     def __call__(self, depth: np.ndarray) -> np.ndarray:
         if depth.shape != self.depth.shape or depth.dtype != np.uint16:
             raise ValueError(f"depth must be {self.depth.width}x{self.depth.height} uint16, got {depth.shape} {depth.dtype}")
-        depth = np.ascontiguousarray(depth)
-        x0, y0, x1, y1 = self.corners(depth)
-        d = depth.reshape(-1)
+        d = np.ascontiguousarray(depth).reshape(-1)
+        if not self.fast:
+            return self.reference(depth)
+        keys_full = encode_values(d, out=self._keys_full)
+        kmin = int(keys_full.min())
+        if kmin == int(EMPTY_KEY):  # no valid depth at all
+            return np.zeros(self.color.shape, np.uint16)
+        z_min = int(decode_keys(np.array([kmin], np.int16))[0])
+        plan = self.plan(z_min)
+        if plan.crop is None:
+            return np.zeros(self.color.shape, np.uint16)
+        if not plan.fast:
+            return self.reference(depth)
+        return self._fast(plan, keys_full)
+
+    def _buffers(self) -> dict[str, np.ndarray]:
+        if self._bufs is None:
+            n = self.depth.height * (self.depth.width + 1)  # the largest domain
+            self._bufs = {
+                "keys": np.empty(n, np.int16), "zf": np.empty(n, np.float32),
+                "g": np.empty((4, n), np.int32), "t0": np.empty(n, np.int32), "o": np.empty(n, np.int32),
+                "slow": np.empty(n, bool), "slot": np.empty(n, np.int64),
+            }
+        return self._bufs
+
+    def _fast(self, plan: _Plan, keys_full: np.ndarray) -> np.ndarray:
+        dom = plan.domain
+        n = dom.n
+        b = self._buffers()
+        keys = dom.fill_keys(b["keys"], keys_full, EMPTY_KEY)  # a copy: flagged pixels' keys are blanked
+        layout = self._layout
+        results = run_ranges(n, self.threads, lambda lo, hi: self._fast_range(plan, layout, keys, lo, hi))
+        slot, slow = b["slot"][:n], b["slow"][:n]
+        if any(results):  # rectangles outside the size classes: their slots are meaningless
+            over = b["o"][:n].view(np.uint32) >= np.uint32(self._k)  # o = (w - lo) | (h - lo)
+            slow |= over
+            np.copyto(slot, layout.dump, where=over)
+        # flagged pixels (and odd rectangles): librealsense's own operation order; their fast
+        # slots stay, with an empty key (a no-op for the z-buffer)
+        sel = np.flatnonzero(slow)
+        ks = keys[sel]
+        keys[sel] = EMPTY_KEY
+        valid = ks != EMPTY_KEY
+        sel, ks = sel[valid], ks[valid]
+        over_rects = None
+        s_x = None
+        if sel.size:
+            gi = dom.global_index(sel)
+            corners = rs_corners(decode_keys(ks), [(mx[gi], my[gi]) for mx, my in self._maps], self.extrinsics,
+                                 self.depth_scale, self.color)
+            (x0, y0), (x1, y1) = corners[0], corners[-1]
+            s_x, over_idx = self._zbuf.rect_slots(layout, x0, y0, x1, y1, ks)
+            if over_idx.size:
+                over_rects = (x0[over_idx], y0[over_idx], x1[over_idx], y1[over_idx], ks[over_idx])
+        self.last_stats = {"pixels": n, "exact_order": int(sel.size), "share": sel.size / max(n, 1)}
+        zb = self._zbuf
+        canvas = zb.clear(layout)
+        zb.scatter(canvas, slot, keys)
+        if s_x is not None:
+            zb.scatter(canvas, s_x, ks)
+        result = zb.compose(canvas, layout)
+        if over_rects is not None:
+            zb.expand_into(result, *over_rects)
+        return zb.finish(result)
+
+    def _fast_range(self, plan: _Plan, layout: SlotLayout, keys: np.ndarray, lo: int, hi: int) -> bool:
+        """Slots and flags of domain pixels ``lo:hi``; True when a rectangle is outside the size classes."""
+        b = self._bufs
+        zf = b["zf"][lo:hi]
+        g = b["g"][:, lo:hi]
+        t0, o, slow, slot = b["t0"][lo:hi], b["o"][lo:hi], b["slow"][lo:hi], b["slot"][lo:hi]
+        E, Qu, Pu, Qv, Pv = plan.tables
+        np.copyto(zf, keys[lo:hi])  # the depth from its key; no data -> 65536 (harmless geometry)
+        np.add(zf, f32(32769.0), out=zf)
+        np.add(zf, E[lo:hi], out=zf)  # z + E_0, shared by both corners (in the bound)
+        shifts = (0, plan.domain.stride + 1) if self.both_corners else (0,)
+        for c, sh in enumerate(shifts):
+            for j, (Q, P) in enumerate(((Qu, Pu), (Qv, Pv))):
+                F = g[2 * c + j].view(np.float32)
+                np.divide(Q[lo + sh : hi + sh], zf, out=F)
+                np.add(F, P[lo + sh : hi + sh], out=F)  # rounds to an integer: the bits are round(S p) + m
+        ncoord = 2 * len(shifts)
+        frac = np.int32(2 ** plan.bits - 1)
+        # guard band: flagged when any coordinate's fraction lies within m / S of an integer
+        np.bitwise_and(g[0], frac, out=t0)
+        for j in range(1, ncoord):
+            np.bitwise_and(g[j], frac, out=o)
+            np.minimum(t0, o, out=t0)
+        np.less(t0, np.int32(2 * plan.m), out=slow)
+        for j in range(ncoord):
+            np.right_shift(g[j], plan.bits, out=g[j])  # pixel + bias
+        lo_c = self._lo
+        over = False
         if self.both_corners:
-            return self._zbuf.rects(x0, y0, x1, y1, d, w_lo=self._w_lo, h_lo=self._w_lo, n_classes=self._k,
-                                    threads=self.threads)
-        return self._zbuf.rects(x0, y0, x1, y1, d, w_lo=0, h_lo=0, n_classes=1, threads=self.threads)
+            # the junk pixel ending each domain row reads its second corner from the next row:
+            # give it the base size (its key is empty, its slot must only stay on the canvas)
+            stride = plan.domain.stride
+            j0 = lo + (stride - 1 - lo) % stride
+            np.add(g[0][j0 - lo :: stride], np.int32(lo_c), out=g[2][j0 - lo :: stride])
+            np.add(g[1][j0 - lo :: stride], np.int32(lo_c), out=g[3][j0 - lo :: stride])
+            np.subtract(g[2], g[0], out=g[2])  # x1 - x0
+            np.subtract(g[3], g[1], out=g[3])
+            if not plan.classes_ok:
+                np.bitwise_or(g[2] - np.int32(lo_c), g[3] - np.int32(lo_c), out=o)
+                over = bool(o.size) and int(o.view(np.uint32).max()) >= self._k
+        p = layout.pad
+        bx, by = plan.bias
+        zb = self._zbuf
+        np.clip(g[0], np.int32(bx - p), np.int32(bx + zb.width + p - 1), out=g[0])
+        np.clip(g[1], np.int32(by - p), np.int32(by + zb.height + p - 1), out=g[1])
+        # slot = (x0 + p) + wp (y0 + p) + plane ((w - lo) + k (h - lo)) + origin, modulo 2^32
+        s32 = t0.view(np.uint32)
+        ncol = 4 if self.both_corners else 2
+        np.einsum("i,in->n", self._slot_weights[:ncol], g[:ncol].view(np.uint32), out=s32)
+        const = layout.origin - (bx - p) - layout.wp * (by - p)
+        if self.both_corners:
+            const -= lo_c * (1 + layout.k) * layout.plane
+        np.add(s32, np.uint32(const % 2 ** 32), out=s32)
+        np.copyto(slot, s32)  # (cheaper than adding into the int64 output)
+        return over
+
+    # -- the reference: librealsense's operation order for every pixel ---------------------------
+    def corners(self, depth: np.ndarray) -> tuple[np.ndarray, ...]:
+        """``(x0, y0, x1, y1)`` int32 ``(N,)``: the integer rectangle of every depth pixel."""
+        z = np.ascontiguousarray(depth).reshape(-1)
+        c = rs_corners(z, self._maps, self.extrinsics, self.depth_scale, self.color)
+        (x0, y0), (x1, y1) = c[0], c[-1]
+        return x0, y0, x1, y1
+
+    def reference(self, depth: np.ndarray) -> np.ndarray:
+        """Registration with librealsense's operation order for every corner (no guard band)."""
+        x0, y0, x1, y1 = self.corners(depth)
+        lay = self._reference_layout
+        return self._zbuf.rects(x0, y0, x1, y1, np.ascontiguousarray(depth).reshape(-1),
+                                w_lo=lay.w_lo, h_lo=lay.h_lo, n_classes=lay.k)

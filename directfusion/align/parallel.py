@@ -13,9 +13,14 @@ from __future__ import annotations
 import os
 import threading
 from concurrent.futures import ThreadPoolExecutor
-from typing import Callable
+from contextlib import contextmanager
+from typing import Callable, Iterator, TypeVar
 
-__all__ = ["default_threads", "run_ranges"]
+import torch
+
+T = TypeVar("T")
+
+__all__ = ["default_threads", "run_ranges", "one_torch_thread"]
 
 _pool: ThreadPoolExecutor | None = None
 _pool_lock = threading.Lock()
@@ -41,6 +46,23 @@ def default_threads() -> int:
     return 2 if load <= n - 1.0 else 1
 
 
+@contextmanager
+def one_torch_thread() -> Iterator[None]:
+    """Run torch operations on one thread inside the block (restored after).
+
+    Registration splits a frame itself (:func:`run_ranges`); torch's own per-operation
+    parallelism on top of that stalls badly when the cores are shared.
+    """
+    n = torch.get_num_threads()
+    if n != 1:
+        torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        if n != 1:
+            torch.set_num_threads(n)
+
+
 def _executor() -> ThreadPoolExecutor:
     global _pool
     with _pool_lock:
@@ -49,16 +71,15 @@ def _executor() -> ThreadPoolExecutor:
         return _pool
 
 
-def run_ranges(n: int, threads: int, fn: Callable[[int, int], None], align: int = 64) -> None:
-    """Call ``fn(lo, hi)`` over ``threads`` contiguous parts of ``range(n)`` (parts aligned to ``align``)."""
+def run_ranges(n: int, threads: int, fn: Callable[[int, int], T], align: int = 64) -> list[T]:
+    """Call ``fn(lo, hi)`` over ``threads`` contiguous parts of ``range(n)`` (parts aligned to ``align``);
+    the results in order."""
     threads = max(1, min(int(threads), _MAX))
     if threads == 1 or n < 4096:
-        fn(0, n)
-        return
+        return [fn(0, n)]
     step = -(-n // threads)
     step = -(-step // align) * align
     bounds = [(lo, min(lo + step, n)) for lo in range(0, n, step)]
     futs = [_executor().submit(fn, lo, hi) for lo, hi in bounds[1:]]
-    fn(*bounds[0])
-    for f in futs:
-        f.result()
+    first = fn(*bounds[0])
+    return [first] + [f.result() for f in futs]

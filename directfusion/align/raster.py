@@ -7,25 +7,34 @@ pixels nobody writes stay 0.
 
 * :meth:`ZBuffer.points` writes each value to one pixel.
 * :meth:`ZBuffer.rects` fills an inclusive rectangle ``[x0, x1] x [y0, y1]`` per value, clipped
-  to the image pixel by pixel, as librealsense's ``rs.align`` does.
+  to the image, as librealsense's ``rs.align`` does.
+* The registration fast paths drive the same machinery directly: they compute one flat *slot*
+  per depth pixel (:meth:`ZBuffer.slot_layout`), :meth:`ZBuffer.scatter` them, and
+  :meth:`ZBuffer.compose` the result.
 
-Implementation (all vectorised, no Python loop over pixels):
+How (all numpy / torch, vectorised):
 
-* Values are stored as ``(d - 1) XOR 0x8000`` in int16, so that a plain signed ``amin`` orders
-  them like the unsigned depths, 0 (no data) becomes the empty marker 32767, and the final
-  ``XOR 0x8000, + 1`` maps the empty marker back to 0 by uint16 wrap-around. Invalid inputs
-  therefore need no mask: they are written as "empty" and lose every z-test.
-* One ``torch.scatter_reduce_(..., "amin")`` over a padded canvas does the z-test; coordinates
-  outside the image land in the padding (or are clamped into it), which is cropped.
-* Rectangles are grouped by size class ``(w, h)``: each class gets its own canvas where every
-  rectangle is written once at its top-left corner, then a ``w x h`` erosion (a min filter)
-  spreads it over the rectangle, and the classes are combined by ``min`` (evaluated as one
-  nested sequence of one-pixel shift-mins, see :meth:`ZBuffer._spread_classes`). The minimum over
-  the rectangles covering a pixel does not depend on how the rectangles are grouped, so this
-  equals filling every rectangle pixel by pixel. The few rectangles outside the common size
-  classes (depth edges, absurd projections) are expanded explicitly.
-* The element-wise index arithmetic can be split over threads (``threads``); the scatter runs on
-  one thread.
+* Depth values become int16 keys ``(d + 32767) mod 2^16`` (:func:`encode_values`): order-preserving
+  for ``d >= 1``, and ``d = 0`` ("no data") becomes 32767, the largest key, which doubles as the
+  "empty" marker, so an empty pixel never wins.
+* One scatter-min (``torch.scatter_reduce_(..., "amin")``, one thread) writes every key to its
+  slot. A slot is a pixel of one of several *class planes*: a rectangle of size class
+  ``(w, h)`` (``x1 - x0 = w_lo + wc``, ``y1 - y0 = h_lo + hc``) is written at its top-left corner
+  in plane ``hc * k + wc``; what must not be drawn goes to the dump.
+* :meth:`ZBuffer.compose` erodes every class plane by its box and takes the minimum over planes
+  (distributivity turns this into one shift-min per class step, evaluated Horner-style on flat
+  arrays). Rectangles of other sizes (rare: depth discontinuities, extreme projections) are
+  expanded explicitly (:meth:`ZBuffer.expand_into`).
+* The dump: a region as large as all class planes together, placed after them and never drawn
+  (nor cleared). A layout may also keep ``guard`` undrawn planes before the class planes, so
+  that a fast path may compute a pixel's class off by one (for a pixel it then discards) without
+  leaving the canvas.
+* The canvas has a margin of ``pad`` pixels on every side; corners are clamped into it, so
+  anything outside the image lands in the margin, which is cropped.
+* ``fold=True`` (librealsense's truncation): the fast paths compute ``floor`` where librealsense
+  computes ``trunc`` (toward zero). They differ only for ``-1 < p < 0``, where trunc gives 0; a
+  rectangle whose floor-based end is -1 therefore reaches column (row) 0 in librealsense. Folding
+  margin column -1 into column 0 (and row -1 into row 0) after composing does exactly that.
 
 Buffers are allocated once per :class:`ZBuffer` (per output size), which makes a ``ZBuffer``
 cheap to call per frame but not thread-safe: use one per thread.
@@ -34,232 +43,200 @@ cheap to call per frame but not thread-safe: use one per thread.
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 
-from directfusion.align.parallel import run_ranges
-
-__all__ = ["ZBuffer", "encode_values", "INT32_MIN"]
+__all__ = ["ZBuffer", "SlotLayout", "encode_values", "decode_keys", "scatter_min", "INT32_MIN", "EMPTY_KEY"]
 
 log = logging.getLogger(__name__)
 
 INT32_MIN = np.iinfo(np.int32).min
-_EMPTY16 = np.int16(32767)  # (0 - 1) XOR 0x8000 seen as int16
+EMPTY_KEY = np.int16(32767)  #: the key of depth 0 ("no data"), also the empty canvas value
+_KEY_OFFSET = np.uint16(32767)
+_DECODE_OFFSET = np.uint16(32769)
 
 
 def encode_values(depth: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-    """uint16 depth ``(N,)`` -> int16 z-buffer keys ``(d - 1) ^ 0x8000`` (0 -> 32767, the empty marker)."""
+    """uint16 depth ``(N,)`` -> int16 z-buffer keys ``(d + 32767) mod 2^16`` (0 -> 32767, the empty marker)."""
     d = np.asarray(depth)
     if d.dtype != np.uint16:
         raise TypeError(f"depth values must be uint16, got {d.dtype}")
-    out16 = np.subtract(d, np.uint16(1), out=None if out is None else out.view(np.uint16))
-    np.bitwise_xor(out16, np.uint16(0x8000), out=out16)
+    out16 = np.add(d, _KEY_OFFSET, out=None if out is None else out.view(np.uint16))
     return out16.view(np.int16)
 
 
-def _scatter_amin(canvas: torch.Tensor, index: np.ndarray, keys: np.ndarray, index64: torch.Tensor | None = None) -> None:
-    """``canvas[index[i]] = min(canvas[index[i]], keys[i])`` (torch ``scatter_reduce_`` amin).
+def decode_keys(keys: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """Inverse of :func:`encode_values`: int16 keys -> uint16 depth (the empty key -> 0)."""
+    return np.add(np.asarray(keys).view(np.uint16), _DECODE_OFFSET, out=out)
 
-    ``index64``: a preallocated int64 tensor for int32 ``index`` (avoids a fresh 2.4 MB buffer,
-    whose page faults cost as much as the scatter).
+
+def scatter_min(canvas: torch.Tensor, index: np.ndarray, keys: np.ndarray) -> None:
+    """``canvas[index[i]] = min(canvas[index[i]], keys[i])`` (torch ``scatter_reduce_`` amin, one thread).
+
+    ``index`` is an int64 numpy array inside ``[0, canvas.numel())``.
     """
     n = torch.get_num_threads()
     if n != 1:  # one thread: torch's per-operation parallelism stalls badly when the cores are shared
         torch.set_num_threads(1)
     try:
-        idx = torch.from_numpy(index)
-        if idx.dtype != torch.int64:
-            if index64 is None or index64.shape[0] != idx.shape[0]:
-                index64 = torch.empty(idx.shape[0], dtype=torch.int64)
-            index64.copy_(idx)
-            idx = index64
-        canvas.scatter_reduce_(0, idx, torch.from_numpy(keys), "amin", include_self=True)
+        canvas.scatter_reduce_(0, torch.from_numpy(index), torch.from_numpy(keys), "amin", include_self=True)
     finally:
         if n != 1:
             torch.set_num_threads(n)
 
 
-class _Work:
-    """Per-length work buffers (allocated once: fresh megabyte-sized temporaries page-fault)."""
+@dataclass(frozen=True)
+class SlotLayout:
+    """Where the rectangles of one registration go on a :class:`ZBuffer` canvas.
 
-    def __init__(self, n: int, wp: int, hp: int, pad: int):
-        self.n = n
-        self.i32 = [np.empty(n, np.int32) for _ in range(4)]
-        self.b = [np.empty(n, bool) for _ in range(2)]
-        self.keys = np.empty(n, np.int16)
-        self.idx64 = torch.empty(n, dtype=torch.int64)
+    ``k`` size classes per axis (``x1 - x0`` in ``[w_lo, w_lo + k)``, ``y1 - y0`` in
+    ``[h_lo, h_lo + k)``); ``fold``: librealsense's truncation at the left / top border.
+    ``plane``: pixels per plane; ``origin``: where class plane 0 starts (after ``guard``
+    planes); ``dump``: where the dump region starts (any in-plane index plus ``dump`` lies in it).
+    """
+
+    k: int
+    w_lo: int
+    h_lo: int
+    fold: bool
+    plane: int
+    wp: int
+    hp: int
+    pad: int
+    guard: int = 0
+
+    @property
+    def n_class_planes(self) -> int:
+        return self.k * self.k
+
+    @property
+    def origin(self) -> int:
+        return self.guard * self.plane
+
+    @property
+    def dump(self) -> int:
+        return self.origin + self.n_class_planes * self.plane
+
+    @property
+    def size(self) -> int:
+        """Canvas elements: guard planes, class planes and the dump region."""
+        return self.dump + self.n_class_planes * self.plane
+
+    def class_offset(self, wc: np.ndarray, hc: np.ndarray) -> np.ndarray:
+        """Slot offset of size classes ``(wc, hc)``."""
+        return self.origin + (hc.astype(np.int64) * self.k + wc) * self.plane
+
+    def anchor(self, x0: np.ndarray, y0: np.ndarray) -> np.ndarray:
+        """Flat in-plane index of image pixel ``(x0, y0)`` (int64; no clamping)."""
+        return (y0.astype(np.int64) + self.pad) * self.wp + (x0.astype(np.int64) + self.pad)
 
 
 class ZBuffer:
     """Min-compositing of uint16 depth values onto an ``(H, W)`` grid.
 
     ``pad`` is the margin (pixels) added around the image for out-of-image writes; it is larger
-    than the largest rectangle size handled by the fast path (``max_class``).
+    than the largest rectangle handled by the fast path (``max_class``) plus the folded column.
     """
 
     def __init__(self, height: int, width: int, max_class: int = 4):
         self.height = int(height)
         self.width = int(width)
         self.max_class = int(max_class)
-        self.pad = self.max_class + 1
+        self.pad = self.max_class + 2
         self.hp = self.height + 2 * self.pad
         self.wp = self.width + 2 * self.pad
         self.plane = self.hp * self.wp
-        self._canvas = torch.empty(self.plane, dtype=torch.int16)
         self._canvases: torch.Tensor | None = None
-        self._result = np.empty((self.hp, self.wp), np.int16)
-        self._tmp = [np.empty((self.hp, self.wp), np.int16) for _ in range(2)]
-        self._scratch = np.empty((self.hp, self.wp), np.int16)
-        self._work: _Work | None = None
+        self._bufs = [np.empty(self.plane, np.int16) for _ in range(3)]
 
-    def _w(self, n: int) -> _Work:
-        if self._work is None or self._work.n != n:
-            self._work = _Work(n, self.wp, self.hp, self.pad)
-        return self._work
-
-    # -- helpers ------------------------------------------------------------------------------
-    def _finish(self, canvas2d: np.ndarray) -> np.ndarray:
-        """Crop the padding and decode keys back to uint16 depth (empty -> 0): a new array."""
-        p = self.pad
-        crop = canvas2d[p : p + self.height, p : p + self.width].view(np.uint16)
-        out = np.empty((self.height, self.width), np.uint16)
-        np.bitwise_xor(crop, np.uint16(0x8000), out=out)
-        out += np.uint16(1)
-        return out
-
-    def _clamp_index(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """Flat padded-canvas index ``(N,)`` int64 of pixel ``(x, y)`` (int64, image coordinates).
-
-        Coordinates are shifted by the padding and clamped into the canvas; anything outside
-        ``[-pad, size + pad)`` lands in the margin, which is cropped. (Slow path, allocates.)
-        """
-        p = self.pad
-        xi = x + p
-        np.clip(xi, 0, self.wp - 1, out=xi)
-        yi = y + p
-        np.clip(yi, 0, self.hp - 1, out=yi)
-        yi *= self.wp
-        yi += xi
-        return yi
-
-    def padded_index(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
-        """Flat padded-canvas index ``(N,)`` int32 of float32 coordinates already shifted by the
-        padding (truncated: floor for the meaningful, positive values; NaN, infinity and anything
-        outside the canvas are clamped into its margins). Returns a work buffer."""
-        w = self._w(u.shape[0])
-        xi, yi = w.i32[0], w.i32[1]
-        with np.errstate(invalid="ignore"):
-            np.copyto(xi, u, casting="unsafe")
-            np.copyto(yi, v, casting="unsafe")
-        np.clip(xi, np.int32(0), np.int32(self.wp - 1), out=xi)  # typed scalars: one fast pass
-        np.clip(yi, np.int32(0), np.int32(self.hp - 1), out=yi)
-        yi *= np.int32(self.wp)
-        yi += xi
-        return yi
-
-    # -- points -------------------------------------------------------------------------------
-    def points_padded(self, index: np.ndarray, keys: np.ndarray) -> np.ndarray:
-        """Z-buffer of keys at flat *padded* canvas indices ``(N,)`` (int32 or int64) -> uint16 ``(H, W)``.
-
-        The fast entry for callers that compute padded indices themselves (``index`` must lie in
-        ``[0, hp * wp)``); ``keys`` come from :func:`encode_values`.
-        """
-        c = self._canvas
-        c.numpy().fill(_EMPTY16)
-        _scatter_amin(c, index, keys, self._w(index.shape[0]).idx64)
-        return self._finish(c.numpy().reshape(self.hp, self.wp))
-
-    def points(self, x: np.ndarray, y: np.ndarray, depth: np.ndarray) -> np.ndarray:
-        """Write ``depth[i]`` (uint16, 0 = skip) at pixel ``(x[i], y[i])`` (ints, any range); min wins."""
-        x = np.asarray(x, dtype=np.int64).reshape(-1)
-        y = np.asarray(y, dtype=np.int64).reshape(-1)
-        keys = encode_values(np.asarray(depth).reshape(-1))
-        if not (x.shape == y.shape == keys.shape):
-            raise ValueError(f"x, y and depth must have the same length, got {x.shape}, {y.shape}, {keys.shape}")
-        inside = (x >= 0) & (x < self.width) & (y >= 0) & (y < self.height)
-        x = np.where(inside, x, -self.pad)
-        return self.points_padded(self._clamp_index(x, y), keys)
-
-    # -- rectangles ---------------------------------------------------------------------------
-    def rects(self, x0: np.ndarray, y0: np.ndarray, x1: np.ndarray, y1: np.ndarray, depth: np.ndarray,
-              w_lo: int = 1, h_lo: int = 1, n_classes: int = 2, threads: int = 1) -> np.ndarray:
-        """Fill ``[x0, x1] x [y0, y1]`` (inclusive, int32, clipped to the image) with ``depth`` (uint16).
-
-        Where rectangles overlap the smaller depth wins; ``depth == 0`` writes nothing. Empty
-        rectangles (``x1 < x0`` or ``y1 < y0``) write nothing. Rectangles with ``x1 - x0`` in
-        ``[w_lo, w_lo + n_classes)`` and ``y1 - y0`` in ``[h_lo, h_lo + n_classes)`` take the fast
-        path (one canvas per size class); the others are expanded explicitly. Corners follow C
-        int32 semantics, so ``INT32_MIN`` corners (librealsense's result for NaN or overflow)
-        are handled like librealsense's loops handle them. The inputs are not modified.
-        ``threads`` splits the index arithmetic (see :mod:`directfusion.align.parallel`).
-        """
-        x0 = np.ascontiguousarray(x0, dtype=np.int32).reshape(-1)
-        y0 = np.ascontiguousarray(y0, dtype=np.int32).reshape(-1)
-        x1 = np.ascontiguousarray(x1, dtype=np.int32).reshape(-1)
-        y1 = np.ascontiguousarray(y1, dtype=np.int32).reshape(-1)
-        dep = np.asarray(depth).reshape(-1)
-        n = x0.shape[0]
-        if not (y0.shape[0] == x1.shape[0] == y1.shape[0] == dep.shape[0] == n):
-            raise ValueError("x0, y0, x1, y1 and depth must have the same length")
-        k = int(n_classes)
+    # -- layout and canvas ----------------------------------------------------------------------
+    def slot_layout(self, k: int, w_lo: int, h_lo: int, fold: bool = False, guard: int = 0) -> SlotLayout:
+        """The slot layout for rectangles ``x1 - x0`` in ``[w_lo, w_lo + k)`` (likewise y)."""
         if w_lo < 0 or h_lo < 0 or k < 1 or max(w_lo, h_lo) + k > self.max_class + 1:
             raise ValueError(f"size classes [{w_lo}, {w_lo + k}) x [{h_lo}, {h_lo + k}) exceed max_class={self.max_class}")
-        w = self._w(n)
-        keys = w.keys
-        cw, ch, ax, ay = w.i32
-        over, tmpb = w.b
+        return SlotLayout(int(k), int(w_lo), int(h_lo), bool(fold), self.plane, self.wp, self.hp, self.pad, int(guard))
 
-        def index_range(lo: int, hi: int) -> None:
-            encode_values(dep[lo:hi], out=keys[lo:hi])
-            c_w, c_h, a_x, a_y = cw[lo:hi], ch[lo:hi], ax[lo:hi], ay[lo:hi]
-            ov, tb = over[lo:hi], tmpb[lo:hi]
-            # size class; anything outside [0, k) -- including the int32 wrap-around of absurd
-            # corners -- is "over" and goes to the overflow slot k*k
-            with np.errstate(over="ignore"):
-                np.subtract(x1[lo:hi], x0[lo:hi], out=c_w)
-                c_w -= np.int32(w_lo)
-                np.subtract(y1[lo:hi], y0[lo:hi], out=c_h)
-                c_h -= np.int32(h_lo)
-            if k & (k - 1) == 0:  # k a power of two: both below k <=> their OR is (unsigned)
-                np.bitwise_or(c_w, c_h, out=a_x)
-                np.greater_equal(a_x.view(np.uint32), np.uint32(k), out=ov)
-            else:
-                np.greater_equal(c_w.view(np.uint32), np.uint32(k), out=ov)
-                np.greater_equal(c_h.view(np.uint32), np.uint32(k), out=tb)
-                ov |= tb
-            c_h *= np.int32(k)
-            c_h += c_w  # the slot
-            np.copyto(c_h, np.int32(k * k), where=ov)  # (cheaper than putmask)
-            # anchor = top-left corner in the padded canvas, clamped into the margins
-            np.add(x0[lo:hi], np.int32(self.pad), out=a_x)
-            np.clip(a_x, np.int32(0), np.int32(self.wp - 1), out=a_x)
-            np.add(y0[lo:hi], np.int32(self.pad), out=a_y)
-            np.clip(a_y, np.int32(0), np.int32(self.hp - 1), out=a_y)
-            a_y *= np.int32(self.wp)
-            a_y += a_x
-            c_h *= np.int32(self.plane)
-            c_h += a_y
+    def clear(self, layout: SlotLayout) -> torch.Tensor:
+        """The canvas for ``layout`` (flat int16 tensor, class planes empty, dump region as it is)."""
+        n = layout.size
+        if self._canvases is None or self._canvases.shape[0] < n:
+            self._canvases = torch.empty(n, dtype=torch.int16)
+        cv = self._canvases[:n]
+        cv.numpy()[layout.origin : layout.dump].fill(EMPTY_KEY)
+        return cv
 
-        run_ranges(n, threads, index_range)
-        slot = ch
-        nslots = k * k + 1
-        if self._canvases is None or self._canvases.shape[0] != nslots * self.plane:
-            self._canvases = torch.empty(nslots * self.plane, dtype=torch.int16)
-        cv = self._canvases
-        cv.numpy().fill(_EMPTY16)
-        _scatter_amin(cv, slot, keys, w.idx64)
-        planes = cv.numpy().reshape(nslots, self.hp, self.wp)
-        result = self._spread_classes(planes, k, w_lo, h_lo)
-        if planes[k * k].min() != _EMPTY16:
-            np.not_equal(dep, 0, out=tmpb)
-            tmpb &= over
-            sel = np.flatnonzero(tmpb)
-            if sel.size:
-                self._expand_into(result, x0[sel], y0[sel], x1[sel], y1[sel], keys[sel])
-        return self._finish(result)
+    def scatter(self, canvas: torch.Tensor, slots: np.ndarray, keys: np.ndarray) -> None:
+        """Write ``keys`` (int16) at ``slots`` (int64, from the layout), the smallest key winning."""
+        if slots.size:
+            scatter_min(canvas, slots, keys)
 
-    def _spread_classes(self, planes: np.ndarray, k: int, w_lo: int, h_lo: int) -> np.ndarray:
+    def compose(self, canvas: torch.Tensor, layout: SlotLayout) -> np.ndarray:
+        """Erode every class plane by its box, take the minimum over planes, fold if asked.
+
+        Returns the composed padded canvas ``(hp, wp)`` int16 (a work buffer, or for single
+        points the canvas plane itself).
+        """
+        planes = canvas.numpy()[layout.origin : layout.dump].reshape(layout.n_class_planes, self.plane)
+        if layout.k == 1 and layout.w_lo == 0 and layout.h_lo == 0 and not layout.fold:
+            return planes[0].reshape(self.hp, self.wp)  # points: the plane is the result (a view)
+        out = self._own(self._compose_classes(planes, layout.k, layout.w_lo, layout.h_lo))
+        result = out.reshape(self.hp, self.wp)
+        if layout.fold:
+            p = self.pad
+            np.minimum(result[:, p], result[:, p - 1], out=result[:, p])
+            np.minimum(result[p], result[p - 1], out=result[p])
+        return result
+
+    def finish(self, result: np.ndarray) -> np.ndarray:
+        """Crop the padding and decode keys back to uint16 depth (empty -> 0): a new array."""
+        p = self.pad
+        out = np.empty((self.height, self.width), np.uint16)
+        decode_keys(result[p : p + self.height, p : p + self.width], out=out)
+        return out
+
+    # -- composition helpers --------------------------------------------------------------------
+    def _is_buf(self, a: np.ndarray | None) -> bool:
+        return a is not None and any(a is b for b in self._bufs)
+
+    def _free(self, *busy: np.ndarray | None) -> np.ndarray:
+        for b in self._bufs:
+            if not any(b is x for x in busy):
+                return b
+        raise AssertionError("no free composition buffer")  # pragma: no cover - three buffers suffice
+
+    def _own(self, a: np.ndarray, *busy: np.ndarray | None) -> np.ndarray:
+        """``a`` if it is a work buffer, else a copy in a free one (planes belong to the canvas)."""
+        if self._is_buf(a):
+            return a
+        out = self._free(*busy)
+        np.copyto(out, a)
+        return out
+
+    def _spread(self, a: np.ndarray, step: int, times: int, *busy: np.ndarray | None) -> np.ndarray:
+        """``times`` shift-mins ``out[i] = min(a[i], a[i - step])`` on a flat plane.
+
+        ``step = 1`` widens every written run by one pixel to the right (values wrap from a row's
+        last margin column into the next row's first one, far from the image); ``step = wp``
+        one pixel down. Returns a work buffer not in ``busy`` (or ``a`` itself when ``times`` is 0).
+        """
+        for _ in range(times):
+            out = self._free(a, *busy)
+            np.minimum(a[step:], a[:-step], out=out[step:])
+            out[:step] = a[:step]
+            a = out
+        return a
+
+    def _meet(self, a: np.ndarray | None, b: np.ndarray, *busy: np.ndarray | None) -> np.ndarray:
+        """``min(a, b)`` (``a`` None: ``b``), written into ``a`` when ``a`` is a work buffer."""
+        if a is None:
+            return b
+        out = a if self._is_buf(a) else self._free(a, b, *busy)
+        np.minimum(a, b, out=out)
+        return out
+
+    def _compose_classes(self, planes: np.ndarray, k: int, w_lo: int, h_lo: int) -> np.ndarray:
         """``min`` over classes ``(wc, hc)`` of the anchored erosion of plane ``hc * k + wc`` by a
         ``(h_lo + 1 + hc) x (w_lo + 1 + wc)`` box, evaluated Horner-style.
 
@@ -268,67 +245,33 @@ class ZBuffer:
         is ``S_x^w_lo (C_0 ∧ S_x (C_1 ∧ ...))`` with ``C_wc = S_y^h_lo (P_0 ∧ S_y (P_1 ∧ ...))``: one
         shift-min per class step instead of a full erosion per class.
         """
-        bufs = self._tmp
-        scratch = self._scratch
-
-        def shift(a: np.ndarray | None, axis: int, times: int, out: np.ndarray) -> np.ndarray | None:
-            if a is None:
-                return None
-            for _ in range(times):
-                if axis == 1:
-                    np.minimum(a[:, 1:], a[:, :-1], out=scratch[:, 1:])
-                    scratch[:, 0] = a[:, 0]
-                else:
-                    np.minimum(a[1:], a[:-1], out=scratch[1:])
-                    scratch[0] = a[0]
-                np.copyto(out, scratch)
-                a = out
-            return a
-
-        def meet(a: np.ndarray | None, b: np.ndarray | None, out: np.ndarray) -> np.ndarray | None:
-            if a is None:
-                return b
-            if b is None:
-                return a
-            np.minimum(a, b, out=out)
-            return out
-
-        def nonempty(i: int) -> np.ndarray | None:
-            pl = planes[i]
-            return pl if pl.min() != _EMPTY16 else None
-
-        acc_w = None
+        acc_w: np.ndarray | None = None
         for wc in reversed(range(k)):
-            acc_h = None
+            acc_h: np.ndarray | None = None
             for hc in reversed(range(k)):
-                acc_h = shift(acc_h, 0, 1, bufs[0]) if acc_h is not None else None
-                acc_h = meet(nonempty(hc * k + wc), acc_h, bufs[0])
-            col = shift(acc_h, 0, h_lo, bufs[0]) if acc_h is not None else None
-            if col is not None and col is not bufs[0]:
-                np.copyto(bufs[0], col)
-                col = bufs[0]
-            acc_w = shift(acc_w, 1, 1, bufs[1]) if acc_w is not None else None
-            acc_w = meet(col, acc_w, bufs[1])
-            if acc_w is bufs[0]:
-                np.copyto(bufs[1], acc_w)
-                acc_w = bufs[1]
-        result = self._result
-        if acc_w is None:
-            result.fill(_EMPTY16)
-            return result
-        acc_w = shift(acc_w, 1, w_lo, bufs[1])
-        np.copyto(result, acc_w)
-        return result
+                if acc_h is not None:
+                    acc_h = self._spread(acc_h, self.wp, 1, acc_w)
+                acc_h = self._meet(acc_h, planes[hc * k + wc], acc_w)
+            col = self._spread(acc_h, self.wp, h_lo, acc_w)
+            if acc_w is None:
+                acc_w = self._own(col)
+            else:
+                acc_w = self._spread(acc_w, 1, 1, col)
+                acc_w = self._meet(acc_w, col)
+        return self._spread(acc_w, 1, w_lo)
 
-    def _expand_into(self, canvas: np.ndarray, x0, y0, x1, y1, keys) -> None:
-        """Fill the (rare) rectangles outside the size classes pixel by pixel, vectorised."""
-        x0 = np.maximum(x0.astype(np.int64), 0)
-        y0 = np.maximum(y0.astype(np.int64), 0)
-        x1 = np.minimum(x1.astype(np.int64), self.width - 1)
-        y1 = np.minimum(y1.astype(np.int64), self.height - 1)
+    def expand_into(self, result: np.ndarray, x0, y0, x1, y1, keys) -> None:
+        """Fill rectangles (image coordinates, inclusive, clipped to the image) pixel by pixel
+        into a composed canvas, the smaller key winning. For the rare rectangles outside the
+        size classes; vectorised."""
+        x0 = np.maximum(np.asarray(x0).astype(np.int64), 0)
+        y0 = np.maximum(np.asarray(y0).astype(np.int64), 0)
+        x1 = np.minimum(np.asarray(x1).astype(np.int64), self.width - 1)
+        y1 = np.minimum(np.asarray(y1).astype(np.int64), self.height - 1)
+        keys = np.asarray(keys)
         w = x1 - x0 + 1
         h = y1 - y0 + 1
-        ok = (w > 0) & (h > 0)
+        ok = (w > 0) & (h > 0) & (keys != EMPTY_KEY)
         if not ok.any():
             return
         x0, y0, w, h, keys = x0[ok], y0[ok], w[ok], h[ok], keys[ok]
@@ -341,5 +284,68 @@ class ZBuffer:
         px = x0[rid] + local % w[rid]
         py = y0[rid] + local // w[rid]
         flat = (py + self.pad) * self.wp + (px + self.pad)
-        view = canvas.reshape(-1)
-        np.minimum.at(view, flat, keys[rid])
+        np.minimum.at(result.reshape(-1), flat, keys[rid])
+
+    # -- slots from integer rectangles ----------------------------------------------------------
+    def rect_slots(self, layout: SlotLayout, x0, y0, x1, y1, keys) -> tuple[np.ndarray, np.ndarray]:
+        """Slots of integer rectangles (C int32 semantics, clipped to the image, never folded).
+
+        Returns ``(slots, over)``: int64 slots and the indices of the rectangles outside the size
+        classes (to :meth:`expand_into`). Rectangles entirely outside the image go to the dump.
+        """
+        x0 = np.asarray(x0, np.int64)
+        y0 = np.asarray(y0, np.int64)
+        x1 = np.asarray(x1, np.int64)
+        y1 = np.asarray(y1, np.int64)
+        keys = np.asarray(keys, np.int16)
+        wc = x1 - x0 - layout.w_lo
+        hc = y1 - y0 - layout.h_lo
+        in_class = (wc >= 0) & (wc < layout.k) & (hc >= 0) & (hc < layout.k)
+        outside = (x1 < 0) | (y1 < 0) | (x0 > self.width - 1) | (y0 > self.height - 1) | (keys == EMPTY_KEY)
+        draw = in_class & ~outside
+        over = np.flatnonzero(~in_class & ~outside)
+        # a drawn rectangle has x1 >= 0 and x1 - x0 < pad - 1: its corner is inside the canvas
+        xa, ya = np.maximum(x0, -self.pad), np.maximum(y0, -self.pad)
+        anchor = (ya + self.pad) * self.wp + (xa + self.pad)
+        slots = np.where(draw, anchor + layout.class_offset(wc, hc), layout.dump)
+        return slots.astype(np.int64), over
+
+    # -- the general entry points ---------------------------------------------------------------
+    def points(self, x: np.ndarray, y: np.ndarray, depth: np.ndarray) -> np.ndarray:
+        """Write ``depth[i]`` (uint16, 0 = skip) at pixel ``(x[i], y[i])`` (ints, any range); min wins."""
+        x = np.asarray(x, dtype=np.int64).reshape(-1)
+        y = np.asarray(y, dtype=np.int64).reshape(-1)
+        keys = encode_values(np.asarray(depth).reshape(-1))
+        if not (x.shape == y.shape == keys.shape):
+            raise ValueError(f"x, y and depth must have the same length, got {x.shape}, {y.shape}, {keys.shape}")
+        return self.rects(x, y, x, y, np.asarray(depth).reshape(-1), w_lo=0, h_lo=0, n_classes=1)
+
+    def rects(self, x0: np.ndarray, y0: np.ndarray, x1: np.ndarray, y1: np.ndarray, depth: np.ndarray,
+              w_lo: int = 1, h_lo: int = 1, n_classes: int = 2, threads: int = 1) -> np.ndarray:
+        """Fill ``[x0, x1] x [y0, y1]`` (inclusive, ints, clipped to the image) with ``depth`` (uint16).
+
+        Where rectangles overlap the smaller depth wins; ``depth == 0`` writes nothing. Empty
+        rectangles (``x1 < x0`` or ``y1 < y0``) write nothing. Rectangles with ``x1 - x0`` in
+        ``[w_lo, w_lo + n_classes)`` and ``y1 - y0`` in ``[h_lo, h_lo + n_classes)`` take the class
+        planes; the others are expanded explicitly. Corners follow C
+        int32 semantics, so ``INT32_MIN`` corners (librealsense's result for NaN or overflow)
+        are handled like librealsense's loops handle them. The inputs are not modified.
+        ``threads`` is accepted for compatibility (this general path runs on one thread).
+        """
+        x0 = np.asarray(x0).astype(np.int64).reshape(-1)
+        y0 = np.asarray(y0).astype(np.int64).reshape(-1)
+        x1 = np.asarray(x1).astype(np.int64).reshape(-1)
+        y1 = np.asarray(y1).astype(np.int64).reshape(-1)
+        dep = np.asarray(depth).reshape(-1)
+        n = x0.shape[0]
+        if not (y0.shape[0] == x1.shape[0] == y1.shape[0] == dep.shape[0] == n):
+            raise ValueError("x0, y0, x1, y1 and depth must have the same length")
+        layout = self.slot_layout(n_classes, w_lo, h_lo)
+        keys = encode_values(np.ascontiguousarray(dep))
+        slots, over = self.rect_slots(layout, x0, y0, x1, y1, keys)
+        canvas = self.clear(layout)
+        self.scatter(canvas, slots, keys)
+        result = self.compose(canvas, layout)
+        if over.size:
+            self.expand_into(result, x0[over], y0[over], x1[over], y1[over], keys[over])
+        return self.finish(result)

@@ -41,8 +41,9 @@ class RegisterConfig:
     """How depth is registered to the colour camera.
 
     method: ``w-matrix`` (the paper's W^-1 product, default) or ``exact`` (bit-identical to rs.align).
-    splat: w-matrix only: ``point`` (each depth pixel to its nearest RGB pixel) or ``footprint``
-        (the RGB pixels whose centres its projected footprint covers).
+    splat: w-matrix only: ``point`` (each depth pixel to its nearest RGB pixel), ``footprint``
+        (the RGB pixels whose centres its projected footprint covers) or ``auto`` (footprint when
+        the colour grid is finer than the depth grid, see :func:`~directfusion.align.wmatrix.auto_splat`).
     exact_z: w-matrix only: divide by W^-1's third row (exact projection) and carry the depth in
         the RGB frame instead of the paper's d_RGB ≈ d_d.
     threads: threads splitting one frame's element-wise work (0: 2 when two cores are available
@@ -51,7 +52,7 @@ class RegisterConfig:
     """
 
     method: str = "w-matrix"
-    splat: str = "point"
+    splat: str = "auto"
     exact_z: bool = False
     threads: int = 0  # threads splitting one frame's element-wise work (0: automatic, 1 or 2)
 
@@ -75,15 +76,14 @@ def check_rig(rig: Rig, source: str | None = None) -> None:
 class DepthRegistrar:
     """Registers depth images of ``rig.depth_camera`` onto the pixel grid of ``rig.color_camera``.
 
-    ``device_extrinsics`` (exact only): the device's own float32 ``depth_to_color`` extrinsic, as
-    librealsense holds it, for bit-identity when the rig's extrinsic went through
-    re-orthonormalisation or inversion (see :mod:`directfusion.align.exact`).
+    ``exact`` uses ``rig.T_color_depth`` as librealsense's float32 ``depth_to_color`` extrinsic:
+    bit-identical to ``rs.align`` when the rig keeps the device's values (a RealSense capture's
+    factory rig, or that rig saved to a file; see CONVENTIONS.md, "Alignment").
 
     Not thread-safe (buffers are reused between calls); make one per thread or process.
     """
 
-    def __init__(self, rig: Rig, config: RegisterConfig | None = None, device_extrinsics: RsExtrinsics | None = None,
-                 **overrides: Any):
+    def __init__(self, rig: Rig, config: RegisterConfig | None = None, **overrides: Any):
         cfg = config or RegisterConfig()
         if overrides:
             cfg = RegisterConfig(**{**cfg.__dict__, **overrides})
@@ -95,11 +95,16 @@ class DepthRegistrar:
         self.depth_shape = depth.shape
         self.color_shape = color.shape
         if cfg.method == "exact":
-            ext = device_extrinsics or RsExtrinsics.from_T(rig.T_color_depth)
-            self._impl = ExactAligner(depth, color, ext, rig.depth_scale, threads=cfg.threads or None)
+            self._impl = ExactAligner(depth, color, RsExtrinsics.from_T(rig.T_color_depth), rig.depth_scale,
+                                      threads=cfg.threads or None)
         else:
             self._impl = WMatrixAligner(depth, color, rig.T_color_depth, rig.depth_scale,
                                         exact_z=cfg.exact_z, splat=cfg.splat, threads=cfg.threads or None)
+
+    @property
+    def splat(self) -> str | None:
+        """The w-matrix splat in use (``auto`` resolved), None for exact."""
+        return getattr(self._impl, "splat", None)
 
     @property
     def W(self) -> np.ndarray | None:

@@ -38,7 +38,7 @@ def command(
     workers: int = typer.Option(0, "--workers", "-j", min=0, help="Worker processes (0: one per core; a single process for short captures)."),
     force: bool = typer.Option(False, "--force", help="Redo every frame instead of resuming."),
     on_bad_frame: str = typer.Option("skip", "--on-bad-frame", help="skip (report and skip unreadable frames) or error (stop)."),
-    splat: str = typer.Option("point", "--splat", help="w-matrix: point (nearest pixel, the paper) or footprint (fill covered pixels)."),
+    splat: str = typer.Option("auto", "--splat", help="w-matrix: auto (footprint when the colour grid is finer, default), point (nearest pixel, the paper) or footprint (fill covered pixels)."),
     exact_z: bool = typer.Option(False, "--exact-z", help="w-matrix: exact projection and colour-frame depth instead of d_RGB ≈ d_d."),
 ) -> None:
     # heavy imports (torch) inside the command keep every other command's start-up fast

@@ -140,3 +140,73 @@ def test_splitting_a_frame_over_threads_changes_nothing(rig, kw):
     one = DepthRegistrar(rig, threads=1, **kw)(d)
     two = DepthRegistrar(rig, threads=2, **kw)(d)
     assert np.array_equal(one, two) and np.count_nonzero(one) > 0.5 * one.size
+
+
+def test_auto_splat_takes_the_footprint_when_the_colour_grid_is_finer():
+    from directfusion.align import auto_splat
+
+    d435_depth = Intrinsics(640, 480, 390.4, 390.4, 331.4, 242.2)
+    d435_color = Intrinsics(640, 480, 613.2, 613.4, 319.9, 239.2)
+    assert auto_splat(d435_depth, d435_color) == "footprint"  # 2.5 colour pixels per depth pixel
+    r = load_rig("d415-paper")
+    assert auto_splat(r.depth, r.color) == "point"  # 1.07: the point splat fills 93%
+    assert DepthRegistrar(r, method="w-matrix").splat == "point"
+    assert DepthRegistrar(r, method="exact").splat is None
+
+
+@pytest.mark.parametrize("splat", ["point", "footprint"])
+def test_identical_cameras_reproduce_the_depth_image(splat):
+    """Same intrinsics, identity extrinsic: every depth pixel lands on itself (W^-1 = I).
+
+    Footprints exactly one pixel wide sit on the rounding boundaries of both edges, which the
+    fast path cannot prove to stay in its two size classes: the general path takes them.
+    """
+    cam = Intrinsics(320, 240, 300.0, 300.0, 160.0, 120.0)
+    rig = Rig({"a": cam, "b": cam}, "a", "b", 0.001, {"b": np.eye(4)}, reference="a")
+    rng = np.random.default_rng(1)
+    d = (500 + rng.integers(0, 4000, cam.shape)).astype(np.uint16)
+    d[rng.random(cam.shape) < 0.1] = 0
+    reg = DepthRegistrar(rig, method="w-matrix", splat=splat)
+    assert reg._impl.fast == (splat == "point")
+    assert np.array_equal(reg(d), d)
+
+
+def _random_rig(rng: np.random.Generator, coarse: bool) -> Rig:
+    from scipy.spatial.transform import Rotation
+
+    fd = rng.uniform(380, 420) if coarse else rng.uniform(560, 600)
+    dist = Distortion("plumb_bob", (rng.uniform(-0.05, 0.05), 0.01, 0.0, 0.0, 0.0)) if rng.random() < 0.4 else Distortion("none")
+    depth = Intrinsics(640, 480, fd, fd, 320 + rng.uniform(-15, 15), 240 + rng.uniform(-15, 15), dist)
+    color = Intrinsics(640, 480, 615.0, 615.5, 320 + rng.uniform(-15, 15), 240 + rng.uniform(-15, 15))
+    R = Rotation.from_euler("xyz", rng.uniform(-2, 2, 3), degrees=True).as_matrix()
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, rng.uniform(-0.03, 0.03, 3)
+    return Rig({"d": depth, "c": color}, "d", "c", 0.001, {"d": T}, reference="c")
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_the_fast_path_agrees_with_the_general_one(seed):
+    """Fixed point (2^-12 px) against float32 then floor: identical except at the odd pixel whose
+    coordinate lies within 2^-12 px of a rounding boundary."""
+    rng = np.random.default_rng(seed)
+    rig = _random_rig(rng, coarse=seed % 2 == 0)
+    d = (600 + rng.integers(0, 5000, rig.depth.shape)).astype(np.uint16)
+    d[rng.random(rig.depth.shape) < 0.05] = 0
+    for splat in ("point", "footprint"):
+        impl = DepthRegistrar(rig, method="w-matrix", splat=splat, threads=1 + seed % 2)._impl
+        assert impl.fast
+        fast, general = impl(d), impl.reference(d)
+        assert np.mean(fast == general) > 0.9995, splat
+        assert abs(np.count_nonzero(fast) - np.count_nonzero(general)) < 0.001 * d.size
+
+
+def test_footprint_of_a_denser_depth_grid_leaves_no_holes():
+    """Depth finer than colour (footprints of 0 or 1 colour pixel: the general path)."""
+    depth = Intrinsics(640, 480, 600.0, 600.0, 320.0, 240.0)
+    color = Intrinsics(320, 240, 300.0, 300.0, 160.0, 120.0)
+    rig = Rig({"d": depth, "c": color}, "d", "c", 0.001, {"d": np.eye(4)}, reference="c")
+    d = np.full(depth.shape, 1200, np.uint16)
+    reg = DepthRegistrar(rig, method="w-matrix", splat="footprint")
+    assert not reg._impl.fast
+    out = reg(d)
+    assert np.all(out[2:-2, 2:-2] == 1200)
