@@ -209,27 +209,44 @@ def png_costs(results, reps=20):
     results["png_ms"] = st
 
 
+_BATCH_SCRIPT = r"""
+import json, sys, time, threading
+from directfusion.align import align_capture
+src, out, method, workers = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4])
+stamps = []
+t = time.perf_counter()
+s = align_capture(src, out, method=method, workers=workers,
+                  progress=lambda done, total, **_: stamps.append(time.perf_counter()))
+dt = time.perf_counter() - t
+steady = (len(stamps) - 1) / (stamps[-1] - stamps[0]) if len(stamps) > 1 and stamps[-1] > stamps[0] else 0.0
+print(json.dumps({"fps": s.written / dt, "steady_fps": steady, "seconds": dt, "workers": s.workers,
+                  "threads_at_start": threading.active_count()}))
+"""
+
+
 def batch_throughput(frames: int, results):
+    """``align_capture`` in a fresh process per run (as the CLI runs it: the pool forks)."""
+    import subprocess
+
     from directfusion.fixtures.captures import write_room_capture
 
     tmp = Path(tempfile.mkdtemp(prefix="df-bench-align-"))
     try:
         src = write_room_capture(tmp / "in", form="d415", frames=frames, seed=5, noise=True)
         out = {}
-        print(f"\nbatch align_capture, synthetic D415 capture folder, {frames} frames, decode + register + encode + write")
+        print(f"\nbatch align_capture, synthetic D415 capture folder, {frames} frames, decode + register + encode + write "
+              "(fresh process per run)")
+        env = {**os.environ, "PYTHONPATH": str(ROOT)}
         for method in ("w-matrix", "exact"):
             for w in (1, 2):
-                stamps: list[float] = []
-                t = time.perf_counter()
-                s = align_capture(src, tmp / f"out-{method}-{w}", method=method, workers=w,
-                                  progress=lambda done, total, **_: stamps.append(time.perf_counter()))
-                dt = time.perf_counter() - t
-                fps = s.written / dt
-                # steady state: from the first finished frame to the last (pool start-up excluded)
-                steady = (len(stamps) - 1) / (stamps[-1] - stamps[0]) if len(stamps) > 1 and stamps[-1] > stamps[0] else 0.0
-                out[f"{method} workers={w}"] = {"fps": fps, "steady_fps": steady, "seconds": dt}
-                print(f"  {method:9s} workers={w}: {fps:6.2f} frames/s overall ({dt:.1f} s incl. pool start-up), "
-                      f"{steady:6.2f} frames/s steady")
+                r = subprocess.run([sys.executable, "-c", _BATCH_SCRIPT, str(src), str(tmp / f"out-{method}-{w}"),
+                                    method, str(w)], capture_output=True, text=True, env=env, timeout=600)
+                if r.returncode != 0:
+                    raise RuntimeError(f"batch run failed: {r.stderr.strip().splitlines()[-1:]}")
+                m = json.loads(r.stdout.strip().splitlines()[-1])
+                out[f"{method} workers={w}"] = m
+                print(f"  {method:9s} workers={w}: {m['fps']:6.2f} frames/s overall ({m['seconds']:.1f} s incl. pool "
+                      f"start-up), {m['steady_fps']:6.2f} frames/s steady")
         results["batch_fps"] = out
     finally:
         shutil.rmtree(tmp, ignore_errors=True)

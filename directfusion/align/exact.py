@@ -64,9 +64,10 @@ import logging
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 
 from directfusion.align.crop import MAX_DEPTH, Crop, Domain, PlanCache, crop_of, depth_bucket
-from directfusion.align.parallel import default_threads, run_ranges
+from directfusion.align.parallel import default_threads, one_torch_thread, run_ranges
 from directfusion.align.raster import EMPTY_KEY, INT32_MIN, SlotLayout, ZBuffer, decode_keys, encode_values
 from directfusion.camera import Intrinsics
 
@@ -223,6 +224,12 @@ def rs_corners(z: np.ndarray, maps: list[tuple[np.ndarray, np.ndarray]], depth_t
     return out
 
 
+def _int32_ok(layout: SlotLayout, bias: int) -> bool:
+    """Every partial sum of ``x + wp y + plane w + k plane h`` on biased pixels fits in int32."""
+    big = bias + 2 * max(layout.wp, layout.hp)
+    return layout.wp * big + big + (layout.k + 2) * layout.k * layout.plane < 2 ** 31 - 1
+
+
 @dataclass
 class _Plan:
     """Everything the fast path needs for one depth bucket (see :mod:`directfusion.align.crop`)."""
@@ -235,7 +242,8 @@ class _Plan:
     m: int = 0  # guard band half-width, in units of 1/S
     classes_ok: bool = False  # every rectangle's size is in the classes, for every depth (proved)
     tables: tuple[np.ndarray, ...] | None = None  # (E, Qu, Pu, Qv, Pv) float32 on the domain (both corners)
-    bias: tuple[int, int] = (0, 0)  # (x, y): the fast integer coordinate is pixel + bias
+    bias: tuple[int, int] = (0, 0)
+    int32_ok: bool = False  # the slot chain cannot overflow int32 (torch's fused multiply-adds)  # (x, y): the fast integer coordinate is pixel + bias
 
 
 class ExactAligner:
@@ -258,6 +266,7 @@ class ExactAligner:
         self._mbc = color.distortion.model == "modified_brown_conrady" and not color.distortion.is_identity
         self._maps = [_corner_maps(depth, -0.5)]
         self._maps_grid = None
+        self._maps_rows: np.ndarray | None = None  # (N, 2 * corners) float32: one gather per pixel
         if self.both_corners:
             self._maps.append(_corner_maps(depth, 0.5))
             self._maps_grid = _corner_maps(depth, -0.5, grid=True)
@@ -295,6 +304,7 @@ class ExactAligner:
         self._keys_full = np.empty(n, np.int16)
         lay = self._layout
         self._slot_weights = np.array([1, lay.wp, lay.plane, lay.k * lay.plane], np.uint32)
+
         self._bufs: dict[str, np.ndarray] | None = None
         self.last_stats: dict[str, float] = {}
 
@@ -462,7 +472,7 @@ class ExactAligner:
             g["E"], S * g["Qu"], _MAGIC + S * (g["Pu"] - cx) + m, S * g["Qv"], _MAGIC + S * (g["Pv"] - cy) + m))
         b = _MAGIC_BITS >> bits
         return _Plan(crop, fast=True, domain=domain, bound_px=bound, bits=bits, m=m, classes_ok=classes_ok,
-                     tables=tables, bias=(b - cx, b - cy))
+                     tables=tables, bias=(b - cx, b - cy), int32_ok=_int32_ok(self._layout, b))
 
     def plan(self, z_min: int) -> _Plan:
         """The plan for frames whose smallest valid depth is ``z_min`` (cached per bucket)."""
@@ -496,6 +506,8 @@ class ExactAligner:
                 "g": np.empty((4, n), np.int32), "t0": np.empty(n, np.int32), "o": np.empty(n, np.int32),
                 "slow": np.empty(n, bool), "slot": np.empty(n, np.int64),
             }
+            self._tg = torch.from_numpy(self._bufs["g"])
+            self._tt0 = torch.from_numpy(self._bufs["t0"])
         return self._bufs
 
     def _fast(self, plan: _Plan, keys_full: np.ndarray) -> np.ndarray:
@@ -504,7 +516,8 @@ class ExactAligner:
         b = self._buffers()
         keys = dom.fill_keys(b["keys"], keys_full, EMPTY_KEY)  # a copy: flagged pixels' keys are blanked
         layout = self._layout
-        results = run_ranges(n, self.threads, lambda lo, hi: self._fast_range(plan, layout, keys, lo, hi))
+        with one_torch_thread():  # the frame is split by run_ranges already
+            results = run_ranges(n, self.threads, lambda lo, hi: self._fast_range(plan, layout, keys, lo, hi))
         slot, slow = b["slot"][:n], b["slow"][:n]
         if any(results):  # rectangles outside the size classes: their slots are meaningless
             over = b["o"][:n].view(np.uint32) >= np.uint32(self._k)  # o = (w - lo) | (h - lo)
@@ -521,8 +534,11 @@ class ExactAligner:
         s_x = None
         if sel.size:
             gi = dom.global_index(sel)
-            corners = rs_corners(decode_keys(ks), [(mx[gi], my[gi]) for mx, my in self._maps], self.extrinsics,
-                                 self.depth_scale, self.color)
+            if self._maps_rows is None:
+                self._maps_rows = np.ascontiguousarray(np.stack([m for xy in self._maps for m in xy], axis=1))
+            rows = self._maps_rows[gi]
+            maps = [(rows[:, 2 * c], rows[:, 2 * c + 1]) for c in range(len(self._maps))]
+            corners = rs_corners(decode_keys(ks), maps, self.extrinsics, self.depth_scale, self.color)
             (x0, y0), (x1, y1) = corners[0], corners[-1]
             s_x, over_idx = self._zbuf.rect_slots(layout, x0, y0, x1, y1, ks)
             if over_idx.size:
@@ -585,8 +601,15 @@ class ExactAligner:
         np.clip(g[1], np.int32(by - p), np.int32(by + zb.height + p - 1), out=g[1])
         # slot = (x0 + p) + wp (y0 + p) + plane ((w - lo) + k (h - lo)) + origin, modulo 2^32
         s32 = t0.view(np.uint32)
-        ncol = 4 if self.both_corners else 2
-        np.einsum("i,in->n", self._slot_weights[:ncol], g[:ncol].view(np.uint32), out=s32)
+        if plan.int32_ok:  # torch fuses the multiply-adds; every partial sum stays below 2^31
+            tg, ts = self._tg[:, lo:hi], self._tt0[lo:hi]
+            torch.add(tg[0], tg[1], alpha=layout.wp, out=ts)
+            if self.both_corners:
+                ts.add_(tg[2], alpha=layout.plane)
+                ts.add_(tg[3], alpha=layout.k * layout.plane)
+        else:
+            ncol = 4 if self.both_corners else 2
+            np.einsum("i,in->n", self._slot_weights[:ncol], g[:ncol].view(np.uint32), out=s32)
         const = layout.origin - (bx - p) - layout.wp * (by - p)
         if self.both_corners:
             const -= lo_c * (1 + layout.k) * layout.plane

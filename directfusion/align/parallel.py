@@ -28,10 +28,11 @@ _MAX = 4
 
 
 def default_threads() -> int:
-    """2 when this process has two cores and one of them is idle (load average), else 1.
+    """2 when this process has two cores and one of them is idle, else 1.
 
     Splitting a frame only pays when the second part really runs at the same time: on a machine
-    whose cores are busy, waiting for the second thread costs more than it saves.
+    whose cores are busy, waiting for the second thread costs more than it saves. "Idle" is judged
+    by the 1-minute load average, which counts this process itself: below ``cores - 0.5``.
     """
     try:
         n = len(os.sched_getaffinity(0))
@@ -43,7 +44,7 @@ def default_threads() -> int:
         load = os.getloadavg()[0]
     except OSError:  # pragma: no cover
         load = 0.0
-    return 2 if load <= n - 1.0 else 1
+    return 2 if load <= n - 0.5 else 1
 
 
 @contextmanager

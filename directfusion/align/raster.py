@@ -241,9 +241,10 @@ class ZBuffer:
         ``(h_lo + 1 + hc) x (w_lo + 1 + wc)`` box, evaluated Horner-style.
 
         With ``S_x`` / ``S_y`` the one-pixel shift-min to the right / down, the box erosion of size
-        ``(h, w)`` is ``S_y^(h-1) S_x^(w-1)``; both distribute over ``min``, so the sum over classes
-        is ``S_x^w_lo (C_0 ∧ S_x (C_1 ∧ ...))`` with ``C_wc = S_y^h_lo (P_0 ∧ S_y (P_1 ∧ ...))``: one
-        shift-min per class step instead of a full erosion per class.
+        ``(h, w)`` is ``S_y^(h-1) S_x^(w-1)``; both distribute over ``min`` and commute, so the
+        minimum over classes is ``S_x^w_lo S_y^h_lo M`` with ``M = R_0 ∧ S_x (R_1 ∧ S_x (...))``
+        and ``R_wc = P_{0,wc} ∧ S_y (P_{1,wc} ∧ S_y (...))``: one shift-min and one minimum per
+        class step (for two classes per axis: 6 operations, plus one per ``w_lo`` and ``h_lo``).
         """
         acc_w: np.ndarray | None = None
         for wc in reversed(range(k)):
@@ -252,23 +253,32 @@ class ZBuffer:
                 if acc_h is not None:
                     acc_h = self._spread(acc_h, self.wp, 1, acc_w)
                 acc_h = self._meet(acc_h, planes[hc * k + wc], acc_w)
-            col = self._spread(acc_h, self.wp, h_lo, acc_w)
             if acc_w is None:
-                acc_w = self._own(col)
+                acc_w = self._own(acc_h)
             else:
-                acc_w = self._spread(acc_w, 1, 1, col)
-                acc_w = self._meet(acc_w, col)
-        return self._spread(acc_w, 1, w_lo)
+                acc_w = self._spread(acc_w, 1, 1, acc_h)
+                acc_w = self._meet(acc_w, acc_h)
+        return self._spread(self._spread(acc_w, self.wp, h_lo), 1, w_lo)
 
     def expand_into(self, result: np.ndarray, x0, y0, x1, y1, keys) -> None:
         """Fill rectangles (image coordinates, inclusive, clipped to the image) pixel by pixel
         into a composed canvas, the smaller key winning. For the rare rectangles outside the
-        size classes; vectorised."""
+        size classes; vectorised (a plain loop for a handful)."""
+        keys = np.asarray(keys)
+        if keys.size <= 16:
+            r = result.reshape(self.hp, self.wp)
+            p, W, H = self.pad, self.width, self.height
+            for a, b, c, e, kk in zip(np.asarray(x0).tolist(), np.asarray(y0).tolist(), np.asarray(x1).tolist(),
+                                      np.asarray(y1).tolist(), keys.tolist()):
+                a, b, c, e = max(a, 0), max(b, 0), min(c, W - 1), min(e, H - 1)
+                if c >= a and e >= b and kk != EMPTY_KEY:
+                    blk = r[b + p : e + p + 1, a + p : c + p + 1]
+                    np.minimum(blk, np.int16(kk), out=blk)
+            return
         x0 = np.maximum(np.asarray(x0).astype(np.int64), 0)
         y0 = np.maximum(np.asarray(y0).astype(np.int64), 0)
         x1 = np.minimum(np.asarray(x1).astype(np.int64), self.width - 1)
         y1 = np.minimum(np.asarray(y1).astype(np.int64), self.height - 1)
-        keys = np.asarray(keys)
         w = x1 - x0 + 1
         h = y1 - y0 + 1
         ok = (w > 0) & (h > 0) & (keys != EMPTY_KEY)
@@ -298,17 +308,16 @@ class ZBuffer:
         x1 = np.asarray(x1, np.int64)
         y1 = np.asarray(y1, np.int64)
         keys = np.asarray(keys, np.int16)
+        k = layout.k
         wc = x1 - x0 - layout.w_lo
         hc = y1 - y0 - layout.h_lo
-        in_class = (wc >= 0) & (wc < layout.k) & (hc >= 0) & (hc < layout.k)
-        outside = (x1 < 0) | (y1 < 0) | (x0 > self.width - 1) | (y0 > self.height - 1) | (keys == EMPTY_KEY)
-        draw = in_class & ~outside
-        over = np.flatnonzero(~in_class & ~outside)
+        in_class = ((wc | hc) >= 0) & (wc < k) & (hc < k)
+        outside = (x1 < 0) | (y1 < 0) | (x0 >= self.width) | (y0 >= self.height) | (keys == EMPTY_KEY)
         # a drawn rectangle has x1 >= 0 and x1 - x0 < pad - 1: its corner is inside the canvas
-        xa, ya = np.maximum(x0, -self.pad), np.maximum(y0, -self.pad)
-        anchor = (ya + self.pad) * self.wp + (xa + self.pad)
-        slots = np.where(draw, anchor + layout.class_offset(wc, hc), layout.dump)
-        return slots.astype(np.int64), over
+        slots = (y0 + self.pad) * self.wp + (x0 + self.pad) + layout.origin + (hc * k + wc) * self.plane
+        bad = ~in_class | outside
+        slots[bad] = layout.dump
+        return slots, np.flatnonzero(~in_class & ~outside)
 
     # -- the general entry points ---------------------------------------------------------------
     def points(self, x: np.ndarray, y: np.ndarray, depth: np.ndarray) -> np.ndarray:

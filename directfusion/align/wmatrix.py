@@ -50,9 +50,11 @@ import logging
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 
 from directfusion.align.crop import MAX_DEPTH, Crop, Domain, PlanCache, crop_of, depth_bucket
-from directfusion.align.parallel import default_threads, run_ranges
+from directfusion.align.exact import _int32_ok
+from directfusion.align.parallel import default_threads, one_torch_thread, run_ranges
 from directfusion.align.raster import EMPTY_KEY, SlotLayout, ZBuffer, decode_keys, encode_values
 from directfusion.camera import Intrinsics
 
@@ -106,6 +108,7 @@ class _Plan:
     tables: list[np.ndarray] | None = None  # point: (u, v) per pixel; footprint: (u, v) edge grids
     coef: tuple[float, float] = (0.0, 0.0)  # S * (w14, w24) / depth_scale: u += coef / z
     bias: tuple[int, int] = (0, 0)
+    int32_ok: bool = False  # the slot chain cannot overflow int32 (torch's fused multiply-adds)
 
 
 class WMatrixAligner:
@@ -162,6 +165,7 @@ class WMatrixAligner:
         if self._layout is not None:
             lay = self._layout
             self._slot_weights = np.array([1, lay.wp, lay.plane, lay.k * lay.plane], np.uint32)
+
 
     # -- geometry -------------------------------------------------------------------------------
     def _base(self, du: float, dv: float, grid: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -226,7 +230,8 @@ class WMatrixAligner:
             tables = [domain.take_grid(_MAGIC + S * (gu - cx)), domain.take_grid(_MAGIC + S * (gv - cy))]
         b = _MAGIC_BITS >> bits
         return _Plan(crop, fast=True, domain=domain, bits=bits, clamp=clamp,
-                     tables=[a.astype(np.float32) for a in tables], coef=(S * cu, S * cv), bias=(b - cx, b - cy))
+                     tables=[a.astype(np.float32) for a in tables], coef=(S * cu, S * cv), bias=(b - cx, b - cy),
+                     int32_ok=_int32_ok(self._layout, b))
 
     def plan(self, z_min: int) -> _Plan:
         """The plan for frames whose smallest valid depth is ``z_min`` (cached per bucket)."""
@@ -258,6 +263,8 @@ class WMatrixAligner:
             self._bufs = {"keys": np.empty(n, np.int16), "zf": np.empty(n, np.float32),
                           "par": np.empty((2, n), np.float32), "g": np.empty((4, n), np.int32),
                           "slot": np.empty(n, np.int64)}
+            self._tg = torch.from_numpy(self._bufs["g"])
+            self._tpar0 = torch.from_numpy(self._bufs["par"][0].view(np.int32))
         return self._bufs
 
     def _fast(self, plan: _Plan, keys_full: np.ndarray) -> np.ndarray:
@@ -266,7 +273,8 @@ class WMatrixAligner:
         b = self._buffers()
         keys = keys_full if (dom.crop.full and not dom.extra) else dom.fill_keys(b["keys"], keys_full, EMPTY_KEY)
         layout = self._layout
-        run_ranges(n, self.threads, lambda lo, hi: self._fast_range(plan, layout, keys, lo, hi))
+        with one_torch_thread():  # the frame is split by run_ranges already
+            run_ranges(n, self.threads, lambda lo, hi: self._fast_range(plan, layout, keys, lo, hi))
         zb = self._zbuf
         canvas = zb.clear(layout)
         zb.scatter(canvas, b["slot"][:n], keys)
@@ -311,7 +319,13 @@ class WMatrixAligner:
             np.clip(g[0], np.int32(bx - 1 - p), np.int32(bx - 1 + zb.width + p - 1), out=g[0])
             np.clip(g[1], np.int32(by - 1 - p), np.int32(by - 1 + zb.height + p - 1), out=g[1])
             s32 = par[0].view(np.uint32)  # free again
-            np.einsum("i,in->n", self._slot_weights, u, out=s32)
+            if plan.int32_ok:  # torch fuses the multiply-adds; every partial sum stays below 2^31
+                tg, ts = self._tg[:, lo:hi], self._tpar0[lo:hi]
+                torch.add(tg[0], tg[1], alpha=layout.wp, out=ts)
+                ts.add_(tg[2], alpha=layout.plane)
+                ts.add_(tg[3], alpha=layout.k * layout.plane)
+            else:
+                np.einsum("i,in->n", self._slot_weights, u, out=s32)
             const = (layout.origin - (bx - 1 - p) - layout.wp * (by - 1 - p)
                      - (1 + self._lo) * (1 + layout.k) * layout.plane)
         np.add(s32, np.uint32(const % 2 ** 32), out=s32)
