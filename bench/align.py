@@ -35,7 +35,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from directfusion.align import DepthRegistrar, align_capture  # noqa: E402
+from directfusion.align import DepthRegistrar  # noqa: E402
 from directfusion.align.metrics import agreement, error_against_truth  # noqa: E402
 from directfusion.align.parallel import default_threads  # noqa: E402
 from directfusion.camera import Distortion, Intrinsics  # noqa: E402

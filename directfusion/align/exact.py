@@ -154,19 +154,51 @@ def _corner_maps(depth: Intrinsics, offset: float, grid: bool = False) -> tuple[
     return np.ascontiguousarray(x.reshape(-1)), np.ascontiguousarray(y.reshape(-1))
 
 
-def _distort_modified_bc(x: np.ndarray, y: np.ndarray, c: list[np.float32]) -> tuple[np.ndarray, np.ndarray]:
-    """The SSE path's ``modified_brown_conrady`` distortion, same association, float32."""
+def _distort_modified_bc(x: np.ndarray, y: np.ndarray, c: list[np.float32], w: list[np.ndarray] | None = None
+                         ) -> tuple[np.ndarray, np.ndarray]:
+    """The SSE path's ``modified_brown_conrady`` distortion, same association, float32.
+
+    ``x`` and ``y`` are overwritten with the result; ``w``: five work arrays like ``x`` (allocated
+    when None). Operation by operation::
+
+        r2 = x*x + y*y;  r3 = c1*(r2*r2) + c4*(r2*(r2*r2));  f = 1 + (c0*r2 + r3)
+        xf = x*f;  yf = y*f
+        dx = xf + (2*(c2*(xf*yf)) + c3*(r2 + 2*(xf*xf)))
+        dy = yf + (2*(c3*(xf*yf)) + c2*(r2 + 2*(yf*yf)))
+    """
     one, two = f32(1), f32(2)
-    r2 = x * x + y * y
-    r3 = c[1] * (r2 * r2) + c[4] * (r2 * (r2 * r2))
-    f = one + (c[0] * r2 + r3)
-    xf = x * f
-    yf = y * f
-    r4 = c[3] * (r2 + two * (xf * xf))
-    dx = xf + (two * (c[2] * (xf * yf)) + r4)
-    r5 = c[2] * (r2 + two * (yf * yf))
-    dy = yf + (two * (c[3] * (xf * yf)) + r5)
-    return dx, dy
+    r2, a, b, xy, t = w if w is not None else [np.empty_like(x) for _ in range(5)]
+    np.multiply(x, x, out=r2)
+    np.multiply(y, y, out=a)
+    r2 += a
+    np.multiply(r2, r2, out=a)  # r2*r2
+    np.multiply(r2, a, out=b)  # r2*(r2*r2)
+    a *= c[1]
+    b *= c[4]
+    a += b  # r3
+    np.multiply(r2, c[0], out=b)
+    b += a  # c0*r2 + r3
+    b += one  # f
+    x *= b  # xf
+    y *= b  # yf
+    np.multiply(x, y, out=xy)
+    np.multiply(x, x, out=a)
+    a *= two
+    a += r2
+    a *= c[3]  # r4
+    np.multiply(xy, c[2], out=t)
+    t *= two
+    t += a
+    np.multiply(y, y, out=a)
+    a *= two
+    a += r2
+    a *= c[2]  # r5
+    np.multiply(xy, c[3], out=b)
+    b *= two
+    b += a
+    x += t  # dx
+    y += b  # dy
+    return x, y
 
 
 def _check_trunc_semantics() -> bool:
@@ -194,33 +226,53 @@ def _trunc_i32(a: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
 
 
 def rs_corners(z: np.ndarray, maps: list[tuple[np.ndarray, np.ndarray]], depth_to_color: RsExtrinsics,
-               depth_scale: float, color: Intrinsics) -> list[tuple[np.ndarray, np.ndarray]]:
+               depth_scale: float, color: Intrinsics, work: np.ndarray | None = None,
+               iwork: np.ndarray | None = None) -> list[tuple[np.ndarray, np.ndarray]]:
     """librealsense's integer corners, operation for operation (float32).
 
     ``z``: ``(N,)`` uint16 depth; ``maps``: per corner the ``(N,)`` float32 ``x, y`` of those
     pixels (:func:`_corner_maps`). Returns per corner ``(x, y)`` int32 ``trunc(u' + 0.5)``.
+    Works in place on fifteen float32 arrays of ``N`` (fresh temporaries per operation would
+    page-fault): ``work`` ``(15, >= N)`` float32 and ``iwork`` ``(4, >= N)`` int32 to reuse
+    (the results are then views of ``iwork``).
     """
     r, t = depth_to_color.as_float32()
     mbc = color.distortion.model == "modified_brown_conrady" and not color.distortion.is_identity
     coeffs = _coeffs32(color)
     fx, fy, ppx, ppy, half = f32(color.fx), f32(color.fy), f32(color.cx), f32(color.cy), f32(0.5)
+    n = z.shape[0]
+    if work is None:
+        work = np.empty((15, n), np.float32)
+    if iwork is None:
+        iwork = np.empty((4, n), np.int32)
+    dd, zr0, zr1, zr2, px, py, X, Y, Z, tmp = (work[i, :n] for i in range(10))
+    dist_work = [work[i, :n] for i in range(10, 15)]
     out = []
     with np.errstate(all="ignore"):
-        dd = z.astype(np.float32) * f32(depth_scale)
-        zr = [dd * r[6] + t[0], dd * r[7] + t[1], dd * r[8] + t[2]]
+        np.multiply(z, f32(depth_scale), out=dd)  # float(z) * depth_scale (the cast is exact)
+        for zr, ri, ti in ((zr0, r[6], t[0]), (zr1, r[7], t[1]), (zr2, r[8], t[2])):
+            np.multiply(dd, ri, out=zr)
+            zr += ti
         for mx, my in maps:
-            px = dd * mx
-            py = dd * my
-            X = (py * r[3] + zr[0]) + px * r[0]
-            Y = (py * r[4] + zr[1]) + px * r[1]
-            Z = (py * r[5] + zr[2]) + px * r[2]
-            X = X / Z
-            Y = Y / Z
+            np.multiply(dd, mx, out=px)
+            np.multiply(dd, my, out=py)
+            for A, ra, rb, zr in ((X, r[3], r[0], zr0), (Y, r[4], r[1], zr1), (Z, r[5], r[2], zr2)):
+                np.multiply(py, ra, out=A)  # (r3*py + zr) + r0*px
+                A += zr
+                np.multiply(px, rb, out=tmp)
+                A += tmp
+            X /= Z
+            Y /= Z
             if mbc:
-                X, Y = _distort_modified_bc(X, Y, coeffs)
-            X = (X * fx + ppx) + half
-            Y = (Y * fy + ppy) + half
-            out.append((_trunc_i32(X), _trunc_i32(Y)))
+                _distort_modified_bc(X, Y, coeffs, dist_work)
+            X *= fx
+            X += ppx
+            X += half
+            Y *= fy
+            Y += ppy
+            Y += half
+            c = len(out)
+            out.append((_trunc_i32(X, iwork[2 * c, :n]), _trunc_i32(Y, iwork[2 * c + 1, :n])))
     return out
 
 
@@ -242,8 +294,8 @@ class _Plan:
     m: int = 0  # guard band half-width, in units of 1/S
     classes_ok: bool = False  # every rectangle's size is in the classes, for every depth (proved)
     tables: tuple[np.ndarray, ...] | None = None  # (E, Qu, Pu, Qv, Pv) float32 on the domain (both corners)
-    bias: tuple[int, int] = (0, 0)
-    int32_ok: bool = False  # the slot chain cannot overflow int32 (torch's fused multiply-adds)  # (x, y): the fast integer coordinate is pixel + bias
+    bias: tuple[int, int] = (0, 0)  # (x, y): the fast integer coordinate is pixel + bias
+    int32_ok: bool = False  # the slot chain cannot overflow int32 (torch's fused multiply-adds)
 
 
 class ExactAligner:
@@ -288,6 +340,7 @@ class ExactAligner:
         self._layout = self._zbuf.slot_layout(self._k, self._lo, self._lo, fold=True,
                                               guard=self._k + 1 if self.both_corners else 0)
         self._reference_layout = self._zbuf.slot_layout(self._k, self._lo, self._lo)
+        self._plain_layout = self._reference_layout  # truncated integers: no fold, no guard
         ignored = []
         if depth.distortion.model != "inverse_brown_conrady" and not depth.distortion.is_identity:
             ignored.append(f"depth {depth.distortion.model}")
@@ -306,6 +359,7 @@ class ExactAligner:
         self._slot_weights = np.array([1, lay.wp, lay.plane, lay.k * lay.plane], np.uint32)
 
         self._bufs: dict[str, np.ndarray] | None = None
+        self._op_bufs: tuple[np.ndarray, ...] | None = None
         self.last_stats: dict[str, float] = {}
 
     # -- per-bucket plans -------------------------------------------------------------------------
@@ -485,7 +539,7 @@ class ExactAligner:
             raise ValueError(f"depth must be {self.depth.width}x{self.depth.height} uint16, got {depth.shape} {depth.dtype}")
         d = np.ascontiguousarray(depth).reshape(-1)
         if not self.fast:
-            return self.reference(depth)
+            return self._operation_order(d)
         keys_full = encode_values(d, out=self._keys_full)
         kmin = int(keys_full.min())
         if kmin == int(EMPTY_KEY):  # no valid depth at all
@@ -495,8 +549,61 @@ class ExactAligner:
         if plan.crop is None:
             return np.zeros(self.color.shape, np.uint16)
         if not plan.fast:
-            return self.reference(depth)
+            return self._operation_order(d)
         return self._fast(plan, keys_full)
+
+    def _operation_order(self, d: np.ndarray) -> np.ndarray:
+        """librealsense's operation order for every corner (colour ``modified_brown_conrady``, or
+        depth ranges where the fast path's bound does not hold), rasterised like the fast path:
+        the integers are truncated already, so nothing is folded."""
+        layout = self._plain_layout
+        n = d.shape[0]
+        if self._op_bufs is None:
+            self._op_bufs = (np.empty((15, n), np.float32), np.empty((4, n), np.int32), np.empty(n, np.int64),
+                             np.empty(n, np.int16), np.empty((2, n), bool))
+        work, iwork, slot, keys, masks = self._op_bufs
+        corners = rs_corners(d, self._maps, self.extrinsics, self.depth_scale, self.color, work, iwork)
+        (x0, y0), (x1, y1) = corners[0], corners[-1]
+        encode_values(d, out=keys)
+        zb = self._zbuf
+        p = zb.pad
+        over = None
+        w, h = iwork[2], iwork[3]  # x1, y1 are not needed once the classes are known
+        with np.errstate(over="ignore"):
+            if self.both_corners:
+                np.subtract(x1, x0, out=w)
+                w -= np.int32(self._lo)
+                np.subtract(y1, y0, out=h)
+                h -= np.int32(self._lo)
+                bad, tmp = masks
+                np.greater_equal(w.view(np.uint32), np.uint32(self._k), out=bad)
+                np.greater_equal(h.view(np.uint32), np.uint32(self._k), out=tmp)
+                bad |= tmp
+                if bad.any():  # (pixels without data included: their slots must stay on the canvas)
+                    odd = np.flatnonzero(bad)
+                    over = odd[keys[odd] != EMPTY_KEY]
+                    over_rects = (x0[over].copy(), y0[over].copy(), (w[over] + x0[over] + self._lo),
+                                  (h[over] + y0[over] + self._lo), keys[over].copy())
+                    keys[over] = EMPTY_KEY
+                    w[odd] = 0
+                    h[odd] = 0
+            np.clip(x0, np.int32(-p), np.int32(zb.width + p - 1), out=x0)
+            np.clip(y0, np.int32(-p), np.int32(zb.height + p - 1), out=y0)
+            np.add(y0, np.int64(p), out=slot)  # int64 from here: no overflow
+            slot *= zb.wp
+            slot += x0
+            slot += p + layout.origin
+            if self.both_corners:
+                h *= np.int32(self._k)
+                h += w
+                slot += h.astype(np.int64) * zb.plane
+        th = self.threads
+        canvas = zb.clear(layout, th)
+        zb.scatter(canvas, slot, keys)
+        result = zb.compose(canvas, layout, th)
+        if over is not None:
+            zb.expand_into(result, *over_rects)
+        return zb.finish(result, th)
 
     def _buffers(self) -> dict[str, np.ndarray]:
         if self._bufs is None:
@@ -545,14 +652,15 @@ class ExactAligner:
                 over_rects = (x0[over_idx], y0[over_idx], x1[over_idx], y1[over_idx], ks[over_idx])
         self.last_stats = {"pixels": n, "exact_order": int(sel.size), "share": sel.size / max(n, 1)}
         zb = self._zbuf
-        canvas = zb.clear(layout)
+        th = self.threads
+        canvas = zb.clear(layout, th)
         zb.scatter(canvas, slot, keys)
         if s_x is not None:
             zb.scatter(canvas, s_x, ks)
-        result = zb.compose(canvas, layout)
+        result = zb.compose(canvas, layout, th)
         if over_rects is not None:
             zb.expand_into(result, *over_rects)
-        return zb.finish(result)
+        return zb.finish(result, th)
 
     def _fast_range(self, plan: _Plan, layout: SlotLayout, keys: np.ndarray, lo: int, hi: int) -> bool:
         """Slots and flags of domain pixels ``lo:hi``; True when a rectangle is outside the size classes."""

@@ -20,7 +20,7 @@ import torch
 
 T = TypeVar("T")
 
-__all__ = ["default_threads", "run_ranges", "one_torch_thread"]
+__all__ = ["default_threads", "run_ranges", "run_parts", "one_torch_thread"]
 
 _pool: ThreadPoolExecutor | None = None
 _pool_lock = threading.Lock()
@@ -72,15 +72,24 @@ def _executor() -> ThreadPoolExecutor:
         return _pool
 
 
-def run_ranges(n: int, threads: int, fn: Callable[[int, int], T], align: int = 64) -> list[T]:
+def run_ranges(n: int, threads: int, fn: Callable[[int, int], T], align: int = 64, min_n: int = 4096) -> list[T]:
     """Call ``fn(lo, hi)`` over ``threads`` contiguous parts of ``range(n)`` (parts aligned to ``align``);
-    the results in order."""
+    the results in order. Fewer than ``min_n`` items run inline."""
     threads = max(1, min(int(threads), _MAX))
-    if threads == 1 or n < 4096:
+    if threads == 1 or n < min_n:
         return [fn(0, n)]
     step = -(-n // threads)
     step = -(-step // align) * align
     bounds = [(lo, min(lo + step, n)) for lo in range(0, n, step)]
     futs = [_executor().submit(fn, lo, hi) for lo, hi in bounds[1:]]
     first = fn(*bounds[0])
+    return [first] + [f.result() for f in futs]
+
+
+def run_parts(fns: list[Callable[[], T]]) -> list[T]:
+    """Run the callables at the same time (the first on this thread); their results in order."""
+    if len(fns) == 1:
+        return [fns[0]()]
+    futs = [_executor().submit(f) for f in fns[1:]]
+    first = fns[0]()
     return [first] + [f.result() for f in futs]

@@ -48,6 +48,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from directfusion.align.parallel import run_parts, run_ranges
+
 __all__ = ["ZBuffer", "SlotLayout", "encode_values", "decode_keys", "scatter_min", "INT32_MIN", "EMPTY_KEY"]
 
 log = logging.getLogger(__name__)
@@ -133,70 +135,14 @@ class SlotLayout:
         return (y0.astype(np.int64) + self.pad) * self.wp + (x0.astype(np.int64) + self.pad)
 
 
-class ZBuffer:
-    """Min-compositing of uint16 depth values onto an ``(H, W)`` grid.
+class _Composer:
+    """Shift-min composition of class planes on flat arrays of ``n`` pixels, rows of ``wp``
+    (the whole canvas or a band of rows); three work buffers of its own."""
 
-    ``pad`` is the margin (pixels) added around the image for out-of-image writes; it is larger
-    than the largest rectangle handled by the fast path (``max_class``) plus the folded column.
-    """
+    def __init__(self, n: int, wp: int):
+        self.wp = int(wp)
+        self._bufs = [np.empty(n, np.int16) for _ in range(3)]
 
-    def __init__(self, height: int, width: int, max_class: int = 4):
-        self.height = int(height)
-        self.width = int(width)
-        self.max_class = int(max_class)
-        self.pad = self.max_class + 2
-        self.hp = self.height + 2 * self.pad
-        self.wp = self.width + 2 * self.pad
-        self.plane = self.hp * self.wp
-        self._canvases: torch.Tensor | None = None
-        self._bufs = [np.empty(self.plane, np.int16) for _ in range(3)]
-
-    # -- layout and canvas ----------------------------------------------------------------------
-    def slot_layout(self, k: int, w_lo: int, h_lo: int, fold: bool = False, guard: int = 0) -> SlotLayout:
-        """The slot layout for rectangles ``x1 - x0`` in ``[w_lo, w_lo + k)`` (likewise y)."""
-        if w_lo < 0 or h_lo < 0 or k < 1 or max(w_lo, h_lo) + k > self.max_class + 1:
-            raise ValueError(f"size classes [{w_lo}, {w_lo + k}) x [{h_lo}, {h_lo + k}) exceed max_class={self.max_class}")
-        return SlotLayout(int(k), int(w_lo), int(h_lo), bool(fold), self.plane, self.wp, self.hp, self.pad, int(guard))
-
-    def clear(self, layout: SlotLayout) -> torch.Tensor:
-        """The canvas for ``layout`` (flat int16 tensor, class planes empty, dump region as it is)."""
-        n = layout.size
-        if self._canvases is None or self._canvases.shape[0] < n:
-            self._canvases = torch.empty(n, dtype=torch.int16)
-        cv = self._canvases[:n]
-        cv.numpy()[layout.origin : layout.dump].fill(EMPTY_KEY)
-        return cv
-
-    def scatter(self, canvas: torch.Tensor, slots: np.ndarray, keys: np.ndarray) -> None:
-        """Write ``keys`` (int16) at ``slots`` (int64, from the layout), the smallest key winning."""
-        if slots.size:
-            scatter_min(canvas, slots, keys)
-
-    def compose(self, canvas: torch.Tensor, layout: SlotLayout) -> np.ndarray:
-        """Erode every class plane by its box, take the minimum over planes, fold if asked.
-
-        Returns the composed padded canvas ``(hp, wp)`` int16 (a work buffer, or for single
-        points the canvas plane itself).
-        """
-        planes = canvas.numpy()[layout.origin : layout.dump].reshape(layout.n_class_planes, self.plane)
-        if layout.k == 1 and layout.w_lo == 0 and layout.h_lo == 0 and not layout.fold:
-            return planes[0].reshape(self.hp, self.wp)  # points: the plane is the result (a view)
-        out = self._own(self._compose_classes(planes, layout.k, layout.w_lo, layout.h_lo))
-        result = out.reshape(self.hp, self.wp)
-        if layout.fold:
-            p = self.pad
-            np.minimum(result[:, p], result[:, p - 1], out=result[:, p])
-            np.minimum(result[p], result[p - 1], out=result[p])
-        return result
-
-    def finish(self, result: np.ndarray) -> np.ndarray:
-        """Crop the padding and decode keys back to uint16 depth (empty -> 0): a new array."""
-        p = self.pad
-        out = np.empty((self.height, self.width), np.uint16)
-        decode_keys(result[p : p + self.height, p : p + self.width], out=out)
-        return out
-
-    # -- composition helpers --------------------------------------------------------------------
     def _is_buf(self, a: np.ndarray | None) -> bool:
         return a is not None and any(a is b for b in self._bufs)
 
@@ -206,7 +152,7 @@ class ZBuffer:
                 return b
         raise AssertionError("no free composition buffer")  # pragma: no cover - three buffers suffice
 
-    def _own(self, a: np.ndarray, *busy: np.ndarray | None) -> np.ndarray:
+    def own(self, a: np.ndarray, *busy: np.ndarray | None) -> np.ndarray:
         """``a`` if it is a work buffer, else a copy in a free one (planes belong to the canvas)."""
         if self._is_buf(a):
             return a
@@ -236,7 +182,7 @@ class ZBuffer:
         np.minimum(a, b, out=out)
         return out
 
-    def _compose_classes(self, planes: np.ndarray, k: int, w_lo: int, h_lo: int) -> np.ndarray:
+    def compose_classes(self, planes: np.ndarray, k: int, w_lo: int, h_lo: int) -> np.ndarray:
         """``min`` over classes ``(wc, hc)`` of the anchored erosion of plane ``hc * k + wc`` by a
         ``(h_lo + 1 + hc) x (w_lo + 1 + wc)`` box, evaluated Horner-style.
 
@@ -254,11 +200,113 @@ class ZBuffer:
                     acc_h = self._spread(acc_h, self.wp, 1, acc_w)
                 acc_h = self._meet(acc_h, planes[hc * k + wc], acc_w)
             if acc_w is None:
-                acc_w = self._own(acc_h)
+                acc_w = self.own(acc_h)
             else:
                 acc_w = self._spread(acc_w, 1, 1, acc_h)
                 acc_w = self._meet(acc_w, acc_h)
         return self._spread(self._spread(acc_w, self.wp, h_lo), 1, w_lo)
+
+
+class ZBuffer:
+    """Min-compositing of uint16 depth values onto an ``(H, W)`` grid.
+
+    ``pad`` is the margin (pixels) added around the image for out-of-image writes; it is larger
+    than the largest rectangle handled by the fast path (``max_class``) plus the folded column.
+    """
+
+    def __init__(self, height: int, width: int, max_class: int = 4):
+        self.height = int(height)
+        self.width = int(width)
+        self.max_class = int(max_class)
+        self.pad = self.max_class + 2
+        self.hp = self.height + 2 * self.pad
+        self.wp = self.width + 2 * self.pad
+        self.plane = self.hp * self.wp
+        self._canvases: torch.Tensor | None = None
+        self._composer = _Composer(self.plane, self.wp)
+        self._bands: list[tuple[int, int, _Composer]] | None = None
+        self._result = np.empty(self.plane, np.int16)
+
+    # -- layout and canvas ----------------------------------------------------------------------
+    def slot_layout(self, k: int, w_lo: int, h_lo: int, fold: bool = False, guard: int = 0) -> SlotLayout:
+        """The slot layout for rectangles ``x1 - x0`` in ``[w_lo, w_lo + k)`` (likewise y)."""
+        if w_lo < 0 or h_lo < 0 or k < 1 or max(w_lo, h_lo) + k > self.max_class + 1:
+            raise ValueError(f"size classes [{w_lo}, {w_lo + k}) x [{h_lo}, {h_lo + k}) exceed max_class={self.max_class}")
+        return SlotLayout(int(k), int(w_lo), int(h_lo), bool(fold), self.plane, self.wp, self.hp, self.pad, int(guard))
+
+    def clear(self, layout: SlotLayout, threads: int = 1) -> torch.Tensor:
+        """The canvas for ``layout`` (flat int16 tensor, class planes empty, dump region as it is)."""
+        n = layout.size
+        if self._canvases is None or self._canvases.shape[0] < n:
+            self._canvases = torch.empty(n, dtype=torch.int16)
+        cv = self._canvases[:n]
+        region = cv.numpy()[layout.origin : layout.dump]
+        run_ranges(region.size, threads, lambda lo, hi: region[lo:hi].fill(EMPTY_KEY))
+        return cv
+
+    def scatter(self, canvas: torch.Tensor, slots: np.ndarray, keys: np.ndarray) -> None:
+        """Write ``keys`` (int16) at ``slots`` (int64, from the layout), the smallest key winning."""
+        if slots.size:
+            scatter_min(canvas, slots, keys)
+
+    def compose(self, canvas: torch.Tensor, layout: SlotLayout, threads: int = 1) -> np.ndarray:
+        """Erode every class plane by its box, take the minimum over planes, fold if asked.
+
+        Returns the composed padded canvas ``(hp, wp)`` int16 (a work buffer, or for single
+        points the canvas plane itself). ``threads = 2`` composes two bands of rows at the same
+        time (the lower band starts the number of downward shifts earlier: a pixel's result
+        depends only on the rows that far above it).
+        """
+        planes = canvas.numpy()[layout.origin : layout.dump].reshape(layout.n_class_planes, self.plane)
+        if layout.k == 1 and layout.w_lo == 0 and layout.h_lo == 0 and not layout.fold:
+            return planes[0].reshape(self.hp, self.wp)  # points: the plane is the result (a view)
+        k, w_lo, h_lo = layout.k, layout.w_lo, layout.h_lo
+        if threads < 2:
+            out = self._composer.own(self._composer.compose_classes(planes, k, w_lo, h_lo))
+        else:
+            halo = k - 1 + h_lo
+            bands = self._band_composers(halo)
+            out = self._result
+
+            def band(r0: int, r1: int, skip: int, comp: _Composer) -> None:
+                sub = planes[:, r0 * self.wp : r1 * self.wp]
+                res = comp.compose_classes(sub, k, w_lo, h_lo)
+                np.copyto(out[(r0 + skip) * self.wp : r1 * self.wp], res[skip * self.wp :])
+
+            run_parts([lambda b=b: band(*b) for b in bands])
+        result = out.reshape(self.hp, self.wp)
+        if layout.fold:
+            p = self.pad
+            np.minimum(result[:, p], result[:, p - 1], out=result[:, p])
+            np.minimum(result[p], result[p - 1], out=result[p])
+        return result
+
+    def _band_composers(self, halo: int) -> list[tuple[int, int, int, "_Composer"]]:
+        mid = self.hp // 2
+        if self._bands is None or self._bands[1][2] != halo:
+            top = (0, mid, 0, _Composer(mid * self.wp, self.wp))
+            low = (mid - halo, self.hp, halo, _Composer((self.hp - mid + halo) * self.wp, self.wp))
+            self._bands = [top, low]
+        return self._bands
+
+    def finish(self, result: np.ndarray, threads: int = 1, other: np.ndarray | None = None) -> np.ndarray:
+        """Crop the padding and decode keys back to uint16 depth (empty -> 0): a new array.
+
+        ``other``: a second composed canvas to take the minimum with (two scatters in parallel).
+        """
+        p = self.pad
+        out = np.empty((self.height, self.width), np.uint16)
+        crop = result[p : p + self.height, p : p + self.width]
+        oc = other[p : p + self.height, p : p + self.width] if other is not None else None
+
+        def rows(lo: int, hi: int) -> None:
+            src = crop[lo:hi]
+            if oc is not None:
+                src = np.minimum(src, oc[lo:hi])
+            decode_keys(src, out=out[lo:hi])
+
+        run_ranges(self.height, threads, rows, align=1, min_n=2)
+        return out
 
     def expand_into(self, result: np.ndarray, x0, y0, x1, y1, keys) -> None:
         """Fill rectangles (image coordinates, inclusive, clipped to the image) pixel by pixel

@@ -54,7 +54,7 @@ import torch
 
 from directfusion.align.crop import MAX_DEPTH, Crop, Domain, PlanCache, crop_of, depth_bucket
 from directfusion.align.exact import _int32_ok
-from directfusion.align.parallel import default_threads, one_torch_thread, run_ranges
+from directfusion.align.parallel import default_threads, one_torch_thread, run_parts, run_ranges
 from directfusion.align.raster import EMPTY_KEY, SlotLayout, ZBuffer, decode_keys, encode_values
 from directfusion.camera import Intrinsics
 
@@ -160,6 +160,7 @@ class WMatrixAligner:
         if self.splat == "footprint" and W_axes_flipped(self.W_inv):
             log.warning("w-matrix footprint: the rig flips the image axes; footprints may be empty")
         self._plans = PlanCache(4)
+        self._zbuf2: ZBuffer | None = None  # a second canvas for two parallel scatters
         self._keys_full = np.empty(self._n, np.int16)
         self._bufs: dict[str, np.ndarray] | None = None
         if self._layout is not None:
@@ -276,9 +277,24 @@ class WMatrixAligner:
         with one_torch_thread():  # the frame is split by run_ranges already
             run_ranges(n, self.threads, lambda lo, hi: self._fast_range(plan, layout, keys, lo, hi))
         zb = self._zbuf
-        canvas = zb.clear(layout)
-        zb.scatter(canvas, b["slot"][:n], keys)
-        return zb.finish(zb.compose(canvas, layout))
+        th = self.threads
+        slot = b["slot"][:n]
+        if th > 1 and self.splat == "point" and n >= 8192:
+            # two canvases filled at the same time, then their minimum (one plane each: cheap)
+            if self._zbuf2 is None:
+                self._zbuf2 = ZBuffer(self.color.height, self.color.width, max_class=zb.max_class)
+            half = (n // 2 + 63) // 64 * 64
+
+            def part(z: ZBuffer, lo: int, hi: int):
+                cv = z.clear(layout)
+                z.scatter(cv, slot[lo:hi], keys[lo:hi])
+                return z.compose(cv, layout)
+
+            r0, r1 = run_parts([lambda: part(zb, 0, half), lambda: part(self._zbuf2, half, n)])
+            return zb.finish(r0, th, other=r1)
+        canvas = zb.clear(layout, th)
+        zb.scatter(canvas, slot, keys)
+        return zb.finish(zb.compose(canvas, layout, th), th)
 
     def _fast_range(self, plan: _Plan, layout: SlotLayout, keys: np.ndarray, lo: int, hi: int) -> None:
         b = self._bufs

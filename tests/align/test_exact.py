@@ -232,8 +232,7 @@ def test_corner_branch_follows_pixels_per_degree():
 
 
 def test_rs_corners_truncates_toward_zero_like_cvttps2dq():
-    """The operation-order reference on hand-picked corners: trunc(-0.7) = 0, NaN -> INT32_MIN."""
-    di = Intrinsics(4, 1, 1.0, 1.0, 0.0, 0.0)
+    """The operation-order reference on hand-picked corners: truncation toward zero."""
     ci = Intrinsics(4, 1, 1.0, 1.0, 0.0, 0.0)
     ext = RsExtrinsics((1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0), (-1.7, 0.0, 0.0))
     z = np.array([1000, 1000, 1000, 1000], np.uint16)
