@@ -10,7 +10,6 @@ torch), a busy core only slows its own part: there is no barrier after every ope
 
 from __future__ import annotations
 
-import os
 import threading
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
@@ -28,23 +27,14 @@ _MAX = 4
 
 
 def default_threads() -> int:
-    """2 when this process has two cores and one of them is idle, else 1.
+    """Threads that split one frame by default: 1.
 
-    Splitting a frame only pays when the second part really runs at the same time: on a machine
-    whose cores are busy, waiting for the second thread costs more than it saves. "Idle" is judged
-    by the 1-minute load average, which counts this process itself: below ``cores - 0.5``.
+    Measured on 2-core machines (bench/align.py, 640x480): one frame on one thread takes
+    1.8 ms (exact) where two threads take 2.5 ms, because waiting for the second part costs more
+    than it saves at this size, and batch runs already use a process per core. Pass
+    ``threads=2`` to split a frame anyway (large frames, an otherwise idle machine).
     """
-    try:
-        n = len(os.sched_getaffinity(0))
-    except AttributeError:  # pragma: no cover - non-Linux
-        n = os.cpu_count() or 1
-    if n < 2:
-        return 1
-    try:
-        load = os.getloadavg()[0]
-    except OSError:  # pragma: no cover
-        load = 0.0
-    return 2 if load <= n - 0.5 else 1
+    return 1
 
 
 @contextmanager

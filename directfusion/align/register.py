@@ -46,8 +46,9 @@ class RegisterConfig:
         the colour grid is finer than the depth grid, see :func:`~directfusion.align.wmatrix.auto_splat`).
     exact_z: w-matrix only: divide by W^-1's third row (exact projection) and carry the depth in
         the RGB frame instead of the paper's d_RGB ≈ d_d.
-    threads: threads splitting one frame's element-wise work (0: 2 when two cores are available
-        and one is idle, else 1; batch workers use 1, they are one process per core already).
+    threads: threads splitting one frame's element-wise work (0: the default, 1, see
+        :func:`~directfusion.align.parallel.default_threads`; batch workers always use 1, they are
+        one process per core already).
         Results do not depend on it.
     """
 
