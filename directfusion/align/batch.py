@@ -6,7 +6,7 @@
 as 16-bit PNG in the same depth scale, the rig ``rig.registered_to_color()``, timestamps kept.
 
 Resumability: ``config.yaml`` (the run's configuration and a fingerprint of everything that
-determines the output) is written first and ``capture.yaml`` last. A rerun with the same
+determines the output: source path, frame count and timestamps, registration settings, rig) is written first and ``capture.yaml`` last. A rerun with the same
 arguments keeps every frame whose two images exist and decode at the right size (writes are
 atomic, so such a frame is complete) and redoes the rest; the encoder is deterministic, so the
 result is byte-identical to an uninterrupted run. A rerun with different arguments is refused
@@ -333,6 +333,7 @@ def _align(capture: Capture, out: Path, rig: Rig, cfg: AlignConfig, progress: Pr
     fingerprint = _fingerprint({
         "source": os.path.abspath(src),
         "frames": n,
+        "timestamps": hashlib.sha256(np.ascontiguousarray(capture.timestamps(), dtype="<f8").tobytes()).hexdigest()[:16],
         "register": to_plain(cfg.register),
         "rig": rig.to_dict(),
     })

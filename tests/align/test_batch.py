@@ -173,6 +173,23 @@ def test_changed_arguments_need_force(d415_capture, tmp_path, cli):
     assert np.array_equal(d0, DepthRegistrar(src.rig, method="exact")(src.frame(0).depth))
 
 
+def test_a_different_capture_at_the_same_path_needs_force(d415_capture, tmp_path, cli):
+    """Resume keeps finished frames only for the same input: new timestamps (another recording copied
+    to the same place) make the fingerprint differ."""
+    src = tmp_path / "cap"
+    shutil.copytree(d415_capture, src)
+    out = tmp_path / "o"
+    assert cli("align", src, "-o", out, "-j", "1").code == 0
+    lines = (src / "frames.txt").read_text().splitlines()
+    shifted = [ln if ln.startswith("#") else " ".join([ln.split()[0], f"{float(ln.split()[1]) + 100:.6f}", *ln.split()[2:]])
+               for ln in lines]
+    (src / "frames.txt").write_text("\n".join(shifted) + "\n")
+    _one_line_error(cli("align", src, "-o", out, "-j", "1"), "--force")
+    r = cli("align", src, "-o", out, "-j", "1", "--force")
+    assert r.code == 0, r.stderr
+    assert open_capture(out).timestamps()[0] == pytest.approx(open_capture(src).timestamps()[0])
+
+
 class _Sequential:
     """A sequential-only view of a capture (like RealSense playback): iteration, no frame(i)."""
 
