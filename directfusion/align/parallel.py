@@ -10,12 +10,16 @@ torch), a busy core only slows its own part: there is no barrier after every ope
 
 from __future__ import annotations
 
-import os
 import threading
 from concurrent.futures import ThreadPoolExecutor
-from typing import Callable
+from contextlib import contextmanager
+from typing import Callable, Iterator, TypeVar
 
-__all__ = ["default_threads", "run_ranges"]
+import torch
+
+T = TypeVar("T")
+
+__all__ = ["default_threads", "run_ranges", "run_parts", "one_torch_thread"]
 
 _pool: ThreadPoolExecutor | None = None
 _pool_lock = threading.Lock()
@@ -23,22 +27,31 @@ _MAX = 4
 
 
 def default_threads() -> int:
-    """2 when this process has two cores and one of them is idle (load average), else 1.
+    """Threads that split one frame by default: 1.
 
-    Splitting a frame only pays when the second part really runs at the same time: on a machine
-    whose cores are busy, waiting for the second thread costs more than it saves.
+    Measured on 2-core machines (bench/align.py, 640x480): one frame on one thread takes
+    1.8 ms (exact) where two threads take 2.5 ms, because waiting for the second part costs more
+    than it saves at this size, and batch runs already use a process per core. Pass
+    ``threads=2`` to split a frame anyway (large frames, an otherwise idle machine).
     """
+    return 1
+
+
+@contextmanager
+def one_torch_thread() -> Iterator[None]:
+    """Run torch operations on one thread inside the block (restored after).
+
+    Registration splits a frame itself (:func:`run_ranges`); torch's own per-operation
+    parallelism on top of that stalls badly when the cores are shared.
+    """
+    n = torch.get_num_threads()
+    if n != 1:
+        torch.set_num_threads(1)
     try:
-        n = len(os.sched_getaffinity(0))
-    except AttributeError:  # pragma: no cover - non-Linux
-        n = os.cpu_count() or 1
-    if n < 2:
-        return 1
-    try:
-        load = os.getloadavg()[0]
-    except OSError:  # pragma: no cover
-        load = 0.0
-    return 2 if load <= n - 1.0 else 1
+        yield
+    finally:
+        if n != 1:
+            torch.set_num_threads(n)
 
 
 def _executor() -> ThreadPoolExecutor:
@@ -49,16 +62,24 @@ def _executor() -> ThreadPoolExecutor:
         return _pool
 
 
-def run_ranges(n: int, threads: int, fn: Callable[[int, int], None], align: int = 64) -> None:
-    """Call ``fn(lo, hi)`` over ``threads`` contiguous parts of ``range(n)`` (parts aligned to ``align``)."""
+def run_ranges(n: int, threads: int, fn: Callable[[int, int], T], align: int = 64, min_n: int = 4096) -> list[T]:
+    """Call ``fn(lo, hi)`` over ``threads`` contiguous parts of ``range(n)`` (parts aligned to ``align``);
+    the results in order. Fewer than ``min_n`` items run inline."""
     threads = max(1, min(int(threads), _MAX))
-    if threads == 1 or n < 4096:
-        fn(0, n)
-        return
+    if threads == 1 or n < min_n:
+        return [fn(0, n)]
     step = -(-n // threads)
     step = -(-step // align) * align
     bounds = [(lo, min(lo + step, n)) for lo in range(0, n, step)]
     futs = [_executor().submit(fn, lo, hi) for lo, hi in bounds[1:]]
-    fn(*bounds[0])
-    for f in futs:
-        f.result()
+    first = fn(*bounds[0])
+    return [first] + [f.result() for f in futs]
+
+
+def run_parts(fns: list[Callable[[], T]]) -> list[T]:
+    """Run the callables at the same time (the first on this thread); their results in order."""
+    if len(fns) == 1:
+        return [fns[0]()]
+    futs = [_executor().submit(f) for f in fns[1:]]
+    first = fns[0]()
+    return [first] + [f.result() for f in futs]
