@@ -13,7 +13,7 @@
   keyframes, windowed pose-graph optimisation, and
 * **loop closing** (:class:`~.loop.LoopCloser`): place recognition, ORB + PnP verification, loop
   constraint, global optimisation;
-* **dense map** thread: fuses every tracked frame into the surfel map
+* **dense map** thread: fuses the tracked frames (at most ``map_max_hz`` per second of video) into the surfel map
   (:class:`~directfusion.surfel.SurfelMap`) at ``T_world_kf(anchor) @ T_kf_depth`` (the pose of
   its depth image; the trajectory reports ``T_kf_cam``, the pose at the frame's timestamp), with its surfels
   anchored to the frame's keyframe; when optimisations move keyframes, the map's surfels move with
