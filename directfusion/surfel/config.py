@@ -31,7 +31,11 @@ class FusionConfig:
         matches the most confident surfel wins. A measurement updates position, normal, colour and
         radius only when its radius is below ``radius_update_ratio`` times the surfel's (a farther view
         does not blur a close one); the confidence always grows. ``coverage`` (cells) suppresses new
-        surfels next to a matched cell of consistent depth.
+        surfels next to a matched cell of consistent depth. With ``merge_duplicates``, an unstable
+        surfel that passes its cell's gates but loses to a more confident one is a duplicate of the
+        winner (it would not be updated again and only time out): it is merged into it (removed),
+        as ElasticFusion's clean-up merges redundant surfels. This keeps the live map near one
+        surfel per cell of the surface (fewer candidates to project every frame).
 
     Map maintenance
         Surfels with confidence >= ``stable_confidence`` are stable. An unstable surfel not updated for
@@ -63,6 +67,7 @@ class FusionConfig:
     max_normal_angle_deg: float = 45.0
     radius_update_ratio: float = 1.5
     coverage: int = 1
+    merge_duplicates: bool = True
     stable_confidence: float = 6.0
     unstable_timeout: int = 20
     violation_min_normal_z: float = 0.5

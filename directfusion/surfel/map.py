@@ -73,6 +73,7 @@ class FrameStats:
     new: int = 0
     removed_free_space: int = 0
     removed_unstable: int = 0
+    removed_duplicate: int = 0  # unstable surfels agreeing with a cell's more confident winner
     compacted: int = 0
     surfels: int = 0
     stable: int = 0
@@ -369,6 +370,12 @@ class SurfelMap:
             else:
                 blended = self._blend(urows, m, ucells, R, t, tick)
         st.matched = len(mcell)
+        # unstable surfels that agree with their cell's measurement but lost to a more confident
+        # one are duplicates of it (they would never be updated again): merged into it, i.e. removed
+        if len(mcell) and cfg.merge_duplicates:
+            dup = np.flatnonzero(ok & ~won)
+            dup = dup[conf_all[sel[dup]] < thr]
+            st.removed_duplicate = store.remove(r_sel[dup], unique=True)
 
         # 4. free-space violators: unstable ones go, stable ones lose that measurement's confidence
         if viol.any():

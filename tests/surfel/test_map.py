@@ -253,3 +253,28 @@ def test_worker_thread_gives_the_same_map(room, intr, scene):
     (a1, s1), (a2, s2) = maps
     assert s1 == s2 and sum(x[2] for x in s1) > 0  # violations happened
     assert all(np.array_equal(a1[k], a2[k]) for k in a1)
+
+
+def test_unstable_duplicates_of_a_cells_winner_are_merged(room, intr, scene):
+    from directfusion.io.ply import SurfelCloud
+
+    T = scene.yaw_pose(15)
+    runs = {}
+    for merge in (True, False):
+        m = SurfelMap(intr, FusionConfig(stride=1, merge_duplicates=merge, threads=1))
+        _fuse(m, room, [T] * 3, intr)
+        base = m.export(stable_only=False)
+        n0 = len(m)
+        # an unstable copy of every surfel, 2 mm towards the camera: same cells, within the gates
+        ray = base.positions - T[:3, 3]
+        ray /= np.linalg.norm(ray, axis=1, keepdims=True)
+        m.add_surfels(SurfelCloud(base.positions - 0.002 * ray.astype(np.float32), base.normals, base.colors,
+                                  base.radii, np.full(n0, 0.1, np.float32)))
+        assert len(m) == 2 * n0
+        st = _fuse(m, room, [T], intr, start=3)[0]
+        runs[merge] = (n0, st, len(m))
+    n0, st, n = runs[True]
+    assert st.removed_duplicate > 0.9 * n0 and n < 1.1 * n0 and st.new == 0
+    assert st.matched > 0.9 * n0  # the confident originals won and were updated
+    n0, st, n = runs[False]
+    assert st.removed_duplicate == 0 and n == 2 * n0
