@@ -48,7 +48,9 @@ class FusionConfig:
         blocks are checked per frame outside the view, so maintenance cost per frame is bounded.
 
     ``threads``: 2 measures a frame in a worker thread while the map's visible surfels are found
-    and projected (1: all in the caller's thread).
+    and projected (1: all in the caller's thread). ``keep_freed_memory``: raise glibc's malloc
+    thresholds once per process so that per-frame buffers are reused rather than page-faulted
+    back in every frame (see :mod:`directfusion.surfel.alloc`; process-wide, Linux only).
     """
 
     min_depth: float = 0.2
@@ -78,6 +80,7 @@ class FusionConfig:
     morton_cell: float = 0.05
     chunk_levels: int = 3
     threads: int = 2
+    keep_freed_memory: bool = True
     interpolate_poses: bool = True
     pose_max_diff: float = 0.02
 

@@ -40,6 +40,7 @@ from directfusion.camera import Intrinsics
 from directfusion.errors import DirectFusionError, RigError
 from directfusion.geometry import as_rigid
 from directfusion.io.ply import SurfelCloud
+from directfusion.surfel.alloc import keep_freed_memory
 from directfusion.surfel.config import FusionConfig
 from directfusion.surfel.measurement import Measurement, check_frame, measure
 from directfusion.surfel.store import SurfelStore
@@ -155,6 +156,8 @@ class SurfelMap:
         self._margin = c.gate_min + c.gate_sigmas * c.noise_sigma(c.max_depth)
         self._pool = None
         self._tick_time = np.full(1024, np.nan)  # timestamp of each tick (frame fused)
+        if c.keep_freed_memory:
+            keep_freed_memory()
 
     # -- counts ------------------------------------------------------------------------------
     @property
@@ -217,11 +220,11 @@ class SurfelMap:
             # the measurement (pure, per pixel) runs in a worker thread while this one finds and
             # projects the surfels that can be visible (map only): numpy and OpenCV release the GIL
             pool = self._worker()
-            job = pool.submit(measure, depth, color, self.intrinsics, cfg, phase) if pool else None
+            job = pool.submit(measure, depth, color, self.intrinsics, cfg, phase, T) if pool else None
             t1 = time.perf_counter()
             proj = self._project(T, phase)
             t_proj = (time.perf_counter() - t1) * 1e3
-            m = job.result() if job else measure(depth, color, self.intrinsics, cfg, phase)
+            m = job.result() if job else measure(depth, color, self.intrinsics, cfg, phase, T)
             st = FrameStats(index=int(frame_index), timestamp=ts, depth_pixels=m.depth_valid, cells=m.n_valid)
             st.stage_ms["project"] = t_proj
             st.stage_ms["measure"] = (time.perf_counter() - t0) * 1e3 - t_proj if job is None else 0.0
@@ -335,9 +338,11 @@ class SurfelMap:
             keep = np.flatnonzero((dm > 0) & (z < dm + gate))
             sel, cell, dm, zs, gate = sel[keep], cell[keep], dm[keep], z[keep], gate[keep]
             r_sel = rows[sel]
-            nx, ny, nz = to_camera(R, None, store.take("normal", r_sel))  # surfel normals, camera frame
-            mn = np.take(m.normals, cell, axis=1)
-            cosang = nx * mn[0] + ny * mn[1] + nz * mn[2]
+            ns = store.take("normal", r_sel)  # surfel and measured normals, world frame
+            mn = np.take(m.normals_w, cell, axis=1)
+            cosang = ns[0] * mn[0]
+            cosang += ns[1] * mn[1]
+            cosang += ns[2] * mn[2]
             ok = m.valid[cell] & (np.abs(zs - dm) < gate) & (cosang > self._cos_normal)
             # one winner per cell: the most confident consistent surfel (the bits of floats >= 0
             #    order like the floats; the low 32 bits index the projected surfels)
@@ -349,7 +354,10 @@ class SurfelMap:
             # free-space violations: in front of everything measured around the cell (and of the
             # cell's own depth), facing the camera, and not a match
             front = np.minimum(m.depth_min[cell], dm) - gate
-            viol = (zs < front) & (-nz > np.float32(cfg.violation_min_normal_z)) & ~ok
+            viol = (zs < front) & ~ok
+            vj = np.flatnonzero(viol)
+            nz = ns[0][vj] * R[0, 2] + ns[1][vj] * R[1, 2] + ns[2][vj] * R[2, 2]  # camera-frame normal z
+            viol[vj[-nz <= np.float32(cfg.violation_min_normal_z)]] = False
         lap("associate")
 
         # 3. update the winners, in row order (flag them among the projected surfels: no sort), so
@@ -442,19 +450,15 @@ class SurfelMap:
         rm = m.radius[cells]
         w = a / cn
         w[rm > np.float32(cfg.radius_update_ratio) * r] = 0
-        Pm = np.take(m.points, cells, axis=1)
-        Nm = np.take(m.normals, cells, axis=1)
+        Pm = np.take(m.points_w, cells, axis=1)
+        Nm = np.take(m.normals_w, cells, axis=1)
         Cm = np.take(m.color, cells, axis=1)
         pos, nor, col = F["position"], F["normal"], F["color"]
         tmp = np.empty(len(rows), np.float32)
         newp = []
         for k in range(3):  # position: world point of the measurement, blended in
             pk = pos[k][rows]
-            np.multiply(Pm[0], R[k, 0], out=tmp)
-            tmp += Pm[1] * R[k, 1]
-            tmp += Pm[2] * R[k, 2]
-            tmp += t[k]
-            tmp -= pk
+            np.subtract(Pm[k], pk, out=tmp)
             tmp *= w
             pk += tmp
             pos[k][rows] = pk
@@ -462,10 +466,7 @@ class SurfelMap:
         nn = []
         for k in range(3):  # normal: world normal of the measurement, blended in
             nk = nor[k][rows]
-            np.multiply(Nm[0], R[k, 0], out=tmp)
-            tmp += Nm[1] * R[k, 1]
-            tmp += Nm[2] * R[k, 2]
-            tmp -= nk
+            np.subtract(Nm[k], nk, out=tmp)
             tmp *= w
             nk += tmp
             nn.append(nk)
@@ -490,8 +491,8 @@ class SurfelMap:
         n = len(cells)
         conf = m.weight[cells]
         values = {
-            "position": np.stack(to_world(R, t, np.take(m.points, cells, axis=1))),
-            "normal": np.stack(to_world(R, None, np.take(m.normals, cells, axis=1))),
+            "position": np.take(m.points_w, cells, axis=1),
+            "normal": np.take(m.normals_w, cells, axis=1),
             "color": np.take(m.color, cells, axis=1).astype(np.float32),
             "radius": m.radius[cells],
             "confidence": conf,

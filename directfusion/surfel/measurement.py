@@ -148,6 +148,8 @@ class Measurement:
     color: np.ndarray  # (3, Ng) uint8 RGB
     gate: np.ndarray  # (Ng,) float32 association / free-space gate at the cell's depth (m)
     depth_valid: int = 0  # pixels of the full image with usable depth
+    points_w: np.ndarray | None = None  # (3, Ng) float32, world frame (when measured with a pose)
+    normals_w: np.ndarray | None = None  # (3, Ng) float32, world frame
 
     @property
     def n_cells(self) -> int:
@@ -205,7 +207,8 @@ def _odd(k: float) -> int:
     return k if k % 2 else k + 1
 
 
-def measure(depth: np.ndarray, color: np.ndarray, intrinsics: Intrinsics, config: FusionConfig, phase: int = 0) -> Measurement:
+def measure(depth: np.ndarray, color: np.ndarray, intrinsics: Intrinsics, config: FusionConfig, phase: int = 0,
+            T_world_cam: np.ndarray | None = None) -> Measurement:
     """Measurements of one frame on the stride grid (see module doc).
 
     Args:
@@ -214,6 +217,8 @@ def measure(depth: np.ndarray, color: np.ndarray, intrinsics: Intrinsics, config
         intrinsics: pinhole camera of both images.
         config: fusion parameters (depth range, stride, smoothing, edge and grazing thresholds).
         phase: grid offset in pixels, ``0 <= phase < stride``.
+        T_world_cam: ``(4, 4)`` camera pose; when given, ``points_w`` and ``normals_w`` hold the
+            points and normals in the world frame too (the map fuses in world coordinates).
 
     The grid has ``(H // s, W // s)`` cells for every phase; cell ``(i, j)`` lies in the ``s x s``
     block of pixels ``[s j, s j + s) x [s i, s i + s)``. Vertices (and colours) are the raw depth
@@ -228,20 +233,23 @@ def measure(depth: np.ndarray, color: np.ndarray, intrinsics: Intrinsics, config
         raise ValueError(f"phase {phase} outside [0, {s})")
     H, W = intrinsics.shape
     Hs, Ws = H // s, W // s
-    d = depth
-    valid_full = (d > config.min_depth) & (d < config.max_depth)
-    n_depth = int(np.count_nonzero(valid_full))
-    dz = np.where(valid_full, d, np.float32(0)).astype(np.float32, copy=False)
+    # the depth in [min_depth, max_depth), 0 elsewhere (two OpenCV passes: d > min, then d < max)
+    below_max = float(np.nextafter(np.float32(config.max_depth), np.float32(0)))
+    dz = cv2.threshold(np.ascontiguousarray(depth, np.float32), float(np.float32(config.min_depth)), 0,
+                       cv2.THRESH_TOZERO)[1]
+    dz = cv2.threshold(dz, below_max, 0, cv2.THRESH_TOZERO_INV)[1]
+    n_depth = int(cv2.countNonZero(dz))
     g = _GRIDS.get(intrinsics, s, phase, config.confidence_sigma)
 
     # block means of the valid depth (the grid's resolution), then a box filter over them
     if s > 1:
-        area = cv2.resize(dz[: Hs * s, : Ws * s], (Ws, Hs), interpolation=cv2.INTER_AREA)
-        frac = cv2.resize(valid_full[: Hs * s, : Ws * s].astype(np.float32), (Ws, Hs), interpolation=cv2.INTER_AREA)
+        dzc = dz[: Hs * s, : Ws * s]
+        area = cv2.resize(dzc, (Ws, Hs), interpolation=cv2.INTER_AREA)
+        frac = cv2.resize(cv2.threshold(dzc, 0, 1, cv2.THRESH_BINARY)[1], (Ws, Hs), interpolation=cv2.INTER_AREA)
         bvalid = frac > 0
         bmean = np.where(bvalid, area / np.where(bvalid, frac, np.float32(1)), np.float32(0))
     else:
-        bvalid, bmean = valid_full, dz
+        bvalid, bmean = dz > 0, dz
     k = _odd(config.normal_window / s)
     if k > 1:
         ssum = cv2.boxFilter(bmean, -1, (k, k), normalize=False, borderType=cv2.BORDER_CONSTANT)
@@ -260,7 +268,7 @@ def measure(depth: np.ndarray, color: np.ndarray, intrinsics: Intrinsics, config
     dpad = cv2.copyMakeBorder(ds, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
     L, C, Rr = slice(0, Ws), slice(1, Ws + 1), slice(2, Ws + 2)
     U, M, D = slice(0, Hs), slice(1, Hs + 1), slice(2, Hs + 2)
-    ok = valid_full[phase : phase + s * Hs : s, phase : phase + s * Ws : s].copy()
+    ok = dc > 0
     ok &= vpad[M, L] & vpad[M, Rr] & vpad[U, C] & vpad[D, C]
     ok &= (dmax - dmin) <= np.float32(config.edge_jump) * dc  # no depth jump in the window
 
@@ -298,7 +306,24 @@ def measure(depth: np.ndarray, color: np.ndarray, intrinsics: Intrinsics, config
     gate = np.float32(config.gate_min) + np.float32(config.gate_sigmas) * (
         np.float32(config.noise_sigma0) + np.float32(config.noise_sigma2) * (dcf - np.float32(config.noise_z0)) ** 2
     )
+    points_w = normals_w = None
+    if T_world_cam is not None:
+        # per component, not a matrix product: BLAS threads would compete with the fusion thread
+        Rw = np.asarray(T_world_cam[:3, :3], np.float32)
+        tw = np.asarray(T_world_cam[:3, 3], np.float32)
+        points_w, normals_w = np.empty_like(points), np.empty_like(normals)
+        tmp = np.empty(Ng, np.float32)
+        for src, dst, off in ((points, points_w, tw), (normals, normals_w, None)):
+            for k in range(3):
+                d = dst[k]
+                np.multiply(src[0], Rw[k, 0], out=d)
+                d += np.multiply(src[1], Rw[k, 1], out=tmp)
+                d += np.multiply(src[2], Rw[k, 2], out=tmp)
+                if off is not None:
+                    d += off[k]
     return Measurement(
+        points_w=points_w,
+        normals_w=normals_w,
         stride=s,
         phase=phase,
         grid_shape=(Hs, Ws),

@@ -135,3 +135,20 @@ def test_measure_excludes_out_of_range_edges_and_grazing(intr):
     n = np.array([math.sin(math.radians(80)), 0.0, -math.cos(math.radians(80))])
     g = measure(plane_depth(intr, n, -0.3).clip(0, 10), color, intr, FusionConfig(stride=1, max_depth=10.0), 0)
     assert g.n_valid < 0.2 * intr.width * intr.height
+
+
+def test_world_frame_measurement_and_depth_range(intr, room, scene):
+    from directfusion.surfel.measurement import measure
+
+    T = scene.yaw_pose(25, (0.2, -0.1, 0.3))
+    depth, color, _ = room.render(T, intr)
+    cfg = FusionConfig(min_depth=0.5, max_depth=2.5)
+    depth[:5] = np.float32(2.5)  # max_depth itself is out of range, just below it is in
+    depth[5:8] = np.nextafter(np.float32(2.5), np.float32(0))
+    depth[8:10] = np.float32(0.5)
+    m = measure(depth, color, intr, cfg, 1, T)
+    assert m.depth_valid == int(np.count_nonzero((depth > 0.5) & (depth < 2.5)))
+    ref = T[:3, :3] @ m.points.astype(np.float64) + T[:3, 3:4]
+    np.testing.assert_allclose(m.points_w, ref, atol=1e-5)
+    np.testing.assert_allclose(m.normals_w, T[:3, :3] @ m.normals.astype(np.float64), atol=1e-6)
+    assert measure(depth, color, intr, cfg, 1).points_w is None
