@@ -69,7 +69,7 @@ class FrameStats:
     cells: int = 0  # grid cells fused (valid measurements)
     blocks: int = 0  # blocks in the frustum
     candidates: int = 0  # live surfels in those blocks (what this frame touched)
-    projected: int = 0  # of them, projecting into a grid cell with depth
+    projected: int = 0  # of them, projecting into a grid cell with depth, not behind it (occluded)
     matched: int = 0
     new: int = 0
     removed_free_space: int = 0
@@ -84,6 +84,11 @@ class FrameStats:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+def _rows4(words: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """Rows ``idx`` of an ``(M, 4)`` float32 array (C order) with one 16-byte-element gather."""
+    return np.take(words.view(np.complex128).reshape(len(words)), idx).view(np.float32).reshape(len(idx), 4)
 
 
 def frustum_planes(T_world_cam: np.ndarray, intrinsics: Intrinsics, near: float, far: float) -> np.ndarray:
@@ -284,7 +289,9 @@ class SurfelMap:
         """Surfels that can be visible from ``T``: blocks meeting the frustum, projected into the grid.
 
         Returns the blocks, their live rows, the indices ``sel`` of the rows projecting into the
-        grid, their cells and depths. Reads the map only.
+        grid, their cells and depths, and the rows' ``pc`` and ``nt`` words (position and
+        confidence, normal and last tick: ``(M, 4)``, see :mod:`directfusion.surfel.store`), the
+        only gathers from the map that association needs. Reads the map only.
         """
         cfg, store, intr = self.config, self.store, self.intrinsics
         R = T[:3, :3].astype(np.float32)
@@ -298,7 +305,8 @@ class SurfelMap:
         if not len(rows):
             e = np.zeros(0, np.int64)
             return {"blocks": blocks, "rows": rows, "sel": e, "cell": e, "z": np.zeros(0, np.float32)}
-        x, y, z = to_camera(R, t, store.take("position", rows))
+        pc = store.gather("pc", rows)
+        x, y, z = to_camera(R, t, (pc[:, 0], pc[:, 1], pc[:, 2]))
         with np.errstate(divide="ignore", invalid="ignore"):
             iz = np.float32(1.0) / z
             fu = (x * iz) * np.float32(intr.fx / s) + np.float32((intr.cx - phase) / s + 0.5)
@@ -306,7 +314,8 @@ class SurfelMap:
         inb = (z > 1e-6) & (fu >= 0) & (fu < Ws) & (fv >= 0) & (fv < Hs)
         sel = np.flatnonzero(inb)
         cell = fv[sel].astype(np.int64) * Ws + fu[sel].astype(np.int64)
-        return {"blocks": blocks, "rows": rows, "sel": sel, "cell": cell, "z": z[sel]}
+        return {"blocks": blocks, "rows": rows, "sel": sel, "cell": cell, "z": z[sel], "pc": pc,
+                "nt": store.gather("nt", rows)}
 
     def _fuse(self, m: Measurement, proj: dict, T: np.ndarray, tick: int, ts: float, anchor: int, st: FrameStats) -> None:
         cfg, store = self.config, self.store
@@ -327,37 +336,41 @@ class SurfelMap:
         best = np.full(Hs * Ws, -1, np.int64)
         r_sel = sel = cell = np.zeros(0, np.int64)
         conf_all = last_all = None
-        viol = np.zeros(0, bool)
+        ok = np.zeros(0, bool)
+        vj = np.zeros(0, np.int64)
         if len(rows):
-            # 2. association: the surfels' cells, gated on depth and normal
+            # 2. association: the surfels' cells, gated on depth and normal (per-cell bounds from
+            #    the measurement: each test is one gather and one comparison, on ever fewer surfels)
             sel, cell, z = proj["sel"], proj["cell"], proj["z"]
-            dm = m.depth[cell]
-            gate = m.gate[cell]
-            st.projected = int(np.count_nonzero(dm > 0))
-            # surfels behind the measured surface (occluded) neither match nor violate free space
-            keep = np.flatnonzero((dm > 0) & (z < dm + gate))
-            sel, cell, dm, zs, gate = sel[keep], cell[keep], dm[keep], z[keep], gate[keep]
+            # surfels behind the measured surface (occluded) or in cells without depth neither
+            # match nor violate free space
+            keep = np.flatnonzero(z < m.z_far[cell])
+            sel, cell, zs = sel[keep], cell[keep], z[keep]
+            st.projected = len(sel)
             r_sel = rows[sel]
-            ns = store.take("normal", r_sel)  # surfel and measured normals, world frame
-            mn = np.take(m.normals_w, cell, axis=1)
-            cosang = ns[0] * mn[0]
-            cosang += ns[1] * mn[1]
-            cosang += ns[2] * mn[2]
-            ok = m.valid[cell] & (np.abs(zs - dm) < gate) & (cosang > self._cos_normal)
+            pc_all, nt_all = proj["pc"], proj["nt"]
+            conf_all = np.ascontiguousarray(pc_all[:, 3])
+            last_all = nt_all.view(np.int32)[:, 3]
+            dj = np.flatnonzero(zs > m.z_near[cell])  # depth within the gate of a valid cell
+            ns = _rows4(nt_all, sel[dj])  # surfel and measured normals, world frame
+            mn = np.take(m.normals_w, cell[dj], axis=1)
+            cosang = ns[:, 0] * mn[0]
+            cosang += ns[:, 1] * mn[1]
+            cosang += ns[:, 2] * mn[2]
+            okj = dj[cosang > self._cos_normal]
+            ok = np.zeros(len(sel), bool)
+            ok[okj] = True
             # one winner per cell: the most confident consistent surfel (the bits of floats >= 0
             #    order like the floats; the low 32 bits index the projected surfels)
-            conf_all = F["confidence"][rows]
-            last_all = F["last_tick"][rows]
-            key = (conf_all[sel].view(np.int32).astype(np.int64) << 32) | np.arange(len(sel), dtype=np.int64)
-            okc = np.flatnonzero(ok)
-            np.maximum.at(best, cell[okc], key[okc])
+            key = (conf_all[sel[okj]].view(np.int32).astype(np.int64) << 32) | okj
+            np.maximum.at(best, cell[okj], key)
             # free-space violations: in front of everything measured around the cell (and of the
-            # cell's own depth), facing the camera, and not a match
-            front = np.minimum(m.depth_min[cell], dm) - gate
-            viol = (zs < front) & ~ok
-            vj = np.flatnonzero(viol)
-            nz = ns[0][vj] * R[0, 2] + ns[1][vj] * R[1, 2] + ns[2][vj] * R[2, 2]  # camera-frame normal z
-            viol[vj[-nz <= np.float32(cfg.violation_min_normal_z)]] = False
+            # cell's own depth) by more than the gate (so not a match), facing the camera
+            vj = np.flatnonzero(zs < m.z_free[cell])
+            if len(vj):
+                nv = _rows4(nt_all, sel[vj])
+                nz = nv[:, 0] * R[0, 2] + nv[:, 1] * R[1, 2] + nv[:, 2] * R[2, 2]  # camera-frame normal z
+                vj = vj[-nz > np.float32(cfg.violation_min_normal_z)]
         lap("associate")
 
         # 3. update the winners, in row order (flag them among the projected surfels: no sort), so
@@ -369,14 +382,15 @@ class SurfelMap:
             won[best[mcell] & _LOW32] = True
             wj = np.flatnonzero(won)
             urows, ucells = r_sel[wj], cell[wj]
+            words = (_rows4(proj["pc"], sel[wj]), _rows4(proj["nt"], sel[wj]))
             # the averaging runs in the worker thread while this one handles violations and new
             # surfels: they write other rows (and the store waits for it before it would grow)
             pool = self._worker()
             if pool is not None:
-                job = pool.submit(self._blend, urows, m, ucells, R, t, tick)
+                job = pool.submit(self._blend, urows, m, ucells, tick, words)
                 store.before_grow = job.result
             else:
-                blended = self._blend(urows, m, ucells, R, t, tick)
+                blended = self._blend(urows, m, ucells, tick, words)
         st.matched = len(mcell)
         # unstable surfels that agree with their cell's measurement but lost to a more confident
         # one are duplicates of it (they would never be updated again): merged into it, i.e. removed
@@ -386,8 +400,7 @@ class SurfelMap:
             st.removed_duplicate = store.remove(r_sel[dup], unique=True)
 
         # 4. free-space violators: unstable ones go, stable ones lose that measurement's confidence
-        if viol.any():
-            vj = np.flatnonzero(viol)
+        if len(vj):
             c = conf_all[sel[vj]]
             unstable = c < thr
             st.removed_free_space = store.remove(r_sel[vj[unstable]], unique=True)
@@ -432,58 +445,47 @@ class SurfelMap:
         st.compacted = store.compact(np.concatenate([blocks, sweep]), cfg.compact_below)
         lap("maintain")
 
-    def _blend(self, rows: np.ndarray, m: Measurement, cells: np.ndarray, R, t, tick: int):
+    def _blend(self, rows: np.ndarray, m: Measurement, cells: np.ndarray, tick: int, words=None):
         """Confidence-weighted averaging of surfels ``rows`` (increasing) with the measurements of ``cells``.
 
         ``x <- x + w (x_meas - x)`` with ``w = a / (c + a)`` (``c`` the surfel's confidence, ``a``
         the measurement's), for position, normal (renormalised), colour and radius; ``w = 0``
-        when the measurement's radius exceeds ``radius_update_ratio`` times the surfel's. In place,
-        one component at a time (the gathers and scatters dominate the cost). Writes only ``rows``
-        of the per-surfel arrays (it may run in the worker thread); returns the number of surfels
-        that became stable and the new positions, for the caller to apply to the counts and bounds.
+        when the measurement's radius exceeds ``radius_update_ratio`` times the surfel's. Works on
+        the rows' three word groups (``words``: their ``pc`` and ``nt`` words if already
+        gathered), updated in place and scattered back with one write per group. Writes only
+        ``rows`` of the map (it may run in the worker thread); returns the number of surfels that
+        became stable and the new positions (3 columns), for the caller to apply to the counts
+        and bounds.
         """
-        cfg, store, F = self.config, self.store, self.store.fields
-        c = F["confidence"][rows]
+        cfg, store = self.config, self.store
+        pc, nt = words if words is not None else (store.gather("pc", rows), store.gather("nt", rows))
+        cr = store.gather("cr", rows)
+        c = pc[:, 3].copy()
         a = m.weight[cells]
         cn = c + a
-        r = F["radius"][rows]
+        r = cr[:, 3]
         rm = m.radius[cells]
         w = a / cn
         w[rm > np.float32(cfg.radius_update_ratio) * r] = 0
-        Pm = np.take(m.points_w, cells, axis=1)
-        Nm = np.take(m.normals_w, cells, axis=1)
-        Cm = np.take(m.color, cells, axis=1)
-        pos, nor, col = F["position"], F["normal"], F["color"]
         tmp = np.empty(len(rows), np.float32)
-        newp = []
-        for k in range(3):  # position: world point of the measurement, blended in
-            pk = pos[k][rows]
-            np.subtract(Pm[k], pk, out=tmp)
-            tmp *= w
-            pk += tmp
-            pos[k][rows] = pk
-            newp.append(pk)
-        nn = []
-        for k in range(3):  # normal: world normal of the measurement, blended in
-            nk = nor[k][rows]
-            np.subtract(Nm[k], nk, out=tmp)
-            tmp *= w
-            nk += tmp
-            nn.append(nk)
-        inv = np.float32(1) / np.maximum(np.sqrt(nn[0] * nn[0] + nn[1] * nn[1] + nn[2] * nn[2]), np.float32(1e-12))
-        for k in range(3):
-            nn[k] *= inv
-            nor[k][rows] = nn[k]
-        for k in range(3):
-            ck = col[k][rows]
-            np.subtract(Cm[k], ck, out=tmp)
-            tmp *= w
-            ck += tmp
-            col[k][rows] = ck
-        r += w * (rm - r)
-        F["radius"][rows] = r
-        F["confidence"][rows] = cn
-        F["last_tick"][rows] = tick
+        for words_k, meas in ((pc, m.points_w), (nt, m.normals_w), (cr, m.color)):
+            for k in range(3):
+                x = words_k[:, k]
+                np.subtract(np.take(meas[k], cells), x, out=tmp)
+                tmp *= w
+                x += tmp
+        n = nt[:, 0:3]
+        inv = np.float32(1) / np.maximum(np.sqrt(n[:, 0] * n[:, 0] + n[:, 1] * n[:, 1] + n[:, 2] * n[:, 2]),
+                                         np.float32(1e-12))
+        n *= inv[:, None]
+        np.subtract(rm, r, out=tmp)
+        tmp *= w
+        r += tmp
+        pc[:, 3] = cn
+        nt.view(np.int32)[:, 3] = tick
+        for g, v in (("pc", pc), ("nt", nt), ("cr", cr)):
+            store.scatter(g, rows, v)
+        newp = [pc[:, k] for k in range(3)]
         return int(np.count_nonzero((c < cfg.stable_confidence) & (cn >= cfg.stable_confidence))), newp
 
     def _add(self, m: Measurement, cells: np.ndarray, R, t, tick: int, ts: float, anchor: int) -> None:
@@ -586,7 +588,7 @@ class SurfelMap:
     def _select(self, stable_only: bool) -> np.ndarray:
         rows = self.store.all_rows()
         if stable_only:
-            rows = rows[self.store.fields["confidence"][rows] >= self.config.stable_confidence]
+            rows = rows[self.store.take("confidence", rows) >= self.config.stable_confidence]
         return rows
 
     def export(self, stable_only: bool = True) -> SurfelCloud:
@@ -619,7 +621,7 @@ class SurfelMap:
             planes = frustum_planes(T, K, 1e-3, 1e3)
             rows, _ = S.rows_of(S.blocks_in_frustum(planes, self._margin), segments=False)
             if stable_only:
-                rows = rows[S.fields["confidence"][rows] >= self.config.stable_confidence]
+                rows = rows[S.take("confidence", rows) >= self.config.stable_confidence]
             P = np.ascontiguousarray(S.take("position", rows).T)
             N = np.ascontiguousarray(S.take("normal", rows).T)
             C = np.ascontiguousarray(np.clip(np.rint(S.take("color", rows)), 0, 255).astype(np.uint8).T)

@@ -148,6 +148,13 @@ class Measurement:
     color: np.ndarray  # (3, Ng) uint8 RGB
     gate: np.ndarray  # (Ng,) float32 association / free-space gate at the cell's depth (m)
     depth_valid: int = 0  # pixels of the full image with usable depth
+    #: association bounds per cell (m, along the optical axis): a surfel at depth z in the cell is
+    #: not occluded when ``z < z_far`` (``-inf`` without depth), consistent with a valid cell's
+    #: measurement when also ``z > z_near`` (``+inf`` unless valid), and violates free space
+    #: when ``z < z_free`` (in front of the cell's neighbourhood by more than the gate)
+    z_far: np.ndarray | None = None
+    z_near: np.ndarray | None = None
+    z_free: np.ndarray | None = None
     points_w: np.ndarray | None = None  # (3, Ng) float32, world frame (when measured with a pose)
     normals_w: np.ndarray | None = None  # (3, Ng) float32, world frame
 
@@ -306,6 +313,10 @@ def measure(depth: np.ndarray, color: np.ndarray, intrinsics: Intrinsics, config
     gate = np.float32(config.gate_min) + np.float32(config.gate_sigmas) * (
         np.float32(config.noise_sigma0) + np.float32(config.noise_sigma2) * (dcf - np.float32(config.noise_z0)) ** 2
     )
+    has = dcf > 0
+    z_far = np.where(has, dcf + gate, np.float32(-np.inf))
+    z_near = np.where(okf, dcf - gate, np.float32(np.inf))
+    z_free = np.where(has, np.minimum(dmin_g, dcf) - gate, np.float32(-np.inf))
     points_w = normals_w = None
     if T_world_cam is not None:
         # per component, not a matrix product: BLAS threads would compete with the fusion thread
@@ -322,6 +333,9 @@ def measure(depth: np.ndarray, color: np.ndarray, intrinsics: Intrinsics, config
                 if off is not None:
                     d += off[k]
     return Measurement(
+        z_far=z_far,
+        z_near=z_near,
+        z_free=z_free,
         points_w=points_w,
         normals_w=normals_w,
         stride=s,

@@ -14,13 +14,22 @@ on the free list. Capacity doubles when the free list is empty (amortised O(1) g
 per-frame copy of the map).
 
 Row indices are only valid until the next :meth:`append` or :meth:`compact` call.
+
+Memory layout: the fields fusion reads every frame are packed four 32-bit words to a 16-byte
+*group* (``GROUPS``: position + confidence, normal + last tick, colour + radius), each group an
+``(capacity, 4)`` float32 array (the tick as int32 bits). :meth:`gather` / :meth:`scatter` move a
+group of many rows with one 16-byte-element gather / scatter (numpy's fast path), about three
+times faster than gathering the four words from separate arrays. ``fields[name]`` are views into
+the groups (``(3, capacity)`` / ``(capacity,)``, strided), so per-field access works as for
+separate arrays (through :meth:`take` / :meth:`put` for many rows). ``init_tick``, ``anchor``
+and ``alive`` are separate arrays.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["SurfelStore", "FIELDS", "morton_keys"]
+__all__ = ["SurfelStore", "FIELDS", "GROUPS", "morton_keys"]
 
 #: field name -> (dtype, leading shape). Vectors are stored component first, ``(3, capacity)``:
 #: per-component arithmetic on contiguous rows is far faster than ``(N, 3)`` matrix products.
@@ -35,6 +44,11 @@ FIELDS: dict[str, tuple[np.dtype, tuple[int, ...]]] = {
     "anchor": (np.dtype(np.int32), ()),
     "alive": (np.dtype(bool), ()),
 }
+
+#: group -> its fields (a vector's three words then a scalar), see the module doc
+GROUPS: dict[str, tuple[str, str]] = {"pc": ("position", "confidence"), "nt": ("normal", "last_tick"),
+                                      "cr": ("color", "radius")}
+_IN_GROUP = {f: (g, k) for g, fs in GROUPS.items() for k, f in enumerate(fs)}
 
 
 def _spread_bits(x: np.ndarray) -> np.ndarray:
@@ -87,7 +101,8 @@ class SurfelStore:
     @property
     def nbytes(self) -> int:
         blocks = self.fill.nbytes + self.alive_count.nbytes + self.bmin.nbytes + self.bmax.nbytes
-        return int(sum(a.nbytes for a in self.fields.values()) + blocks)
+        own = sum(a.nbytes for name, a in self.fields.items() if name not in _IN_GROUP)
+        return int(sum(a.nbytes for a in self.groups.values()) + own + blocks)
 
     def _grow(self, n_blocks: int) -> None:
         if self.before_grow is not None:
@@ -95,17 +110,55 @@ class SurfelStore:
         old = self.n_blocks_cap
         new = max(n_blocks, 2 * old)
         rows = new * self.B
+        groups = {}
+        for g in GROUPS:
+            arr = np.zeros((rows, 4), np.float32)
+            if old:
+                arr[: old * self.B] = self.groups[g]
+            groups[g] = arr
+        fields = {}
         for name, (dt, shape) in FIELDS.items():
+            if name in _IN_GROUP:
+                continue
             arr = np.zeros(shape + (rows,), dt)
             if old:
                 arr[..., : old * self.B] = self.fields[name]
-            self.fields[name] = arr
+            fields[name] = arr
+        self.groups = groups
+        self._views(fields)
         self.fill = np.concatenate([self.fill, np.zeros(new - old, np.int32)])
         self.alive_count = np.concatenate([self.alive_count, np.zeros(new - old, np.int32)])
         self.bmin = np.concatenate([self.bmin, np.full((new - old, 3), np.inf, np.float32)])
         self.bmax = np.concatenate([self.bmax, np.full((new - old, 3), -np.inf, np.float32)])
         self.block_chunk = np.concatenate([self.block_chunk, np.full(new - old, -1, np.int64)])
         self.n_blocks_cap = new
+
+    def _views(self, fields: dict[str, np.ndarray]) -> None:
+        """``fields`` (the separate arrays) plus views of the grouped fields, in ``FIELDS`` order."""
+        self._g128 = {g: a.view(np.complex128).reshape(len(a)) for g, a in self.groups.items()}
+        out = {}
+        for name, (dt, shape) in FIELDS.items():
+            if name in _IN_GROUP:
+                g, k = _IN_GROUP[name]
+                a = self.groups[g]
+                if dt == np.int32:
+                    a = a.view(np.int32)
+                out[name] = a[:, 0:3].T if shape else a[:, 3]
+            else:
+                out[name] = fields[name]
+        self.fields = out
+
+    def __getstate__(self):
+        d = self.__dict__.copy()
+        d["fields"] = {k: v for k, v in self.fields.items() if k not in _IN_GROUP}
+        d.pop("_g128", None)
+        d["before_grow"] = None
+        return d
+
+    def __setstate__(self, d):
+        fields = d.pop("fields")
+        self.__dict__.update(d)
+        self._views(fields)
 
     def _take_block(self) -> int:
         if self.free_blocks:
@@ -142,18 +195,34 @@ class SurfelStore:
         return np.fromiter(self.chunk_open.values(), np.int64, len(self.chunk_open))
 
     # -- field access -----------------------------------------------------------------------
+    def gather(self, group: str, rows: np.ndarray) -> np.ndarray:
+        """The ``(M, 4)`` float32 words of ``group`` (see ``GROUPS``) of ``rows`` (a copy, one gather)."""
+        return np.take(self._g128[group], rows).view(np.float32).reshape(len(rows), 4)
+
+    def scatter(self, group: str, rows: np.ndarray, words: np.ndarray) -> None:
+        """Write ``(M, 4)`` float32 words (C order) of ``group`` into ``rows`` (unique; one scatter)."""
+        w = np.ascontiguousarray(words, np.float32)
+        self._g128[group][rows] = w.view(np.complex128).reshape(len(rows))
+
     def take(self, name: str, rows: np.ndarray) -> np.ndarray:
-        """Field values of ``rows``: ``(3, M)`` for vectors, ``(M,)`` for scalars (a copy)."""
+        """Field values of ``rows``: ``(3, M)`` for vectors, ``(M,)`` for scalars (contiguous copies)."""
+        if name in _IN_GROUP:
+            g, k = _IN_GROUP[name]
+            w = self.gather(g, rows)
+            if FIELDS[name][0] == np.int32:
+                w = w.view(np.int32)
+            return np.ascontiguousarray(w[:, 0:3].T if k == 0 else w[:, 3])
         return np.take(self.fields[name], rows, axis=-1)
 
     def put(self, name: str, rows: np.ndarray, values: np.ndarray) -> None:
         """Write field values ``(3, M)`` / ``(M,)`` into ``rows`` (unique)."""
         a = self.fields[name]
+        dt = a.dtype
         if a.ndim == 2:
             for k in range(a.shape[0]):
-                a[k][rows] = values[k]
+                a[k][rows] = np.asarray(values[k], dt)
         else:
-            a[rows] = values
+            a[rows] = np.asarray(values, dt)
 
     # -- writing ----------------------------------------------------------------------------
     def append(self, values: dict[str, np.ndarray]) -> np.ndarray:
@@ -174,8 +243,13 @@ class SurfelStore:
         for c, k in zip(chunks[starts].tolist(), counts.tolist()):  # a loop over chunks
             parts += self._allocate(c, k)
         rows = np.concatenate(parts)
+        for g, (vec, sc) in GROUPS.items():  # one scatter per group
+            words = np.empty((n, 4), np.float32)
+            words[:, 0:3] = np.take(values[vec], order, axis=-1).T
+            (words.view(np.int32) if FIELDS[sc][0] == np.int32 else words)[:, 3] = np.take(values[sc], order)
+            self.scatter(g, rows, words)
         for name in FIELDS:
-            if name != "alive":
+            if name != "alive" and name not in _IN_GROUP:
                 self.put(name, rows, np.take(values[name], order, axis=-1))
         self.fields["alive"][rows] = True
         self.n_alive += n
@@ -184,7 +258,7 @@ class SurfelStore:
         ub = blocks[starts]
         counts = np.diff(np.r_[starts, n])
         self.alive_count[ub] += counts.astype(np.int32)
-        p = self.take("position", rows)
+        p = np.take(values["position"], order, axis=-1)
         self.bmin[ub] = np.minimum(self.bmin[ub], np.minimum.reduceat(p, starts, axis=1).T)
         self.bmax[ub] = np.maximum(self.bmax[ub], np.maximum.reduceat(p, starts, axis=1).T)
         return rows
@@ -231,6 +305,12 @@ class SurfelStore:
         an empty segment).
         """
         blocks = np.asarray(blocks, np.int64)
+        if alive_only:
+            # the blocks' alive flags as one (k, B) copy; rows past a block's fill are never alive
+            counts = self.alive_count[blocks].astype(np.int64)
+            loc = np.flatnonzero(self.fields["alive"].reshape(-1, self.B)[blocks])
+            loc += np.repeat((blocks - np.arange(len(blocks))) * self.B, counts)
+            return loc, (np.cumsum(counts) - counts if segments else None)
         f = self.fill[blocks].astype(np.int64)
         total = int(f.sum())
         if total == 0:
@@ -238,14 +318,7 @@ class SurfelStore:
         ends = np.cumsum(f)
         rows = np.arange(total, dtype=np.int64)
         rows += np.repeat(blocks * self.B - (ends - f), f)
-        if not alive_only:
-            return rows, (ends - f if segments else None)
-        keep = self.fields["alive"][rows]
-        rows = rows[keep]
-        if not segments:
-            return rows, None
-        ck = np.concatenate([[0], np.cumsum(keep)])
-        return rows, ck[ends - f]
+        return rows, (ends - f if segments else None)
 
     def all_rows(self) -> np.ndarray:
         """Every live row (touches the whole map: for export and corrections, not per frame)."""

@@ -135,3 +135,22 @@ def test_sweep_cycles_through_blocks():
     st.append(_values(np.random.default_rng(0).uniform(-1, 1, (3, 40))))
     seen = np.concatenate([st.sweep(2) for _ in range(st.n_blocks_used)])
     assert set(seen.tolist()) == set(range(st.n_blocks_used))
+
+
+def test_rows_of_matches_the_alive_flags_after_churn():
+    rng = np.random.default_rng(5)
+    st = SurfelStore(block_size=32, initial_blocks=2, morton_cell=0.05, chunk_levels=1)
+    for _ in range(12):
+        st.append(_values(rng.uniform(-0.5, 0.5, (3, int(rng.integers(10, 200))))))
+        rows = st.all_rows()
+        st.remove(rows[rng.random(len(rows)) < 0.4])
+        st.compact(st.used_blocks(), below=0.5)
+        blocks = np.arange(st.n_blocks_used)
+        rows, seg = st.rows_of(blocks)
+        alive = st.fields["alive"][: st.n_blocks_used * st.B].reshape(-1, st.B)
+        expect = np.flatnonzero(alive)
+        np.testing.assert_array_equal(rows, expect)
+        np.testing.assert_array_equal(seg, np.searchsorted(expect, blocks * st.B))
+        sub = blocks[::3]
+        np.testing.assert_array_equal(st.rows_of(sub, segments=False)[0], expect[np.isin(expect // st.B, sub)])
+        assert (st.alive_count[: st.n_blocks_used] == alive.sum(axis=1)).all()
