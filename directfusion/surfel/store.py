@@ -62,11 +62,19 @@ def _spread_bits(x: np.ndarray) -> np.ndarray:
     return x
 
 
+_SPREAD11 = _spread_bits(np.arange(1 << 11, dtype=np.uint64))  # 11 bits spread (a lookup table)
+
+
+def _spread21(q: np.ndarray) -> np.ndarray:
+    """:func:`_spread_bits` of 21-bit ``q`` (uint64) by two table lookups."""
+    return _SPREAD11[q & np.uint64(0x7FF)] | (_SPREAD11[q >> np.uint64(11)] << np.uint64(33))
+
+
 def morton_keys(points: np.ndarray, cell: float) -> np.ndarray:
     """Z-order keys ``(N,)`` uint64 of points ``(3, N)`` (component first) in cubes of side ``cell``."""
     q = np.floor(np.asarray(points, dtype=np.float64) / cell).astype(np.int64) + (1 << 20)
     q = np.clip(q, 0, (1 << 21) - 1).astype(np.uint64)
-    return _spread_bits(q[0]) | (_spread_bits(q[1]) << np.uint64(1)) | (_spread_bits(q[2]) << np.uint64(2))
+    return _spread21(q[0]) | (_spread21(q[1]) << np.uint64(1)) | (_spread21(q[2]) << np.uint64(2))
 
 
 class SurfelStore:
@@ -160,35 +168,53 @@ class SurfelStore:
         self.__dict__.update(d)
         self._views(fields)
 
-    def _take_block(self) -> int:
-        if self.free_blocks:
-            b = self.free_blocks.pop()
-        else:
-            if self.n_blocks_used == self.n_blocks_cap:
-                self._grow(self.n_blocks_cap + 1)
-            b = self.n_blocks_used
-            self.n_blocks_used += 1
-        self.fill[b] = 0
-        self.alive_count[b] = 0
-        self.bmin[b] = np.inf
-        self.bmax[b] = -np.inf
-        return b
+    def _take_blocks(self, k: int) -> np.ndarray:
+        """``k`` empty blocks: recycled ones first, then fresh ones (growing once if needed)."""
+        fb = self.free_blocks
+        got = fb[len(fb) - min(k, len(fb)):]
+        del fb[len(fb) - len(got):]
+        need = k - len(got)
+        if self.n_blocks_used + need > self.n_blocks_cap:
+            self._grow(self.n_blocks_used + need)
+        ids = np.concatenate([np.asarray(got[::-1], np.int64),
+                              np.arange(self.n_blocks_used, self.n_blocks_used + need, dtype=np.int64)])
+        self.n_blocks_used += need
+        self.fill[ids] = 0
+        self.alive_count[ids] = 0
+        self.bmin[ids] = np.inf
+        self.bmax[ids] = -np.inf
+        return ids
 
-    def _allocate(self, chunk: int, n: int) -> list[np.ndarray]:
-        """``n`` fresh rows in ``chunk``: the rest of its open block, then new blocks (a loop over blocks)."""
-        parts = []
-        b = self.chunk_open.get(chunk, -1)
-        while n > 0:
-            if b < 0 or self.fill[b] >= self.B:
-                b = self._take_block()
-                self.block_chunk[b] = chunk
-                self.chunk_open[chunk] = b
-            k = min(n, self.B - int(self.fill[b]))
-            start = b * self.B + int(self.fill[b])
-            parts.append(np.arange(start, start + k, dtype=np.int64))
-            self.fill[b] += k
-            n -= k
-        return parts
+    def _allocate_many(self, chunks: np.ndarray, counts: np.ndarray) -> np.ndarray:
+        """Fresh rows for ``counts[i]`` surfels in each of the distinct ``chunks`` (in that order):
+        the rest of each chunk's open block, then new blocks. Vectorised over chunks and blocks."""
+        B = self.B
+        ob = np.fromiter((self.chunk_open.get(c, -1) for c in chunks.tolist()), np.int64, len(chunks))
+        fill_ob = np.where(ob >= 0, self.fill[np.maximum(ob, 0)], B).astype(np.int64)
+        first = np.minimum(counts, B - fill_ob)
+        rest = counts - first
+        nnew = -(-rest // B)
+        new = self._take_blocks(int(nnew.sum()))
+        nb_chunk = np.repeat(np.arange(len(chunks)), nnew)  # chunk (index) of each new block
+        rank = np.arange(len(new)) - np.repeat(np.cumsum(nnew) - nnew, nnew)
+        nb_len = np.minimum(B, rest[nb_chunk] - rank * B)
+        # segments (first parts, then new blocks) ordered by chunk, first parts first
+        hf = np.flatnonzero(first > 0)
+        seg_chunk = np.concatenate([hf, nb_chunk])
+        seg_base = np.concatenate([ob[hf] * B + fill_ob[hf], new * B])
+        seg_len = np.concatenate([first[hf], nb_len])
+        o = np.argsort(seg_chunk, kind="stable")
+        seg_base, seg_len = seg_base[o], seg_len[o]
+        total = int(seg_len.sum())
+        rows = np.arange(total, dtype=np.int64) + np.repeat(seg_base - (np.cumsum(seg_len) - seg_len), seg_len)
+        self.fill[ob[hf]] += first[hf].astype(np.int32)
+        self.fill[new] = nb_len.astype(np.int32)
+        self.block_chunk[new] = chunks[nb_chunk]
+        if len(new):
+            last = np.cumsum(nnew) - 1  # the last new block of each chunk that got some
+            for i in np.flatnonzero(nnew).tolist():
+                self.chunk_open[int(chunks[i])] = int(new[last[i]])
+        return rows
 
     @property
     def open_blocks(self) -> np.ndarray:
@@ -239,10 +265,7 @@ class SurfelStore:
         chunks = (keys[order] >> self.chunk_shift).astype(np.int64)
         starts = np.flatnonzero(np.r_[True, chunks[1:] != chunks[:-1]])
         counts = np.diff(np.r_[starts, n])
-        parts: list[np.ndarray] = []
-        for c, k in zip(chunks[starts].tolist(), counts.tolist()):  # a loop over chunks
-            parts += self._allocate(c, k)
-        rows = np.concatenate(parts)
+        rows = self._allocate_many(chunks[starts], counts)
         for g, (vec, sc) in GROUPS.items():  # one scatter per group
             words = np.empty((n, 4), np.float32)
             words[:, 0:3] = np.take(values[vec], order, axis=-1).T

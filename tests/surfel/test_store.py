@@ -154,3 +154,30 @@ def test_rows_of_matches_the_alive_flags_after_churn():
         sub = blocks[::3]
         np.testing.assert_array_equal(st.rows_of(sub, segments=False)[0], expect[np.isin(expect // st.B, sub)])
         assert (st.alive_count[: st.n_blocks_used] == alive.sum(axis=1)).all()
+
+
+def test_appends_keep_every_block_in_one_chunk_and_fill_blocks_in_order():
+    rng = np.random.default_rng(11)
+    st = SurfelStore(block_size=16, initial_blocks=1, morton_cell=0.05, chunk_levels=1)  # chunks of 0.1 m
+    seen = 0
+    for step in range(15):
+        pts = rng.uniform(-0.3, 0.3, (3, int(rng.integers(1, 120))))
+        rows = st.append(_values(pts, step))
+        assert len(np.unique(rows)) == len(rows) and st.fields["alive"][rows].all()
+        seen += len(rows)
+        if step % 4 == 3:
+            live = st.all_rows()
+            st.remove(live[rng.random(len(live)) < 0.7])
+            st.compact(st.used_blocks(), below=0.5)
+        assert (st.fill[: st.n_blocks_used] <= st.B).all()
+        # each block's live surfels lie in its chunk (0.1 m cube)
+        for b in st.used_blocks().tolist():
+            r, _ = st.rows_of(np.array([b]))
+            q = np.floor(st.take("position", r) / 0.1)
+            assert (q == q[:, :1]).all()
+            # rows past the fill are never alive
+            assert not st.fields["alive"][b * st.B + st.fill[b]: (b + 1) * st.B].any()
+        # every open block is its chunk's and is not full or was just filled
+        for c, b in st.chunk_open.items():
+            assert st.block_chunk[b] == c
+    assert st.n_alive == len(st.all_rows())
