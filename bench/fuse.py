@@ -201,6 +201,8 @@ def main() -> None:
         quality(a.room_frames)
         return
 
+    from directfusion.surfel import FusionConfig
+
     smap, wall, cpu, stats = run_ours(a.data, a.frames)
     counts = smap.counts()
     ours_peak = peak_rss_mib()
@@ -211,12 +213,17 @@ def main() -> None:
     # medians there is immune to the load changing between runs
     runs = {"default_threads": o3d_def, "1_thread": o3d_one}
     ratios = {k: float(np.median(r["ms"]) / np.median(r["ours_ms"])) for k, r in runs.items()}
+    mean_ratios = {k: float(np.mean(r["ms"]) / np.mean(r["ours_ms"])) for k, r in runs.items()}
+    p90_ratios = {k: float(np.percentile(r["ms"], 90) / np.percentile(r["ours_ms"], 90)) for k, r in runs.items()}
     anchor_name = min(ratios, key=ratios.get)  # the harder comparison
     anchor = float(np.median(runs[anchor_name]["ms"]))
     ours_ms = float(np.median(wall))
     stage = {k: float(np.median([s.stage_ms.get(k, 0.0) for s in stats[1:]])) for k in stats[-1].stage_ms}
 
     print(f"fuse benchmark: tum_fr1_rpy, {len(wall)} frames 640x480, ground-truth poses, depth < 4 m")
+    print("same frames (undistorted once), same poses, same depth truncation (4 m) for both; each Open3D run "
+          "is timed frame by frame against ours in the same process, alternating which goes first; ours uses "
+          f"its measurement thread (threads={FusionConfig().threads}), Open3D its OpenMP threads or one")
     def row(name: str, ms) -> None:
         ms = np.asarray(ms)
         print(f"{name:44s} {np.median(ms):10.2f} {np.percentile(ms, 10):7.2f} {np.percentile(ms, 90):8.2f} {ms.mean():8.2f}")
@@ -228,6 +235,7 @@ def main() -> None:
         row(f"Open3D VBG 1 cm, {k.replace('_', ' ')}", r["ms"])
         row("  ours, interleaved with it", r["ours_ms"])
         print(f"{'  speed-up (median Open3D / median ours)':44s} {ratios[k]:10.2f}x")
+        print(f"{'  speed-up of the means / of the p90s':44s} {mean_ratios[k]:10.2f}x {p90_ratios[k]:8.2f}x")
     print("ours per stage (median ms): " + ", ".join(f"{k} {v:.2f}" for k, v in stage.items()))
     print(f"surfels: {counts['stable']} stable, {counts['surfels']} live; map arrays {counts['bytes'] / 2**20:.1f} MiB; "
           f"peak RSS {ours_peak:.0f} MiB (ours alone), Open3D child {o3d_def['peak_rss_mib']:.0f} MiB")
@@ -247,6 +255,10 @@ def main() -> None:
         "ratio": ratios[anchor_name],
         "ratio_default_threads": ratios["default_threads"],
         "ratio_1_thread": ratios["1_thread"],
+        "ratio_mean": mean_ratios[anchor_name],
+        "ratio_p90": p90_ratios[anchor_name],
+        "ratio_mean_default_threads": mean_ratios["default_threads"],
+        "ratio_mean_1_thread": mean_ratios["1_thread"],
         "stable": counts["stable"],
         "surfels": counts["surfels"],
         "map_mib": counts["bytes"] / 2**20,

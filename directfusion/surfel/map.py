@@ -13,8 +13,10 @@ time of every surfel is known), and the keyframe it is anchored to. Per frame
    confident one per cell is updated by confidence-weighted averaging (position, normal, colour,
    radius; the radius guard keeps far views from blurring close ones);
 4. cells without a match spawn new unstable surfels;
-5. free-space violators (surfels the measurement sees through) and unstable surfels not updated
-   for ``unstable_timeout`` frames are removed; sparse blocks are compacted.
+5. free-space violators (surfels the measurement sees through) are removed; unstable surfels not
+   updated for ``unstable_timeout`` frames are removed and sparse blocks compacted by the frame's
+   maintenance, which runs at the start of the next :meth:`integrate` (overlapping that frame's
+   measurement) or before any read of the map, whichever comes first.
 
 Every step is vectorised over pixels and surfels, and its cost depends on the surfels in view (plus
 a bounded sweep of ``sweep_blocks`` blocks), not on the size of the map.
@@ -73,13 +75,15 @@ class FrameStats:
     matched: int = 0
     new: int = 0
     removed_free_space: int = 0
-    removed_unstable: int = 0
+    removed_unstable: int = 0  # by the maintenance done in this call (the previous frame's)
     removed_duplicate: int = 0  # unstable surfels agreeing with a cell's more confident winner
-    compacted: int = 0
+    compacted: int = 0  # surfels moved by that maintenance's compaction
     surfels: int = 0
     stable: int = 0
-    #: milliseconds per stage: project, measure (with threads=2: the wait for the measurement
-    #: thread after projecting), associate, update, add (incl. coverage), maintain
+    #: milliseconds per stage: maintain (the previous frame's, while the measurement thread
+    #: works), project, measure (with threads=2: the wait for the measurement thread after
+    #: projecting), associate, add (incl. coverage; the averaging runs meanwhile in the worker),
+    #: update (the wait for the averaging)
     stage_ms: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
@@ -160,6 +164,7 @@ class SurfelMap:
         self._cos_normal = np.float32(math.cos(math.radians(c.max_normal_angle_deg)))
         self._margin = c.gate_min + c.gate_sigmas * c.noise_sigma(c.max_depth)
         self._pool = None
+        self._pending = None  # the last frame's maintenance, see _maintain
         self._tick_time = np.full(1024, np.nan)  # timestamp of each tick (frame fused)
         if c.keep_freed_memory:
             keep_freed_memory()
@@ -171,11 +176,14 @@ class SurfelMap:
         return self._tick
 
     def __len__(self) -> int:
-        return self.store.n_alive
+        with self._lock:
+            self._maintain()
+            return self.store.n_alive
 
     def counts(self) -> dict[str, int]:
         """``surfels`` (live), ``stable``, ``unstable``, ``capacity`` (rows), ``blocks`` in use, ``bytes``."""
         with self._lock:
+            self._maintain()
             s = self.store
             return {
                 "surfels": s.n_alive,
@@ -226,13 +234,17 @@ class SurfelMap:
             # projects the surfels that can be visible (map only): numpy and OpenCV release the GIL
             pool = self._worker()
             job = pool.submit(measure, depth, color, self.intrinsics, cfg, phase, T) if pool else None
+            st = FrameStats(index=int(frame_index), timestamp=ts)
             t1 = time.perf_counter()
+            self._maintain(st)  # the previous frame's (while the measurement thread works)
+            t2 = time.perf_counter()
             proj = self._project(T, phase)
-            t_proj = (time.perf_counter() - t1) * 1e3
+            t_proj = (time.perf_counter() - t2) * 1e3
             m = job.result() if job else measure(depth, color, self.intrinsics, cfg, phase, T)
-            st = FrameStats(index=int(frame_index), timestamp=ts, depth_pixels=m.depth_valid, cells=m.n_valid)
+            st.depth_pixels, st.cells = m.depth_valid, m.n_valid
+            st.stage_ms["maintain"] = (t2 - t1) * 1e3
             st.stage_ms["project"] = t_proj
-            st.stage_ms["measure"] = (time.perf_counter() - t0) * 1e3 - t_proj if job is None else 0.0
+            st.stage_ms["measure"] = (time.perf_counter() - t0) * 1e3 - t_proj - (t2 - t1) * 1e3 if job is None else 0.0
             if st.cells == 0:
                 st.status = "no_depth"
                 st.surfels, st.stable = self.store.n_alive, self._n_stable
@@ -241,7 +253,7 @@ class SurfelMap:
                             frame_index, cfg.min_depth, cfg.max_depth)
                 return st
             if job is not None:
-                st.stage_ms["measure"] = max((time.perf_counter() - t1) * 1e3 - t_proj, 0.0)  # the wait
+                st.stage_ms["measure"] = max((time.perf_counter() - t2) * 1e3 - t_proj, 0.0)  # the wait
             tick = self._tick
             self._tick += 1
             self._set_tick_time(tick, ts)
@@ -427,23 +439,38 @@ class SurfelMap:
             store.grow_bounds(urows, blended[1])
         lap("update")  # with threads=2: the wait for the averaging after the new surfels
 
-        # 6. maintenance: unstable surfels in view not updated for `unstable_timeout` frames go
-        #    (from the arrays gathered above), plus a bounded sweep of other blocks (timeouts, exact
-        #    bounds); sparse blocks are compacted
+        # 6. maintenance (see _maintain), deferred to the start of the next integrate, where it
+        #    overlaps the next frame's measurement, or to the next read of the map
+        updated = None
         if conf_all is not None:
             updated = np.zeros(len(rows), bool)
             updated[sel[won]] = True
+        self._pending = (tick, blocks, rows, updated, conf_all, last_all)
+
+    def _maintain(self, st: FrameStats | None = None) -> None:
+        """The pending maintenance of the last frame fused: its unstable surfels in view not updated
+        for ``unstable_timeout`` frames go (from the arrays gathered then), plus a bounded sweep of
+        other blocks (timeouts, exact bounds); sparse blocks are compacted. Counted in ``st``."""
+        if self._pending is None:
+            return
+        tick, blocks, rows, updated, conf_all, last_all = self._pending
+        self._pending = None
+        cfg, store = self.config, self.store
+        thr = np.float32(cfg.stable_confidence)
+        removed = 0
+        if conf_all is not None:
             old = ((tick - last_all) > cfg.unstable_timeout) & (conf_all < thr) & ~updated
-            st.removed_unstable = store.remove(rows[old], unique=True)
+            removed = store.remove(rows[old], unique=True)
         sweep = store.sweep(cfg.sweep_blocks)
         if len(sweep):
             srow, _ = store.rows_of(sweep, segments=False)
             if len(srow):
-                old = ((tick - F["last_tick"][srow]) > cfg.unstable_timeout) & (F["confidence"][srow] < thr)
-                st.removed_unstable += store.remove(srow[old], unique=True)
+                old = ((tick - store.take("last_tick", srow)) > cfg.unstable_timeout) & (store.take("confidence", srow) < thr)
+                removed += store.remove(srow[old], unique=True)
             store.refresh_bounds(sweep)
-        st.compacted = store.compact(np.concatenate([blocks, sweep]), cfg.compact_below)
-        lap("maintain")
+        compacted = store.compact(np.concatenate([blocks, sweep]), cfg.compact_below)
+        if st is not None:
+            st.removed_unstable, st.compacted = removed, compacted
 
     def _blend(self, rows: np.ndarray, m: Measurement, cells: np.ndarray, tick: int, words=None):
         """Confidence-weighted averaging of surfels ``rows`` (increasing) with the measurements of ``cells``.
@@ -533,6 +560,7 @@ class SurfelMap:
         N = N / np.maximum(np.linalg.norm(N, axis=1, keepdims=True), np.float32(1e-12))
         conf = np.asarray(cloud.confidences, np.float32).reshape(n)
         with self._lock:
+            self._maintain()
             tick = max(self._tick - 1, 0)
             if self._tick == 0:
                 self._set_tick_time(0, float(timestamp))
@@ -563,6 +591,7 @@ class SurfelMap:
         keys = np.array(sorted(int(k) for k in corrections), np.int64)
         Ts = np.stack([as_rigid(corrections[k], f"anchor correction of keyframe {k}") for k in keys.tolist()])
         with self._lock:
+            self._maintain()
             store, F = self.store, self.store.fields
             rows = store.all_rows()
             if not len(rows):
@@ -595,6 +624,7 @@ class SurfelMap:
         """The map as a :class:`~directfusion.io.ply.SurfelCloud` (world frame; stable surfels only
         unless ``stable_only=False``). Colours are rounded to uint8."""
         with self._lock:
+            self._maintain()
             S = self.store
             rows = self._select(stable_only)
             return SurfelCloud(
@@ -617,6 +647,7 @@ class SurfelMap:
         K = intrinsics or self.intrinsics
         T = as_rigid(T_world_cam, "render pose")
         with self._lock:
+            self._maintain()
             S = self.store
             planes = frustum_planes(T, K, 1e-3, 1e3)
             rows, _ = S.rows_of(S.blocks_in_frustum(planes, self._margin), segments=False)
@@ -633,6 +664,7 @@ class SurfelMap:
         ``anchor``) of the live (or stable) surfels, in the order of :meth:`export`, plus
         ``last_time`` (the timestamp of ``last_tick``); vectors as ``(N, 3)``."""
         with self._lock:
+            self._maintain()
             rows = self._select(stable_only)
             out = {}
             for k in self.store.fields:
