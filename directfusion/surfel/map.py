@@ -365,10 +365,10 @@ class SurfelMap:
             last_all = nt_all.view(np.int32)[:, 3]
             dj = np.flatnonzero(zs > m.z_near[cell])  # depth within the gate of a valid cell
             ns = _rows4(nt_all, sel[dj])  # surfel and measured normals, world frame
-            mn = np.take(m.normals_w, cell[dj], axis=1)
-            cosang = ns[:, 0] * mn[0]
-            cosang += ns[:, 1] * mn[1]
-            cosang += ns[:, 2] * mn[2]
+            mn = _rows4(m.words["nt"], cell[dj])
+            cosang = ns[:, 0] * mn[:, 0]
+            cosang += ns[:, 1] * mn[:, 1]
+            cosang += ns[:, 2] * mn[:, 2]
             okj = dj[cosang > self._cos_normal]
             ok = np.zeros(len(sel), bool)
             ok[okj] = True
@@ -428,7 +428,7 @@ class SurfelMap:
             newc &= ~self._covered(m, best >= 0, cfg.coverage)
         nc = np.flatnonzero(newc)
         if len(nc):
-            self._add(m, nc, R, t, tick, ts, anchor)
+            self._add(m, nc, tick, anchor)
         st.new = len(nc)
         lap("add")
         if job is not None:
@@ -487,50 +487,36 @@ class SurfelMap:
         cfg, store = self.config, self.store
         pc, nt = words if words is not None else (store.gather("pc", rows), store.gather("nt", rows))
         cr = store.gather("cr", rows)
+        # the measurements' words: world point + weight, world normal, colour + radius
+        mpc, mnt, mcr = (_rows4(m.words[g], cells) for g in ("pc", "nt", "cr"))
         c = pc[:, 3].copy()
-        a = m.weight[cells]
+        a = mpc[:, 3]
         cn = c + a
-        r = cr[:, 3]
-        rm = m.radius[cells]
         w = a / cn
-        w[rm > np.float32(cfg.radius_update_ratio) * r] = 0
-        tmp = np.empty(len(rows), np.float32)
-        for words_k, meas in ((pc, m.points_w), (nt, m.normals_w), (cr, m.color)):
-            for k in range(3):
-                x = words_k[:, k]
-                np.subtract(np.take(meas[k], cells), x, out=tmp)
-                tmp *= w
-                x += tmp
-        n = nt[:, 0:3]
-        inv = np.float32(1) / np.maximum(np.sqrt(n[:, 0] * n[:, 0] + n[:, 1] * n[:, 1] + n[:, 2] * n[:, 2]),
+        w[mcr[:, 3] > np.float32(cfg.radius_update_ratio) * cr[:, 3]] = 0
+        W = w[:, None]
+        for x, meas in ((pc, mpc), (nt, mnt), (cr, mcr)):  # x += w (meas - x), all four words
+            meas -= x
+            meas *= W
+            x += meas
+        inv = np.float32(1) / np.maximum(np.sqrt(nt[:, 0] * nt[:, 0] + nt[:, 1] * nt[:, 1] + nt[:, 2] * nt[:, 2]),
                                          np.float32(1e-12))
-        n *= inv[:, None]
-        np.subtract(rm, r, out=tmp)
-        tmp *= w
-        r += tmp
-        pc[:, 3] = cn
+        for k in range(3):
+            nt[:, k] *= inv
+        pc[:, 3] = cn  # the confidence adds up (the radius, the fourth word of cr, is blended)
         nt.view(np.int32)[:, 3] = tick
         for g, v in (("pc", pc), ("nt", nt), ("cr", cr)):
             store.scatter(g, rows, v)
         newp = [pc[:, k] for k in range(3)]
         return int(np.count_nonzero((c < cfg.stable_confidence) & (cn >= cfg.stable_confidence))), newp
 
-    def _add(self, m: Measurement, cells: np.ndarray, R, t, tick: int, ts: float, anchor: int) -> None:
-        """New surfels from the measurements of ``cells``."""
+    def _add(self, m: Measurement, cells: np.ndarray, tick: int, anchor: int) -> None:
+        """New surfels from the measurements of ``cells`` (their words as they are, ticked now)."""
         n = len(cells)
-        conf = m.weight[cells]
-        values = {
-            "position": np.take(m.points_w, cells, axis=1),
-            "normal": np.take(m.normals_w, cells, axis=1),
-            "color": np.take(m.color, cells, axis=1).astype(np.float32),
-            "radius": m.radius[cells],
-            "confidence": conf,
-            "init_tick": np.full(n, tick, np.int32),
-            "last_tick": np.full(n, tick, np.int32),
-            "anchor": np.full(n, anchor, np.int32),
-        }
-        self._n_stable += int(np.count_nonzero(conf >= self.config.stable_confidence))
-        self.store.append(values)
+        words = {g: _rows4(m.words[g], cells) for g in ("pc", "nt", "cr")}
+        words["nt"].view(np.int32)[:, 3] = tick
+        self._n_stable += int(np.count_nonzero(words["pc"][:, 3] >= self.config.stable_confidence))
+        self.store.append_words(words, {"init_tick": np.full(n, tick, np.int32), "anchor": np.full(n, anchor, np.int32)})
 
     def _covered(self, m: Measurement, matched: np.ndarray, radius: int) -> np.ndarray:
         """Cells whose depth lies within the gate of a matched cell's depth in their neighbourhood."""

@@ -157,6 +157,10 @@ class Measurement:
     z_free: np.ndarray | None = None
     points_w: np.ndarray | None = None  # (3, Ng) float32, world frame (when measured with a pose)
     normals_w: np.ndarray | None = None  # (3, Ng) float32, world frame
+    #: with a pose, the cells as the map's word groups (``(Ng, 4)`` float32 each, see
+    #: :mod:`directfusion.surfel.store`): ``pc`` world point + weight, ``nt`` world normal + 0,
+    #: ``cr`` colour + radius; ``points_w`` and ``normals_w`` are views into them
+    words: dict | None = None
 
     @property
     def n_cells(self) -> int:
@@ -317,27 +321,36 @@ def measure(depth: np.ndarray, color: np.ndarray, intrinsics: Intrinsics, config
     z_far = np.where(has, dcf + gate, np.float32(-np.inf))
     z_near = np.where(okf, dcf - gate, np.float32(np.inf))
     z_free = np.where(has, np.minimum(dmin_g, dcf) - gate, np.float32(-np.inf))
-    points_w = normals_w = None
+    points_w = normals_w = words = None
+    radius = np.where(okf, radius, np.float32(0))
     if T_world_cam is not None:
-        # per component, not a matrix product: BLAS threads would compete with the fusion thread
+        # per component, not a matrix product: BLAS threads would compete with the fusion thread.
+        # World points: depth times the cell's ray rotated into the world, plus the centre.
         Rw = np.asarray(T_world_cam[:3, :3], np.float32)
         tw = np.asarray(T_world_cam[:3, 3], np.float32)
-        points_w, normals_w = np.empty_like(points), np.empty_like(normals)
+        words = {name: np.empty((Ng, 4), np.float32) for name in ("pc", "nt", "cr")}
         tmp = np.empty(Ng, np.float32)
-        for src, dst, off in ((points, points_w, tw), (normals, normals_w, None)):
-            for k in range(3):
-                d = dst[k]
-                np.multiply(src[0], Rw[k, 0], out=d)
-                d += np.multiply(src[1], Rw[k, 1], out=tmp)
-                d += np.multiply(src[2], Rw[k, 2], out=tmp)
-                if off is not None:
-                    d += off[k]
+        for k in range(3):
+            ray = (Rw[k, 0] * g["xc"] + Rw[k, 1] * g["yc"] + Rw[k, 2]).reshape(Ng)
+            np.multiply(dcf, ray, out=tmp)
+            tmp += tw[k]
+            words["pc"][:, k] = tmp
+            np.multiply(normals[0], Rw[k, 0], out=tmp)
+            tmp += normals[1] * Rw[k, 1]
+            tmp += normals[2] * Rw[k, 2]
+            words["nt"][:, k] = tmp
+            words["cr"][:, k] = col[k]
+        words["pc"][:, 3] = g["conf"]
+        words["nt"][:, 3] = 0
+        words["cr"][:, 3] = radius
+        points_w, normals_w = words["pc"][:, 0:3].T, words["nt"][:, 0:3].T
     return Measurement(
         z_far=z_far,
         z_near=z_near,
         z_free=z_free,
         points_w=points_w,
         normals_w=normals_w,
+        words=words,
         stride=s,
         phase=phase,
         grid_shape=(Hs, Ws),
@@ -346,7 +359,7 @@ def measure(depth: np.ndarray, color: np.ndarray, intrinsics: Intrinsics, config
         valid=okf,
         points=points,
         normals=normals,
-        radius=np.where(okf, radius, np.float32(0)),
+        radius=radius,
         weight=g["conf"],
         color=col,
         gate=gate,

@@ -256,24 +256,36 @@ class SurfelStore:
 
         The new surfels are written in Morton order of their positions.
         """
-        pos = values["position"]
-        n = pos.shape[1]
+        n = values["position"].shape[1]
         if n == 0:
             return np.zeros(0, np.int64)
-        keys = morton_keys(pos, self.morton_cell)
+        words = {}
+        for g, (vec, sc) in GROUPS.items():
+            w = np.empty((n, 4), np.float32)
+            w[:, 0:3] = np.asarray(values[vec]).T
+            (w.view(np.int32) if FIELDS[sc][0] == np.int32 else w)[:, 3] = values[sc]
+            words[g] = w
+        return self.append_words(words, {k: v for k, v in values.items() if k not in _IN_GROUP and k != "alive"})
+
+    def append_words(self, words: dict[str, np.ndarray], other: dict[str, np.ndarray]) -> np.ndarray:
+        """Append surfels given as their word groups (``words[g]`` ``(n, 4)`` float32 for every
+        group of ``GROUPS``) and the other fields (``init_tick``, ``anchor``: ``(n,)``); returns
+        the rows (Morton order of the positions, see :meth:`append`)."""
+        n = len(words["pc"])
+        if n == 0:
+            return np.zeros(0, np.int64)
+        keys = morton_keys(words["pc"][:, 0:3].T, self.morton_cell)
         order = np.argsort(keys, kind="stable")
         chunks = (keys[order] >> self.chunk_shift).astype(np.int64)
         starts = np.flatnonzero(np.r_[True, chunks[1:] != chunks[:-1]])
         counts = np.diff(np.r_[starts, n])
         rows = self._allocate_many(chunks[starts], counts)
-        for g, (vec, sc) in GROUPS.items():  # one scatter per group
-            words = np.empty((n, 4), np.float32)
-            words[:, 0:3] = np.take(values[vec], order, axis=-1).T
-            (words.view(np.int32) if FIELDS[sc][0] == np.int32 else words)[:, 3] = np.take(values[sc], order)
-            self.scatter(g, rows, words)
+        for g in GROUPS:  # one scatter per group
+            w = words[g]
+            self._g128[g][rows] = np.take(np.ascontiguousarray(w).view(np.complex128).reshape(n), order)
         for name in FIELDS:
             if name != "alive" and name not in _IN_GROUP:
-                self.put(name, rows, np.take(values[name], order, axis=-1))
+                self.put(name, rows, np.take(other[name], order, axis=-1))
         self.fields["alive"][rows] = True
         self.n_alive += n
         blocks = rows // self.B
@@ -281,7 +293,7 @@ class SurfelStore:
         ub = blocks[starts]
         counts = np.diff(np.r_[starts, n])
         self.alive_count[ub] += counts.astype(np.int32)
-        p = np.take(values["position"], order, axis=-1)
+        p = words["pc"][order, 0:3].T
         self.bmin[ub] = np.minimum(self.bmin[ub], np.minimum.reduceat(p, starts, axis=1).T)
         self.bmax[ub] = np.maximum(self.bmax[ub], np.maximum.reduceat(p, starts, axis=1).T)
         return rows
@@ -405,7 +417,8 @@ class SurfelStore:
         if not len(sel):
             return 0
         rows, _ = self.rows_of(sel)
-        values = {name: self.take(name, rows) for name in FIELDS}
+        words = {g: self.gather(g, rows) for g in GROUPS}
+        other = {name: self.take(name, rows) for name in FIELDS if name not in _IN_GROUP and name != "alive"}
         self.fields["alive"][rows] = False
         self.n_alive -= len(rows)
         for b in sel.tolist():
@@ -416,5 +429,5 @@ class SurfelStore:
             self.bmax[b] = -np.inf
             self.free_blocks.append(b)
         if len(rows):
-            self.append(values)
+            self.append_words(words, other)
         return int(len(rows))
