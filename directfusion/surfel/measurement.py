@@ -258,7 +258,7 @@ def measure(depth: np.ndarray, color: np.ndarray, intrinsics: Intrinsics, config
         area = cv2.resize(dzc, (Ws, Hs), interpolation=cv2.INTER_AREA)
         frac = cv2.resize(cv2.threshold(dzc, 0, 1, cv2.THRESH_BINARY)[1], (Ws, Hs), interpolation=cv2.INTER_AREA)
         bvalid = frac > 0
-        bmean = np.where(bvalid, area / np.where(bvalid, frac, np.float32(1)), np.float32(0))
+        bmean = np.divide(area, frac, out=np.zeros_like(area), where=bvalid)
     else:
         bvalid, bmean = dz > 0, dz
     k = _odd(config.normal_window / s)
@@ -311,7 +311,8 @@ def measure(depth: np.ndarray, color: np.ndarray, intrinsics: Intrinsics, config
     points[0] = (g["xc"] * dc).reshape(Ng)
     points[1] = (g["yc"] * dc).reshape(Ng)
     points[2] = dcf
-    col = np.ascontiguousarray(np.moveaxis(color[phase : phase + s * Hs : s, phase : phase + s * Ws : s], -1, 0)).reshape(3, Ng)
+    col_c = np.ascontiguousarray(color[phase : phase + s * Hs : s, phase : phase + s * Ws : s]).reshape(Ng, 3)
+    col = col_c.T  # (3, Ng) view
     dmin_g = dmin.reshape(Ng)
     dmin_g = np.where(dmin_g >= big, np.float32(np.inf), dmin_g)
     gate = np.float32(config.gate_min) + np.float32(config.gate_sigmas) * (
@@ -339,7 +340,7 @@ def measure(depth: np.ndarray, color: np.ndarray, intrinsics: Intrinsics, config
             tmp += normals[1] * Rw[k, 1]
             tmp += normals[2] * Rw[k, 2]
             words["nt"][:, k] = tmp
-            words["cr"][:, k] = col[k]
+        words["cr"][:, 0:3] = col_c
         words["pc"][:, 3] = g["conf"]
         words["nt"][:, 3] = 0
         words["cr"][:, 3] = radius
