@@ -325,11 +325,13 @@ class SurfelStore:
         ids = self.used_blocks()
         if not len(ids):
             return ids
-        lo = self.bmin[ids].astype(np.float64) - margin
-        hi = self.bmax[ids].astype(np.float64) + margin
-        n = planes[:, :3]
-        pv = np.where(n[None, :, :] >= 0, hi[:, None, :], lo[:, None, :])  # (k, P, 3) most-inside corner
-        inside = (np.einsum("kpi,pi->kp", pv, n) + planes[None, :, 3] >= 0).all(axis=1)
+        lo, hi = self.bmin[ids], self.bmax[ids]
+        c = [(0.5 * (lo[:, i] + hi[:, i])).astype(np.float64) for i in range(3)]  # centres
+        h = [(0.5 * (hi[:, i] - lo[:, i])).astype(np.float64) + margin for i in range(3)]  # half sizes
+        inside = np.ones(len(ids), bool)
+        for n0, n1, n2, d in np.asarray(planes, np.float64).tolist():  # the box's most-inside corner
+            inside &= (c[0] * n0 + c[1] * n1 + c[2] * n2 + (h[0] * abs(n0) + h[1] * abs(n1) + h[2] * abs(n2))
+                       + d) >= 0
         return ids[inside]
 
     def rows_of(self, blocks: np.ndarray, alive_only: bool = True, segments: bool = True):
