@@ -423,10 +423,9 @@ class SurfelMap:
                 self._n_stable -= int(np.count_nonzero(cn < thr))
 
         # 5. new surfels where no surfel matched
-        newc = m.valid & (best < 0)
-        if cfg.coverage > 0 and len(mcell):
-            newc &= ~self._covered(m, best >= 0, cfg.coverage)
-        nc = np.flatnonzero(newc)
+        nc = np.flatnonzero(m.valid & (best < 0))
+        if cfg.coverage > 0 and len(mcell) and len(nc):
+            nc = nc[~self._covered(m, best >= 0, cfg.coverage, nc)]
         if len(nc):
             self._add(m, nc, tick, anchor)
         st.new = len(nc)
@@ -518,18 +517,19 @@ class SurfelMap:
         self._n_stable += int(np.count_nonzero(words["pc"][:, 3] >= self.config.stable_confidence))
         self.store.append_words(words, {"init_tick": np.full(n, tick, np.int32), "anchor": np.full(n, anchor, np.int32)})
 
-    def _covered(self, m: Measurement, matched: np.ndarray, radius: int) -> np.ndarray:
-        """Cells whose depth lies within the gate of a matched cell's depth in their neighbourhood."""
+    def _covered(self, m: Measurement, matched: np.ndarray, radius: int, cells: np.ndarray) -> np.ndarray:
+        """Which of ``cells`` have a depth within the gate of the depth range of the matched cells
+        in their ``(2 radius + 1)^2`` neighbourhood."""
         import cv2
 
         Hs, Ws = m.grid_shape
         d = m.depth.reshape(Hs, Ws)
         mm = matched.reshape(Hs, Ws)
         k = np.ones((2 * radius + 1, 2 * radius + 1), np.uint8)
-        hi = cv2.dilate(np.where(mm, d, np.float32(0)), k)
-        lo = cv2.erode(np.where(mm, d, np.float32(1e6)), k)
-        gate = m.gate.reshape(Hs, Ws)
-        return ((d <= hi + gate) & (d >= lo - gate)).reshape(-1)
+        hi = cv2.dilate(np.where(mm, d, np.float32(0)), k).reshape(-1)[cells]
+        lo = cv2.erode(np.where(mm, d, np.float32(1e6)), k).reshape(-1)[cells]
+        dc, gate = m.depth[cells], m.gate[cells]
+        return (dc <= hi + gate) & (dc >= lo - gate)
 
     def add_surfels(self, cloud: SurfelCloud, anchor: int | None = None, timestamp: float = 0.0) -> int:
         """Insert surfels as they are (e.g. a map read back from a PLY); returns how many.
