@@ -8,7 +8,8 @@ surfel map's own figures: per-frame median / p90 (wall and CPU), surfels, map me
 this process (Open3D never loads in it), and per-frame time while copies of the map far away grow
 it to ~2.7 M surfels (cost follows the view, not the map). The Open3D children also run ours on
 every frame, interleaved, and the speed-up is the ratio of the medians within a child (the
-machine's load is the same for both); the headline ratio is the smaller of the two.
+machine's load is the same for both); the headline ratio is the smaller of the two. Open3D's
+per-frame time is spiky, so the ratios of the means and of the 90th percentiles are printed too.
 
     python bench/fuse.py [--data ../shared/data] [--frames 200]
     python bench/fuse.py --quality [--room-frames 300]   # done-when 1: the synthetic room

@@ -11,15 +11,20 @@ time of every surfel is known), and the keyframe it is anchored to. Per frame
    projected into the grid (the index map: one cell per grid pixel);
 3. surfels whose depth and normal agree with their cell's measurement are candidates; the most
    confident one per cell is updated by confidence-weighted averaging (position, normal, colour,
-   radius; the radius guard keeps far views from blurring close ones);
-4. cells without a match spawn new unstable surfels;
+   radius; the radius guard keeps far views from blurring close ones), in the worker thread;
+   unstable candidates that lose to it are its duplicates and are merged into it (removed);
+4. cells without a match (and not next to a matched cell of consistent depth) spawn new unstable
+   surfels;
 5. free-space violators (surfels the measurement sees through) are removed; unstable surfels not
    updated for ``unstable_timeout`` frames are removed and sparse blocks compacted by the frame's
    maintenance, which runs at the start of the next :meth:`integrate` (overlapping that frame's
    measurement) or before any read of the map, whichever comes first.
 
 Every step is vectorised over pixels and surfels, and its cost depends on the surfels in view (plus
-a bounded sweep of ``sweep_blocks`` blocks), not on the size of the map.
+a bounded sweep of ``sweep_blocks`` blocks, and a test of each block's box), not on the size of
+the map. The map is read once per frame (two 16-byte-word gathers of the candidates, see
+:mod:`directfusion.surfel.store`) and written once (three word scatters of the updated surfels);
+the measurement arrives in the same word layout, in world coordinates.
 
 Thread safety: every public method (``integrate``, ``export``, ``render``, ``surfel_arrays``,
 ``counts``, ``add_surfels``, ``apply_anchor_corrections``) takes the map's lock, so a fusion thread
