@@ -213,6 +213,18 @@ class _GridCache:
 _GRIDS = _GridCache()
 
 
+def _subsample(img: np.ndarray, phase: int, s: int, Hs: int, Ws: int) -> np.ndarray:
+    """``img[phase::s, phase::s]`` cropped to ``(Hs, Ws)``, contiguous. OpenCV's nearest-neighbour
+    resize picks exactly those pixels (source ``floor(x s)``) about five times faster than numpy's
+    strided copy of 3-byte pixels; used when its output size is the grid's."""
+    src = img[phase:, phase:]
+    if s > 1:
+        out = cv2.resize(src, None, fx=1.0 / s, fy=1.0 / s, interpolation=cv2.INTER_NEAREST)
+        if out.shape[:2] == (Hs, Ws):
+            return out
+    return np.ascontiguousarray(img[phase : phase + s * Hs : s, phase : phase + s * Ws : s])
+
+
 def _odd(k: float) -> int:
     k = max(1, int(round(k)))
     return k if k % 2 else k + 1
@@ -274,12 +286,13 @@ def measure(depth: np.ndarray, color: np.ndarray, intrinsics: Intrinsics, config
     dmin = cv2.erode(np.where(bvalid, bmean, big), kern, borderType=cv2.BORDER_CONSTANT, borderValue=float(big))
     dmax = cv2.dilate(bmean, kern, borderType=cv2.BORDER_CONSTANT, borderValue=0)
 
-    dc = dz[phase : phase + s * Hs : s, phase : phase + s * Ws : s]
+    dc = np.ascontiguousarray(dz[phase : phase + s * Hs : s, phase : phase + s * Ws : s])  # the cells' depth
     vpad = cv2.copyMakeBorder(svalid.view(np.uint8), 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0).view(bool)
     dpad = cv2.copyMakeBorder(ds, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
     L, C, Rr = slice(0, Ws), slice(1, Ws + 1), slice(2, Ws + 2)
     U, M, D = slice(0, Hs), slice(1, Hs + 1), slice(2, Hs + 2)
-    ok = dc > 0
+    has = dc > 0
+    ok = has.copy()
     ok &= vpad[M, L] & vpad[M, Rr] & vpad[U, C] & vpad[D, C]
     ok &= (dmax - dmin) <= np.float32(config.edge_jump) * dc  # no depth jump in the window
 
@@ -305,20 +318,20 @@ def measure(depth: np.ndarray, color: np.ndarray, intrinsics: Intrinsics, config
     normals[1] = (ny * inv).reshape(Ng)
     normals[2] = (nz * inv).reshape(Ng)
     okf = ok.reshape(Ng)
-    dcf = np.ascontiguousarray(dc).reshape(Ng)
+    dcf = dc.reshape(Ng)
     radius = surfel_radius(dcf, normals[2], 0.5 * (intrinsics.fx + intrinsics.fy), config.radius_max_factor)
     points = np.empty((3, Ng), np.float32)
     points[0] = (g["xc"] * dc).reshape(Ng)
     points[1] = (g["yc"] * dc).reshape(Ng)
     points[2] = dcf
-    col_c = np.ascontiguousarray(color[phase : phase + s * Hs : s, phase : phase + s * Ws : s]).reshape(Ng, 3)
+    col_c = _subsample(color, phase, s, Hs, Ws).reshape(Ng, 3)
     col = col_c.T  # (3, Ng) view
     dmin_g = dmin.reshape(Ng)
     dmin_g = np.where(dmin_g >= big, np.float32(np.inf), dmin_g)
     gate = np.float32(config.gate_min) + np.float32(config.gate_sigmas) * (
         np.float32(config.noise_sigma0) + np.float32(config.noise_sigma2) * (dcf - np.float32(config.noise_z0)) ** 2
     )
-    has = dcf > 0
+    has = has.reshape(Ng)
     z_far = np.where(has, dcf + gate, np.float32(-np.inf))
     z_near = np.where(okf, dcf - gate, np.float32(np.inf))
     z_free = np.where(has, np.minimum(dmin_g, dcf) - gate, np.float32(-np.inf))

@@ -308,7 +308,12 @@ class SurfelStore:
             rows = np.unique(rows)
         rows = rows[self.fields["alive"][rows]]
         self.fields["alive"][rows] = False
-        np.subtract.at(self.alive_count, rows // self.B, 1)
+        blocks = rows // self.B
+        if len(rows) > 64:  # a histogram over the blocks in use beats ufunc.at on many rows
+            n = int(blocks.max()) + 1
+            self.alive_count[:n] -= np.bincount(blocks, minlength=n).astype(np.int32)
+        else:
+            np.subtract.at(self.alive_count, blocks, 1)
         self.n_alive -= len(rows)
         return int(len(rows))
 

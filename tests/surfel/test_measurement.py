@@ -152,3 +152,15 @@ def test_world_frame_measurement_and_depth_range(intr, room, scene):
     np.testing.assert_allclose(m.points_w, ref, atol=1e-5)
     np.testing.assert_allclose(m.normals_w, T[:3, :3] @ m.normals.astype(np.float64), atol=1e-6)
     assert measure(depth, color, intr, cfg, 1).points_w is None
+
+
+@pytest.mark.parametrize("stride", [2, 3, 4])
+def test_grid_subsampling_picks_the_cells_pixels(stride):
+    from directfusion.surfel.measurement import _subsample
+
+    rng = np.random.default_rng(stride)
+    img = rng.integers(0, 255, (121, 163, 3), dtype=np.uint8)
+    Hs, Ws = 121 // stride, 163 // stride
+    for phase in range(stride):
+        ref = img[phase : phase + stride * Hs : stride, phase : phase + stride * Ws : stride]
+        assert np.array_equal(_subsample(img, phase, stride, Hs, Ws), ref)
