@@ -345,7 +345,6 @@ class SurfelMap:
             clock[0] = now
 
         R = T[:3, :3].astype(np.float32)
-        t = T[:3, 3].astype(np.float32)
         Hs, Ws = m.grid_shape
         thr = np.float32(cfg.stable_confidence)
         blocks, rows = proj["blocks"], proj["rows"]

@@ -147,8 +147,7 @@ class SurfelStore:
         out = {}
         for name, (dt, shape) in FIELDS.items():
             if name in _IN_GROUP:
-                g, k = _IN_GROUP[name]
-                a = self.groups[g]
+                a = self.groups[_IN_GROUP[name][0]]
                 if dt == np.int32:
                     a = a.view(np.int32)
                 out[name] = a[:, 0:3].T if shape else a[:, 3]
