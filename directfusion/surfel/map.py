@@ -11,13 +11,20 @@ time of every surfel is known), and the keyframe it is anchored to. Per frame
    projected into the grid (the index map: one cell per grid pixel);
 3. surfels whose depth and normal agree with their cell's measurement are candidates; the most
    confident one per cell is updated by confidence-weighted averaging (position, normal, colour,
-   radius; the radius guard keeps far views from blurring close ones);
-4. cells without a match spawn new unstable surfels;
-5. free-space violators (surfels the measurement sees through) and unstable surfels not updated
-   for ``unstable_timeout`` frames are removed; sparse blocks are compacted.
+   radius; the radius guard keeps far views from blurring close ones), in the worker thread;
+   unstable candidates that lose to it are its duplicates and are merged into it (removed);
+4. cells without a match (and not next to a matched cell of consistent depth) spawn new unstable
+   surfels;
+5. free-space violators (surfels the measurement sees through) are removed; unstable surfels not
+   updated for ``unstable_timeout`` frames are removed and sparse blocks compacted by the frame's
+   maintenance, which runs at the start of the next :meth:`integrate` (overlapping that frame's
+   measurement) or before any read of the map, whichever comes first.
 
 Every step is vectorised over pixels and surfels, and its cost depends on the surfels in view (plus
-a bounded sweep of ``sweep_blocks`` blocks), not on the size of the map.
+a bounded sweep of ``sweep_blocks`` blocks, and a test of each block's box), not on the size of
+the map. The map is read once per frame (two 16-byte-word gathers of the candidates, see
+:mod:`directfusion.surfel.store`) and written once (three word scatters of the updated surfels);
+the measurement arrives in the same word layout, in world coordinates.
 
 Thread safety: every public method (``integrate``, ``export``, ``render``, ``surfel_arrays``,
 ``counts``, ``add_surfels``, ``apply_anchor_corrections``) takes the map's lock, so a fusion thread
@@ -40,6 +47,7 @@ from directfusion.camera import Intrinsics
 from directfusion.errors import DirectFusionError, RigError
 from directfusion.geometry import as_rigid
 from directfusion.io.ply import SurfelCloud
+from directfusion.surfel.alloc import keep_freed_memory
 from directfusion.surfel.config import FusionConfig
 from directfusion.surfel.measurement import Measurement, check_frame, measure
 from directfusion.surfel.store import SurfelStore
@@ -68,20 +76,28 @@ class FrameStats:
     cells: int = 0  # grid cells fused (valid measurements)
     blocks: int = 0  # blocks in the frustum
     candidates: int = 0  # live surfels in those blocks (what this frame touched)
-    projected: int = 0  # of them, projecting into a grid cell with depth
+    projected: int = 0  # of them, projecting into a grid cell with depth, not behind it (occluded)
     matched: int = 0
     new: int = 0
     removed_free_space: int = 0
-    removed_unstable: int = 0
-    compacted: int = 0
+    removed_unstable: int = 0  # by the maintenance done in this call (the previous frame's)
+    removed_duplicate: int = 0  # unstable surfels agreeing with a cell's more confident winner
+    compacted: int = 0  # surfels moved by that maintenance's compaction
     surfels: int = 0
     stable: int = 0
-    #: milliseconds per stage: project, measure (with threads=2: the wait for the measurement
-    #: thread after projecting), associate, update, add (incl. coverage), maintain
+    #: milliseconds per stage: maintain (the previous frame's, while the measurement thread
+    #: works), project, measure (with threads=2: the wait for the measurement thread after
+    #: projecting), associate, add (incl. coverage; the averaging runs meanwhile in the worker),
+    #: update (the wait for the averaging)
     stage_ms: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+def _rows4(words: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """Rows ``idx`` of an ``(M, 4)`` float32 array (C order) with one 16-byte-element gather."""
+    return np.take(words.view(np.complex128).reshape(len(words)), idx).view(np.float32).reshape(len(idx), 4)
 
 
 def frustum_planes(T_world_cam: np.ndarray, intrinsics: Intrinsics, near: float, far: float) -> np.ndarray:
@@ -153,7 +169,10 @@ class SurfelMap:
         self._cos_normal = np.float32(math.cos(math.radians(c.max_normal_angle_deg)))
         self._margin = c.gate_min + c.gate_sigmas * c.noise_sigma(c.max_depth)
         self._pool = None
+        self._pending = None  # the last frame's maintenance, see _maintain
         self._tick_time = np.full(1024, np.nan)  # timestamp of each tick (frame fused)
+        if c.keep_freed_memory:
+            keep_freed_memory()
 
     # -- counts ------------------------------------------------------------------------------
     @property
@@ -162,11 +181,14 @@ class SurfelMap:
         return self._tick
 
     def __len__(self) -> int:
-        return self.store.n_alive
+        with self._lock:
+            self._maintain()
+            return self.store.n_alive
 
     def counts(self) -> dict[str, int]:
         """``surfels`` (live), ``stable``, ``unstable``, ``capacity`` (rows), ``blocks`` in use, ``bytes``."""
         with self._lock:
+            self._maintain()
             s = self.store
             return {
                 "surfels": s.n_alive,
@@ -216,14 +238,18 @@ class SurfelMap:
             # the measurement (pure, per pixel) runs in a worker thread while this one finds and
             # projects the surfels that can be visible (map only): numpy and OpenCV release the GIL
             pool = self._worker()
-            job = pool.submit(measure, depth, color, self.intrinsics, cfg, phase) if pool else None
+            job = pool.submit(measure, depth, color, self.intrinsics, cfg, phase, T) if pool else None
+            st = FrameStats(index=int(frame_index), timestamp=ts)
             t1 = time.perf_counter()
+            self._maintain(st)  # the previous frame's (while the measurement thread works)
+            t2 = time.perf_counter()
             proj = self._project(T, phase)
-            t_proj = (time.perf_counter() - t1) * 1e3
-            m = job.result() if job else measure(depth, color, self.intrinsics, cfg, phase)
-            st = FrameStats(index=int(frame_index), timestamp=ts, depth_pixels=m.depth_valid, cells=m.n_valid)
+            t_proj = (time.perf_counter() - t2) * 1e3
+            m = job.result() if job else measure(depth, color, self.intrinsics, cfg, phase, T)
+            st.depth_pixels, st.cells = m.depth_valid, m.n_valid
+            st.stage_ms["maintain"] = (t2 - t1) * 1e3
             st.stage_ms["project"] = t_proj
-            st.stage_ms["measure"] = (time.perf_counter() - t0) * 1e3 - t_proj if job is None else 0.0
+            st.stage_ms["measure"] = (time.perf_counter() - t0) * 1e3 - t_proj - (t2 - t1) * 1e3 if job is None else 0.0
             if st.cells == 0:
                 st.status = "no_depth"
                 st.surfels, st.stable = self.store.n_alive, self._n_stable
@@ -232,7 +258,7 @@ class SurfelMap:
                             frame_index, cfg.min_depth, cfg.max_depth)
                 return st
             if job is not None:
-                st.stage_ms["measure"] = max((time.perf_counter() - t1) * 1e3 - t_proj, 0.0)  # the wait
+                st.stage_ms["measure"] = max((time.perf_counter() - t2) * 1e3 - t_proj, 0.0)  # the wait
             tick = self._tick
             self._tick += 1
             self._set_tick_time(tick, ts)
@@ -280,7 +306,9 @@ class SurfelMap:
         """Surfels that can be visible from ``T``: blocks meeting the frustum, projected into the grid.
 
         Returns the blocks, their live rows, the indices ``sel`` of the rows projecting into the
-        grid, their cells and depths. Reads the map only.
+        grid, their cells and depths, and the rows' ``pc`` and ``nt`` words (position and
+        confidence, normal and last tick: ``(M, 4)``, see :mod:`directfusion.surfel.store`), the
+        only gathers from the map that association needs. Reads the map only.
         """
         cfg, store, intr = self.config, self.store, self.intrinsics
         R = T[:3, :3].astype(np.float32)
@@ -294,7 +322,8 @@ class SurfelMap:
         if not len(rows):
             e = np.zeros(0, np.int64)
             return {"blocks": blocks, "rows": rows, "sel": e, "cell": e, "z": np.zeros(0, np.float32)}
-        x, y, z = to_camera(R, t, store.take("position", rows))
+        pc = store.gather("pc", rows)
+        x, y, z = to_camera(R, t, (pc[:, 0], pc[:, 1], pc[:, 2]))
         with np.errstate(divide="ignore", invalid="ignore"):
             iz = np.float32(1.0) / z
             fu = (x * iz) * np.float32(intr.fx / s) + np.float32((intr.cx - phase) / s + 0.5)
@@ -302,7 +331,8 @@ class SurfelMap:
         inb = (z > 1e-6) & (fu >= 0) & (fu < Ws) & (fv >= 0) & (fv < Hs)
         sel = np.flatnonzero(inb)
         cell = fv[sel].astype(np.int64) * Ws + fu[sel].astype(np.int64)
-        return {"blocks": blocks, "rows": rows, "sel": sel, "cell": cell, "z": z[sel]}
+        return {"blocks": blocks, "rows": rows, "sel": sel, "cell": cell, "z": z[sel], "pc": pc,
+                "nt": store.gather("nt", rows)}
 
     def _fuse(self, m: Measurement, proj: dict, T: np.ndarray, tick: int, ts: float, anchor: int, st: FrameStats) -> None:
         cfg, store = self.config, self.store
@@ -315,7 +345,6 @@ class SurfelMap:
             clock[0] = now
 
         R = T[:3, :3].astype(np.float32)
-        t = T[:3, 3].astype(np.float32)
         Hs, Ws = m.grid_shape
         thr = np.float32(cfg.stable_confidence)
         blocks, rows = proj["blocks"], proj["rows"]
@@ -323,32 +352,41 @@ class SurfelMap:
         best = np.full(Hs * Ws, -1, np.int64)
         r_sel = sel = cell = np.zeros(0, np.int64)
         conf_all = last_all = None
-        viol = np.zeros(0, bool)
+        ok = np.zeros(0, bool)
+        vj = np.zeros(0, np.int64)
         if len(rows):
-            # 2. association: the surfels' cells, gated on depth and normal
+            # 2. association: the surfels' cells, gated on depth and normal (per-cell bounds from
+            #    the measurement: each test is one gather and one comparison, on ever fewer surfels)
             sel, cell, z = proj["sel"], proj["cell"], proj["z"]
-            dm = m.depth[cell]
-            gate = m.gate[cell]
-            st.projected = int(np.count_nonzero(dm > 0))
-            # surfels behind the measured surface (occluded) neither match nor violate free space
-            keep = np.flatnonzero((dm > 0) & (z < dm + gate))
-            sel, cell, dm, zs, gate = sel[keep], cell[keep], dm[keep], z[keep], gate[keep]
+            # surfels behind the measured surface (occluded) or in cells without depth neither
+            # match nor violate free space
+            keep = np.flatnonzero(z < m.z_far[cell])
+            sel, cell, zs = sel[keep], cell[keep], z[keep]
+            st.projected = len(sel)
             r_sel = rows[sel]
-            nx, ny, nz = to_camera(R, None, store.take("normal", r_sel))  # surfel normals, camera frame
-            mn = np.take(m.normals, cell, axis=1)
-            cosang = nx * mn[0] + ny * mn[1] + nz * mn[2]
-            ok = m.valid[cell] & (np.abs(zs - dm) < gate) & (cosang > self._cos_normal)
+            pc_all, nt_all = proj["pc"], proj["nt"]
+            conf_all = np.ascontiguousarray(pc_all[:, 3])
+            last_all = nt_all.view(np.int32)[:, 3]
+            dj = np.flatnonzero(zs > m.z_near[cell])  # depth within the gate of a valid cell
+            ns = _rows4(nt_all, sel[dj])  # surfel and measured normals, world frame
+            mn = _rows4(m.words["nt"], cell[dj])
+            cosang = ns[:, 0] * mn[:, 0]
+            cosang += ns[:, 1] * mn[:, 1]
+            cosang += ns[:, 2] * mn[:, 2]
+            okj = dj[cosang > self._cos_normal]
+            ok = np.zeros(len(sel), bool)
+            ok[okj] = True
             # one winner per cell: the most confident consistent surfel (the bits of floats >= 0
             #    order like the floats; the low 32 bits index the projected surfels)
-            conf_all = F["confidence"][rows]
-            last_all = F["last_tick"][rows]
-            key = (conf_all[sel].view(np.int32).astype(np.int64) << 32) | np.arange(len(sel), dtype=np.int64)
-            okc = np.flatnonzero(ok)
-            np.maximum.at(best, cell[okc], key[okc])
+            key = (conf_all[sel[okj]].view(np.int32).astype(np.int64) << 32) | okj
+            np.maximum.at(best, cell[okj], key)
             # free-space violations: in front of everything measured around the cell (and of the
-            # cell's own depth), facing the camera, and not a match
-            front = np.minimum(m.depth_min[cell], dm) - gate
-            viol = (zs < front) & (-nz > np.float32(cfg.violation_min_normal_z)) & ~ok
+            # cell's own depth) by more than the gate (so not a match), facing the camera
+            vj = np.flatnonzero(zs < m.z_free[cell])
+            if len(vj):
+                nv = _rows4(nt_all, sel[vj])
+                nz = nv[:, 0] * R[0, 2] + nv[:, 1] * R[1, 2] + nv[:, 2] * R[2, 2]  # camera-frame normal z
+                vj = vj[-nz > np.float32(cfg.violation_min_normal_z)]
         lap("associate")
 
         # 3. update the winners, in row order (flag them among the projected surfels: no sort), so
@@ -360,19 +398,25 @@ class SurfelMap:
             won[best[mcell] & _LOW32] = True
             wj = np.flatnonzero(won)
             urows, ucells = r_sel[wj], cell[wj]
+            words = (_rows4(proj["pc"], sel[wj]), _rows4(proj["nt"], sel[wj]))
             # the averaging runs in the worker thread while this one handles violations and new
             # surfels: they write other rows (and the store waits for it before it would grow)
             pool = self._worker()
             if pool is not None:
-                job = pool.submit(self._blend, urows, m, ucells, R, t, tick)
+                job = pool.submit(self._blend, urows, m, ucells, tick, words)
                 store.before_grow = job.result
             else:
-                blended = self._blend(urows, m, ucells, R, t, tick)
+                blended = self._blend(urows, m, ucells, tick, words)
         st.matched = len(mcell)
+        # unstable surfels that agree with their cell's measurement but lost to a more confident
+        # one are duplicates of it (they would never be updated again): merged into it, i.e. removed
+        if len(mcell) and cfg.merge_duplicates:
+            dup = np.flatnonzero(ok & ~won)
+            dup = dup[conf_all[sel[dup]] < thr]
+            st.removed_duplicate = store.remove(r_sel[dup], unique=True)
 
         # 4. free-space violators: unstable ones go, stable ones lose that measurement's confidence
-        if viol.any():
-            vj = np.flatnonzero(viol)
+        if len(vj):
             c = conf_all[sel[vj]]
             unstable = c < thr
             st.removed_free_space = store.remove(r_sel[vj[unstable]], unique=True)
@@ -383,12 +427,11 @@ class SurfelMap:
                 self._n_stable -= int(np.count_nonzero(cn < thr))
 
         # 5. new surfels where no surfel matched
-        newc = m.valid & (best < 0)
-        if cfg.coverage > 0 and len(mcell):
-            newc &= ~self._covered(m, best >= 0, cfg.coverage)
-        nc = np.flatnonzero(newc)
+        nc = np.flatnonzero(m.valid & (best < 0))
+        if cfg.coverage > 0 and len(mcell) and len(nc):
+            nc = nc[~self._covered(m, best >= 0, cfg.coverage, nc)]
         if len(nc):
-            self._add(m, nc, R, t, tick, ts, anchor)
+            self._add(m, nc, tick, anchor)
         st.new = len(nc)
         lap("add")
         if job is not None:
@@ -399,114 +442,98 @@ class SurfelMap:
             store.grow_bounds(urows, blended[1])
         lap("update")  # with threads=2: the wait for the averaging after the new surfels
 
-        # 6. maintenance: unstable surfels in view not updated for `unstable_timeout` frames go
-        #    (from the arrays gathered above), plus a bounded sweep of other blocks (timeouts, exact
-        #    bounds); sparse blocks are compacted
+        # 6. maintenance (see _maintain), deferred to the start of the next integrate, where it
+        #    overlaps the next frame's measurement, or to the next read of the map
+        updated = None
         if conf_all is not None:
             updated = np.zeros(len(rows), bool)
             updated[sel[won]] = True
+        self._pending = (tick, blocks, rows, updated, conf_all, last_all)
+
+    def _maintain(self, st: FrameStats | None = None) -> None:
+        """The pending maintenance of the last frame fused: its unstable surfels in view not updated
+        for ``unstable_timeout`` frames go (from the arrays gathered then), plus a bounded sweep of
+        other blocks (timeouts, exact bounds); sparse blocks are compacted. Counted in ``st``."""
+        if self._pending is None:
+            return
+        tick, blocks, rows, updated, conf_all, last_all = self._pending
+        self._pending = None
+        cfg, store = self.config, self.store
+        thr = np.float32(cfg.stable_confidence)
+        removed = 0
+        if conf_all is not None:
             old = ((tick - last_all) > cfg.unstable_timeout) & (conf_all < thr) & ~updated
-            st.removed_unstable = store.remove(rows[old], unique=True)
+            removed = store.remove(rows[old], unique=True)
         sweep = store.sweep(cfg.sweep_blocks)
         if len(sweep):
             srow, _ = store.rows_of(sweep, segments=False)
             if len(srow):
-                old = ((tick - F["last_tick"][srow]) > cfg.unstable_timeout) & (F["confidence"][srow] < thr)
-                st.removed_unstable += store.remove(srow[old], unique=True)
+                old = ((tick - store.take("last_tick", srow)) > cfg.unstable_timeout) & (store.take("confidence", srow) < thr)
+                removed += store.remove(srow[old], unique=True)
             store.refresh_bounds(sweep)
-        st.compacted = store.compact(np.concatenate([blocks, sweep]), cfg.compact_below)
-        lap("maintain")
+        compacted = store.compact(np.concatenate([blocks, sweep]), cfg.compact_below)
+        if st is not None:
+            st.removed_unstable, st.compacted = removed, compacted
 
-    def _blend(self, rows: np.ndarray, m: Measurement, cells: np.ndarray, R, t, tick: int):
+    def _blend(self, rows: np.ndarray, m: Measurement, cells: np.ndarray, tick: int, words=None):
         """Confidence-weighted averaging of surfels ``rows`` (increasing) with the measurements of ``cells``.
 
         ``x <- x + w (x_meas - x)`` with ``w = a / (c + a)`` (``c`` the surfel's confidence, ``a``
         the measurement's), for position, normal (renormalised), colour and radius; ``w = 0``
-        when the measurement's radius exceeds ``radius_update_ratio`` times the surfel's. In place,
-        one component at a time (the gathers and scatters dominate the cost). Writes only ``rows``
-        of the per-surfel arrays (it may run in the worker thread); returns the number of surfels
-        that became stable and the new positions, for the caller to apply to the counts and bounds.
+        when the measurement's radius exceeds ``radius_update_ratio`` times the surfel's. Works on
+        the rows' three word groups (``words``: their ``pc`` and ``nt`` words if already
+        gathered), updated in place and scattered back with one write per group. Writes only
+        ``rows`` of the map (it may run in the worker thread); returns the number of surfels that
+        became stable and the new positions (3 columns), for the caller to apply to the counts
+        and bounds.
         """
-        cfg, store, F = self.config, self.store, self.store.fields
-        c = F["confidence"][rows]
-        a = m.weight[cells]
+        cfg, store = self.config, self.store
+        pc, nt = words if words is not None else (store.gather("pc", rows), store.gather("nt", rows))
+        cr = store.gather("cr", rows)
+        # the measurements' words: world point + weight, world normal, colour + radius
+        mpc, mnt, mcr = (_rows4(m.words[g], cells) for g in ("pc", "nt", "cr"))
+        c = pc[:, 3].copy()
+        a = mpc[:, 3]
         cn = c + a
-        r = F["radius"][rows]
-        rm = m.radius[cells]
         w = a / cn
-        w[rm > np.float32(cfg.radius_update_ratio) * r] = 0
-        Pm = np.take(m.points, cells, axis=1)
-        Nm = np.take(m.normals, cells, axis=1)
-        Cm = np.take(m.color, cells, axis=1)
-        pos, nor, col = F["position"], F["normal"], F["color"]
-        tmp = np.empty(len(rows), np.float32)
-        newp = []
-        for k in range(3):  # position: world point of the measurement, blended in
-            pk = pos[k][rows]
-            np.multiply(Pm[0], R[k, 0], out=tmp)
-            tmp += Pm[1] * R[k, 1]
-            tmp += Pm[2] * R[k, 2]
-            tmp += t[k]
-            tmp -= pk
-            tmp *= w
-            pk += tmp
-            pos[k][rows] = pk
-            newp.append(pk)
-        nn = []
-        for k in range(3):  # normal: world normal of the measurement, blended in
-            nk = nor[k][rows]
-            np.multiply(Nm[0], R[k, 0], out=tmp)
-            tmp += Nm[1] * R[k, 1]
-            tmp += Nm[2] * R[k, 2]
-            tmp -= nk
-            tmp *= w
-            nk += tmp
-            nn.append(nk)
-        inv = np.float32(1) / np.maximum(np.sqrt(nn[0] * nn[0] + nn[1] * nn[1] + nn[2] * nn[2]), np.float32(1e-12))
+        w[mcr[:, 3] > np.float32(cfg.radius_update_ratio) * cr[:, 3]] = 0
+        W = w[:, None]
+        for x, meas in ((pc, mpc), (nt, mnt), (cr, mcr)):  # x += w (meas - x), all four words
+            meas -= x
+            meas *= W
+            x += meas
+        inv = np.float32(1) / np.maximum(np.sqrt(nt[:, 0] * nt[:, 0] + nt[:, 1] * nt[:, 1] + nt[:, 2] * nt[:, 2]),
+                                         np.float32(1e-12))
         for k in range(3):
-            nn[k] *= inv
-            nor[k][rows] = nn[k]
-        for k in range(3):
-            ck = col[k][rows]
-            np.subtract(Cm[k], ck, out=tmp)
-            tmp *= w
-            ck += tmp
-            col[k][rows] = ck
-        r += w * (rm - r)
-        F["radius"][rows] = r
-        F["confidence"][rows] = cn
-        F["last_tick"][rows] = tick
+            nt[:, k] *= inv
+        pc[:, 3] = cn  # the confidence adds up (the radius, the fourth word of cr, is blended)
+        nt.view(np.int32)[:, 3] = tick
+        for g, v in (("pc", pc), ("nt", nt), ("cr", cr)):
+            store.scatter(g, rows, v)
+        newp = [pc[:, k] for k in range(3)]
         return int(np.count_nonzero((c < cfg.stable_confidence) & (cn >= cfg.stable_confidence))), newp
 
-    def _add(self, m: Measurement, cells: np.ndarray, R, t, tick: int, ts: float, anchor: int) -> None:
-        """New surfels from the measurements of ``cells``."""
+    def _add(self, m: Measurement, cells: np.ndarray, tick: int, anchor: int) -> None:
+        """New surfels from the measurements of ``cells`` (their words as they are, ticked now)."""
         n = len(cells)
-        conf = m.weight[cells]
-        values = {
-            "position": np.stack(to_world(R, t, np.take(m.points, cells, axis=1))),
-            "normal": np.stack(to_world(R, None, np.take(m.normals, cells, axis=1))),
-            "color": np.take(m.color, cells, axis=1).astype(np.float32),
-            "radius": m.radius[cells],
-            "confidence": conf,
-            "init_tick": np.full(n, tick, np.int32),
-            "last_tick": np.full(n, tick, np.int32),
-            "anchor": np.full(n, anchor, np.int32),
-        }
-        self._n_stable += int(np.count_nonzero(conf >= self.config.stable_confidence))
-        self.store.append(values)
+        words = {g: _rows4(m.words[g], cells) for g in ("pc", "nt", "cr")}
+        words["nt"].view(np.int32)[:, 3] = tick
+        self._n_stable += int(np.count_nonzero(words["pc"][:, 3] >= self.config.stable_confidence))
+        self.store.append_words(words, {"init_tick": np.full(n, tick, np.int32), "anchor": np.full(n, anchor, np.int32)})
 
-    def _covered(self, m: Measurement, matched: np.ndarray, radius: int) -> np.ndarray:
-        """Cells whose depth lies within the gate of a matched cell's depth in their neighbourhood."""
+    def _covered(self, m: Measurement, matched: np.ndarray, radius: int, cells: np.ndarray) -> np.ndarray:
+        """Which of ``cells`` have a depth within the gate of the depth range of the matched cells
+        in their ``(2 radius + 1)^2`` neighbourhood."""
         import cv2
 
         Hs, Ws = m.grid_shape
         d = m.depth.reshape(Hs, Ws)
         mm = matched.reshape(Hs, Ws)
         k = np.ones((2 * radius + 1, 2 * radius + 1), np.uint8)
-        hi = cv2.dilate(np.where(mm, d, np.float32(0)), k)
-        lo = cv2.erode(np.where(mm, d, np.float32(1e6)), k)
-        gate = m.gate.reshape(Hs, Ws)
-        return ((d <= hi + gate) & (d >= lo - gate)).reshape(-1)
+        hi = cv2.dilate(np.where(mm, d, np.float32(0)), k).reshape(-1)[cells]
+        lo = cv2.erode(np.where(mm, d, np.float32(1e6)), k).reshape(-1)[cells]
+        dc, gate = m.depth[cells], m.gate[cells]
+        return (dc <= hi + gate) & (dc >= lo - gate)
 
     def add_surfels(self, cloud: SurfelCloud, anchor: int | None = None, timestamp: float = 0.0) -> int:
         """Insert surfels as they are (e.g. a map read back from a PLY); returns how many.
@@ -523,6 +550,7 @@ class SurfelMap:
         N = N / np.maximum(np.linalg.norm(N, axis=1, keepdims=True), np.float32(1e-12))
         conf = np.asarray(cloud.confidences, np.float32).reshape(n)
         with self._lock:
+            self._maintain()
             tick = max(self._tick - 1, 0)
             if self._tick == 0:
                 self._set_tick_time(0, float(timestamp))
@@ -553,6 +581,7 @@ class SurfelMap:
         keys = np.array(sorted(int(k) for k in corrections), np.int64)
         Ts = np.stack([as_rigid(corrections[k], f"anchor correction of keyframe {k}") for k in keys.tolist()])
         with self._lock:
+            self._maintain()
             store, F = self.store, self.store.fields
             rows = store.all_rows()
             if not len(rows):
@@ -578,13 +607,14 @@ class SurfelMap:
     def _select(self, stable_only: bool) -> np.ndarray:
         rows = self.store.all_rows()
         if stable_only:
-            rows = rows[self.store.fields["confidence"][rows] >= self.config.stable_confidence]
+            rows = rows[self.store.take("confidence", rows) >= self.config.stable_confidence]
         return rows
 
     def export(self, stable_only: bool = True) -> SurfelCloud:
         """The map as a :class:`~directfusion.io.ply.SurfelCloud` (world frame; stable surfels only
         unless ``stable_only=False``). Colours are rounded to uint8."""
         with self._lock:
+            self._maintain()
             S = self.store
             rows = self._select(stable_only)
             return SurfelCloud(
@@ -607,11 +637,12 @@ class SurfelMap:
         K = intrinsics or self.intrinsics
         T = as_rigid(T_world_cam, "render pose")
         with self._lock:
+            self._maintain()
             S = self.store
             planes = frustum_planes(T, K, 1e-3, 1e3)
             rows, _ = S.rows_of(S.blocks_in_frustum(planes, self._margin), segments=False)
             if stable_only:
-                rows = rows[S.fields["confidence"][rows] >= self.config.stable_confidence]
+                rows = rows[S.take("confidence", rows) >= self.config.stable_confidence]
             P = np.ascontiguousarray(S.take("position", rows).T)
             N = np.ascontiguousarray(S.take("normal", rows).T)
             C = np.ascontiguousarray(np.clip(np.rint(S.take("color", rows)), 0, 255).astype(np.uint8).T)
@@ -623,6 +654,7 @@ class SurfelMap:
         ``anchor``) of the live (or stable) surfels, in the order of :meth:`export`, plus
         ``last_time`` (the timestamp of ``last_tick``); vectors as ``(N, 3)``."""
         with self._lock:
+            self._maintain()
             rows = self._select(stable_only)
             out = {}
             for k in self.store.fields:

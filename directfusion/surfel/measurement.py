@@ -148,6 +148,19 @@ class Measurement:
     color: np.ndarray  # (3, Ng) uint8 RGB
     gate: np.ndarray  # (Ng,) float32 association / free-space gate at the cell's depth (m)
     depth_valid: int = 0  # pixels of the full image with usable depth
+    #: association bounds per cell (m, along the optical axis): a surfel at depth z in the cell is
+    #: not occluded when ``z < z_far`` (``-inf`` without depth), consistent with a valid cell's
+    #: measurement when also ``z > z_near`` (``+inf`` unless valid), and violates free space
+    #: when ``z < z_free`` (in front of the cell's neighbourhood by more than the gate)
+    z_far: np.ndarray | None = None
+    z_near: np.ndarray | None = None
+    z_free: np.ndarray | None = None
+    points_w: np.ndarray | None = None  # (3, Ng) float32, world frame (when measured with a pose)
+    normals_w: np.ndarray | None = None  # (3, Ng) float32, world frame
+    #: with a pose, the cells as the map's word groups (``(Ng, 4)`` float32 each, see
+    #: :mod:`directfusion.surfel.store`): ``pc`` world point + weight, ``nt`` world normal + 0,
+    #: ``cr`` colour + radius; ``points_w`` and ``normals_w`` are views into them
+    words: dict | None = None
 
     @property
     def n_cells(self) -> int:
@@ -200,12 +213,25 @@ class _GridCache:
 _GRIDS = _GridCache()
 
 
+def _subsample(img: np.ndarray, phase: int, s: int, Hs: int, Ws: int) -> np.ndarray:
+    """``img[phase::s, phase::s]`` cropped to ``(Hs, Ws)``, contiguous. OpenCV's nearest-neighbour
+    resize picks exactly those pixels (source ``floor(x s)``) about five times faster than numpy's
+    strided copy of 3-byte pixels; used when its output size is the grid's."""
+    src = img[phase:, phase:]
+    if s > 1:
+        out = cv2.resize(src, None, fx=1.0 / s, fy=1.0 / s, interpolation=cv2.INTER_NEAREST)
+        if out.shape[:2] == (Hs, Ws):
+            return out
+    return np.ascontiguousarray(img[phase : phase + s * Hs : s, phase : phase + s * Ws : s])
+
+
 def _odd(k: float) -> int:
     k = max(1, int(round(k)))
     return k if k % 2 else k + 1
 
 
-def measure(depth: np.ndarray, color: np.ndarray, intrinsics: Intrinsics, config: FusionConfig, phase: int = 0) -> Measurement:
+def measure(depth: np.ndarray, color: np.ndarray, intrinsics: Intrinsics, config: FusionConfig, phase: int = 0,
+            T_world_cam: np.ndarray | None = None) -> Measurement:
     """Measurements of one frame on the stride grid (see module doc).
 
     Args:
@@ -214,6 +240,8 @@ def measure(depth: np.ndarray, color: np.ndarray, intrinsics: Intrinsics, config
         intrinsics: pinhole camera of both images.
         config: fusion parameters (depth range, stride, smoothing, edge and grazing thresholds).
         phase: grid offset in pixels, ``0 <= phase < stride``.
+        T_world_cam: ``(4, 4)`` camera pose; when given, ``points_w`` and ``normals_w`` hold the
+            points and normals in the world frame too (the map fuses in world coordinates).
 
     The grid has ``(H // s, W // s)`` cells for every phase; cell ``(i, j)`` lies in the ``s x s``
     block of pixels ``[s j, s j + s) x [s i, s i + s)``. Vertices (and colours) are the raw depth
@@ -228,20 +256,23 @@ def measure(depth: np.ndarray, color: np.ndarray, intrinsics: Intrinsics, config
         raise ValueError(f"phase {phase} outside [0, {s})")
     H, W = intrinsics.shape
     Hs, Ws = H // s, W // s
-    d = depth
-    valid_full = (d > config.min_depth) & (d < config.max_depth)
-    n_depth = int(np.count_nonzero(valid_full))
-    dz = np.where(valid_full, d, np.float32(0)).astype(np.float32, copy=False)
+    # the depth in [min_depth, max_depth), 0 elsewhere (two OpenCV passes: d > min, then d < max)
+    below_max = float(np.nextafter(np.float32(config.max_depth), np.float32(0)))
+    dz = cv2.threshold(np.ascontiguousarray(depth, np.float32), float(np.float32(config.min_depth)), 0,
+                       cv2.THRESH_TOZERO)[1]
+    dz = cv2.threshold(dz, below_max, 0, cv2.THRESH_TOZERO_INV)[1]
+    n_depth = int(cv2.countNonZero(dz))
     g = _GRIDS.get(intrinsics, s, phase, config.confidence_sigma)
 
     # block means of the valid depth (the grid's resolution), then a box filter over them
     if s > 1:
-        area = cv2.resize(dz[: Hs * s, : Ws * s], (Ws, Hs), interpolation=cv2.INTER_AREA)
-        frac = cv2.resize(valid_full[: Hs * s, : Ws * s].astype(np.float32), (Ws, Hs), interpolation=cv2.INTER_AREA)
+        dzc = dz[: Hs * s, : Ws * s]
+        area = cv2.resize(dzc, (Ws, Hs), interpolation=cv2.INTER_AREA)
+        frac = cv2.resize(cv2.threshold(dzc, 0, 1, cv2.THRESH_BINARY)[1], (Ws, Hs), interpolation=cv2.INTER_AREA)
         bvalid = frac > 0
-        bmean = np.where(bvalid, area / np.where(bvalid, frac, np.float32(1)), np.float32(0))
+        bmean = np.divide(area, frac, out=np.zeros_like(area), where=bvalid)
     else:
-        bvalid, bmean = valid_full, dz
+        bvalid, bmean = dz > 0, dz
     k = _odd(config.normal_window / s)
     if k > 1:
         ssum = cv2.boxFilter(bmean, -1, (k, k), normalize=False, borderType=cv2.BORDER_CONSTANT)
@@ -255,12 +286,13 @@ def measure(depth: np.ndarray, color: np.ndarray, intrinsics: Intrinsics, config
     dmin = cv2.erode(np.where(bvalid, bmean, big), kern, borderType=cv2.BORDER_CONSTANT, borderValue=float(big))
     dmax = cv2.dilate(bmean, kern, borderType=cv2.BORDER_CONSTANT, borderValue=0)
 
-    dc = dz[phase : phase + s * Hs : s, phase : phase + s * Ws : s]
+    dc = np.ascontiguousarray(dz[phase : phase + s * Hs : s, phase : phase + s * Ws : s])  # the cells' depth
     vpad = cv2.copyMakeBorder(svalid.view(np.uint8), 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0).view(bool)
     dpad = cv2.copyMakeBorder(ds, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
     L, C, Rr = slice(0, Ws), slice(1, Ws + 1), slice(2, Ws + 2)
     U, M, D = slice(0, Hs), slice(1, Hs + 1), slice(2, Hs + 2)
-    ok = valid_full[phase : phase + s * Hs : s, phase : phase + s * Ws : s].copy()
+    has = dc > 0
+    ok = has.copy()
     ok &= vpad[M, L] & vpad[M, Rr] & vpad[U, C] & vpad[D, C]
     ok &= (dmax - dmin) <= np.float32(config.edge_jump) * dc  # no depth jump in the window
 
@@ -286,19 +318,53 @@ def measure(depth: np.ndarray, color: np.ndarray, intrinsics: Intrinsics, config
     normals[1] = (ny * inv).reshape(Ng)
     normals[2] = (nz * inv).reshape(Ng)
     okf = ok.reshape(Ng)
-    dcf = np.ascontiguousarray(dc).reshape(Ng)
+    dcf = dc.reshape(Ng)
     radius = surfel_radius(dcf, normals[2], 0.5 * (intrinsics.fx + intrinsics.fy), config.radius_max_factor)
     points = np.empty((3, Ng), np.float32)
     points[0] = (g["xc"] * dc).reshape(Ng)
     points[1] = (g["yc"] * dc).reshape(Ng)
     points[2] = dcf
-    col = np.ascontiguousarray(np.moveaxis(color[phase : phase + s * Hs : s, phase : phase + s * Ws : s], -1, 0)).reshape(3, Ng)
+    col_c = _subsample(color, phase, s, Hs, Ws).reshape(Ng, 3)
+    col = col_c.T  # (3, Ng) view
     dmin_g = dmin.reshape(Ng)
     dmin_g = np.where(dmin_g >= big, np.float32(np.inf), dmin_g)
     gate = np.float32(config.gate_min) + np.float32(config.gate_sigmas) * (
         np.float32(config.noise_sigma0) + np.float32(config.noise_sigma2) * (dcf - np.float32(config.noise_z0)) ** 2
     )
+    has = has.reshape(Ng)
+    z_far = np.where(has, dcf + gate, np.float32(-np.inf))
+    z_near = np.where(okf, dcf - gate, np.float32(np.inf))
+    z_free = np.where(has, np.minimum(dmin_g, dcf) - gate, np.float32(-np.inf))
+    points_w = normals_w = words = None
+    radius = np.where(okf, radius, np.float32(0))
+    if T_world_cam is not None:
+        # per component, not a matrix product: BLAS threads would compete with the fusion thread.
+        # World points: depth times the cell's ray rotated into the world, plus the centre.
+        Rw = np.asarray(T_world_cam[:3, :3], np.float32)
+        tw = np.asarray(T_world_cam[:3, 3], np.float32)
+        words = {name: np.empty((Ng, 4), np.float32) for name in ("pc", "nt", "cr")}
+        tmp = np.empty(Ng, np.float32)
+        for k in range(3):
+            ray = (Rw[k, 0] * g["xc"] + Rw[k, 1] * g["yc"] + Rw[k, 2]).reshape(Ng)
+            np.multiply(dcf, ray, out=tmp)
+            tmp += tw[k]
+            words["pc"][:, k] = tmp
+            np.multiply(normals[0], Rw[k, 0], out=tmp)
+            tmp += normals[1] * Rw[k, 1]
+            tmp += normals[2] * Rw[k, 2]
+            words["nt"][:, k] = tmp
+        words["cr"][:, 0:3] = col_c
+        words["pc"][:, 3] = g["conf"]
+        words["nt"][:, 3] = 0
+        words["cr"][:, 3] = radius
+        points_w, normals_w = words["pc"][:, 0:3].T, words["nt"][:, 0:3].T
     return Measurement(
+        z_far=z_far,
+        z_near=z_near,
+        z_free=z_free,
+        points_w=points_w,
+        normals_w=normals_w,
+        words=words,
         stride=s,
         phase=phase,
         grid_shape=(Hs, Ws),
@@ -307,7 +373,7 @@ def measure(depth: np.ndarray, color: np.ndarray, intrinsics: Intrinsics, config
         valid=okf,
         points=points,
         normals=normals,
-        radius=np.where(okf, radius, np.float32(0)),
+        radius=radius,
         weight=g["conf"],
         color=col,
         gate=gate,

@@ -14,13 +14,22 @@ on the free list. Capacity doubles when the free list is empty (amortised O(1) g
 per-frame copy of the map).
 
 Row indices are only valid until the next :meth:`append` or :meth:`compact` call.
+
+Memory layout: the fields fusion reads every frame are packed four 32-bit words to a 16-byte
+*group* (``GROUPS``: position + confidence, normal + last tick, colour + radius), each group an
+``(capacity, 4)`` float32 array (the tick as int32 bits). :meth:`gather` / :meth:`scatter` move a
+group of many rows with one 16-byte-element gather / scatter (numpy's fast path), about three
+times faster than gathering the four words from separate arrays. ``fields[name]`` are views into
+the groups (``(3, capacity)`` / ``(capacity,)``, strided), so per-field access works as for
+separate arrays (through :meth:`take` / :meth:`put` for many rows). ``init_tick``, ``anchor``
+and ``alive`` are separate arrays.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["SurfelStore", "FIELDS", "morton_keys"]
+__all__ = ["SurfelStore", "FIELDS", "GROUPS", "morton_keys"]
 
 #: field name -> (dtype, leading shape). Vectors are stored component first, ``(3, capacity)``:
 #: per-component arithmetic on contiguous rows is far faster than ``(N, 3)`` matrix products.
@@ -36,6 +45,11 @@ FIELDS: dict[str, tuple[np.dtype, tuple[int, ...]]] = {
     "alive": (np.dtype(bool), ()),
 }
 
+#: group -> its fields (a vector's three words then a scalar), see the module doc
+GROUPS: dict[str, tuple[str, str]] = {"pc": ("position", "confidence"), "nt": ("normal", "last_tick"),
+                                      "cr": ("color", "radius")}
+_IN_GROUP = {f: (g, k) for g, fs in GROUPS.items() for k, f in enumerate(fs)}
+
 
 def _spread_bits(x: np.ndarray) -> np.ndarray:
     """Spread the low 21 bits of ``x`` (uint64) so that there are two zero bits between each."""
@@ -48,11 +62,19 @@ def _spread_bits(x: np.ndarray) -> np.ndarray:
     return x
 
 
+_SPREAD11 = _spread_bits(np.arange(1 << 11, dtype=np.uint64))  # 11 bits spread (a lookup table)
+
+
+def _spread21(q: np.ndarray) -> np.ndarray:
+    """:func:`_spread_bits` of 21-bit ``q`` (uint64) by two table lookups."""
+    return _SPREAD11[q & np.uint64(0x7FF)] | (_SPREAD11[q >> np.uint64(11)] << np.uint64(33))
+
+
 def morton_keys(points: np.ndarray, cell: float) -> np.ndarray:
     """Z-order keys ``(N,)`` uint64 of points ``(3, N)`` (component first) in cubes of side ``cell``."""
     q = np.floor(np.asarray(points, dtype=np.float64) / cell).astype(np.int64) + (1 << 20)
     q = np.clip(q, 0, (1 << 21) - 1).astype(np.uint64)
-    return _spread_bits(q[0]) | (_spread_bits(q[1]) << np.uint64(1)) | (_spread_bits(q[2]) << np.uint64(2))
+    return _spread21(q[0]) | (_spread21(q[1]) << np.uint64(1)) | (_spread21(q[2]) << np.uint64(2))
 
 
 class SurfelStore:
@@ -87,7 +109,8 @@ class SurfelStore:
     @property
     def nbytes(self) -> int:
         blocks = self.fill.nbytes + self.alive_count.nbytes + self.bmin.nbytes + self.bmax.nbytes
-        return int(sum(a.nbytes for a in self.fields.values()) + blocks)
+        own = sum(a.nbytes for name, a in self.fields.items() if name not in _IN_GROUP)
+        return int(sum(a.nbytes for a in self.groups.values()) + own + blocks)
 
     def _grow(self, n_blocks: int) -> None:
         if self.before_grow is not None:
@@ -95,11 +118,22 @@ class SurfelStore:
         old = self.n_blocks_cap
         new = max(n_blocks, 2 * old)
         rows = new * self.B
+        groups = {}
+        for g in GROUPS:
+            arr = np.zeros((rows, 4), np.float32)
+            if old:
+                arr[: old * self.B] = self.groups[g]
+            groups[g] = arr
+        fields = {}
         for name, (dt, shape) in FIELDS.items():
+            if name in _IN_GROUP:
+                continue
             arr = np.zeros(shape + (rows,), dt)
             if old:
                 arr[..., : old * self.B] = self.fields[name]
-            self.fields[name] = arr
+            fields[name] = arr
+        self.groups = groups
+        self._views(fields)
         self.fill = np.concatenate([self.fill, np.zeros(new - old, np.int32)])
         self.alive_count = np.concatenate([self.alive_count, np.zeros(new - old, np.int32)])
         self.bmin = np.concatenate([self.bmin, np.full((new - old, 3), np.inf, np.float32)])
@@ -107,53 +141,113 @@ class SurfelStore:
         self.block_chunk = np.concatenate([self.block_chunk, np.full(new - old, -1, np.int64)])
         self.n_blocks_cap = new
 
-    def _take_block(self) -> int:
-        if self.free_blocks:
-            b = self.free_blocks.pop()
-        else:
-            if self.n_blocks_used == self.n_blocks_cap:
-                self._grow(self.n_blocks_cap + 1)
-            b = self.n_blocks_used
-            self.n_blocks_used += 1
-        self.fill[b] = 0
-        self.alive_count[b] = 0
-        self.bmin[b] = np.inf
-        self.bmax[b] = -np.inf
-        return b
+    def _views(self, fields: dict[str, np.ndarray]) -> None:
+        """``fields`` (the separate arrays) plus views of the grouped fields, in ``FIELDS`` order."""
+        self._g128 = {g: a.view(np.complex128).reshape(len(a)) for g, a in self.groups.items()}
+        out = {}
+        for name, (dt, shape) in FIELDS.items():
+            if name in _IN_GROUP:
+                a = self.groups[_IN_GROUP[name][0]]
+                if dt == np.int32:
+                    a = a.view(np.int32)
+                out[name] = a[:, 0:3].T if shape else a[:, 3]
+            else:
+                out[name] = fields[name]
+        self.fields = out
 
-    def _allocate(self, chunk: int, n: int) -> list[np.ndarray]:
-        """``n`` fresh rows in ``chunk``: the rest of its open block, then new blocks (a loop over blocks)."""
-        parts = []
-        b = self.chunk_open.get(chunk, -1)
-        while n > 0:
-            if b < 0 or self.fill[b] >= self.B:
-                b = self._take_block()
-                self.block_chunk[b] = chunk
-                self.chunk_open[chunk] = b
-            k = min(n, self.B - int(self.fill[b]))
-            start = b * self.B + int(self.fill[b])
-            parts.append(np.arange(start, start + k, dtype=np.int64))
-            self.fill[b] += k
-            n -= k
-        return parts
+    def __getstate__(self):
+        d = self.__dict__.copy()
+        d["fields"] = {k: v for k, v in self.fields.items() if k not in _IN_GROUP}
+        d.pop("_g128", None)
+        d["before_grow"] = None
+        return d
+
+    def __setstate__(self, d):
+        fields = d.pop("fields")
+        self.__dict__.update(d)
+        self._views(fields)
+
+    def _take_blocks(self, k: int) -> np.ndarray:
+        """``k`` empty blocks: recycled ones first, then fresh ones (growing once if needed)."""
+        fb = self.free_blocks
+        got = fb[len(fb) - min(k, len(fb)):]
+        del fb[len(fb) - len(got):]
+        need = k - len(got)
+        if self.n_blocks_used + need > self.n_blocks_cap:
+            self._grow(self.n_blocks_used + need)
+        ids = np.concatenate([np.asarray(got[::-1], np.int64),
+                              np.arange(self.n_blocks_used, self.n_blocks_used + need, dtype=np.int64)])
+        self.n_blocks_used += need
+        self.fill[ids] = 0
+        self.alive_count[ids] = 0
+        self.bmin[ids] = np.inf
+        self.bmax[ids] = -np.inf
+        return ids
+
+    def _allocate_many(self, chunks: np.ndarray, counts: np.ndarray) -> np.ndarray:
+        """Fresh rows for ``counts[i]`` surfels in each of the distinct ``chunks`` (in that order):
+        the rest of each chunk's open block, then new blocks. Vectorised over chunks and blocks."""
+        B = self.B
+        ob = np.fromiter((self.chunk_open.get(c, -1) for c in chunks.tolist()), np.int64, len(chunks))
+        fill_ob = np.where(ob >= 0, self.fill[np.maximum(ob, 0)], B).astype(np.int64)
+        first = np.minimum(counts, B - fill_ob)
+        rest = counts - first
+        nnew = -(-rest // B)
+        new = self._take_blocks(int(nnew.sum()))
+        nb_chunk = np.repeat(np.arange(len(chunks)), nnew)  # chunk (index) of each new block
+        rank = np.arange(len(new)) - np.repeat(np.cumsum(nnew) - nnew, nnew)
+        nb_len = np.minimum(B, rest[nb_chunk] - rank * B)
+        # segments (first parts, then new blocks) ordered by chunk, first parts first
+        hf = np.flatnonzero(first > 0)
+        seg_chunk = np.concatenate([hf, nb_chunk])
+        seg_base = np.concatenate([ob[hf] * B + fill_ob[hf], new * B])
+        seg_len = np.concatenate([first[hf], nb_len])
+        o = np.argsort(seg_chunk, kind="stable")
+        seg_base, seg_len = seg_base[o], seg_len[o]
+        total = int(seg_len.sum())
+        rows = np.arange(total, dtype=np.int64) + np.repeat(seg_base - (np.cumsum(seg_len) - seg_len), seg_len)
+        self.fill[ob[hf]] += first[hf].astype(np.int32)
+        self.fill[new] = nb_len.astype(np.int32)
+        self.block_chunk[new] = chunks[nb_chunk]
+        if len(new):
+            last = np.cumsum(nnew) - 1  # the last new block of each chunk that got some
+            for i in np.flatnonzero(nnew).tolist():
+                self.chunk_open[int(chunks[i])] = int(new[last[i]])
+        return rows
 
     @property
     def open_blocks(self) -> np.ndarray:
         return np.fromiter(self.chunk_open.values(), np.int64, len(self.chunk_open))
 
     # -- field access -----------------------------------------------------------------------
+    def gather(self, group: str, rows: np.ndarray) -> np.ndarray:
+        """The ``(M, 4)`` float32 words of ``group`` (see ``GROUPS``) of ``rows`` (a copy, one gather)."""
+        return np.take(self._g128[group], rows).view(np.float32).reshape(len(rows), 4)
+
+    def scatter(self, group: str, rows: np.ndarray, words: np.ndarray) -> None:
+        """Write ``(M, 4)`` float32 words (C order) of ``group`` into ``rows`` (unique; one scatter)."""
+        w = np.ascontiguousarray(words, np.float32)
+        self._g128[group][rows] = w.view(np.complex128).reshape(len(rows))
+
     def take(self, name: str, rows: np.ndarray) -> np.ndarray:
-        """Field values of ``rows``: ``(3, M)`` for vectors, ``(M,)`` for scalars (a copy)."""
+        """Field values of ``rows``: ``(3, M)`` for vectors, ``(M,)`` for scalars (contiguous copies)."""
+        if name in _IN_GROUP:
+            g, k = _IN_GROUP[name]
+            w = self.gather(g, rows)
+            if FIELDS[name][0] == np.int32:
+                w = w.view(np.int32)
+            return np.ascontiguousarray(w[:, 0:3].T if k == 0 else w[:, 3])
         return np.take(self.fields[name], rows, axis=-1)
 
     def put(self, name: str, rows: np.ndarray, values: np.ndarray) -> None:
         """Write field values ``(3, M)`` / ``(M,)`` into ``rows`` (unique)."""
         a = self.fields[name]
+        dt = a.dtype
         if a.ndim == 2:
             for k in range(a.shape[0]):
-                a[k][rows] = values[k]
+                a[k][rows] = np.asarray(values[k], dt)
         else:
-            a[rows] = values
+            a[rows] = np.asarray(values, dt)
 
     # -- writing ----------------------------------------------------------------------------
     def append(self, values: dict[str, np.ndarray]) -> np.ndarray:
@@ -161,22 +255,36 @@ class SurfelStore:
 
         The new surfels are written in Morton order of their positions.
         """
-        pos = values["position"]
-        n = pos.shape[1]
+        n = values["position"].shape[1]
         if n == 0:
             return np.zeros(0, np.int64)
-        keys = morton_keys(pos, self.morton_cell)
+        words = {}
+        for g, (vec, sc) in GROUPS.items():
+            w = np.empty((n, 4), np.float32)
+            w[:, 0:3] = np.asarray(values[vec]).T
+            (w.view(np.int32) if FIELDS[sc][0] == np.int32 else w)[:, 3] = values[sc]
+            words[g] = w
+        return self.append_words(words, {k: v for k, v in values.items() if k not in _IN_GROUP and k != "alive"})
+
+    def append_words(self, words: dict[str, np.ndarray], other: dict[str, np.ndarray]) -> np.ndarray:
+        """Append surfels given as their word groups (``words[g]`` ``(n, 4)`` float32 for every
+        group of ``GROUPS``) and the other fields (``init_tick``, ``anchor``: ``(n,)``); returns
+        the rows (Morton order of the positions, see :meth:`append`)."""
+        n = len(words["pc"])
+        if n == 0:
+            return np.zeros(0, np.int64)
+        keys = morton_keys(words["pc"][:, 0:3].T, self.morton_cell)
         order = np.argsort(keys, kind="stable")
         chunks = (keys[order] >> self.chunk_shift).astype(np.int64)
         starts = np.flatnonzero(np.r_[True, chunks[1:] != chunks[:-1]])
         counts = np.diff(np.r_[starts, n])
-        parts: list[np.ndarray] = []
-        for c, k in zip(chunks[starts].tolist(), counts.tolist()):  # a loop over chunks
-            parts += self._allocate(c, k)
-        rows = np.concatenate(parts)
+        rows = self._allocate_many(chunks[starts], counts)
+        for g in GROUPS:  # one scatter per group
+            w = words[g]
+            self._g128[g][rows] = np.take(np.ascontiguousarray(w).view(np.complex128).reshape(n), order)
         for name in FIELDS:
-            if name != "alive":
-                self.put(name, rows, np.take(values[name], order, axis=-1))
+            if name != "alive" and name not in _IN_GROUP:
+                self.put(name, rows, np.take(other[name], order, axis=-1))
         self.fields["alive"][rows] = True
         self.n_alive += n
         blocks = rows // self.B
@@ -184,7 +292,7 @@ class SurfelStore:
         ub = blocks[starts]
         counts = np.diff(np.r_[starts, n])
         self.alive_count[ub] += counts.astype(np.int32)
-        p = self.take("position", rows)
+        p = words["pc"][order, 0:3].T
         self.bmin[ub] = np.minimum(self.bmin[ub], np.minimum.reduceat(p, starts, axis=1).T)
         self.bmax[ub] = np.maximum(self.bmax[ub], np.maximum.reduceat(p, starts, axis=1).T)
         return rows
@@ -199,7 +307,12 @@ class SurfelStore:
             rows = np.unique(rows)
         rows = rows[self.fields["alive"][rows]]
         self.fields["alive"][rows] = False
-        np.subtract.at(self.alive_count, rows // self.B, 1)
+        blocks = rows // self.B
+        if len(rows) > 64:  # a histogram over the blocks in use beats ufunc.at on many rows
+            n = int(blocks.max()) + 1
+            self.alive_count[:n] -= np.bincount(blocks, minlength=n).astype(np.int32)
+        else:
+            np.subtract.at(self.alive_count, blocks, 1)
         self.n_alive -= len(rows)
         return int(len(rows))
 
@@ -216,11 +329,13 @@ class SurfelStore:
         ids = self.used_blocks()
         if not len(ids):
             return ids
-        lo = self.bmin[ids].astype(np.float64) - margin
-        hi = self.bmax[ids].astype(np.float64) + margin
-        n = planes[:, :3]
-        pv = np.where(n[None, :, :] >= 0, hi[:, None, :], lo[:, None, :])  # (k, P, 3) most-inside corner
-        inside = (np.einsum("kpi,pi->kp", pv, n) + planes[None, :, 3] >= 0).all(axis=1)
+        lo, hi = self.bmin[ids], self.bmax[ids]
+        c = [(0.5 * (lo[:, i] + hi[:, i])).astype(np.float64) for i in range(3)]  # centres
+        h = [(0.5 * (hi[:, i] - lo[:, i])).astype(np.float64) + margin for i in range(3)]  # half sizes
+        inside = np.ones(len(ids), bool)
+        for n0, n1, n2, d in np.asarray(planes, np.float64).tolist():  # the box's most-inside corner
+            inside &= (c[0] * n0 + c[1] * n1 + c[2] * n2 + (h[0] * abs(n0) + h[1] * abs(n1) + h[2] * abs(n2))
+                       + d) >= 0
         return ids[inside]
 
     def rows_of(self, blocks: np.ndarray, alive_only: bool = True, segments: bool = True):
@@ -231,6 +346,12 @@ class SurfelStore:
         an empty segment).
         """
         blocks = np.asarray(blocks, np.int64)
+        if alive_only:
+            # the blocks' alive flags as one (k, B) copy; rows past a block's fill are never alive
+            counts = self.alive_count[blocks].astype(np.int64)
+            loc = np.flatnonzero(self.fields["alive"].reshape(-1, self.B)[blocks])
+            loc += np.repeat((blocks - np.arange(len(blocks))) * self.B, counts)
+            return loc, (np.cumsum(counts) - counts if segments else None)
         f = self.fill[blocks].astype(np.int64)
         total = int(f.sum())
         if total == 0:
@@ -238,14 +359,7 @@ class SurfelStore:
         ends = np.cumsum(f)
         rows = np.arange(total, dtype=np.int64)
         rows += np.repeat(blocks * self.B - (ends - f), f)
-        if not alive_only:
-            return rows, (ends - f if segments else None)
-        keep = self.fields["alive"][rows]
-        rows = rows[keep]
-        if not segments:
-            return rows, None
-        ck = np.concatenate([[0], np.cumsum(keep)])
-        return rows, ck[ends - f]
+        return rows, (ends - f if segments else None)
 
     def all_rows(self) -> np.ndarray:
         """Every live row (touches the whole map: for export and corrections, not per frame)."""
@@ -309,7 +423,8 @@ class SurfelStore:
         if not len(sel):
             return 0
         rows, _ = self.rows_of(sel)
-        values = {name: self.take(name, rows) for name in FIELDS}
+        words = {g: self.gather(g, rows) for g in GROUPS}
+        other = {name: self.take(name, rows) for name in FIELDS if name not in _IN_GROUP and name != "alive"}
         self.fields["alive"][rows] = False
         self.n_alive -= len(rows)
         for b in sel.tolist():
@@ -320,5 +435,5 @@ class SurfelStore:
             self.bmax[b] = -np.inf
             self.free_blocks.append(b)
         if len(rows):
-            self.append(values)
+            self.append_words(words, other)
         return int(len(rows))
