@@ -1,0 +1,129 @@
+"""ORB + PnP keyframe constraints (directfusion.slam.orbpnp): synthetic scenes with exact ground truth."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from directfusion.camera import Intrinsics
+from directfusion.errors import TrackingError
+from directfusion.geometry import inv_T, make_T, se3_exp, se3_log
+from directfusion.slam.orbpnp import guided_matches, pnp_constraint, reprojection_information, unroll_features
+from directfusion.slam.relocalise import OrbFeatures, orb_features
+
+K = Intrinsics(320, 240, 308.2, 308.0, 154.3, 117.6)
+
+
+@pytest.fixture(scope="module")
+def views():
+    """ORB features of a few views of the synthetic room (noisy depth) and their true poses."""
+    from directfusion.fixtures import SyntheticCapture
+    from directfusion.fixtures.captures import registered_rig
+    from directfusion.rig import Rig
+    from directfusion.slam.tracker import Tracker, TrackerConfig
+
+    base = registered_rig()
+    rig = Rig({"rgb": base.color.scaled(0.5)}, depth_camera="rgb", color_camera="rgb", depth_scale=base.depth_scale)
+    cap = SyntheticCapture(seed=0, form="registered", rig=rig, frames=40, noise=True)
+    K = Tracker(rig, TrackerConfig()).intrinsics
+    orb = cv2.ORB_create(1000)
+    feats, poses = [], []
+    for i in (0, 6, 12):
+        f = cap.frame(i)
+        gray = f.color if f.color.ndim == 2 else cv2.cvtColor(f.color, cv2.COLOR_RGB2GRAY)
+        depth = f.depth.astype(np.float32) * np.float32(f.depth_scale)
+        depth[depth == 0] = np.nan
+        feats.append(orb_features(gray, depth, K, 1000, orb))
+        poses.append(cap.groundtruth.poses[i])
+    return feats, poses, K
+
+
+def test_pnp_constraint_recovers_a_known_relative_pose_from_a_perturbed_guess(views):
+    feats, poses, K = views
+    for a, b in ((0, 1), (1, 2), (0, 2)):
+        Z = inv_T(poses[a]) @ poses[b]  # T_ref_cur
+        guess = se3_exp(np.array([0.01, -0.008, 0.005, 0.004, -0.006, 0.003])) @ inv_T(Z)  # ~1.4 cm, 0.45 deg off
+        pc = pnp_constraint(feats[a], feats[b], K, guess)
+        assert pc is not None and pc.inliers >= 60 and pc.rms_px < 1.5
+        r = se3_log(inv_T(pc.T_ref_cur) @ Z)
+        # 5 to 9 cm and 2 to 3.4 deg apart: recovered to 2-5 mm / 0.08-0.15 deg
+        assert np.linalg.norm(r[:3]) < 0.01 and np.degrees(np.linalg.norm(r[3:])) < 0.25, r
+        # the error is consistent with its own information (chi-square of 6 dof: 5-6.4 measured)
+        assert float(r @ pc.information @ r) < 30.0
+        assert np.all(np.linalg.eigvalsh(pc.information) > 0)
+    # the guess steers the matching: from far off, nothing is matched
+    far = se3_exp(np.array([0.3, 0.0, 0.0, 0.0, 0.3, 0.0])) @ inv_T(inv_T(poses[0]) @ poses[1])
+    assert pnp_constraint(feats[0], feats[1], K, far) is None
+    with pytest.raises(TrackingError):
+        pnp_constraint(feats[0], feats[1], K, np.eye(3))
+
+
+def test_guided_matches_pair_each_point_with_its_own_keypoint():
+    rng = np.random.default_rng(0)
+    n = 200
+    X = np.column_stack([rng.uniform(-1, 1, n), rng.uniform(-0.7, 0.7, n), rng.uniform(1.5, 3.0, n)])
+    desc = rng.integers(0, 256, (n, 32), dtype=np.uint8)
+    T = make_T(cv2.Rodrigues(np.array([0.02, -0.03, 0.01]))[0], np.array([0.05, 0.0, -0.02]))
+    Y = X @ T[:3, :3].T + T[:3, 3]
+    uv = Y[:, :2] / Y[:, 2:3] * [K.fx, K.fy] + [K.cx, K.cy]
+    perm = rng.permutation(n)
+    noisy = desc.copy()
+    flip = rng.integers(0, 32, n)
+    noisy[np.arange(n), flip] ^= 1  # one bit off
+    ref = OrbFeatures(np.zeros((n, 2), np.float32), desc, X)
+    cur = OrbFeatures(uv[perm].astype(np.float32), noisy[perm], np.full((n, 3), np.nan))
+    pairs = guided_matches(ref, cur, T, K, radius_px=5.0)
+    assert len(pairs) == n
+    assert np.array_equal(perm[pairs[:, 1]], pairs[:, 0])
+
+
+def test_reprojection_information_is_the_gauss_newton_hessian_of_the_edge():
+    """Σ JᵀJ / σ² with J the derivative of the pixels with respect to the edge's right perturbation
+    ``T_ref_cur exp(δ)`` (finite differences, float64)."""
+    rng = np.random.default_rng(1)
+    X = np.column_stack([rng.uniform(-1, 1, 30), rng.uniform(-1, 1, 30), rng.uniform(1, 3, 30)])
+    T_ref_cur = make_T(cv2.Rodrigues(np.array([0.1, -0.05, 0.2]))[0], np.array([0.1, 0.05, -0.1]))
+
+    def pixels(delta):
+        T_cur_ref = inv_T(T_ref_cur @ se3_exp(delta))
+        Y = X @ T_cur_ref[:3, :3].T + T_cur_ref[:3, 3]
+        return (Y[:, :2] / Y[:, 2:3] * [K.fx, K.fy]).ravel()
+
+    eps = 1e-6
+    J = np.column_stack([(pixels(eps * e) - pixels(-eps * e)) / (2 * eps) for e in np.eye(6)])
+    T_cur_ref = inv_T(T_ref_cur)
+    Y = X @ T_cur_ref[:3, :3].T + T_cur_ref[:3, 3]
+    info = reprojection_information(Y, K, 2.0)
+    np.testing.assert_allclose(info, J.T @ J / 4.0, rtol=1e-5, atol=1e-6 * np.abs(info).max())
+    with pytest.raises(TrackingError):
+        reprojection_information(Y[:, :2], K, 1.0)
+
+
+def test_unroll_features_moves_rolling_shutter_keypoints_to_the_centre_row_time():
+    """A camera turning at ω, read out top to bottom in 30 ms: the unrolled keypoints are (to first
+    order in the readout) where a global-shutter camera at the centre row's time sees the points."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(2)
+    n, H, readout = 300, 240, 0.03
+    w = np.radians([40.0, -80.0, 20.0])  # rad/s, body frame
+    X = np.column_stack([rng.uniform(-1, 1, n), rng.uniform(-0.7, 0.7, n), rng.uniform(1.5, 3.0, n)])
+    ideal = X[:, :2] / X[:, 2:3] * [K.fx, K.fy] + [K.cx, K.cy]
+    # rolling-shutter image: the row v is taken at dt = (v - cy) / H * readout, by the camera
+    # R(dt) = exp(dt ω) (camera to centre-row camera): it sees R(dt)ᵀ X; solve for v by iteration
+    v = ideal[:, 1].copy()
+    for _ in range(10):
+        dt = (v - K.cy) / H * readout
+        R = Rotation.from_rotvec(dt[:, None] * w).as_matrix()
+        Y = np.einsum("nba,nb->na", R, X)
+        uv = Y[:, :2] / Y[:, 2:3] * [K.fx, K.fy] + [K.cx, K.cy]
+        v = uv[:, 1]
+    feats = OrbFeatures(uv.astype(np.float32), np.zeros((n, 32), np.uint8), Y)
+    shift = np.linalg.norm(uv - ideal, axis=1)
+    assert shift.max() > 1.5  # the rolling shutter moves points by pixels
+    out = unroll_features(feats, w, readout, K, H)
+    err = np.linalg.norm(out.keypoints - ideal, axis=1)
+    assert err.max() < 0.02 and err.max() < 0.02 * shift.max()
+    np.testing.assert_allclose(out.points, X, atol=1e-4)
+    assert unroll_features(feats, w, 0.0, K, H) is feats  # global shutter: unchanged
