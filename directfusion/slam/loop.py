@@ -188,8 +188,10 @@ def _coarse_levels(level: KeyframeLevel, n_levels: int) -> list[KeyframeLevel]:
 class LoopCloser:
     """Detects and closes loops over the keyframes given to :meth:`process` (module docstring)."""
 
-    def __init__(self, graph: MapGraph, config: LoopConfig, intrinsics: Intrinsics, align_options: AlignOptions):
+    def __init__(self, graph: MapGraph, config: LoopConfig, intrinsics: Intrinsics, align_options: AlignOptions,
+                 readout_s: float = 0.0):
         self.graph = graph
+        self.readout_s = float(readout_s)  # rolling shutter of the keyframes' features (MappingConfig)
         self.config = config
         self.intrinsics = intrinsics
         opts = AlignOptions(**{k: getattr(align_options, k) for k in align_options.__dataclass_fields__})
@@ -208,12 +210,12 @@ class LoopCloser:
     def process(self, rec: KeyframeRecord) -> LoopClosure | None:
         t0 = time.perf_counter()
         c = self.config
-        if callable(rec.gray8):  # made on first use (the tracker makes keyframe images lazily)
-            rec.gray8 = rec.gray8()
-        if rec.gray8 is not None:
-            rec.orb = orb_features(rec.gray8, rec.depth, self.intrinsics, c.orb_features, self._orb)
-            rec.descriptor = thumbnail_descriptor(rec.gray8, c.thumbnail)
-        rec.gray8 = rec.depth = None
+        gray = rec.image()  # made on first use (the tracker makes keyframe images lazily)
+        if gray is not None:
+            rec.ensure_orb(self.intrinsics, self._orb, c.orb_features, self.readout_s)
+            rec.descriptor = thumbnail_descriptor(gray, c.thumbnail)
+        with rec.lock:
+            rec.gray8 = rec.depth = None
         t_feat = time.perf_counter() - t0
         found: list[LoopClosure] = []
         tried = 0

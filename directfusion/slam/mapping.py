@@ -20,13 +20,29 @@ keyframes with the older ones they reach held fixed (:func:`~directfusion.slam.o
 Direct alignment is used only between nearby views: across wide baselines it is biased (tracker
 notes), which is why loop closures are verified with ORB + PnP first (:mod:`directfusion.slam.loop`).
 
-On TUM fr1/rpy (200 frames, 93 keyframes at the tracker's 3 deg) the tracker alone has an ATE of
-27.3 mm; the extra constraints and windowed optimisation take it to 26.1 mm, and with loop
-closing (24 closures) the system reaches 22.5-23.7 mm (``bench/reconstruct.py``). More loop
-constraints (``LoopConfig.max_loops`` 3, younger candidates: 42 closures) do not lower it
-(22.1-22.9 mm): the remaining error is systematic, common to all constraints. Earlier analysis: the pair constraints agree with each other to 5 mm / 0.3 deg after optimisation, but
-differ from the ground truth by amounts that the keyframes' angular velocities explain (rolling
-shutter of the Kinect at 60-110 deg/s), see the report in ``bench/reconstruct.py``.
+With ``orb_neighbours`` > 0 each new keyframe also gets ORB + PnP constraints
+(:func:`directfusion.slam.orbpnp.pnp_constraint`: matching guided by the graph's estimate,
+Levenberg-Marquardt on the inliers, information from the inliers' reprojection errors times
+``orb_information_scale``) to its ``orb_neighbours`` nearest recent keyframes, parent included.
+With ``readout_s`` > 0 (a rolling-shutter camera) the keyframes' ORB features (shared with loop
+closing) are first moved to the centre row's time with the keyframe's angular velocity
+(:func:`~directfusion.slam.orbpnp.unroll_features`).
+
+On TUM fr1/rpy (200 frames, 93 keyframes) the tracker alone has an ATE of 27.3 mm; the direct
+constraints and windowed optimisation take it to 26.1 mm, with loop closing (24 closures) the
+system reaches 22.5-23.7 mm (``bench/reconstruct.py --readout-ms 0 --orb-neighbours 0``): the
+direct pair constraints between keyframes are biased (against the ground truth: 30 mm / 2.1 deg
+RMS over baselines up to 10 deg, a mean of -0.7 deg about x; the Kinect's rolling shutter is the
+likely cause, as for PnP below).
+ORB + PnP constraints without the rolling-shutter model: 17.5-21 mm; with ``readout_s`` 0.025 (PnP
+between keyframe pairs agrees best with the ground truth at 25 ms: 9.0 mm / 0.54 deg instead of
+15.6 mm / 0.77 deg): 12.5-15.6 mm over 8 runs (median 13.4 mm; the spread comes from how the back-end threads interleave) (``bench/reconstruct.py``, whose defaults these are),
+at the price of a 1-frame RPE of 6.3-7.3 mm / 0.41-0.46 deg instead of 5.3 mm / 0.37 deg and about
+25 % more CPU. Both stay off by default (``orb_neighbours`` 0, ``readout_s`` 0): on the global-shutter
+synthetic scenes the direct constraints are exact and the ORB ones are not (ATE 3.5 mm instead of
+0.6 mm on tests/slam/test_system.py's lap). Set them for a rolling-shutter camera, e.g.
+``directfusion reconstruct --config`` with ``mapping: {readout_s: 0.025, orb_neighbours: 4}`` for
+the TUM Kinect.
 """
 
 from __future__ import annotations
@@ -38,6 +54,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
+import cv2
 import numpy as np
 
 from directfusion.errors import TrackingError
@@ -46,7 +63,9 @@ from directfusion.slam.align import AlignOptions, align
 from directfusion.slam.keyframe import KeyframeLevel
 from directfusion.slam.optimize import optimize_pose_graph
 from directfusion.slam.posegraph import Edge, PoseGraph, PoseGraphResult
+from directfusion.slam.orbpnp import pnp_constraint, unroll_features
 from directfusion.slam.pyramid import ImagePyramid
+from directfusion.slam.relocalise import orb_features
 from directfusion.slam.se3 import pose_delta
 
 log = logging.getLogger(__name__)
@@ -67,6 +86,12 @@ class MappingConfig:
     ambiguity better), ``iterations`` per level; a pair is accepted when the result is finite, its
     inlier share is at least ``min_inlier_share`` and it moved the initial guess by less than
     ``max_correction_m`` / ``max_correction_deg``.
+
+    ORB + PnP constraints (module docstring): ``orb_neighbours`` per keyframe (0: none), ORB with
+    ``orb_features`` features, accepted with ``orb_min_inliers`` inliers and the same correction
+    bounds, information scaled by ``orb_information_scale`` (neighbouring keypoints' errors are not
+    independent). ``readout_s``: the camera's rolling-shutter readout time, top to bottom row (0: a
+    global shutter).
     """
 
     enabled: bool = True
@@ -85,8 +110,17 @@ class MappingConfig:
     optimise_window: int = 15
     optimise_iterations: int = 5
     robust_scale: float = 3.0
+    orb_neighbours: int = 0
+    orb_features: int = 1000
+    orb_min_inliers: int = 30
+    orb_information_scale: float = 0.1
+    readout_s: float = 0.0
 
     def __post_init__(self):
+        if self.orb_neighbours < 0 or self.orb_min_inliers < 6 or not self.orb_information_scale > 0:
+            raise TrackingError("mapping config: orb_neighbours >= 0, orb_min_inliers >= 6 and orb_information_scale > 0 are needed")
+        if not (self.readout_s >= 0 and math.isfinite(self.readout_s)):
+            raise TrackingError(f"mapping config: readout_s must be >= 0 (0: global shutter), got {self.readout_s}")
         if self.window < 2 or self.optimise_window < 1 or self.neighbours < 0:
             raise TrackingError("mapping config: window >= 2, optimise_window >= 1 and neighbours >= 0 are needed")
         if not (self.sigma_translation > 0 and self.sigma_rotation_deg > 0):
@@ -128,6 +162,28 @@ class KeyframeRecord:
     descriptor: np.ndarray | None = None
     median_depth: float = 1.0
     culled: bool = False
+    angular_velocity: np.ndarray | None = None  # rad/s, body frame, at the keyframe (rolling shutter)
+    lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+
+    def image(self) -> np.ndarray | None:
+        """The keyframe's uint8 intensity image (made on first use), or None once released."""
+        with self.lock:
+            if callable(self.gray8):
+                self.gray8 = self.gray8()
+            return self.gray8
+
+    def ensure_orb(self, intrinsics, orb, n_features: int, readout_s: float = 0.0):
+        """The keyframe's ORB features (computed once, by whichever back-end thread asks first),
+        moved to the centre row's time when the keyframe knows its angular velocity and the
+        camera's ``readout_s`` is not 0 (:func:`~directfusion.slam.orbpnp.unroll_features`)."""
+        gray = self.image()
+        with self.lock:
+            if self.orb is None and gray is not None:
+                f = orb_features(gray, self.depth, intrinsics, n_features, orb)
+                if readout_s and self.angular_velocity is not None:
+                    f = unroll_features(f, self.angular_velocity, readout_s, intrinsics, gray.shape[0])
+                self.orb = f
+            return self.orb
 
     def drop_reference(self) -> None:
         """Leave the local window: only the coarsest level (``loop_level``) stays, for loop verification."""
@@ -260,9 +316,13 @@ class MapGraph:
 class LocalMapper:
     """Extra constraints for each new keyframe and a windowed optimisation (module docstring)."""
 
-    def __init__(self, graph: MapGraph, config: MappingConfig, align_options: AlignOptions):
+    def __init__(self, graph: MapGraph, config: MappingConfig, align_options: AlignOptions, intrinsics=None):
         self.graph = graph
         self.config = config
+        self.intrinsics = intrinsics
+        self._orb = cv2.ORB_create(nfeatures=config.orb_features)
+        if config.orb_neighbours and intrinsics is None:
+            raise TrackingError("local mapping: ORB constraints (orb_neighbours > 0) need the camera intrinsics")
         opts = AlignOptions(**{k: getattr(align_options, k) for k in align_options.__dataclass_fields__})
         opts.geometric_weight = config.geometric_weight
         opts.iterations = config.iterations
@@ -275,6 +335,9 @@ class LocalMapper:
         t0 = time.perf_counter()
         c = self.config
         added, tried = 0, 0
+        if c.orb_neighbours and rec.id in self.graph:
+            a, t = self._orb_constraints(rec)
+            added, tried = added + a, tried + t
         if rec.pyramid is not None and rec.id in self.graph:
             P = self.graph.poses([r.id for r in self.window] + [rec.id])
             Pj = P[rec.id]
@@ -311,6 +374,36 @@ class LocalMapper:
               "ms": (time.perf_counter() - t0) * 1e3}
         self.stats.append(st)
         return st
+
+    def _orb_constraints(self, rec: KeyframeRecord) -> tuple[int, int]:
+        """ORB + PnP edges between ``rec`` and its nearest recent keyframes (parent included)."""
+        c = self.config
+        f = rec.ensure_orb(self.intrinsics, self._orb, c.orb_features, c.readout_s)
+        if f is None:
+            return 0, 0
+        P = self.graph.poses([r.id for r in self.window] + [rec.id])
+        Pj = P[rec.id]
+        cands = []
+        for r in self.window:
+            g = r.orb  # read once: the loop closer may cull it meanwhile
+            if r.id not in P or g is None:
+                continue
+            dt, dr = pose_delta(inv_T(Pj) @ P[r.id])
+            if dr < 2 * c.max_rotation_deg and dt < 2 * c.max_translation * max(r.median_depth, 0.3):
+                cands.append((dr + math.degrees(dt / max(r.median_depth, 0.3)), r, g))
+        cands.sort(key=lambda x: x[0])
+        added = tried = 0
+        for _, r, g in cands[: c.orb_neighbours]:
+            tried += 1
+            pc = pnp_constraint(g, f, self.intrinsics, inv_T(Pj) @ P[r.id], min_inliers=c.orb_min_inliers)
+            if pc is None:
+                continue
+            ddt, ddr = pose_delta(inv_T(P[r.id] @ pc.T_ref_cur) @ Pj)
+            if ddt > c.max_correction_m or ddr > c.max_correction_deg:
+                continue
+            self.graph.add_edge(r.id, rec.id, pc.T_ref_cur, pc.information * c.orb_information_scale, "orb", robust=True)
+            added += 1
+        return added, tried
 
     def finish(self) -> None:
         """Release the reference data of the window (end of the run)."""

@@ -44,7 +44,7 @@ import numpy as np
 
 from directfusion.errors import CaptureError, DirectFusionError, TrackingError
 from directfusion.frame import Capture, Frame
-from directfusion.geometry import inv_T
+from directfusion.geometry import inv_T, se3_log
 from directfusion.io.trajectory import Trajectory
 from directfusion.slam.loop import LoopCloser, LoopConfig
 from directfusion.slam.mapping import KeyframeRecord, LocalMapper, MapGraph, MappingConfig
@@ -428,8 +428,8 @@ class Reconstruction:
         self.tracker = Tracker(capture.rig, cfg.tracker)
         self.intrinsics = self.tracker.intrinsics
         self.graph = MapGraph()
-        self.mapper = LocalMapper(self.graph, cfg.mapping, self.tracker.options)
-        self.closer = LoopCloser(self.graph, cfg.loop, self.intrinsics, self.tracker.options)
+        self.mapper = LocalMapper(self.graph, cfg.mapping, self.tracker.options, self.intrinsics)
+        self.closer = LoopCloser(self.graph, cfg.loop, self.intrinsics, self.tracker.options, cfg.mapping.readout_s)
         self.undistort = Undistorter(capture.rig)
         self.smap = None
         if cfg.map:
@@ -454,6 +454,7 @@ class Reconstruction:
         self._kf_counts: list[int] = []  # keyframes in the graph after each tracked frame
         self._tracking_done = False
         self._last_map_t: float | None = None
+        self._last_pose: tuple[float, np.ndarray] | None = None  # (timestamp, T_world_cam) of the last tracked frame
 
     def _start_threads(self, capture: Capture, max_frames: int | None) -> None:
         cfg = self.config
@@ -550,8 +551,13 @@ class Reconstruction:
         t1 = time.perf_counter()
         res = tr.track_prepared(prepared, frame.index, frame.timestamp, frame.depth_timestamp)
         t2 = time.perf_counter()
+        omega = None
+        prev = self._last_pose
+        if prev is not None and res.state != LOST and frame.timestamp > prev[0] and not res.relocalised:
+            omega = se3_log(inv_T(prev[1]) @ res.T_world_cam)[3:] / (frame.timestamp - prev[0])
+        self._last_pose = (frame.timestamp, res.T_world_cam) if res.state != LOST else None
         if res.is_keyframe:
-            self._new_keyframe(res, parent, prepared)
+            self._new_keyframe(res, parent, prepared, omega)
         anchor_kf = self._tracker_kf(res.keyframe_id) if res.keyframe_id >= 0 else None
         T_wd = res.T_world_depth if res.T_world_depth is not None else res.T_world_cam
         if anchor_kf is not None:
@@ -584,7 +590,7 @@ class Reconstruction:
         self._last_map_t = timestamp
         return True
 
-    def _new_keyframe(self, res: TrackResult, parent: int, prepared) -> None:
+    def _new_keyframe(self, res: TrackResult, parent: int, prepared, omega: np.ndarray | None = None) -> None:
         tr = self.tracker
         kf = tr.keyframes[-1]
         pkf = self._tracker_kf(parent) if parent >= 0 else None
@@ -594,7 +600,7 @@ class Reconstruction:
         rec = KeyframeRecord(kf.id, res.index, res.timestamp, parent if pkf is not None else -1, T_parent_kf,
                              res.relocalised, levels=list(kf.levels), pyramid=prepared.pyramid,
                              loop_level=kf.levels[-1], gray8=lambda kf=kf: kf.gray, depth=kf.depth,
-                             median_depth=float(kf.levels[lvl].median_depth))
+                             median_depth=float(kf.levels[lvl].median_depth), angular_velocity=omega)
         info = c.information(c.relocalised_weight if res.relocalised else 1.0)
         self.graph.add_keyframe(kf.id, rec.parent, T_parent_kf, kf.T_world_kf, info)
         block = not self.config.realtime
