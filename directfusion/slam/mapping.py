@@ -321,6 +321,7 @@ class LocalMapper:
         self.config = config
         self.intrinsics = intrinsics
         self._orb = cv2.ORB_create(nfeatures=config.orb_features)
+        self._features: dict[int, Any] = {}  # ORB features of the window's keyframes
         if config.orb_neighbours and intrinsics is None:
             raise TrackingError("local mapping: ORB constraints (orb_neighbours > 0) need the camera intrinsics")
         opts = AlignOptions(**{k: getattr(align_options, k) for k in align_options.__dataclass_fields__})
@@ -363,7 +364,9 @@ class LocalMapper:
         t_align = time.perf_counter() - t0
         self.window.append(rec)
         while len(self.window) > c.window:
-            self.window.pop(0).drop_reference()
+            old = self.window.pop(0)
+            old.drop_reference()
+            self._features.pop(old.id, None)
         opt_ms = 0.0
         if added:
             t1 = time.perf_counter()
@@ -381,11 +384,12 @@ class LocalMapper:
         f = rec.ensure_orb(self.intrinsics, self._orb, c.orb_features, c.readout_s)
         if f is None:
             return 0, 0
+        self._features[rec.id] = f
         P = self.graph.poses([r.id for r in self.window] + [rec.id])
         Pj = P[rec.id]
         cands = []
         for r in self.window:
-            g = r.orb  # read once: the loop closer may cull it meanwhile
+            g = self._features.get(r.id)  # kept while in the window (the loop closer may cull r.orb)
             if r.id not in P or g is None:
                 continue
             dt, dr = pose_delta(inv_T(Pj) @ P[r.id])

@@ -455,6 +455,7 @@ class Reconstruction:
         self._tracking_done = False
         self._last_map_t: float | None = None
         self._last_pose: tuple[float, np.ndarray] | None = None  # (timestamp, T_world_cam) of the last tracked frame
+        self._held: tuple | None = None  # (record, T_world_cam and timestamp of the frame before) of the newest keyframe
 
     def _start_threads(self, capture: Capture, max_frames: int | None) -> None:
         cfg = self.config
@@ -488,6 +489,9 @@ class Reconstruction:
                 el = max(time.perf_counter() - t0, 1e-9)
                 progress(rec, {"fps": n / el, "keyframes": len(self.graph), "loops": len(self.closer.closures),
                                "dropped": len(self.reader.dropped)})
+        if self._held is not None:  # the last keyframe: no frame after it
+            self._submit(self._held[0])
+            self._held = None
         self.track_wall_s = time.perf_counter() - t0
         self.track_cpu_s = time.thread_time() - cpu0
         with self._tracked:
@@ -551,13 +555,20 @@ class Reconstruction:
         t1 = time.perf_counter()
         res = tr.track_prepared(prepared, frame.index, frame.timestamp, frame.depth_timestamp)
         t2 = time.perf_counter()
-        omega = None
         prev = self._last_pose
-        if prev is not None and res.state != LOST and frame.timestamp > prev[0] and not res.relocalised:
-            omega = se3_log(inv_T(prev[1]) @ res.T_world_cam)[3:] / (frame.timestamp - prev[0])
-        self._last_pose = (frame.timestamp, res.T_world_cam) if res.state != LOST else None
+        good = res.state != LOST and not res.relocalised
+        if self._held is not None:  # the keyframe of the frame before: its angular velocity, centred
+            rec, T_before, t_before = self._held
+            if good and T_before is not None and frame.timestamp > t_before:
+                rec.angular_velocity = se3_log(inv_T(T_before) @ res.T_world_cam)[3:] / (frame.timestamp - t_before)
+            self._submit(rec)
+            self._held = None
+        self._last_pose = (frame.timestamp, res.T_world_cam) if good else None
         if res.is_keyframe:
-            self._new_keyframe(res, parent, prepared, omega)
+            rec = self._new_keyframe(res, parent, prepared)
+            if prev is not None and good:
+                rec.angular_velocity = se3_log(inv_T(prev[1]) @ res.T_world_cam)[3:] / max(frame.timestamp - prev[0], 1e-6)
+            self._held = (rec, prev[1] if prev is not None and good else None, prev[0] if prev is not None else 0.0)
         anchor_kf = self._tracker_kf(res.keyframe_id) if res.keyframe_id >= 0 else None
         T_wd = res.T_world_depth if res.T_world_depth is not None else res.T_world_cam
         if anchor_kf is not None:
@@ -590,7 +601,9 @@ class Reconstruction:
         self._last_map_t = timestamp
         return True
 
-    def _new_keyframe(self, res: TrackResult, parent: int, prepared, omega: np.ndarray | None = None) -> None:
+    def _new_keyframe(self, res: TrackResult, parent: int, prepared) -> KeyframeRecord:
+        """Add the new keyframe to the graph; its record goes to the back end one frame later
+        (:meth:`_submit`), once its angular velocity can be centred on it (rolling shutter)."""
         tr = self.tracker
         kf = tr.keyframes[-1]
         pkf = self._tracker_kf(parent) if parent >= 0 else None
@@ -600,9 +613,16 @@ class Reconstruction:
         rec = KeyframeRecord(kf.id, res.index, res.timestamp, parent if pkf is not None else -1, T_parent_kf,
                              res.relocalised, levels=list(kf.levels), pyramid=prepared.pyramid,
                              loop_level=kf.levels[-1], gray8=lambda kf=kf: kf.gray, depth=kf.depth,
-                             median_depth=float(kf.levels[lvl].median_depth), angular_velocity=omega)
+                             median_depth=float(kf.levels[lvl].median_depth))
         info = c.information(c.relocalised_weight if res.relocalised else 1.0)
         self.graph.add_keyframe(kf.id, rec.parent, T_parent_kf, kf.T_world_kf, info)
+        excess = len(tr.keyframes) - self.config.keep_tracker_keyframes
+        if excess > 0:
+            del tr.keyframes[:excess]
+        return rec
+
+    def _submit(self, rec: KeyframeRecord) -> None:
+        """Queue a keyframe record for local mapping and loop closing."""
         block = not self.config.realtime
         if self.config.mapping.enabled and not self.mapping_thread.put(rec, block=block):
             self.backend_skipped += 1
@@ -614,9 +634,6 @@ class Reconstruction:
             rec.levels = rec.pyramid = None
         if not self.config.loop.enabled:
             rec.gray8 = rec.depth = None
-        excess = len(tr.keyframes) - self.config.keep_tracker_keyframes
-        if excess > 0:
-            del tr.keyframes[:excess]
 
     def _check_workers(self) -> None:
         for w in (self.mapping_thread, self.loop_thread, self.map_thread):
