@@ -336,9 +336,11 @@ class LocalMapper:
         t0 = time.perf_counter()
         c = self.config
         added, tried = 0, 0
+        t_orb = 0.0
         if c.orb_neighbours and rec.id in self.graph:
             a, t = self._orb_constraints(rec)
             added, tried = added + a, tried + t
+            t_orb = time.perf_counter() - t0
         if rec.pyramid is not None and rec.id in self.graph:
             P = self.graph.poses([r.id for r in self.window] + [rec.id])
             Pj = P[rec.id]
@@ -373,7 +375,8 @@ class LocalMapper:
             free = [r.id for r in self.window[-c.optimise_window:]]
             self.graph.optimize(free=free, kind="local", iterations=c.optimise_iterations, loop_scale=c.robust_scale)
             opt_ms = (time.perf_counter() - t1) * 1e3
-        st = {"keyframe": rec.id, "tried": tried, "constraints": added, "align_ms": t_align * 1e3, "optimise_ms": opt_ms,
+        st = {"keyframe": rec.id, "tried": tried, "constraints": added, "orb_ms": t_orb * 1e3,
+              "align_ms": (t_align - t_orb) * 1e3, "optimise_ms": opt_ms,
               "ms": (time.perf_counter() - t0) * 1e3}
         self.stats.append(st)
         return st

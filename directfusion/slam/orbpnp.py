@@ -86,9 +86,6 @@ def unroll_features(features: OrbFeatures, angular_velocity: np.ndarray, readout
     return OrbFeatures(kp.astype(np.float32), features.descriptors, pts)
 
 
-_POPCOUNT = np.array([bin(i).count("1") for i in range(256)], np.uint8)
-
-
 def guided_matches(ref: OrbFeatures, cur: OrbFeatures, T_cur_ref: np.ndarray, intrinsics: Intrinsics,
                    radius_px: float = 20.0, max_distance: int = 64, ratio: float = 0.9, candidates: int = 8) -> np.ndarray:
     """``(K, 2)`` pairs ``(i_ref, j_cur)``: each ``ref`` keypoint with a 3-D point, projected into ``cur``
@@ -113,7 +110,9 @@ def guided_matches(ref: OrbFeatures, cur: OrbFeatures, T_cur_ref: np.ndarray, in
         return np.zeros((0, 2), np.int64)
     qi = np.nonzero(hit)[0]
     cj = nb[hit]
-    d = _POPCOUNT[np.bitwise_xor(ref.descriptors[has3d[qi]], cur.descriptors[cj])].sum(1).astype(np.int64)
+    a = np.ascontiguousarray(ref.descriptors).view(np.uint64)  # (M, 4): 256 bits
+    b = np.ascontiguousarray(cur.descriptors).view(np.uint64)
+    d = np.bitwise_count(a[has3d[qi]] ^ b[cj]).sum(1, dtype=np.int64)
     # best and second best per ref point
     order = np.lexsort((d, qi))
     qi, cj, d = qi[order], cj[order], d[order]
