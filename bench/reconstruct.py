@@ -1,13 +1,14 @@
 """Benchmark of ``directfusion reconstruct``: the full system on TUM fr1/rpy against chained odometry.
 
     .venv/bin/python bench/reconstruct.py [--data ../shared/data/tum_fr1_rpy] [--frames 200] [--repeats 1]
-                                          [--readout-ms 25] [--orb-neighbours N] [--no-open3d] [--no-anchor] [--out DIR]
+                                          [--backend rolling-shutter|default] [--no-open3d] [--no-anchor] [--out DIR]
 
-``--readout-ms``: the Kinect's colour images are read out row by row (rolling shutter); the
-back end's ORB features are moved to the centre row's time (``MappingConfig.readout_s``). 25 ms:
-what PnP between fr1/rpy keyframe pairs agrees best with (error against the ground truth: 15.6 mm
-/ 0.77 deg at 0 ms, 9.0 mm / 0.54 deg at 25 ms, 10.2 mm / 0.57 deg at 35 ms), about one frame
-period minus blanking.
+``--backend rolling-shutter`` (default): the Kinect's colour images are read out row by row; the
+back end moves its ORB features to the centre row's time (``readout_s`` 25 ms: what PnP between
+fr1/rpy keyframe pairs agrees best with, error against the ground truth 15.6 mm / 0.77 deg at 0 ms,
+9.0 mm / 0.54 deg at 25 ms, 10.2 mm / 0.57 deg at 35 ms; about one frame period minus blanking) and
+adds ORB + PnP keyframe constraints (``ROLLING_SHUTTER`` below). ``--backend default``: the
+``ReconstructConfig()`` defaults (direct constraints only, global shutter).
 
 Ours: :class:`directfusion.slam.system.Reconstruction` (what ``directfusion reconstruct`` runs) on the
 capture folder as stored: PNG decoding (reader thread), tracking, local mapping, loop closing and
@@ -66,14 +67,19 @@ def evaluate(traj: Trajectory, gt: Trajectory) -> dict:
             "matched": r.matched}
 
 
+# the back end for the fr1 Kinect's rolling shutter (MappingConfig; see directfusion/slam/mapping.py)
+ROLLING_SHUTTER = {"readout_s": 0.025, "orb_neighbours": 4, "neighbours": 4, "optimise_iterations": 3}
+
+
 def run_ours(data: Path, rig: str, n: int, out: Path | None, map_max_hz: float | None = None,
-             readout_ms: float = 0.0, orb_neighbours: int = 0) -> dict:
+             backend: str = "rolling-shutter") -> dict:
     cap = open_capture(data, rig=rig)
     cfg = ReconstructConfig()
     if map_max_hz is not None:
         cfg.map_max_hz = map_max_hz
-    cfg.mapping.readout_s = readout_ms * 1e-3
-    cfg.mapping.orb_neighbours = orb_neighbours
+    if backend == "rolling-shutter":
+        for k, v in ROLLING_SHUTTER.items():
+            setattr(cfg.mapping, k, v)
     t0 = time.perf_counter()
     res = Reconstruction(cap.rig, cfg).run(cap, max_frames=n)
     wall = time.perf_counter() - t0
@@ -126,9 +132,8 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=200)
     ap.add_argument("--repeats", type=int, default=1, help="runs of ours; the fastest is reported (all are listed)")
     ap.add_argument("--map-max-hz", type=float, default=None, help="frames fused per second of video at most (0: all; default: the config's 15)")
-    ap.add_argument("--readout-ms", type=float, default=25.0,
-                    help="rolling-shutter readout of the camera (MappingConfig.readout_s; default 25: the fr1 Kinect, 0: global shutter)")
-    ap.add_argument("--orb-neighbours", type=int, default=4, help="ORB + PnP constraints per keyframe (MappingConfig.orb_neighbours; default 4, 0: direct ones only, as the config's default)")
+    ap.add_argument("--backend", choices=("rolling-shutter", "default"), default="rolling-shutter",
+                    help="rolling-shutter: MappingConfig with ROLLING_SHUTTER (the fr1 Kinect); default: ReconstructConfig() as it is")
     ap.add_argument("--no-open3d", action="store_true")
     ap.add_argument("--no-anchor", action="store_true", help="skip both anchors")
     ap.add_argument("--out", type=Path, default=None, help="write our outputs here (else a temporary folder)")
@@ -138,8 +143,7 @@ def main(argv=None) -> int:
     gt = read_tum(args.data / "groundtruth.txt")
     runs = []
     for rep in range(max(1, args.repeats)):
-        r = run_ours(args.data, args.rig, args.frames, args.out if rep == 0 else None, args.map_max_hz, args.readout_ms,
-                     args.orb_neighbours)
+        r = run_ours(args.data, args.rig, args.frames, args.out if rep == 0 else None, args.map_max_hz, args.backend)
         runs.append(r)
         print(f"  ours run {rep + 1}: {r['wall_s']:.2f} s (load {load()})")
     best = min(runs, key=lambda r: r["wall_s"])
@@ -171,7 +175,7 @@ def main(argv=None) -> int:
     if dm is not None:
         print(f"  dense map waited {dm:.2f} s for the back end (map lag)")
 
-    summary = {"readout_ms": args.readout_ms, "orb_neighbours": args.orb_neighbours, "frames": s["frames"], "ours_s": wall, "video_s": video_s, "realtime_ratio": video_s / wall,
+    summary = {"backend": args.backend, "frames": s["frames"], "ours_s": wall, "video_s": video_s, "realtime_ratio": video_s / wall,
                "fps": s["frames"] / wall, "ate_m": ev["ate_m"], "rpe_t_m": ev["rpe_t_m"], "rpe_r_deg": ev["rpe_r_deg"],
                "loop_closures": s["loop_closures"], "keyframes": s["keyframes"], "peak_rss_mib": peak,
                "overlap": overlap, "thread_cpu_s": {k: v["cpu_s"] for k, v in named.items()},

@@ -36,13 +36,15 @@ RMS over baselines up to 10 deg, a mean of -0.7 deg about x; the Kinect's rollin
 likely cause, as for PnP below).
 ORB + PnP constraints without the rolling-shutter model: 17.5-21 mm; with ``readout_s`` 0.025 (PnP
 between keyframe pairs agrees best with the ground truth at 25 ms: 9.0 mm / 0.54 deg instead of
-15.6 mm / 0.77 deg): 12.5-15.6 mm over 8 runs (median 13.4 mm; the spread comes from how the back-end threads interleave) (``bench/reconstruct.py``, whose defaults these are),
-at the price of a 1-frame RPE of 6.3-7.3 mm / 0.41-0.46 deg instead of 5.3 mm / 0.37 deg and about
-25 % more CPU. Both stay off by default (``orb_neighbours`` 0, ``readout_s`` 0): on the global-shutter
+15.6 mm / 0.77 deg), ``orb_neighbours`` 4, ``neighbours`` 4 and ``optimise_iterations`` 3
+(``bench/reconstruct.py``'s ``ROLLING_SHUTTER``): 11.1-12.6 mm over 6 full-system runs (13.4-17 mm
+without the dense map, whose lag changes how the back-end threads interleave), at the price of a
+1-frame RPE of 6.1-6.5 mm / 0.41-0.42 deg instead of 5.3 mm / 0.37 deg and 15-30 % more wall time.
+Both stay off by default (``orb_neighbours`` 0, ``readout_s`` 0): on the global-shutter
 synthetic scenes the direct constraints are exact and the ORB ones are not (ATE 3.5 mm instead of
 0.6 mm on tests/slam/test_system.py's lap). Set them for a rolling-shutter camera, e.g.
-``directfusion reconstruct --config`` with ``mapping: {readout_s: 0.025, orb_neighbours: 4}`` for
-the TUM Kinect.
+``directfusion reconstruct --config`` with ``mapping: {readout_s: 0.025, orb_neighbours: 4,
+neighbours: 4, optimise_iterations: 3}`` for the TUM Kinect.
 """
 
 from __future__ import annotations

@@ -130,7 +130,8 @@ def test_fr1_rpy_rolling_shutter_back_end_lowers_the_ate(tmp_path, cli):
 
     data = data_path("tum_fr1_rpy")
     cfg = tmp_path / "kinect.yaml"
-    cfg.write_text(yaml.safe_dump({"mapping": {"readout_s": 0.025, "orb_neighbours": 4}}))
+    cfg.write_text(yaml.safe_dump({"mapping": {"readout_s": 0.025, "orb_neighbours": 4, "neighbours": 4,
+                                                "optimise_iterations": 3}}))  # bench/reconstruct.py's ROLLING_SHUTTER
     out = tmp_path / "o"
     res = cli("reconstruct", data, "--rig", "tum-fr1", "-o", out, "--max-frames", "200", "--config", cfg, "--no-map")
     assert res.code == 0, res.stderr
