@@ -1,14 +1,15 @@
 """Benchmark of ``directfusion reconstruct``: the full system on TUM fr1/rpy against chained odometry.
 
     .venv/bin/python bench/reconstruct.py [--data ../shared/data/tum_fr1_rpy] [--frames 200] [--repeats 1]
-                                          [--backend rolling-shutter|default] [--no-open3d] [--no-anchor] [--out DIR]
+                                          [--shutter rig|global] [--no-open3d] [--no-anchor] [--out DIR]
 
-``--backend rolling-shutter`` (default): the Kinect's colour images are read out row by row; the
-back end moves its ORB features to the centre row's time (``readout_s`` 25 ms: what PnP between
-fr1/rpy keyframe pairs agrees best with, error against the ground truth 15.6 mm / 0.77 deg at 0 ms,
-9.0 mm / 0.54 deg at 25 ms, 10.2 mm / 0.57 deg at 35 ms; about one frame period minus blanking) and
-adds ORB + PnP keyframe constraints (``ROLLING_SHUTTER`` below). ``--backend default``: the
-``ReconstructConfig()`` defaults (direct constraints only, global shutter).
+``--shutter rig`` (default, what ``directfusion reconstruct`` does): the back end is chosen for the
+rig's colour camera; the ``tum-fr1`` preset's Kinect is a rolling shutter (``readout_s`` 25 ms: what
+PnP between fr1/rpy keyframe pairs agrees best with, error against the ground truth 15.6 mm /
+0.77 deg at 0 ms, 9.0 mm / 0.54 deg at 25 ms, 10.2 mm / 0.57 deg at 35 ms; about one frame period
+minus blanking), so keyframe ORB features are moved to the centre row's time and ORB + PnP keyframe
+constraints are added (:meth:`directfusion.slam.mapping.MappingConfig.resolved`). ``--shutter
+global``: the camera treated as a global shutter (direct keyframe constraints only).
 
 Ours: :class:`directfusion.slam.system.Reconstruction` (what ``directfusion reconstruct`` runs) on the
 capture folder as stored: PNG decoding (reader thread), tracking, local mapping, loop closing and
@@ -67,19 +68,14 @@ def evaluate(traj: Trajectory, gt: Trajectory) -> dict:
             "matched": r.matched}
 
 
-# the back end for the fr1 Kinect's rolling shutter (MappingConfig; see directfusion/slam/mapping.py)
-ROLLING_SHUTTER = {"readout_s": 0.025, "orb_neighbours": 4, "neighbours": 4, "optimise_iterations": 3}
-
-
 def run_ours(data: Path, rig: str, n: int, out: Path | None, map_max_hz: float | None = None,
-             backend: str = "rolling-shutter") -> dict:
+             shutter: str = "rig") -> dict:
     cap = open_capture(data, rig=rig)
     cfg = ReconstructConfig()
     if map_max_hz is not None:
         cfg.map_max_hz = map_max_hz
-    if backend == "rolling-shutter":
-        for k, v in ROLLING_SHUTTER.items():
-            setattr(cfg.mapping, k, v)
+    if shutter == "global":
+        cfg.mapping.readout_s = 0.0
     t0 = time.perf_counter()
     res = Reconstruction(cap.rig, cfg).run(cap, max_frames=n)
     wall = time.perf_counter() - t0
@@ -132,8 +128,8 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=200)
     ap.add_argument("--repeats", type=int, default=1, help="runs of ours; the fastest is reported (all are listed)")
     ap.add_argument("--map-max-hz", type=float, default=None, help="frames fused per second of video at most (0: all; default: the config's 15)")
-    ap.add_argument("--backend", choices=("rolling-shutter", "default"), default="rolling-shutter",
-                    help="rolling-shutter: MappingConfig with ROLLING_SHUTTER (the fr1 Kinect); default: ReconstructConfig() as it is")
+    ap.add_argument("--shutter", choices=("rig", "global"), default="rig",
+                    help="rig: the back end chosen for the rig's colour camera (as directfusion reconstruct); global: readout 0")
     ap.add_argument("--no-open3d", action="store_true")
     ap.add_argument("--no-anchor", action="store_true", help="skip both anchors")
     ap.add_argument("--out", type=Path, default=None, help="write our outputs here (else a temporary folder)")
@@ -143,7 +139,7 @@ def main(argv=None) -> int:
     gt = read_tum(args.data / "groundtruth.txt")
     runs = []
     for rep in range(max(1, args.repeats)):
-        r = run_ours(args.data, args.rig, args.frames, args.out if rep == 0 else None, args.map_max_hz, args.backend)
+        r = run_ours(args.data, args.rig, args.frames, args.out if rep == 0 else None, args.map_max_hz, args.shutter)
         runs.append(r)
         print(f"  ours run {rep + 1}: {r['wall_s']:.2f} s (load {load()})")
     best = min(runs, key=lambda r: r["wall_s"])
@@ -175,7 +171,7 @@ def main(argv=None) -> int:
     if dm is not None:
         print(f"  dense map waited {dm:.2f} s for the back end (map lag)")
 
-    summary = {"backend": args.backend, "frames": s["frames"], "ours_s": wall, "video_s": video_s, "realtime_ratio": video_s / wall,
+    summary = {"shutter": args.shutter, "frames": s["frames"], "ours_s": wall, "video_s": video_s, "realtime_ratio": video_s / wall,
                "fps": s["frames"] / wall, "ate_m": ev["ate_m"], "rpe_t_m": ev["rpe_t_m"], "rpe_r_deg": ev["rpe_r_deg"],
                "loop_closures": s["loop_closures"], "keyframes": s["keyframes"], "peak_rss_mib": peak,
                "overlap": overlap, "thread_cpu_s": {k: v["cpu_s"] for k, v in named.items()},

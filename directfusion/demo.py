@@ -145,7 +145,9 @@ class Demo:
                 done[0] += 1
                 self.progress("reconstruct", done[0], n)
 
-            result = Reconstruction(cap.rig, cfg).run(cap, progress)
+            system = Reconstruction(cap.rig, cfg)
+            cfg = system.config  # as chosen for the camera (written to config.yaml)
+            result = system.run(cap, progress)
             write_config(out_dir, "reconstruct", cfg, {"capture": str(cap.path), "out": str(out_dir)})
             result.write(out_dir, str(cap.path))
         self._reconstruction = result

@@ -26,7 +26,7 @@ _TOP_KEYS = {
     "schema", "name", "reference", "depth_camera", "color_camera", "depth_scale", "cameras",
     "extrinsics", "extrinsics_std", "notes",
 }
-_CAM_KEYS = {"width", "height", "fx", "fy", "cx", "cy", "distortion", "rms_px", "views", "std", "notes"}
+_CAM_KEYS = {"width", "height", "fx", "fy", "cx", "cy", "distortion", "readout_s", "rms_px", "views", "std", "notes"}
 
 
 @dataclass(frozen=True)
@@ -34,12 +34,15 @@ class Camera:
     """A named camera of a rig: its intrinsics and, when calibrated, the quality of that estimate.
 
     ``calibration`` holds what ``calibrate`` measured (``rms_px``, ``views``, ``std``: standard
-    deviations of fx, fy, cx, cy, k1, k2, p1, p2, k3).
+    deviations of fx, fy, cx, cy, k1, k2, p1, p2, k3). ``readout_s``: a rolling-shutter camera's
+    readout time from the first to the last image row, in seconds (0: global shutter, every row
+    exposed at once); the ``tum-*`` presets' Kinect colour camera reads out in 25 ms.
     """
 
     name: str
     intrinsics: Intrinsics
     calibration: Mapping[str, Any] = field(default_factory=dict)
+    readout_s: float = 0.0
 
 
 class Rig:
@@ -145,7 +148,7 @@ class Rig:
         """A copy with one camera's intrinsics replaced."""
         cams = dict(self.cameras)
         old = cams.get(camera)
-        cams[camera] = Camera(camera, intrinsics, old.calibration if old else {})
+        cams[camera] = Camera(camera, intrinsics, old.calibration if old else {}, old.readout_s if old else 0.0)
         return Rig(cams, self.depth_camera, self.color_camera, self.depth_scale, self.T_ref_cam,
                    self.reference, self.name, self.extrinsics_std)
 
@@ -154,6 +157,8 @@ class Rig:
         cams: dict[str, Any] = {}
         for cam_name, cam in self.cameras.items():
             d = cam.intrinsics.to_dict()
+            if cam.readout_s:
+                d["readout_s"] = float(cam.readout_s)
             for k, v in cam.calibration.items():
                 d[k] = _plain(v)
             cams[cam_name] = d
@@ -286,7 +291,10 @@ def _camera_from_dict(cam_name: str, c: Any) -> Camera:
     except RigError as e:
         raise RigError(f"{where}.distortion: {e.problem}") from None
     calib = {k: c[k] for k in ("rms_px", "views", "std", "notes") if k in c}
-    return Camera(cam_name, intr, calib)
+    readout = _num(c.get("readout_s", 0.0), f"{where}.readout_s")
+    if not 0.0 <= readout < 1.0:
+        raise RigError(f"{where}.readout_s: must be in [0, 1) seconds (0: global shutter), got {readout}")
+    return Camera(cam_name, intr, calib, readout)
 
 
 def _rig_from_dict(d: Any) -> Rig:
@@ -340,10 +348,18 @@ def _rig_from_dict(d: Any) -> Rig:
 
 
 # -- presets ------------------------------------------------------------------------------------
+# The Kinect's colour camera is a rolling shutter: 25 ms from the first row to the last, the value
+# that made keyframe-to-keyframe ORB + PnP constraints agree best with the ground truth on fr1/rpy
+# (15.6 mm / 0.77 deg unrolled at 0 ms, 9.8 at 15 ms, 9.0 / 0.54 at 25 ms, 9.3 at 30 ms; see
+# directfusion/slam/mapping.py), about one frame period of a 30 Hz camera.
+KINECT_READOUT_S = 0.025
+
+
 def _tum(name: str, fx, fy, cx, cy, coeffs) -> Rig:
     model = "plumb_bob" if any(coeffs) else "none"
     intr = Intrinsics(640, 480, fx, fy, cx, cy, Distortion(model, tuple(coeffs) if any(coeffs) else ()))
-    return Rig({"rgb": intr}, depth_camera="rgb", color_camera="rgb", depth_scale=1 / 5000.0, name=name)
+    cam = Camera("rgb", intr, readout_s=KINECT_READOUT_S)
+    return Rig({"rgb": cam}, depth_camera="rgb", color_camera="rgb", depth_scale=1 / 5000.0, name=name)
 
 
 def _d415_paper() -> Rig:

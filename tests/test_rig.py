@@ -103,6 +103,23 @@ def test_yaml_round_trip_keeps_everything(tmp_path):
     assert load_rig(tmp_path).to_dict() == rig.to_dict()
 
 
+def test_rolling_shutter_readout_is_a_camera_property(tmp_path):
+    """``readout_s``: 25 ms for the TUM Kinects' colour camera, 0 (global shutter) unless a rig says
+    otherwise; kept through YAML, registration to colour and a change of intrinsics."""
+    for name in ("tum-fr1", "tum-fr2", "tum-fr3"):
+        assert load_rig(name).cameras["rgb"].readout_s == 0.025
+    paper = load_rig("d415-paper")
+    assert all(c.readout_s == 0.0 for c in paper.cameras.values())
+    assert "readout_s" not in yaml.safe_dump(paper.to_dict())  # global shutter: not written
+    p = tmp_path / "rig.yaml"
+    load_rig("tum-fr1").save(p)
+    assert yaml.safe_load(p.read_text())["cameras"]["rgb"]["readout_s"] == 0.025
+    back = Rig.load(p)
+    assert back.cameras["rgb"].readout_s == 0.025
+    assert back.registered_to_color().cameras["rgb"].readout_s == 0.025
+    assert back.with_camera("rgb", back.cameras["rgb"].intrinsics).cameras["rgb"].readout_s == 0.025
+
+
 def test_rig_api():
     rig = load_rig("d415-paper")
     T_right_rgb = rig.T("right", "rgb")
@@ -174,6 +191,9 @@ MALFORMED = {
     "unknown color camera": (("color_camera",), "color", r"color_camera: 'color' is not one of the cameras"),
     "unknown reference": (("reference",), "ir", r"reference: 'ir' is not one of the cameras"),
     "extrinsics not mapping": (("extrinsics",), [1, 2, 3], r"extrinsics: must be a mapping"),
+    "negative readout": (("cameras", "rgb", "readout_s"), -0.01, r"cameras\.rgb\.readout_s: must be in \[0, 1\) seconds"),
+    "readout in ms": (("cameras", "rgb", "readout_s"), 25, r"cameras\.rgb\.readout_s: must be in \[0, 1\) seconds"),
+    "string readout": (("cameras", "rgb", "readout_s"), "25ms", r"cameras\.rgb\.readout_s: must be a number"),
 }
 
 

@@ -18,7 +18,6 @@ aligned frames for reuse.
 from __future__ import annotations
 
 import shutil
-import time
 from pathlib import Path
 from typing import Any, Optional
 
@@ -111,7 +110,9 @@ def command(
                 def progress(rec, info) -> None:
                     bar.advance(1, fps=info["fps"], state=rec.state, kf=info["keyframes"], loops=info["loops"])
 
-                result = Reconstruction(cap.rig, cfg).run(cap, progress, max_frames=max_frames)
+                system = Reconstruction(cap.rig, cfg)
+                cfg = system.config  # as chosen for the camera (written to config.yaml)
+                result = system.run(cap, progress, max_frames=max_frames)
             for idx, reason in [(s["index"], s["reason"]) for s in result.stats["skipped_frames"]]:
                 common.warn(f"{cap.path}: frame {idx} skipped: {reason}")
             if result.fusion is not None and len(result.fusion.cloud) == 0:

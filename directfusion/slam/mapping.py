@@ -30,21 +30,22 @@ closing) are first moved to the centre row's time with the keyframe's angular ve
 
 On TUM fr1/rpy (200 frames, 93 keyframes) the tracker alone has an ATE of 27.3 mm; the direct
 constraints and windowed optimisation take it to 26.1 mm, with loop closing (24 closures) the
-system reaches 22.5-23.7 mm (``bench/reconstruct.py --readout-ms 0 --orb-neighbours 0``): the
+system reaches 22.5-23.7 mm (``bench/reconstruct.py --shutter global``): the
 direct pair constraints between keyframes are biased (against the ground truth: 30 mm / 2.1 deg
 RMS over baselines up to 10 deg, a mean of -0.7 deg about x; the Kinect's rolling shutter is the
 likely cause, as for PnP below).
 ORB + PnP constraints without the rolling-shutter model: 17.5-21 mm; with ``readout_s`` 0.025 (PnP
 between keyframe pairs agrees best with the ground truth at 25 ms: 9.0 mm / 0.54 deg instead of
 15.6 mm / 0.77 deg), ``orb_neighbours`` 4, ``neighbours`` 4 and ``optimise_iterations`` 3
-(``bench/reconstruct.py``'s ``ROLLING_SHUTTER``): 11.1-12.6 mm over 6 full-system runs (13.4-17 mm
+(``bench/reconstruct.py``, the ``tum-fr1`` preset): 11.1-12.6 mm over 6 full-system runs (13.4-17 mm
 without the dense map, whose lag changes how the back-end threads interleave), at the price of a
 1-frame RPE of 6.1-6.5 mm / 0.41-0.42 deg instead of 5.3 mm / 0.37 deg and 15-30 % more wall time.
-Both stay off by default (``orb_neighbours`` 0, ``readout_s`` 0): on the global-shutter
-synthetic scenes the direct constraints are exact and the ORB ones are not (ATE 3.5 mm instead of
-0.6 mm on tests/slam/test_system.py's lap). Set them for a rolling-shutter camera, e.g.
-``directfusion reconstruct --config`` with ``mapping: {readout_s: 0.025, orb_neighbours: 4,
-neighbours: 4, optimise_iterations: 3}`` for the TUM Kinect.
+The camera decides (:meth:`MappingConfig.resolved`): ``readout_s`` defaults to the rig's colour
+camera's ``readout_s`` (25 ms in the ``tum-*`` presets, 0 for a global shutter and for rigs that do
+not say), and ``orb_neighbours`` / ``neighbours`` / ``optimise_iterations`` default to 4 / 4 / 3 for
+a rolling-shutter camera and to 0 / 8 / 5 for a global one: on the global-shutter synthetic scenes
+the direct constraints are exact and the ORB ones are not (ATE 3.5 mm instead of 0.6 mm on
+tests/slam/test_system.py's lap). Values given in a config file override both.
 """
 
 from __future__ import annotations
@@ -53,7 +54,7 @@ import logging
 import math
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import cv2
@@ -93,12 +94,13 @@ class MappingConfig:
     ``orb_features`` features, accepted with ``orb_min_inliers`` inliers and the same correction
     bounds, information scaled by ``orb_information_scale`` (neighbouring keypoints' errors are not
     independent). ``readout_s``: the camera's rolling-shutter readout time, top to bottom row (0: a
-    global shutter).
+    global shutter). ``None`` (the default) for ``readout_s``, ``orb_neighbours``, ``neighbours``
+    and ``optimise_iterations``: chosen for the camera by :meth:`resolved` (module docstring).
     """
 
     enabled: bool = True
     window: int = 25
-    neighbours: int = 8
+    neighbours: int | None = None
     max_rotation_deg: float = 10.0
     max_translation: float = 0.15  # fraction of the keyframe's median depth
     geometric_weight: float = 10.0
@@ -110,21 +112,36 @@ class MappingConfig:
     sigma_rotation_deg: float = 0.5
     relocalised_weight: float = 0.01
     optimise_window: int = 15
-    optimise_iterations: int = 5
+    optimise_iterations: int | None = None
     robust_scale: float = 3.0
-    orb_neighbours: int = 0
+    orb_neighbours: int | None = None
     orb_features: int = 1000
     orb_min_inliers: int = 30
     orb_information_scale: float = 0.1
-    readout_s: float = 0.0
+    readout_s: float | None = None
+
+    def resolved(self, camera_readout_s: float = 0.0) -> "MappingConfig":
+        """A copy with every ``None`` chosen for a camera whose readout time is ``camera_readout_s``
+        (used when ``readout_s`` is ``None``): ORB + PnP constraints for a rolling shutter."""
+        readout = float(camera_readout_s) if self.readout_s is None else float(self.readout_s)
+        rolling = readout > 0
+        pick = lambda v, r, g: (r if rolling else g) if v is None else v  # noqa: E731
+        return replace(self, readout_s=readout, orb_neighbours=pick(self.orb_neighbours, 4, 0),
+                       neighbours=pick(self.neighbours, 4, 8),
+                       optimise_iterations=pick(self.optimise_iterations, 3, 5))
 
     def __post_init__(self):
-        if self.orb_neighbours < 0 or self.orb_min_inliers < 6 or not self.orb_information_scale > 0:
-            raise TrackingError("mapping config: orb_neighbours >= 0, orb_min_inliers >= 6 and orb_information_scale > 0 are needed")
-        if not (self.readout_s >= 0 and math.isfinite(self.readout_s)):
+        # None: chosen for the camera by resolved(); every given value is checked here
+        if self.orb_neighbours is not None and self.orb_neighbours < 0:
+            raise TrackingError(f"mapping config: orb_neighbours must be >= 0, got {self.orb_neighbours}")
+        if self.orb_min_inliers < 6 or not self.orb_information_scale > 0:
+            raise TrackingError("mapping config: orb_min_inliers >= 6 and orb_information_scale > 0 are needed")
+        if self.readout_s is not None and not (self.readout_s >= 0 and math.isfinite(self.readout_s)):
             raise TrackingError(f"mapping config: readout_s must be >= 0 (0: global shutter), got {self.readout_s}")
-        if self.window < 2 or self.optimise_window < 1 or self.neighbours < 0:
+        if self.window < 2 or self.optimise_window < 1 or (self.neighbours is not None and self.neighbours < 0):
             raise TrackingError("mapping config: window >= 2, optimise_window >= 1 and neighbours >= 0 are needed")
+        if self.optimise_iterations is not None and self.optimise_iterations < 1:
+            raise TrackingError(f"mapping config: optimise_iterations must be >= 1, got {self.optimise_iterations}")
         if not (self.sigma_translation > 0 and self.sigma_rotation_deg > 0):
             raise TrackingError("mapping config: sigma_translation and sigma_rotation_deg must be positive")
         self.iterations = tuple(int(v) for v in self.iterations)
@@ -320,6 +337,7 @@ class LocalMapper:
 
     def __init__(self, graph: MapGraph, config: MappingConfig, align_options: AlignOptions, intrinsics=None):
         self.graph = graph
+        config = config.resolved(config.readout_s or 0.0)  # a no-op when resolved for the camera
         self.config = config
         self.intrinsics = intrinsics
         self._orb = cv2.ORB_create(nfeatures=config.orb_features)

@@ -37,7 +37,7 @@ import math
 import queue
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Callable
 
 import numpy as np
@@ -399,7 +399,10 @@ class Reconstruction:
             raise CaptureError(f"depth (camera {rig.depth_camera!r}) is not registered to colour (camera "
                                f"{rig.color_camera!r}); run `directfusion align` on the capture first")
         self.rig = rig
-        self.config = config or ReconstructConfig()
+        config = config or ReconstructConfig()
+        # local mapping chosen for the colour camera's shutter (MappingConfig.resolved)
+        readout = rig.cameras[rig.color_camera].readout_s
+        self.config = replace(config, mapping=config.mapping.resolved(readout))
 
     # -- table of contents -------------------------------------------------------------------
     def run(self, capture: Capture, progress: Callable[[FrameRecord, dict], None] | None = None,

@@ -103,42 +103,47 @@ def test_reconstruct_errors_are_one_line(cli, tmp_path):
 
 
 @pytest.mark.realdata
-def test_fr1_rpy_full_system_beats_chained_odometry(tmp_path, cli):
-    """200 frames of TUM fr1/rpy (the issue's criterion 1 data): every frame tracked, loops closed,
-    ATE well below chained ORB+PnP (64 mm) and Open3D (76 mm) odometry on the same frames
-    (bench/reconstruct.py). Measured 22.5-23.7 mm; the issue's target is 15 mm (not met yet)."""
+def test_fr1_rpy_full_system_meets_the_ate_target(tmp_path, cli):
+    """200 frames of TUM fr1/rpy (the issue's criterion 1 data) with the ``tum-fr1`` preset, whose
+    Kinect colour camera is a rolling shutter (25 ms readout): the back end unrolls the keyframes' ORB
+    features and adds ORB + PnP keyframe constraints. Measured 11.1-12.6 mm over 6 full-system runs
+    (bench/reconstruct.py; chained ORB+PnP 64 mm, Open3D 76 mm); the issue's target is 15 mm, the
+    bound here leaves room for the thread interleaving of a loaded CI machine."""
     from directfusion.evaluation import EvaluationConfig, Evaluator
 
     data = data_path("tum_fr1_rpy")
     out = tmp_path / "o"
     res = cli("reconstruct", data, "--rig", "tum-fr1", "-o", out, "--max-frames", "200")
     assert res.code == 0, res.stderr
-    s = json.loads((out / "stats.json").read_text())["summary"]
+    st = json.loads((out / "stats.json").read_text())
+    s = st["summary"]
     assert s["frames"] == 200 and s["lost"] == 0 and s["loop_closures"] >= 5
+    used = yaml.safe_load((out / "config.yaml").read_text())["config"]["mapping"]
+    assert used["readout_s"] == 0.025 and used["orb_neighbours"] == 4  # chosen for the camera
+    assert st["graph"]["edges"].get("orb", 0) >= 100
     ev = Evaluator(EvaluationConfig()).run(read_tum(out / "trajectory.tum"), read_tum(data / "groundtruth.txt"))
     assert ev.matched == 200
-    assert ev.ate["rmse"] < 0.026
-    assert ev.rpe_rotation["rmse"] < 0.40
+    assert ev.ate["rmse"] < 0.0165
+    assert ev.rpe_rotation["rmse"] < 0.45
 
 
-def test_fr1_rpy_rolling_shutter_back_end_lowers_the_ate(tmp_path, cli):
-    """The same 200 frames with the back end told the Kinect's rolling shutter (25 ms readout) and
-    ORB + PnP keyframe constraints (``MappingConfig.readout_s`` / ``orb_neighbours``): measured
-    12.5-15.6 mm over 8 runs (17.9 mm worst with 6 neighbours; it depends on how the back-end threads
-    interleave under load), 22.6 mm with the defaults. The issue's target is 15 mm."""
+@pytest.mark.realdata
+def test_fr1_rpy_as_a_global_shutter_camera_has_direct_constraints_only(tmp_path, cli):
+    """The same frames with the camera declared a global shutter (``mapping: {readout_s: 0}``):
+    direct keyframe constraints only, no ORB edges; measured 22.3-23.7 mm (the tracker alone: 27.3 mm)."""
     from directfusion.evaluation import EvaluationConfig, Evaluator
 
     data = data_path("tum_fr1_rpy")
-    cfg = tmp_path / "kinect.yaml"
-    cfg.write_text(yaml.safe_dump({"mapping": {"readout_s": 0.025, "orb_neighbours": 4, "neighbours": 4,
-                                                "optimise_iterations": 3}}))  # bench/reconstruct.py's ROLLING_SHUTTER
+    cfg = tmp_path / "global.yaml"
+    cfg.write_text(yaml.safe_dump({"mapping": {"readout_s": 0.0}}))
     out = tmp_path / "o"
     res = cli("reconstruct", data, "--rig", "tum-fr1", "-o", out, "--max-frames", "200", "--config", cfg, "--no-map")
     assert res.code == 0, res.stderr
     used = yaml.safe_load((out / "config.yaml").read_text())["config"]["mapping"]
-    assert used["readout_s"] == 0.025 and used["orb_neighbours"] == 4
+    assert used["readout_s"] == 0.0 and used["orb_neighbours"] == 0 and used["neighbours"] == 8
     st = json.loads((out / "stats.json").read_text())
-    assert st["summary"]["lost"] == 0 and st["graph"]["edges"].get("orb", 0) >= 100
+    assert st["summary"]["lost"] == 0 and st["graph"]["edges"].get("orb", 0) == 0
     ev = Evaluator(EvaluationConfig()).run(read_tum(out / "trajectory.tum"), read_tum(data / "groundtruth.txt"))
     assert ev.matched == 200
-    assert ev.ate["rmse"] < 0.019
+    assert ev.ate["rmse"] < 0.027
+    assert ev.rpe_rotation["rmse"] < 0.40

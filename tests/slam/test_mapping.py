@@ -243,3 +243,22 @@ def test_local_mapper_constrains_nearby_keyframes_and_removes_odometry_error():
     assert recs[0].levels is None and recs[0].pyramid is None and recs[0].loop_level is not None
     assert recs[-1].levels is not None
     assert all(s["ms"] > 0 for s in lm.stats)
+
+
+def test_mapping_config_is_chosen_for_the_camera_shutter():
+    """Unset fields follow the camera: ORB + PnP constraints and unrolled features for a rolling
+    shutter, direct constraints only for a global one; given values always win."""
+    from directfusion.errors import TrackingError
+
+    rolling = MappingConfig().resolved(0.025)
+    assert (rolling.readout_s, rolling.orb_neighbours, rolling.neighbours, rolling.optimise_iterations) == (0.025, 4, 4, 3)
+    glob = MappingConfig().resolved(0.0)
+    assert (glob.readout_s, glob.orb_neighbours, glob.neighbours, glob.optimise_iterations) == (0.0, 0, 8, 5)
+    forced = MappingConfig(readout_s=0.0, neighbours=6).resolved(0.025)  # the config says global shutter
+    assert (forced.readout_s, forced.orb_neighbours, forced.neighbours) == (0.0, 0, 6)
+    assert MappingConfig(orb_neighbours=2).resolved(0.03).orb_neighbours == 2
+    assert rolling.resolved(0.0) == rolling  # resolving twice changes nothing
+    with pytest.raises(TrackingError, match="readout_s"):
+        MappingConfig(readout_s=-1.0)
+    with pytest.raises(TrackingError, match="optimise_iterations"):
+        MappingConfig(optimise_iterations=0)
