@@ -36,7 +36,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -48,7 +48,7 @@ from directfusion.slam.align import AlignOptions, align
 from directfusion.slam.keyframe import KeyframeLevel
 from directfusion.slam.mapping import KeyframeRecord, MapGraph, information
 from directfusion.geometry import make_T
-from directfusion.slam.relocalise import match_descriptors, orb_features
+from directfusion.slam.relocalise import match_descriptors
 from directfusion.slam.se3 import pose_delta
 
 log = logging.getLogger(__name__)

@@ -1,6 +1,5 @@
 """Corner detection on rendered boards with exact corners, and its safety checks."""
 
-from pathlib import Path
 
 import cv2
 import numpy as np

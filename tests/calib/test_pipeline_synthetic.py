@@ -9,7 +9,7 @@ import pytest
 
 from directfusion.calib import CalibrateConfig, calibrate_observations
 from directfusion.errors import CalibrationError
-from directfusion.fixtures.boards import board_poses, project_corners, render_board_views, synthetic_d415_rig
+from directfusion.fixtures.boards import project_corners, render_board_views, synthetic_d415_rig
 from directfusion.geometry import inv_T, make_T, so3_exp, so3_log
 
 

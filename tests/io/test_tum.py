@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 from conftest import data_path
 from directfusion.errors import CaptureError, DirectFusionError, ImageError, RigError
 from directfusion.io import open_capture
-from directfusion.io.images import write_color, write_depth
+from directfusion.io.images import write_color
 from directfusion.io.tum import TumCapture, associate, read_tum_list
 from directfusion.rig import load_rig
 

@@ -37,16 +37,11 @@ or ``"write"`` (writing outputs).
 
 from __future__ import annotations
 
-import errno
-import json
-import math
-import os
-import re
 import shutil
 import struct
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Callable
 
 import cv2
 import numpy as np

@@ -29,7 +29,7 @@ from directfusion.errors import DirectFusionError
 from directfusion.io.capture_folder import CaptureFolder, parse_frames_txt
 from directfusion.io.trajectory import parse_tum
 from directfusion.io.tum import TumCapture, read_tum_list
-from directfusion.rig import PRESETS, Rig, load_rig
+from directfusion.rig import Rig, load_rig
 
 # DIRECTFUSION_FUZZ_EXAMPLES=5000 for a longer campaign (CI: 120 per parser)
 pytestmark = pytest.mark.filterwarnings("ignore::hypothesis.errors.HypothesisWarning")  # long drawn texts

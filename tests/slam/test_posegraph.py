@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from directfusion.geometry import inv_T, make_T, se3_exp, se3_log, so3_exp
+from directfusion.geometry import inv_T, make_T, se3_exp, so3_exp
 from directfusion.slam.posegraph import PoseGraph
 
 

@@ -10,7 +10,7 @@ import pytest
 
 from directfusion.camera import Distortion, Intrinsics
 from directfusion.errors import DirectFusionError, ImageError, RigError
-from directfusion.geometry import NonRigidError, inv_T, make_T, so3_exp
+from directfusion.geometry import NonRigidError, make_T, so3_exp
 from directfusion.surfel import FusionConfig, SurfelMap
 
 

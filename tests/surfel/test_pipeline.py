@@ -10,7 +10,7 @@ from directfusion.errors import CaptureError
 from directfusion.geometry import make_T, rotation_angle_deg, so3_exp
 from directfusion.io import open_capture
 from directfusion.io.trajectory import Trajectory, read_tum
-from directfusion.rig import Rig, load_rig
+from directfusion.rig import load_rig
 from directfusion.surfel import FusionConfig, FusionError, fuse_capture, pose_at
 
 
