@@ -19,7 +19,7 @@ import yaml
 from directfusion.errors import DirectFusionError
 from directfusion.io.atomic import atomic_write_text
 
-__all__ = ["ConfigError", "to_plain", "from_mapping", "write_config", "read_config"]
+__all__ = ["ConfigError", "to_plain", "from_mapping", "load_config_file", "write_config", "read_config"]
 
 T = TypeVar("T")
 
@@ -80,6 +80,32 @@ def from_mapping(cls: type[T], data: Mapping[str, Any] | None, where: str = "con
         return cls(**kwargs)
     except (TypeError, ValueError) as e:
         raise ConfigError(f"{where}: {e}") from None
+
+
+def load_config_file(cls: type[T], path: str | Path | None, command: str, section: str,
+                     overrides: Mapping[str, Any] | None = None, where: str | None = None) -> T:
+    """A ``cls`` config from an optional YAML file and explicit ``overrides`` (applied last).
+
+    The file is a mapping of ``cls``'s fields or a ``config.yaml`` that ``command`` wrote (its
+    ``config`` section is used); an empty file means the defaults. Every problem, including a
+    field check in ``cls.__post_init__``, is a one-line :class:`ConfigError`; ``section`` names the
+    options in messages, ``where`` (default ``section``) prefixes field errors.
+    """
+    from directfusion.io.yamlfile import read_yaml_mapping
+
+    data: dict[str, Any] = {}
+    if path is not None:
+        doc = read_yaml_mapping(path, ConfigError, f"config file of {section} options", empty_ok=True)
+        if doc.get("command") == command and isinstance(doc.get("config"), dict):
+            doc = doc["config"]
+        data.update(doc)
+    data.update(overrides or {})
+    try:
+        return from_mapping(cls, data, where or section)
+    except ConfigError:
+        raise
+    except DirectFusionError as e:  # a __post_init__ check (already one line)
+        raise ConfigError(str(e)) from None
 
 
 def write_config(out_dir: str | Path, command: str, config: Any, arguments: Mapping[str, Any] | None = None) -> Path:

@@ -93,3 +93,39 @@ def test_paths_come_back_as_paths():
     assert cfg.out == Path("/tmp/x") and isinstance(cfg.out, Path)
     with pytest.raises(ConfigError, match=r"config\.out: expected a path, got 3"):
         from_mapping(TrackConfig, {"out": 3})
+
+
+@dataclass
+class Checked:
+    levels: int = 3
+
+    def __post_init__(self):
+        if self.levels < 1:
+            raise DirectFusionError(f"levels must be >= 1, got {self.levels}")
+
+
+def test_load_config_file_reads_options_or_a_runs_config_and_applies_overrides(tmp_path):
+    from directfusion.config import load_config_file
+
+    assert load_config_file(TrackConfig, None, "track", "tracker") == TrackConfig()
+    empty = tmp_path / "empty.yaml"
+    empty.write_text("")
+    assert load_config_file(TrackConfig, empty, "track", "tracker") == TrackConfig()
+    opts = tmp_path / "opts.yaml"
+    opts.write_text("huber: 2.0\npyramid: {levels: 4}\n")
+    got = load_config_file(TrackConfig, opts, "track", "tracker", {"iterations": 7})
+    assert (got.huber, got.pyramid.levels, got.iterations) == (2.0, 4, 7)
+    (tmp_path / "run").mkdir()
+    write_config(tmp_path / "run", "track", got)
+    again = load_config_file(TrackConfig, tmp_path / "run" / "config.yaml", "track", "tracker")
+    assert again == got  # a run's config.yaml reproduces the run
+    with pytest.raises(ConfigError, match="config file of tracker options not found"):
+        load_config_file(TrackConfig, tmp_path / "missing.yaml", "track", "tracker")
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("levels: 0\n")
+    with pytest.raises(ConfigError, match="levels must be >= 1") as e:
+        load_config_file(Checked, bad, "track", "tracker")
+    assert "\n" not in str(e.value)
+    bad.write_text("- a list\n")
+    with pytest.raises(ConfigError, match="expected a YAML mapping"):
+        load_config_file(Checked, bad, "track", "tracker")

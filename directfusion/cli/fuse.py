@@ -14,7 +14,7 @@ from typing import Optional
 import typer
 
 from directfusion.cli import common
-from directfusion.config import ConfigError, from_mapping, write_config
+from directfusion.config import load_config_file, write_config
 from directfusion.errors import DirectFusionError
 
 __all__ = ["command", "load_fusion_config"]
@@ -25,14 +25,7 @@ def load_fusion_config(path: Path | None):
     wrote (its ``config`` section); defaults when ``path`` is None."""
     from directfusion.surfel import FusionConfig
 
-    if path is None:
-        return FusionConfig()
-    from directfusion.io.yamlfile import read_yaml_mapping
-
-    doc = read_yaml_mapping(path, ConfigError, "config file of fusion options", empty_ok=True)
-    if "command" in doc and isinstance(doc.get("config"), dict):
-        doc = doc["config"]
-    return from_mapping(FusionConfig, doc, where=str(path))
+    return load_config_file(FusionConfig, path, "fuse", "fusion", where=None if path is None else str(path))
 
 
 def command(

@@ -22,10 +22,9 @@ from pathlib import Path
 from typing import Any, Optional
 
 import typer
-import yaml
 
 from directfusion.cli import common
-from directfusion.config import ConfigError, from_mapping, write_config
+from directfusion.config import load_config_file, write_config
 from directfusion.errors import CaptureError, DirectFusionError
 
 __all__ = ["command", "load_reconstruct_config"]
@@ -37,29 +36,7 @@ def load_reconstruct_config(path: str | Path | None, overrides: dict[str, Any] |
     written by ``reconstruct``, whose ``config`` section is used) and explicit overrides."""
     from directfusion.slam.system import ReconstructConfig
 
-    data: dict[str, Any] = {}
-    if path is not None:
-        p = Path(path)
-        try:
-            doc = yaml.safe_load(p.read_text(encoding="utf-8"))
-        except FileNotFoundError:
-            raise ConfigError("config file not found", p) from None
-        except (OSError, UnicodeDecodeError, yaml.YAMLError) as e:
-            raise ConfigError(f"cannot read config: {str(e).splitlines()[0]}", p) from None
-        if doc is None:
-            doc = {}
-        if not isinstance(doc, dict):
-            raise ConfigError("expected a YAML mapping of reconstruct options", p)
-        if doc.get("command") == "reconstruct" and isinstance(doc.get("config"), dict):
-            doc = doc["config"]
-        data.update(doc)
-    data.update(overrides or {})
-    try:
-        return from_mapping(ReconstructConfig, data, "reconstruct")
-    except ConfigError:
-        raise
-    except DirectFusionError as e:  # a __post_init__ check (already one line)
-        raise ConfigError(str(e)) from None
+    return load_config_file(ReconstructConfig, path, "reconstruct", "reconstruct", overrides)
 
 
 def command(

@@ -13,10 +13,9 @@ from pathlib import Path
 from typing import Any, Optional
 
 import typer
-import yaml
 
 from directfusion.cli import common
-from directfusion.config import ConfigError, from_mapping, write_config
+from directfusion.config import load_config_file, write_config
 from directfusion.errors import CaptureError
 from directfusion.io import open_capture
 from directfusion.io.atomic import prepare_output_dir
@@ -32,29 +31,7 @@ def load_tracker_config(path: str | Path | None, overrides: dict[str, Any] | Non
     or a ``config.yaml`` written by ``track``, whose ``config`` section is used) and explicit overrides."""
     from directfusion.slam.tracker import TrackerConfig
 
-    data: dict[str, Any] = {}
-    if path is not None:
-        p = Path(path)
-        try:
-            doc = yaml.safe_load(p.read_text(encoding="utf-8"))
-        except FileNotFoundError:
-            raise ConfigError("tracker config file not found", p) from None
-        except (OSError, UnicodeDecodeError, yaml.YAMLError) as e:
-            raise ConfigError(f"cannot read tracker config: {e}".splitlines()[0], p) from None
-        if doc is None:
-            doc = {}
-        if not isinstance(doc, dict):
-            raise ConfigError("expected a YAML mapping of tracker options", p)
-        if doc.get("command") == "track" and isinstance(doc.get("config"), dict):
-            doc = doc["config"]
-        data.update(doc)
-    data.update(overrides or {})
-    try:
-        return from_mapping(TrackerConfig, data, "tracker")
-    except ConfigError:
-        raise
-    except Exception as e:  # TrackingError from __post_init__ (already one line)
-        raise ConfigError(str(e)) from None
+    return load_config_file(TrackerConfig, path, "track", "tracker", overrides)
 
 
 def write_outputs(out: Path, result, source: str) -> dict[str, Path]:
