@@ -112,7 +112,8 @@ def prepare_output_dir(out: str | Path, inputs: Iterable[str | Path] = ()) -> Pa
     Refuses (with :class:`OutputError`) an output that is an existing file, that is an input or lies
     inside one, or that contains an input (writing there could overwrite it). Returns the resolved
     path. Existing folders are accepted: commands either resume in them or overwrite their own
-    outputs atomically.
+    outputs atomically; ``.tmp-*`` files a killed run left in the folder are removed
+    (:func:`clean_stale_temporaries`; subfolders are their writers' business).
     """
     out_p = Path(out).expanduser()
     res = out_p.resolve()
@@ -130,6 +131,7 @@ def prepare_output_dir(out: str | Path, inputs: Iterable[str | Path] = ()) -> Pa
         raise OutputError(f"cannot create output folder: {_describe_os_error(e)}", out_p) from e
     if not os.access(res, os.W_OK):
         raise OutputError("output folder is not writable", out_p)
+    clean_stale_temporaries(res)
     return res
 
 

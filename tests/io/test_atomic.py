@@ -66,6 +66,17 @@ def test_prepare_output_dir_protects_inputs(tmp_path):
     assert prepare_output_dir(out, inputs=[src]) == out  # existing folders are fine (resume)
 
 
+def test_prepare_output_dir_removes_what_a_killed_run_left(tmp_path):
+    out = tmp_path / "out"
+    (out / "sub").mkdir(parents=True)
+    (out / ".tmp-stats.json.ab12cd").write_bytes(b"half a file")  # SIGKILL during an atomic write
+    (out / "sub" / ".tmp-x").write_bytes(b"")
+    (out / "map.ply").write_bytes(b"ply")
+    prepare_output_dir(out)
+    assert sorted(p.name for p in out.iterdir()) == ["map.ply", "sub"]
+    assert (out / "sub" / ".tmp-x").exists()  # subfolders belong to their writers
+
+
 def test_check_output_file(tmp_path):
     src = tmp_path / "in"
     src.mkdir()
