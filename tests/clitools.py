@@ -1,4 +1,4 @@
-"""Checks shared by the CLI tests: a failed command failed cleanly, wrote nothing, changed nothing."""
+"""Shared by the CLI tests: a failed command failed cleanly, wrote nothing, changed nothing; small captures."""
 
 from __future__ import annotations
 
@@ -15,6 +15,16 @@ def checksums(*paths: str | Path) -> dict[str, str]:
         for f in files:
             out[str(f)] = hashlib.sha256(f.read_bytes()).hexdigest()
     return out
+
+
+def loop_start(form: str, n: int):
+    """The first ``n`` frames of the synthetic room's 300-frame loop (a realistic 30 fps motion), as a
+    :class:`~directfusion.fixtures.SyntheticCapture` of ``form`` (``registered`` or ``d415``)."""
+    from directfusion.fixtures import SyntheticCapture
+    from directfusion.io.trajectory import Trajectory
+
+    gt = SyntheticCapture(seed=0, form=form, frames=300).groundtruth
+    return SyntheticCapture(seed=0, form=form, trajectory=Trajectory(gt.timestamps[:n], gt.poses[:n]))
 
 
 def listing(folder: str | Path) -> list[str]:

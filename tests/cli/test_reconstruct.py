@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import json
 from pathlib import Path
 
@@ -11,39 +10,25 @@ import pytest
 import yaml
 
 from conftest import data_path
-from directfusion.fixtures import SyntheticCapture, write_synthetic_capture
+from clitools import checksums, loop_start
+from directfusion.fixtures import write_synthetic_capture
 from directfusion.io.ply import read_surfel_ply
-from directfusion.io.trajectory import Trajectory, read_tum
-
-
-def _subcapture(form: str, n: int) -> SyntheticCapture:
-    full = SyntheticCapture(seed=0, form=form, frames=300)
-    gt = full.groundtruth
-    return SyntheticCapture(seed=0, form=form, trajectory=Trajectory(gt.timestamps[:n], gt.poses[:n]))
+from directfusion.io.trajectory import read_tum
 
 
 @pytest.fixture(scope="module")
 def room_folder(tmp_path_factory) -> Path:
-    return write_synthetic_capture(_subcapture("registered", 40), tmp_path_factory.mktemp("cap") / "room")
-
-
-def checksum(folder: Path) -> str:
-    h = hashlib.sha256()
-    for p in sorted(folder.rglob("*")):
-        if p.is_file():
-            h.update(p.name.encode())
-            h.update(p.read_bytes())
-    return h.hexdigest()
+    return write_synthetic_capture(loop_start("registered", 40), tmp_path_factory.mktemp("cap") / "room")
 
 
 def test_reconstruct_writes_every_output_and_leaves_the_input_alone(cli, room_folder, tmp_path):
-    before = checksum(room_folder)
+    before = checksums(room_folder)
     out = tmp_path / "out"
     res = cli("reconstruct", room_folder, "-o", out)
     assert res.code == 0, res.stderr
     for row in ("frames tracked", "keyframes", "loop closures", "wall time", "CPU time per thread", "surfels written"):
         assert row in res.stdout
-    assert checksum(room_folder) == before
+    assert checksums(room_folder) == before
     traj, kfs = read_tum(out / "trajectory.tum"), read_tum(out / "keyframes.tum")
     assert len(traj) == 40 and 1 <= len(kfs) < 40
     gt = read_tum(room_folder / "groundtruth.tum")
@@ -88,7 +73,7 @@ def test_reconstruct_reuses_a_config_file(cli, room_folder, tmp_path):
 
 
 def test_reconstruct_errors_are_one_line(cli, tmp_path):
-    raw = write_synthetic_capture(_subcapture("d415", 3), tmp_path / "raw")
+    raw = write_synthetic_capture(loop_start("d415", 3), tmp_path / "raw")
     res = cli("reconstruct", raw, "-o", tmp_path / "o")
     assert res.code == 1
     err = [ln for ln in res.stderr.splitlines() if ln.startswith("error:")]

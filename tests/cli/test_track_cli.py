@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import json
 from pathlib import Path
 
@@ -10,34 +9,19 @@ import numpy as np
 import pytest
 import yaml
 
-from directfusion.fixtures import SyntheticCapture, write_synthetic_capture
-from directfusion.io.trajectory import Trajectory, read_tum
+from clitools import checksums, loop_start
+from directfusion.fixtures import write_synthetic_capture
+from directfusion.io.trajectory import read_tum
 from directfusion.rig import load_rig
-
-
-def _subcapture(form: str, n: int) -> SyntheticCapture:
-    """The first ``n`` frames of the 300-frame loop (a realistic 30 fps motion)."""
-    full = SyntheticCapture(seed=0, form=form, frames=300)
-    gt = full.groundtruth
-    return SyntheticCapture(seed=0, form=form, trajectory=Trajectory(gt.timestamps[:n], gt.poses[:n]))
 
 
 @pytest.fixture(scope="module")
 def room_folder(tmp_path_factory) -> Path:
-    return write_synthetic_capture(_subcapture("registered", 24), tmp_path_factory.mktemp("cap") / "room")
-
-
-def checksum(folder: Path) -> str:
-    h = hashlib.sha256()
-    for p in sorted(folder.rglob("*")):
-        if p.is_file():
-            h.update(p.name.encode())
-            h.update(p.read_bytes())
-    return h.hexdigest()
+    return write_synthetic_capture(loop_start("registered", 24), tmp_path_factory.mktemp("cap") / "room")
 
 
 def test_track_writes_trajectory_keyframes_stats_and_config(cli, room_folder, tmp_path):
-    before = checksum(room_folder)
+    before = checksums(room_folder)
     out = tmp_path / "out"
     res = cli("track", room_folder, "-o", out)
     assert res.code == 0, res.stderr
@@ -60,7 +44,7 @@ def test_track_writes_trajectory_keyframes_stats_and_config(cli, room_folder, tm
     assert sum(s["keyframe"] for s in stats["frames"]) == len(kfs)
     cfg = yaml.safe_load((out / "config.yaml").read_text())
     assert cfg["command"] == "track" and cfg["config"]["reference"] == "keyframe"
-    assert checksum(room_folder) == before  # inputs untouched
+    assert checksums(room_folder) == before  # inputs untouched
 
 
 def test_track_options_config_file_and_max_frames(cli, room_folder, tmp_path):
@@ -81,7 +65,7 @@ def test_track_options_config_file_and_max_frames(cli, room_folder, tmp_path):
 
 
 def test_unregistered_capture_asks_for_align(cli, tmp_path):
-    folder = write_synthetic_capture(_subcapture("d415", 2), tmp_path / "raw")
+    folder = write_synthetic_capture(loop_start("d415", 2), tmp_path / "raw")
     res = cli("track", folder, "-o", tmp_path / "out")
     assert res.code == 1
     assert "directfusion align" in res.stderr and "Traceback" not in res.stderr
