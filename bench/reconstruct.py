@@ -81,6 +81,8 @@ def run_ours(data: Path, rig: str, n: int, out: Path | None, map_max_hz: float |
     wall = time.perf_counter() - t0
     t1 = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
+        if out is not None:
+            out.mkdir(parents=True, exist_ok=True)
         res.write(out if out is not None else Path(tmp), str(data))
     write_s = time.perf_counter() - t1
     return {"result": res, "wall_s": wall, "write_s": write_s, "capture": cap}
