@@ -43,21 +43,30 @@ def to_plain(obj: Any) -> Any:
     return obj
 
 
-def from_mapping(cls: type[T], data: Mapping[str, Any] | None, where: str = "config") -> T:
-    """Build dataclass ``cls`` from ``data``; nested dataclass fields recurse; unknown keys are errors."""
+def from_mapping(cls: type[T], data: Mapping[str, Any] | None, where: str = "config", base: T | None = None) -> T:
+    """Build dataclass ``cls`` from ``data``; nested dataclass fields recurse; unknown keys are errors.
+
+    Options ``data`` does not give keep their defaults, or the values of ``base`` when given. A
+    nested section starts from the enclosing class's default for it (e.g. ``ReconstructConfig``'s
+    own ``tracker`` defaults), not from the nested class's bare defaults.
+    """
     data = dict(data or {})
     fields = {f.name: f for f in dataclasses.fields(cls)}
     unknown = set(data) - set(fields)
     if unknown:
         raise ConfigError(f"{where}: unknown option(s) {', '.join(sorted(unknown))}; known: {', '.join(fields)}")
     kwargs = {}
+    if base is not None:
+        kwargs = {f.name: getattr(base, f.name) for f in dataclasses.fields(cls) if f.init}
     for name, value in data.items():
         f = fields[name]
         ftype = f.type if not isinstance(f.type, str) else None
         default = f.default if f.default is not dataclasses.MISSING else (
             f.default_factory() if f.default_factory is not dataclasses.MISSING else None)
+        if base is not None:
+            default = getattr(base, name)
         if dataclasses.is_dataclass(default) and isinstance(value, Mapping):
-            kwargs[name] = from_mapping(type(default), value, f"{where}.{name}")
+            kwargs[name] = from_mapping(type(default), value, f"{where}.{name}", base=default)
         elif ftype is not None and dataclasses.is_dataclass(ftype) and isinstance(value, Mapping):
             kwargs[name] = from_mapping(ftype, value, f"{where}.{name}")
         else:

@@ -42,6 +42,21 @@ def test_round_trip_through_yaml(tmp_path):
     assert from_mapping(TrackConfig, None) == TrackConfig()
 
 
+@dataclass
+class SystemConfig:
+    track: TrackConfig = field(default_factory=lambda: TrackConfig(huber=2.0, pyramid=Pyramid(levels=4)))
+
+
+def test_a_nested_section_starts_from_the_enclosing_default():
+    # the system's own defaults for its tracker stay unless the section overrides them
+    cfg = from_mapping(SystemConfig, {"track": {"iterations": 7, "pyramid": {"scale": 0.25}}})
+    assert cfg.track == TrackConfig(huber=2.0, iterations=7, pyramid=Pyramid(levels=4, scale=0.25))
+    assert from_mapping(SystemConfig, {}) == SystemConfig()
+    assert from_mapping(SystemConfig, {"track": {"huber": 4}}).track.huber == 4.0
+    # a class's bare defaults when it is built on its own
+    assert from_mapping(TrackConfig, {"iterations": 7}).pyramid == Pyramid()
+
+
 def test_ints_are_accepted_for_floats():
     cfg = from_mapping(TrackConfig, {"huber": 3})
     assert cfg.huber == 3.0 and isinstance(cfg.huber, float)

@@ -21,7 +21,6 @@ keyframes plus the fixed neighbours its edges reach).
 from __future__ import annotations
 
 import logging
-import math
 from typing import Iterable
 
 import numpy as np
@@ -105,12 +104,19 @@ def optimize_pose_graph(
     L = np.linalg.cholesky(np.stack([e.information for e in edges]) + 1e-12 * np.eye(6)).transpose(0, 2, 1)  # whitening
     robust = np.array([e.robust for e in edges])
     c2 = float(loop_scale) ** 2
-    poses = {n: np.array(graph.nodes[n], dtype=np.float64) for n in set(ii.tolist()) | set(jj.tolist()) | set(free_ids)}
+    # the poses involved as one (N, 4, 4) array: the free nodes first (in column order), then the
+    # fixed ones the edges reach; edges index it
+    others = sorted((set(ii.tolist()) | set(jj.tolist())) - set(free_ids))
+    order = free_ids + others
+    at = {n: k for k, n in enumerate(order)}
+    poses = np.stack([np.asarray(graph.nodes[n], dtype=np.float64) for n in order])
+    pi = np.array([at[i] for i in ii.tolist()])
+    pj = np.array([at[j] for j in jj.tolist()])
 
-    def stack(P: dict[int, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-        return np.stack([P[i] for i in ii]), np.stack([P[j] for j in jj])
+    def stack(P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return P[pi], P[pj]
 
-    def cost_of(P: dict[int, np.ndarray]) -> tuple[float, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def cost_of(P: np.ndarray) -> tuple[float, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         Ti, Tj = stack(P)
         r = edge_residuals(Ti, Tj, Zinv)
         rw = np.einsum("eab,eb->ea", L, r)
@@ -184,9 +190,8 @@ def optimize_pose_graph(
                 lam *= 10
                 continue
             D = se3_exp(delta.reshape(F, 6))
-            trial = dict(poses)
-            for k, node in enumerate(free_ids):
-                trial[node] = poses[node] @ D[k]
+            trial = poses.copy()
+            trial[:F] = poses[:F] @ D
             c_new, r_new, rw_new, s_new, T_new = cost_of(trial)
             if c_new <= cost:
                 converged = cost - c_new <= 1e-6 * max(cost, 1e-30)
@@ -197,20 +202,17 @@ def optimize_pose_graph(
             lam *= 10
         if not improved or converged or float(np.abs(delta).max()) < tolerance:
             break
-    new = {}
-    for node in free_ids:
-        T = poses[node].copy()
-        U, _, Vt = np.linalg.svd(T[:3, :3])
-        R = U @ Vt
-        if np.linalg.det(R) < 0:
-            U[:, -1] *= -1
-            R = U @ Vt
-        T[:3, :3] = R
-        new[node] = T
-    graph.nodes.update(new)
-    Ti, Tj = stack({**poses, **new})
+    # re-orthonormalise the free rotations (nearest rotation by SVD, batched)
+    U, _, Vt = np.linalg.svd(poses[:F, :3, :3])
+    flip = np.linalg.det(U @ Vt) < 0
+    U[flip, :, -1] *= -1
+    poses = poses.copy()
+    poses[:F, :3, :3] = U @ Vt
+    graph.nodes.update({node: poses[k].copy() for k, node in enumerate(free_ids)})
+    Ti, Tj = stack(poses)
     raw = edge_residuals(Ti, Tj, Zinv)
-    errs = [(e.i, e.j, e.kind, float(np.linalg.norm(raw[k, :3])), float(math.degrees(np.linalg.norm(raw[k, 3:]))))
-            for k, e in enumerate(edges)]
+    et = np.linalg.norm(raw[:, :3], axis=1).tolist()
+    er = np.degrees(np.linalg.norm(raw[:, 3:], axis=1)).tolist()
+    errs = [(e.i, e.j, e.kind, et[k], er[k]) for k, e in enumerate(edges)]
     log.debug("pose graph: %d free nodes, %d edges, cost %.4g -> %.4g in %d solves", F, E, cost0, cost, solves)
     return PoseGraphResult(dict(graph.nodes), cost0, cost, solves, errs)

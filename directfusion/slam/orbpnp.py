@@ -101,7 +101,9 @@ def guided_matches(ref: OrbFeatures, cur: OrbFeatures, T_cur_ref: np.ndarray, in
     front = Y[:, 2] > 0.05
     has3d, Y = has3d[front], Y[front]
     uv = Y[:, :2] / Y[:, 2:3] * [intrinsics.fx, intrinsics.fy] + [intrinsics.cx, intrinsics.cy]
-    tree = cKDTree(cur.keypoints.astype(np.float64))
+    tree = cur.__dict__.get("_kdtree")  # built once per feature set (a keyframe is matched to several)
+    if tree is None:
+        tree = cur.__dict__["_kdtree"] = cKDTree(cur.keypoints.astype(np.float64))
     k = min(candidates, len(cur.keypoints))
     dist, nb = tree.query(uv, k=k, distance_upper_bound=radius_px)
     dist, nb = dist.reshape(len(uv), k), nb.reshape(len(uv), k)
@@ -114,7 +116,7 @@ def guided_matches(ref: OrbFeatures, cur: OrbFeatures, T_cur_ref: np.ndarray, in
     b = np.ascontiguousarray(cur.descriptors).view(np.uint64)
     d = np.bitwise_count(a[has3d[qi]] ^ b[cj]).sum(1, dtype=np.int64)
     # best and second best per ref point
-    order = np.lexsort((d, qi))
+    order = np.argsort(qi * 512 + d, kind="stable")  # by ref point, then distance (d <= 256)
     qi, cj, d = qi[order], cj[order], d[order]
     first = np.flatnonzero(np.r_[True, qi[1:] != qi[:-1]])
     second_d = np.full(len(first), 256)
@@ -125,7 +127,7 @@ def guided_matches(ref: OrbFeatures, cur: OrbFeatures, T_cur_ref: np.ndarray, in
     if not len(q):
         return np.zeros((0, 2), np.int64)
     # one ref point per cur keypoint
-    o = np.lexsort((dd, j))
+    o = np.argsort(j * 512 + dd, kind="stable")
     q, j = q[o], j[o]
     uniq = np.r_[True, j[1:] != j[:-1]]
     return np.stack([has3d[q[uniq]], j[uniq]], axis=1)

@@ -60,22 +60,24 @@ def orb_features(gray8: np.ndarray, depth: np.ndarray | None, intrinsics: Intrin
 
 
 def match_descriptors(query: np.ndarray, train: np.ndarray, ratio: float = 0.8, mutual: bool = True) -> np.ndarray:
-    """``(K, 2)`` index pairs ``(i_query, j_train)`` passing the ratio test (and the mutual check)."""
+    """``(K, 2)`` index pairs ``(i_query, j_train)`` passing the ratio test (and the mutual check).
+
+    Brute-force Hamming distances (``cv2.batchDistance``, which keeps the two nearest per row in C,
+    without a Python object per match): a query's nearest train descriptor is taken when it is
+    closer than ``ratio`` times the second nearest and, with ``mutual``, when that train
+    descriptor's nearest query is this one.
+    """
     if len(query) < 2 or len(train) < 2:
         return np.zeros((0, 2), np.int64)
-    bf = cv2.BFMatcher(cv2.NORM_HAMMING)
-    knn = bf.knnMatch(query, train, k=2)
-    pairs = [(m[0].queryIdx, m[0].trainIdx) for m in knn if len(m) == 2 and m[0].distance < ratio * m[1].distance]
-    if not pairs:
-        return np.zeros((0, 2), np.int64)
-    pairs = np.array(pairs, dtype=np.int64)
-    if mutual:
-        back = bf.match(train, query)
-        best_q = np.full(len(train), -1)
-        for m in back:
-            best_q[m.queryIdx] = m.trainIdx
-        pairs = pairs[best_q[pairs[:, 1]] == pairs[:, 0]]
-    return pairs
+    q, t = np.ascontiguousarray(query, np.uint8), np.ascontiguousarray(train, np.uint8)
+    d, nn = cv2.batchDistance(q, t, cv2.CV_32S, normType=cv2.NORM_HAMMING, K=2)
+    qi = np.flatnonzero((nn[:, 0] >= 0) & (nn[:, 1] >= 0) & (d[:, 0] < ratio * d[:, 1].astype(np.float64)))
+    tj = nn[qi, 0].astype(np.int64)
+    if mutual and len(qi):
+        _, back = cv2.batchDistance(t, q, cv2.CV_32S, normType=cv2.NORM_HAMMING, K=1)
+        keep = back[tj, 0] == qi
+        qi, tj = qi[keep], tj[keep]
+    return np.stack([qi.astype(np.int64), tj], axis=1)
 
 
 def pnp_pose(points: np.ndarray, pixels: np.ndarray, intrinsics: Intrinsics, reprojection_px: float = 3.0,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
@@ -56,6 +57,30 @@ def test_match_descriptors_mutual_ratio():
     pairs = match_descriptors(a, b)
     assert len(pairs) >= 30 and all(i == j for i, j in pairs[:30])
     assert len(match_descriptors(a[:1], b)) == 0
+
+
+def _bf_reference(query, train, ratio=0.8):
+    """OpenCV's BFMatcher: knn ratio test, then the mutual check (the textbook form)."""
+    bf = cv2.BFMatcher(cv2.NORM_HAMMING)
+    fwd = [(m[0].queryIdx, m[0].trainIdx) for m in bf.knnMatch(query, train, k=2)
+           if len(m) == 2 and m[0].distance < ratio * m[1].distance]
+    back = {m.queryIdx: m.trainIdx for m in bf.match(train, query)}
+    return {(i, j) for i, j in fwd if back[j] == i}
+
+
+def test_match_descriptors_equals_bfmatcher():
+    rng = np.random.default_rng(7)
+    a = rng.integers(0, 256, (400, 32), dtype=np.uint8)
+    b = np.concatenate([a[:250], rng.integers(0, 256, (300, 32), dtype=np.uint8)])
+    flips = rng.integers(0, 256, (250, 32), dtype=np.uint8) & rng.integers(0, 256, (250, 32), dtype=np.uint8) \
+        & rng.integers(0, 256, (250, 32), dtype=np.uint8) & rng.integers(0, 256, (250, 32), dtype=np.uint8)
+    b[:250] ^= flips  # noisy copies: ~1/16 of the bits flipped
+    b = b[rng.permutation(len(b))]
+    for r in (0.6, 0.8, 0.95):
+        got = {tuple(p) for p in match_descriptors(a, b, r).tolist()}
+        assert got == _bf_reference(a, b, r)
+    assert len(got) > 200
+    assert match_descriptors(a, b).dtype == np.int64
 
 
 def test_relocalise_against_keyframes(scene):
