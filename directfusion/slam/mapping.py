@@ -28,7 +28,7 @@ With ``readout_s`` > 0 (a rolling-shutter camera) the keyframes' ORB features (s
 closing) are first moved to the centre row's time with the keyframe's angular velocity
 (:func:`~directfusion.slam.orbpnp.unroll_features`).
 
-On TUM fr1/rpy (200 frames, 93 keyframes) the tracker alone has an ATE of 27.3 mm; the direct
+On TUM fr1/rpy (200 frames, 93 keyframes at the tracker's 3 deg keyframe spacing) the tracker alone has an ATE of 27.3 mm; the direct
 constraints and windowed optimisation take it to 26.1 mm, with loop closing (24 closures) the
 system reaches 22.5-23.7 mm (``bench/reconstruct.py --shutter global``): the
 direct pair constraints between keyframes are biased (against the ground truth: 30 mm / 2.1 deg
@@ -40,6 +40,8 @@ between keyframe pairs agrees best with the ground truth at 25 ms: 9.0 mm / 0.54
 (``bench/reconstruct.py``, the ``tum-fr1`` preset): 11.1-12.6 mm over 6 full-system runs (13.4-17 mm
 without the dense map, whose lag changes how the back-end threads interleave), at the price of a
 1-frame RPE of 6.1-6.5 mm / 0.41-0.42 deg instead of 5.3 mm / 0.37 deg and 15-30 % more wall time.
+``reconstruct`` spaces keyframes at 4 deg (73 keyframes; :class:`~directfusion.slam.system.ReconstructConfig`):
+11.9-12.8 mm with a quarter less back-end work.
 The camera decides (:meth:`MappingConfig.resolved`): ``readout_s`` defaults to the rig's colour
 camera's ``readout_s`` (25 ms in the ``tum-*`` presets, 0 for a global shutter and for rigs that do
 not say), and ``orb_neighbours`` / ``neighbours`` / ``optimise_iterations`` default to 4 / 4 / 3 for
