@@ -66,7 +66,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from directfusion.align.crop import MAX_DEPTH, Crop, Domain, PlanCache, crop_of, depth_bucket
+from directfusion.align.crop import MAX_DEPTH, Crop, Domain, PlanCache, crop_of
+from directfusion.align.planned import PlannedAligner
 from directfusion.align.parallel import default_threads, one_torch_thread, run_ranges
 from directfusion.align.raster import EMPTY_KEY, INT32_MIN, SlotLayout, ZBuffer, decode_keys, encode_values
 from directfusion.camera import Intrinsics
@@ -298,7 +299,7 @@ class _Plan:
     int32_ok: bool = False  # the slot chain cannot overflow int32 (torch's fused multiply-adds)
 
 
-class ExactAligner:
+class ExactAligner(PlannedAligner):
     """``rs.align``-identical registration for one (depth, colour, extrinsic, depth scale) set.
 
     Built once; :meth:`__call__` registers one depth image ``(H_d, W_d)`` uint16 to the colour grid
@@ -528,29 +529,9 @@ class ExactAligner:
         return _Plan(crop, fast=True, domain=domain, bound_px=bound, bits=bits, m=m, classes_ok=classes_ok,
                      tables=tables, bias=(b - cx, b - cy), int32_ok=_int32_ok(self._layout, b))
 
-    def plan(self, z_min: int) -> _Plan:
-        """The plan for frames whose smallest valid depth is ``z_min`` (cached per bucket)."""
-        b, z_lo = depth_bucket(z_min)
-        return self._plans.get(b, lambda: self._build_plan(z_lo))
-
-    # -- per frame --------------------------------------------------------------------------------
-    def __call__(self, depth: np.ndarray) -> np.ndarray:
-        if depth.shape != self.depth.shape or depth.dtype != np.uint16:
-            raise ValueError(f"depth must be {self.depth.width}x{self.depth.height} uint16, got {depth.shape} {depth.dtype}")
-        d = np.ascontiguousarray(depth).reshape(-1)
-        if not self.fast:
-            return self._operation_order(d)
-        keys_full = encode_values(d, out=self._keys_full)
-        kmin = int(keys_full.min())
-        if kmin == int(EMPTY_KEY):  # no valid depth at all
-            return np.zeros(self.color.shape, np.uint16)
-        z_min = int(decode_keys(np.array([kmin], np.int16))[0])
-        plan = self.plan(z_min)
-        if plan.crop is None:
-            return np.zeros(self.color.shape, np.uint16)
-        if not plan.fast:
-            return self._operation_order(d)
-        return self._fast(plan, keys_full)
+    # -- per frame (PlannedAligner.register) -------------------------------------------------------
+    def _slow(self, depth: np.ndarray, d: np.ndarray) -> np.ndarray:
+        return self._operation_order(d)
 
     def _operation_order(self, d: np.ndarray) -> np.ndarray:
         """librealsense's operation order for every corner (colour ``modified_brown_conrady``, or

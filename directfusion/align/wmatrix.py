@@ -52,10 +52,11 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from directfusion.align.crop import MAX_DEPTH, Crop, Domain, PlanCache, crop_of, depth_bucket
+from directfusion.align.crop import MAX_DEPTH, Crop, Domain, PlanCache, crop_of
 from directfusion.align.exact import _int32_ok
+from directfusion.align.planned import PlannedAligner
 from directfusion.align.parallel import default_threads, one_torch_thread, run_parts, run_ranges
-from directfusion.align.raster import EMPTY_KEY, SlotLayout, ZBuffer, decode_keys, encode_values
+from directfusion.align.raster import EMPTY_KEY, SlotLayout, ZBuffer
 from directfusion.camera import Intrinsics
 
 __all__ = ["augmented_K", "w_matrix", "w_matrix_inverse", "WMatrixAligner", "SPLATS", "auto_splat",
@@ -111,7 +112,7 @@ class _Plan:
     int32_ok: bool = False  # the slot chain cannot overflow int32 (torch's fused multiply-adds)
 
 
-class WMatrixAligner:
+class WMatrixAligner(PlannedAligner):
     """Registers depth images with the paper's ``W^-1`` product; built once per rig.
 
     ``exact_z`` divides by the third row (exact projection) and carries the depth in the RGB
@@ -234,29 +235,9 @@ class WMatrixAligner:
                      tables=[a.astype(np.float32) for a in tables], coef=(S * cu, S * cv), bias=(b - cx, b - cy),
                      int32_ok=_int32_ok(self._layout, b))
 
-    def plan(self, z_min: int) -> _Plan:
-        """The plan for frames whose smallest valid depth is ``z_min`` (cached per bucket)."""
-        b, z_lo = depth_bucket(z_min)
-        return self._plans.get(b, lambda: self._build_plan(z_lo))
-
-    # -- per frame ------------------------------------------------------------------------------
-    def __call__(self, depth: np.ndarray) -> np.ndarray:
-        """Register one ``(H_d, W_d)`` uint16 depth image -> ``(H_c, W_c)`` uint16 on the RGB grid."""
-        if depth.shape != self.depth.shape or depth.dtype != np.uint16:
-            raise ValueError(f"depth must be {self.depth.width}x{self.depth.height} uint16, got {depth.shape} {depth.dtype}")
-        d = np.ascontiguousarray(depth).reshape(-1)
-        if not self.fast:
-            return self.reference(depth)
-        keys_full = encode_values(d, out=self._keys_full)
-        kmin = int(keys_full.min())
-        if kmin == int(EMPTY_KEY):
-            return np.zeros(self.color.shape, np.uint16)
-        plan = self.plan(int(decode_keys(np.array([kmin], np.int16))[0]))
-        if plan.crop is None:
-            return np.zeros(self.color.shape, np.uint16)
-        if not plan.fast:
-            return self.reference(depth)
-        return self._fast(plan, keys_full)
+    # -- per frame (PlannedAligner.register) -------------------------------------------------------
+    def _slow(self, depth: np.ndarray, d: np.ndarray) -> np.ndarray:
+        return self.reference(depth)
 
     def _buffers(self) -> dict[str, np.ndarray]:
         if self._bufs is None:
