@@ -148,10 +148,11 @@ class Measurement:
     color: np.ndarray  # (3, Ng) uint8 RGB
     gate: np.ndarray  # (Ng,) float32 association / free-space gate at the cell's depth (m)
     depth_valid: int = 0  # pixels of the full image with usable depth
-    #: association bounds per cell (m, along the optical axis): a surfel at depth z in the cell is
-    #: not occluded when ``z < z_far`` (``-inf`` without depth), consistent with a valid cell's
+    #: association bounds per cell (m, along the optical axis): a surfel at depth z > 0 in the cell
+    #: is not occluded when ``z < z_far`` (0 without depth), consistent with a valid cell's
     #: measurement when also ``z > z_near`` (``+inf`` unless valid), and violates free space
-    #: when ``z < z_free`` (in front of the cell's neighbourhood by more than the gate)
+    #: when ``z < z_free`` (in front of the cell's neighbourhood by more than the gate; 0 without
+    #: depth)
     z_far: np.ndarray | None = None
     z_near: np.ndarray | None = None
     z_free: np.ndarray | None = None
@@ -203,7 +204,9 @@ class _GridCache:
                 "inv_len_b": (1.0 / np.sqrt(xb * xb + yb * yb + 1)).astype(np.float32),
                 "conf": keller_confidence(us[None, :], vs[:, None], intr.cx, intr.cy, math.hypot(W / 2, H / 2),
                                           sigma).reshape(-1),
+                "zero2": np.zeros((Hs, Ws), np.float32),
             }
+            hit["conf2"] = hit["conf"].reshape(Hs, Ws)
             if len(self._cache) > 16:
                 self._cache.clear()
             self._cache[key] = hit
@@ -223,6 +226,9 @@ def _subsample(img: np.ndarray, phase: int, s: int, Hs: int, Ws: int) -> np.ndar
         if out.shape[:2] == (Hs, Ws):
             return out
     return np.ascontiguousarray(img[phase : phase + s * Hs : s, phase : phase + s * Ws : s])
+
+
+_CROSS = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
 
 
 def _odd(k: float) -> int:
@@ -256,112 +262,132 @@ def measure(depth: np.ndarray, color: np.ndarray, intrinsics: Intrinsics, config
         raise ValueError(f"phase {phase} outside [0, {s})")
     H, W = intrinsics.shape
     Hs, Ws = H // s, W // s
+    Ng = Hs * Ws
+    f32 = np.float32
     # the depth in [min_depth, max_depth), 0 elsewhere (two OpenCV passes: d > min, then d < max)
-    below_max = float(np.nextafter(np.float32(config.max_depth), np.float32(0)))
-    dz = cv2.threshold(np.ascontiguousarray(depth, np.float32), float(np.float32(config.min_depth)), 0,
-                       cv2.THRESH_TOZERO)[1]
+    below_max = float(np.nextafter(f32(config.max_depth), f32(0)))
+    dz = cv2.threshold(np.ascontiguousarray(depth, f32), float(f32(config.min_depth)), 0, cv2.THRESH_TOZERO)[1]
     dz = cv2.threshold(dz, below_max, 0, cv2.THRESH_TOZERO_INV)[1]
     n_depth = int(cv2.countNonZero(dz))
     g = _GRIDS.get(intrinsics, s, phase, config.confidence_sigma)
+    big = f32(1e6)
 
-    # block means of the valid depth (the grid's resolution), then a box filter over them
+    # block means of the valid depth (the grid's resolution), then a box filter over them (the
+    # divisors clamped away from 0 where the dividends are 0: 0 / 0 is nan)
     if s > 1:
         dzc = dz[: Hs * s, : Ws * s]
         area = cv2.resize(dzc, (Ws, Hs), interpolation=cv2.INTER_AREA)
         frac = cv2.resize(cv2.threshold(dzc, 0, 1, cv2.THRESH_BINARY)[1], (Ws, Hs), interpolation=cv2.INTER_AREA)
         bvalid = frac > 0
-        bmean = np.divide(area, frac, out=np.zeros_like(area), where=bvalid)
+        bmean = area / np.maximum(frac, f32(1e-30))
+        # the block means with ``big`` where a block has no depth (for the window minimum)
+        bmin_src = cv2.add(bmean, cv2.threshold(frac, 0, float(big), cv2.THRESH_BINARY_INV)[1])
     else:
         bvalid, bmean = dz > 0, dz
+        bmin_src = cv2.add(dz, cv2.threshold(dz, 0, float(big), cv2.THRESH_BINARY_INV)[1])
     k = _odd(config.normal_window / s)
     if k > 1:
         ssum = cv2.boxFilter(bmean, -1, (k, k), normalize=False, borderType=cv2.BORDER_CONSTANT)
         cnt = cv2.boxFilter(bvalid.view(np.uint8), cv2.CV_32F, (k, k), normalize=False, borderType=cv2.BORDER_CONSTANT)
         svalid = cnt > 0
-        ds = ssum / np.maximum(cnt, np.float32(1))
+        ds = ssum / np.maximum(cnt, f32(1))
     else:
         svalid, ds = bvalid, bmean
     kern = np.ones((max(k, 3), max(k, 3)), np.uint8)
-    big = np.float32(1e6)
-    dmin = cv2.erode(np.where(bvalid, bmean, big), kern, borderType=cv2.BORDER_CONSTANT, borderValue=float(big))
+    dmin = cv2.erode(bmin_src, kern, borderType=cv2.BORDER_CONSTANT, borderValue=float(big))
     dmax = cv2.dilate(bmean, kern, borderType=cv2.BORDER_CONSTANT, borderValue=0)
 
     dc = np.ascontiguousarray(dz[phase : phase + s * Hs : s, phase : phase + s * Ws : s])  # the cells' depth
-    vpad = cv2.copyMakeBorder(svalid.view(np.uint8), 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0).view(bool)
-    dpad = cv2.copyMakeBorder(ds, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
-    L, C, Rr = slice(0, Ws), slice(1, Ws + 1), slice(2, Ws + 2)
-    U, M, D = slice(0, Hs), slice(1, Hs + 1), slice(2, Hs + 2)
     has = dc > 0
-    ok = has.copy()
-    ok &= vpad[M, L] & vpad[M, Rr] & vpad[U, C] & vpad[D, C]
-    ok &= (dmax - dmin) <= np.float32(config.edge_jump) * dc  # no depth jump in the window
+    # the four neighbouring blocks' windows have depth: an erosion with a cross (the centre's
+    # window has depth wherever the cell has)
+    ok = cv2.erode(svalid.view(np.uint8), _CROSS, borderType=cv2.BORDER_CONSTANT, borderValue=0).view(bool)
+    ok &= has
+    ok &= (dmax - dmin) <= f32(config.edge_jump) * dc  # no depth jump in the window
 
     # Central differences, s pixels either side, of the pinhole points p = D (x, y, 1) around the
     # block centre (x, y), in closed form: with a = Dr - Dl, b = Dr + Dl, c = Dd - Du, e = Dd + Du,
     # (p_d - p_u) x (p_r - p_l) * fx fy / s = (a e fx, c b fy, -(x a e fx + y c b fy + s e b)),
     # whose dot product with the direction to the camera -(x, y, 1) is s e b > 0.
-    dl, dr, du, dd = dpad[M, L], dpad[M, Rr], dpad[U, C], dpad[D, C]
-    ha, hb, hc, he = dr - dl, dr + dl, dd - du, dd + du
-    nx = ha * he * np.float32(intrinsics.fx)
-    ny = hc * hb * np.float32(intrinsics.fy)
-    eb = he * hb * np.float32(s)
-    nz = -(nx * g["xb"] + ny * g["yb"] + eb)
-    norm = np.sqrt(nx * nx + ny * ny + nz * nz)
-    n_ok = norm > np.float32(1e-20)
-    inv = np.float32(1) / np.where(n_ok, norm, np.float32(1))
-    ok &= n_ok
-    ok &= eb * inv * g["inv_len_b"] >= np.float32(config.min_normal_z)  # not grazing
-
-    Ng = Hs * Ws
-    normals = np.empty((3, Ng), np.float32)
-    normals[0] = (nx * inv).reshape(Ng)
-    normals[1] = (ny * inv).reshape(Ng)
-    normals[2] = (nz * inv).reshape(Ng)
+    dpad = cv2.copyMakeBorder(ds, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
+    dl, dr, du, dd = dpad[1:-1, :-2], dpad[1:-1, 2:], dpad[:-2, 1:-1], dpad[2:, 1:-1]
+    hb, he = dr + dl, dd + du
+    nx = cv2.subtract(dr, dl)
+    nx *= he
+    nx *= f32(intrinsics.fx)
+    ny = cv2.subtract(dd, du)
+    ny *= hb
+    ny *= f32(intrinsics.fy)
+    eb = hb
+    eb *= he
+    eb *= f32(s)
+    nz = nx * g["xb"]
+    nz += ny * g["yb"]
+    nz += eb
+    np.negative(nz, out=nz)
+    norm = cv2.magnitude(cv2.magnitude(nx, ny), nz)
+    ok &= norm > f32(1e-20)
+    inv = f32(1) / np.maximum(norm, f32(1e-20))  # (nx = ny = nz = 0 where norm = 0)
+    eb *= inv
+    eb *= g["inv_len_b"]
+    ok &= eb >= f32(config.min_normal_z)  # not grazing
+    nx *= inv
+    ny *= inv
+    nz *= inv
     okf = ok.reshape(Ng)
     dcf = dc.reshape(Ng)
-    radius = surfel_radius(dcf, normals[2], 0.5 * (intrinsics.fx + intrinsics.fy), config.radius_max_factor)
-    points = np.empty((3, Ng), np.float32)
-    points[0] = (g["xc"] * dc).reshape(Ng)
-    points[1] = (g["yc"] * dc).reshape(Ng)
-    points[2] = dcf
-    col_c = _subsample(color, phase, s, Hs, Ws).reshape(Ng, 3)
-    col = col_c.T  # (3, Ng) view
+
+    # eq. 18 radii (0 where not valid) and the cells' colours (sampled as 4-byte pixels)
+    radius = surfel_radius(dc, nz, 0.5 * (intrinsics.fx + intrinsics.fy), config.radius_max_factor)
+    radius *= ok
+    rgba = cv2.cvtColor(color, cv2.COLOR_RGB2RGBA).view(np.uint32).reshape(H, W)
+    col_c = np.ascontiguousarray(rgba[phase : phase + s * Hs : s, phase : phase + s * Ws : s]).view(np.uint8)
+    cr = col_c.reshape(Ng, 4).astype(f32)
+    cr[:, 3] = radius.reshape(Ng)
+    col = col_c.reshape(Ng, 4)[:, 0:3].T  # (3, Ng) view
+
+    # per-cell association bounds (see Measurement): the gate at the cell's depth, then
+    # z_far = d + gate (0 without depth: no surfel in front of the camera is below it),
+    # z_near = d - gate (+inf unless valid), z_free = min(window minimum, d) - gate (0 without depth)
+    t = dc - f32(config.noise_z0)
+    t *= t
+    t *= f32(config.noise_sigma2)
+    t += f32(config.noise_sigma0)
+    t *= f32(config.gate_sigmas)
+    t += f32(config.gate_min)
+    gate = t
+    z_far = dc + gate
+    z_far *= has
+    z_near = dc - gate
+    z_near[~ok] = np.inf
+    z_free = cv2.min(dmin, dc)
+    z_free -= gate
+    z_free *= has
     dmin_g = dmin.reshape(Ng)
-    dmin_g = np.where(dmin_g >= big, np.float32(np.inf), dmin_g)
-    gate = np.float32(config.gate_min) + np.float32(config.gate_sigmas) * (
-        np.float32(config.noise_sigma0) + np.float32(config.noise_sigma2) * (dcf - np.float32(config.noise_z0)) ** 2
-    )
-    has = has.reshape(Ng)
-    z_far = np.where(has, dcf + gate, np.float32(-np.inf))
-    z_near = np.where(okf, dcf - gate, np.float32(np.inf))
-    z_free = np.where(has, np.minimum(dmin_g, dcf) - gate, np.float32(-np.inf))
+    dmin_g[dmin_g >= big] = np.inf
+
+    # camera-frame points and normals, and with a pose the map's word groups by one 4x5 transform
+    # each (OpenCV's 4-channel path; a matrix product would start BLAS threads that compete
+    # with the fusion thread): world point + weight, world normal + 0, colour + radius
+    cam = cv2.merge([g["xc"] * dc, g["yc"] * dc, dc, g["conf2"]]).reshape(Ng, 4)
+    nrm = cv2.merge([nx, ny, nz, g["zero2"]]).reshape(Ng, 4)
+    points, normals = cam[:, 0:3].T, nrm[:, 0:3].T
     points_w = normals_w = words = None
-    radius = np.where(okf, radius, np.float32(0))
     if T_world_cam is not None:
-        # per component, not a matrix product: BLAS threads would compete with the fusion thread.
-        # World points: depth times the cell's ray rotated into the world, plus the centre.
-        Rw = np.asarray(T_world_cam[:3, :3], np.float32)
-        tw = np.asarray(T_world_cam[:3, 3], np.float32)
-        words = {name: np.empty((Ng, 4), np.float32) for name in ("pc", "nt", "cr")}
-        tmp = np.empty(Ng, np.float32)
-        for k in range(3):
-            ray = (Rw[k, 0] * g["xc"] + Rw[k, 1] * g["yc"] + Rw[k, 2]).reshape(Ng)
-            np.multiply(dcf, ray, out=tmp)
-            tmp += tw[k]
-            words["pc"][:, k] = tmp
-            np.multiply(normals[0], Rw[k, 0], out=tmp)
-            tmp += normals[1] * Rw[k, 1]
-            tmp += normals[2] * Rw[k, 2]
-            words["nt"][:, k] = tmp
-        words["cr"][:, 0:3] = col_c
-        words["pc"][:, 3] = g["conf"]
-        words["nt"][:, 3] = 0
-        words["cr"][:, 3] = radius
-        points_w, normals_w = words["pc"][:, 0:3].T, words["nt"][:, 0:3].T
+        A = np.zeros((4, 5), f32)
+        A[:3, :3] = np.asarray(T_world_cam[:3, :3], f32)
+        A[:3, 4] = np.asarray(T_world_cam[:3, 3], f32)
+        A[3, 3] = 1
+        pc = cv2.transform(cam.reshape(Ng, 1, 4), A).reshape(Ng, 4)
+        A[:3, 4] = 0
+        A[3, 3] = 0
+        nt = cv2.transform(nrm.reshape(Ng, 1, 4), A).reshape(Ng, 4)
+        words = {"pc": pc, "nt": nt, "cr": cr}
+        points_w, normals_w = pc[:, 0:3].T, nt[:, 0:3].T
     return Measurement(
-        z_far=z_far,
-        z_near=z_near,
-        z_free=z_free,
+        z_far=z_far.reshape(Ng),
+        z_near=z_near.reshape(Ng),
+        z_free=z_free.reshape(Ng),
         points_w=points_w,
         normals_w=normals_w,
         words=words,
@@ -373,9 +399,9 @@ def measure(depth: np.ndarray, color: np.ndarray, intrinsics: Intrinsics, config
         valid=okf,
         points=points,
         normals=normals,
-        radius=radius,
+        radius=cr[:, 3],
         weight=g["conf"],
         color=col,
-        gate=gate,
+        gate=gate.reshape(Ng),
         depth_valid=n_depth,
     )
