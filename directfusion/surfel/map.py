@@ -41,6 +41,7 @@ import time
 from dataclasses import asdict, dataclass, field
 from typing import Mapping
 
+import cv2
 import numpy as np
 
 from directfusion.camera import Intrinsics
@@ -311,8 +312,6 @@ class SurfelMap:
         only gathers from the map that association needs. Reads the map only.
         """
         cfg, store, intr = self.config, self.store, self.intrinsics
-        R = T[:3, :3].astype(np.float32)
-        t = T[:3, 3].astype(np.float32)
         s = cfg.stride
         H, W = intr.shape
         Hs, Ws = H // s, W // s
@@ -323,15 +322,33 @@ class SurfelMap:
             e = np.zeros(0, np.int64)
             return {"blocks": blocks, "rows": rows, "sel": e, "cell": e, "z": np.zeros(0, np.float32)}
         pc = store.gather("pc", rows)
-        x, y, z = to_camera(R, t, (pc[:, 0], pc[:, 1], pc[:, 2]))
+        # grid coordinates times depth, and depth: one 4x5 transform of the (position, confidence)
+        # words (OpenCV's 4-channel path): (u z, v z, z, confidence), u and v in cells (+ 0.5)
+        Rt = T[:3, :3].T
+        q = -Rt @ T[:3, 3]
+        fu, cu = intr.fx / s, (intr.cx - phase) / s + 0.5
+        fv, cv = intr.fy / s, (intr.cy - phase) / s + 0.5
+        A = np.zeros((4, 5))
+        A[0, :3], A[0, 4] = fu * Rt[0] + cu * Rt[2], fu * q[0] + cu * q[2]
+        A[1, :3], A[1, 4] = fv * Rt[1] + cv * Rt[2], fv * q[1] + cv * q[2]
+        A[2, :3], A[2, 4] = Rt[2], q[2]
+        A[3, 3] = 1.0
+        uvz = cv2.transform(pc.reshape(len(rows), 1, 4), A.astype(np.float32)).reshape(len(rows), 4)
+        z = uvz[:, 2]
         with np.errstate(divide="ignore", invalid="ignore"):
             iz = np.float32(1.0) / z
-            fu = (x * iz) * np.float32(intr.fx / s) + np.float32((intr.cx - phase) / s + 0.5)
-            fv = (y * iz) * np.float32(intr.fy / s) + np.float32((intr.cy - phase) / s + 0.5)
-        inb = (z > 1e-6) & (fu >= 0) & (fu < Ws) & (fv >= 0) & (fv < Hs)
+            u = uvz[:, 0] * iz
+            v = uvz[:, 1] * iz
+        inb = z > np.float32(1e-6)
+        inb &= u >= 0
+        inb &= u < Ws
+        inb &= v >= 0
+        inb &= v < Hs
         sel = np.flatnonzero(inb)
-        cell = fv[sel].astype(np.int64) * Ws + fu[sel].astype(np.int64)
-        return {"blocks": blocks, "rows": rows, "sel": sel, "cell": cell, "z": z[sel], "pc": pc,
+        cell = np.take(v, sel).astype(np.int64)
+        cell *= Ws
+        cell += np.take(u, sel).astype(np.int64)
+        return {"blocks": blocks, "rows": rows, "sel": sel, "cell": cell, "z": np.take(z, sel), "pc": pc,
                 "nt": store.gather("nt", rows)}
 
     def _fuse(self, m: Measurement, proj: dict, T: np.ndarray, tick: int, ts: float, anchor: int, st: FrameStats) -> None:
@@ -350,55 +367,57 @@ class SurfelMap:
         blocks, rows = proj["blocks"], proj["rows"]
         st.blocks, st.candidates = len(blocks), len(rows)
         best = np.full(Hs * Ws, -1, np.int64)
-        r_sel = sel = cell = np.zeros(0, np.int64)
+        matched = np.zeros(Hs * Ws, bool)
+        sel = np.zeros(0, np.int64)
         conf_all = last_all = None
-        ok = np.zeros(0, bool)
-        vj = np.zeros(0, np.int64)
+        vj = wj = np.zeros(0, np.int64)
         if len(rows):
             # 2. association: the surfels' cells, gated on depth and normal (per-cell bounds from
-            #    the measurement: each test is one gather and one comparison, on ever fewer surfels)
+            #    the measurement: each test is one gather and one comparison). Surfels behind the
+            #    measured surface (occluded) or in cells without depth neither match nor violate
+            #    free space; indices j below are into the projected surfels ``sel``
             sel, cell, z = proj["sel"], proj["cell"], proj["z"]
-            # surfels behind the measured surface (occluded) or in cells without depth neither
-            # match nor violate free space
-            keep = np.flatnonzero(z < m.z_far[cell])
-            sel, cell, zs = sel[keep], cell[keep], z[keep]
-            st.projected = len(sel)
-            r_sel = rows[sel]
+            front = z < np.take(m.z_far, cell)
+            st.projected = int(np.count_nonzero(front))
             pc_all, nt_all = proj["pc"], proj["nt"]
             conf_all = np.ascontiguousarray(pc_all[:, 3])
             last_all = nt_all.view(np.int32)[:, 3]
-            dj = np.flatnonzero(zs > m.z_near[cell])  # depth within the gate of a valid cell
-            ns = _rows4(nt_all, sel[dj])  # surfel and measured normals, world frame
-            mn = _rows4(m.words["nt"], cell[dj])
+            front &= z > np.take(m.z_near, cell)
+            dj = np.flatnonzero(front)  # depth within the gate of a valid cell
+            cdj = np.take(cell, dj)
+            ns = _rows4(nt_all, np.take(sel, dj))  # surfel and measured normals, world frame
+            mn = _rows4(m.words["nt"], cdj)
             cosang = ns[:, 0] * mn[:, 0]
             cosang += ns[:, 1] * mn[:, 1]
             cosang += ns[:, 2] * mn[:, 2]
-            okj = dj[cosang > self._cos_normal]
-            ok = np.zeros(len(sel), bool)
-            ok[okj] = True
+            okm = cosang > self._cos_normal
+            okj, cok = dj[okm], cdj[okm]
             # one winner per cell: the most confident consistent surfel (the bits of floats >= 0
             #    order like the floats; the low 32 bits index the projected surfels)
-            key = (conf_all[sel[okj]].view(np.int32).astype(np.int64) << 32) | okj
-            np.maximum.at(best, cell[okj], key)
+            sok = np.take(sel, okj)
+            key = np.take(conf_all, sok).view(np.int32).astype(np.int64)
+            key <<= 32
+            key |= okj
+            np.maximum.at(best, cok, key)
+            won = np.take(best, cok) == key
+            wj = okj[won]  # increasing: the winners in row order
+            matched[cok[won]] = True
+            lost = sok[~won]
             # free-space violations: in front of everything measured around the cell (and of the
             # cell's own depth) by more than the gate (so not a match), facing the camera
-            vj = np.flatnonzero(zs < m.z_free[cell])
+            vj = np.flatnonzero(z < np.take(m.z_free, cell))
             if len(vj):
-                nv = _rows4(nt_all, sel[vj])
+                nv = _rows4(nt_all, np.take(sel, vj))
                 nz = nv[:, 0] * R[0, 2] + nv[:, 1] * R[1, 2] + nv[:, 2] * R[2, 2]  # camera-frame normal z
                 vj = vj[-nz > np.float32(cfg.violation_min_normal_z)]
         lap("associate")
 
-        # 3. update the winners, in row order (flag them among the projected surfels: no sort), so
-        #    that the writes into the map are sequential
-        mcell = np.flatnonzero(best >= 0)
-        won = np.zeros(len(sel), bool)
+        # 3. update the winners, in row order, so that the writes into the map are sequential
         job = blended = None
-        if len(mcell):
-            won[best[mcell] & _LOW32] = True
-            wj = np.flatnonzero(won)
-            urows, ucells = r_sel[wj], cell[wj]
-            words = (_rows4(proj["pc"], sel[wj]), _rows4(proj["nt"], sel[wj]))
+        swj = np.take(sel, wj)
+        if len(wj):
+            urows, ucells = np.take(rows, swj), np.take(cell, wj)
+            words = (_rows4(proj["pc"], swj), _rows4(proj["nt"], swj))
             # the averaging runs in the worker thread while this one handles violations and new
             # surfels: they write other rows (and the store waits for it before it would grow)
             pool = self._worker()
@@ -407,29 +426,29 @@ class SurfelMap:
                 store.before_grow = job.result
             else:
                 blended = self._blend(urows, m, ucells, tick, words)
-        st.matched = len(mcell)
+        st.matched = len(wj)
         # unstable surfels that agree with their cell's measurement but lost to a more confident
         # one are duplicates of it (they would never be updated again): merged into it, i.e. removed
-        if len(mcell) and cfg.merge_duplicates:
-            dup = np.flatnonzero(ok & ~won)
-            dup = dup[conf_all[sel[dup]] < thr]
-            st.removed_duplicate = store.remove(r_sel[dup], unique=True)
+        if len(wj) and cfg.merge_duplicates:
+            dup = lost[np.take(conf_all, lost) < thr]
+            st.removed_duplicate = store.remove(np.take(rows, dup), unique=True)
 
         # 4. free-space violators: unstable ones go, stable ones lose that measurement's confidence
         if len(vj):
-            c = conf_all[sel[vj]]
+            svj = np.take(sel, vj)
+            c = np.take(conf_all, svj)
             unstable = c < thr
-            st.removed_free_space = store.remove(r_sel[vj[unstable]], unique=True)
+            st.removed_free_space = store.remove(np.take(rows, svj[unstable]), unique=True)
             sj = vj[~unstable]
             if len(sj):
-                cn = np.maximum(c[~unstable] - m.weight[cell[sj]], np.float32(0))
-                F["confidence"][r_sel[sj]] = cn
+                cn = np.maximum(c[~unstable] - np.take(m.weight, np.take(cell, sj)), np.float32(0))
+                F["confidence"][np.take(rows, np.take(sel, sj))] = cn
                 self._n_stable -= int(np.count_nonzero(cn < thr))
 
         # 5. new surfels where no surfel matched
-        nc = np.flatnonzero(m.valid & (best < 0))
-        if cfg.coverage > 0 and len(mcell) and len(nc):
-            nc = nc[~self._covered(m, best >= 0, cfg.coverage, nc)]
+        nc = np.flatnonzero(m.valid & ~matched)
+        if cfg.coverage > 0 and len(wj) and len(nc):
+            nc = nc[~self._covered(m, matched, cfg.coverage, nc)]
         if len(nc):
             self._add(m, nc, tick, anchor)
         st.new = len(nc)
@@ -447,7 +466,7 @@ class SurfelMap:
         updated = None
         if conf_all is not None:
             updated = np.zeros(len(rows), bool)
-            updated[sel[won]] = True
+            updated[swj] = True
         self._pending = (tick, blocks, rows, updated, conf_all, last_all)
 
     def _maintain(self, st: FrameStats | None = None) -> None:
