@@ -516,7 +516,7 @@ class SurfelMap:
         cn = c + a
         w = a / cn
         w[mcr[:, 3] > np.float32(cfg.radius_update_ratio) * cr[:, 3]] = 0
-        W = w[:, None]
+        W = cv2.merge([w, w, w, w]).reshape(len(w), 4)  # (numpy's broadcasting over 4 words is slow)
         for x, meas in ((pc, mpc), (nt, mnt), (cr, mcr)):  # x += w (meas - x), all four words
             meas -= x
             meas *= W
@@ -543,15 +543,15 @@ class SurfelMap:
     def _covered(self, m: Measurement, matched: np.ndarray, radius: int, cells: np.ndarray) -> np.ndarray:
         """Which of ``cells`` have a depth within the gate of the depth range of the matched cells
         in their ``(2 radius + 1)^2`` neighbourhood."""
-        import cv2
-
         Hs, Ws = m.grid_shape
         d = m.depth.reshape(Hs, Ws)
         mm = matched.reshape(Hs, Ws)
         k = np.ones((2 * radius + 1, 2 * radius + 1), np.uint8)
-        hi = cv2.dilate(np.where(mm, d, np.float32(0)), k).reshape(-1)[cells]
-        lo = cv2.erode(np.where(mm, d, np.float32(1e6)), k).reshape(-1)[cells]
-        dc, gate = m.depth[cells], m.gate[cells]
+        dm = d * mm  # the matched cells' depths, 0 elsewhere (and 1e6 elsewhere for the minimum)
+        hi = np.take(cv2.dilate(dm, k).reshape(-1), cells)
+        lo = np.take(cv2.erode(cv2.scaleAdd(cv2.threshold(dm, 0, 1, cv2.THRESH_BINARY_INV)[1], 1e6, dm), k).reshape(-1),
+                     cells)
+        dc, gate = np.take(m.depth, cells), np.take(m.gate, cells)
         return (dc <= hi + gate) & (dc >= lo - gate)
 
     def add_surfels(self, cloud: SurfelCloud, anchor: int | None = None, timestamp: float = 0.0) -> int:
