@@ -534,11 +534,10 @@ class SurfelMap:
 
     def _add(self, m: Measurement, cells: np.ndarray, tick: int, anchor: int) -> None:
         """New surfels from the measurements of ``cells`` (their words as they are, ticked now)."""
-        n = len(cells)
         words = {g: _rows4(m.words[g], cells) for g in ("pc", "nt", "cr")}
         words["nt"].view(np.int32)[:, 3] = tick
         self._n_stable += int(np.count_nonzero(words["pc"][:, 3] >= self.config.stable_confidence))
-        self.store.append_words(words, {"init_tick": np.full(n, tick, np.int32), "anchor": np.full(n, anchor, np.int32)})
+        self.store.append_words(words, {"init_tick": tick, "anchor": anchor})
 
     def _covered(self, m: Measurement, matched: np.ndarray, radius: int, cells: np.ndarray) -> np.ndarray:
         """Which of ``cells`` have a depth within the gate of the depth range of the matched cells

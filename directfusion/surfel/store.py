@@ -184,9 +184,12 @@ class SurfelStore:
         self.bmax[ids] = -np.inf
         return ids
 
-    def _allocate_many(self, chunks: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    def _allocate_many(self, chunks: np.ndarray, counts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Fresh rows for ``counts[i]`` surfels in each of the distinct ``chunks`` (in that order):
-        the rest of each chunk's open block, then new blocks. Vectorised over chunks and blocks."""
+        the rest of each chunk's open block, then new blocks. Vectorised over chunks and blocks.
+
+        Returns ``(rows, seg_start, seg_block)``: the rows are runs (segments) within one block
+        each; ``seg_start`` indexes their first row in ``rows``, ``seg_block`` is their block."""
         B = self.B
         ob = np.fromiter((self.chunk_open.get(c, -1) for c in chunks.tolist()), np.int64, len(chunks))
         fill_ob = np.where(ob >= 0, self.fill[np.maximum(ob, 0)], B).astype(np.int64)
@@ -205,7 +208,8 @@ class SurfelStore:
         o = np.argsort(seg_chunk, kind="stable")
         seg_base, seg_len = seg_base[o], seg_len[o]
         total = int(seg_len.sum())
-        rows = np.arange(total, dtype=np.int64) + np.repeat(seg_base - (np.cumsum(seg_len) - seg_len), seg_len)
+        seg_start = np.cumsum(seg_len) - seg_len
+        rows = np.arange(total, dtype=np.int64) + np.repeat(seg_base - seg_start, seg_len)
         self.fill[ob[hf]] += first[hf].astype(np.int32)
         self.fill[new] = nb_len.astype(np.int32)
         self.block_chunk[new] = chunks[nb_chunk]
@@ -213,7 +217,7 @@ class SurfelStore:
             last = np.cumsum(nnew) - 1  # the last new block of each chunk that got some
             for i in np.flatnonzero(nnew).tolist():
                 self.chunk_open[int(chunks[i])] = int(new[last[i]])
-        return rows
+        return rows, seg_start, seg_base // B
 
     @property
     def open_blocks(self) -> np.ndarray:
@@ -268,33 +272,32 @@ class SurfelStore:
 
     def append_words(self, words: dict[str, np.ndarray], other: dict[str, np.ndarray]) -> np.ndarray:
         """Append surfels given as their word groups (``words[g]`` ``(n, 4)`` float32 for every
-        group of ``GROUPS``) and the other fields (``init_tick``, ``anchor``: ``(n,)``); returns
-        the rows (Morton order of the positions, see :meth:`append`)."""
+        group of ``GROUPS``) and the other fields (``init_tick``, ``anchor``: ``(n,)`` or one value
+        for all); returns the rows (Morton order of the positions, see :meth:`append`)."""
         n = len(words["pc"])
         if n == 0:
             return np.zeros(0, np.int64)
         keys = morton_keys(words["pc"][:, 0:3].T, self.morton_cell)
         order = np.argsort(keys, kind="stable")
-        chunks = (keys[order] >> self.chunk_shift).astype(np.int64)
+        chunks = (np.take(keys, order) >> self.chunk_shift).astype(np.int64)
         starts = np.flatnonzero(np.r_[True, chunks[1:] != chunks[:-1]])
         counts = np.diff(np.r_[starts, n])
-        rows = self._allocate_many(chunks[starts], counts)
+        rows, seg, ub = self._allocate_many(np.take(chunks, starts), counts)
         for g in GROUPS:  # one scatter per group
-            w = words[g]
-            self._g128[g][rows] = np.take(np.ascontiguousarray(w).view(np.complex128).reshape(n), order)
+            w = np.take(np.ascontiguousarray(words[g]).view(np.complex128).reshape(n), order)
+            self._g128[g][rows] = w
+            if g == "pc":
+                p = w.view(np.float32).reshape(n, 4)[:, 0:3].T
         for name in FIELDS:
             if name != "alive" and name not in _IN_GROUP:
-                self.put(name, rows, np.take(other[name], order, axis=-1))
+                v = other[name]
+                self.put(name, rows, np.take(v, order, axis=-1) if np.ndim(v) else v)
         self.fields["alive"][rows] = True
         self.n_alive += n
-        blocks = rows // self.B
-        starts = np.flatnonzero(np.r_[True, blocks[1:] != blocks[:-1]])
-        ub = blocks[starts]
-        counts = np.diff(np.r_[starts, n])
-        self.alive_count[ub] += counts.astype(np.int32)
-        p = words["pc"][order, 0:3].T
-        self.bmin[ub] = np.minimum(self.bmin[ub], np.minimum.reduceat(p, starts, axis=1).T)
-        self.bmax[ub] = np.maximum(self.bmax[ub], np.maximum.reduceat(p, starts, axis=1).T)
+        # per block (each segment of the rows lies in one block, and each block in one segment)
+        self.alive_count[ub] += np.diff(np.r_[seg, n]).astype(np.int32)
+        self.bmin[ub] = np.minimum(self.bmin[ub], np.minimum.reduceat(p, seg, axis=1).T)
+        self.bmax[ub] = np.maximum(self.bmax[ub], np.maximum.reduceat(p, seg, axis=1).T)
         return rows
 
     def remove(self, rows: np.ndarray, unique: bool = False) -> int:
@@ -414,12 +417,15 @@ class SurfelStore:
         Their live surfels move to their chunks' open blocks; the blocks are recycled. Returns
         surfels moved.
         """
-        blocks = np.unique(np.asarray(blocks, np.int64))
+        blocks = np.asarray(blocks, np.int64)
         if not len(blocks):
             return 0
         sel = blocks[(self.fill[blocks] == self.B) & (self.alive_count[blocks] < below * self.B)]
-        if len(sel):
-            sel = sel[~np.isin(sel, self.open_blocks)]
+        if len(sel) > 1:
+            sel = np.unique(sel)
+        # not a chunk's open block (few candidates: a dict look-up each)
+        open_of = self.chunk_open.get
+        sel = np.array([b for b, c in zip(sel.tolist(), self.block_chunk[sel].tolist()) if open_of(c) != b], np.int64)
         if not len(sel):
             return 0
         rows, _ = self.rows_of(sel)
