@@ -503,8 +503,8 @@ class SurfelMap:
         the rows' three word groups (``words``: their ``pc`` and ``nt`` words if already
         gathered), updated in place and scattered back with one write per group. Writes only
         ``rows`` of the map (it may run in the worker thread); returns the number of surfels that
-        became stable and the new positions (3 columns), for the caller to apply to the counts
-        and bounds.
+        became stable and the new positions (a ``(3, n)`` view), for the caller to apply to the
+        counts and bounds.
         """
         cfg, store = self.config, self.store
         pc, nt = words if words is not None else (store.gather("pc", rows), store.gather("nt", rows))
@@ -529,7 +529,7 @@ class SurfelMap:
         nt.view(np.int32)[:, 3] = tick
         for g, v in (("pc", pc), ("nt", nt), ("cr", cr)):
             store.scatter(g, rows, v)
-        newp = [pc[:, k] for k in range(3)]
+        newp = pc[:, 0:3].T  # (3, n) view
         return int(np.count_nonzero((c < cfg.stable_confidence) & (cn >= cfg.stable_confidence))), newp
 
     def _add(self, m: Measurement, cells: np.ndarray, tick: int, anchor: int) -> None:

@@ -332,14 +332,19 @@ class SurfelStore:
         ids = self.used_blocks()
         if not len(ids):
             return ids
-        lo, hi = self.bmin[ids], self.bmax[ids]
-        c = [(0.5 * (lo[:, i] + hi[:, i])).astype(np.float64) for i in range(3)]  # centres
-        h = [(0.5 * (hi[:, i] - lo[:, i])).astype(np.float64) + margin for i in range(3)]  # half sizes
-        inside = np.ones(len(ids), bool)
-        for n0, n1, n2, d in np.asarray(planes, np.float64).tolist():  # the box's most-inside corner
-            inside &= (c[0] * n0 + c[1] * n1 + c[2] * n2 + (h[0] * abs(n0) + h[1] * abs(n1) + h[2] * abs(n2))
-                       + d) >= 0
-        return ids[inside]
+        lo, hi = self.bmin[ids].astype(np.float64), self.bmax[ids].astype(np.float64)
+        c = 0.5 * (lo + hi)  # centres (k, 3)
+        h = 0.5 * (hi - lo) + margin  # half sizes
+        P = np.asarray(planes, np.float64)
+        N, A = P[:, :3].T, np.abs(P[:, :3]).T  # (3, P)
+        # each plane's distance of the box's most-inside corner: (k, P), all planes at once
+        s = c[:, 0:1] * N[0] + c[:, 1:2] * N[1]
+        s += c[:, 2:3] * N[2]
+        s += P[:, 3]
+        s += h[:, 0:1] * A[0]
+        s += h[:, 1:2] * A[1]
+        s += h[:, 2:3] * A[2]
+        return ids[(s >= 0).all(axis=1)]
 
     def rows_of(self, blocks: np.ndarray, alive_only: bool = True, segments: bool = True):
         """Rows of ``blocks`` in block order, and the start of each block's segment in them.
@@ -397,16 +402,15 @@ class SurfelStore:
             self.bmax[blocks[has]] = np.maximum.reduceat(p, st, axis=1).T
 
     def grow_bounds(self, rows: np.ndarray, positions) -> None:
-        """Extend block bounds to new ``positions`` (3 component arrays) of increasing ``rows``."""
+        """Extend block bounds to new ``positions`` (``(3, n)``, or 3 component arrays) of increasing ``rows``."""
         if not len(rows):
             return
         blocks = rows // self.B
-        starts = np.flatnonzero(blocks[1:] != blocks[:-1]) + 1
-        starts = np.concatenate([[0], starts])
+        starts = np.flatnonzero(np.r_[True, blocks[1:] != blocks[:-1]])
         ub = blocks[starts]
-        for k in range(3):
-            self.bmin[ub, k] = np.minimum(self.bmin[ub, k], np.minimum.reduceat(positions[k], starts))
-            self.bmax[ub, k] = np.maximum(self.bmax[ub, k], np.maximum.reduceat(positions[k], starts))
+        P = positions if isinstance(positions, np.ndarray) and positions.ndim == 2 else np.stack(positions)
+        self.bmin[ub] = np.minimum(self.bmin[ub], np.minimum.reduceat(P, starts, axis=1).T)
+        self.bmax[ub] = np.maximum(self.bmax[ub], np.maximum.reduceat(P, starts, axis=1).T)
 
     def refresh_all_bounds(self) -> None:
         self.refresh_bounds(np.arange(self.n_blocks_used))
