@@ -267,7 +267,7 @@ def measure(depth: np.ndarray, color: np.ndarray, intrinsics: Intrinsics, config
     # the depth in [min_depth, max_depth), 0 elsewhere (two OpenCV passes: d > min, then d < max)
     below_max = float(np.nextafter(f32(config.max_depth), f32(0)))
     dz = cv2.threshold(np.ascontiguousarray(depth, f32), float(f32(config.min_depth)), 0, cv2.THRESH_TOZERO)[1]
-    dz = cv2.threshold(dz, below_max, 0, cv2.THRESH_TOZERO_INV)[1]
+    dz = cv2.threshold(dz, below_max, 0, cv2.THRESH_TOZERO_INV, dst=dz)[1]
     n_depth = int(cv2.countNonZero(dz))
     g = _GRIDS.get(intrinsics, s, phase, config.confidence_sigma)
     big = f32(1e6)

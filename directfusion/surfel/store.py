@@ -72,9 +72,19 @@ def _spread21(q: np.ndarray) -> np.ndarray:
 
 def morton_keys(points: np.ndarray, cell: float) -> np.ndarray:
     """Z-order keys ``(N,)`` uint64 of points ``(3, N)`` (component first) in cubes of side ``cell``."""
-    q = np.floor(np.asarray(points, dtype=np.float64) / cell).astype(np.int64) + (1 << 20)
-    q = np.clip(q, 0, (1 << 21) - 1).astype(np.uint64)
-    return _spread21(q[0]) | (_spread21(q[1]) << np.uint64(1)) | (_spread21(q[2]) << np.uint64(2))
+    q = np.floor(np.asarray(points, dtype=np.float64) / cell).astype(np.int64)
+    q += 1 << 20
+    np.clip(q, 0, (1 << 21) - 1, out=q)
+    # the three coordinates' bits spread at once (two table look-ups), then interleaved
+    sp = np.take(_SPREAD11, q >> 11)
+    sp <<= np.uint64(33)
+    q &= 0x7FF
+    sp |= np.take(_SPREAD11, q)
+    sp[1] <<= np.uint64(1)
+    sp[2] <<= np.uint64(2)
+    sp[0] |= sp[1]
+    sp[0] |= sp[2]
+    return sp[0]
 
 
 class SurfelStore:
