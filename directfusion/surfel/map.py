@@ -88,8 +88,9 @@ class FrameStats:
     stable: int = 0
     #: milliseconds per stage: maintain (the previous frame's, while the measurement thread
     #: works), project, measure (with threads=2: the wait for the measurement thread after
-    #: projecting), associate, add (incl. coverage; the averaging runs meanwhile in the worker),
-    #: update (the wait for the averaging)
+    #: projecting, or the measurement itself if the thread had not started it), associate, add
+    #: (incl. coverage; the averaging runs meanwhile in the worker), update (the wait for the
+    #: averaging, or the averaging itself if the worker had not started it)
     stage_ms: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
@@ -245,12 +246,14 @@ class SurfelMap:
             self._maintain(st)  # the previous frame's (while the measurement thread works)
             t2 = time.perf_counter()
             proj = self._project(T, phase)
-            t_proj = (time.perf_counter() - t2) * 1e3
+            t3 = time.perf_counter()
+            if job is not None and job.cancel():
+                job = None  # the worker has not started it (no free core): measured here instead
             m = job.result() if job else measure(depth, color, self.intrinsics, cfg, phase, T)
             st.depth_pixels, st.cells = m.depth_valid, m.n_valid
             st.stage_ms["maintain"] = (t2 - t1) * 1e3
-            st.stage_ms["project"] = t_proj
-            st.stage_ms["measure"] = (time.perf_counter() - t0) * 1e3 - t_proj - (t2 - t1) * 1e3 if job is None else 0.0
+            st.stage_ms["project"] = (t3 - t2) * 1e3
+            st.stage_ms["measure"] = (time.perf_counter() - t3) * 1e3
             if st.cells == 0:
                 st.status = "no_depth"
                 st.surfels, st.stable = self.store.n_alive, self._n_stable
@@ -258,8 +261,6 @@ class SurfelMap:
                 log.info("frame %d: no usable depth (all zero or outside [%g, %g) m); skipped",
                             frame_index, cfg.min_depth, cfg.max_depth)
                 return st
-            if job is not None:
-                st.stage_ms["measure"] = max((time.perf_counter() - t2) * 1e3 - t_proj, 0.0)  # the wait
             tick = self._tick
             self._tick += 1
             self._set_tick_time(tick, ts)
@@ -455,7 +456,8 @@ class SurfelMap:
         lap("add")
         if job is not None:
             store.before_grow = None
-            blended = job.result()
+            # (run here if the worker has not started it)
+            blended = self._blend(urows, m, ucells, tick, words) if job.cancel() else job.result()
         if blended is not None:
             self._n_stable += blended[0]
             store.grow_bounds(urows, blended[1])
