@@ -310,7 +310,9 @@ class SurfelMap:
         Returns the blocks, their live rows, the indices ``sel`` of the rows projecting into the
         grid, their cells and depths, and the rows' ``pc`` and ``nt`` words (position and
         confidence, normal and last tick: ``(M, 4)``, see :mod:`directfusion.surfel.store`), the
-        only gathers from the map that association needs. Reads the map only.
+        only gathers from the map that association needs, with their confidences and last ticks
+        (``conf``, ``last``). Reads the map only (and needs no measurement: with threads=2 it
+        runs while the frame is measured).
         """
         cfg, store, intr = self.config, self.store, self.intrinsics
         s = cfg.stride
@@ -349,8 +351,9 @@ class SurfelMap:
         cell = np.take(v, sel).astype(np.int64)
         cell *= Ws
         cell += np.take(u, sel).astype(np.int64)
-        return {"blocks": blocks, "rows": rows, "sel": sel, "cell": cell, "z": np.take(z, sel), "pc": pc,
-                "nt": store.gather("nt", rows)}
+        nt = store.gather("nt", rows)
+        return {"blocks": blocks, "rows": rows, "sel": sel, "cell": cell, "z": np.take(z, sel), "pc": pc, "nt": nt,
+                "conf": np.ascontiguousarray(pc[:, 3]), "last": nt.view(np.int32)[:, 3]}
 
     def _fuse(self, m: Measurement, proj: dict, T: np.ndarray, tick: int, ts: float, anchor: int, st: FrameStats) -> None:
         cfg, store = self.config, self.store
@@ -380,9 +383,7 @@ class SurfelMap:
             sel, cell, z = proj["sel"], proj["cell"], proj["z"]
             front = z < np.take(m.z_far, cell)
             st.projected = int(np.count_nonzero(front))
-            pc_all, nt_all = proj["pc"], proj["nt"]
-            conf_all = np.ascontiguousarray(pc_all[:, 3])
-            last_all = nt_all.view(np.int32)[:, 3]
+            nt_all, conf_all, last_all = proj["nt"], proj["conf"], proj["last"]
             front &= z > np.take(m.z_near, cell)
             dj = np.flatnonzero(front)  # depth within the gate of a valid cell
             cdj = np.take(cell, dj)
@@ -391,8 +392,8 @@ class SurfelMap:
             cosang = ns[:, 0] * mn[:, 0]
             cosang += ns[:, 1] * mn[:, 1]
             cosang += ns[:, 2] * mn[:, 2]
-            okm = cosang > self._cos_normal
-            okj, cok = dj[okm], cdj[okm]
+            okm = np.flatnonzero(cosang > self._cos_normal)
+            okj, cok = np.take(dj, okm), np.take(cdj, okm)
             # one winner per cell: the most confident consistent surfel (the bits of floats >= 0
             #    order like the floats; the low 32 bits index the projected surfels)
             sok = np.take(sel, okj)
@@ -402,6 +403,7 @@ class SurfelMap:
             np.maximum.at(best, cok, key)
             won = np.take(best, cok) == key
             wj = okj[won]  # increasing: the winners in row order
+            mnt = _rows4(mn, okm[won])  # their measured words (normal + 0), gathered above
             matched[cok[won]] = True
             lost = sok[~won]
             # free-space violations: in front of everything measured around the cell (and of the
@@ -418,7 +420,7 @@ class SurfelMap:
         swj = np.take(sel, wj)
         if len(wj):
             urows, ucells = np.take(rows, swj), np.take(cell, wj)
-            words = (_rows4(proj["pc"], swj), _rows4(proj["nt"], swj))
+            words = (_rows4(proj["pc"], swj), _rows4(proj["nt"], swj), mnt)
             # the averaging runs in the worker thread while this one handles violations and new
             # surfels: they write other rows (and the store waits for it before it would grow)
             pool = self._worker()
@@ -502,17 +504,19 @@ class SurfelMap:
         ``x <- x + w (x_meas - x)`` with ``w = a / (c + a)`` (``c`` the surfel's confidence, ``a``
         the measurement's), for position, normal (renormalised), colour and radius; ``w = 0``
         when the measurement's radius exceeds ``radius_update_ratio`` times the surfel's. Works on
-        the rows' three word groups (``words``: their ``pc`` and ``nt`` words if already
-        gathered), updated in place and scattered back with one write per group. Writes only
+        the rows' three word groups (``words``: their ``pc`` and ``nt`` words and the cells' ``nt``
+        words if already gathered), updated in place and scattered back with one write per group. Writes only
         ``rows`` of the map (it may run in the worker thread); returns the number of surfels that
         became stable and the new positions (a ``(3, n)`` view), for the caller to apply to the
         counts and bounds.
         """
         cfg, store = self.config, self.store
-        pc, nt = words if words is not None else (store.gather("pc", rows), store.gather("nt", rows))
+        pc, nt, mnt = words if words is not None else (store.gather("pc", rows), store.gather("nt", rows), None)
         cr = store.gather("cr", rows)
         # the measurements' words: world point + weight, world normal, colour + radius
-        mpc, mnt, mcr = (_rows4(m.words[g], cells) for g in ("pc", "nt", "cr"))
+        mpc, mcr = _rows4(m.words["pc"], cells), _rows4(m.words["cr"], cells)
+        if mnt is None:
+            mnt = _rows4(m.words["nt"], cells)
         c = pc[:, 3].copy()
         a = mpc[:, 3]
         cn = c + a
