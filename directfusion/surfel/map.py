@@ -462,7 +462,7 @@ class SurfelMap:
             blended = self._blend(urows, m, ucells, tick, words) if job.cancel() else job.result()
         if blended is not None:
             self._n_stable += blended[0]
-            store.grow_bounds(urows, blended[1])
+            store.extend_bounds(*blended[1])
         lap("update")  # with threads=2: the wait for the averaging after the new surfels
 
         # 6. maintenance (see _maintain), deferred to the start of the next integrate, where it
@@ -507,8 +507,8 @@ class SurfelMap:
         the rows' three word groups (``words``: their ``pc`` and ``nt`` words and the cells' ``nt``
         words if already gathered), updated in place and scattered back with one write per group. Writes only
         ``rows`` of the map (it may run in the worker thread); returns the number of surfels that
-        became stable and the new positions (a ``(3, n)`` view), for the caller to apply to the
-        counts and bounds.
+        became stable and the new positions' bounds per block (:meth:`SurfelStore.block_bounds`),
+        for the caller to apply to the counts and bounds.
         """
         cfg, store = self.config, self.store
         pc, nt, mnt = words if words is not None else (store.gather("pc", rows), store.gather("nt", rows), None)
@@ -535,8 +535,8 @@ class SurfelMap:
         nt.view(np.int32)[:, 3] = tick
         for g, v in (("pc", pc), ("nt", nt), ("cr", cr)):
             store.scatter(g, rows, v)
-        newp = pc[:, 0:3].T  # (3, n) view
-        return int(np.count_nonzero((c < cfg.stable_confidence) & (cn >= cfg.stable_confidence))), newp
+        bounds = store.block_bounds(rows, pc[:, 0:3].T)
+        return int(np.count_nonzero((c < cfg.stable_confidence) & (cn >= cfg.stable_confidence))), bounds
 
     def _add(self, m: Measurement, cells: np.ndarray, tick: int, anchor: int) -> None:
         """New surfels from the measurements of ``cells`` (their words as they are, ticked now)."""

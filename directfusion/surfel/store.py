@@ -413,14 +413,23 @@ class SurfelStore:
 
     def grow_bounds(self, rows: np.ndarray, positions) -> None:
         """Extend block bounds to new ``positions`` (``(3, n)``, or 3 component arrays) of increasing ``rows``."""
+        self.extend_bounds(*self.block_bounds(rows, positions))
+
+    def block_bounds(self, rows: np.ndarray, positions) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The blocks of increasing ``rows`` and the bounds ``(k, 3)`` of ``positions`` (``(3, n)``,
+        or 3 component arrays) in each: ``(blocks, lo, hi)``, for :meth:`extend_bounds` (reads
+        nothing of the store: it may run in another thread)."""
         if not len(rows):
-            return
+            return np.zeros(0, np.int64), np.zeros((0, 3), np.float32), np.zeros((0, 3), np.float32)
         blocks = rows // self.B
         starts = np.flatnonzero(np.r_[True, blocks[1:] != blocks[:-1]])
-        ub = blocks[starts]
         P = positions if isinstance(positions, np.ndarray) and positions.ndim == 2 else np.stack(positions)
-        self.bmin[ub] = np.minimum(self.bmin[ub], np.minimum.reduceat(P, starts, axis=1).T)
-        self.bmax[ub] = np.maximum(self.bmax[ub], np.maximum.reduceat(P, starts, axis=1).T)
+        return blocks[starts], np.minimum.reduceat(P, starts, axis=1).T, np.maximum.reduceat(P, starts, axis=1).T
+
+    def extend_bounds(self, blocks: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> None:
+        """Grow the bounds of distinct ``blocks`` to contain boxes ``lo``/``hi`` ``(k, 3)``."""
+        self.bmin[blocks] = np.minimum(self.bmin[blocks], lo)
+        self.bmax[blocks] = np.maximum(self.bmax[blocks], hi)
 
     def refresh_all_bounds(self) -> None:
         self.refresh_bounds(np.arange(self.n_blocks_used))
