@@ -403,7 +403,8 @@ class SurfelMap:
             np.maximum.at(best, cok, key)
             won = np.take(best, cok) == key
             wj = okj[won]  # increasing: the winners in row order
-            mnt = _rows4(mn, okm[won])  # their measured words (normal + 0), gathered above
+            pw = okm[won]
+            mnt, snt = _rows4(mn, pw), _rows4(ns, pw)  # their measured and own nt words, gathered above
             matched[cok[won]] = True
             lost = sok[~won]
             # free-space violations: in front of everything measured around the cell (and of the
@@ -420,7 +421,7 @@ class SurfelMap:
         swj = np.take(sel, wj)
         if len(wj):
             urows, ucells = np.take(rows, swj), np.take(cell, wj)
-            words = (_rows4(proj["pc"], swj), _rows4(proj["nt"], swj), mnt)
+            words = (_rows4(proj["pc"], swj), snt, mnt)
             # the averaging runs in the worker thread while this one handles violations and new
             # surfels: they write other rows (and the store waits for it before it would grow)
             pool = self._worker()
