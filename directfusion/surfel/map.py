@@ -405,18 +405,10 @@ class SurfelMap:
             wj = okj[won]  # increasing: the winners in row order
             pw = okm[won]
             mnt, snt = _rows4(mn, pw), _rows4(ns, pw)  # their measured and own nt words, gathered above
-            matched[cok[won]] = True
-            lost = sok[~won]
-            # free-space violations: in front of everything measured around the cell (and of the
-            # cell's own depth) by more than the gate (so not a match), facing the camera
-            vj = np.flatnonzero(z < np.take(m.z_free, cell))
-            if len(vj):
-                nv = _rows4(nt_all, np.take(sel, vj))
-                nz = nv[:, 0] * R[0, 2] + nv[:, 1] * R[1, 2] + nv[:, 2] * R[2, 2]  # camera-frame normal z
-                vj = vj[-nz > np.float32(cfg.violation_min_normal_z)]
         lap("associate")
 
         # 3. update the winners, in row order, so that the writes into the map are sequential
+        #    (as soon as they are known: duplicates and free-space violations follow meanwhile)
         job = blended = None
         swj = np.take(sel, wj)
         if len(wj):
@@ -431,6 +423,16 @@ class SurfelMap:
             else:
                 blended = self._blend(urows, m, ucells, tick, words)
         st.matched = len(wj)
+        if len(rows):  # (the rest of the association, while the worker averages)
+            matched[cok[won]] = True
+            lost = sok[~won]
+            # free-space violations: in front of everything measured around the cell (and of the
+            # cell's own depth) by more than the gate (so not a match), facing the camera
+            vj = np.flatnonzero(z < np.take(m.z_free, cell))
+            if len(vj):
+                nv = _rows4(nt_all, np.take(sel, vj))
+                nz = nv[:, 0] * R[0, 2] + nv[:, 1] * R[1, 2] + nv[:, 2] * R[2, 2]  # camera-frame normal z
+                vj = vj[-nz > np.float32(cfg.violation_min_normal_z)]
         # unstable surfels that agree with their cell's measurement but lost to a more confident
         # one are duplicates of it (they would never be updated again): merged into it, i.e. removed
         if len(wj) and cfg.merge_duplicates:
