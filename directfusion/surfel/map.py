@@ -41,6 +41,7 @@ import time
 from dataclasses import asdict, dataclass, field
 from typing import Mapping
 
+import cv2
 import numpy as np
 
 from directfusion.camera import Intrinsics
@@ -87,8 +88,9 @@ class FrameStats:
     stable: int = 0
     #: milliseconds per stage: maintain (the previous frame's, while the measurement thread
     #: works), project, measure (with threads=2: the wait for the measurement thread after
-    #: projecting), associate, add (incl. coverage; the averaging runs meanwhile in the worker),
-    #: update (the wait for the averaging)
+    #: projecting, or the measurement itself if the thread had not started it), associate, add
+    #: (incl. coverage; the averaging runs meanwhile in the worker), update (the wait for the
+    #: averaging, or the averaging itself if the worker had not started it)
     stage_ms: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
@@ -244,12 +246,14 @@ class SurfelMap:
             self._maintain(st)  # the previous frame's (while the measurement thread works)
             t2 = time.perf_counter()
             proj = self._project(T, phase)
-            t_proj = (time.perf_counter() - t2) * 1e3
+            t3 = time.perf_counter()
+            if job is not None and job.cancel():
+                job = None  # the worker has not started it (no free core): measured here instead
             m = job.result() if job else measure(depth, color, self.intrinsics, cfg, phase, T)
             st.depth_pixels, st.cells = m.depth_valid, m.n_valid
             st.stage_ms["maintain"] = (t2 - t1) * 1e3
-            st.stage_ms["project"] = t_proj
-            st.stage_ms["measure"] = (time.perf_counter() - t0) * 1e3 - t_proj - (t2 - t1) * 1e3 if job is None else 0.0
+            st.stage_ms["project"] = (t3 - t2) * 1e3
+            st.stage_ms["measure"] = (time.perf_counter() - t3) * 1e3
             if st.cells == 0:
                 st.status = "no_depth"
                 st.surfels, st.stable = self.store.n_alive, self._n_stable
@@ -257,8 +261,6 @@ class SurfelMap:
                 log.info("frame %d: no usable depth (all zero or outside [%g, %g) m); skipped",
                             frame_index, cfg.min_depth, cfg.max_depth)
                 return st
-            if job is not None:
-                st.stage_ms["measure"] = max((time.perf_counter() - t2) * 1e3 - t_proj, 0.0)  # the wait
             tick = self._tick
             self._tick += 1
             self._set_tick_time(tick, ts)
@@ -308,11 +310,11 @@ class SurfelMap:
         Returns the blocks, their live rows, the indices ``sel`` of the rows projecting into the
         grid, their cells and depths, and the rows' ``pc`` and ``nt`` words (position and
         confidence, normal and last tick: ``(M, 4)``, see :mod:`directfusion.surfel.store`), the
-        only gathers from the map that association needs. Reads the map only.
+        only gathers from the map that association needs, with their confidences and last ticks
+        (``conf``, ``last``). Reads the map only (and needs no measurement: with threads=2 it
+        runs while the frame is measured).
         """
         cfg, store, intr = self.config, self.store, self.intrinsics
-        R = T[:3, :3].astype(np.float32)
-        t = T[:3, 3].astype(np.float32)
         s = cfg.stride
         H, W = intr.shape
         Hs, Ws = H // s, W // s
@@ -323,16 +325,35 @@ class SurfelMap:
             e = np.zeros(0, np.int64)
             return {"blocks": blocks, "rows": rows, "sel": e, "cell": e, "z": np.zeros(0, np.float32)}
         pc = store.gather("pc", rows)
-        x, y, z = to_camera(R, t, (pc[:, 0], pc[:, 1], pc[:, 2]))
+        # grid coordinates times depth, and depth: one 4x5 transform of the (position, confidence)
+        # words (OpenCV's 4-channel path): (u z, v z, z, confidence), u and v in cells (+ 0.5)
+        Rt = T[:3, :3].T
+        q = -Rt @ T[:3, 3]
+        fu, cu = intr.fx / s, (intr.cx - phase) / s + 0.5
+        fv, cv = intr.fy / s, (intr.cy - phase) / s + 0.5
+        A = np.zeros((4, 5))
+        A[0, :3], A[0, 4] = fu * Rt[0] + cu * Rt[2], fu * q[0] + cu * q[2]
+        A[1, :3], A[1, 4] = fv * Rt[1] + cv * Rt[2], fv * q[1] + cv * q[2]
+        A[2, :3], A[2, 4] = Rt[2], q[2]
+        A[3, 3] = 1.0
+        uvz = cv2.transform(pc.reshape(len(rows), 1, 4), A.astype(np.float32)).reshape(len(rows), 4)
+        z = uvz[:, 2]
         with np.errstate(divide="ignore", invalid="ignore"):
             iz = np.float32(1.0) / z
-            fu = (x * iz) * np.float32(intr.fx / s) + np.float32((intr.cx - phase) / s + 0.5)
-            fv = (y * iz) * np.float32(intr.fy / s) + np.float32((intr.cy - phase) / s + 0.5)
-        inb = (z > 1e-6) & (fu >= 0) & (fu < Ws) & (fv >= 0) & (fv < Hs)
+            u = uvz[:, 0] * iz
+            v = uvz[:, 1] * iz
+        inb = z > np.float32(1e-6)
+        inb &= u >= 0
+        inb &= u < Ws
+        inb &= v >= 0
+        inb &= v < Hs
         sel = np.flatnonzero(inb)
-        cell = fv[sel].astype(np.int64) * Ws + fu[sel].astype(np.int64)
-        return {"blocks": blocks, "rows": rows, "sel": sel, "cell": cell, "z": z[sel], "pc": pc,
-                "nt": store.gather("nt", rows)}
+        cell = np.take(v, sel).astype(np.int64)
+        cell *= Ws
+        cell += np.take(u, sel).astype(np.int64)
+        nt = store.gather("nt", rows)
+        return {"blocks": blocks, "rows": rows, "sel": sel, "cell": cell, "z": np.take(z, sel), "pc": pc, "nt": nt,
+                "conf": np.ascontiguousarray(pc[:, 3]), "last": nt.view(np.int32)[:, 3]}
 
     def _fuse(self, m: Measurement, proj: dict, T: np.ndarray, tick: int, ts: float, anchor: int, st: FrameStats) -> None:
         cfg, store = self.config, self.store
@@ -350,55 +371,49 @@ class SurfelMap:
         blocks, rows = proj["blocks"], proj["rows"]
         st.blocks, st.candidates = len(blocks), len(rows)
         best = np.full(Hs * Ws, -1, np.int64)
-        r_sel = sel = cell = np.zeros(0, np.int64)
+        matched = np.zeros(Hs * Ws, bool)
+        sel = np.zeros(0, np.int64)
         conf_all = last_all = None
-        ok = np.zeros(0, bool)
-        vj = np.zeros(0, np.int64)
+        vj = wj = np.zeros(0, np.int64)
         if len(rows):
             # 2. association: the surfels' cells, gated on depth and normal (per-cell bounds from
-            #    the measurement: each test is one gather and one comparison, on ever fewer surfels)
+            #    the measurement: each test is one gather and one comparison). Surfels behind the
+            #    measured surface (occluded) or in cells without depth neither match nor violate
+            #    free space; indices j below are into the projected surfels ``sel``
             sel, cell, z = proj["sel"], proj["cell"], proj["z"]
-            # surfels behind the measured surface (occluded) or in cells without depth neither
-            # match nor violate free space
-            keep = np.flatnonzero(z < m.z_far[cell])
-            sel, cell, zs = sel[keep], cell[keep], z[keep]
-            st.projected = len(sel)
-            r_sel = rows[sel]
-            pc_all, nt_all = proj["pc"], proj["nt"]
-            conf_all = np.ascontiguousarray(pc_all[:, 3])
-            last_all = nt_all.view(np.int32)[:, 3]
-            dj = np.flatnonzero(zs > m.z_near[cell])  # depth within the gate of a valid cell
-            ns = _rows4(nt_all, sel[dj])  # surfel and measured normals, world frame
-            mn = _rows4(m.words["nt"], cell[dj])
+            front = z < np.take(m.z_far, cell)
+            st.projected = int(np.count_nonzero(front))
+            nt_all, conf_all, last_all = proj["nt"], proj["conf"], proj["last"]
+            front &= z > np.take(m.z_near, cell)
+            dj = np.flatnonzero(front)  # depth within the gate of a valid cell
+            cdj = np.take(cell, dj)
+            ns = _rows4(nt_all, np.take(sel, dj))  # surfel and measured normals, world frame
+            mn = _rows4(m.words["nt"], cdj)
             cosang = ns[:, 0] * mn[:, 0]
             cosang += ns[:, 1] * mn[:, 1]
             cosang += ns[:, 2] * mn[:, 2]
-            okj = dj[cosang > self._cos_normal]
-            ok = np.zeros(len(sel), bool)
-            ok[okj] = True
+            okm = np.flatnonzero(cosang > self._cos_normal)
+            okj, cok = np.take(dj, okm), np.take(cdj, okm)
             # one winner per cell: the most confident consistent surfel (the bits of floats >= 0
             #    order like the floats; the low 32 bits index the projected surfels)
-            key = (conf_all[sel[okj]].view(np.int32).astype(np.int64) << 32) | okj
-            np.maximum.at(best, cell[okj], key)
-            # free-space violations: in front of everything measured around the cell (and of the
-            # cell's own depth) by more than the gate (so not a match), facing the camera
-            vj = np.flatnonzero(zs < m.z_free[cell])
-            if len(vj):
-                nv = _rows4(nt_all, sel[vj])
-                nz = nv[:, 0] * R[0, 2] + nv[:, 1] * R[1, 2] + nv[:, 2] * R[2, 2]  # camera-frame normal z
-                vj = vj[-nz > np.float32(cfg.violation_min_normal_z)]
+            sok = np.take(sel, okj)
+            key = np.take(conf_all, sok).view(np.int32).astype(np.int64)
+            key <<= 32
+            key |= okj
+            np.maximum.at(best, cok, key)
+            won = np.take(best, cok) == key
+            wj = okj[won]  # increasing: the winners in row order
+            pw = okm[won]
+            mnt, snt = _rows4(mn, pw), _rows4(ns, pw)  # their measured and own nt words, gathered above
         lap("associate")
 
-        # 3. update the winners, in row order (flag them among the projected surfels: no sort), so
-        #    that the writes into the map are sequential
-        mcell = np.flatnonzero(best >= 0)
-        won = np.zeros(len(sel), bool)
+        # 3. update the winners, in row order, so that the writes into the map are sequential
+        #    (as soon as they are known: duplicates and free-space violations follow meanwhile)
         job = blended = None
-        if len(mcell):
-            won[best[mcell] & _LOW32] = True
-            wj = np.flatnonzero(won)
-            urows, ucells = r_sel[wj], cell[wj]
-            words = (_rows4(proj["pc"], sel[wj]), _rows4(proj["nt"], sel[wj]))
+        swj = np.take(sel, wj)
+        if len(wj):
+            urows, ucells = np.take(rows, swj), np.take(cell, wj)
+            words = (_rows4(proj["pc"], swj), snt, mnt)
             # the averaging runs in the worker thread while this one handles violations and new
             # surfels: they write other rows (and the store waits for it before it would grow)
             pool = self._worker()
@@ -407,39 +422,50 @@ class SurfelMap:
                 store.before_grow = job.result
             else:
                 blended = self._blend(urows, m, ucells, tick, words)
-        st.matched = len(mcell)
+        st.matched = len(wj)
+        if len(rows):  # (the rest of the association, while the worker averages)
+            matched[cok[won]] = True
+            lost = sok[~won]
+            # free-space violations: in front of everything measured around the cell (and of the
+            # cell's own depth) by more than the gate (so not a match), facing the camera
+            vj = np.flatnonzero(z < np.take(m.z_free, cell))
+            if len(vj):
+                nv = _rows4(nt_all, np.take(sel, vj))
+                nz = nv[:, 0] * R[0, 2] + nv[:, 1] * R[1, 2] + nv[:, 2] * R[2, 2]  # camera-frame normal z
+                vj = vj[-nz > np.float32(cfg.violation_min_normal_z)]
         # unstable surfels that agree with their cell's measurement but lost to a more confident
         # one are duplicates of it (they would never be updated again): merged into it, i.e. removed
-        if len(mcell) and cfg.merge_duplicates:
-            dup = np.flatnonzero(ok & ~won)
-            dup = dup[conf_all[sel[dup]] < thr]
-            st.removed_duplicate = store.remove(r_sel[dup], unique=True)
+        if len(wj) and cfg.merge_duplicates:
+            dup = lost[np.take(conf_all, lost) < thr]
+            st.removed_duplicate = store.remove(np.take(rows, dup), unique=True)
 
         # 4. free-space violators: unstable ones go, stable ones lose that measurement's confidence
         if len(vj):
-            c = conf_all[sel[vj]]
+            svj = np.take(sel, vj)
+            c = np.take(conf_all, svj)
             unstable = c < thr
-            st.removed_free_space = store.remove(r_sel[vj[unstable]], unique=True)
+            st.removed_free_space = store.remove(np.take(rows, svj[unstable]), unique=True)
             sj = vj[~unstable]
             if len(sj):
-                cn = np.maximum(c[~unstable] - m.weight[cell[sj]], np.float32(0))
-                F["confidence"][r_sel[sj]] = cn
+                cn = np.maximum(c[~unstable] - np.take(m.weight, np.take(cell, sj)), np.float32(0))
+                F["confidence"][np.take(rows, np.take(sel, sj))] = cn
                 self._n_stable -= int(np.count_nonzero(cn < thr))
 
         # 5. new surfels where no surfel matched
-        nc = np.flatnonzero(m.valid & (best < 0))
-        if cfg.coverage > 0 and len(mcell) and len(nc):
-            nc = nc[~self._covered(m, best >= 0, cfg.coverage, nc)]
+        nc = np.flatnonzero(m.valid & ~matched)
+        if cfg.coverage > 0 and len(wj) and len(nc):
+            nc = nc[~self._covered(m, matched, cfg.coverage, nc)]
         if len(nc):
             self._add(m, nc, tick, anchor)
         st.new = len(nc)
         lap("add")
         if job is not None:
             store.before_grow = None
-            blended = job.result()
+            # (run here if the worker has not started it)
+            blended = self._blend(urows, m, ucells, tick, words) if job.cancel() else job.result()
         if blended is not None:
             self._n_stable += blended[0]
-            store.grow_bounds(urows, blended[1])
+            store.extend_bounds(*blended[1])
         lap("update")  # with threads=2: the wait for the averaging after the new surfels
 
         # 6. maintenance (see _maintain), deferred to the start of the next integrate, where it
@@ -447,7 +473,7 @@ class SurfelMap:
         updated = None
         if conf_all is not None:
             updated = np.zeros(len(rows), bool)
-            updated[sel[won]] = True
+            updated[swj] = True
         self._pending = (tick, blocks, rows, updated, conf_all, last_all)
 
     def _maintain(self, st: FrameStats | None = None) -> None:
@@ -481,23 +507,25 @@ class SurfelMap:
         ``x <- x + w (x_meas - x)`` with ``w = a / (c + a)`` (``c`` the surfel's confidence, ``a``
         the measurement's), for position, normal (renormalised), colour and radius; ``w = 0``
         when the measurement's radius exceeds ``radius_update_ratio`` times the surfel's. Works on
-        the rows' three word groups (``words``: their ``pc`` and ``nt`` words if already
-        gathered), updated in place and scattered back with one write per group. Writes only
+        the rows' three word groups (``words``: their ``pc`` and ``nt`` words and the cells' ``nt``
+        words if already gathered), updated in place and scattered back with one write per group. Writes only
         ``rows`` of the map (it may run in the worker thread); returns the number of surfels that
-        became stable and the new positions (3 columns), for the caller to apply to the counts
-        and bounds.
+        became stable and the new positions' bounds per block (:meth:`SurfelStore.block_bounds`),
+        for the caller to apply to the counts and bounds.
         """
         cfg, store = self.config, self.store
-        pc, nt = words if words is not None else (store.gather("pc", rows), store.gather("nt", rows))
+        pc, nt, mnt = words if words is not None else (store.gather("pc", rows), store.gather("nt", rows), None)
         cr = store.gather("cr", rows)
         # the measurements' words: world point + weight, world normal, colour + radius
-        mpc, mnt, mcr = (_rows4(m.words[g], cells) for g in ("pc", "nt", "cr"))
+        mpc, mcr = _rows4(m.words["pc"], cells), _rows4(m.words["cr"], cells)
+        if mnt is None:
+            mnt = _rows4(m.words["nt"], cells)
         c = pc[:, 3].copy()
         a = mpc[:, 3]
         cn = c + a
         w = a / cn
         w[mcr[:, 3] > np.float32(cfg.radius_update_ratio) * cr[:, 3]] = 0
-        W = w[:, None]
+        W = cv2.merge([w, w, w, w]).reshape(len(w), 4)  # (numpy's broadcasting over 4 words is slow)
         for x, meas in ((pc, mpc), (nt, mnt), (cr, mcr)):  # x += w (meas - x), all four words
             meas -= x
             meas *= W
@@ -510,29 +538,28 @@ class SurfelMap:
         nt.view(np.int32)[:, 3] = tick
         for g, v in (("pc", pc), ("nt", nt), ("cr", cr)):
             store.scatter(g, rows, v)
-        newp = [pc[:, k] for k in range(3)]
-        return int(np.count_nonzero((c < cfg.stable_confidence) & (cn >= cfg.stable_confidence))), newp
+        bounds = store.block_bounds(rows, pc[:, 0:3].T)
+        return int(np.count_nonzero((c < cfg.stable_confidence) & (cn >= cfg.stable_confidence))), bounds
 
     def _add(self, m: Measurement, cells: np.ndarray, tick: int, anchor: int) -> None:
         """New surfels from the measurements of ``cells`` (their words as they are, ticked now)."""
-        n = len(cells)
         words = {g: _rows4(m.words[g], cells) for g in ("pc", "nt", "cr")}
         words["nt"].view(np.int32)[:, 3] = tick
         self._n_stable += int(np.count_nonzero(words["pc"][:, 3] >= self.config.stable_confidence))
-        self.store.append_words(words, {"init_tick": np.full(n, tick, np.int32), "anchor": np.full(n, anchor, np.int32)})
+        self.store.append_words(words, {"init_tick": tick, "anchor": anchor})
 
     def _covered(self, m: Measurement, matched: np.ndarray, radius: int, cells: np.ndarray) -> np.ndarray:
         """Which of ``cells`` have a depth within the gate of the depth range of the matched cells
         in their ``(2 radius + 1)^2`` neighbourhood."""
-        import cv2
-
         Hs, Ws = m.grid_shape
         d = m.depth.reshape(Hs, Ws)
         mm = matched.reshape(Hs, Ws)
         k = np.ones((2 * radius + 1, 2 * radius + 1), np.uint8)
-        hi = cv2.dilate(np.where(mm, d, np.float32(0)), k).reshape(-1)[cells]
-        lo = cv2.erode(np.where(mm, d, np.float32(1e6)), k).reshape(-1)[cells]
-        dc, gate = m.depth[cells], m.gate[cells]
+        dm = d * mm  # the matched cells' depths, 0 elsewhere (and 1e6 elsewhere for the minimum)
+        hi = np.take(cv2.dilate(dm, k).reshape(-1), cells)
+        lo = np.take(cv2.erode(cv2.scaleAdd(cv2.threshold(dm, 0, 1, cv2.THRESH_BINARY_INV)[1], 1e6, dm), k).reshape(-1),
+                     cells)
+        dc, gate = np.take(m.depth, cells), np.take(m.gate, cells)
         return (dc <= hi + gate) & (dc >= lo - gate)
 
     def add_surfels(self, cloud: SurfelCloud, anchor: int | None = None, timestamp: float = 0.0) -> int:

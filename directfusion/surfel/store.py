@@ -72,9 +72,19 @@ def _spread21(q: np.ndarray) -> np.ndarray:
 
 def morton_keys(points: np.ndarray, cell: float) -> np.ndarray:
     """Z-order keys ``(N,)`` uint64 of points ``(3, N)`` (component first) in cubes of side ``cell``."""
-    q = np.floor(np.asarray(points, dtype=np.float64) / cell).astype(np.int64) + (1 << 20)
-    q = np.clip(q, 0, (1 << 21) - 1).astype(np.uint64)
-    return _spread21(q[0]) | (_spread21(q[1]) << np.uint64(1)) | (_spread21(q[2]) << np.uint64(2))
+    q = np.floor(np.asarray(points, dtype=np.float64) / cell).astype(np.int64)
+    q += 1 << 20
+    np.clip(q, 0, (1 << 21) - 1, out=q)
+    # the three coordinates' bits spread at once (two table look-ups), then interleaved
+    sp = np.take(_SPREAD11, q >> 11)
+    sp <<= np.uint64(33)
+    q &= 0x7FF
+    sp |= np.take(_SPREAD11, q)
+    sp[1] <<= np.uint64(1)
+    sp[2] <<= np.uint64(2)
+    sp[0] |= sp[1]
+    sp[0] |= sp[2]
+    return sp[0]
 
 
 class SurfelStore:
@@ -184,9 +194,12 @@ class SurfelStore:
         self.bmax[ids] = -np.inf
         return ids
 
-    def _allocate_many(self, chunks: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    def _allocate_many(self, chunks: np.ndarray, counts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Fresh rows for ``counts[i]`` surfels in each of the distinct ``chunks`` (in that order):
-        the rest of each chunk's open block, then new blocks. Vectorised over chunks and blocks."""
+        the rest of each chunk's open block, then new blocks. Vectorised over chunks and blocks.
+
+        Returns ``(rows, seg_start, seg_block)``: the rows are runs (segments) within one block
+        each; ``seg_start`` indexes their first row in ``rows``, ``seg_block`` is their block."""
         B = self.B
         ob = np.fromiter((self.chunk_open.get(c, -1) for c in chunks.tolist()), np.int64, len(chunks))
         fill_ob = np.where(ob >= 0, self.fill[np.maximum(ob, 0)], B).astype(np.int64)
@@ -205,7 +218,8 @@ class SurfelStore:
         o = np.argsort(seg_chunk, kind="stable")
         seg_base, seg_len = seg_base[o], seg_len[o]
         total = int(seg_len.sum())
-        rows = np.arange(total, dtype=np.int64) + np.repeat(seg_base - (np.cumsum(seg_len) - seg_len), seg_len)
+        seg_start = np.cumsum(seg_len) - seg_len
+        rows = np.arange(total, dtype=np.int64) + np.repeat(seg_base - seg_start, seg_len)
         self.fill[ob[hf]] += first[hf].astype(np.int32)
         self.fill[new] = nb_len.astype(np.int32)
         self.block_chunk[new] = chunks[nb_chunk]
@@ -213,7 +227,7 @@ class SurfelStore:
             last = np.cumsum(nnew) - 1  # the last new block of each chunk that got some
             for i in np.flatnonzero(nnew).tolist():
                 self.chunk_open[int(chunks[i])] = int(new[last[i]])
-        return rows
+        return rows, seg_start, seg_base // B
 
     @property
     def open_blocks(self) -> np.ndarray:
@@ -268,33 +282,32 @@ class SurfelStore:
 
     def append_words(self, words: dict[str, np.ndarray], other: dict[str, np.ndarray]) -> np.ndarray:
         """Append surfels given as their word groups (``words[g]`` ``(n, 4)`` float32 for every
-        group of ``GROUPS``) and the other fields (``init_tick``, ``anchor``: ``(n,)``); returns
-        the rows (Morton order of the positions, see :meth:`append`)."""
+        group of ``GROUPS``) and the other fields (``init_tick``, ``anchor``: ``(n,)`` or one value
+        for all); returns the rows (Morton order of the positions, see :meth:`append`)."""
         n = len(words["pc"])
         if n == 0:
             return np.zeros(0, np.int64)
         keys = morton_keys(words["pc"][:, 0:3].T, self.morton_cell)
         order = np.argsort(keys, kind="stable")
-        chunks = (keys[order] >> self.chunk_shift).astype(np.int64)
+        chunks = (np.take(keys, order) >> self.chunk_shift).astype(np.int64)
         starts = np.flatnonzero(np.r_[True, chunks[1:] != chunks[:-1]])
         counts = np.diff(np.r_[starts, n])
-        rows = self._allocate_many(chunks[starts], counts)
+        rows, seg, ub = self._allocate_many(np.take(chunks, starts), counts)
         for g in GROUPS:  # one scatter per group
-            w = words[g]
-            self._g128[g][rows] = np.take(np.ascontiguousarray(w).view(np.complex128).reshape(n), order)
+            w = np.take(np.ascontiguousarray(words[g]).view(np.complex128).reshape(n), order)
+            self._g128[g][rows] = w
+            if g == "pc":
+                p = w.view(np.float32).reshape(n, 4)[:, 0:3].T
         for name in FIELDS:
             if name != "alive" and name not in _IN_GROUP:
-                self.put(name, rows, np.take(other[name], order, axis=-1))
+                v = other[name]
+                self.put(name, rows, np.take(v, order, axis=-1) if np.ndim(v) else v)
         self.fields["alive"][rows] = True
         self.n_alive += n
-        blocks = rows // self.B
-        starts = np.flatnonzero(np.r_[True, blocks[1:] != blocks[:-1]])
-        ub = blocks[starts]
-        counts = np.diff(np.r_[starts, n])
-        self.alive_count[ub] += counts.astype(np.int32)
-        p = words["pc"][order, 0:3].T
-        self.bmin[ub] = np.minimum(self.bmin[ub], np.minimum.reduceat(p, starts, axis=1).T)
-        self.bmax[ub] = np.maximum(self.bmax[ub], np.maximum.reduceat(p, starts, axis=1).T)
+        # per block (each segment of the rows lies in one block, and each block in one segment)
+        self.alive_count[ub] += np.diff(np.r_[seg, n]).astype(np.int32)
+        self.bmin[ub] = np.minimum(self.bmin[ub], np.minimum.reduceat(p, seg, axis=1).T)
+        self.bmax[ub] = np.maximum(self.bmax[ub], np.maximum.reduceat(p, seg, axis=1).T)
         return rows
 
     def remove(self, rows: np.ndarray, unique: bool = False) -> int:
@@ -329,14 +342,19 @@ class SurfelStore:
         ids = self.used_blocks()
         if not len(ids):
             return ids
-        lo, hi = self.bmin[ids], self.bmax[ids]
-        c = [(0.5 * (lo[:, i] + hi[:, i])).astype(np.float64) for i in range(3)]  # centres
-        h = [(0.5 * (hi[:, i] - lo[:, i])).astype(np.float64) + margin for i in range(3)]  # half sizes
-        inside = np.ones(len(ids), bool)
-        for n0, n1, n2, d in np.asarray(planes, np.float64).tolist():  # the box's most-inside corner
-            inside &= (c[0] * n0 + c[1] * n1 + c[2] * n2 + (h[0] * abs(n0) + h[1] * abs(n1) + h[2] * abs(n2))
-                       + d) >= 0
-        return ids[inside]
+        lo, hi = self.bmin[ids].astype(np.float64), self.bmax[ids].astype(np.float64)
+        c = 0.5 * (lo + hi)  # centres (k, 3)
+        h = 0.5 * (hi - lo) + margin  # half sizes
+        P = np.asarray(planes, np.float64)
+        N, A = P[:, :3].T, np.abs(P[:, :3]).T  # (3, P)
+        # each plane's distance of the box's most-inside corner: (k, P), all planes at once
+        s = c[:, 0:1] * N[0] + c[:, 1:2] * N[1]
+        s += c[:, 2:3] * N[2]
+        s += P[:, 3]
+        s += h[:, 0:1] * A[0]
+        s += h[:, 1:2] * A[1]
+        s += h[:, 2:3] * A[2]
+        return ids[(s >= 0).all(axis=1)]
 
     def rows_of(self, blocks: np.ndarray, alive_only: bool = True, segments: bool = True):
         """Rows of ``blocks`` in block order, and the start of each block's segment in them.
@@ -394,16 +412,24 @@ class SurfelStore:
             self.bmax[blocks[has]] = np.maximum.reduceat(p, st, axis=1).T
 
     def grow_bounds(self, rows: np.ndarray, positions) -> None:
-        """Extend block bounds to new ``positions`` (3 component arrays) of increasing ``rows``."""
+        """Extend block bounds to new ``positions`` (``(3, n)``, or 3 component arrays) of increasing ``rows``."""
+        self.extend_bounds(*self.block_bounds(rows, positions))
+
+    def block_bounds(self, rows: np.ndarray, positions) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The blocks of increasing ``rows`` and the bounds ``(k, 3)`` of ``positions`` (``(3, n)``,
+        or 3 component arrays) in each: ``(blocks, lo, hi)``, for :meth:`extend_bounds` (reads
+        nothing of the store: it may run in another thread)."""
         if not len(rows):
-            return
+            return np.zeros(0, np.int64), np.zeros((0, 3), np.float32), np.zeros((0, 3), np.float32)
         blocks = rows // self.B
-        starts = np.flatnonzero(blocks[1:] != blocks[:-1]) + 1
-        starts = np.concatenate([[0], starts])
-        ub = blocks[starts]
-        for k in range(3):
-            self.bmin[ub, k] = np.minimum(self.bmin[ub, k], np.minimum.reduceat(positions[k], starts))
-            self.bmax[ub, k] = np.maximum(self.bmax[ub, k], np.maximum.reduceat(positions[k], starts))
+        starts = np.flatnonzero(np.r_[True, blocks[1:] != blocks[:-1]])
+        P = positions if isinstance(positions, np.ndarray) and positions.ndim == 2 else np.stack(positions)
+        return blocks[starts], np.minimum.reduceat(P, starts, axis=1).T, np.maximum.reduceat(P, starts, axis=1).T
+
+    def extend_bounds(self, blocks: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> None:
+        """Grow the bounds of distinct ``blocks`` to contain boxes ``lo``/``hi`` ``(k, 3)``."""
+        self.bmin[blocks] = np.minimum(self.bmin[blocks], lo)
+        self.bmax[blocks] = np.maximum(self.bmax[blocks], hi)
 
     def refresh_all_bounds(self) -> None:
         self.refresh_bounds(np.arange(self.n_blocks_used))
@@ -414,12 +440,15 @@ class SurfelStore:
         Their live surfels move to their chunks' open blocks; the blocks are recycled. Returns
         surfels moved.
         """
-        blocks = np.unique(np.asarray(blocks, np.int64))
+        blocks = np.asarray(blocks, np.int64)
         if not len(blocks):
             return 0
         sel = blocks[(self.fill[blocks] == self.B) & (self.alive_count[blocks] < below * self.B)]
-        if len(sel):
-            sel = sel[~np.isin(sel, self.open_blocks)]
+        if len(sel) > 1:
+            sel = np.unique(sel)
+        # not a chunk's open block (few candidates: a dict look-up each)
+        open_of = self.chunk_open.get
+        sel = np.array([b for b, c in zip(sel.tolist(), self.block_chunk[sel].tolist()) if open_of(c) != b], np.int64)
         if not len(sel):
             return 0
         rows, _ = self.rows_of(sel)
