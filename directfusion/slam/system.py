@@ -80,20 +80,18 @@ class ReconstructConfig:
     frame). At 15 Hz a 30 Hz camera has every second frame fused, a 15 Hz one every frame: the
     map is the dominant cost per frame, and consecutive 30 Hz frames see nearly the same surface.
 
-    Two defaults differ from the stand-alone ``track`` and ``fuse`` commands', because here five
-    threads share the cores: ``tracker.keyframe_max_rotation_deg`` is 4 (``track``: 3), since every
-    keyframe costs the back end ORB features, PnP and direct constraints, an optimisation and a
-    place query (~60 ms of CPU), and the back end's constraints make up for the wider spacing (TUM
-    fr1/rpy, 200 frames: 73 keyframes instead of 93, CPU 10-11.5 s instead of 12-13 s, ATE
-    12.0-12.5 mm as with 3 deg; at 4.5 deg the ATE rises to 14.4-15.3 mm); and ``fusion.threads`` is 1:
-    the fusion's measurement worker saves the map thread ~1 ms per frame of latency for ~2.5 ms more
-    CPU, which the other threads need more (the map waits for the back end anyway).
+    One default differs from the stand-alone ``track`` command's, because here the back end pays
+    for every keyframe: ``tracker.keyframe_max_rotation_deg`` is 4 (``track``: 3). Each keyframe
+    costs ORB features, PnP and direct constraints, an optimisation and a place query (~60 ms of
+    CPU), and the back end's constraints make up for the wider spacing (TUM fr1/rpy, 200 frames:
+    73 keyframes instead of 93, CPU 10-11.5 s instead of 12-13 s before the faster fusion, ATE
+    12.0-12.5 mm as with 3 deg; at 4.5 deg the ATE rises to 14.4-15.3 mm).
     """
 
     tracker: TrackerConfig = field(default_factory=lambda: TrackerConfig(keyframe_max_rotation_deg=4.0))
     mapping: MappingConfig = field(default_factory=MappingConfig)
     loop: LoopConfig = field(default_factory=LoopConfig)
-    fusion: FusionConfig = field(default_factory=lambda: FusionConfig(threads=1))
+    fusion: FusionConfig = field(default_factory=FusionConfig)
     map: bool = True
     realtime: bool = False
     realtime_speed: float = 1.0
