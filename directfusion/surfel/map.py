@@ -55,10 +55,9 @@ from directfusion.surfel.store import SurfelStore
 
 log = logging.getLogger(__name__)
 
-__all__ = ["SurfelMap", "FrameStats", "FusionError", "frustum_planes", "to_camera", "to_world", "NO_ANCHOR"]
+__all__ = ["SurfelMap", "FrameStats", "FusionError", "frustum_planes", "NO_ANCHOR"]
 
 NO_ANCHOR = -1
-_LOW32 = np.int64(0xFFFFFFFF)
 
 
 class FusionError(DirectFusionError):
@@ -127,24 +126,6 @@ def frustum_planes(T_world_cam: np.ndarray, intrinsics: Intrinsics, near: float,
     R, t = T_world_cam[:3, :3], T_world_cam[:3, 3]
     nw = cam[:, :3] @ R.T
     return np.concatenate([nw, (cam[:, 3] - nw @ t)[:, None]], axis=1)
-
-
-def to_camera(R: np.ndarray, t: np.ndarray | None, P: np.ndarray) -> list[np.ndarray]:
-    """``R^T (P - t)`` for component-first points ``(3, M)``: the world-to-camera map of a pose
-    ``(R, t)`` (``t=None``: rotate only, for normals). float32 in, float32 components out."""
-    if t is not None:
-        x, y, z = P[0] - t[0], P[1] - t[1], P[2] - t[2]
-    else:
-        x, y, z = P[0], P[1], P[2]
-    return [x * R[0, k] + y * R[1, k] + z * R[2, k] for k in range(3)]
-
-
-def to_world(R: np.ndarray, t: np.ndarray | None, P: np.ndarray) -> list[np.ndarray]:
-    """``R P + t`` for component-first points ``(3, M)`` (``t=None``: rotate only)."""
-    out = [R[k, 0] * P[0] + R[k, 1] * P[1] + R[k, 2] * P[2] for k in range(3)]
-    if t is not None:
-        out = [out[k] + t[k] for k in range(3)]
-    return out
 
 
 class SurfelMap:
