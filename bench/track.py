@@ -64,6 +64,17 @@ def stats_ms(t) -> dict:
             "mean_ms": float(t.mean())}
 
 
+def median_time(fn, k: int, unit: float) -> float:
+    """Median time of ``k`` calls of ``fn`` (after one warm-up call), in seconds times ``unit``."""
+    fn()
+    ts = []
+    for _ in range(k):
+        t0 = time.perf_counter()
+        fn()
+        ts.append((time.perf_counter() - t0) * unit)
+    return float(np.median(ts))
+
+
 def evaluate(ts, poses, gt_path: Path) -> dict:
     """RPE (1 frame) and ATE (SE(3)) with evo's API, as ``evo_rpe`` / ``evo_ape`` compute them."""
     from evo.core import metrics, sync
@@ -111,13 +122,7 @@ def time_kornia_parts(gray: np.ndarray, n: int = 20) -> dict:
     xi = torch.tensor([[0.01, -0.02, 0.03, 0.01, 0.02, -0.01]], dtype=torch.float64)
 
     def med(fn, k=n):
-        fn()
-        ts = []
-        for _ in range(k):
-            t0 = time.perf_counter()
-            fn()
-            ts.append((time.perf_counter() - t0) * 1e3)
-        return float(np.median(ts))
+        return median_time(fn, k, 1e3)
 
     return {
         "kornia_spatial_gradient_ms": med(lambda: kornia.filters.spatial_gradient(t)),
@@ -261,13 +266,7 @@ def time_gn_iteration(frames, rig, compile_torch: bool = False, n: int = 300) ->
         return torch.linalg.solve(HH[:8, :8] + eye8, HH[:8, 8])
 
     def med(fn, k=n):
-        fn()
-        ts = []
-        for _ in range(k):
-            t0 = time.perf_counter()
-            fn()
-            ts.append((time.perf_counter() - t0) * 1e6)
-        return float(np.median(ts))
+        return median_time(fn, k, 1e6)
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)

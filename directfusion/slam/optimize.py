@@ -206,8 +206,7 @@ def optimize_pose_graph(
     U, _, Vt = np.linalg.svd(poses[:F, :3, :3])
     flip = np.linalg.det(U @ Vt) < 0
     U[flip, :, -1] *= -1
-    poses = poses.copy()
-    poses[:F, :3, :3] = U @ Vt
+    poses[:F, :3, :3] = U @ Vt  # (poses is this function's own array)
     graph.nodes.update({node: poses[k].copy() for k, node in enumerate(free_ids)})
     Ti, Tj = stack(poses)
     raw = edge_residuals(Ti, Tj, Zinv)
