@@ -75,13 +75,20 @@ def hat(w: np.ndarray) -> np.ndarray:
 
 
 def _exp_coeffs(theta: np.ndarray):
-    """A = sin θ/θ, B = (1-cos θ)/θ², C = (θ - sin θ)/θ³, with Taylor series near 0."""
+    """A = sin θ/θ, B = (1-cos θ)/θ², C = (θ - sin θ)/θ³, without cancellation near 0.
+
+    B as 2 sin²(θ/2)/θ² (1 - cos θ loses ~|log10 θ²| digits); C by its Taylor series below 1e-2
+    (θ - sin θ cancels; the first omitted term there is below 1e-17); A's series below 1e-4.
+    """
     small = theta < 1e-4
     th = np.where(small, 1.0, theta)
-    th2 = th * th
     A = np.where(small, 1 - theta**2 / 6, np.sin(th) / th)
-    B = np.where(small, 0.5 - theta**2 / 24, (1 - np.cos(th)) / th2)
-    C = np.where(small, 1 / 6 - theta**2 / 120, (th - np.sin(th)) / (th2 * th))
+    half = np.sin(0.5 * th) / th
+    B = np.where(small, 0.5 - theta**2 / 24, 2 * half * half)
+    series = theta < 1e-2
+    tc = np.where(series, 1.0, theta)
+    t2 = theta * theta
+    C = np.where(series, 1 / 6 - t2 / 120 + t2 * t2 / 5040, (tc - np.sin(tc)) / (tc * tc * tc))
     return A, B, C
 
 
@@ -127,12 +134,15 @@ def se3_log(T: np.ndarray) -> np.ndarray:
     w = so3_log(T[..., :3, :3])
     theta = np.linalg.norm(w, axis=-1)
     W = hat(w)
-    small = theta < 1e-4
-    th = np.where(small, 1.0, theta)
-    # V^-1 = I - W/2 + (1/θ²)(1 - A/(2B)) W²
+    # V^-1 = I - W/2 + D W², D = (1/θ²)(1 - A/(2B)); 1 - A/(2B) cancels near 0, so D by its Taylor
+    # series below 1e-2 (the first omitted term there is below 1e-18)
+    series = theta < 1e-2
+    th = np.where(series, 1.0, theta)
+    t2 = theta * theta
     A = np.sin(th) / th
-    B = (1 - np.cos(th)) / (th * th)
-    D = np.where(small, 1 / 12 + theta**2 / 720, (1 - A / (2 * B)) / (th * th))
+    half = np.sin(0.5 * th) / th
+    B = 2 * half * half
+    D = np.where(series, 1 / 12 + t2 / 720 + t2 * t2 / 30240, (1 - A / (2 * B)) / (th * th))
     Vinv = np.eye(3) - 0.5 * W + D[..., None, None] * (W @ W)
     v = np.einsum("...ij,...j->...i", Vinv, T[..., :3, 3])
     return np.concatenate([v, w], axis=-1)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
@@ -198,6 +198,8 @@ def test_as_rigid_rejects_bad_shapes_and_values():
 
 @settings(max_examples=200, deadline=None)
 @given(st.lists(st.floats(-4, 4, allow_nan=False), min_size=6, max_size=6))
+@example([0.0, 0.0, 1.0, 1e-4, 0.0, 1e-4])  # just above a former series threshold: 1 - cos θ cancelled
+@example([1.0, -2.0, 0.5, 3e-3, -4e-3, 1e-3])
 def test_se3_log_exp_property(xi):
     xi = np.array(xi)
     if np.linalg.norm(xi[3:]) >= np.pi - 1e-3:
