@@ -34,6 +34,8 @@ def command(
     captures: List[str] = typer.Argument(..., metavar="CAPTURE...", help="RealSense .bag/.db3, capture folder, or image folder (with --rig)."),
     out: Path = typer.Option(..., "--out", "-o", help="Output capture folder (several captures: one sub-folder each)."),
     rig: Optional[str] = typer.Option(None, "--rig", "-r", help="Rig file or preset; replaces the capture's own calibration (e.g. a calibrate result)."),
+    fps: Optional[float] = common.FPS_OPTION,
+    depth_scale: Optional[float] = common.DEPTH_SCALE_OPTION,
     method: str = typer.Option("w-matrix", "--method", "-m", help="w-matrix (the paper's W matrix, default) or exact (bit-identical to rs.align)."),
     workers: int = typer.Option(0, "--workers", "-j", min=0, help="Worker processes (0: one per core; a single process for short captures)."),
     force: bool = typer.Option(False, "--force", help="Redo every frame instead of resuming."),
@@ -57,7 +59,7 @@ def command(
     rig_obj = resolve_rig(rig)
     rows = []
     for cap, o in zip(captures, outs):
-        with open_capture(cap, rig=rig_obj) as capture:
+        with open_capture(cap, rig=rig_obj, fps=fps, depth_scale=depth_scale) as capture:
             with common.progress_bar(f"align {Path(cap).name}", len(capture), extra="{state}") as bar:
                 def progress(done: int, total: int, **fields) -> None:
                     bar.advance(1, **fields)

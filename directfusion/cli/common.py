@@ -24,8 +24,14 @@ from rich.progress import (
     TimeRemainingColumn,
 )
 from rich.table import Table
+import typer
 
 T = TypeVar("T")
+
+#: ``--fps`` and ``--depth-scale`` of every command that reads captures: only image folders take
+#: them (their files carry neither; ``open_capture`` refuses them for other captures)
+FPS_OPTION = typer.Option(None, "--fps", help="Image folders whose file stems are frame numbers: frames per second (default 30).")
+DEPTH_SCALE_OPTION = typer.Option(None, "--depth-scale", help="Image folders: metres per depth unit (Open3D recorder folders: 0.001, 1 mm).")
 
 def _console(stderr: bool) -> Console:
     c = Console(stderr=stderr, soft_wrap=True)

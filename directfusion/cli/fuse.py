@@ -33,6 +33,8 @@ def command(
     trajectory: Path = typer.Option(..., "--trajectory", "-t", help="TUM trajectory, T_world_cam of the colour camera (from `track`, or ground truth)."),
     out: Path = typer.Option(..., "--out", "-o", help="Output folder (map.ply, preview.png, stats.json, config.yaml)."),
     rig: Optional[str] = typer.Option(None, "--rig", "-r", help="Rig file or preset (tum-fr1|tum-fr2|tum-fr3|d415-paper) to read the capture with."),
+    fps: Optional[float] = common.FPS_OPTION,
+    depth_scale: Optional[float] = common.DEPTH_SCALE_OPTION,
     all_surfels: bool = typer.Option(False, "--all", help="Export every surfel, not only the stable ones."),
     preview_pose: str = typer.Option("overview", "--preview-pose", help="Preview viewpoint: overview, first, last, frame:N or 'tx,ty,tz,qx,qy,qz,qw' (T_world_cam)."),
     config_file: Optional[Path] = typer.Option(None, "--config", help="YAML of FusionConfig options (or a config.yaml written by fuse)."),
@@ -48,7 +50,7 @@ def command(
     parse_preview_pose(preview_pose)  # reject a bad value before the long run
     cfg = load_fusion_config(config_file)
     traj = read_tum(trajectory)
-    with open_capture(capture, rig=rig) as cap:
+    with open_capture(capture, rig=rig, fps=fps, depth_scale=depth_scale) as cap:
         existed = Path(out).expanduser().exists()
         out_dir = prepare_output_dir(out, inputs=[capture, trajectory])
         try:
@@ -68,6 +70,7 @@ def command(
             write_config(out_dir, "fuse", cfg, arguments={
                 "capture": capture, "trajectory": trajectory, "rig": rig, "out": out, "all": all_surfels,
                 "preview_pose": preview_pose, "config": config_file, "max_frames": max_frames,
+                "fps": fps, "depth_scale": depth_scale,
             })
         except DirectFusionError:
             if not existed and out_dir.is_dir() and not any(out_dir.iterdir()):

@@ -72,13 +72,15 @@ def frame_summary(frame) -> dict[str, Any]:
 def command(
     path: str = typer.Argument(..., help="Capture folder, TUM folder, RealSense .bag/.db3, rig file or preset name."),
     rig: Optional[str] = typer.Option(None, "--rig", "-r", help="Rig file or preset (tum-fr1|tum-fr2|tum-fr3|d415-paper) to read the capture with."),
+    fps: Optional[float] = common.FPS_OPTION,
+    depth_scale: Optional[float] = common.DEPTH_SCALE_OPTION,
     as_json: bool = typer.Option(False, "--json", help="Print JSON instead of tables."),
     check: bool = typer.Option(False, "--check", help="Decode every frame (not only the first) to check the whole capture."),
 ) -> None:
     if _is_rig_spec(path):
         info: dict[str, Any] = {"rig": rig_summary(load_rig(path))}
     else:
-        with open_capture(path, rig=rig) as cap:
+        with open_capture(path, rig=rig, fps=fps, depth_scale=depth_scale) as cap:
             desc = cap.describe()
             ts = cap.timestamps()
             if len(ts):

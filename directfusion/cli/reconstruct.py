@@ -43,6 +43,8 @@ def command(
     capture: str = typer.Argument(..., help="Registered capture: capture folder (align output), TUM folder, image folder or registered RealSense recording."),
     out: Path = typer.Option(..., "--out", "-o", help="Output folder (trajectory.tum, keyframes.tum, map.ply, preview.png, stats.json, config.yaml)."),
     rig: Optional[str] = typer.Option(None, "--rig", "-r", help="Rig file or preset (tum-fr1|tum-fr2|tum-fr3|d415-paper)."),
+    fps: Optional[float] = common.FPS_OPTION,
+    depth_scale: Optional[float] = common.DEPTH_SCALE_OPTION,
     realtime: bool = typer.Option(False, "--realtime", help="Play the capture at its frame rate and drop frames the system has no time for, as a live camera would (default: every frame)."),
     config: Optional[Path] = typer.Option(None, "--config", "-c", help="YAML of options (sections tracker, mapping, loop, fusion; or a config.yaml of a run)."),
     max_frames: Optional[int] = typer.Option(None, "--max-frames", min=1, help="Reconstruct only the first N frames."),
@@ -71,7 +73,7 @@ def command(
     cfg = load_reconstruct_config(config, overrides)
     if no_loop:
         cfg.loop.enabled = False
-    with open_capture(capture, rig=rig) as cap:
+    with open_capture(capture, rig=rig, fps=fps, depth_scale=depth_scale) as cap:
         if not cap.rig.registered:
             raise CaptureError(
                 f"depth (camera {cap.rig.depth_camera!r}) is not registered to colour (camera {cap.rig.color_camera!r}); "
@@ -98,7 +100,7 @@ def command(
             write_config(out_dir, "reconstruct", cfg, {
                 "capture": str(cap.path), "rig": rig, "out": str(out_dir), "realtime": realtime, "config": config,
                 "max_frames": max_frames, "no_map": no_map, "no_loop": no_loop, "all": all_surfels,
-                "preview_pose": preview_pose, "on_bad_frame": on_bad_frame,
+                "preview_pose": preview_pose, "on_bad_frame": on_bad_frame, "fps": fps, "depth_scale": depth_scale,
             })
             paths = result.write(out_dir, str(cap.path), extra={"capture": str(cap.path)})
         except DirectFusionError:

@@ -43,6 +43,8 @@ def command(
     capture: str = typer.Argument(..., help="Registered capture: capture folder (align output), TUM folder or image folder."),
     out: Path = typer.Option(..., "--out", "-o", help="Output folder (created if needed)."),
     rig: Optional[str] = typer.Option(None, "--rig", "-r", help="Rig file or preset (tum-fr1|tum-fr2|tum-fr3|d415-paper)."),
+    fps: Optional[float] = common.FPS_OPTION,
+    depth_scale: Optional[float] = common.DEPTH_SCALE_OPTION,
     config: Optional[Path] = typer.Option(None, "--config", "-c", help="YAML file of tracker options (see config.yaml of a run)."),
     reference: Optional[str] = typer.Option(None, "--reference", help="Align each frame to the last 'keyframe' (default) or to the 'previous' frame."),
     max_frames: Optional[int] = typer.Option(None, "--max-frames", min=1, help="Track only the first N frames."),
@@ -51,7 +53,7 @@ def command(
 
     overrides = {"reference": reference} if reference else {}
     cfg = load_tracker_config(config, overrides)
-    with open_capture(capture, rig=rig) as cap:
+    with open_capture(capture, rig=rig, fps=fps, depth_scale=depth_scale) as cap:
         if not cap.rig.registered:
             raise CaptureError(
                 f"depth (camera {cap.rig.depth_camera!r}) is not registered to colour (camera {cap.rig.color_camera!r}); "
@@ -69,7 +71,8 @@ def command(
             result = track_capture(view, cfg, progress)
         wall = time.perf_counter() - t0
         write_config(out_dir, "track", cfg, {"capture": str(cap.path), "rig": rig, "out": str(out_dir),
-                                             "config": str(config) if config else None, "max_frames": max_frames})
+                                             "config": str(config) if config else None, "max_frames": max_frames,
+                                             "fps": fps, "depth_scale": depth_scale})
         paths = write_outputs(out_dir, result, str(cap.path))  # trajectory.tum last: marks completion
     s = result.summary()
     common.print_summary(

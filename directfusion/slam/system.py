@@ -58,6 +58,8 @@ __all__ = ["ReconstructConfig", "Reconstruction", "ReconstructionResult", "Frame
 
 ON_BAD_FRAME = ("skip", "error")
 _END = object()
+#: the longest ``--realtime`` waits for one frame, in seconds (see ``_Reader._deliver``)
+REALTIME_MAX_WAIT_S = 1.0
 
 
 @dataclass
@@ -295,6 +297,12 @@ class _Reader(threading.Thread):
             self._put(frame)
             return
         wait = due / self.config.realtime_speed - self._elapsed()
+        if wait > REALTIME_MAX_WAIT_S:
+            # a gap in the capture's clock (a paused recording, a wrong stamp unit): wait no longer
+            # than this, as a camera that resumes, and move the playback clock on by the rest so the
+            # frames after the gap are not all late
+            self.t0 -= wait - REALTIME_MAX_WAIT_S
+            wait = REALTIME_MAX_WAIT_S
         if wait > 0:
             time.sleep(wait)
         with self._lock:  # newest frame wins: an unconsumed one is dropped
