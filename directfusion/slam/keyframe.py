@@ -13,15 +13,17 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
-import torch
 
 from directfusion.camera import Intrinsics
 from directfusion.slam.pyramid import ImagePyramid, block_spread, depth_pyramid, image_gradients
 from directfusion.slam.select import select_pixels
+
+if TYPE_CHECKING:
+    import torch
 
 log = logging.getLogger(__name__)
 
@@ -76,6 +78,8 @@ class KeyframeLevel:
 
     def points_tensor(self) -> torch.Tensor:
         """``(1, N, 3)`` float32 torch view-copy of the points, batch-first for :mod:`.photometric`."""
+        import torch  # heavy (~3 s): only the differentiable residuals need it, never the frame path
+
         return torch.from_numpy(np.ascontiguousarray(self.points[:3].T))[None]
 
 

@@ -24,8 +24,6 @@ import logging
 from typing import Iterable
 
 import numpy as np
-import scipy.sparse as sp
-from scipy.sparse.linalg import spsolve
 
 from directfusion.geometry import hat, inv_T, se3_exp, se3_log
 from directfusion.slam.posegraph import Edge, PoseGraph, PoseGraphResult
@@ -157,6 +155,9 @@ def optimize_pose_graph(
             np.add.at(Hb, (cj[both], ci[both]), Hij[both].transpose(0, 2, 1))
             Hd = Hb.transpose(0, 2, 1, 3).reshape(n, n)
         else:
+            import scipy.sparse as sp  # heavy (~0.5 s): only graphs too large for the dense solve
+            from scipy.sparse.linalg import spsolve
+
             rows, cols, vals = [], [], []
             ar = np.arange(6)
 

@@ -16,8 +16,6 @@ import logging
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.optimize import least_squares
-from scipy.sparse import lil_matrix
 
 from directfusion.geometry import inv_T, se3_exp, se3_log
 
@@ -127,6 +125,9 @@ class PoseGraph:
             r0 = fun(np.zeros(0))
             c = 0.5 * float(r0 @ r0)
             return PoseGraphResult(dict(base), c, c, 0)
+        from scipy.optimize import least_squares  # heavy (~0.6 s): the reference solver only
+        from scipy.sparse import lil_matrix
+
         sparsity = lil_matrix((E * 6, len(free) * 6), dtype=np.int8)
         for k, e in enumerate(self.edges):
             for n in (e.i, e.j):

@@ -25,14 +25,16 @@ samples and comparisons that touch a hole are then invalid by themselves, withou
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
-import torch
-import torch.nn.functional as F
 
 from directfusion.camera import Intrinsics
 from directfusion.errors import TrackingError
+
+if TYPE_CHECKING:
+    import torch
 
 __all__ = [
     "PYRAMID_METHODS",
@@ -87,6 +89,8 @@ def intensity_pyramid(gray: np.ndarray, levels: int, method: str = "opencv") -> 
             h, w = g.shape[0] // 2, g.shape[1] // 2
             out.append(cv2.resize(g[: 2 * h, : 2 * w], (w, h), interpolation=cv2.INTER_AREA))
         return out
+    import torch  # heavy (~3 s): only for the torch and kornia pyramids, not the default
+
     t = torch.from_numpy(gray)[None, None]
     if method == "torch":
         return [x[0, 0].numpy() for x in intensity_pyramid_torch(t, levels)]
@@ -100,6 +104,8 @@ def intensity_pyramid(gray: np.ndarray, levels: int, method: str = "opencv") -> 
 
 def intensity_pyramid_torch(images: torch.Tensor, levels: int) -> list[torch.Tensor]:
     """Batch-first pure-torch pyramid: ``(B, C, H, W)`` -> list of ``(B, C, H >> l, W >> l)`` (2x2 means)."""
+    import torch.nn.functional as F  # heavy (~3 s): imported by the torch pyramid only
+
     if images.ndim != 4:
         raise TrackingError(f"expected (B, C, H, W) images, got shape {tuple(images.shape)}")
     out = [images]
@@ -183,4 +189,6 @@ class ImagePyramid:
 
     def tensors(self) -> list[torch.Tensor]:
         """The intensity levels as ``(1, 1, H_l, W_l)`` torch tensors (shared memory)."""
+        import torch  # heavy (~3 s): only for callers that want tensors
+
         return [torch.from_numpy(g)[None, None] for g in self.gray]

@@ -54,11 +54,10 @@ import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any, Callable
 
 import cv2
 import numpy as np
-import torch
 
 from directfusion.camera import Intrinsics
 from directfusion.errors import CaptureError, TrackingError
@@ -70,11 +69,13 @@ from directfusion.rig import Rig
 from directfusion.slam.align import AlignOptions, AlignResult, align
 from directfusion.slam.clock import FrameClock
 from directfusion.slam.keyframe import Keyframe, build_levels
-from directfusion.slam.photometric import photometric_jacobian, photometric_residuals
 from directfusion.slam.prepare import FramePreparer, PreparedFrame
 from directfusion.slam.pyramid import PYRAMID_METHODS
 from directfusion.slam.relocalise import Relocaliser
 from directfusion.slam.se3 import exp6, log6, orthonormalise, pose_delta
+
+if TYPE_CHECKING:
+    import torch
 
 log = logging.getLogger(__name__)
 
@@ -277,8 +278,8 @@ class Tracker:
     Args:
         camera: the colour camera (:class:`Intrinsics`, distortion allowed) or a registered
             :class:`Rig` (its colour camera).
-        config: :class:`TrackerConfig`. ``config.threads > 0`` sets OpenCV's and torch's thread
-            counts for the process. One thread is the default: the per-point work is small, and on
+        config: :class:`TrackerConfig`. ``config.threads > 0`` sets OpenCV's thread count for the
+            process (and torch's, once :meth:`residuals` imports it). One thread is the default: the per-point work is small, and on
             a shared two-core machine a second OpenCV thread for the image-wide operations gains
             nothing measurable (``bench/track.py``) while it competes with the other stages.
     """
@@ -294,7 +295,6 @@ class Tracker:
         self.config = config or TrackerConfig()
         c = self.config
         if c.threads > 0:
-            torch.set_num_threads(c.threads)
             cv2.setNumThreads(c.threads)
         self.prepare = FramePreparer(camera, c.levels, c.pyramid, c.min_depth, c.max_depth)
         self.intrinsics = self.prepare.intrinsics
@@ -377,6 +377,12 @@ class Tracker:
         left increment of ``T_cur_ref`` (translation first) at ``xi = 0``, in float64; pass ``xi``
         (``(1, 6)`` float64, requires_grad) to differentiate ``r`` with autograd instead.
         """
+        import torch  # heavy (~3 s): the differentiable residuals only, never the frame path
+
+        from directfusion.slam.photometric import photometric_jacobian, photometric_residuals
+
+        if self.config.threads > 0:
+            torch.set_num_threads(self.config.threads)
         if self.reference is None:
             raise TrackingError("residuals: the tracker has no reference frame yet")
         lv = self.reference.levels[level]

@@ -16,3 +16,16 @@ def test_cli_import_pulls_no_heavy_modules():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "", f"imported at CLI start-up: {out.stdout.strip()}"
+
+
+def test_reconstruct_stack_imports_no_torch_or_scipy():
+    """``reconstruct``'s frame path is numpy + OpenCV: its modules must not pull torch (~3 s) or
+    scipy (~1 s) at import; the pieces that need them import them where they are used."""
+    code = (
+        "import sys, directfusion.cli.reconstruct, directfusion.slam.system, directfusion.surfel.map, "
+        "directfusion.surfel.preview; "
+        "heavy = [m for m in ('torch', 'kornia', 'open3d', 'scipy') if m in sys.modules]; "
+        "print(','.join(heavy))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "", f"imported with the reconstruct stack: {out.stdout.strip()}"
