@@ -12,6 +12,15 @@ Each keyframe (:meth:`LoopCloser.process`):
    ``min_similarity``, best ``candidates``), plus the old keyframe nearest to it in the current
    pose estimate when it is within ``pose_radius_m`` / ``pose_radius_deg`` (drift is small between
    loops, so this catches revisits seen from a slightly different angle);
+2b. a candidate is a loop only on a *revisit* (:meth:`LoopCloser.revisit`): since the candidate, the
+   camera must have lost sight of its place (a keyframe in between, at the graph's current poses,
+   sees less than ``revisit_max_overlap`` of the candidate's 3-D keypoints inside its image), and no
+   keyframe since then may already be tied to the candidate by a loop edge. A camera turning on the
+   spot keeps its place in view, so its consecutive keyframes are not loops; a place that has been
+   returned to is closed once per return, not once per keyframe of the return. (ORB-SLAM excludes
+   the candidates covisible with the current keyframe for the same reason; the overlap is its
+   covisibility measured from the poses, and ``revisit_max_overlap`` 0.5 says "half of the place
+   went out of view", a definition, not a figure fitted to a sequence.);
 3. each candidate is verified geometrically: ORB matches (ratio test + mutual check) between the
    keyframe and the candidate's 3-D keypoints, PnP RANSAC (:func:`~directfusion.slam.relocalise.pnp_pose`)
    with at least ``min_inliers`` inliers making up ``min_inlier_ratio`` of the matches, and the
@@ -53,6 +62,8 @@ from directfusion.slam.se3 import pose_delta
 
 log = logging.getLogger(__name__)
 
+_VIEW_POINTS = 200  # keypoints per place for the revisit test: a share to 1/200, microseconds per pair
+
 __all__ = ["LoopConfig", "LoopClosure", "PlaceDatabase", "LoopCloser", "thumbnail_descriptor"]
 
 
@@ -69,6 +80,7 @@ class LoopConfig:
     max_loops: int = 1  # verified loop constraints added per keyframe (the best candidates first)
     pose_radius_m: float = 0.5
     pose_radius_deg: float = 25.0
+    revisit_max_overlap: float = 0.5  # share of a place's keypoints in view below which it was left
     orb_features: int = 1000
     ratio: float = 0.8
     min_inliers: int = 40
@@ -98,6 +110,8 @@ class LoopConfig:
             raise TrackingError(f"loop config: min_similarity must be in [-1, 1], got {self.min_similarity}")
         if self.min_inliers < 6:
             raise TrackingError(f"loop config: min_inliers must be at least 6 (PnP), got {self.min_inliers}")
+        if not 0.0 <= self.revisit_max_overlap <= 1.0:
+            raise TrackingError(f"loop config: revisit_max_overlap must be in [0, 1], got {self.revisit_max_overlap}")
 
 
 @dataclass
@@ -202,7 +216,9 @@ class LoopCloser:
         self.db = PlaceDatabase(config.thumbnail[0] * config.thumbnail[1])
         self.closures: list[LoopClosure] = []
         self.rejected = 0
+        self.not_revisits = 0
         self.culled = 0
+        self._view: dict[int, np.ndarray] = {}  # up to _VIEW_POINTS keypoints (keyframe frame) per kept place
         self.stats: list[dict] = []
         self._orb = cv2.ORB_create(nfeatures=config.orb_features)
 
@@ -231,6 +247,9 @@ class LoopCloser:
             self._close(found, rec)
         self.records[rec.id] = rec
         self.order.append(rec.id)
+        if rec.orb is not None:
+            pts = rec.orb.points[np.isfinite(rec.orb.points[:, 2])]
+            self._view[rec.id] = pts[:: max(1, len(pts) // _VIEW_POINTS)][:_VIEW_POINTS].astype(np.float64)
         if rec.descriptor is not None:
             self.db.add(rec.id, rec.descriptor)
         self._cull()
@@ -263,7 +282,38 @@ class LoopCloser:
             if best is not None and best not in [k for k, _ in out]:
                 d = self.records[best].descriptor
                 out.append((best, float(d @ rec.descriptor) if d is not None else float("nan")))
-        return out
+        kept = [(k, s) for k, s in out if self.revisit(k, rec.id)]
+        self.not_revisits += len(out) - len(kept)
+        return kept
+
+    def revisit(self, cand: int, kf: int) -> bool:
+        """Whether keyframe ``kf`` returns to ``cand``'s place (module docstring, 2b): some keyframe
+        between them saw less than ``revisit_max_overlap`` of it, and none since then is already
+        tied to it by a loop edge."""
+        pts = self._view.get(cand)
+        if pts is None or not len(pts):
+            return False
+        between = [k for k in self.order if cand < k < kf]
+        P = self.graph.poses([cand] + between)
+        if cand not in P:
+            return False
+        between = [k for k in between if k in P]
+        if not between:
+            return False
+        intr = self.intrinsics
+        Pw = pts @ P[cand][:3, :3].T + P[cand][:3, 3]  # (N, 3) world
+        T_k_w = np.stack([inv_T(P[k]) for k in between])  # (B, 4, 4)
+        X = np.einsum("bij,nj->bni", T_k_w[:, :3, :3], Pw) + T_k_w[:, None, :3, 3]  # (B, N, 3)
+        z = X[..., 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = intr.fx * X[..., 0] / z + intr.cx
+            v = intr.fy * X[..., 1] / z + intr.cy
+        inside = (z > 1e-3) & (u >= -0.5) & (u < intr.width - 0.5) & (v >= -0.5) & (v < intr.height - 0.5)
+        left = np.flatnonzero(inside.mean(axis=1) < self.config.revisit_max_overlap)
+        if not len(left):
+            return False  # the place never went out of view: the same visit
+        since = set(between[int(left[-1]) + 1:])
+        return not any((e.i == cand and e.j in since) or (e.j == cand and e.i in since) for e in self.graph.edges("loop"))
 
     def _verify(self, rec: KeyframeRecord, cand: KeyframeRecord, sim: float) -> LoopClosure | None:
         c = self.config
@@ -375,6 +425,7 @@ class LoopCloser:
                 if dt < lim and dr < c.cull_rotation_deg:
                     rec.orb = rec.descriptor = rec.loop_level = None
                     rec.culled = True
+                    self._view.pop(k, None)
                     self.db.remove(k)
                     self.culled += 1
                     return
@@ -384,6 +435,7 @@ class LoopCloser:
             "closures": len(self.closures),
             "optimised": sum(lc.optimised for lc in self.closures),
             "rejected_candidates": self.rejected,
+            "not_revisits": self.not_revisits,
             "culled_keyframes": self.culled,
             "kept_keyframes": sum(1 for r in self.records.values() if not r.culled),
         }

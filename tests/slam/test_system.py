@@ -51,6 +51,32 @@ def lap():
     return cap, Replay(cap, [cap.frame(i) for i in range(len(cap))])
 
 
+@pytest.fixture(scope="module")
+def spot():
+    """A camera turning back and forth on the spot (yaw +-12 deg every 2.5 s, pitch and roll
+    wobbles), as fr1/rpy does: it never leaves its place, so it never revisits one."""
+    from directfusion.fixtures import SyntheticCapture
+    from directfusion.fixtures.captures import registered_rig
+    from directfusion.fixtures.trajectory import look_rotation
+    from directfusion.geometry import make_T
+    from directfusion.io.trajectory import Trajectory
+    from directfusion.rig import Rig
+
+    base = registered_rig()
+    rig = Rig({"rgb": base.color.scaled(0.5)}, depth_camera="rgb", color_camera="rgb", depth_scale=base.depth_scale,
+              name="synthetic 320x240")
+    room = SyntheticCapture(seed=0, form="registered", rig=rig, frames=2).room
+    lo, hi = room.free_region
+    t = np.arange(90) / 15.0
+    yaw = np.radians(30.0) + np.radians(12.0) * np.sin(2 * np.pi * t / 2.5)
+    pitch = -np.radians(15.0) + np.radians(4.0) * np.sin(2 * np.pi * t / 3.3)
+    fwd = np.stack([np.cos(pitch) * np.cos(yaw), np.cos(pitch) * np.sin(yaw), np.sin(pitch)], axis=1)
+    R = look_rotation(fwd, np.radians(2.0) * np.sin(2 * np.pi * t / 1.7))
+    poses = make_T(R, np.repeat((0.5 * (lo + hi))[None], len(t), axis=0))
+    cap = SyntheticCapture(seed=0, form="registered", rig=rig, trajectory=Trajectory(t, poses), noise=True)
+    return cap, Replay(cap, [cap.frame(i) for i in range(len(cap))])
+
+
 def _ate(result, cap) -> float:
     return Evaluator(EvaluationConfig()).run(result.trajectory, cap.groundtruth).ate["rmse"]
 
@@ -95,6 +121,24 @@ def test_synthetic_loop_is_detected_closed_and_the_map_stays_single(lap):
     # every frame was fused, relative to its keyframe
     assert s["summary"]["fused"] == 150
     assert all(f.anchor >= 0 for f in res.frames)
+
+
+def test_no_loop_is_closed_without_a_revisit(spot):
+    """Place recognition proposes the old keyframes of a camera turning on the spot (they look
+    alike and verify geometrically), but the place never went out of view: not a loop. Without the
+    revisit rule (overlap 1: every candidate counts as left) the same run closes several."""
+    cap, replay = spot
+    runs = {}
+    for overlap in (0.5, 1.0):
+        cfg = ReconstructConfig(map=False)
+        cfg.loop.min_age_keyframes = 10
+        cfg.loop.revisit_max_overlap = overlap
+        runs[overlap] = reconstruct(replay, cfg).stats
+    s = runs[0.5]
+    assert s["summary"]["lost"] == 0
+    assert s["summary"]["loop_closures"] == 0 and s["loop_closures"] == [], s["loop_closures"]
+    assert s["loop"]["not_revisits"] > 0  # candidates were proposed and turned down
+    assert runs[1.0]["summary"]["loop_closures"] >= 2  # the test can fail: the rule is what holds
 
 
 def test_loop_closure_removes_drift_and_moves_the_map(lap, monkeypatch):
