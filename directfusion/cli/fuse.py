@@ -16,6 +16,7 @@ import typer
 from directfusion.cli import common
 from directfusion.config import load_config_file, write_config
 from directfusion.errors import DirectFusionError
+from directfusion.viz import RERUN_HELP, check_rerun_target, open_viewer
 
 __all__ = ["command", "load_fusion_config"]
 
@@ -39,6 +40,7 @@ def command(
     preview_pose: str = typer.Option("overview", "--preview-pose", help="Preview viewpoint: overview, first, last, frame:N or 'tx,ty,tz,qx,qy,qz,qw' (T_world_cam)."),
     config_file: Optional[Path] = typer.Option(None, "--config", help="YAML of FusionConfig options (or a config.yaml written by fuse)."),
     max_frames: Optional[int] = typer.Option(None, "--max-frames", min=1, help="Fuse only the first N frames."),
+    rerun: Optional[str] = typer.Option(None, "--rerun", metavar="FILE.rrd|spawn", help=RERUN_HELP),
 ) -> None:
     # the stage is imported here, not at the top, so that building the command table stays cheap
     from directfusion.io import open_capture
@@ -48,6 +50,8 @@ def command(
     from directfusion.surfel.pipeline import write_outputs
 
     parse_preview_pose(preview_pose)  # reject a bad value before the long run
+    if rerun is not None:
+        check_rerun_target(rerun, [capture, trajectory])
     cfg = load_fusion_config(config_file)
     traj = read_tum(trajectory)
     with open_capture(capture, rig=rig, fps=fps, depth_scale=depth_scale) as cap:
@@ -55,11 +59,12 @@ def command(
         out_dir = prepare_output_dir(out, inputs=[capture, trajectory])
         try:
             with common.progress_bar("fusing", total=len(cap) if max_frames is None else min(len(cap), max_frames),
-                                     extra="{surfels} surfels, {ms:.1f} ms/frame") as bar:
+                                     extra="{surfels} surfels, {ms:.1f} ms/frame") as bar, \
+                    open_viewer(rerun, [capture, trajectory], f"fuse {cap.path.name}") as viewer:
                 result = fuse_capture(
                     cap, traj, cfg,
                     progress=lambda st: bar.advance(1, surfels=st.surfels, ms=st.ms),
-                    stable_only=not all_surfels, max_frames=max_frames,
+                    stable_only=not all_surfels, max_frames=max_frames, viewer=viewer,
                 )
             cloud = result.cloud
             if len(cloud) == 0:
@@ -70,7 +75,7 @@ def command(
             write_config(out_dir, "fuse", cfg, arguments={
                 "capture": capture, "trajectory": trajectory, "rig": rig, "out": out, "all": all_surfels,
                 "preview_pose": preview_pose, "config": config_file, "max_frames": max_frames,
-                "fps": fps, "depth_scale": depth_scale,
+                "fps": fps, "depth_scale": depth_scale, "rerun": rerun,
             })
         except DirectFusionError:
             if not existed and out_dir.is_dir() and not any(out_dir.iterdir()):

@@ -19,6 +19,7 @@ from directfusion.config import load_config_file, write_config
 from directfusion.errors import CaptureError
 from directfusion.io import open_capture
 from directfusion.io.atomic import prepare_output_dir
+from directfusion.viz import RERUN_HELP, check_rerun_target, open_viewer
 
 # The tracker (torch, kornia) is imported inside the functions: the command table stays cheap to
 # build (tests/cli/test_startup.py).
@@ -48,9 +49,12 @@ def command(
     config: Optional[Path] = typer.Option(None, "--config", "-c", help="YAML file of tracker options (see config.yaml of a run)."),
     reference: Optional[str] = typer.Option(None, "--reference", help="Align each frame to the last 'keyframe' (default) or to the 'previous' frame."),
     max_frames: Optional[int] = typer.Option(None, "--max-frames", min=1, help="Track only the first N frames."),
+    rerun: Optional[str] = typer.Option(None, "--rerun", metavar="FILE.rrd|spawn", help=RERUN_HELP),
 ) -> None:
     from directfusion.slam.tracker import track_capture
 
+    if rerun is not None:
+        check_rerun_target(rerun, [capture])  # a bad path is refused before the long run
     overrides = {"reference": reference} if reference else {}
     cfg = load_tracker_config(config, overrides)
     with open_capture(capture, rig=rig, fps=fps, depth_scale=depth_scale) as cap:
@@ -63,16 +67,17 @@ def command(
         n = len(cap) if max_frames is None else min(max_frames, len(cap))
         view = _Limited(cap, n)
         t0 = time.perf_counter()
-        with common.progress_bar("track", n, "{fps:.1f} fps  {state}") as bar:
+        with common.progress_bar("track", n, "{fps:.1f} fps  {state}") as bar, \
+                open_viewer(rerun, [cap.path], f"track {cap.path.name}") as viewer:
             def progress(r) -> None:
                 elapsed = max(time.perf_counter() - t0, 1e-9)
                 bar.advance(1, fps=(r.index + 1) / elapsed, state=r.state)
 
-            result = track_capture(view, cfg, progress)
+            result = track_capture(view, cfg, progress, viewer=viewer)
         wall = time.perf_counter() - t0
         write_config(out_dir, "track", cfg, {"capture": str(cap.path), "rig": rig, "out": str(out_dir),
                                              "config": str(config) if config else None, "max_frames": max_frames,
-                                             "fps": fps, "depth_scale": depth_scale})
+                                             "fps": fps, "depth_scale": depth_scale, "rerun": rerun})
         paths = write_outputs(out_dir, result, str(cap.path))  # trajectory.tum last: marks completion
     s = result.summary()
     common.print_summary(

@@ -73,6 +73,7 @@ from directfusion.slam.prepare import FramePreparer, PreparedFrame
 from directfusion.slam.pyramid import PYRAMID_METHODS
 from directfusion.slam.relocalise import Relocaliser
 from directfusion.slam.se3 import exp6, log6, orthonormalise, pose_delta
+from directfusion.viz import NULL_VIEWER, Viewer
 
 if TYPE_CHECKING:
     import torch
@@ -629,8 +630,10 @@ class Tracker:
 
 
 def track_capture(capture: Capture, config: TrackerConfig | None = None,
-                  progress: Callable[[TrackResult], None] | None = None, tracker: Tracker | None = None) -> TrackOutput:
-    """Track every frame of a registered capture; ``progress(result)`` is called after each frame."""
+                  progress: Callable[[TrackResult], None] | None = None, tracker: Tracker | None = None,
+                  viewer: Viewer = NULL_VIEWER) -> TrackOutput:
+    """Track every frame of a registered capture; ``progress(result)`` is called after each frame,
+    ``viewer`` is shown each frame with its pose (:mod:`directfusion.viz`)."""
     rig = capture.rig
     if not rig.registered:
         raise CaptureError(
@@ -638,10 +641,12 @@ def track_capture(capture: Capture, config: TrackerConfig | None = None,
             "run `directfusion align` on the capture first", capture.path,
         )
     tracker = tracker or Tracker(rig, config)
+    viewer.camera(rig)
     results: list[TrackResult] = []
     for frame in capture:
         r = tracker.track(frame)
         results.append(r)
+        viewer.frame(frame, r.T_world_cam, r.keyframe_id if r.is_keyframe else None)
         if progress is not None:
             progress(r)
     if not results:

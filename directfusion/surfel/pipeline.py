@@ -25,10 +25,15 @@ from directfusion.io.trajectory import Trajectory
 from directfusion.preprocess import Undistorter
 from directfusion.surfel.config import FusionConfig
 from directfusion.surfel.map import FrameStats, FusionError, SurfelMap
+from directfusion.viz import NULL_VIEWER, Viewer
 
 log = logging.getLogger(__name__)
 
-__all__ = ["FusionResult", "fuse_capture", "pose_at", "write_outputs", "peak_rss_mib", "SKIP_REASONS"]
+__all__ = ["FusionResult", "fuse_capture", "pose_at", "write_outputs", "peak_rss_mib", "SKIP_REASONS", "VIEW_MAP_EVERY_S"]
+
+#: seconds of capture time between two refreshes of the map shown by a viewer (fusion with given
+#: poses has no keyframes to refresh it at); the last frame refreshes it too
+VIEW_MAP_EVERY_S = 1.0
 
 #: why a frame was not fused
 SKIP_REASONS = {
@@ -141,6 +146,7 @@ def fuse_capture(
     stable_only: bool = True,
     max_frames: int | None = None,
     surfel_map: SurfelMap | None = None,
+    viewer: Viewer = NULL_VIEWER,
 ) -> FusionResult:
     """Fuse every frame of ``capture`` posed by ``trajectory`` (``T_world_cam`` of the colour camera).
 
@@ -153,6 +159,8 @@ def fuse_capture(
         stable_only: what :attr:`FusionResult.cloud` holds.
         max_frames: stop after this many frames.
         surfel_map: continue fusing into an existing map (same camera) instead of a new one.
+        viewer: shown every fused frame with its pose, and the map every ``VIEW_MAP_EVERY_S``
+            seconds of capture time and at the end (:mod:`directfusion.viz`).
 
     Raises :class:`FusionError` when no frame at all could be fused (the message counts why).
     """
@@ -171,6 +179,9 @@ def fuse_capture(
     skipped: dict[str, list[int]] = {k: [] for k in SKIP_REASONS}
     poses: dict[int, np.ndarray] = {}
     scale = np.float32(capture.rig.depth_scale)
+    viewer.camera(capture.rig)
+    shown_map_t = -np.inf
+    last_fused = None
     t0 = time.perf_counter()
     for n, frame in enumerate(capture):
         if max_frames is not None and n >= max_frames:
@@ -189,11 +200,18 @@ def fuse_capture(
                 st = smap.integrate(depth, und.color(frame.color), T, frame.timestamp, frame.index)
                 if st.status == "fused":
                     poses[frame.index] = T
+                    last_fused = frame.index
+                    viewer.frame(frame, T)
+                    if frame.timestamp - shown_map_t >= VIEW_MAP_EVERY_S:
+                        shown_map_t = frame.timestamp
+                        viewer.surfels(frame.index, lambda: smap.export(stable_only=stable_only))
         if st.status != "fused":
             skipped[st.status].append(frame.index)
         frames.append(st)
         if progress is not None:
             progress(st)
+    if last_fused is not None:
+        viewer.surfels(last_fused, lambda: smap.export(stable_only=stable_only))
     wall = time.perf_counter() - t0
     if not poses:
         why = ", ".join(f"{len(v)} {SKIP_REASONS[k]}" for k, v in skipped.items() if v) or "the capture has no frames"

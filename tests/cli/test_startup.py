@@ -11,7 +11,7 @@ import sys
 def test_cli_import_pulls_no_heavy_modules():
     code = (
         "import sys, directfusion.cli.app as a; "
-        "heavy = [m for m in ('torch', 'kornia', 'open3d', 'scipy.optimize') if m in sys.modules]; "
+        "heavy = [m for m in ('torch', 'kornia', 'open3d', 'scipy.optimize', 'rerun') if m in sys.modules]; "
         "print(','.join(heavy))"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)

@@ -1,0 +1,191 @@
+"""``--rerun FILE.rrd``: what the recording holds (checked by Rerun's own ``rrd verify`` / ``rrd print``),
+that it is written atomically, and the errors a bad path gives before any work."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from clitools import assert_clean_error, listing, loop_start
+from directfusion.fixtures import write_synthetic_capture
+from directfusion.frame import Frame
+from directfusion.io.trajectory import write_tum
+from directfusion.viz import open_viewer
+
+pytest.importorskip("rerun")
+
+FRAMES = 10
+
+
+@pytest.fixture(scope="module")
+def room(tmp_path_factory) -> Path:
+    return write_synthetic_capture(loop_start("registered", FRAMES), tmp_path_factory.mktemp("cap") / "room")
+
+
+def rrd(*args: str | Path) -> subprocess.CompletedProcess:
+    """Rerun's command line (``rerun rrd ...``) from this environment."""
+    return subprocess.run([sys.executable, "-m", "rerun", "rrd", *map(str, args)], capture_output=True, text=True,
+                          timeout=120)
+
+
+def contents(path: Path) -> dict[str, set[str]]:
+    """Entity path -> archetypes logged to it, from ``rerun rrd print``; ``rrd verify`` must pass first."""
+    v = rrd("verify", path)
+    assert v.returncode == 0, v.stdout + v.stderr
+    p = rrd("print", path)
+    assert p.returncode == 0, p.stderr
+    out: dict[str, set[str]] = {}
+    for line in p.stdout.splitlines():  # "Chunk(...) with 1 rows (2 KiB) - /world/map - data columns: [Points3D:colors ...]"
+        if " - data columns: [" not in line:
+            continue
+        head, cols = line.split(" - data columns: [", 1)
+        entity = head.rsplit(" - ", 1)[1]
+        out.setdefault(entity, set()).update(c.split(":")[0] for c in cols.rstrip("]").split())
+    return out
+
+
+def rows(path: Path) -> dict[str, list[dict[str, str]]]:
+    """Entity path -> its rows (column -> cell text), from ``rerun rrd print -vvv``."""
+    out: dict[str, list[dict[str, str]]] = {}
+    entity, header = None, None
+    for line in rrd("print", "-vvv", path).stdout.splitlines():
+        if line.startswith("Chunk("):
+            entity, header = line.split(" - ")[1].strip(), None
+            out.setdefault(entity, [])
+            continue
+        cells = [c.strip(" │") for c in line.split("┆")]
+        if len(cells) < 2 or entity is None:
+            continue
+        if cells[0] == "RowId":
+            header = cells
+        elif header is not None and cells[0].startswith("row_"):
+            out[entity].append(dict(zip(header, cells)))
+    return out
+
+
+def no_temporaries(folder: Path) -> bool:
+    return not [p for p in folder.iterdir() if p.name.startswith(".tmp-")]
+
+
+def test_track_recording_has_images_camera_path_and_keyframes(cli, room, tmp_path):
+    out, rec = tmp_path / "out", tmp_path / "track.rrd"
+    r = cli("track", room, "-o", out, "--rerun", rec)
+    assert r.code == 0, r.stderr
+    c = contents(rec)
+    assert c["/world/camera/image"] == {"Pinhole"}
+    assert "Transform3D" in c["/world/camera"]
+    assert "EncodedImage" in c["/world/camera/image/color"] and "DepthImage" in c["/world/camera/image/depth"]
+    assert "LineStrips3D" in c["/world/path"] and "Points3D" in c["/world/keyframes"]
+    assert no_temporaries(tmp_path)
+
+
+def test_fuse_recording_has_the_surfel_map(cli, room, tmp_path):
+    out, rec = tmp_path / "out", tmp_path / "sub" / "fuse.rrd"  # its folder is created
+    r = cli("fuse", room, "--trajectory", room / "groundtruth.tum", "-o", out, "--rerun", rec, "--max-frames", "6")
+    assert r.code == 0, r.stderr
+    c = contents(rec)
+    assert "Points3D" in c["/world/map"] and "Pinhole" in c["/world/camera/image"]
+    assert "EncodedImage" in c["/world/camera/image/color"] and "LineStrips3D" in c["/world/path"]
+
+
+def test_the_recording_holds_what_was_logged(room, tmp_path):
+    """Frames, poses, a loop closure and the map as given, on the frame timeline."""
+    from directfusion.io import open_capture
+    from directfusion.io.ply import SurfelCloud
+
+    path = tmp_path / "v.rrd"
+    cloud = SurfelCloud(np.random.default_rng(0).random((500, 3), np.float32), np.zeros((500, 3), np.float32),
+                        np.full((500, 3), 200, np.uint8), np.full(500, 0.004, np.float32), np.ones(500, np.float32))
+    with open_capture(room) as cap, open_viewer(str(path), name="test") as v:
+        v.camera(cap.rig)
+        for k in range(3):
+            f = cap.frame(k)
+            T = np.eye(4)
+            T[:3, 3] = (0.1 * k, 0.0, 0.0)
+            v.frame(f, T, keyframe_id=k if k != 1 else None)
+        v.loop_closure(2, np.eye(4), T)
+        v.surfels(2, lambda: cloud)
+    assert path.stat().st_mode & 0o777 == 0o666 & ~_umask()
+    c = contents(path)
+    assert "LineStrips3D" in c["/world/loops"] and "Points3D" in c["/world/map"]
+    frames = {e: [r.get("frame") for r in rs] for e, rs in rows(path).items()}  # None: static
+    assert frames["/world/camera"] == ["0", "1", "2"]
+    assert frames["/world/keyframes"] == ["0", "2"]  # frame 1 made no keyframe
+    assert frames["/world/map"] == ["2"] and frames["/world/loops"] == ["2"]
+    assert all("log_time" not in r for rs in rows(path).values() for r in rs)  # the frame timeline only
+
+
+def _umask() -> int:
+    import os
+
+    m = os.umask(0o022)
+    os.umask(m)
+    return m
+
+
+@pytest.mark.parametrize("stop", [KeyboardInterrupt, RuntimeError])
+def test_an_interrupted_run_leaves_no_file(room, tmp_path, stop):
+    from directfusion.io import open_capture
+
+    path = tmp_path / "run.rrd"
+    with pytest.raises(stop):
+        with open_capture(room) as cap, open_viewer(str(path)) as v:
+            v.camera(cap.rig)
+            v.frame(cap.frame(0), np.eye(4))
+            assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".tmp-run.rrd.")]  # being written
+            raise stop()
+    assert listing(tmp_path) == []
+
+
+@pytest.mark.parametrize("target, needle", [
+    ("out.txt", "expects a .rrd file or 'spawn'"),
+    ("afile/x.rrd", "cannot create folder"),
+    ("/proc/x.rrd", "cannot write the Rerun recording here"),
+])
+def test_bad_rerun_path_is_one_line_before_any_work(cli, room, tmp_path, target, needle):
+    (tmp_path / "afile").write_text("a file, not a folder\n")
+    target = target if target.startswith("/") else str(tmp_path / target)
+    out = tmp_path / "out"
+    r = cli("track", room, "-o", out, "--rerun", target)
+    assert_clean_error(r, needle)
+    assert not out.exists()  # refused before the output folder was made
+
+
+def test_an_input_is_never_the_recording(cli, room, tmp_path):
+    r = cli("fuse", room, "--trajectory", room / "groundtruth.tum", "-o", tmp_path / "o", "--rerun", room / "x.rrd")
+    assert_clean_error(r, "inside the input folder")
+    assert not (room / "x.rrd").exists()
+
+
+def test_without_rerun_nothing_imports_it(room, tmp_path):
+    """The null viewer: a pipeline run without ``--rerun`` never loads the SDK."""
+    code = (
+        "import sys\n"
+        "from directfusion.cli.app import main\n"
+        f"code = main(['track', {str(room)!r}, '-o', {str(tmp_path / 'o')!r}, '--max-frames', '2'])\n"
+        "print(code, 'rerun' in sys.modules)\n"
+    )
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
+                         env={"DIRECTFUSION_NO_PROGRESS": "1", "PATH": "/usr/bin:/bin"})
+    assert res.stdout.split()[-2:] == ["0", "False"], res.stdout + res.stderr
+
+
+def test_null_viewer_takes_every_call():
+    v = open_viewer(None)
+    with v:
+        v.frame(Frame(0, 0.0, np.zeros((2, 2, 3), np.uint8), np.zeros((2, 2), np.uint16), 0.001), np.eye(4), 0)
+        v.loop_closure(0, np.eye(4), np.eye(4))
+        v.correct(0, {0: np.eye(4)}, {})
+        v.surfels(0, lambda: pytest.fail("the null viewer exports nothing"))
+
+
+def test_the_rerun_command_is_installed_beside_python():
+    """``pip install -e .`` puts Rerun's viewer and CLI in the environment: ``.venv/bin/rerun``."""
+    exe = Path(sys.executable).parent / "rerun"
+    assert exe.is_file(), exe
+    res = subprocess.run([str(exe), "--version"], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0 and "rerun" in res.stdout, res.stdout + res.stderr
