@@ -80,7 +80,7 @@ def command(
     if _is_rig_spec(path):
         info: dict[str, Any] = {"rig": rig_summary(load_rig(path))}
     else:
-        with open_capture(path, rig=rig, fps=fps, depth_scale=depth_scale) as cap:
+        with _open(path, rig, fps, depth_scale) as cap:
             desc = cap.describe()
             ts = cap.timestamps()
             if len(ts):
@@ -97,7 +97,7 @@ def command(
                         desc.update({f"first_frame_{k}": v for k, v in frame_summary(frame).items()})
                     n += 1
                 desc["frames_checked"] = n
-            else:
+            elif len(cap):
                 if cap.random_access:
                     first = cap.frame(0)
                 else:
@@ -132,6 +132,21 @@ def command(
             + f"{ext['rotation_deg']:.3f}°",
         ))
     common.print_summary("cameras", rows, ("camera", "size", "fx", "fy", "cx", "cy", "distortion", f"pose in {r['reference']}"))
+
+
+def _open(path: str, rig: Optional[str], fps: Optional[float], depth_scale: Optional[float]):
+    """The capture at ``path``; a RealSense recording opens without depth or colour too (a board
+    recording of the infrared and colour streams): ``info`` then lists its streams, frame counts
+    and factory calibration."""
+    from directfusion.io import REALSENSE_SUFFIXES
+
+    p = Path(path)
+    if p.is_file() and p.suffix.lower() in REALSENSE_SUFFIXES and fps is None and depth_scale is None:
+        from directfusion.io.realsense import RealSenseCapture
+        from directfusion.rig import resolve_rig
+
+        return RealSenseCapture(p, rig=resolve_rig(rig), rgbd=False)
+    return open_capture(path, rig=rig, fps=fps, depth_scale=depth_scale)
 
 
 def _json_default(o: Any) -> Any:

@@ -121,13 +121,19 @@ class RealSenseCapture(Capture):
         max_diff: largest colour-depth time difference of a frame, seconds; default one frame
             period of the slower of the two streams.
         timeout_s: longest wait for librealsense's playback thread before giving up.
+        rgbd: False opens a recording without depth or without colour too (a board recording of
+            the infrared and colour streams, for ``info`` and ``calibrate``): it then has no RGB-D
+            frames (``len() == 0``) unless both streams are there, and its factory rig's depth
+            camera is ``infrared`` (the D4xx's depth is computed in the left imager's frame) or,
+            without infrared, ``color``. :meth:`stream_frames` reads any stream.
     """
 
     kind = "RealSense recording"
 
     def __init__(self, path: str | Path, rig: Rig | None = None, max_diff: float | None = None,
-                 timeout_s: float = 10.0):
+                 timeout_s: float = 10.0, rgbd: bool = True):
         self.path = Path(path)
+        self.rgbd = bool(rgbd)
         self.timeout_s = float(timeout_s)
         self._players: weakref.WeakSet = weakref.WeakSet()  # iterations running, stopped by close()
         if not self.path.exists():
@@ -146,7 +152,9 @@ class RealSenseCapture(Capture):
         try:
             self.device = self._device_info(dev)
             self.streams = self._stream_infos(dev)
-            for need in ("depth", "color"):
+            if not self.streams and not self.rgbd:
+                raise CaptureError("recording has no video stream (recorded streams: none)", self.path)
+            for need in ("depth", "color") if self.rgbd else ():
                 if need not in self.streams:
                     have = ", ".join(f"{s.stream} {s.format}" for s in self.streams.values()) or "none"
                     what = "depth (Z16)" if need == "depth" else "colour"
@@ -160,8 +168,10 @@ class RealSenseCapture(Capture):
         if rig is not None:
             self._check_user_rig(rig)
         self.rig = rig if rig is not None else self.factory_rig
-        c, d = self.streams["color"], self.streams["depth"]
-        self.max_diff = float(max_diff) if max_diff is not None else 1.0 / max(1, min(c.fps, d.fps))
+        c, d = self.streams.get("color"), self.streams.get("depth")
+        self.max_diff = float(max_diff) if max_diff is not None else 1.0 / max(1, min(s.fps for s in self.streams.values()))
+        if c is not None and d is not None and max_diff is None:
+            self.max_diff = 1.0 / max(1, min(c.fps, d.fps))
         self._build_index()
         self.metadata = {
             "name": self.path.stem,
@@ -169,12 +179,12 @@ class RealSenseCapture(Capture):
             "serial": self.device.get("serial", ""),
             "firmware": self.device.get("firmware", ""),
             "streams": ", ".join(f"{s.name}: {s.stream} {s.format} {s.width}x{s.height}@{s.fps}" for s in self.streams.values()),
-            "recorded_color_frames": self._n_raw["color"],
-            "recorded_depth_frames": self._n_raw["depth"],
-            "unpaired_color_frames": self._n_raw["color"] - len(self._pairs),
-            "pairing": f"colour with nearest depth, each used once, closer than {self.max_diff:.4g} s",
+            **{f"recorded_{n}_frames": k for n, k in self._n_raw.items()},
             "calibration": "factory" if rig is None else "user rig",
         }
+        if c is not None and d is not None:
+            self.metadata["unpaired_color_frames"] = self._n_raw["color"] - len(self._pairs)
+            self.metadata["pairing"] = f"colour with nearest depth, each used once, closer than {self.max_diff:.4g} s"
 
     # -- opening ---------------------------------------------------------------------------------
     def _load(self, ctx):
@@ -249,7 +259,10 @@ class RealSenseCapture(Capture):
 
     def _depth_scale(self, dev) -> float:
         rs = _rs()
-        sensor = dev.query_sensors()[self._sensor_of["depth"]]
+        stereo = next((n for n in ("depth", "infrared", "infrared2") if n in self._sensor_of), None)
+        if stereo is None:
+            return 0.001  # a colour-only recording: no depth to scale
+        sensor = dev.query_sensors()[self._sensor_of[stereo]]
         try:
             if sensor.supports(rs.option.depth_units):
                 ds = float(sensor.get_option(rs.option.depth_units))
@@ -270,27 +283,29 @@ class RealSenseCapture(Capture):
                     out[(a, b)] = _T_of(pa.get_extrinsics_to(pb))
                 except RuntimeError:
                     pass
-        if ("depth", "color") not in out:
+        if ("depth", "color") not in out and "depth" in self._profiles and "color" in self._profiles:
             raise CaptureError("recording has no extrinsics between its depth and colour streams", self.path)
         return out
 
     def _factory_rig(self) -> Rig:
         cams = {name: s.intrinsics for name, s in self.streams.items()}
+        ref = "color" if "color" in cams else next(iter(cams))
         T_ref_cam = {}
         for name in cams:
-            if name == "color":
+            if name == ref:
                 continue
-            T = self.factory_extrinsics.get((name, "color"))
+            T = self.factory_extrinsics.get((name, ref))
             if T is None:
-                log.warning("%s: no extrinsics from %s to colour; %s left out of the rig", self.path, name, name)
+                log.warning("%s: no extrinsics from %s to %s; %s left out of the rig", self.path, name, ref, name)
                 continue
             T_ref_cam[name] = T
-        cams = {n: c for n, c in cams.items() if n == "color" or n in T_ref_cam}
+        cams = {n: c for n, c in cams.items() if n == ref or n in T_ref_cam}
+        depth = next((n for n in ("depth", "infrared") if n in cams), ref)
         dev = self.device.get("name", "RealSense")
         serial = self.device.get("serial", "")
         try:
-            return Rig(cams, depth_camera="depth", color_camera="color", depth_scale=self.depth_scale,
-                       T_ref_cam=T_ref_cam, reference="color",
+            return Rig(cams, depth_camera=depth, color_camera="color" if "color" in cams else ref,
+                       depth_scale=self.depth_scale, T_ref_cam=T_ref_cam, reference=ref,
                        name=f"{dev} {serial} factory calibration ({self.path.name})".strip())
         except RigError as e:
             raise CaptureError(f"factory calibration is unusable: {e.problem}", self.path) from None
@@ -299,24 +314,33 @@ class RealSenseCapture(Capture):
         if rig.registered:
             raise RigError("rig says depth is registered to colour, but a RealSense recording's depth comes from the depth "
                            "camera; give a rig with separate depth and colour cameras", self.path)
-        for role, cam, stream in (("colour", rig.color, self.streams["color"]), ("depth", rig.depth, self.streams["depth"])):
-            if (cam.width, cam.height) != (stream.width, stream.height):
+        for role, cam, stream in (("colour", rig.color, self.streams.get("color")), ("depth", rig.depth, self.streams.get("depth"))):
+            if stream is not None and (cam.width, cam.height) != (stream.width, stream.height):
                 raise RigError(
                     f"rig {rig.name or ''} {role} camera is {cam.width}x{cam.height} but the recording's {role} stream "
                     f"is {stream.width}x{stream.height}", self.path)
 
     # -- index -----------------------------------------------------------------------------------
     def _build_index(self) -> None:
-        raw: dict[str, list[tuple[int, float]]] = {"color": [], "depth": []}
-        for sf in self._play(("color", "depth"), decode=False):
+        raw: dict[str, list[tuple[int, float]]] = {n: [] for n in self.streams}
+        for sf in self._play(tuple(self.streams), decode=False):
             raw[sf.stream].append((sf.frame_number, sf.timestamp))
         self._n_raw = {k: len(v) for k, v in raw.items()}
+        #: per stream, the frame numbers and timestamps (seconds) of every recorded frame
+        self.stream_index = {k: list(v) for k, v in raw.items()}
         # librealsense stops quietly at data it cannot read: compare with what the file holds
         for k, n in self._n_raw.items():
             stored = (self.stored_frames or {}).get(k)
             if stored is not None and n < stored:
                 raise CaptureError(f"damaged recording: only {n} of its {stored} {'colour' if k == 'color' else k} frames "
                                    "could be played back (corrupt or truncated data)", self.path)
+        self._raw = raw
+        self._pairs: list[tuple[int, int]] = []
+        if not self.rgbd:
+            if not any(raw.values()):
+                raise CaptureError("recording holds no frames", self.path)
+            if not raw.get("depth") or not raw.get("color"):
+                return
         if not raw["depth"]:
             raise CaptureError("recording holds no depth frames", self.path)
         if not raw["color"]:
@@ -329,14 +353,13 @@ class RealSenseCapture(Capture):
             log.warning("%s: %d colour frame(s) with non-increasing timestamps are skipped", self.path, len(cts) - len(keep))
         pairs = associate(cts[keep], dts, self.max_diff)
         #: (colour ordinal, depth ordinal) of every frame, in colour order
-        self._pairs: list[tuple[int, int]] = [(int(keep[i]), j) for i, j in pairs]
-        self._raw = raw
-        if not self._pairs:
+        self._pairs = [(int(keep[i]), j) for i, j in pairs]
+        if not self._pairs and self.rgbd:
             raise CaptureError(
                 f"no colour frame has a depth frame within {self.max_diff:.3g} s ({len(cts)} colour, {len(dts)} depth frames)",
                 self.path)
         unpaired = self._n_raw["color"] - len(self._pairs)
-        if unpaired:
+        if unpaired and self._pairs:
             log.info("%s: %d colour frame(s) without a depth frame within %.3g s are skipped", self.path, unpaired, self.max_diff)
 
     def __len__(self) -> int:
@@ -402,6 +425,14 @@ class RealSenseCapture(Capture):
     def describe(self) -> dict[str, Any]:
         d = super().describe()
         d["random_access"] = False
+        for name, role in (("depth", "depth"), ("color", "color")):
+            if name not in self.streams:
+                d[role] = f"none (no {'depth (Z16)' if name == 'depth' else 'colour'} stream; RGB-D frames: 0)"
+        for name, st in self.streams.items():
+            ts = [t for _, t in self.stream_index.get(name, [])]
+            rate = (len(ts) - 1) / (ts[-1] - ts[0]) if len(ts) > 1 and ts[-1] > ts[0] else 0.0
+            d[f"stream {name}"] = (f"{st.stream} {st.index} {st.format} {st.width}x{st.height}@{st.fps}: "
+                                   f"{len(ts)} frames" + (f", {rate:.2f} fps measured" if rate else ""))
         return d
 
     def close(self) -> None:

@@ -209,7 +209,9 @@ def test_bad_recordings(cli, tmp_path):
     (tmp_path / "truncated.db3").write_bytes(data[: len(data) // 3])
     (tmp_path / "text.bag").write_text("not a bag\n")
     before, files = checksums(tmp_path), listing(tmp_path)
-    assert_clean_error(cli("info", no_depth), str(no_depth), "recording has no depth (Z16) stream")
+    r = cli("info", no_depth, "--json")  # a recording without depth is described, not refused
+    assert r.code == 0, r.stderr
+    assert json.loads(r.stdout)["capture"]["depth"].startswith("none (no depth (Z16) stream")
     assert_clean_error(cli("info", tmp_path / "truncated.db3"), "truncated.db3", "corrupt recording")
     assert_clean_error(cli("info", tmp_path / "text.bag"), "text.bag", "not a readable RealSense recording")
     assert_clean_error(cli("info", good, "--rig", "d415-paper"), "good.db3", "colour camera is 640x480 but the recording's colour stream is 32x24")
@@ -251,3 +253,32 @@ def test_the_installed_entry_point(tmp_path):
     assert dbg.returncode == 1 and "Traceback" in dbg.stderr  # --debug shows it
     ver = subprocess.run([str(exe), "--version"], capture_output=True, text=True, timeout=60)
     assert ver.returncode == 0 and ver.stdout.startswith("directfusion ")
+
+
+def test_info_on_a_board_recording_without_depth(cli, tmp_path):
+    """A realsense-viewer board recording (emitter off): two infrared streams and colour, no depth.
+    ``info`` lists the streams, formats, frame counts and the factory calibration of all three."""
+    from directfusion.fixtures.boards import synthetic_d415_rig
+
+    rig = synthetic_d415_rig()
+    L, R, C = rig.intrinsics("left"), rig.intrinsics("right"), rig.intrinsics("rgb")
+    path = tmp_path / "board.db3"
+    with RecordingWriter(path, L, C, rig.T("rgb", "left"), infrared=[(L, np.eye(4)), (R, rig.T("right", "left"))],
+                         with_depth=False) as w:
+        for n in range(4):
+            w.infrared(1, n / 30, np.zeros((480, 640), np.uint8), n)
+            w.infrared(2, n / 30, np.zeros((480, 640), np.uint8), n)
+            w.color(n / 30, np.zeros((480, 640, 3), np.uint8), n)
+    before = checksums(tmp_path)
+    d = info_json(cli, path)
+    c = d["capture"]
+    assert c["frames"] == 0 and c["depth"].startswith("none")
+    assert c["recorded_infrared_frames"] == c["recorded_infrared2_frames"] == c["recorded_color_frames"] == 4
+    assert c["stream infrared"].startswith("infrared 1 y8 640x480@30: 4 frames")
+    cams = d["rig"]["cameras"]
+    assert set(cams) == {"color", "infrared", "infrared2"} and d["rig"]["depth_camera"] == "infrared"
+    t = np.array(cams["infrared2"]["T_color_infrared2"]["translation_m"]) - np.array(cams["infrared"]["T_color_infrared"]["translation_m"])
+    np.testing.assert_allclose(t, rig.T("rgb", "right")[:3, 3] - rig.T("rgb", "left")[:3, 3], atol=1e-6)
+    r = cli("info", path)
+    assert r.code == 0 and "infrared2" in r.stdout
+    assert checksums(tmp_path) == before
