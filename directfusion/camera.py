@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from directfusion.errors import RigError
+from directfusion.errors import RigError, brief
 
 __all__ = ["DISTORTION_MODELS", "Distortion", "Intrinsics"]
 
@@ -146,16 +146,16 @@ class Intrinsics:
         for name in ("width", "height"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v <= 0:
-                raise RigError(f"{name}: must be a positive integer, got {v!r}")
+                raise RigError(f"{name}: must be a positive integer, got {brief(v)}")
             object.__setattr__(self, name, int(v))
         for name in ("fx", "fy", "cx", "cy"):
             v = getattr(self, name)
             try:
                 fv = float(v)
             except (TypeError, ValueError):
-                raise RigError(f"{name}: must be a number, got {v!r}") from None
+                raise RigError(f"{name}: must be a number, got {brief(v)}") from None
             if not np.isfinite(fv):
-                raise RigError(f"{name}: must be finite, got {v!r}")
+                raise RigError(f"{name}: must be finite, got {brief(v)}")
             object.__setattr__(self, name, fv)
         if self.fx <= 0 or self.fy <= 0:
             raise RigError(f"focal lengths must be positive, got fx={self.fx}, fy={self.fy}")

@@ -14,8 +14,6 @@ import sys
 from pathlib import Path
 from typing import Any, Mapping, TypeVar
 
-import yaml
-
 from directfusion.errors import DirectFusionError
 from directfusion.io.atomic import atomic_write_text
 
@@ -120,6 +118,7 @@ def load_config_file(cls: type[T], path: str | Path | None, command: str, sectio
 def write_config(out_dir: str | Path, command: str, config: Any, arguments: Mapping[str, Any] | None = None) -> Path:
     """Write ``config.yaml``: the command, its arguments, the typed config and the environment."""
     from directfusion import __version__
+    from directfusion.io.yamlfile import dump_yaml
 
     doc = {
         "directfusion": __version__,
@@ -131,7 +130,7 @@ def write_config(out_dir: str | Path, command: str, config: Any, arguments: Mapp
         "config": to_plain(config),
     }
     path = Path(out_dir) / "config.yaml"
-    atomic_write_text(path, yaml.safe_dump(doc, sort_keys=False))
+    atomic_write_text(path, dump_yaml(doc))
     return path
 
 

@@ -7,7 +7,25 @@ to do about it. The CLI prints it as ``error: <message>`` and exits with code 1.
 
 from __future__ import annotations
 
+import reprlib
 from pathlib import Path
+from typing import Any
+
+MAX_MESSAGE = 1000  # characters of a message; longer ones keep their start and end
+
+_BRIEF = reprlib.Repr()
+_BRIEF.maxstring = _BRIEF.maxother = 60
+_BRIEF.maxlist = _BRIEF.maxtuple = _BRIEF.maxdict = _BRIEF.maxset = 6
+_BRIEF.maxlevel = 3
+
+
+def brief(value: Any) -> str:
+    """``repr(value)`` shortened for a message: a few items, a few levels, strings cut at 60 characters.
+
+    A value read from a file can be huge (a list of a million numbers, a YAML alias expanded
+    many times over); a message quotes enough of it to recognise, never all of it.
+    """
+    return _BRIEF.repr(value)
 
 
 class DirectFusionError(Exception):
@@ -16,8 +34,10 @@ class DirectFusionError(Exception):
     def __init__(self, message: str, path: str | Path | None = None):
         self.path = Path(path) if path is not None else None
         self.problem = message
-        text = f"{path}: {message}" if path is not None else message
-        super().__init__(" ".join(text.split()))  # always one line
+        text = " ".join((f"{path}: {message}" if path is not None else message).split())  # always one line
+        if len(text) > MAX_MESSAGE:
+            text = f"{text[:MAX_MESSAGE * 2 // 3]} ... {text[-MAX_MESSAGE // 3:]}"
+        super().__init__(text)
 
 
 class InputError(DirectFusionError):

@@ -13,10 +13,9 @@ from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
-import yaml
 
 from directfusion.camera import Distortion, Intrinsics
-from directfusion.errors import RigError
+from directfusion.errors import RigError, brief
 from directfusion.geometry import NonRigidError, as_rigid, inv_T, make_T
 
 __all__ = ["SCHEMA", "Camera", "Rig", "PRESETS", "load_rig", "resolve_rig"]
@@ -77,9 +76,9 @@ class Rig:
         try:
             ds = float(depth_scale)
         except (TypeError, ValueError):
-            raise RigError(f"depth_scale: must be a number (metres per depth unit), got {depth_scale!r}") from None
+            raise RigError(f"depth_scale: must be a number (metres per depth unit), got {brief(depth_scale)}") from None
         if not math.isfinite(ds) or ds <= 0:
-            raise RigError(f"depth_scale: must be a positive number (metres per depth unit), got {depth_scale!r}")
+            raise RigError(f"depth_scale: must be a positive number (metres per depth unit), got {brief(depth_scale)}")
         self.depth_scale = ds
         self.name = name
         self.extrinsics_std = dict(extrinsics_std or {})
@@ -181,9 +180,9 @@ class Rig:
         return out
 
     def to_yaml(self) -> str:
-        return "# directfusion rig file (see CONVENTIONS.md)\n" + yaml.safe_dump(
-            self.to_dict(), sort_keys=False, default_flow_style=None, width=120
-        )
+        from directfusion.io.yamlfile import dump_yaml
+
+        return "# directfusion rig file (see CONVENTIONS.md)\n" + dump_yaml(self.to_dict(), default_flow_style=None, width=120)
 
     def save(self, path: str | Path) -> None:
         from directfusion.io.atomic import atomic_write_text
@@ -236,18 +235,18 @@ def _plain(v: Any) -> Any:
 
 def _num(v: Any, field_name: str, positive: bool = False) -> float:
     if isinstance(v, bool) or not isinstance(v, (int, float)):
-        raise RigError(f"{field_name}: must be a number, got {v!r}")
+        raise RigError(f"{field_name}: must be a number, got {brief(v)}")
     fv = float(v)
     if not math.isfinite(fv):
-        raise RigError(f"{field_name}: must be finite, got {v!r}")
+        raise RigError(f"{field_name}: must be finite, got {brief(v)}")
     if positive and fv <= 0:
-        raise RigError(f"{field_name}: must be positive, got {v!r}")
+        raise RigError(f"{field_name}: must be positive, got {brief(v)}")
     return fv
 
 
 def _int(v: Any, field_name: str) -> int:
     if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
-        raise RigError(f"{field_name}: must be a positive integer, got {v!r}")
+        raise RigError(f"{field_name}: must be a positive integer, got {brief(v)}")
     return v
 
 
@@ -304,7 +303,7 @@ def _rig_from_dict(d: Any) -> Rig:
     if schema is None:
         raise RigError(f"schema: missing (expected {SCHEMA!r})")
     if schema != SCHEMA:
-        raise RigError(f"schema: unsupported version {schema!r}; this directfusion reads {SCHEMA!r}")
+        raise RigError(f"schema: unsupported version {brief(schema)}; this directfusion reads {SCHEMA!r}")
     unknown = set(d) - _TOP_KEYS
     if unknown:
         raise RigError(f"unknown field(s) {', '.join(sorted(map(str, unknown)))}")
@@ -314,7 +313,7 @@ def _rig_from_dict(d: Any) -> Rig:
     cameras = {str(n): _camera_from_dict(str(n), c) for n, c in cams_d.items()}
     reference = str(d.get("reference", next(iter(cameras))))
     if reference not in cameras:
-        raise RigError(f"reference: {reference!r} is not one of the cameras ({', '.join(cameras)})")
+        raise RigError(f"reference: {brief(reference)} is not one of the cameras ({', '.join(cameras)})")
     for key in ("depth_camera", "color_camera", "depth_scale"):
         if key not in d:
             raise RigError(f"{key}: missing")

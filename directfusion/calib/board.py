@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from directfusion.errors import CalibrationError, InputError
+from directfusion.errors import CalibrationError, InputError, brief
 
 __all__ = ["Board", "BoardError", "load_board", "builtin_boards", "canonical_corner_order", "BOARD_SCHEMA"]
 
@@ -48,14 +48,14 @@ class Board:
         for k in ("cols", "rows"):
             v = getattr(self, k)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 2:
-                raise BoardError(f"board {k}: must be an integer >= 2 (inner corners), got {v!r}")
+                raise BoardError(f"board {k}: must be an integer >= 2 (inner corners), got {brief(v)}")
             object.__setattr__(self, k, int(v))
         try:
             sq = float(self.square)
         except (TypeError, ValueError):
-            raise BoardError(f"board square size must be a number in metres, got {self.square!r}") from None
+            raise BoardError(f"board square size must be a number in metres, got {brief(self.square)}") from None
         if not np.isfinite(sq) or sq <= 0:
-            raise BoardError(f"board square size must be positive (metres), got {self.square!r}")
+            raise BoardError(f"board square size must be positive (metres), got {brief(self.square)}")
         object.__setattr__(self, "square", sq)
         if not self.name:
             object.__setattr__(self, "name", self.spec)
@@ -120,12 +120,12 @@ def _board_from_file(path: Path) -> Board:
 
     doc = read_yaml_mapping(path, BoardError, "board file")
     if doc.get("schema") != BOARD_SCHEMA:
-        raise BoardError(f"schema: expected {BOARD_SCHEMA!r}, got {doc.get('schema')!r}", path)
+        raise BoardError(f"schema: expected {BOARD_SCHEMA!r}, got {brief(doc.get('schema'))}", path)
     unknown = set(doc) - _BOARD_KEYS
     if unknown:
         raise BoardError(f"unknown field(s) {', '.join(sorted(map(str, unknown)))}", path)
     if doc.get("type", "checkerboard") != "checkerboard":
-        raise BoardError(f"type: only 'checkerboard' boards are supported, got {doc.get('type')!r}", path)
+        raise BoardError(f"type: only 'checkerboard' boards are supported, got {brief(doc.get('type'))}", path)
     ic = doc.get("inner_corners")
     if not isinstance(ic, dict) or "cols" not in ic or "rows" not in ic:
         raise BoardError("inner_corners: expected {cols: N, rows: M}", path)

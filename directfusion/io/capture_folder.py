@@ -16,12 +16,11 @@ from pathlib import Path
 from typing import Any, Iterable, Mapping
 
 import numpy as np
-import yaml
 
-from directfusion.errors import CaptureError, ImageError
+from directfusion.errors import CaptureError, ImageError, brief
 from directfusion.frame import Capture, Frame
 from directfusion.io.atomic import atomic_write_text, clean_stale_temporaries, prepare_output_dir
-from directfusion.io.yamlfile import read_yaml_mapping
+from directfusion.io.yamlfile import dump_yaml, read_yaml_mapping
 from directfusion.io.images import read_color, read_depth, write_color, write_depth
 from directfusion.rig import Rig
 
@@ -83,10 +82,10 @@ def parse_frames_txt(text: str, source: str = "frames.txt") -> list[FrameRecord]
         if idx != len(out):
             raise CaptureError(f"line {lineno}: frame index {idx}, expected {len(out)} (indices run 0, 1, 2, ...)", source)
         if out and ts <= out[-1].timestamp:
-            raise CaptureError(f"line {lineno}: timestamp {ts!r} is not after the previous one (timestamps must increase)", source)
+            raise CaptureError(f"line {lineno}: timestamp {brief(ts)} is not after the previous one (timestamps must increase)", source)
         for p in (parts[2], parts[3]):
             if Path(p).is_absolute() or ".." in Path(p).parts:
-                raise CaptureError(f"line {lineno}: path {p!r} must be relative and inside the folder", source)
+                raise CaptureError(f"line {lineno}: path {brief(p)} must be relative and inside the folder", source)
         out.append(FrameRecord(idx, ts, parts[2], parts[3], dts))
     return out
 
@@ -105,15 +104,15 @@ class CaptureFolder(Capture):
             raise CaptureError("not a complete capture folder: capture.yaml is missing (interrupted run? rerun it)", self.path)
         meta = read_yaml_mapping(meta_path, CaptureError, "capture file")
         if meta.get("schema") != CAPTURE_SCHEMA:
-            raise CaptureError(f"schema: expected {CAPTURE_SCHEMA!r}, got {meta.get('schema')!r}", meta_path)
+            raise CaptureError(f"schema: expected {CAPTURE_SCHEMA!r}, got {brief(meta.get('schema'))}", meta_path)
         extra = meta.get("metadata") or {}
         if not isinstance(extra, dict):
-            raise CaptureError(f"metadata: expected a mapping, got {extra!r}", meta_path)
+            raise CaptureError(f"metadata: expected a mapping, got {brief(extra)}", meta_path)
         names = {}
         for key, default in (("rig", "rig.yaml"), ("index", "frames.txt")):
             v = meta.get(key, default)
             if not isinstance(v, str) or not v or Path(v).is_absolute() or ".." in Path(v).parts:
-                raise CaptureError(f"{key}: expected a file name inside the folder, got {v!r}", meta_path)
+                raise CaptureError(f"{key}: expected a file name inside the folder, got {brief(v)}", meta_path)
             names[key] = v
         self.metadata: dict[str, Any] = dict(extra)
         self.metadata["name"] = meta.get("name", self.path.name)
@@ -247,7 +246,7 @@ class CaptureWriter:
             "source": self.source,
             "metadata": self.metadata,
         }
-        atomic_write_text(self.path / "capture.yaml", yaml.safe_dump(meta, sort_keys=False))
+        atomic_write_text(self.path / "capture.yaml", dump_yaml(meta))
         return self.path
 
 
