@@ -116,7 +116,7 @@ def time_kornia_parts(gray: np.ndarray, n: int = 20) -> dict:
     import kornia
 
     from directfusion.slam.pyramid import image_gradients
-    from directfusion.slam.se3 import exp6
+    from directfusion.geometry import exp6, se3_exp_torch
 
     t = torch.from_numpy(gray)[None, None]
     xi = torch.tensor([[0.01, -0.02, 0.03, 0.01, 0.02, -0.01]], dtype=torch.float64)
@@ -128,6 +128,7 @@ def time_kornia_parts(gray: np.ndarray, n: int = 20) -> dict:
         "kornia_spatial_gradient_ms": med(lambda: kornia.filters.spatial_gradient(t)),
         "opencv_central_difference_ms": med(lambda: image_gradients(gray)),
         "kornia_se3_exp_ms": med(lambda: kornia.geometry.liegroup.Se3.exp(xi).matrix()),
+        "se3_exp_torch_ms": med(lambda: se3_exp_torch(xi)),
         "exp6_ms": med(lambda: exp6(xi[0].numpy()), 200),
     }
 

@@ -1,4 +1,4 @@
-"""Rigid-body geometry in float64 numpy: poses, rotations, quaternions, SE(3) exp/log.
+"""Rigid-body geometry: poses, rotations, quaternions and the one home of the SO(3)/SE(3) exp/log maps.
 
 Conventions (see CONVENTIONS.md): a pose ``T_a_b`` is a ``(4, 4)`` float64 array mapping points in
 frame b to frame a; quaternions are Hamilton ``(qx, qy, qz, qw)``; SE(3) tangent vectors are
@@ -7,6 +7,8 @@ their docstring shows ``(..., )`` shapes.
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
@@ -21,6 +23,13 @@ __all__ = [
     "so3_log",
     "se3_exp",
     "se3_log",
+    "so3_left_jacobian",
+    "exp6",
+    "log6",
+    "se3_exp_torch",
+    "adjoint",
+    "pose_delta",
+    "orthonormalise",
     "quat_to_R",
     "R_to_quat",
     "nearest_rotation",
@@ -74,29 +83,64 @@ def hat(w: np.ndarray) -> np.ndarray:
     )
 
 
-def _exp_coeffs(theta: np.ndarray):
-    """A = sin θ/θ, B = (1-cos θ)/θ², C = (θ - sin θ)/θ³, without cancellation near 0.
+# Series thresholds of the coefficients below, shared by the batched, single-vector and torch maps
+# (tests/test_geometry.py checks all three against each other across them). Below _SERIES_A the
+# first omitted term of A's and B's series is < 1e-17 relative; below _SERIES_C that of C's and D's.
+_SERIES_A = 1e-4
+_SERIES_C = 1e-2
 
-    B as 2 sin²(θ/2)/θ² (1 - cos θ loses ~|log10 θ²| digits); C by its Taylor series below 1e-2
-    (θ - sin θ cancels; the first omitted term there is below 1e-17); A's series below 1e-4.
+
+def _coeffs(t2, xp=np):
+    """``A = sin θ/θ``, ``B = (1 - cos θ)/θ²``, ``C = (θ - sin θ)/θ³`` from ``t2 = θ²``.
+
+    Written once for numpy and torch (``xp`` is the array module). ``1 - cos θ`` loses
+    ~|log10 θ²| digits, so B is ``2 sin²(θ/2)/θ²``; ``θ - sin θ`` cancels, so C is its Taylor
+    series below ``_SERIES_C``. θ is taken from θ² only where θ is not small, so that the torch
+    map has finite gradients at ξ = 0 (the point where the tracker's Jacobians are taken).
     """
-    small = theta < 1e-4
-    th = np.where(small, 1.0, theta)
-    A = np.where(small, 1 - theta**2 / 6, np.sin(th) / th)
-    half = np.sin(0.5 * th) / th
-    B = np.where(small, 0.5 - theta**2 / 24, 2 * half * half)
-    series = theta < 1e-2
-    tc = np.where(series, 1.0, theta)
-    t2 = theta * theta
-    C = np.where(series, 1 / 6 - t2 / 120 + t2 * t2 / 5040, (tc - np.sin(tc)) / (tc * tc * tc))
+    small = t2 < _SERIES_A**2
+    series = t2 < _SERIES_C**2
+    th = xp.sqrt(xp.where(small, xp.ones_like(t2), t2))
+    A = xp.where(small, 1 - t2 / 6, xp.sin(th) / th)
+    half = xp.sin(0.5 * th) / th
+    B = xp.where(small, 0.5 - t2 / 24, 2 * half * half)
+    tc = xp.sqrt(xp.where(series, xp.ones_like(t2), t2))
+    C = xp.where(series, 1 / 6 - t2 / 120 + t2 * t2 / 5040, (tc - xp.sin(tc)) / (tc * tc * tc))
     return A, B, C
+
+
+def _coeffs1(t2: float) -> tuple[float, float, float]:
+    """:func:`_coeffs` for one float (the single-vector path; ~20x cheaper than numpy on scalars)."""
+    if t2 < _SERIES_A**2:
+        A, B = 1 - t2 / 6, 0.5 - t2 / 24
+    else:
+        th = math.sqrt(t2)
+        half = math.sin(0.5 * th) / th
+        A, B = math.sin(th) / th, 2 * half * half
+    if t2 < _SERIES_C**2:
+        C = 1 / 6 - t2 / 120 + t2 * t2 / 5040
+    else:
+        th = math.sqrt(t2)
+        C = (th - math.sin(th)) / (t2 * th)
+    return A, B, C
+
+
+def _log_D(theta, xp=np):
+    """``D = (1 - A/(2B))/θ²`` of ``V⁻¹ = I - W/2 + D W²``; the difference cancels near 0, so D by
+    its Taylor series below ``_SERIES_C`` (first omitted term < 1e-18)."""
+    series = theta < _SERIES_C
+    th = xp.where(series, xp.ones_like(theta), theta)
+    t2 = theta * theta
+    A = xp.sin(th) / th
+    half = xp.sin(0.5 * th) / th
+    B = 2 * half * half
+    return xp.where(series, 1 / 12 + t2 / 720 + t2 * t2 / 30240, (1 - A / (2 * B)) / (th * th))
 
 
 def so3_exp(w: np.ndarray) -> np.ndarray:
     """Rotation matrices ``(..., 3, 3)`` from axis-angle vectors ``(..., 3)`` (Rodrigues)."""
     w = np.asarray(w, dtype=np.float64)
-    theta = np.linalg.norm(w, axis=-1)
-    A, B, _ = _exp_coeffs(theta)
+    A, B, _ = _coeffs(np.einsum("...i,...i->...", w, w))
     W = hat(w)
     return np.eye(3) + A[..., None, None] * W + B[..., None, None] * (W @ W)
 
@@ -118,8 +162,7 @@ def se3_exp(xi: np.ndarray) -> np.ndarray:
     """Poses ``(..., 4, 4)`` from tangent vectors ``(..., 6)`` ordered ``(v, w)``, translation first."""
     xi = np.asarray(xi, dtype=np.float64)
     v, w = xi[..., :3], xi[..., 3:]
-    theta = np.linalg.norm(w, axis=-1)
-    A, B, C = _exp_coeffs(theta)
+    A, B, C = _coeffs(np.einsum("...i,...i->...", w, w))
     W = hat(w)
     W2 = W @ W
     I = np.eye(3)
@@ -132,20 +175,117 @@ def se3_log(T: np.ndarray) -> np.ndarray:
     """Tangent vectors ``(..., 6)`` ``(v, w)`` of poses ``(..., 4, 4)``; inverse of :func:`se3_exp`."""
     T = np.asarray(T, dtype=np.float64)
     w = so3_log(T[..., :3, :3])
-    theta = np.linalg.norm(w, axis=-1)
     W = hat(w)
-    # V^-1 = I - W/2 + D W², D = (1/θ²)(1 - A/(2B)); 1 - A/(2B) cancels near 0, so D by its Taylor
-    # series below 1e-2 (the first omitted term there is below 1e-18)
-    series = theta < 1e-2
-    th = np.where(series, 1.0, theta)
-    t2 = theta * theta
-    A = np.sin(th) / th
-    half = np.sin(0.5 * th) / th
-    B = 2 * half * half
-    D = np.where(series, 1 / 12 + t2 / 720 + t2 * t2 / 30240, (1 - A / (2 * B)) / (th * th))
+    D = _log_D(np.linalg.norm(w, axis=-1))
     Vinv = np.eye(3) - 0.5 * W + D[..., None, None] * (W @ W)
     v = np.einsum("...ij,...j->...i", Vinv, T[..., :3, 3])
     return np.concatenate([v, w], axis=-1)
+
+
+def exp6(xi) -> np.ndarray:
+    """:func:`se3_exp` of one twist ``(6,)`` in plain floats: the tracker's Gauss-Newton loop applies
+    one increment per iteration, where numpy's per-call overhead on 3x3 blocks would dominate."""
+    vx, vy, vz, wx, wy, wz = (float(x) for x in xi)
+    th2 = wx * wx + wy * wy + wz * wz
+    A, B, C = _coeffs1(th2)
+    # W = hat(w); W^2 = w w^T - th2 I
+    xx, yy, zz, xy, xz, yz = wx * wx, wy * wy, wz * wz, wx * wy, wx * wz, wy * wz
+    r00, r11, r22 = 1.0 + B * (xx - th2), 1.0 + B * (yy - th2), 1.0 + B * (zz - th2)
+    r01, r10 = B * xy - A * wz, B * xy + A * wz
+    r02, r20 = B * xz + A * wy, B * xz - A * wy
+    r12, r21 = B * yz - A * wx, B * yz + A * wx
+    v00, v11, v22 = 1.0 + C * (xx - th2), 1.0 + C * (yy - th2), 1.0 + C * (zz - th2)
+    v01, v10 = C * xy - B * wz, C * xy + B * wz
+    v02, v20 = C * xz + B * wy, C * xz - B * wy
+    v12, v21 = C * yz - B * wx, C * yz + B * wx
+    return np.array([
+        [r00, r01, r02, v00 * vx + v01 * vy + v02 * vz],
+        [r10, r11, r12, v10 * vx + v11 * vy + v12 * vz],
+        [r20, r21, r22, v20 * vx + v21 * vy + v22 * vz],
+        [0.0, 0.0, 0.0, 1.0],
+    ])
+
+
+def log6(T: np.ndarray) -> np.ndarray:
+    """:func:`se3_log` of one pose ``(4, 4)`` in plain floats (the tracker's velocity, per frame).
+
+    θ comes from ``atan2(|R - Rᵀ|/2, (tr R - 1)/2)``, exact at every angle; rotations within 1e-3
+    of π go to :func:`se3_log`, because the axis needs the symmetric part of R there.
+    """
+    R = T[:3, :3]
+    a = float(R[2, 1] - R[1, 2])
+    b = float(R[0, 2] - R[2, 0])
+    d = float(R[1, 0] - R[0, 1])
+    s2 = 0.5 * math.sqrt(a * a + b * b + d * d)  # sin θ
+    th = math.atan2(s2, (float(R[0, 0] + R[1, 1] + R[2, 2]) - 1.0) * 0.5)
+    if th > math.pi - 1e-3:
+        return se3_log(np.asarray(T, dtype=np.float64))
+    k = 0.5 + th * th / 12.0 if th < _SERIES_A else th / (2.0 * s2)  # θ / (2 sin θ)
+    wx, wy, wz = k * a, k * b, k * d
+    th2 = th * th
+    if th < _SERIES_C:
+        D = 1 / 12 + th2 / 720 + th2 * th2 / 30240
+    else:
+        half = math.sin(0.5 * th) / th
+        D = (1.0 - (math.sin(th) / th) / (4 * half * half)) / th2
+    tx, ty, tz = float(T[0, 3]), float(T[1, 3]), float(T[2, 3])
+    # W t = w x t; W^2 t = w (w . t) - th2 t
+    cx, cy, cz = wy * tz - wz * ty, wz * tx - wx * tz, wx * ty - wy * tx
+    wt = wx * tx + wy * ty + wz * tz
+    return np.array([
+        tx - 0.5 * cx + D * (wx * wt - th2 * tx),
+        ty - 0.5 * cy + D * (wy * wt - th2 * ty),
+        tz - 0.5 * cz + D * (wz * wt - th2 * tz),
+        wx, wy, wz,
+    ])
+
+
+def se3_exp_torch(xi):
+    """:func:`se3_exp` in torch, differentiable (autograd through residuals): poses ``(B, 4, 4)``
+    of twists ``(B, 6)``, in ``xi``'s dtype and device, with the coefficients of the numpy map."""
+    import torch  # heavy: only the torch callers (slam/photometric.py, which checks shapes) pay for it
+
+    v, w = xi[:, :3], xi[:, 3:]
+    A, B, C = _coeffs((w * w).sum(-1), torch)
+    z = torch.zeros_like(w[:, 0])
+    W = torch.stack([
+        torch.stack([z, -w[:, 2], w[:, 1]], -1),
+        torch.stack([w[:, 2], z, -w[:, 0]], -1),
+        torch.stack([-w[:, 1], w[:, 0], z], -1),
+    ], -2)
+    W2 = W @ W
+    I = torch.eye(3, dtype=xi.dtype, device=xi.device)
+    R = I + A[:, None, None] * W + B[:, None, None] * W2
+    V = I + B[:, None, None] * W + C[:, None, None] * W2
+    top = torch.cat([R, (V @ v[:, :, None])], -1)
+    bottom = torch.zeros_like(top[:, :1]) + torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=xi.dtype, device=xi.device)
+    return torch.cat([top, bottom], -2)
+
+
+def so3_left_jacobian(w: np.ndarray) -> np.ndarray:
+    """Left Jacobians ``(..., 3, 3)`` of SO(3) at rotation vectors ``(..., 3)``: ``I + B W + C W²``."""
+    w = np.asarray(w, dtype=np.float64)
+    _, B, C = _coeffs(np.einsum("...i,...i->...", w, w))
+    W = hat(w)
+    return np.eye(3) + B[..., None, None] * W + C[..., None, None] * (W @ W)
+
+
+def adjoint(T: np.ndarray) -> np.ndarray:
+    """``(6, 6)`` adjoint of a pose for translation-first twists: ``T exp(ξ) T⁻¹ = exp(Ad_T ξ)``."""
+    R, t = T[:3, :3], T[:3, 3]
+    Ad = np.zeros((6, 6))
+    Ad[:3, :3] = R
+    Ad[:3, 3:] = hat(t) @ R
+    Ad[3:, 3:] = R
+    return Ad
+
+
+def pose_delta(T: np.ndarray) -> tuple[float, float]:
+    """``(translation_m, rotation_deg)`` of a relative pose ``(4, 4)``."""
+    R = T[:3, :3]
+    a, b, d = R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]
+    th = math.atan2(0.5 * math.sqrt(a * a + b * b + d * d), (float(R[0, 0] + R[1, 1] + R[2, 2]) - 1.0) * 0.5)
+    return float(np.linalg.norm(T[:3, 3])), math.degrees(th)
 
 
 def quat_to_R(q: np.ndarray) -> np.ndarray:
@@ -198,10 +338,23 @@ def R_to_quat(R: np.ndarray) -> np.ndarray:
 def nearest_rotation(M: np.ndarray) -> np.ndarray:
     """The rotation closest to ``M`` ``(..., 3, 3)`` in Frobenius norm (SVD, det = +1)."""
     U, _, Vt = np.linalg.svd(np.asarray(M, dtype=np.float64))
-    d = np.sign(np.linalg.det(U @ Vt))
-    D = np.ones(U.shape[:-1])
-    D[..., -1] = d
-    return (U * D[..., None, :]) @ Vt
+    R = U @ Vt
+    flip = np.linalg.det(R) < 0
+    if np.any(flip):  # a reflection: turn the axis of the smallest singular value
+        R = np.where(flip[..., None, None], (U * np.array([1.0, 1.0, -1.0])) @ Vt, R)
+    return R
+
+
+def orthonormalise(T: np.ndarray) -> np.ndarray:
+    """A copy of the pose ``(..., 4, 4)`` with its rotation block replaced by the nearest rotation.
+
+    Chained products of poses (the tracker's motion prior multiplies three per frame, the pose
+    graph accumulates increments) lose orthonormality at a rate that compounds.
+    """
+    out = np.array(T, dtype=np.float64)
+    out[..., :3, :3] = nearest_rotation(out[..., :3, :3])
+    out[..., 3, :] = (0.0, 0.0, 0.0, 1.0)
+    return out
 
 
 #: rotation blocks this close (Frobenius) to a rotation are kept bit for bit: float32 factory

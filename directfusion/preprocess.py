@@ -11,7 +11,6 @@ import cv2
 import numpy as np
 
 from directfusion.camera import Intrinsics
-from directfusion.errors import CaptureError
 from directfusion.rig import Rig
 
 __all__ = ["Undistorter"]
@@ -25,11 +24,7 @@ class Undistorter:
     """
 
     def __init__(self, rig: Rig):
-        if not rig.registered:
-            raise CaptureError(
-                f"depth (camera {rig.depth_camera!r}) is not registered to colour (camera {rig.color_camera!r}); "
-                "run `directfusion align` on the capture first"
-            )
+        rig.require_registered()
         cam = rig.color
         self.source: Intrinsics = cam
         self.intrinsics: Intrinsics = cam.pinhole()

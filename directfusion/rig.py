@@ -15,7 +15,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from directfusion.camera import Distortion, Intrinsics
-from directfusion.errors import RigError, brief
+from directfusion.errors import CaptureError, RigError, brief
 from directfusion.geometry import NonRigidError, as_rigid, inv_T, make_T
 
 __all__ = ["SCHEMA", "Camera", "Rig", "PRESETS", "load_rig", "resolve_rig"]
@@ -129,6 +129,15 @@ class Rig:
     def registered(self) -> bool:
         """True when depth images already lie on the colour camera's pixel grid."""
         return self.depth_camera == self.color_camera
+
+    def require_registered(self, path: str | Path | None = None) -> None:
+        """Raise :class:`CaptureError` (naming ``path``, the capture) unless depth lies on the colour
+        camera's grid: tracking, fusion and reconstruction work on registered frames only."""
+        if not self.registered:
+            raise CaptureError(
+                f"depth (camera {self.depth_camera!r}) is not registered to colour (camera {self.color_camera!r}); "
+                "run `directfusion align` on the capture first and use the aligned capture folder", path,
+            )
 
     def registered_to_color(self, name: str | None = None) -> "Rig":
         """The rig of a capture whose depth was registered to the colour camera (``align`` output)."""

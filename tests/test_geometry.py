@@ -1,4 +1,5 @@
-"""Poses, rotations, quaternions and SE(3) exp/log against scipy and kornia (translation first)."""
+"""Poses, rotations, quaternions and the SO(3)/SE(3) exp/log maps (numpy batched, single-vector, torch)
+against each other, scipy, kornia and the matrix exponential (translation first)."""
 
 from __future__ import annotations
 
@@ -13,16 +14,23 @@ from directfusion.geometry import (
     KEEP_EXACT_TOL,
     NonRigidError,
     R_to_quat,
+    adjoint,
     as_rigid,
+    exp6,
     hat,
     inv_T,
+    log6,
     make_T,
     nearest_rotation,
+    orthonormalise,
+    pose_delta,
     quat_to_R,
     rotation_angle_deg,
     se3_exp,
+    se3_exp_torch,
     se3_log,
     so3_exp,
+    so3_left_jacobian,
     so3_log,
     transform_points,
 )
@@ -122,9 +130,7 @@ def test_se3_exp_gradient_matches_finite_differences_float64():
     xi = torch.zeros(6, dtype=torch.float64, requires_grad=True)
 
     def f(x):
-        from kornia.geometry.liegroup import Se3
-
-        return Se3.exp(x).matrix().reshape(-1)
+        return se3_exp_torch(x[None])[0].reshape(-1)
 
     assert torch.autograd.gradcheck(f, (xi,), eps=1e-6, atol=1e-8)
     h = 1e-7
@@ -196,13 +202,87 @@ def test_as_rigid_rejects_bad_shapes_and_values():
         assert str(e.value).startswith("T_x") and isinstance(e.value, DirectFusionError)
 
 
-@settings(max_examples=200, deadline=None)
-@given(st.lists(st.floats(-4, 4, allow_nan=False), min_size=6, max_size=6))
-@example([0.0, 0.0, 1.0, 1e-4, 0.0, 1e-4])  # just above a former series threshold: 1 - cos θ cancelled
-@example([1.0, -2.0, 0.5, 3e-3, -4e-3, 1e-3])
-def test_se3_log_exp_property(xi):
-    xi = np.array(xi)
-    if np.linalg.norm(xi[3:]) >= np.pi - 1e-3:
-        xi[3:] *= (np.pi - 1e-3) / np.linalg.norm(xi[3:])
+def _twist(log10_theta, axis, v):
+    theta = min(10.0**log10_theta, np.pi)
+    axis = np.asarray(axis, dtype=np.float64)
+    return np.concatenate([v, axis / np.linalg.norm(axis) * theta]), theta
+
+
+# the series thresholds of the coefficients (1e-4, 1e-2), the single-vector log's hand-over to the
+# batched one (pi - 1e-3), the ends of the range, and a former failure (1 - cos θ cancelled)
+THRESHOLDS = [-9.0, np.log10(1e-4) - 1e-12, np.log10(1e-4) + 1e-12, -2.0 - 1e-12, -2.0 + 1e-12,
+              np.log10(1.4e-4), np.log10(np.pi - 1e-3) - 1e-12, np.log10(np.pi - 1e-3) + 1e-12, np.log10(np.pi)]
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    st.floats(-9.0, float(np.log10(np.pi))),
+    st.lists(st.floats(-1, 1), min_size=3, max_size=3).filter(lambda a: np.linalg.norm(a) > 0.1),
+    st.lists(st.floats(-2, 2), min_size=3, max_size=3),
+)
+@example(THRESHOLDS[0], [1.0, 0.0, 0.0], [0.3, -0.2, 1.0])
+@example(THRESHOLDS[1], [0.3, 0.4, -0.5], [1.0, 1.0, -1.0])
+@example(THRESHOLDS[2], [0.3, 0.4, -0.5], [1.0, 1.0, -1.0])
+@example(THRESHOLDS[3], [-0.2, 0.9, 0.1], [2.0, -2.0, 0.5])
+@example(THRESHOLDS[4], [-0.2, 0.9, 0.1], [2.0, -2.0, 0.5])
+@example(THRESHOLDS[5], [0.0, 0.0, 1.0], [0.0, 0.0, 1.0])
+@example(THRESHOLDS[6], [0.5, -0.5, 0.7], [-1.0, 0.4, 0.2])
+@example(THRESHOLDS[7], [0.5, -0.5, 0.7], [-1.0, 0.4, 0.2])
+@example(THRESHOLDS[8], [0.6, 0.0, -0.8], [0.1, 0.2, 0.3])
+def test_lie_maps_exact_from_1e9_to_pi(log10_theta, axis, v):
+    """One property for every exp/log: round trips to 1e-12 for θ from 1e-9 to π, and the batched,
+    single-vector and torch maps agree to ~1e-15 (thresholds included, where they switch formulas)."""
+    xi, theta = _twist(log10_theta, axis, v)
     T = se3_exp(xi)
-    np.testing.assert_allclose(se3_exp(se3_log(T)), T, atol=1e-9)
+    np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-15 * 10)
+    np.testing.assert_allclose(exp6(xi), T, rtol=0, atol=4e-16 * 8)
+    Tt = se3_exp_torch(torch.from_numpy(xi)[None])[0].numpy()
+    np.testing.assert_allclose(Tt, T, rtol=0, atol=4e-16 * 8)
+    np.testing.assert_allclose(so3_exp(xi[3:]), T[:3, :3], rtol=0, atol=0)
+    if theta < np.pi:  # at π exactly ±axis are the same rotation
+        np.testing.assert_allclose(se3_log(T), xi, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(log6(T), xi, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(so3_log(T[:3, :3]), xi[3:], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(se3_exp(se3_log(T)), T, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(se3_exp(log6(T)), T, rtol=0, atol=1e-12)
+    assert pose_delta(T)[1] == pytest.approx(np.degrees(theta), rel=1e-12, abs=1e-13)
+
+
+def test_so3_left_jacobian_is_the_derivative_of_exp():
+    """exp(w + δ) ≈ exp(J_l(w) δ) exp(w): the Jacobian calibration's solver uses."""
+    for w in random_xi(5, max_angle=3.0)[:, 3:]:
+        h = 1e-6
+        J = np.stack([so3_log(so3_exp(w + h * e) @ so3_exp(w).T) / h for e in np.eye(3)], axis=1)
+        np.testing.assert_allclose(so3_left_jacobian(w), J, atol=1e-5)
+
+
+def test_adjoint_moves_twists_across_poses():
+    rng = np.random.default_rng(0)
+    T = se3_exp(rng.normal(size=6) * 0.5)
+    xi = rng.normal(size=6) * 0.1
+    np.testing.assert_allclose(T @ se3_exp(xi) @ inv_T(T), se3_exp(adjoint(T) @ xi), atol=1e-12)
+
+
+def test_orthonormalise_repairs_drift_and_keeps_translation():
+    T = se3_exp(np.array([0.1, 0.2, 0.3, 0.2, -0.1, 0.4]))
+    bad = T.copy()
+    bad[:3, :3] *= 1.001
+    bad[0, 1] += 1e-3
+    bad[3, 0] = 1e-9
+    fixed = orthonormalise(bad)
+    np.testing.assert_allclose(fixed[:3, :3] @ fixed[:3, :3].T, np.eye(3), atol=1e-12)
+    np.testing.assert_allclose(fixed[:3, :3], nearest_rotation(bad[:3, :3]), atol=0)
+    np.testing.assert_allclose(fixed[:3, 3], T[:3, 3])
+    np.testing.assert_array_equal(fixed[3], [0, 0, 0, 1])
+    assert np.abs(fixed[:3, :3] - T[:3, :3]).max() < 2e-3
+    assert bad[3, 0] == 1e-9  # a copy
+    np.testing.assert_allclose(orthonormalise(np.stack([bad, T])), np.stack([fixed, T]), atol=1e-15)
+
+
+def test_pose_delta_hand_computed():
+    T = se3_exp(np.array([0.3, 0.4, 0.0, 0.0, 0.0, np.radians(10.0)]))
+    dt, dr = pose_delta(np.eye(4))
+    assert dt == 0.0 and dr == 0.0
+    dt, dr = pose_delta(T)
+    assert dr == pytest.approx(10.0, abs=1e-9)
+    assert dt == pytest.approx(np.linalg.norm(T[:3, 3]))

@@ -53,6 +53,19 @@ def test_d415_paper_preset_has_the_papers_values():
     assert not rig.registered
 
 
+def test_require_registered_names_the_capture_and_the_fix():
+    from directfusion.errors import CaptureError
+
+    raw = load_rig("d415-paper")
+    with pytest.raises(CaptureError) as e:
+        raw.require_registered("/data/cap")
+    msg = str(e.value)
+    assert msg.startswith("/data/cap: ") and "'left'" in msg and "'rgb'" in msg and "`directfusion align`" in msg
+    assert "\n" not in msg
+    raw.registered_to_color().require_registered("/data/cap")  # no error
+    load_rig("tum-fr1").require_registered()
+
+
 @pytest.mark.parametrize(
     "name,fx,fy,cx,cy,coeffs",
     [

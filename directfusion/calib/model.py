@@ -19,21 +19,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from directfusion.geometry import _exp_coeffs, hat, so3_exp
+from directfusion.geometry import hat, so3_exp, so3_left_jacobian
 
 __all__ = ["INTRINSIC_NAMES", "POSE_NAMES", "rotate", "distort", "project_points", "project_with_jacobians"]
 
 INTRINSIC_NAMES = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3")
 POSE_NAMES = ("rx", "ry", "rz", "tx", "ty", "tz")
-
-
-def left_jacobian(r: np.ndarray) -> np.ndarray:
-    """Left Jacobians of SO(3) ``(..., 3, 3)`` at rotation vectors ``(..., 3)``."""
-    r = np.asarray(r, dtype=np.float64)
-    theta = np.linalg.norm(r, axis=-1)
-    _, B, C = _exp_coeffs(theta)
-    W = hat(r)
-    return np.eye(3) + B[..., None, None] * W + C[..., None, None] * (W @ W)
 
 
 def rotate(poses: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -145,11 +136,11 @@ def project_with_jacobians(
     J_cam = np.zeros((P, 2, 6))
     sel = np.ones(P, dtype=bool) if need_cam is None else np.asarray(need_cam, dtype=bool)[cam]
     if np.any(sel):
-        Jl_c = left_jacobian(cam_pose[:, :3])[cam[sel]]
+        Jl_c = so3_left_jacobian(cam_pose[:, :3])[cam[sel]]
         J_cam[sel, :, :3] = J_p[sel] @ (-hat(Rcq[sel]) @ Jl_c)
         J_cam[sel, :, 3:] = J_p[sel]
     J_pq = J_p @ Rc  # d uv / d q
     J_view = np.empty((P, 2, 6))
-    J_view[:, :, :3] = J_pq @ (-hat(RvX) @ left_jacobian(view_pose[:, :3])[view])
+    J_view[:, :, :3] = J_pq @ (-hat(RvX) @ so3_left_jacobian(view_pose[:, :3])[view])
     J_view[:, :, 3:] = J_pq
     return uv, J_theta, J_cam, J_view

@@ -25,7 +25,7 @@ import typer
 
 from directfusion.cli import common
 from directfusion.config import load_config_file, write_config
-from directfusion.errors import CaptureError, DirectFusionError
+from directfusion.errors import DirectFusionError
 
 __all__ = ["command", "load_reconstruct_config"]
 
@@ -74,11 +74,7 @@ def command(
     if no_loop:
         cfg.loop.enabled = False
     with open_capture(capture, rig=rig, fps=fps, depth_scale=depth_scale) as cap:
-        if not cap.rig.registered:
-            raise CaptureError(
-                f"depth (camera {cap.rig.depth_camera!r}) is not registered to colour (camera {cap.rig.color_camera!r}); "
-                "run `directfusion align` on it first and reconstruct the aligned capture folder", cap.path,
-            )
+        cap.rig.require_registered(cap.path)
         from directfusion.slam.system import Reconstruction
 
         existed = Path(out).expanduser().exists()

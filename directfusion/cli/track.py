@@ -16,7 +16,6 @@ import typer
 
 from directfusion.cli import common
 from directfusion.config import load_config_file, write_config
-from directfusion.errors import CaptureError
 from directfusion.io import open_capture
 from directfusion.io.atomic import prepare_output_dir
 from directfusion.viz import RERUN_HELP, check_rerun_target, open_viewer
@@ -58,11 +57,7 @@ def command(
     overrides = {"reference": reference} if reference else {}
     cfg = load_tracker_config(config, overrides)
     with open_capture(capture, rig=rig, fps=fps, depth_scale=depth_scale) as cap:
-        if not cap.rig.registered:
-            raise CaptureError(
-                f"depth (camera {cap.rig.depth_camera!r}) is not registered to colour (camera {cap.rig.color_camera!r}); "
-                "run `directfusion align` on it first and track the aligned capture folder", cap.path,
-            )
+        cap.rig.require_registered(cap.path)
         out_dir = prepare_output_dir(out, inputs=[cap.path])
         n = len(cap) if max_frames is None else min(max_frames, len(cap))
         view = _Limited(cap, n)

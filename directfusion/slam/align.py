@@ -39,8 +39,7 @@ import cv2
 import numpy as np
 
 from directfusion.slam.keyframe import KeyframeLevel
-from directfusion.geometry import inv_T
-from directfusion.slam.se3 import adjoint, exp6
+from directfusion.geometry import adjoint, exp6, inv_T
 
 __all__ = ["AlignOptions", "AlignResult", "align", "warp_residuals"]
 

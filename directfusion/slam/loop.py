@@ -52,13 +52,11 @@ import numpy as np
 
 from directfusion.camera import Intrinsics
 from directfusion.errors import TrackingError
-from directfusion.geometry import inv_T
+from directfusion.geometry import inv_T, make_T, pose_delta
 from directfusion.slam.align import AlignOptions, align
 from directfusion.slam.keyframe import KeyframeLevel
 from directfusion.slam.mapping import KeyframeRecord, MapGraph, information
-from directfusion.geometry import make_T
 from directfusion.slam.relocalise import match_descriptors
-from directfusion.slam.se3 import pose_delta
 
 log = logging.getLogger(__name__)
 

@@ -63,7 +63,7 @@ import cv2
 import numpy as np
 
 from directfusion.errors import TrackingError
-from directfusion.geometry import inv_T
+from directfusion.geometry import inv_T, pose_delta
 from directfusion.slam.align import AlignOptions, align
 from directfusion.slam.keyframe import KeyframeLevel
 from directfusion.slam.optimize import optimize_pose_graph
@@ -71,7 +71,6 @@ from directfusion.slam.posegraph import Edge, PoseGraph, PoseGraphResult
 from directfusion.slam.orbpnp import pnp_constraint, unroll_features
 from directfusion.slam.pyramid import ImagePyramid
 from directfusion.slam.relocalise import orb_features
-from directfusion.slam.se3 import pose_delta
 
 log = logging.getLogger(__name__)
 

@@ -25,7 +25,7 @@ from typing import Iterable
 
 import numpy as np
 
-from directfusion.geometry import hat, inv_T, se3_exp, se3_log
+from directfusion.geometry import hat, inv_T, orthonormalise, se3_exp, se3_log
 from directfusion.slam.posegraph import Edge, PoseGraph, PoseGraphResult
 
 log = logging.getLogger(__name__)
@@ -203,11 +203,7 @@ def optimize_pose_graph(
             lam *= 10
         if not improved or converged or float(np.abs(delta).max()) < tolerance:
             break
-    # re-orthonormalise the free rotations (nearest rotation by SVD, batched)
-    U, _, Vt = np.linalg.svd(poses[:F, :3, :3])
-    flip = np.linalg.det(U @ Vt) < 0
-    U[flip, :, -1] *= -1
-    poses[:F, :3, :3] = U @ Vt  # (poses is this function's own array)
+    poses[:F] = orthonormalise(poses[:F])  # the free rotations drift from accumulated increments
     graph.nodes.update({node: poses[k].copy() for k, node in enumerate(free_ids)})
     Ti, Tj = stack(poses)
     raw = edge_residuals(Ti, Tj, Zinv)

@@ -26,6 +26,7 @@ import torch
 import torch.nn.functional as F
 
 from directfusion.errors import TrackingError
+from directfusion.geometry import se3_exp_torch
 
 __all__ = [
     "check_shape",
@@ -35,7 +36,6 @@ __all__ = [
     "pixel_to_grid",
     "bilinear_sample",
     "bilinear_sample_with_grad",
-    "se3_exp",
     "warp_points",
     "photometric_residuals",
     "photometric_jacobian",
@@ -153,18 +153,14 @@ def bilinear_sample_with_grad(image: torch.Tensor, uv: torch.Tensor) -> tuple[to
     return val, torch.stack([du, dv], dim=-1), valid
 
 
-def se3_exp(xi: torch.Tensor) -> torch.Tensor:
-    """Poses ``(B, 4, 4)`` from twists ``(B, 6)`` (translation first), differentiable: kornia's ``Se3``."""
+def _exp(xi: torch.Tensor) -> torch.Tensor:
     check_shape("xi", xi, (None, 6))
-    from kornia.geometry.liegroup import Se3
-
-    T = Se3.exp(xi).matrix()
-    return T if xi.requires_grad else T.detach()  # kornia wraps results in parameters
+    return se3_exp_torch(xi)
 
 
 def warp_points(xi: torch.Tensor | None, T_cur_ref: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
     """``exp(xi) T_cur_ref P``: reference points ``(B, N, 3)`` in the current camera (``xi`` may be None)."""
-    T = T_cur_ref if xi is None else se3_exp(xi) @ T_cur_ref
+    T = T_cur_ref if xi is None else _exp(xi) @ T_cur_ref
     return transform_points(T, points)
 
 
@@ -275,7 +271,7 @@ def point_to_plane_residuals(
     """
     check_shape("normals", normals, tuple(points.shape))
     check_shape("cur_depth", cur_depth, (points.shape[0], 1, None, None))
-    T = T_cur_ref if xi is None else se3_exp(xi) @ T_cur_ref
+    T = T_cur_ref if xi is None else _exp(xi) @ T_cur_ref
     Pc = transform_points(T, points)
     Pa = Pc if (associate or xi is None) else transform_points(T_cur_ref, points)
     uv, z = project(Pa.detach() if not associate else Pa, K)

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from directfusion.geometry import inv_T, se3_exp, se3_log
+from directfusion.geometry import inv_T, orthonormalise, se3_exp, se3_log
 
 log = logging.getLogger(__name__)
 
@@ -139,9 +139,7 @@ class PoseGraph:
                             max_nfev=max_iterations, xtol=1e-10, ftol=1e-10, gtol=1e-10)
         new = poses_of(sol.x)
         for n in free:
-            # re-orthonormalise accumulated rotation
-            U, _, Vt = np.linalg.svd(new[n][:3, :3])
-            new[n][:3, :3] = U @ Vt
+            new[n] = orthonormalise(new[n])  # accumulated increments drift from a rotation
         self.nodes.update(new)
         errs = []
         raw = se3_log(self._Zinv @ inv_T(np.stack([new[i] for i in ii])) @ np.stack([new[j] for j in jj]))

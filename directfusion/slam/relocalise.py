@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 
 from directfusion.camera import Intrinsics
-from directfusion.geometry import make_T
+from directfusion.geometry import make_T, pose_delta
 
 log = logging.getLogger(__name__)
 
@@ -103,11 +103,6 @@ def pnp_pose(points: np.ndarray, pixels: np.ndarray, intrinsics: Intrinsics, rep
     return make_T(R, tvec.reshape(3)), len(idx)
 
 
-def _angle_deg(T: np.ndarray) -> float:
-    c = (np.trace(T[:3, :3]) - 1.0) * 0.5
-    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
-
-
 @dataclass
 class RelocalisationResult:
     keyframe: object
@@ -169,7 +164,7 @@ class Relocaliser:
             # similar viewpoint: the direct refinement that follows is most accurate for it
             most = max(r.inliers for r in found)
             good = [r for r in found if r.inliers >= self.prefer_share * most]
-            best = min(good, key=lambda r: _angle_deg(r.T_cur_kf))
+            best = min(good, key=lambda r: pose_delta(r.T_cur_kf)[1])
         if best is not None:
             log.info("relocalised against keyframe %d (%d PnP inliers of %d matches)", best.keyframe.id, best.inliers, best.matches)
         return best

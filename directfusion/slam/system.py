@@ -42,13 +42,12 @@ from typing import Any, Callable
 
 import numpy as np
 
-from directfusion.errors import CaptureError, DirectFusionError, TrackingError
+from directfusion.errors import DirectFusionError, TrackingError
 from directfusion.frame import Capture, Frame
-from directfusion.geometry import inv_T, se3_log
+from directfusion.geometry import inv_T, pose_delta, se3_log
 from directfusion.io.trajectory import Trajectory
 from directfusion.slam.loop import LoopCloser, LoopConfig
 from directfusion.slam.mapping import KeyframeRecord, LocalMapper, MapGraph, MappingConfig
-from directfusion.slam.se3 import pose_delta
 from directfusion.slam.tracker import LOST, OK, WEAK, Tracker, TrackerConfig, TrackResult
 from directfusion.surfel.config import FusionConfig
 
@@ -410,9 +409,7 @@ class Reconstruction:
     """
 
     def __init__(self, rig, config: ReconstructConfig | None = None):
-        if not rig.registered:
-            raise CaptureError(f"depth (camera {rig.depth_camera!r}) is not registered to colour (camera "
-                               f"{rig.color_camera!r}); run `directfusion align` on the capture first")
+        rig.require_registered()
         self.rig = rig
         config = config or ReconstructConfig()
         # local mapping chosen for the colour camera's shutter (MappingConfig.resolved)
@@ -439,9 +436,7 @@ class Reconstruction:
         from directfusion.preprocess import Undistorter
 
         cfg = self.config
-        if not capture.rig.registered:
-            raise CaptureError(f"depth (camera {capture.rig.depth_camera!r}) is not registered to colour (camera "
-                               f"{capture.rig.color_camera!r}); run `directfusion align` on it first", capture.path)
+        capture.rig.require_registered(capture.path)
         self.capture = capture
         self.tracker = Tracker(capture.rig, cfg.tracker)
         self.intrinsics = self.tracker.intrinsics

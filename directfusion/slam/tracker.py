@@ -60,9 +60,9 @@ import cv2
 import numpy as np
 
 from directfusion.camera import Intrinsics
-from directfusion.errors import CaptureError, TrackingError
+from directfusion.errors import TrackingError
 from directfusion.frame import Capture, Frame
-from directfusion.geometry import as_rigid, inv_T
+from directfusion.geometry import as_rigid, exp6, inv_T, log6, orthonormalise, pose_delta
 from directfusion.io.atomic import atomic_write_text
 from directfusion.io.trajectory import Trajectory, write_tum
 from directfusion.rig import Rig
@@ -72,7 +72,6 @@ from directfusion.slam.keyframe import Keyframe, build_levels
 from directfusion.slam.prepare import FramePreparer, PreparedFrame
 from directfusion.slam.pyramid import PYRAMID_METHODS
 from directfusion.slam.relocalise import Relocaliser
-from directfusion.slam.se3 import exp6, log6, orthonormalise, pose_delta
 from directfusion.viz import NULL_VIEWER, Viewer
 
 if TYPE_CHECKING:
@@ -287,11 +286,7 @@ class Tracker:
 
     def __init__(self, camera: Intrinsics | Rig, config: TrackerConfig | None = None):
         if isinstance(camera, Rig):
-            if not camera.registered:
-                raise TrackingError(
-                    f"rig {camera.name or ''}: depth (camera {camera.depth_camera!r}) is not registered to colour "
-                    f"(camera {camera.color_camera!r}); run `directfusion align` on the capture first"
-                )
+            camera.require_registered()
             camera = camera.color
         self.config = config or TrackerConfig()
         c = self.config
@@ -635,11 +630,7 @@ def track_capture(capture: Capture, config: TrackerConfig | None = None,
     """Track every frame of a registered capture; ``progress(result)`` is called after each frame,
     ``viewer`` is shown each frame with its pose (:mod:`directfusion.viz`)."""
     rig = capture.rig
-    if not rig.registered:
-        raise CaptureError(
-            f"depth (camera {rig.depth_camera!r}) is not registered to colour (camera {rig.color_camera!r}); "
-            "run `directfusion align` on the capture first", capture.path,
-        )
+    rig.require_registered(capture.path)
     tracker = tracker or Tracker(rig, config)
     viewer.camera(rig)
     results: list[TrackResult] = []

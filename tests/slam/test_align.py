@@ -12,7 +12,7 @@ from directfusion.slam.align import AlignOptions, align, warp_residuals
 from directfusion.slam.keyframe import build_levels, ic_jacobian
 from directfusion.slam.photometric import inverse_compositional_jacobian, photometric_residuals
 from directfusion.slam.prepare import FramePreparer
-from directfusion.slam.se3 import pose_delta
+from directfusion.geometry import pose_delta
 
 
 @pytest.fixture(scope="module")

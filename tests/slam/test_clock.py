@@ -13,7 +13,7 @@ from directfusion.frame import Frame
 from directfusion.geometry import inv_T
 from directfusion.slam import Tracker, TrackerConfig
 from directfusion.slam.clock import FrameClock
-from directfusion.slam.se3 import pose_delta
+from directfusion.geometry import pose_delta
 
 PERIOD = 1 / 30.0
 

@@ -12,7 +12,7 @@ from directfusion.geometry import inv_T, make_T, se3_exp, so3_exp
 from directfusion.slam.mapping import KeyframeRecord, LocalMapper, MapGraph, MappingConfig, information
 from directfusion.slam.optimize import edge_residuals, optimize_pose_graph
 from directfusion.slam.posegraph import PoseGraph
-from directfusion.slam.se3 import pose_delta
+from directfusion.geometry import pose_delta
 
 
 def _circle(n: int, radius: float = 1.0) -> list[np.ndarray]:

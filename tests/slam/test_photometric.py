@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from directfusion.errors import TrackingError
+from directfusion.geometry import se3_exp_torch as se3_exp
 from directfusion.slam.photometric import (
     backproject,
     bilinear_sample,
@@ -19,7 +20,6 @@ from directfusion.slam.photometric import (
     point_to_plane_jacobian,
     point_to_plane_residuals,
     project,
-    se3_exp,
     student_t_weights,
     transform_points,
 )

@@ -10,7 +10,7 @@ from directfusion.fixtures import SyntheticCapture
 from directfusion.geometry import inv_T
 from directfusion.slam import Tracker, TrackerConfig
 from directfusion.slam.relocalise import Relocaliser, match_descriptors, orb_features, pnp_pose
-from directfusion.slam.se3 import pose_delta
+from directfusion.geometry import pose_delta
 
 
 @pytest.fixture(scope="module")

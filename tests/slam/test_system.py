@@ -14,7 +14,7 @@ import pytest
 from directfusion.evaluation import Evaluator, EvaluationConfig
 from directfusion.frame import Capture
 from directfusion.geometry import inv_T, se3_exp
-from directfusion.slam.se3 import pose_delta
+from directfusion.geometry import pose_delta
 from directfusion.slam.system import Reconstruction, ReconstructConfig, reconstruct
 
 

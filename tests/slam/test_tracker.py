@@ -15,7 +15,7 @@ from directfusion.io import open_capture
 from directfusion.io.trajectory import read_tum
 from directfusion.rig import load_rig
 from directfusion.slam import Tracker, TrackerConfig, track_capture
-from directfusion.slam.se3 import pose_delta
+from directfusion.geometry import pose_delta
 from conftest import data_path
 
 
@@ -207,7 +207,7 @@ def test_residual_jacobian_api_matches_autograd(room):
 
 
 def test_unregistered_rig_is_refused():
-    with pytest.raises(TrackingError, match="align"):
+    with pytest.raises(CaptureError, match="not registered to colour .*`directfusion align`"):
         Tracker(load_rig("d415-paper"))
     cap = SyntheticCapture(seed=0, form="d415", frames=10)
     with pytest.raises(CaptureError, match="directfusion align"):
