@@ -5,7 +5,7 @@ Entities, on the ``frame`` timeline (the frame index; ``time``: seconds since th
 ==============================  =====================================================================
 ``world``                       view coordinates RDF (the first camera's optical frame, CONVENTIONS.md)
 ``world/camera``                ``Transform3D``: ``T_world_cam`` of the current frame
-``world/camera/image``          ``Pinhole``: the undistorted colour camera (K, size), static
+``world/camera/image``          ``Pinhole``: the undistorted colour camera at ``1/IMAGE_STEP`` size, static
 ``world/camera/image/color``    ``EncodedImage``: the undistorted colour frame, JPEG
 ``world/camera/image/depth``    ``DepthImage``: the undistorted depth frame (raw units, ``meter``)
 ``world/path``                  ``LineStrips3D``: the camera's path so far (corrected after a loop)
@@ -14,10 +14,19 @@ Entities, on the ``frame`` timeline (the frame index; ``time``: seconds since th
 ``world/map``                   ``Points3D``: the surfels (colours, radii) when the pipeline says so
 ==============================  =====================================================================
 
-Logging never holds up the pipeline: calls only queue work for one logging thread (JPEG
-encoding, undistortion and the SDK's serialisation happen there). A frame that arrives while
+A map of more than ``MAX_MAP_POINTS`` surfels is shown by every ``k``-th of them (the smallest
+``k`` that fits), their radii times ``sqrt(k)`` so that the shown discs still cover the surface:
+the surfels are stored block by block, so a stride thins the map evenly in space, and a viewer
+redrawing a few hundred thousand points per refresh stays fluid while the recording stays small.
+
+Logging never holds up the pipeline: calls only queue work for one logging thread, which also
+imports the SDK and opens the recording, so the run starts at once. A frame that arrives while
 ``MAX_PENDING_FRAMES`` are still waiting is not shown (its pose still joins the path; the count
-is logged at the end), and of several map refreshes waiting only the newest is exported.
+is logged at the end), and of several map refreshes waiting only the newest is exported. The
+images are resampled once, straight from the raw frame to the undistorted pinhole image at every
+``IMAGE_STEP``-th pixel (pixel ``u'`` is the full-size undistorted pixel ``IMAGE_STEP * u'``, so
+the logged camera is K with fx, fy, cx, cy divided by the step): a viewer needs no more, and it
+keeps the recording's cost per frame small (``bench/reconstruct.py --rerun``).
 
 A file is written to a temporary name beside it and renamed into place by :meth:`close`;
 :meth:`abort` (an error, Ctrl-C) removes it.
@@ -25,6 +34,7 @@ A file is written to a temporary name beside it and renamed into place by :meth:
 
 from __future__ import annotations
 
+import importlib.util
 import logging
 import os
 import queue
@@ -44,12 +54,20 @@ from directfusion.rig import Rig
 
 log = logging.getLogger(__name__)
 
-__all__ = ["RerunViewer", "MAX_PENDING_FRAMES", "JPEG_QUALITY"]
+__all__ = ["RerunViewer", "MAX_PENDING_FRAMES", "JPEG_QUALITY", "IMAGE_STEP", "PATH_EVERY", "MAX_MAP_POINTS",
+           "thin_cloud"]
 
-#: frames waiting for the logging thread beyond which new frames are not shown
-MAX_PENDING_FRAMES = 8
+#: frames waiting for the logging thread beyond which new frames are not shown (they hold no
+#: copies: the frames' own arrays)
+MAX_PENDING_FRAMES = 32
 #: JPEG quality of the logged colour frames (OpenCV's scale, 0-100)
 JPEG_QUALITY = 85
+#: the images are logged at every IMAGE_STEP-th pixel in each direction
+IMAGE_STEP = 2
+#: the path is logged every PATH_EVERY frames, at keyframes and after corrections
+PATH_EVERY = 5
+#: at most this many surfels are logged per map refresh (:func:`thin_cloud`)
+MAX_MAP_POINTS = 150_000
 
 _END = object()
 _KEYFRAME_COLOR = (255, 160, 0)
@@ -63,35 +81,55 @@ def _umask() -> int:
     return mask
 
 
+def thin_cloud(positions: np.ndarray, colors: np.ndarray, radii: np.ndarray,
+               max_points: int = MAX_MAP_POINTS) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Every ``k``-th point of a cloud larger than ``max_points`` (the smallest ``k`` that fits),
+    radii times ``sqrt(k)``: ``k`` times fewer discs ``k`` times larger in area cover the same surface."""
+    n = len(positions)
+    if n <= max_points:
+        return positions, colors, radii
+    k = -(-n // max_points)
+    return positions[::k], colors[::k], radii[::k] * np.float32(np.sqrt(k))
+
+
+class _Resampler:
+    """Raw frame -> undistorted pinhole image at every ``step``-th pixel, in one remap per image."""
+
+    def __init__(self, rig: Rig, step: int):
+        cam = rig.color
+        mx, my = cam.undistort_maps()  # full-size pinhole pixel -> raw pixel
+        mx, my = np.ascontiguousarray(mx[::step, ::step]), np.ascontiguousarray(my[::step, ::step])
+        self.m1, self.m2 = cv2.convertMaps(mx, my, cv2.CV_16SC2)
+        self.n1, self.n2 = cv2.convertMaps(np.rint(mx), np.rint(my), cv2.CV_16SC2, nninterpolation=True)
+        self.width, self.height = mx.shape[1], mx.shape[0]
+        self.K = np.array([[cam.fx / step, 0.0, cam.cx / step], [0.0, cam.fy / step, cam.cy / step], [0.0, 0.0, 1.0]])
+
+    def color(self, rgb: np.ndarray) -> np.ndarray:
+        return cv2.remap(rgb, self.m1, self.m2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+
+    def depth(self, depth: np.ndarray) -> np.ndarray:
+        return cv2.remap(depth, self.n1, self.n2, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+
+
 class RerunViewer:
     """Rerun recording of a run: to the file ``target`` (atomically), or to a spawned viewer when
     ``target`` is None. ``name`` is the recording's name in the viewer."""
 
     def __init__(self, target: Path | None, name: str = "directfusion"):
-        # rerun-sdk is heavy (a Rust extension): imported here, only when a recording is made
-        import rerun as rr
-
-        self._rr = rr
+        if importlib.util.find_spec("rerun") is None:
+            raise DependencyError("--rerun needs the rerun-sdk package (pip install rerun-sdk)")
         self.target = target
+        self.name = name
         self._tmp: str | None = None
-        self._rec = rr.RecordingStream("directfusion")
-        self._rec.set_log_time_enabled(False)  # the frame timeline only: the recording does not depend on
-        self._rec.set_log_tick_enabled(False)  # how fast the machine was
-        if target is None:
-            try:
-                self._rec.spawn(connect=True)
-            except Exception as e:  # noqa: BLE001 - the SDK raises plain exceptions
-                raise DependencyError(f"cannot start the Rerun viewer: {e}") from None
-        else:
+        if target is not None:
             try:
                 fd, self._tmp = tempfile.mkstemp(prefix=TMP_PREFIX + target.name + ".", dir=target.parent)
                 os.fchmod(fd, 0o666 & ~_umask())  # as open() would create it (mkstemp: 0600)
                 os.close(fd)
             except OSError as e:
                 raise OutputError(f"cannot write the Rerun recording: {e.strerror or e}", target) from None
-            self._rec.save(self._tmp)
-        self._rec.send_recording_name(name)
-        self._rec.log("world", rr.ViewCoordinates.RDF, static=True)
+        self._rr: Any = None
+        self._rec: Any = None
         self._q: queue.Queue = queue.Queue()
         self._lock = threading.Lock()
         self._pending_frames = 0
@@ -100,9 +138,10 @@ class RerunViewer:
         self._stamps: dict[int, float] = {}  # frame index -> timestamp
         self._keyframes: dict[int, np.ndarray] = {}  # keyframe id -> position
         self._loops: list[np.ndarray] = []
-        self._undistort = None
+        self._resample: _Resampler | None = None
         self._depth_meter = 1.0
         self._t0: float | None = None
+        self._since_path = 0
         self.frames_logged = 0
         self.frames_not_shown = 0
         self.maps_logged = 0
@@ -154,19 +193,25 @@ class RerunViewer:
         if self._closed:
             return
         self._closed = True
+        with self._lock:
+            last = max(self._path) if self._path else None
+        if last is not None:
+            self._q.put(("path", last))  # the whole path, whatever PATH_EVERY left out
         self._q.put(_END)
         self._thread.join()
-        try:
-            self._rec.flush()
-        finally:
-            self._rec.disconnect()
+        if self._rec is not None:
+            try:
+                self._rec.flush()
+            finally:
+                self._rec.disconnect()
         if self.frames_not_shown:
             log.info("rerun: %d of %d frames not shown (the logging thread was behind)",
                      self.frames_not_shown, self.frames_not_shown + self.frames_logged)
         if self.error is not None:
             self._remove_tmp()
-            where = self.target if self.target is not None else None
-            raise OutputError(f"the Rerun recording failed: {self.error}", where) from self.error
+            if self.target is None:
+                raise DependencyError(f"the Rerun viewer failed: {self.error}") from self.error
+            raise OutputError(f"the Rerun recording failed: {self.error}", self.target) from self.error
         if self._tmp is not None:
             try:
                 os.replace(self._tmp, self.target)
@@ -190,7 +235,8 @@ class RerunViewer:
         self._q.put(_END)
         self._thread.join(timeout=10)
         try:
-            self._rec.disconnect()
+            if self._rec is not None:
+                self._rec.disconnect()
         finally:
             self._remove_tmp()
 
@@ -203,6 +249,11 @@ class RerunViewer:
         else:
             self.abort()
 
+    def stats(self) -> dict[str, Any]:
+        """What was logged: frames shown and not shown, map refreshes."""
+        return {"frames_logged": self.frames_logged, "frames_not_shown": self.frames_not_shown,
+                "maps_logged": self.maps_logged}
+
     def _remove_tmp(self) -> None:
         if self._tmp is not None:
             try:
@@ -212,15 +263,36 @@ class RerunViewer:
             self._tmp = None
 
     # -- the logging thread ------------------------------------------------------------------
+    def _open(self) -> None:
+        # rerun-sdk is heavy (a Rust extension, ~0.5 s to import): imported here, in the logging
+        # thread, only when a recording is made
+        import rerun as rr
+
+        self._rr = rr
+        rec = rr.RecordingStream("directfusion")
+        rec.set_log_time_enabled(False)  # the frame timeline only: the recording does not depend on
+        rec.set_log_tick_enabled(False)  # how fast the machine was
+        if self._tmp is not None:
+            rec.save(self._tmp)
+        else:
+            rec.spawn(connect=True)
+        self._rec = rec
+        rec.send_recording_name(self.name)
+        rec.log("world", rr.ViewCoordinates.RDF, static=True)
+
     def _run(self) -> None:
+        try:
+            self._open()
+        except Exception as e:  # noqa: BLE001 - reported by close()
+            log.warning("rerun: cannot start the recording: %s", e)
+            self.error = e
         while True:
             item = self._q.get()
             if item is _END:
                 return
-            if self.error is not None:
-                continue  # keep draining; close() reports the error
             try:
-                getattr(self, "_log_" + item[0])(*item[1:])
+                if self.error is None:  # after an error: keep draining, close() reports it
+                    getattr(self, "_log_" + item[0])(*item[1:])
             except Exception as e:  # noqa: BLE001 - reported by close()
                 log.warning("rerun: logging stopped: %s", e)
                 self.error = e
@@ -240,29 +312,30 @@ class RerunViewer:
             self._rec.set_time("time", duration=float(t - self._t0))
 
     def _log_camera(self, rig: Rig) -> None:
-        from directfusion.preprocess import Undistorter
-
         rr = self._rr
-        self._undistort = Undistorter(rig)
-        K = self._undistort.intrinsics
+        self._resample = r = _Resampler(rig, IMAGE_STEP)
         self._depth_meter = 1.0 / rig.depth_scale
-        self._rec.log("world/camera/image", rr.Pinhole(image_from_camera=K.K, resolution=[K.width, K.height],
+        self._rec.log("world/camera/image", rr.Pinhole(image_from_camera=r.K, resolution=[r.width, r.height],
                                                         camera_xyz=rr.ViewCoordinates.RDF), static=True)
 
     def _log_frame(self, frame: Frame, T: np.ndarray, is_keyframe: bool) -> None:
-        rr, rec, und = self._rr, self._rec, self._undistort
+        rr, rec, r = self._rr, self._rec, self._resample
         self._time(frame.index)
-        color, depth = (und.color(frame.color), und.depth(frame.depth)) if und is not None else (frame.color, frame.depth)
         rec.log("world/camera", rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]))
-        ok, jpg = cv2.imencode(".jpg", cv2.cvtColor(color, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
-        if ok:
-            rec.log("world/camera/image/color", rr.EncodedImage(contents=jpg.tobytes(), media_type="image/jpeg"))
-        rec.log("world/camera/image/depth", rr.DepthImage(depth, meter=self._depth_meter))
-        self._log_path_now(is_keyframe)
+        if r is not None:
+            ok, jpg = cv2.imencode(".jpg", cv2.cvtColor(r.color(frame.color), cv2.COLOR_RGB2BGR),
+                                   [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
+            if ok:
+                rec.log("world/camera/image/color", rr.EncodedImage(contents=jpg.tobytes(), media_type="image/jpeg"))
+            rec.log("world/camera/image/depth", rr.DepthImage(r.depth(frame.depth), meter=self._depth_meter))
+        self._since_path += 1
+        if is_keyframe or self._since_path >= PATH_EVERY:
+            self._log_path_now(is_keyframe)
         self.frames_logged += 1
 
     def _log_path_now(self, keyframes: bool) -> None:
         rr = self._rr
+        self._since_path = 0
         with self._lock:
             path = np.array([self._path[i] for i in sorted(self._path)], np.float32)
             kfs = np.array(list(self._keyframes.values()), np.float32).reshape(-1, 3) if keyframes else None
@@ -285,11 +358,7 @@ class RerunViewer:
             if seq < self._map_seq:  # a newer refresh is queued: show that one
                 return
         cloud = export()
+        positions, colors, radii = thin_cloud(cloud.positions, cloud.colors, cloud.radii, MAX_MAP_POINTS)
         self._time(index)
-        self._rec.log("world/map", self._rr.Points3D(cloud.positions, colors=cloud.colors, radii=cloud.radii))
+        self._rec.log("world/map", self._rr.Points3D(positions, colors=colors, radii=radii))
         self.maps_logged += 1
-
-    def stats(self) -> dict[str, Any]:
-        """What was logged: frames shown and not shown, map refreshes."""
-        return {"frames_logged": self.frames_logged, "frames_not_shown": self.frames_not_shown,
-                "maps_logged": self.maps_logged}

@@ -114,7 +114,7 @@ def test_the_recording_holds_what_was_logged(room, tmp_path):
     assert "LineStrips3D" in c["/world/loops"] and "Points3D" in c["/world/map"]
     frames = {e: [r.get("frame") for r in rs] for e, rs in rows(path).items()}  # None: static
     assert frames["/world/camera"] == ["0", "1", "2"]
-    assert frames["/world/keyframes"] == ["0", "2"]  # frame 1 made no keyframe
+    assert sorted(set(frames["/world/keyframes"])) == ["0", "2"]  # frame 1 made no keyframe
     assert frames["/world/map"] == ["2"] and frames["/world/loops"] == ["2"]
     assert all("log_time" not in r for rs in rows(path).values() for r in rs)  # the frame timeline only
 
@@ -189,3 +189,16 @@ def test_the_rerun_command_is_installed_beside_python():
     assert exe.is_file(), exe
     res = subprocess.run([str(exe), "--version"], capture_output=True, text=True, timeout=60)
     assert res.returncode == 0 and "rerun" in res.stdout, res.stdout + res.stderr
+
+
+def test_a_big_map_is_thinned_evenly_with_wider_discs():
+    from directfusion.viz.rerun_viewer import thin_cloud
+
+    rng = np.random.default_rng(1)
+    pos, col, rad = rng.random((1000, 3), np.float32), rng.integers(0, 255, (1000, 3), np.uint8), np.full(1000, 0.004, np.float32)
+    p, c, r = thin_cloud(pos, col, rad, max_points=1000)
+    assert p is pos and c is col and r is rad  # small enough: as it is
+    p, c, r = thin_cloud(pos, col, rad, max_points=300)  # every 4th: 250 points, radii x2
+    assert len(p) == len(c) == len(r) == 250 and np.array_equal(p, pos[::4]) and np.array_equal(c, col[::4])
+    np.testing.assert_allclose(r, 0.008)
+    assert np.isclose((r ** 2).sum(), (rad ** 2).sum())  # the same disc area in all
