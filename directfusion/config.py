@@ -9,21 +9,179 @@ from __future__ import annotations
 
 import dataclasses
 import datetime as _dt
+import math
 import platform
 import sys
 from pathlib import Path
 from typing import Any, Mapping, TypeVar
 
-from directfusion.errors import DirectFusionError
+from directfusion.errors import DirectFusionError, brief
 from directfusion.io.atomic import atomic_write_text
 
-__all__ = ["ConfigError", "to_plain", "from_mapping", "load_config_file", "write_config", "read_config"]
+__all__ = ["ConfigError", "Bounds", "option", "check_value", "validate", "to_plain", "from_mapping", "load_config_file", "write_config", "read_config"]
 
 T = TypeVar("T")
 
 
 class ConfigError(DirectFusionError):
-    """A configuration value is unknown or of the wrong type."""
+    """A configuration value is unknown, of the wrong type or out of its bounds.
+
+    ``field`` is the option's name when one option is at fault (``None`` for a rule between
+    options); :func:`from_mapping` uses it to name the option by its full path.
+    """
+
+    def __init__(self, message: str, path: str | Path | None = None, field: str | None = None,
+                 problem: str | None = None):
+        super().__init__(message, path)
+        self.field = field
+        if problem is not None:
+            self.problem = problem
+
+
+# -- declared bounds and the one validator -----------------------------------------------------
+@dataclasses.dataclass(frozen=True)
+class Bounds:
+    """What values one option admits (declared with :func:`option`, checked by :func:`validate`)."""
+
+    ge: float | None = None
+    gt: float | None = None
+    le: float | None = None
+    lt: float | None = None
+    choices: tuple | None = None  # allowed values (for a tuple option: allowed items)
+    odd: bool = False
+    none: bool = False  # None (YAML null) allowed
+    finite: bool = True  # floats must be finite
+
+    def describe(self) -> str:
+        if self.choices is not None:
+            return "one of " + ", ".join(str(c) for c in self.choices)
+        lo = f"{self.ge:g}" if self.ge is not None else f"{self.gt:g}" if self.gt is not None else None
+        hi = f"{self.le:g}" if self.le is not None else f"{self.lt:g}" if self.lt is not None else None
+        if lo is not None and hi is not None:
+            return f"in {'[' if self.ge is not None else '('}{lo}, {hi}{']' if self.le is not None else ')'}"
+        if lo is not None:
+            return f"{'>=' if self.ge is not None else '>'} {lo}"
+        if hi is not None:
+            return f"{'<=' if self.le is not None else '<'} {hi}"
+        return ""
+
+    def admits(self, v) -> bool:
+        return not ((self.ge is not None and not v >= self.ge) or (self.gt is not None and not v > self.gt)
+                    or (self.le is not None and not v <= self.le) or (self.lt is not None and not v < self.lt))
+
+
+_NO_BOUNDS = Bounds()
+
+
+def option(default: Any = dataclasses.MISSING, *, default_factory: Any = dataclasses.MISSING,
+           ge: float | None = None, gt: float | None = None, le: float | None = None, lt: float | None = None,
+           choices=None, odd: bool = False, none: bool = False, finite: bool = True) -> Any:
+    """A dataclass field whose bounds are declared once, here, and checked by :func:`validate`.
+
+    ``ge``/``gt``/``le``/``lt`` bound a number, ``choices`` lists the values of a text option (or
+    the items of a tuple option), ``odd`` asks for an odd integer, ``none`` admits YAML ``null``.
+    """
+    b = Bounds(ge, gt, le, lt, None if choices is None else tuple(choices), odd, none, finite)
+    if default_factory is not dataclasses.MISSING:
+        return dataclasses.field(default_factory=default_factory, metadata={"bounds": b})
+    return dataclasses.field(default=default, metadata={"bounds": b})
+
+
+def _default(f: dataclasses.Field) -> Any:
+    if f.default is not dataclasses.MISSING:
+        return f.default
+    if f.default_factory is not dataclasses.MISSING:
+        return f.default_factory()
+    return None
+
+
+def _kind(default: Any) -> str:
+    if isinstance(default, bool):
+        return "true/false"
+    if isinstance(default, int):
+        return "an integer"
+    if isinstance(default, float):
+        return "a number"
+    if isinstance(default, str):
+        return "text"
+    if isinstance(default, Path):
+        return "a path"
+    return "a list"
+
+
+def check_value(name: str, value: Any, default: Any, bounds: Bounds = _NO_BOUNDS) -> Any:
+    """``value`` of option ``name`` converted to the type of its ``default`` and checked against
+    ``bounds``; raises :class:`ConfigError` (``field`` = ``name``) naming what is expected.
+
+    Ints are accepted for floats, lists for tuples and text for paths; ``null`` only where the
+    default is ``None`` or the bounds admit it. Options whose default is ``None``, a mapping or a
+    nested config are not checked here.
+    """
+    def bad(what: str) -> ConfigError:
+        problem = f"expected {what}, got {'null' if value is None else brief(value)}"
+        return ConfigError(f"{name}: {problem}", field=name, problem=problem)
+
+    if default is None or isinstance(default, Mapping) or dataclasses.is_dataclass(default):
+        return value
+    if value is None:
+        if bounds.none:
+            return None
+        raise bad(_kind(default))
+    if isinstance(default, bool):
+        if not isinstance(value, bool):
+            raise bad("true/false")
+        return value
+    if isinstance(default, (int, float)):
+        is_int = isinstance(value, int) and not isinstance(value, bool)
+        if isinstance(default, int):
+            if not is_int:
+                raise bad("an integer" + (f" {bounds.describe()}" if bounds.describe() else ""))
+        else:
+            if not (is_int or isinstance(value, float)):
+                raise bad("a number" + (f" {bounds.describe()}" if bounds.describe() else ""))
+            value = float(value)
+            if bounds.finite and not math.isfinite(value):
+                raise bad("a finite number")
+        if not bounds.admits(value):
+            raise bad(("an integer " if isinstance(default, int) else "a number ") + bounds.describe())
+        if bounds.odd and value % 2 == 0:
+            raise bad("an odd integer")
+        return value
+    if isinstance(default, str):
+        if not isinstance(value, str):
+            raise bad("text")
+        if bounds.choices is not None and value not in bounds.choices:
+            raise bad(bounds.describe())
+        return value
+    if isinstance(default, Path):
+        if not isinstance(value, (str, Path)):
+            raise bad("a path")
+        return Path(value)  # config.yaml stores paths as text
+    if isinstance(default, (tuple, list)):
+        if not isinstance(value, (tuple, list)):
+            raise bad("a list")
+        if bounds.choices is not None:
+            wrong = [v for v in value if v not in bounds.choices]
+            if wrong:
+                raise bad(f"items from {', '.join(str(c) for c in bounds.choices)} ({brief(wrong[0])} is not one)")
+        return tuple(value) if isinstance(default, tuple) else list(value)
+    return value
+
+
+def validate(obj: Any) -> None:
+    """Check every option of the config dataclass ``obj`` against its declared type and bounds
+    (:func:`option`), converting in place (ints to floats, lists to tuples, text to paths).
+
+    Called by each config's ``__post_init__``; rules between options stay there, raising
+    :class:`ConfigError` too.
+    """
+    for f in dataclasses.fields(obj):
+        if not f.init:
+            continue
+        value = getattr(obj, f.name)
+        new = check_value(f.name, value, _default(f), f.metadata.get("bounds", _NO_BOUNDS))
+        if new is not value:
+            object.__setattr__(obj, f.name, new)
 
 
 def to_plain(obj: Any) -> Any:
@@ -46,7 +204,9 @@ def from_mapping(cls: type[T], data: Mapping[str, Any] | None, where: str = "con
 
     Options ``data`` does not give keep their defaults, or the values of ``base`` when given. A
     nested section starts from the enclosing class's default for it (e.g. ``ReconstructConfig``'s
-    own ``tracker`` defaults), not from the nested class's bare defaults.
+    own ``tracker`` defaults), not from the nested class's bare defaults. Every value is checked by
+    :func:`check_value` (the validator each config's ``__post_init__`` runs too), and every error
+    names the option by its path from ``where``.
     """
     data = dict(data or {})
     fields = {f.name: f for f in dataclasses.fields(cls)}
@@ -59,60 +219,51 @@ def from_mapping(cls: type[T], data: Mapping[str, Any] | None, where: str = "con
     for name, value in data.items():
         f = fields[name]
         ftype = f.type if not isinstance(f.type, str) else None
-        default = f.default if f.default is not dataclasses.MISSING else (
-            f.default_factory() if f.default_factory is not dataclasses.MISSING else None)
-        if base is not None:
-            default = getattr(base, name)
+        default = getattr(base, name) if base is not None else _default(f)
         if dataclasses.is_dataclass(default) and isinstance(value, Mapping):
             kwargs[name] = from_mapping(type(default), value, f"{where}.{name}", base=default)
         elif ftype is not None and dataclasses.is_dataclass(ftype) and isinstance(value, Mapping):
             kwargs[name] = from_mapping(ftype, value, f"{where}.{name}")
+        elif dataclasses.is_dataclass(default):
+            raise ConfigError(f"{where}.{name}: expected a mapping of options, got {'null' if value is None else brief(value)}")
         else:
-            if default is not None and not isinstance(default, (list, tuple, dict)) and value is not None:
-                want = type(default)
-                if want is float and isinstance(value, int) and not isinstance(value, bool):
-                    value = float(value)
-                elif want is bool and not isinstance(value, bool):
-                    raise ConfigError(f"{where}.{name}: expected true/false, got {value!r}")
-                elif want in (int, float) and (isinstance(value, bool) or not isinstance(value, (int, float))):
-                    raise ConfigError(f"{where}.{name}: expected a number, got {value!r}")
-                elif want is str and not isinstance(value, str):
-                    raise ConfigError(f"{where}.{name}: expected text, got {value!r}")
-                elif isinstance(default, Path):
-                    if not isinstance(value, (str, Path)):
-                        raise ConfigError(f"{where}.{name}: expected a path, got {value!r}")
-                    value = Path(value)  # config.yaml stores paths as text
-            kwargs[name] = tuple(value) if isinstance(default, tuple) and isinstance(value, list) else value
+            try:
+                kwargs[name] = check_value(name, value, default, f.metadata.get("bounds", _NO_BOUNDS))
+            except ConfigError as e:
+                raise ConfigError(f"{where}.{name}: {e.problem}") from None
     try:
         return cls(**kwargs)
+    except ConfigError as e:
+        if e.field is not None:
+            raise ConfigError(f"{where}.{e.field}: {e.problem}") from None
+        raise ConfigError(f"{where}: {e.problem}") from None
+    except DirectFusionError as e:  # a hand-written check of a config not converted yet (one line already)
+        raise ConfigError(str(e)) from None
     except (TypeError, ValueError) as e:
         raise ConfigError(f"{where}: {e}") from None
 
 
 def load_config_file(cls: type[T], path: str | Path | None, command: str, section: str,
-                     overrides: Mapping[str, Any] | None = None, where: str | None = None) -> T:
+                     overrides: Mapping[str, Any] | None = None) -> T:
     """A ``cls`` config from an optional YAML file and explicit ``overrides`` (applied last).
 
     The file is a mapping of ``cls``'s fields or a ``config.yaml`` that ``command`` wrote (its
-    ``config`` section is used); an empty file means the defaults. Every problem, including a
-    field check in ``cls.__post_init__``, is a one-line :class:`ConfigError`; ``section`` names the
-    options in messages, ``where`` (default ``section``) prefixes field errors.
+    ``config`` section is used); an empty file means the defaults. Every problem is a one-line
+    :class:`ConfigError` naming the option by its path from ``section``, and the file when the
+    value came from it.
     """
     from directfusion.io.yamlfile import read_yaml_mapping
 
-    data: dict[str, Any] = {}
+    cfg = None
     if path is not None:
         doc = read_yaml_mapping(path, ConfigError, f"config file of {section} options", empty_ok=True)
         if doc.get("command") == command and isinstance(doc.get("config"), dict):
             doc = doc["config"]
-        data.update(doc)
-    data.update(overrides or {})
-    try:
-        return from_mapping(cls, data, where or section)
-    except ConfigError:
-        raise
-    except DirectFusionError as e:  # a __post_init__ check (already one line)
-        raise ConfigError(str(e)) from None
+        try:
+            cfg = from_mapping(cls, doc, section)
+        except ConfigError as e:
+            raise ConfigError(e.problem, path) from None
+    return from_mapping(cls, overrides or {}, section, base=cfg) if (overrides or cfg is None) else cfg
 
 
 def write_config(out_dir: str | Path, command: str, config: Any, arguments: Mapping[str, Any] | None = None) -> Path:

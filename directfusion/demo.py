@@ -18,7 +18,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from directfusion.config import write_config
+from directfusion.config import option, validate, write_config
 from directfusion.io.atomic import prepare_output_dir
 
 log = logging.getLogger(__name__)
@@ -31,12 +31,15 @@ Progress = Callable[[str, int, int], None]
 
 @dataclass
 class DemoConfig:
-    frames: int = 150  # synthetic room frames (30 fps: 5 s of video)
-    board_views: int = 12  # checkerboard views per camera
+    frames: int = option(150, ge=10)  # synthetic room frames (30 fps: 5 s of video)
+    board_views: int = option(12, ge=3)  # checkerboard views per camera
     noise: bool = True  # sensor-like depth noise on the room capture
     seed: int = 0
-    align_method: str = "w-matrix"
-    workers: int = 0  # align worker processes (0: one per core)
+    align_method: str = option("w-matrix", choices=("w-matrix", "exact"))
+    workers: int = option(0, ge=0)  # align worker processes (0: one per core)
+
+    def __post_init__(self):
+        validate(self)
 
 
 @dataclass

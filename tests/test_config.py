@@ -10,7 +10,7 @@ import pytest
 import yaml
 
 from directfusion import __version__
-from directfusion.config import ConfigError, from_mapping, read_config, to_plain, write_config
+from directfusion.config import ConfigError, from_mapping, option, read_config, to_plain, validate, write_config
 from directfusion.errors import DirectFusionError
 
 
@@ -68,7 +68,14 @@ def test_ints_are_accepted_for_floats():
         ({"hubr": 1.0}, r"track: unknown option\(s\) hubr; known: name, robust"),
         ({"robust": "yes"}, r"track\.robust: expected true/false, got 'yes'"),
         ({"huber": "4"}, r"track\.huber: expected a number, got '4'"),
-        ({"iterations": True}, r"track\.iterations: expected a number"),
+        ({"iterations": True}, r"track\.iterations: expected an integer, got True"),
+        ({"iterations": 2.5}, r"track\.iterations: expected an integer, got 2\.5"),
+        ({"huber": None}, r"track\.huber: expected a number, got null"),
+        ({"huber": [0, 0, 0]}, r"track\.huber: expected a number, got \[0, 0, 0\]"),
+        ({"name": None}, r"track\.name: expected text, got null"),
+        ({"sizes": 3}, r"track\.sizes: expected a list, got 3"),
+        ({"pyramid": None}, r"track\.pyramid: expected a mapping of options, got null"),
+        ({"pyramid": [0, 0, 0]}, r"track\.pyramid: expected a mapping of options"),
         ({"name": 3}, r"track\.name: expected text, got 3"),
         ({"pyramid": {"levls": 2}}, r"track\.pyramid: unknown option\(s\) levls"),
         ({"pyramid": {"scale": "half"}}, r"track\.pyramid\.scale: expected a number"),
@@ -144,3 +151,98 @@ def test_load_config_file_reads_options_or_a_runs_config_and_applies_overrides(t
     bad.write_text("- a list\n")
     with pytest.raises(ConfigError, match="expected a YAML mapping"):
         load_config_file(Checked, bad, "track", "tracker")
+
+
+@dataclass
+class Bounded:
+    depth: float = option(4.0, gt=0)
+    share: float = option(0.25, ge=0, lt=1)
+    angle: float = option(45.0, gt=0, le=180)
+    window: int = option(5, ge=1, odd=True)
+    mode: str = option("joint", choices=("joint", "opencv"))
+    fix: tuple = option((), choices=("fx", "fy", "k1"))
+    limit: float = option(None, none=True)
+    scale: float = option(1.0, ge=0, none=True)
+    enabled: bool = True
+
+    def __post_init__(self):
+        validate(self)
+        if self.share * self.depth > 10:
+            raise ConfigError(f"share x depth must be at most 10, got {self.share * self.depth:g}")
+
+
+@pytest.mark.parametrize(
+    "data,msg",
+    [
+        ({"depth": 0}, r"^sec\.depth: expected a number > 0, got 0\.0$"),
+        ({"depth": -1.5}, r"^sec\.depth: expected a number > 0, got -1\.5$"),
+        ({"depth": float("inf")}, r"^sec\.depth: expected a finite number, got inf$"),
+        ({"depth": float("nan")}, r"^sec\.depth: expected a finite number, got nan$"),
+        ({"depth": None}, r"^sec\.depth: expected a number, got null$"),
+        ({"depth": [0, 0, 0]}, r"^sec\.depth: expected a number > 0, got \[0, 0, 0\]$"),
+        ({"share": 1}, r"^sec\.share: expected a number in \[0, 1\), got 1\.0$"),
+        ({"angle": 181}, r"^sec\.angle: expected a number in \(0, 180\], got 181\.0$"),
+        ({"window": 4}, r"^sec\.window: expected an odd integer, got 4$"),
+        ({"window": 0}, r"^sec\.window: expected an integer >= 1, got 0$"),
+        ({"mode": "fast"}, r"^sec\.mode: expected one of joint, opencv, got 'fast'$"),
+        ({"fix": ["fx", "k9"]}, r"^sec\.fix: expected items from fx, fy, k1 \('k9' is not one\)"),
+        ({"enabled": None}, r"^sec\.enabled: expected true/false, got null$"),
+        ({"depth": 100.0, "share": 0.5}, r"^sec: share x depth must be at most 10, got 50$"),
+    ],
+)
+def test_declared_bounds_give_one_line_naming_the_option(data, msg):
+    with pytest.raises(ConfigError, match=msg) as e:
+        from_mapping(Bounded, data, "sec")
+    assert "\n" not in str(e.value)
+
+
+def test_declared_bounds_admit_and_convert_good_values():
+    cfg = from_mapping(Bounded, {"depth": 2, "fix": ["fx", "k1"], "limit": None, "scale": None, "window": 7}, "sec")
+    assert cfg.depth == 2.0 and isinstance(cfg.depth, float) and cfg.fix == ("fx", "k1")
+    assert cfg.limit is None and cfg.scale is None and cfg.window == 7
+    assert from_mapping(Bounded, {"limit": 3.5}, "sec").limit == 3.5  # a None default takes any value
+    # built directly (Python API) the same validator runs: the option is named, the section is not known
+    with pytest.raises(ConfigError, match=r"^depth: expected a number > 0, got -1\.0$"):
+        Bounded(depth=-1)
+    assert Bounded(depth=3).depth == 3.0 and isinstance(Bounded(depth=3).depth, float)
+
+
+def test_load_config_file_names_the_file_of_a_bad_value(tmp_path):
+    from directfusion.config import load_config_file
+
+    f = tmp_path / "opts.yaml"
+    f.write_text("depth: null\n")
+    with pytest.raises(ConfigError) as e:
+        load_config_file(Bounded, f, "fuse", "fusion")
+    assert str(e.value) == f"{f}: fusion.depth: expected a number, got null"
+    f.write_text("depth: [0, 0, 0]\n")
+    with pytest.raises(ConfigError, match=r"opts\.yaml: fusion\.depth: expected a number > 0, got \[0, 0, 0\]"):
+        load_config_file(Bounded, f, "fuse", "fusion")
+    # an override (a command-line flag) is not blamed on the file
+    f.write_text("depth: 2.0\n")
+    with pytest.raises(ConfigError) as e:
+        load_config_file(Bounded, f, "fuse", "fusion", {"window": 2})
+    assert str(e.value) == "fusion.window: expected an odd integer, got 2"
+    assert load_config_file(Bounded, f, "fuse", "fusion", {"window": 3}) == Bounded(depth=2.0, window=3)
+
+
+@pytest.mark.parametrize("cls_path,data,msg", [
+    ("directfusion.surfel.config:FusionConfig", {"max_depth": None}, r"max_depth: expected a number, got null"),
+    ("directfusion.surfel.config:FusionConfig", {"normal_window": 4}, r"normal_window: expected an odd integer"),
+    ("directfusion.surfel.config:FusionConfig", {"min_depth": 5.0}, r"min_depth 5\.0 must be below max_depth 4\.0"),
+    ("directfusion.align.register:RegisterConfig", {"method": "nearest"}, r"method: expected one of w-matrix, exact"),
+    ("directfusion.align.batch:AlignConfig", {"workers": -1}, r"workers: expected an integer >= 0, got -1"),
+    ("directfusion.align.batch:AlignConfig", {"register": {"threads": None}}, r"register\.threads: expected an integer"),
+    ("directfusion.calib.pipeline:CalibrateConfig", {"min_views": 1}, r"min_views: expected an integer >= 2, got 1"),
+    ("directfusion.calib.pipeline:CalibrateConfig", {"solver": {"fix": ["k4"]}}, r"solver\.fix: expected items from fx"),
+    ("directfusion.calib.pipeline:CalibrateConfig", {"detection": {"detector": "x"}}, r"detection\.detector: expected one of auto"),
+    ("directfusion.demo:DemoConfig", {"frames": 5}, r"frames: expected an integer >= 10, got 5"),
+])
+def test_the_command_configs_declare_their_bounds(cls_path, data, msg):
+    import importlib
+
+    mod, name = cls_path.split(":")
+    cls = getattr(importlib.import_module(mod), name)
+    with pytest.raises(ConfigError, match=r"^cfg\." + msg if not msg.startswith("min_depth") else "^cfg: " + msg):
+        from_mapping(cls, data, "cfg")
+    assert from_mapping(cls, {}, "cfg") == cls()

@@ -42,7 +42,7 @@ import numpy as np
 import yaml
 
 from directfusion.align.register import AlignError, DepthRegistrar, RegisterConfig, check_rig
-from directfusion.config import to_plain, write_config
+from directfusion.config import option, to_plain, validate, write_config
 from directfusion.errors import DirectFusionError, OutputError
 from directfusion.frame import Capture, Frame
 from directfusion.io.atomic import TMP_PREFIX, atomic_write_bytes, prepare_output_dir
@@ -71,15 +71,12 @@ class AlignConfig:
     """Configuration of ``directfusion align`` (written to ``config.yaml``)."""
 
     register: RegisterConfig = field(default_factory=RegisterConfig)
-    workers: int = 0  # 0: one process per core (one process for fewer than 64 frames to do)
-    on_bad_frame: str = "skip"
+    workers: int = option(0, ge=0)  # 0: one process per core (one process for fewer than 64 frames to do)
+    on_bad_frame: str = option("skip", choices=ON_BAD_FRAME)
     force: bool = False
 
     def __post_init__(self):
-        if self.on_bad_frame not in ON_BAD_FRAME:
-            raise AlignError(f"on_bad_frame must be one of {', '.join(ON_BAD_FRAME)}, got {self.on_bad_frame!r}")
-        if isinstance(self.workers, bool) or not isinstance(self.workers, int) or self.workers < 0:
-            raise AlignError(f"workers must be a non-negative integer (0 = one per core), got {self.workers!r}")
+        validate(self)
 
 
 @dataclass

@@ -22,6 +22,7 @@ import numpy as np
 
 from directfusion.align.exact import ExactAligner, RsExtrinsics
 from directfusion.align.wmatrix import SPLATS, WMatrixAligner
+from directfusion.config import option, validate
 from directfusion.errors import DirectFusionError
 from directfusion.rig import Rig
 
@@ -52,18 +53,13 @@ class RegisterConfig:
         Results do not depend on it.
     """
 
-    method: str = "w-matrix"
-    splat: str = "auto"
+    method: str = option("w-matrix", choices=METHODS)
+    splat: str = option("auto", choices=SPLATS)
     exact_z: bool = False
-    threads: int = 0  # threads splitting one frame's element-wise work (0: automatic, 1 or 2)
+    threads: int = option(0, ge=0)  # threads splitting one frame's element-wise work (0: automatic, 1 or 2)
 
     def __post_init__(self):
-        if self.method not in METHODS:
-            raise AlignError(f"unknown method {self.method!r}; expected one of {', '.join(METHODS)}")
-        if self.splat not in SPLATS:
-            raise AlignError(f"unknown splat {self.splat!r}; expected one of {', '.join(SPLATS)}")
-        if isinstance(self.threads, bool) or not isinstance(self.threads, int) or self.threads < 0:
-            raise AlignError(f"threads must be a non-negative integer (0 = automatic), got {self.threads!r}")
+        validate(self)
 
 
 def check_rig(rig: Rig, source: str | None = None) -> None:

@@ -32,6 +32,7 @@ import cv2
 import numpy as np
 
 from directfusion.calib.board import Board, canonical_corner_order
+from directfusion.config import option, validate
 from directfusion.errors import DirectFusionError
 from directfusion.io.images import read_gray
 
@@ -57,16 +58,13 @@ class DetectionConfig:
         check_larger: refuse detections where the checkerboard continues beyond the corners found.
     """
 
-    detector: str = "auto"
-    subpix_window: int = 0
-    workers: int = 0
+    detector: str = option("auto", choices=DETECTORS)
+    subpix_window: int = option(0, ge=0)
+    workers: int = option(0, ge=0)
     check_larger: bool = True
 
     def __post_init__(self):
-        if self.detector not in DETECTORS:
-            raise ValueError(f"detector must be one of {', '.join(DETECTORS)}, got {self.detector!r}")
-        if self.subpix_window < 0:
-            raise ValueError(f"subpix_window must be >= 0, got {self.subpix_window}")
+        validate(self)
 
 
 @dataclass(frozen=True)

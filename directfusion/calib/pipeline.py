@@ -41,6 +41,7 @@ from directfusion.calib.solver import Free, Problem, State, covariance, lm_solve
 from directfusion.calib.sources import collect_images
 from directfusion.calib.zhang import homographies, intrinsics_from_homographies, poses_from_homographies
 from directfusion.camera import Distortion, Intrinsics
+from directfusion.config import option, validate
 from directfusion.errors import CalibrationError
 from directfusion.geometry import inv_T, make_T, so3_exp, so3_log
 from directfusion.rig import Camera, Rig
@@ -88,25 +89,20 @@ class SolverConfig:
         max_evaluations: cap on function evaluations per least-squares solve.
     """
 
-    mode: str = "joint"
-    fix: tuple[str, ...] = ()
+    mode: str = option("joint", choices=("joint", "opencv"))
+    fix: tuple[str, ...] = option((), choices=INTRINSIC_NAMES)
     select_distortion: bool = True
-    selection_p: float = 0.001
+    selection_p: float = option(0.001, gt=0, lt=1)
     reject_outliers: bool = True
-    outlier_factor: float = 3.0
-    outlier_min_px: float = 0.5
-    pair_factor: float = 6.0
-    pair_min_deg: float = 0.5
-    pair_min_squares: float = 0.25
-    max_evaluations: int = 100
+    outlier_factor: float = option(3.0, gt=1)
+    outlier_min_px: float = option(0.5, ge=0)
+    pair_factor: float = option(6.0, gt=0)
+    pair_min_deg: float = option(0.5, ge=0)
+    pair_min_squares: float = option(0.25, ge=0)
+    max_evaluations: int = option(100, ge=1)
 
     def __post_init__(self):
-        if self.mode not in ("joint", "opencv"):
-            raise ValueError(f"solver.mode must be joint or opencv, got {self.mode!r}")
-        self.fix = tuple(self.fix)
-        bad = [f for f in self.fix if f not in INTRINSIC_NAMES]
-        if bad:
-            raise ValueError(f"solver.fix: unknown parameter(s) {', '.join(bad)}; choose from {' '.join(INTRINSIC_NAMES)}")
+        validate(self)
 
 
 @dataclass
@@ -127,22 +123,19 @@ class CalibrateConfig:
     """
 
     board: str = "checkerboard-9x6-25mm"
-    depth_scale: float = 0.001
+    depth_scale: float = option(0.001, gt=0)
     depth_camera: str = ""
     color_camera: str = ""
-    min_views: int = 3
-    recommended_views: int = 12
-    min_coverage: float = 0.35
-    backend: str = "directfusion"
+    min_views: int = option(3, ge=2)
+    recommended_views: int = option(12, ge=1)
+    min_coverage: float = option(0.35, ge=0, le=1)
+    backend: str = option("directfusion", choices=("directfusion", "mrcal"))
     name: str = ""
     detection: DetectionConfig = field(default_factory=DetectionConfig)
     solver: SolverConfig = field(default_factory=SolverConfig)
 
     def __post_init__(self):
-        if self.backend not in ("directfusion", "mrcal"):
-            raise ValueError(f"backend must be directfusion or mrcal, got {self.backend!r}")
-        if self.min_views < 2:
-            raise ValueError(f"min_views must be at least 2, got {self.min_views}")
+        validate(self)
 
 
 # -- data ----------------------------------------------------------------------------------------

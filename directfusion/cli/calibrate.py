@@ -16,6 +16,7 @@ from typing import List, Optional
 import typer
 
 from directfusion.cli import common
+from directfusion.config import ConfigError
 from directfusion.errors import InputError
 
 
@@ -63,7 +64,7 @@ def command(
         solver = SolverConfig(mode=mode, fix=tuple(fix), select_distortion=not all_terms)
         config = CalibrateConfig(board=board, depth_scale=depth_scale, backend=backend,
                                  detection=DetectionConfig(workers=workers, detector=detector), solver=solver)
-    except ValueError as e:
+    except ConfigError as e:
         raise typer.BadParameter(str(e)) from None
     b = load_board(board)
 

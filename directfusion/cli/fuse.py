@@ -26,7 +26,7 @@ def load_fusion_config(path: Path | None):
     wrote (its ``config`` section); defaults when ``path`` is None."""
     from directfusion.surfel import FusionConfig
 
-    return load_config_file(FusionConfig, path, "fuse", "fusion", where=None if path is None else str(path))
+    return load_config_file(FusionConfig, path, "fuse", "fusion")
 
 
 def command(

@@ -2,10 +2,9 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
-from directfusion.config import ConfigError
+from directfusion.config import ConfigError, option, validate
 
 __all__ = ["FusionConfig"]
 
@@ -53,71 +52,42 @@ class FusionConfig:
     back in every frame (see :mod:`directfusion.surfel.alloc`; process-wide, Linux only).
     """
 
-    min_depth: float = 0.2
-    max_depth: float = 4.0
-    stride: int = 2
-    normal_window: int = 5
-    edge_jump: float = 0.05
-    min_normal_z: float = 0.2
-    confidence_sigma: float = 0.6
-    radius_max_factor: float = 2.0
-    noise_sigma0: float = 0.0012
-    noise_sigma2: float = 0.0019
-    noise_z0: float = 0.4
-    gate_min: float = 0.01
-    gate_sigmas: float = 3.0
-    max_normal_angle_deg: float = 45.0
-    radius_update_ratio: float = 1.5
-    coverage: int = 1
+    min_depth: float = option(0.2, ge=0)
+    max_depth: float = option(4.0, gt=0)
+    stride: int = option(2, ge=1)
+    normal_window: int = option(5, ge=1, odd=True)
+    edge_jump: float = option(0.05, ge=0)
+    min_normal_z: float = option(0.2, ge=0, lt=1)
+    confidence_sigma: float = option(0.6, gt=0)
+    radius_max_factor: float = option(2.0, gt=0)
+    noise_sigma0: float = option(0.0012, ge=0)
+    noise_sigma2: float = option(0.0019, ge=0)
+    noise_z0: float = option(0.4, ge=0)
+    gate_min: float = option(0.01, ge=0)
+    gate_sigmas: float = option(3.0, gt=0)
+    max_normal_angle_deg: float = option(45.0, gt=0, le=180)
+    radius_update_ratio: float = option(1.5, gt=0)
+    coverage: int = option(1, ge=0)
     merge_duplicates: bool = True
-    stable_confidence: float = 6.0
-    unstable_timeout: int = 20
-    violation_min_normal_z: float = 0.5
-    block_size: int = 512
-    initial_blocks: int = 256
-    compact_below: float = 0.25
-    sweep_blocks: int = 8
-    morton_cell: float = 0.05
-    chunk_levels: int = 3
-    threads: int = 2
+    stable_confidence: float = option(6.0, gt=0)
+    unstable_timeout: int = option(20, ge=1)
+    violation_min_normal_z: float = option(0.5, ge=0, le=1)
+    block_size: int = option(512, ge=1)
+    initial_blocks: int = option(256, ge=1)
+    compact_below: float = option(0.25, ge=0, lt=1)
+    sweep_blocks: int = option(8, ge=0)
+    morton_cell: float = option(0.05, gt=0)
+    chunk_levels: int = option(3, ge=0)
+    threads: int = option(2, ge=1)
     keep_freed_memory: bool = True
     interpolate_poses: bool = True
-    pose_max_diff: float = 0.02
+    pose_max_diff: float = option(0.02, gt=0)
 
     def __post_init__(self) -> None:
-        def positive(name: str, v: float) -> None:
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ConfigError(f"fusion.{name}: must be a positive number, got {v!r}")
-
-        for name in ("max_depth", "confidence_sigma", "radius_max_factor", "gate_sigmas", "stable_confidence",
-                     "radius_update_ratio", "morton_cell", "pose_max_diff"):
-            positive(name, getattr(self, name))
-        for name in ("min_depth", "noise_sigma0", "noise_sigma2", "noise_z0", "gate_min", "edge_jump",
-                     "min_normal_z", "violation_min_normal_z", "compact_below"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
-                raise ConfigError(f"fusion.{name}: must be a number >= 0, got {v!r}")
+        validate(self)
         if self.min_depth >= self.max_depth:
-            raise ConfigError(f"fusion: min_depth {self.min_depth} must be below max_depth {self.max_depth}")
-        for name in ("stride", "normal_window", "block_size", "initial_blocks", "unstable_timeout", "threads"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ConfigError(f"fusion.{name}: must be an integer >= 1, got {v!r}")
-        for name in ("coverage", "sweep_blocks", "chunk_levels"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
-                raise ConfigError(f"fusion.{name}: must be an integer >= 0, got {v!r}")
-        if self.normal_window % 2 == 0:
-            raise ConfigError(f"fusion.normal_window: must be odd, got {self.normal_window}")
-        if not 0 < self.max_normal_angle_deg <= 180:
-            raise ConfigError(f"fusion.max_normal_angle_deg: must be in (0, 180], got {self.max_normal_angle_deg}")
-        if self.min_normal_z >= 1 or self.violation_min_normal_z > 1 or self.compact_below >= 1:
-            raise ConfigError("fusion: min_normal_z and compact_below must be below 1, violation_min_normal_z at most 1")
+            raise ConfigError(f"min_depth {self.min_depth} must be below max_depth {self.max_depth}")
 
     def noise_sigma(self, z):
         """Axial depth noise ``sigma(z)`` in metres (``z`` array or float, metres)."""
         return self.noise_sigma0 + self.noise_sigma2 * (z - self.noise_z0) ** 2
-
-    def depth_gate(self, z):
-        """Association / free-space gate in metres at measured depth ``z``."""
-        return self.gate_min + self.gate_sigmas * self.noise_sigma(z)

@@ -124,7 +124,9 @@ def test_register_depth_checks_shapes_and_rigs(rig):
         register_depth(np.zeros((480, 640), np.float32), rig)
     with pytest.raises(AlignError, match="nothing to align"):
         register_depth(np.zeros((480, 640), np.uint16), load_rig("tum-fr1"))
-    with pytest.raises(AlignError, match="unknown method"):
+    from directfusion.config import ConfigError
+
+    with pytest.raises(ConfigError, match="method: expected one of w-matrix, exact, got 'bilinear'"):
         register_depth(np.zeros((480, 640), np.uint16), rig, method="bilinear")
     batch = np.stack([np.full((480, 640), 1000, np.uint16)] * 2)
     out = register_depth(batch, rig)
