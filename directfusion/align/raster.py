@@ -126,10 +126,6 @@ class SlotLayout:
         """Canvas elements: guard planes, class planes and the dump region."""
         return self.dump + self.n_class_planes * self.plane
 
-    def class_offset(self, wc: np.ndarray, hc: np.ndarray) -> np.ndarray:
-        """Slot offset of size classes ``(wc, hc)``."""
-        return self.origin + (hc.astype(np.int64) * self.k + wc) * self.plane
-
     def anchor(self, x0: np.ndarray, y0: np.ndarray) -> np.ndarray:
         """Flat in-plane index of image pixel ``(x0, y0)`` (int64; no clamping)."""
         return (y0.astype(np.int64) + self.pad) * self.wp + (x0.astype(np.int64) + self.pad)

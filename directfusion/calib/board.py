@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from directfusion.errors import CalibrationError, InputError, brief
+from directfusion.errors import InputError, brief
 
 __all__ = ["Board", "BoardError", "load_board", "builtin_boards", "canonical_corner_order", "BOARD_SCHEMA"]
 
@@ -192,9 +192,3 @@ def canonical_corner_order(corners: np.ndarray, board: Board, image: np.ndarray 
     elif (c[:, -1, 0] - c[:, 0, 0]).mean() < 0:
         c = c[::-1, ::-1]
     return c.reshape(-1, 2)
-
-
-def require_board_fits(board: Board) -> None:
-    """Raise :class:`CalibrationError` for boards too small to calibrate with (fewer than 4 x 3 corners)."""
-    if board.n_corners < 12:
-        raise CalibrationError(f"board {board.spec} has only {board.n_corners} inner corners; use at least 4x3")

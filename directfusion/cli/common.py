@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import logging
 import os
-import sys
 from contextlib import contextmanager
 from typing import Any, Iterable, Iterator, Sequence, TypeVar
 
@@ -160,7 +159,3 @@ def _fmt(v: Any) -> str:
 
 def warn(message: str) -> None:
     err.print(f"[yellow]warning:[/] {message}", highlight=False)
-
-
-def stdout_is_tty() -> bool:
-    return sys.stdout.isatty()

@@ -164,10 +164,6 @@ class Measurement:
     words: dict | None = None
 
     @property
-    def n_cells(self) -> int:
-        return self.grid_shape[0] * self.grid_shape[1]
-
-    @property
     def n_valid(self) -> int:
         return int(np.count_nonzero(self.valid))
 

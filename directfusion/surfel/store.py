@@ -65,11 +65,6 @@ def _spread_bits(x: np.ndarray) -> np.ndarray:
 _SPREAD11 = _spread_bits(np.arange(1 << 11, dtype=np.uint64))  # 11 bits spread (a lookup table)
 
 
-def _spread21(q: np.ndarray) -> np.ndarray:
-    """:func:`_spread_bits` of 21-bit ``q`` (uint64) by two table lookups."""
-    return _SPREAD11[q & np.uint64(0x7FF)] | (_SPREAD11[q >> np.uint64(11)] << np.uint64(33))
-
-
 def morton_keys(points: np.ndarray, cell: float) -> np.ndarray:
     """Z-order keys ``(N,)`` uint64 of points ``(3, N)`` (component first) in cubes of side ``cell``."""
     q = np.floor(np.asarray(points, dtype=np.float64) / cell).astype(np.int64)
@@ -228,10 +223,6 @@ class SurfelStore:
             for i in np.flatnonzero(nnew).tolist():
                 self.chunk_open[int(chunks[i])] = int(new[last[i]])
         return rows, seg_start, seg_base // B
-
-    @property
-    def open_blocks(self) -> np.ndarray:
-        return np.fromiter(self.chunk_open.values(), np.int64, len(self.chunk_open))
 
     # -- field access -----------------------------------------------------------------------
     def gather(self, group: str, rows: np.ndarray) -> np.ndarray:
