@@ -20,6 +20,12 @@ frames.txt; image files keep the input frame number.
 Parallelism: a process pool over frames (``fork`` when no other thread runs, else ``spawn``). Random-access captures that can be pickled
 are read by the workers themselves; sequential readers (RealSense playback) are read by the main
 process, which hands the decoded frames to the workers.
+
+A run is three steps that need not happen in one process: :func:`start_align` (checks, output
+folder, ``config.yaml``, which frames are left: an :class:`AlignJob`), :func:`process_frames`
+(registers and writes frames; any process that sees the capture and the output folder) and
+:func:`finish_align` (``frames.txt``, ``capture.yaml``). ``align_capture`` runs them here;
+:mod:`directfusion.cluster` runs them as tasks on a Dask cluster.
 """
 
 from __future__ import annotations
@@ -50,7 +56,8 @@ from directfusion.io.capture_folder import CaptureWriter
 from directfusion.io.images import read_image_bytes, write_color, write_depth
 from directfusion.rig import Rig, resolve_rig
 
-__all__ = ["AlignConfig", "AlignSummary", "align_capture", "default_workers", "ON_BAD_FRAME"]
+__all__ = ["AlignConfig", "AlignJob", "AlignSummary", "align_capture", "default_workers", "ON_BAD_FRAME",
+           "finish_align", "process_frames", "start_align"]
 
 log = logging.getLogger(__name__)
 
@@ -157,21 +164,22 @@ def _rgb8_png_source(capture: Capture | None, index: int) -> Path | None:
     return p
 
 
-def _process(index: int, frame: Frame | None) -> tuple[int, str, Any]:
-    """Register and write one frame. Returns ``(index, "ok", (ts, dts, valid))`` or ``(index, "bad", reason)``."""
+def _process(st: dict[str, Any], index: int, frame: Frame | None) -> tuple[int, str, Any]:
+    """Register and write one frame with the worker state ``st`` (capture, registrar, output).
+    Returns ``(index, "ok", (ts, dts, valid))`` or ``(index, "bad", reason)``."""
     try:
         if frame is None:
-            frame = _W["capture"].frame(index)
-        depth = _W["registrar"](frame.depth)
+            frame = st["capture"].frame(index)
+        depth = st["registrar"](frame.depth)
     except DirectFusionError as e:
         return index, "bad", str(e)
     color = frame.color
-    if color.shape[:2] != _W["color_shape"]:
+    if color.shape[:2] != st["color_shape"]:
         return index, "bad", (f"frame {index}: colour is {color.shape[1]}x{color.shape[0]}, the rig's colour camera is "
-                              f"{_W['color_shape'][1]}x{_W['color_shape'][0]}")
-    out = Path(_W["out"])
+                              f"{st['color_shape'][1]}x{st['color_shape'][0]}")
+    out = Path(st["out"])
     c, d = CaptureWriter.relpaths(index)
-    src = _rgb8_png_source(_W.get("capture"), index)
+    src = _rgb8_png_source(st.get("capture"), index)
     if src is not None:
         try:
             data = read_image_bytes(src)
@@ -186,11 +194,36 @@ def _process(index: int, frame: Frame | None) -> tuple[int, str, Any]:
 
 
 def _process_batch(indices: list[int]) -> list[tuple[int, str, Any]]:
-    return [_process(i, None) for i in indices]
+    return [_process(_W, i, None) for i in indices]
 
 
 def _process_frame(index: int, frame: Frame) -> tuple[int, str, Any]:
-    return _process(index, frame)
+    return _process(_W, index, frame)
+
+
+def process_frames(job: "AlignJob", capture: Capture, indices: list[int], lo: int = 0, hi: int | None = None,
+                   registrar: DepthRegistrar | None = None) -> list[tuple[int, str, Any]]:
+    """Register and write the frames ``indices`` of ``job`` (the capture opened by the caller).
+
+    Random-access captures: one result per index, ``(index, "ok", (ts, dts, valid))`` or
+    ``(index, "bad", reason)``. Sequential readers are played from the start to frame ``hi``
+    (default: the end); every frame of ``[lo, hi)`` gets a result, those not in ``indices`` (kept
+    from an earlier run) ``(index, "kept", (ts, dts))``. Rerunning it rewrites the same bytes.
+    """
+    st = job.worker_state(capture, registrar)
+    if capture.random_access:
+        return [_process(st, i, None) for i in indices]
+    hi = job.frames if hi is None else hi
+    wanted = set(indices)
+    results: list[tuple[int, str, Any]] = []
+    times: dict[int, tuple[float, float | None]] = {}
+    skipped: dict[int, str] = {}
+    keep_going = AlignConfig(register=job.config.register, on_bad_frame="skip")
+    for i, f in _iter_frames(capture, wanted, skipped, times, keep_going, lambda **_: None, stop=hi):
+        results.append(_process(st, i, f))
+    results += [(i, "kept", times[i]) for i in range(lo, hi) if i in times]
+    results += [(i, "bad", skipped[i]) for i in range(lo, hi) if i in skipped]
+    return sorted(results)
 
 
 # -- helpers ------------------------------------------------------------------------------------
@@ -318,8 +351,44 @@ def align_capture(
             capture.close()
 
 
-def _align(capture: Capture, out: Path, rig: Rig, cfg: AlignConfig, progress: ProgressFn | None) -> AlignSummary:
-    t0 = time.perf_counter()
+@dataclass
+class AlignJob:
+    """One capture's run after :func:`start_align`: the output folder is prepared, ``config.yaml``
+    written, and ``todo`` lists the frames left (the others are complete from an earlier run).
+    Picklable, so that other processes can do the frames and finish the run."""
+
+    source: str
+    out: Path
+    rig: Rig
+    config: AlignConfig
+    frames: int
+    todo: list[int]
+    kept_times: dict[int, tuple[float, float | None]]  # random-access captures; sequential ones learn them by playing
+    random_access: bool
+    writer_name: str
+    writer_metadata: dict[str, Any]
+    started: float  # time.time() when the run began
+
+    @property
+    def reused(self) -> int:
+        return self.frames - len(self.todo)
+
+    def worker_state(self, capture: Capture | None, registrar: DepthRegistrar | None = None) -> dict[str, Any]:
+        """What :func:`_process` needs: the capture (random access), the registrar, the output."""
+        return {"rig": self.rig, "register": self.config.register, "out": str(self.out), "color_shape": self.rig.color.shape,
+                "capture": capture if capture is not None and capture.random_access else None,
+                "registrar": registrar or DepthRegistrar(self.rig, self.config.register)}
+
+    def writer(self) -> CaptureWriter:
+        """The output's writer. Opening it marks the folder unfinished (idempotent while it is)."""
+        return CaptureWriter(self.out, self.rig.registered_to_color(), name=self.writer_name, source=self.source,
+                             metadata=self.writer_metadata)
+
+
+def start_align(capture: Capture, out: Path, rig: Rig, cfg: AlignConfig) -> AlignJob:
+    """Check the capture, prepare ``out`` (refusing another run's folder), write ``config.yaml``
+    and find the frames left to do (``cfg.force``: all)."""
+    t_start = time.time()
     src = str(capture.path)
     check_rig(rig, src)
     registrar = DepthRegistrar(rig, cfg.register)
@@ -350,15 +419,44 @@ def _align(capture: Capture, out: Path, rig: Rig, cfg: AlignConfig, progress: Pr
     writer = CaptureWriter(out, out_rig, inputs=[capture.path], name=getattr(capture, "metadata", {}).get("name") or out.name,
                            source=src, metadata=meta)
 
-    times: dict[int, tuple[float, float | None]] = {}
+    todo = [i for i in range(n) if cfg.force or not writer.has_frame(i, verify=True)]
+    todo_set = set(todo)
+    kept = {i: _times_of(capture, i) for i in range(n) if i not in todo_set} if capture.random_access else {}
+    return AlignJob(source=src, out=out, rig=rig, config=cfg, frames=n, todo=todo, kept_times=kept,
+                    random_access=capture.random_access, writer_name=writer.name, writer_metadata=meta, started=t_start)
+
+
+def finish_align(job: AlignJob, times: dict[int, tuple[float, float | None]], skipped: dict[int, str],
+                 valid: list[float], workers: int, writer: CaptureWriter | None = None) -> AlignSummary:
+    """Write ``frames.txt`` and ``capture.yaml`` of the frames in ``times`` (in input order).
+
+    ``times`` holds every good frame's ``(timestamp, depth_timestamp)``, ``skipped`` the bad ones'
+    reasons, ``valid`` the depth coverage of the frames written now. Without ``writer`` the
+    folder is opened afresh, which removes the temporaries of a process killed while writing a
+    frame (another process may have redone that frame).
+    """
+    writer = writer or job.writer()
+    n = job.frames
+    good = [i for i in range(n) if i in times]
+    if not good:
+        raise AlignError(f"no frame could be read ({len(skipped)} bad); nothing written", job.source)
+    writer.metadata["skipped_frames"] = [{"index": i, "reason": skipped[i]} for i in sorted(skipped)]
+    writer.finish([(k, times[i][0], times[i][1], i) for k, i in enumerate(good)])
+    return AlignSummary(
+        out_dir=job.out, source=job.source, method=job.config.register.method, frames_in=n, frames_out=len(good),
+        written=len(valid), reused=job.reused, skipped=sorted(skipped.items()), workers=workers,
+        seconds=time.time() - job.started, valid_share=float(np.mean(valid)) if valid else 0.0,
+    )
+
+
+def _align(capture: Capture, out: Path, rig: Rig, cfg: AlignConfig, progress: ProgressFn | None) -> AlignSummary:
+    job = start_align(capture, out, rig, cfg)
+    writer = job.writer()
+    n, todo = job.frames, job.todo
+    todo_set = set(todo)
+    registrar = DepthRegistrar(rig, cfg.register)
+    times: dict[int, tuple[float, float | None]] = dict(job.kept_times)
     skipped: dict[int, str] = {}
-    reused = 0
-    todo: list[int] = []
-    for i in range(n):
-        if not cfg.force and writer.has_frame(i, verify=True):
-            reused += 1
-        else:
-            todo.append(i)
     done = 0
 
     def report(**fields: Any) -> None:
@@ -367,12 +465,8 @@ def _align(capture: Capture, out: Path, rig: Rig, cfg: AlignConfig, progress: Pr
         if progress is not None:
             progress(done, n, **fields)
 
-    todo_set = set(todo)
-    if capture.random_access:
-        for i in range(n):
-            if i not in todo_set:
-                times[i] = _times_of(capture, i)
-                report(state="kept")
+    for _ in job.kept_times:
+        report(state="kept")
 
     if cfg.workers:
         nworkers = cfg.workers
@@ -398,17 +492,13 @@ def _align(capture: Capture, out: Path, rig: Rig, cfg: AlignConfig, progress: Pr
     state = {"rig": rig, "register": cfg.register, "out": str(out), "color_shape": rig.color.shape}
     if todo:
         if nworkers == 1:
-            _W.clear()
-            _W.update(state)
-            _W["registrar"] = registrar
+            st = job.worker_state(capture, registrar)
             if capture.random_access:
-                _W["capture"] = capture
                 for i in todo:
-                    handle(_process(i, None))
+                    handle(_process(st, i, None))
             else:
                 for i, f in _iter_frames(capture, todo_set, skipped, times, cfg, report):
-                    handle(_process(i, f))
-            _W.clear()
+                    handle(_process(st, i, f))
         else:
             cap_bytes = _picklable(capture) if capture.random_access else None
             if cap_bytes is not None:
@@ -435,28 +525,23 @@ def _align(capture: Capture, out: Path, rig: Rig, cfg: AlignConfig, progress: Pr
                 except BaseException:
                     pool.shutdown(wait=True, cancel_futures=True)
                     raise
-    good = [i for i in range(n) if i in times]
-    if not good:
-        raise AlignError(f"no frame could be read ({len(skipped)} bad); nothing written", capture.path)
-    writer.metadata["skipped_frames"] = [{"index": i, "reason": skipped[i]} for i in sorted(skipped)]
-    writer.finish([(k, times[i][0], times[i][1], i) for k, i in enumerate(good)])
-    return AlignSummary(
-        out_dir=out, source=src, method=cfg.register.method, frames_in=n, frames_out=len(good),
-        written=len(valid), reused=reused, skipped=sorted(skipped.items()), workers=nworkers,
-        seconds=time.perf_counter() - t0, valid_share=float(np.mean(valid)) if valid else 0.0,
-    )
+    elif not capture.random_access:  # nothing to register: play the recording for the kept frames' times
+        for _ in _iter_frames(capture, todo_set, skipped, times, cfg, report):
+            pass
+    return finish_align(job, times, skipped, valid, nworkers, writer)
 
 
 def _iter_frames(capture: Capture, wanted: set[int], skipped: dict[int, str],
                  times: dict[int, tuple[float, float | None]], cfg: AlignConfig,
-                 report: Callable[..., None]) -> Iterator[tuple[int, Frame]]:
-    """Frames of a sequential reader with the indices in ``wanted``; read errors become bad frames.
+                 report: Callable[..., None], stop: int | None = None) -> Iterator[tuple[int, Frame]]:
+    """Frames of a sequential reader with the indices in ``wanted``, up to ``stop`` (default: all);
+    read errors become bad frames.
 
     Frames not wanted (kept from an earlier run) only have their timestamps recorded.
     """
     it = iter(capture)
     i = 0
-    n = len(capture)
+    n = len(capture) if stop is None else min(stop, len(capture))
     while i < n:
         try:
             f = next(it)
