@@ -74,3 +74,7 @@ class OutputError(DirectFusionError):
 
 class DependencyError(DirectFusionError):
     """An optional dependency or external tool needed for the requested feature is missing."""
+
+
+class ClusterError(DirectFusionError):
+    """A Dask scheduler cannot be reached, has no workers, or its workers cannot see a path."""

@@ -9,6 +9,7 @@ from __future__ import annotations
 import logging
 import os
 from contextlib import contextmanager
+from pathlib import Path
 from typing import Any, Iterable, Iterator, Sequence, TypeVar
 
 from rich.console import Console
@@ -81,8 +82,9 @@ class ProgressHandle:
     def __init__(self, prog: Progress, task: int, extra: str):
         self._prog, self._task, self._extra = prog, task, extra
 
-    def advance(self, n: int = 1, **fields: Any) -> None:
-        kw = {}
+    def advance(self, n: int = 1, total: int | None = None, **fields: Any) -> None:
+        """Add ``n`` done; ``total`` (when given) replaces the bar's total (work found on the way)."""
+        kw: dict[str, Any] = {} if total is None else {"total": total}
         if self._extra and fields:
             try:
                 kw["extra"] = self._extra.format(**fields)
@@ -155,6 +157,35 @@ def _fmt(v: Any) -> str:
             return f"{v:.1f}"
         return f"{v:.4g}"
     return str(v)
+
+
+def capture_out_dirs(captures: Sequence[str], out: Path, always_subfolders: bool = False) -> list[Path]:
+    """The output folder of each capture: ``out`` for a single one (unless ``always_subfolders``),
+    else ``out/<capture name>`` (file stem or folder name; repeated names get ``-2``, ``-3``, ...)."""
+    if len(captures) == 1 and not always_subfolders:
+        return [out]
+    names: list[str] = []
+    for c in captures:
+        p = Path(c)
+        base = (p.stem if p.is_file() else p.name) or "capture"
+        name, k = base, 2
+        while name in names:
+            name, k = f"{base}-{k}", k + 1
+        names.append(name)
+    return [out / n for n in names]
+
+
+@contextmanager
+def cluster_session(address: str, readable: Sequence[str | Path], writable: Sequence[str | Path]) -> Iterator[Any]:
+    """A :class:`directfusion.cluster.Session` on ``address`` whose workers were checked to see the
+    paths; prints the scheduler and its dashboard (stderr) once that is known to be fine."""
+    from directfusion import cluster  # imports dask: only for --scheduler
+
+    with cluster.connect(address) as session:
+        session.check_paths(readable, writable)
+        err.print(f"Dask scheduler {address}: {session.threads} worker thread(s); dashboard "
+                  f"{session.dashboard or 'off (the scheduler runs without one)'}", highlight=False)
+        yield session
 
 
 def warn(message: str) -> None:

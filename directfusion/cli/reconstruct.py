@@ -1,4 +1,4 @@
-"""``directfusion reconstruct CAPTURE [--rig RIG] -o OUT [--realtime]``: the full real-time system.
+"""``directfusion reconstruct CAPTURE... [--rig RIG] -o OUT [--realtime] [--scheduler ADDRESS]``: the full real-time system.
 
 Tracking, local mapping, loop closing and the dense surfel map run in their own threads
 (:mod:`directfusion.slam.system`). Writes ``OUT/trajectory.tum`` (``T_world_cam`` of the colour
@@ -13,13 +13,19 @@ capture folders ``align`` writes, registered RealSense recordings); an unregiste
 D415 capture folder or RealSense recording) is refused with a message to run ``directfusion
 align`` first, which registers depth exactly once, with the rig's calibration, and keeps the
 aligned frames for reuse.
+
+Several captures: ``OUT/<capture name>/`` each (names made unique as ``align`` does), one after
+the other here or one task per capture on a Dask cluster (``--scheduler``, :mod:`directfusion.cluster`).
+A capture whose folder holds a complete run of the same arguments and options is kept; a capture
+that fails is listed with its reason while the others go on (exit code 1). One capture without
+``--scheduler`` rewrites its outputs every time, as it always has.
 """
 
 from __future__ import annotations
 
 import shutil
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any, Callable, List, Optional
 
 import typer
 
@@ -27,7 +33,7 @@ from directfusion.cli import common
 from directfusion.config import load_config_file, write_config
 from directfusion.errors import DirectFusionError
 
-__all__ = ["command", "load_reconstruct_config"]
+__all__ = ["command", "load_reconstruct_config", "reconstruct_one"]
 
 
 def load_reconstruct_config(path: str | Path | None, overrides: dict[str, Any] | None = None):
@@ -39,9 +45,86 @@ def load_reconstruct_config(path: str | Path | None, overrides: dict[str, Any] |
     return load_config_file(ReconstructConfig, path, "reconstruct", "reconstruct", overrides)
 
 
+def reconstruct_one(capture: str, out: str | Path, rig: str | None, cfg, arguments: dict[str, Any],
+                    max_frames: int | None = None, progress: Callable[..., None] | None = None,
+                    keep_complete: bool = False) -> dict[str, Any]:
+    """Reconstruct one capture into ``out`` (the work of one capture, here or on a cluster worker).
+
+    ``arguments`` are the command's options (written to ``config.yaml`` with the capture and
+    output; ``fps`` and ``depth_scale`` also open image folders). ``keep_complete``: a folder with ``trajectory.tum`` whose ``config.yaml`` has the same
+    arguments and options is left as it is (``"state": "kept"``). ``progress(total, rec, info)``
+    is called per frame. Returns the summary rows, the warnings and the state.
+    """
+    from directfusion.io import open_capture
+    from directfusion.io.atomic import prepare_output_dir
+
+    with open_capture(capture, rig=rig, fps=arguments.get("fps"), depth_scale=arguments.get("depth_scale")) as cap:
+        cap.rig.require_registered(cap.path)
+        from directfusion.slam.system import Reconstruction
+
+        existed = Path(out).expanduser().exists()
+        out_dir = prepare_output_dir(out, inputs=[cap.path])
+        n = len(cap) if max_frames is None else min(max_frames, len(cap))
+        system = Reconstruction(cap.rig, cfg)
+        cfg = system.config  # as chosen for the camera (written to config.yaml)
+        args = {"capture": str(cap.path), "rig": rig, "out": str(out_dir), **arguments}
+        if keep_complete and _is_complete(out_dir, args, cfg):
+            return {"state": "kept", "out": str(out_dir), "rows": [], "warnings": [], "frames": 0}
+        warnings = []
+        try:
+            result = system.run(cap, None if progress is None else (lambda rec, info: progress(n, rec, info)),
+                                max_frames=max_frames)
+            for idx, reason in [(s["index"], s["reason"]) for s in result.stats["skipped_frames"]]:
+                warnings.append(f"{cap.path}: frame {idx} skipped: {reason}")
+            if result.fusion is not None and len(result.fusion.cloud) == 0:
+                warnings.append(f"the map has no {'' if cfg.export_all else 'stable '}surfels after "
+                                f"{result.summary['fused']} fused frames" + ("" if cfg.export_all else "; pass --all to export all"))
+            write_config(out_dir, "reconstruct", cfg, args)
+            paths = result.write(out_dir, str(cap.path), extra={"capture": str(cap.path)})
+        except DirectFusionError:
+            if not existed and out_dir.is_dir() and not any(out_dir.iterdir()):
+                shutil.rmtree(out_dir, ignore_errors=True)  # leave nothing behind for a failed run
+            raise
+    s = result.summary
+    th = result.stats["threads"]
+    realtime = bool(arguments.get("realtime"))
+    rows = [
+        ("frames tracked", f"{s['frames']} of {s['frames_in_capture']}" + (f" ({s['dropped_realtime']} dropped, real time)" if realtime else "")),
+        ("keyframes", s["keyframes"]),
+        ("states ok / weak / lost", f"{s['ok']} / {s['weak']} / {s['lost']}" + (f", {s['relocalised']} relocalised" if s["relocalised"] else "")),
+        ("loop closures", s["loop_closures"]),
+        ("wall time (decode included)", f"{s['wall_s']:.2f} s, {s['fps']:.1f} frames/s"),
+        ("CPU time per thread (s)", ", ".join(f"{k} {v['cpu_s']:.2f}" for k, v in th.items())),
+        ("CPU / wall", f"{s['cpu_per_wall']:.2f}"),
+    ]
+    if result.fusion is not None:
+        rows.append(("surfels written", f"{s['surfels_exported']} ({'all' if cfg.export_all else 'stable'}; {s['surfels']} live)"))
+    if s.get("peak_rss_mib"):
+        rows.append(("peak memory", f"{s['peak_rss_mib']:.0f} MiB"))
+    rows.append(("outputs", ", ".join(p.name for p in paths.values()) + ", config.yaml"))
+    return {"state": "done", "out": str(out_dir), "rows": rows, "warnings": warnings, "frames": s["frames"],
+            "keyframes": s["keyframes"], "loops": s["loop_closures"], "fps": s["fps"]}
+
+
+def _is_complete(out_dir: Path, arguments: dict[str, Any], cfg) -> bool:
+    """``out_dir`` holds a finished run (``trajectory.tum`` is written last) of these arguments and options."""
+    import yaml
+
+    from directfusion.config import to_plain
+
+    if not (out_dir / "trajectory.tum").is_file():
+        return False
+    try:
+        doc = yaml.safe_load((out_dir / "config.yaml").read_text(encoding="utf-8")) or {}
+    except (OSError, yaml.YAMLError, UnicodeDecodeError):
+        return False
+    return (isinstance(doc, dict) and doc.get("command") == "reconstruct"
+            and doc.get("arguments") == to_plain(arguments) and doc.get("config") == to_plain(cfg))
+
+
 def command(
-    capture: str = typer.Argument(..., help="Registered capture: capture folder (align output), TUM folder, image folder or registered RealSense recording."),
-    out: Path = typer.Option(..., "--out", "-o", help="Output folder (trajectory.tum, keyframes.tum, map.ply, preview.png, stats.json, config.yaml)."),
+    captures: List[str] = typer.Argument(..., metavar="CAPTURE...", help="Registered capture(s): capture folder (align output), TUM folder, image folder or registered RealSense recording."),
+    out: Path = typer.Option(..., "--out", "-o", help="Output folder (trajectory.tum, keyframes.tum, map.ply, preview.png, stats.json, config.yaml; several captures: one sub-folder each)."),
     rig: Optional[str] = typer.Option(None, "--rig", "-r", help="Rig file or preset (tum-fr1|tum-fr2|tum-fr3|d415-paper)."),
     fps: Optional[float] = common.FPS_OPTION,
     depth_scale: Optional[float] = common.DEPTH_SCALE_OPTION,
@@ -53,9 +136,8 @@ def command(
     all_surfels: bool = typer.Option(False, "--all", help="Export every surfel, not only the stable ones."),
     preview_pose: Optional[str] = typer.Option(None, "--preview-pose", help="Preview viewpoint: overview (default), first, last, frame:N or 'tx,ty,tz,qx,qy,qz,qw'."),
     on_bad_frame: Optional[str] = typer.Option(None, "--on-bad-frame", help="skip (default: report and skip unreadable frames) or error (stop)."),
+    scheduler: Optional[str] = typer.Option(None, "--scheduler", help="Run one task per capture on a Dask cluster: tcp://HOST:PORT of a `dask scheduler`, or local:N for N local worker processes."),
 ) -> None:
-    from directfusion.io import open_capture
-    from directfusion.io.atomic import prepare_output_dir
     from directfusion.surfel.preview import parse_preview_pose
 
     overrides: dict[str, Any] = {}
@@ -73,50 +155,53 @@ def command(
     cfg = load_reconstruct_config(config, overrides)
     if no_loop:
         cfg.loop.enabled = False
-    with open_capture(capture, rig=rig, fps=fps, depth_scale=depth_scale) as cap:
-        cap.rig.require_registered(cap.path)
-        from directfusion.slam.system import Reconstruction
+    arguments = {"realtime": realtime, "config": config, "max_frames": max_frames, "no_map": no_map, "no_loop": no_loop,
+                 "all": all_surfels, "preview_pose": preview_pose, "on_bad_frame": on_bad_frame, "fps": fps,
+                 "depth_scale": depth_scale}
+    if len(captures) == 1 and scheduler is None:
+        with common.progress_bar("reconstruct", None, "{fps:.1f} fps  {state}  kf {kf}  loops {loops}") as bar:
+            def progress(total, rec, info) -> None:
+                bar.advance(1, total=total, fps=info["fps"], state=rec.state, kf=info["keyframes"], loops=info["loops"])
 
-        existed = Path(out).expanduser().exists()
-        out_dir = prepare_output_dir(out, inputs=[cap.path])
-        n = len(cap) if max_frames is None else min(max_frames, len(cap))
-        try:
-            with common.progress_bar("reconstruct", n, "{fps:.1f} fps  {state}  kf {kf}  loops {loops}") as bar:
-                def progress(rec, info) -> None:
-                    bar.advance(1, fps=info["fps"], state=rec.state, kf=info["keyframes"], loops=info["loops"])
+            res = reconstruct_one(captures[0], out, rig, cfg, arguments, max_frames, progress)
+        for w in res["warnings"]:
+            common.warn(w)
+        common.print_summary(f"reconstruct: {res['out']}", res["rows"])
+        return
+    outs = common.capture_out_dirs(captures, out, always_subfolders=True)
+    if scheduler is not None:
+        with common.cluster_session(scheduler, captures, outs) as session:
+            with common.progress_bar("reconstruct on the cluster", None, "{state}") as bar:
+                results = session.reconstruct(captures, outs, rig, cfg, arguments, max_frames, progress=bar.advance)
+    else:
+        results = []
+        for cap, o in zip(captures, outs):
+            try:
+                with common.progress_bar(f"reconstruct {Path(cap).name}", None, "{fps:.1f} fps  {state}") as bar:
+                    def progress(total, rec, info) -> None:
+                        bar.advance(1, total=total, fps=info["fps"], state=rec.state)
 
-                system = Reconstruction(cap.rig, cfg)
-                cfg = system.config  # as chosen for the camera (written to config.yaml)
-                result = system.run(cap, progress, max_frames=max_frames)
-            for idx, reason in [(s["index"], s["reason"]) for s in result.stats["skipped_frames"]]:
-                common.warn(f"{cap.path}: frame {idx} skipped: {reason}")
-            if result.fusion is not None and len(result.fusion.cloud) == 0:
-                common.warn(f"the map has no {'' if cfg.export_all else 'stable '}surfels after "
-                            f"{result.summary['fused']} fused frames" + ("" if cfg.export_all else "; pass --all to export all"))
-            write_config(out_dir, "reconstruct", cfg, {
-                "capture": str(cap.path), "rig": rig, "out": str(out_dir), "realtime": realtime, "config": config,
-                "max_frames": max_frames, "no_map": no_map, "no_loop": no_loop, "all": all_surfels,
-                "preview_pose": preview_pose, "on_bad_frame": on_bad_frame, "fps": fps, "depth_scale": depth_scale,
-            })
-            paths = result.write(out_dir, str(cap.path), extra={"capture": str(cap.path)})
-        except DirectFusionError:
-            if not existed and out_dir.is_dir() and not any(out_dir.iterdir()):
-                shutil.rmtree(out_dir, ignore_errors=True)  # leave nothing behind for a failed run
-            raise
-    s = result.summary
-    th = result.stats["threads"]
-    rows = [
-        ("frames tracked", f"{s['frames']} of {s['frames_in_capture']}" + (f" ({s['dropped_realtime']} dropped, real time)" if realtime else "")),
-        ("keyframes", s["keyframes"]),
-        ("states ok / weak / lost", f"{s['ok']} / {s['weak']} / {s['lost']}" + (f", {s['relocalised']} relocalised" if s["relocalised"] else "")),
-        ("loop closures", s["loop_closures"]),
-        ("wall time (decode included)", f"{s['wall_s']:.2f} s, {s['fps']:.1f} frames/s"),
-        ("CPU time per thread (s)", ", ".join(f"{k} {v['cpu_s']:.2f}" for k, v in th.items())),
-        ("CPU / wall", f"{s['cpu_per_wall']:.2f}"),
-    ]
-    if result.fusion is not None:
-        rows.append(("surfels written", f"{s['surfels_exported']} ({'all' if cfg.export_all else 'stable'}; {s['surfels']} live)"))
-    if s.get("peak_rss_mib"):
-        rows.append(("peak memory", f"{s['peak_rss_mib']:.0f} MiB"))
-    rows.append(("outputs", ", ".join(p.name for p in paths.values()) + ", config.yaml"))
-    common.print_summary(f"reconstruct: {out_dir}", rows)
+                    results.append(reconstruct_one(cap, o, rig, cfg, arguments, max_frames, progress, keep_complete=True))
+            except DirectFusionError as e:
+                results.append({"state": "failed", "out": str(o), "reason": str(e)})
+    print_many(captures, results)
+
+
+def print_many(captures: list[str], results: list[dict[str, Any]]) -> None:
+    """Warnings, the summary table of several captures and, when any failed, exit code 1."""
+    for r in results:
+        for w in r.get("warnings", []):
+            common.warn(w)
+    rows = []
+    for cap, r in zip(captures, results):
+        if r["state"] == "done":
+            rows.append((Path(cap).name, r["out"], "done", r["frames"], r["keyframes"], r["loops"], f"{r['fps']:.1f}"))
+        elif r["state"] == "kept":
+            rows.append((Path(cap).name, r["out"], "kept (complete earlier run)", "-", "-", "-", "-"))
+        else:
+            rows.append((Path(cap).name, r["out"], f"failed: {r['reason']}", "-", "-", "-", "-"))
+    common.print_summary("reconstruct", rows, ("capture", "output", "state", "frames", "keyframes", "loops", "frames/s"))
+    failed = [r for r in results if r["state"] == "failed"]
+    if failed:
+        common.err.print(f"error: {len(failed)} of {len(results)} captures failed (see the summary)", highlight=False)
+        raise typer.Exit(1)
