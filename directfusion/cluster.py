@@ -25,8 +25,9 @@ removed when the capture is finished.
   (:func:`~directfusion.cli.reconstruct.reconstruct_one`). The system runs its own threads, so
   workers should have one thread each (``dask worker --nthreads 1``).
 
-Threads: every task limits torch and OpenCV to one thread; Dask's nanny already starts workers
-with ``OMP_NUM_THREADS=1`` (and MKL, OpenBLAS), so N worker processes use N cores, not N².
+Threads: every task limits OpenCV to one thread, align tasks torch too; Dask's nanny already
+starts workers with ``OMP_NUM_THREADS=1`` (and MKL, OpenBLAS), so N worker processes use N
+cores, not N².
 
 ``dask`` and ``distributed`` are imported inside the functions that need them (heavy and
 optional: only ``--scheduler`` uses them).
@@ -151,11 +152,13 @@ class Session:
                                    "at the same paths, e.g. on a shared file system)")
 
     # -- align --------------------------------------------------------------------------------
-    def align(self, captures: Sequence[str], outs: Sequence[Path], rig, cfg, progress: ProgressFn | None = None) -> list:
+    def align(self, captures: Sequence[str], outs: Sequence[Path], rig, cfg, progress: ProgressFn | None = None,
+              open_options: dict[str, Any] | None = None) -> list:
         """Align each capture into its output folder on the workers. Returns per capture an
         :class:`~directfusion.align.batch.AlignSummary` or, for a capture that failed, its one-line
-        reason. ``progress(n, total=frames, **fields)`` is called as frames are done."""
-        return _AlignRun(self, list(captures), list(outs), rig, cfg, progress).run()
+        reason. ``progress(n, total=frames, **fields)`` is called as frames are done.
+        ``open_options`` go to ``open_capture`` with ``rig`` (``fps``, ``depth_scale``)."""
+        return _AlignRun(self, list(captures), list(outs), {"rig": rig, **(open_options or {})}, cfg, progress).run()
 
     # -- reconstruct --------------------------------------------------------------------------
     def reconstruct(self, captures: Sequence[str], outs: Sequence[Path], rig: str | None, cfg, arguments: dict[str, Any],
@@ -208,8 +211,9 @@ class _AlignCapture:
 class _AlignRun:
     """Plans, chunks and finishes of every capture, submitted as their inputs arrive."""
 
-    def __init__(self, session: Session, captures: list[str], outs: list[Path], rig, cfg, progress: ProgressFn | None):
-        self.s, self.rig, self.cfg, self.progress = session, rig, cfg, progress
+    def __init__(self, session: Session, captures: list[str], outs: list[Path], opening: dict[str, Any], cfg,
+                 progress: ProgressFn | None):
+        self.s, self.opening, self.cfg, self.progress = session, opening, cfg, progress
         self.caps = [_AlignCapture(c, o) for c, o in zip(captures, outs)]
         self.total = 0
 
@@ -219,7 +223,7 @@ class _AlignRun:
         self.what: dict[Any, tuple[str, int, Any]] = {}
         self.ac = as_completed()
         for k, c in enumerate(self.caps):
-            self._submit("plan", k, None, _plan_task, c.source, str(c.out), self.rig, self.cfg)
+            self._submit("plan", k, None, _plan_task, c.source, str(c.out), self.opening, self.cfg)
         for fut in self.ac:
             kind, k, extra = self.what.pop(fut)
             c = self.caps[k]
@@ -268,7 +272,7 @@ class _AlignRun:
             ranges = [([i for i in range(lo, hi) if i in todo], lo, hi) for lo, hi in zip(bounds, bounds[1:]) if hi > lo]
         for indices, lo, hi in ranges:
             c.pending += 1
-            self._submit("chunk", k, None, _chunk_task, job, self.rig, indices, lo, hi)
+            self._submit("chunk", k, None, _chunk_task, job, self.opening, indices, lo, hi)
         if not ranges:
             self._finish(k)
 
@@ -318,20 +322,26 @@ def _probe(readable: list[str], writable: list[str]) -> str | None:
     return None
 
 
-def _one_thread() -> None:
-    """One torch and one OpenCV thread per task: the worker processes are the parallelism."""
-    import cv2  # heavy: already loaded on a worker that ran a task
-    import torch
+def _one_thread(torch_too: bool = True) -> None:
+    """One OpenCV (and torch) thread per task: the worker processes are the parallelism.
 
-    if torch.get_num_threads() != 1:
-        torch.set_num_threads(1)
+    Reconstruct tasks leave torch's threads alone: the tracker chooses its own, and a different
+    count changes float roundings, so the trajectory would not be the local run's.
+    """
+    import cv2  # heavy: already loaded on a worker that ran a task
+
     cv2.setNumThreads(1)
+    if torch_too:
+        import torch
+
+        if torch.get_num_threads() != 1:
+            torch.set_num_threads(1)
 
 
 _local = threading.local()  # per worker thread: the capture and registrar of the last align chunk
 
 
-def _opened(job, rig):
+def _opened(job, opening: dict[str, Any]):
     """The capture and registrar of ``job`` on this worker thread (kept for the next chunk of the same capture)."""
     from directfusion.align.register import DepthRegistrar
     from directfusion.io import open_capture
@@ -341,26 +351,26 @@ def _opened(job, rig):
     if entry is None or entry[0] != key:
         if entry is not None:
             entry[1].close()
-        capture = open_capture(job.source, rig=rig)
+        capture = open_capture(job.source, **opening)
         registrar = DepthRegistrar(job.rig, replace(job.config.register, threads=1))  # one process per core already
         entry = _local.align = (key, capture, registrar)
     return entry[1], entry[2]
 
 
-def _plan_task(source: str, out: str, rig, cfg):
+def _plan_task(source: str, out: str, opening: dict[str, Any], cfg):
     from directfusion.align.batch import start_align
     from directfusion.io import open_capture
 
     _one_thread()
-    with open_capture(source, rig=rig) as capture:
-        return start_align(capture, Path(out), rig or capture.rig, cfg)
+    with open_capture(source, **opening) as capture:
+        return start_align(capture, Path(out), opening["rig"] or capture.rig, cfg)
 
 
-def _chunk_task(job, rig, indices: list[int], lo: int | None, hi: int | None) -> list:
+def _chunk_task(job, opening: dict[str, Any], indices: list[int], lo: int | None, hi: int | None) -> list:
     from directfusion.align.batch import process_frames
 
     _one_thread()
-    capture, registrar = _opened(job, rig)
+    capture, registrar = _opened(job, opening)
     if job.random_access:
         return process_frames(job, capture, indices, registrar=registrar)
     return process_frames(job, capture, indices, lo=lo, hi=hi, registrar=registrar)
@@ -375,5 +385,5 @@ def _finish_task(job, times: dict, skipped: dict, valid: list, workers: int):
 def _reconstruct_task(capture: str, out: str, rig: str | None, cfg, arguments: dict[str, Any], max_frames: int | None):
     from directfusion.cli.reconstruct import reconstruct_one
 
-    _one_thread()
+    _one_thread(torch_too=False)
     return reconstruct_one(capture, out, rig, cfg, arguments, max_frames, keep_complete=True)

@@ -22,6 +22,9 @@ from conftest import ROOT, data_path
 
 pytest.importorskip("distributed")
 
+# every test here starts fresh processes (CLI runs, a Dask scheduler and workers): tens of seconds
+slow = pytest.mark.slow
+
 DASK = Path(sys.executable).with_name("dask")
 # one thread per worker process, as the nanny would set (the workers here run without one)
 ONE_THREAD = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
@@ -176,6 +179,7 @@ def test_without_scheduler_nothing_of_dask_is_imported(align_inputs, recon_input
 
 
 # -- align --------------------------------------------------------------------------------------
+@slow
 def test_align_on_the_cluster_is_byte_identical_to_a_local_run_and_resumes(dask_cluster, align_inputs, tmp_path):
     local, remote = tmp_path / "local", tmp_path / "remote"
     r = run_cli("align", *align_inputs, "-o", local)
@@ -204,6 +208,7 @@ def test_align_on_the_cluster_is_byte_identical_to_a_local_run_and_resumes(dask_
     assert checksums(remote) == ref
 
 
+@slow
 def test_align_on_the_cluster_of_the_d435_bag_is_byte_identical(dask_cluster, tmp_path):
     bag = data_path("realsense_d435_bag", "unit-tests", "resources", "single_depth_color_640x480.bag")
     for method in ("exact", "w-matrix"):
@@ -214,6 +219,7 @@ def test_align_on_the_cluster_of_the_d435_bag_is_byte_identical(dask_cluster, tm
         assert checksums(a) == checksums(b) and any(k.startswith("depth/") for k in checksums(a))
 
 
+@slow
 def test_a_bad_capture_fails_alone(dask_cluster, align_inputs, tmp_path):
     bogus = tmp_path / "bogus.bag"
     bogus.write_bytes(b"not a recording" * 100)
@@ -228,6 +234,7 @@ def test_a_bad_capture_fails_alone(dask_cluster, align_inputs, tmp_path):
     assert checksums(out / "room0") == checksums(ref)
 
 
+@slow
 def test_unreachable_scheduler_and_paths_the_workers_cannot_see_are_one_line_errors(dask_cluster, align_inputs, tmp_path):
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -251,6 +258,7 @@ def _trajectories(folder: Path) -> bytes:
     return (folder / "trajectory.tum").read_bytes()
 
 
+@slow
 def test_reconstruct_of_several_captures_locally_fails_alone_and_keeps_complete_ones(recon_inputs, align_inputs, tmp_path):
     caps, refs = recon_inputs
     out = tmp_path / "out"
@@ -268,6 +276,7 @@ def test_reconstruct_of_several_captures_locally_fails_alone_and_keeps_complete_
     assert {k: (out / caps[k].name / "trajectory.tum").stat().st_mtime_ns for k in (0, 1)} == before
 
 
+@slow
 def test_reconstruct_survives_a_worker_killed_mid_run(recon_inputs, tmp_path):
     """Four captures on two workers; one worker is SIGKILLed while it reconstructs: its task is
     rerun on the other, and every output equals the local run's."""

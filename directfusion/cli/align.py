@@ -50,7 +50,8 @@ def command(
     if scheduler is not None:
         with common.cluster_session(scheduler, captures, outs) as session:
             with common.progress_bar("align on the cluster", None, "{state}") as bar:
-                results = session.align(captures, outs, rig_obj, cfg, progress=bar.advance)
+                results = session.align(captures, outs, rig_obj, cfg, progress=bar.advance,
+                                        open_options={"fps": fps, "depth_scale": depth_scale})
         _print_cluster_summary(captures, results)
         return
     rows = []
