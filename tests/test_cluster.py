@@ -220,7 +220,7 @@ def test_align_on_the_cluster_of_the_d435_bag_is_byte_identical(dask_cluster, tm
 
 
 @slow
-def test_a_bad_capture_fails_alone(dask_cluster, align_inputs, tmp_path):
+def test_a_bad_capture_fails_alone(dask_cluster, align_inputs, recon_inputs, tmp_path):
     bogus = tmp_path / "bogus.bag"
     bogus.write_bytes(b"not a recording" * 100)
     out = tmp_path / "out"
@@ -232,6 +232,17 @@ def test_a_bad_capture_fails_alone(dask_cluster, align_inputs, tmp_path):
     ref = tmp_path / "ref"
     assert run_cli("align", align_inputs[0], "-o", ref).returncode == 0
     assert checksums(out / "room0") == checksums(ref)
+
+    # reconstruct: a raw D415 capture (depth not registered) fails alone, the other is done
+    caps, refs = recon_inputs
+    out = tmp_path / "recon"
+    r = run_cli("reconstruct", caps[0], align_inputs[0], "-o", out, "--scheduler", dask_cluster.address)
+    assert r.returncode == 1, (r.stdout, r.stderr)
+    assert "failed:" in r.stdout and "not registered" in r.stdout, r.stdout
+    assert "Traceback" not in r.stderr
+    assert r.stderr.strip().splitlines()[-1] == "error: 1 of 2 captures failed (see the summary)"
+    assert _trajectories(out / caps[0].name) == _trajectories(refs[0])
+    assert not (out / "room0").exists()
 
 
 @slow

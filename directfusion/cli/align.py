@@ -9,6 +9,7 @@ summary while the others go on (exit code 1).
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import List, Optional
 
@@ -48,6 +49,8 @@ def command(
     outs = common.capture_out_dirs(captures, out)
     rig_obj = resolve_rig(rig)
     if scheduler is not None:
+        # workers run elsewhere: paths relative to this folder are sent absolute
+        captures, outs = [os.path.abspath(c) for c in captures], [Path(os.path.abspath(o)) for o in outs]
         with common.cluster_session(scheduler, captures, outs) as session:
             with common.progress_bar("align on the cluster", None, "{state}") as bar:
                 results = session.align(captures, outs, rig_obj, cfg, progress=bar.advance,

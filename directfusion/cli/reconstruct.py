@@ -23,6 +23,7 @@ that fails is listed with its reason while the others go on (exit code 1). One c
 
 from __future__ import annotations
 
+import os
 import shutil
 from pathlib import Path
 from typing import Any, Callable, List, Optional
@@ -170,7 +171,13 @@ def command(
         return
     outs = common.capture_out_dirs(captures, out, always_subfolders=True)
     if scheduler is not None:
-        with common.cluster_session(scheduler, captures, outs) as session:
+        # workers run elsewhere: paths relative to this folder are sent absolute
+        captures, outs = [os.path.abspath(c) for c in captures], [Path(os.path.abspath(o)) for o in outs]
+        readable = list(captures)
+        if rig is not None and Path(rig).expanduser().exists():  # a rig file (else a preset name)
+            rig = os.path.abspath(Path(rig).expanduser())
+            readable.append(rig)
+        with common.cluster_session(scheduler, readable, outs) as session:
             with common.progress_bar("reconstruct on the cluster", None, "{state}") as bar:
                 results = session.reconstruct(captures, outs, rig, cfg, arguments, max_frames, progress=bar.advance)
     else:
