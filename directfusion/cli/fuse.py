@@ -81,7 +81,7 @@ def command(
             if not existed and out_dir.is_dir() and not any(out_dir.iterdir()):
                 shutil.rmtree(out_dir, ignore_errors=True)  # leave nothing behind for a failed run
             raise
-        summ, peak, what = result.summary(), stats["peak_rss_mib"], stats["preview"]["view"]
+        summ, peak, what = result.summary(), stats["summary"]["peak_rss_mib"], stats["preview"]["view"]
 
     t = result.timing()
     skipped = ", ".join(f"{v} {k}" for k, v in summ["skipped"].items() if v) or "none"

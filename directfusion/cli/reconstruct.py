@@ -6,7 +6,10 @@ camera at every tracked frame, from the final keyframe poses), ``OUT/keyframes.t
 ``OUT/map.ply`` (binary PLY, stable surfels unless ``--all``), ``OUT/preview.png``,
 ``OUT/stats.json`` (summary, per-thread CPU time, per-stage timings, loop closures, optimisations,
 tracking state per frame) and ``OUT/config.yaml``; ``trajectory.tum`` comes last (a folder without
-it is an incomplete run; rerunning the same command rewrites every file).
+it is an incomplete run; rerunning the same command rewrites every file). A run that fails after
+frames were tracked still writes what it has: ``trajectory.partial.tum`` (the frames so far, at the
+graph's poses of that moment), ``keyframes.tum``, ``stats.json`` (``"complete": false`` and the
+error in its summary) and ``config.yaml``; the error is reported as usual.
 
 Captures: everything ``open_capture`` reads. Depth must be registered to colour (TUM folders, the
 capture folders ``align`` writes, registered RealSense recordings); an unregistered capture (a raw
@@ -73,8 +76,14 @@ def reconstruct_one(capture: str, out: str | Path, rig: str | None, cfg, argumen
             return {"state": "kept", "out": str(out_dir), "rows": [], "warnings": [], "frames": 0}
         warnings = []
         try:
+            def keep_partial(partial) -> None:
+                write_config(out_dir, "reconstruct", cfg, args)
+                partial.write(out_dir, str(cap.path), extra={"capture": str(cap.path)})
+                common.warn(f"the run failed after {len(partial.frames)} frames; kept what it had in {out_dir} "
+                            "(trajectory.partial.tum, keyframes.tum, stats.json)")
+
             result = system.run(cap, None if progress is None else (lambda rec, info: progress(n, rec, info)),
-                                max_frames=max_frames)
+                                max_frames=max_frames, on_failure=keep_partial)
             for idx, reason in [(s["index"], s["reason"]) for s in result.stats["skipped_frames"]]:
                 warnings.append(f"{cap.path}: frame {idx} skipped: {reason}")
             if result.fusion is not None and len(result.fusion.cloud) == 0:
@@ -90,10 +99,15 @@ def reconstruct_one(capture: str, out: str | Path, rig: str | None, cfg, argumen
     th = result.stats["threads"]
     realtime = bool(arguments.get("realtime"))
     rows = [
-        ("frames tracked", f"{s['frames']} of {s['frames_in_capture']}" + (f" ({s['dropped_realtime']} dropped, real time)" if realtime else "")),
+        ("frames tracked", f"{s['frames']} of {s['frames_in_capture']}"),
+        ("frames dropped (real time)", f"{s['dropped_realtime']} by the reader, {s['map_dropped_realtime']} by the map, "
+                                       f"{s['backend_skipped_realtime']} keyframe hand-overs by the back end") if realtime
+        else ("frames dropped", "none (every frame; --realtime drops frames the system has no time for)"),
         ("keyframes", s["keyframes"]),
         ("states ok / weak / lost", f"{s['ok']} / {s['weak']} / {s['lost']}" + (f", {s['relocalised']} relocalised" if s["relocalised"] else "")),
-        ("loop closures", s["loop_closures"]),
+        ("loop closures", f"{s['loop_closures']}" + (" (keyframe-candidate: " + ", ".join(
+            f"{lc['keyframe']}-{lc['candidate']}" for lc in result.stats["loop_closures"][:8])
+            + (", ..." if s["loop_closures"] > 8 else "") + ")" if s["loop_closures"] else "")),
         ("wall time (decode included)", f"{s['wall_s']:.2f} s, {s['fps']:.1f} frames/s"),
         ("CPU time per thread (s)", ", ".join(f"{k} {v['cpu_s']:.2f}" for k, v in th.items())),
         ("CPU / wall", f"{s['cpu_per_wall']:.2f}"),

@@ -388,8 +388,7 @@ class LoopCloser:
         over = [l for l in found if l.error_m > c.optimise_above_m or l.error_deg > c.optimise_above_deg]
         if over:
             lc = max(over, key=lambda l: l.error_m + math.radians(l.error_deg))
-            self.graph.optimize(kind="loop", iterations=c.iterations, loop_scale=c.robust_scale)
-            last = self.graph.log[-1]
+            last = self.graph.optimize(kind="loop", iterations=c.iterations, loop_scale=c.robust_scale)
             lc.optimised = True
             lc.correction_m, lc.correction_deg = last["max_correction_m"], last["max_correction_deg"]
         self.closures.extend(found)

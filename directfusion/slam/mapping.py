@@ -63,11 +63,11 @@ import cv2
 import numpy as np
 
 from directfusion.errors import TrackingError
-from directfusion.geometry import inv_T, pose_delta
+from directfusion.geometry import inv_T, make_T, nearest_rotation, pose_delta
 from directfusion.slam.align import AlignOptions, align
 from directfusion.slam.keyframe import KeyframeLevel
 from directfusion.slam.optimize import optimize_pose_graph
-from directfusion.slam.posegraph import Edge, PoseGraph, PoseGraphResult
+from directfusion.slam.posegraph import Edge, PoseGraph
 from directfusion.slam.orbpnp import pnp_constraint, unroll_features
 from directfusion.slam.pyramid import ImagePyramid
 from directfusion.slam.relocalise import orb_features
@@ -149,6 +149,17 @@ class MappingConfig:
 
     def information(self, weight: float = 1.0) -> np.ndarray:
         return information(self.sigma_translation, self.sigma_rotation_deg, weight)
+
+
+def _rigid(T: np.ndarray) -> np.ndarray:
+    """``T`` with its rotation block replaced by the nearest rotation (a repair of rounding, never
+    an error: the graph composes and corrects poses thousands of times over a long run). A block
+    orthonormal to rounding (1e-12) is kept bit for bit."""
+    T = np.asarray(T, np.float64)
+    R = T[:3, :3]
+    if np.abs(R.T @ R - np.eye(3)).max() < 1e-12:
+        return T.copy()
+    return make_T(nearest_rotation(R), T[:3, 3])
 
 
 def information(sigma_t: float, sigma_r_deg: float, weight: float = 1.0) -> np.ndarray:
@@ -234,9 +245,9 @@ class MapGraph:
             if kf_id in self._graph.nodes:
                 raise TrackingError(f"keyframe {kf_id} is already in the map")
             if parent in self._graph.nodes:
-                T = self._graph.nodes[parent] @ np.asarray(T_parent_kf, np.float64)
+                T = _rigid(self._graph.nodes[parent] @ np.asarray(T_parent_kf, np.float64))
             else:
-                T = np.array(T_world_kf, dtype=np.float64)
+                T = _rigid(T_world_kf)
             self._graph.add_node(kf_id, T)
             self._parent[kf_id] = parent
             self._changed[kf_id] = self.version
@@ -291,9 +302,14 @@ class MapGraph:
 
     # -- optimising --------------------------------------------------------------------------
     def optimize(self, free=None, fixed=None, kind: str = "local", iterations: int = 10,
-                 loop_scale: float = 3.0) -> PoseGraphResult:
+                 loop_scale: float = 3.0) -> dict:
         """Optimise a snapshot of the graph (``free`` nodes, or all but ``fixed``/the first one) and
-        apply the result; nodes inserted meanwhile move with their parent's correction."""
+        apply the result; nodes inserted meanwhile move with their parent's correction. Returns
+        this optimisation's entry of :attr:`log` (kind, nodes moved, cost, time, largest correction).
+
+        Every pose stored is rigid: the solver's poses and the corrected inserted nodes are
+        re-orthonormalised here, where they are made, so that rounding never accumulates into a
+        matrix that is no longer a rotation over a long run."""
         with self._opt_lock:
             t0 = time.perf_counter()
             with self._lock:
@@ -313,16 +329,17 @@ class MapGraph:
                     self.loop_version = self.version
                 corr: dict[int, np.ndarray] = {}
                 moved = 0
-                for k, T in res.poses.items():
-                    if k in before and not np.array_equal(T, before[k]):
+                for k in sorted(res.poses):
+                    if k in before and not np.array_equal(res.poses[k], before[k]):
+                        T = _rigid(res.poses[k])
                         corr[k] = T @ inv_T(before[k])
-                        self._graph.nodes[k] = T.copy()
+                        self._graph.nodes[k] = T
                         self._changed[k] = self.version
                         moved += 1
                 for k in sorted(set(self._graph.nodes) - set(before)):  # inserted during the optimisation
                     C = corr.get(self._parent.get(k, -1))
                     if C is not None:
-                        self._graph.nodes[k] = C @ self._graph.nodes[k]
+                        self._graph.nodes[k] = _rigid(C @ self._graph.nodes[k])
                         corr[k] = C
                         self._changed[k] = self.version
                 biggest = max((pose_delta(C) for C in corr.values()), default=(0.0, 0.0), key=lambda d: d[0])
@@ -330,7 +347,7 @@ class MapGraph:
                                  "edges": len(snap.edges), "solves": res.iterations,
                                  "cost": [res.initial_cost, res.final_cost], "ms": (time.perf_counter() - t0) * 1e3,
                                  "max_correction_m": biggest[0], "max_correction_deg": biggest[1]})
-            return res
+                return self.log[-1]
 
 
 class LocalMapper:

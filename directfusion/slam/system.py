@@ -1,40 +1,40 @@
 """The full real-time system: reader, tracking, local mapping, loop closing and dense-map threads.
 
-:meth:`Reconstruction.run` reads like the paper's Fig. 6:
+:meth:`Reconstruction.run` reads like the paper's Fig. 6 (one method per stage):
 
-* **reader** thread: decodes frames ahead into a bounded queue (PNG decoding releases the GIL);
-  with ``realtime`` it plays the capture at its own frame rate instead and the tracker always
-  gets the newest frame, dropping the ones it had no time for, as with a live camera;
+* **reader** (:class:`~.threads.FrameReader`): decodes frames ahead into a bounded channel, or
+  with ``realtime`` plays the capture at its own frame rate, the newest frame replacing one the
+  tracker had no time for, as with a live camera;
 * **tracking** (the calling thread): the direct tracker (:class:`~directfusion.slam.tracker.Tracker`);
   each frame is stored relative to its reference keyframe (``T_kf_cam``), so later corrections of
   that keyframe move it; each new keyframe enters the pose graph at once (:class:`~.mapping.MapGraph`)
-  and is queued for
-* **local mapping** (:class:`~.mapping.LocalMapper`): direct constraints to nearby recent
+  and is handed to
+* **local mapping** (:class:`~.mapping.LocalMapper`): direct and ORB constraints to nearby recent
   keyframes, windowed pose-graph optimisation, and
-* **loop closing** (:class:`~.loop.LoopCloser`): place recognition, ORB + PnP verification, loop
-  constraint, global optimisation;
-* **dense map** thread: fuses the tracked frames (at most ``map_max_hz`` per second of video) into the surfel map
-  (:class:`~directfusion.surfel.SurfelMap`) at ``T_world_kf(anchor) @ T_kf_depth`` (the pose of
-  its depth image; the trajectory reports ``T_kf_cam``, the pose at the frame's timestamp), with its surfels
-  anchored to the frame's keyframe; when optimisations move keyframes, the map's surfels move with
-  their anchors (:meth:`~directfusion.surfel.SurfelMap.apply_anchor_corrections`) before the next
-  frame is fused, so a closed loop does not leave doubled walls.
+* **loop closing** (:class:`~.loop.LoopCloser`): place recognition, ORB + PnP verification of
+  revisits, loop constraint, global optimisation;
+* **dense map** (:class:`~.mapfeed.MapFeeder`): fuses the tracked frames into the surfel map once
+  the back end has caught up, at their anchors' corrected poses, and moves the surfels when the
+  graph corrects their anchors.
 
-Corrected keyframe poses go back to the tracker between frames
-(:meth:`~directfusion.slam.tracker.Tracker.set_keyframe_poses`): tracking continues in the corrected
-map. After the last frame the back-end queues drain, the whole graph is optimised once more, the map
-takes the final corrections and the trajectory is written from the final keyframe poses.
+Threads hand work to each other through channels and wait through progress counts
+(:mod:`.threads`); the graph is the one shared state (thread-safe, versioned). Corrected keyframe
+poses go back to the tracker between frames (:meth:`~directfusion.slam.tracker.Tracker.set_keyframe_poses`).
+After the last frame the back-end channels drain, the whole graph is optimised once more, the map
+takes the final corrections and the trajectory is made from the final keyframe poses.
+:class:`~.runstats.RunStatistics` gathers what each part measured for ``stats.json``; a viewer
+(:mod:`directfusion.viz`, the null viewer by default) is shown each tracked frame with its pose.
 
-Threads overlap on two cores because the heavy work releases the GIL (OpenCV decoding, remaps
-and PNG work, numpy on whole images in the fusion); ``stats["threads"]`` reports each thread's
-CPU time next to the wall time (``bench/reconstruct.py``).
+Identical inputs and settings give identical outputs: every hand-over is in frame order, each
+thread's work depends only on what it was handed and on waits for the others' progress (the map
+fuses a frame only after the back end handled the keyframes before it), and optimisations run in
+keyframe order. ``realtime``, which drops frames by the clock, is the exception.
 """
 
 from __future__ import annotations
 
 import logging
 import math
-import queue
 import threading
 import time
 from dataclasses import dataclass, field, replace
@@ -42,23 +42,24 @@ from typing import Any, Callable
 
 import numpy as np
 
-from directfusion.errors import DirectFusionError, TrackingError
+from directfusion.errors import TrackingError
 from directfusion.frame import Capture, Frame
 from directfusion.geometry import inv_T, pose_delta, se3_log
 from directfusion.io.trajectory import Trajectory
 from directfusion.slam.loop import LoopCloser, LoopConfig
+from directfusion.slam.mapfeed import FuseItem, KeyframeLog, MapFeeder
 from directfusion.slam.mapping import KeyframeRecord, LocalMapper, MapGraph, MappingConfig
-from directfusion.slam.tracker import LOST, OK, WEAK, Tracker, TrackerConfig, TrackResult
+from directfusion.slam.runstats import RunStatistics
+from directfusion.slam.threads import END, FrameReader, Worker
+from directfusion.slam.tracker import LOST, Tracker, TrackerConfig, TrackResult
 from directfusion.surfel.config import FusionConfig
+from directfusion.viz import NULL_VIEWER, Viewer
 
 log = logging.getLogger(__name__)
 
 __all__ = ["ReconstructConfig", "Reconstruction", "ReconstructionResult", "FrameRecord", "reconstruct"]
 
 ON_BAD_FRAME = ("skip", "error")
-_END = object()
-#: the longest ``--realtime`` waits for one frame, in seconds (see ``_Reader._deliver``)
-REALTIME_MAX_WAIT_S = 1.0
 
 
 @dataclass
@@ -148,220 +149,22 @@ class FrameRecord:
 
 
 @dataclass
-class _FuseItem:
-    position: int  # order of the frame among the tracked frames
-    index: int
-    timestamp: float
-    color: np.ndarray
-    depth: np.ndarray  # as recorded (units of depth_scale; undistorted in the map thread)
-    depth_scale: float
-    anchor: int
-    T_kf_depth: np.ndarray  # pose of the depth measurement relative to the anchor keyframe
-    record: FrameRecord
-
-
-class _Worker(threading.Thread):
-    """A thread running ``step(item)`` for each queued item until the end marker; keeps its CPU time
-    and the first exception (re-raised by the pipeline)."""
-
-    def __init__(self, name: str, step: Callable[[Any], None], maxsize: int, stop: threading.Event):
-        super().__init__(name=name, daemon=True)
-        self.q: queue.Queue = queue.Queue(maxsize=maxsize)
-        self.step = step
-        self.stop_event = stop
-        self.error: BaseException | None = None
-        self.cpu_s = 0.0
-        self.busy_s = 0.0
-        self.items = 0
-        self.done = 0  # items handled or skipped (in queue order)
-        self.progress = threading.Condition()
-
-    def mark_done(self, n: int = 1) -> None:
-        with self.progress:
-            self.done += n
-            self.progress.notify_all()
-
-    def run(self) -> None:
-        try:
-            while True:
-                item = self.q.get()
-                if item is _END or self.stop_event.is_set():
-                    break
-                t0 = time.perf_counter()
-                self.step(item)
-                self.busy_s += time.perf_counter() - t0
-                self.items += 1
-                self.mark_done()
-        except BaseException as e:  # noqa: BLE001 - handed to the pipeline
-            self.error = e
-            self.stop_event.set()
-        finally:
-            self.cpu_s = time.thread_time()
-            with self.progress:
-                self.done = 1 << 60  # nothing more will come: nobody waits on this worker
-                self.progress.notify_all()
-
-    def put(self, item: Any, block: bool = True) -> bool:
-        """Queue ``item``; False when it was dropped (non-blocking and full) or the run stops."""
-        while not self.stop_event.is_set():
-            try:
-                self.q.put(item, block=block, timeout=0.1 if block else None)
-                return True
-            except queue.Full:
-                if not block:
-                    return False
-        return False
-
-    def finish(self) -> None:
-        while self.is_alive():
-            try:
-                self.q.put(_END, timeout=0.1)
-                break
-            except queue.Full:
-                if self.stop_event.is_set():
-                    break
-        self.join()
-
-
-class _Reader(threading.Thread):
-    """Decodes frames ahead (bounded queue), or plays them in real time (newest frame wins)."""
-
-    def __init__(self, capture: Capture, limit: int | None, config: ReconstructConfig, stop: threading.Event):
-        super().__init__(name="reader", daemon=True)
-        self.capture, self.limit, self.config, self.stop_event = capture, limit, config, stop
-        self.realtime = config.realtime
-        self.q: queue.Queue = queue.Queue(maxsize=1 if config.realtime else config.reader_queue)
-        self.error: BaseException | None = None
-        self.skipped: list[tuple[int, str]] = []
-        self.dropped: list[int] = []
-        self.decode_ms: list[float] = []
-        self.cpu_s = 0.0
-        self.t0: float | None = None
-        self._lock = threading.Lock()
-
-    def _indices(self):
-        n = len(self.capture)
-        if self.limit is not None:
-            n = min(n, self.limit)
-        return n
-
-    def run(self) -> None:
-        try:
-            n = self._indices()
-            cap = self.capture
-            ts = cap.timestamps()[:n] if n else np.zeros(0)
-            self.t0 = time.perf_counter()
-            speed = self.config.realtime_speed
-            if cap.random_access:
-                for i in range(n):
-                    if self.stop_event.is_set():
-                        break
-                    if self.realtime and i + 1 < n and self._elapsed() * speed > ts[i + 1] - ts[0]:
-                        self.dropped.append(i)  # the camera already delivered the next frame: never read
-                        continue
-                    t = time.perf_counter()
-                    try:
-                        frame = cap.frame(i)
-                    except DirectFusionError as e:
-                        if self.config.on_bad_frame == "error":
-                            raise
-                        self.skipped.append((i, str(e)))
-                        log.info("frame %d skipped: %s", i, e)
-                        continue
-                    self.decode_ms.append((time.perf_counter() - t) * 1e3)
-                    self._deliver(frame, ts[i] - ts[0] if n else 0.0)
-            else:
-                it = iter(cap)
-                for i in range(n):
-                    if self.stop_event.is_set():
-                        break
-                    t = time.perf_counter()
-                    try:
-                        frame = next(it)
-                    except StopIteration:
-                        break
-                    self.decode_ms.append((time.perf_counter() - t) * 1e3)
-                    self._deliver(frame, frame.timestamp - ts[0] if n else 0.0)
-        except BaseException as e:  # noqa: BLE001 - handed to the tracking thread
-            self.error = e
-        finally:
-            self.cpu_s = time.thread_time()
-            self._put(_END, final=True)
-
-    def _elapsed(self) -> float:
-        return time.perf_counter() - (self.t0 or time.perf_counter())
-
-    def _deliver(self, frame: Frame, due: float) -> None:
-        if not self.realtime:
-            self._put(frame)
-            return
-        wait = due / self.config.realtime_speed - self._elapsed()
-        if wait > REALTIME_MAX_WAIT_S:
-            # a gap in the capture's clock (a paused recording, a wrong stamp unit): wait no longer
-            # than this, as a camera that resumes, and move the playback clock on by the rest so the
-            # frames after the gap are not all late
-            self.t0 -= wait - REALTIME_MAX_WAIT_S
-            wait = REALTIME_MAX_WAIT_S
-        if wait > 0:
-            time.sleep(wait)
-        with self._lock:  # newest frame wins: an unconsumed one is dropped
-            try:
-                old = self.q.get_nowait()
-                if old is not _END:
-                    self.dropped.append(old.index)
-            except queue.Empty:
-                pass
-            self.q.put_nowait(frame)
-
-    def _put(self, item: Any, final: bool = False) -> None:
-        if self.realtime and final:
-            while True:
-                with self._lock:
-                    try:
-                        self.q.put_nowait(item)
-                        return
-                    except queue.Full:  # let the last frame be consumed first (lock released)
-                        pass
-                if self.stop_event.is_set():
-                    try:
-                        self.q.get_nowait()
-                    except queue.Empty:
-                        pass
-                time.sleep(0.002)
-        while not self.stop_event.is_set() or final:
-            try:
-                self.q.put(item, timeout=0.1)
-                return
-            except queue.Full:
-                if final and self.stop_event.is_set():
-                    try:
-                        self.q.get_nowait()
-                    except queue.Empty:
-                        pass
-
-    def get(self) -> Any:
-        if self.realtime:
-            while True:
-                with self._lock:
-                    try:
-                        return self.q.get_nowait()
-                    except queue.Empty:
-                        pass
-                time.sleep(0.0005)
-        return self.q.get()
-
-
-@dataclass
 class ReconstructionResult:
-    """What :meth:`Reconstruction.run` produced (see :meth:`write` for the files)."""
+    """What :meth:`Reconstruction.run` produced (see :meth:`write` for the files).
+
+    ``complete`` is False for the partial result of a run that failed (handed to ``on_failure``):
+    the frames tracked until then at the graph's poses of that moment, and ``error``.
+    """
 
     trajectory: Trajectory
     keyframes: Trajectory
     frames: list[FrameRecord]
     fusion: Any  # directfusion.surfel.FusionResult (None without a map)
-    stats: dict
+    stats: dict  # {"summary": {...}, sections...} (the frames are in ``frames``)
     config: ReconstructConfig
     graph: MapGraph = field(repr=False, default=None)
+    complete: bool = True
+    error: str | None = None
 
     @property
     def summary(self) -> dict:
@@ -369,35 +172,26 @@ class ReconstructionResult:
 
     def write(self, out_dir, source: str = "", extra: dict | None = None) -> dict:
         """Write ``keyframes.tum``, ``map.ply``, ``preview.png``, ``stats.json`` and, last,
-        ``trajectory.tum`` (its presence marks a complete run) into ``out_dir``, atomically."""
-        import json
-        from pathlib import Path
+        ``trajectory.tum`` (``trajectory.partial.tum`` for an incomplete run) into ``out_dir``
+        (:func:`directfusion.io.outputs.write_outputs`)."""
+        from directfusion.io.outputs import write_outputs
 
-        from directfusion.io.atomic import atomic_write_text
-        from directfusion.io.images import write_color
-        from directfusion.io.ply import write_surfel_ply
-        from directfusion.io.trajectory import write_tum
-        from directfusion.surfel.preview import render_preview
-
-        out = Path(out_dir)
-        paths = {k: out / n for k, n in (("trajectory", "trajectory.tum"), ("keyframes", "keyframes.tum"),
-                                          ("map", "map.ply"), ("preview", "preview.png"), ("stats", "stats.json"))}
         header = "directfusion reconstruct: T_world_cam of the colour camera" + (f"\nsource: {source}" if source else "")
-        write_tum(paths["keyframes"], self.keyframes, header + "\nkeyframes only (final pose-graph poses)")
-        stats = {**(extra or {}), **self.stats}
+        sections = {**(extra or {}), **{k: v for k, v in self.stats.items() if k != "summary"}}
+        cloud = preview = None
         if self.fusion is not None:
-            write_surfel_ply(paths["map"], self.fusion.cloud, comment="directfusion reconstruct surfel map")
+            cloud = self.fusion.cloud
             if len(self.fusion.poses):
-                rgb, _, T_prev, what = render_preview(self.fusion, self.config.preview_pose)
-                write_color(paths["preview"], rgb)
-                stats["preview"] = {"view": what, "spec": self.config.preview_pose, "T_world_cam": T_prev.tolist()}
-        # one line per section and per frame: readable and diff-friendly
-        parts = [f" {json.dumps(k)}: {json.dumps(v, allow_nan=False)}" for k, v in stats.items()]
-        frames = ",\n  ".join(json.dumps(f.to_dict(), allow_nan=False) for f in self.frames)
-        parts.append(' "frames": [\n  ' + frames + "\n ]")
-        atomic_write_text(paths["stats"], "{\n" + ",\n".join(parts) + "\n}\n")
-        write_tum(paths["trajectory"], self.trajectory, header)  # last: marks a complete run
-        return {k: p for k, p in paths.items() if p.exists()}
+                from directfusion.surfel.preview import render_preview
+
+                preview, _, T_prev, what = render_preview(self.fusion, self.config.preview_pose)
+                sections["preview"] = {"view": what, "spec": self.config.preview_pose, "T_world_cam": T_prev.tolist()}
+        summary = dict(self.summary)
+        if self.error is not None:
+            summary["error"] = self.error
+        return write_outputs(out_dir, summary=summary, frames=[f.to_dict() for f in self.frames], sections=sections,
+                             trajectory=self.trajectory, keyframes=self.keyframes, cloud=cloud, preview=preview,
+                             header=header, map_comment="directfusion reconstruct surfel map", complete=self.complete)
 
 
 class Reconstruction:
@@ -406,114 +200,117 @@ class Reconstruction:
     Args:
         rig: the registered rig of the captures (its colour camera).
         config: :class:`ReconstructConfig`.
+        viewer: shown each tracked frame with its pose (:mod:`directfusion.viz`; nothing by default).
     """
 
-    def __init__(self, rig, config: ReconstructConfig | None = None):
+    def __init__(self, rig, config: ReconstructConfig | None = None, viewer: Viewer = NULL_VIEWER):
         rig.require_registered()
         self.rig = rig
         config = config or ReconstructConfig()
         # local mapping chosen for the colour camera's shutter (MappingConfig.resolved)
         readout = rig.cameras[rig.color_camera].readout_s
         self.config = replace(config, mapping=config.mapping.resolved(readout))
+        self.viewer = viewer
 
     # -- table of contents -------------------------------------------------------------------
     def run(self, capture: Capture, progress: Callable[[FrameRecord, dict], None] | None = None,
-            max_frames: int | None = None) -> ReconstructionResult:
-        """Reconstruct ``capture`` (see the module docstring); ``progress(frame, info)`` after each frame."""
-        self._setup(capture)
+            max_frames: int | None = None,
+            on_failure: Callable[[ReconstructionResult], None] | None = None) -> ReconstructionResult:
+        """Reconstruct ``capture`` (module docstring); ``progress(frame, info)`` after each frame.
+
+        When the run fails after frames were tracked, ``on_failure`` gets the partial result
+        (``complete`` False: the trajectory so far) before the error propagates.
+        """
+        self._setup(capture, max_frames)
         try:
-            self._start_threads(capture, max_frames)
+            self._start_threads()
             self._track_all(progress)
             self._drain_backend()
             self._final_optimisation()
             self._drain_map()
             return self._result()
+        except BaseException as e:
+            self._abort()
+            if on_failure is not None and self.frames:
+                on_failure(self._result(error=e))
+            raise
         finally:
             self._shutdown()
 
     # -- stages ------------------------------------------------------------------------------
-    def _setup(self, capture: Capture) -> None:
+    def _setup(self, capture: Capture, max_frames: int | None) -> None:
         from directfusion.preprocess import Undistorter
 
         cfg = self.config
         capture.rig.require_registered(capture.path)
         self.capture = capture
         self.tracker = Tracker(capture.rig, cfg.tracker)
+        self.viewer.camera(capture.rig)
         self.intrinsics = self.tracker.intrinsics
         self.graph = MapGraph()
         self.mapper = LocalMapper(self.graph, cfg.mapping, self.tracker.options, self.intrinsics)
         self.closer = LoopCloser(self.graph, cfg.loop, self.intrinsics, self.tracker.options, cfg.mapping.readout_s)
-        self.undistort = Undistorter(capture.rig)
-        self.smap = None
+        self.frames: list[FrameRecord] = []
+        self.stop = threading.Event()
+        n = len(capture) if max_frames is None else min(len(capture), max_frames)
+        self.reader = FrameReader(capture, n, realtime=cfg.realtime, speed=cfg.realtime_speed,
+                                  queue_size=cfg.reader_queue, on_bad_frame=cfg.on_bad_frame)
+        self.mapping_thread = Worker("local-mapping", self.mapper.process, cfg.backend_queue, self._on_error) \
+            if cfg.mapping.enabled else None
+        self.loop_thread = Worker("loop-closing", self.closer.process, cfg.backend_queue, self._on_error) \
+            if cfg.loop.enabled else None
+        self.keyframe_log = KeyframeLog()
+        self.feeder = self.map_thread = None
         if cfg.map:
             from directfusion.surfel.map import SurfelMap
 
-            self.smap = SurfelMap(self.intrinsics, cfg.fusion)
-        self.frames: list[FrameRecord] = []
-        self.stop = threading.Event()
-        self._synced = 0
-        self._applied: dict[int, np.ndarray] = {}  # anchor -> pose the map's surfels reflect
-        self._pending: set[int] = set()
-        self._map_seen = 0
-        self._map_loop_seen = 0
-        self.corrections: list[dict] = []
-        self.fuse_dropped = 0
-        self.map_wait_s = 0.0
+            backend = [w.done for w in (self.mapping_thread, self.loop_thread) if w is not None]
+            self.feeder = MapFeeder(SurfelMap(self.intrinsics, cfg.fusion), self.graph, Undistorter(capture.rig),
+                                    backend, self.keyframe_log, lag_frames=cfg.map_lag_frames,
+                                    correction_mm=cfg.map_correction_mm, max_hz=cfg.map_max_hz)
+            self.map_thread = Worker("dense-map", self.feeder.fuse, cfg.map_queue, self._on_error)
+        self.stats = RunStatistics()
+        self.map_dropped = 0
         self.backend_skipped = 0
-        self.fusion_frames: list = []
-        self.fused_poses: dict[int, np.ndarray] = {}
-        self.track_cpu_s = 0.0
-        self._tracked = threading.Condition()
-        self._kf_counts: list[int] = []  # keyframes in the graph after each tracked frame
-        self._tracking_done = False
-        self._last_map_t: float | None = None
+        self.final_opt: dict | None = None
+        self._synced = 0  # graph version the tracker's keyframe poses reflect
         self._last_pose: tuple[float, np.ndarray] | None = None  # (timestamp, T_world_cam) of the last tracked frame
         self._held: tuple | None = None  # (record, T_world_cam and timestamp of the frame before) of the newest keyframe
 
-    def _start_threads(self, capture: Capture, max_frames: int | None) -> None:
-        cfg = self.config
-        self.t_start = time.perf_counter()
-        self.cpu_start = time.process_time()
-        self.reader = _Reader(capture, max_frames, cfg, self.stop)
-        self.mapping_thread = _Worker("local-mapping", self._map_keyframe, cfg.backend_queue, self.stop)
-        self.loop_thread = _Worker("loop-closing", self._close_loops, cfg.backend_queue, self.stop)
-        self.map_thread = _Worker("dense-map", self._fuse, cfg.map_queue, self.stop)
+    def _workers(self) -> list[Worker]:
+        return [w for w in (self.mapping_thread, self.loop_thread, self.map_thread) if w is not None]
+
+    def _start_threads(self) -> None:
+        self.stats.start()
         self.reader.start()
-        if cfg.mapping.enabled:
-            self.mapping_thread.start()
-        if cfg.loop.enabled:
-            self.loop_thread.start()
-        if self.smap is not None:
-            self.map_thread.start()
+        for w in self._workers():
+            w.start()
 
     def _track_all(self, progress) -> None:
         t0 = time.perf_counter()
         cpu0 = time.thread_time()
-        n = 0
-        while True:
-            item = self.reader.get()
-            if item is _END:
-                break
-            self._check_workers()
-            self._sync_tracker()
-            rec = self._track(item)
-            n += 1
-            if progress is not None:
-                el = max(time.perf_counter() - t0, 1e-9)
-                progress(rec, {"fps": n / el, "keyframes": len(self.graph), "loops": len(self.closer.closures),
-                               "dropped": len(self.reader.dropped)})
-        if self._held is not None:  # the last keyframe: no frame after it
-            self._submit(self._held[0])
-            self._held = None
-        self.track_wall_s = time.perf_counter() - t0
-        self.track_cpu_s = time.thread_time() - cpu0
-        with self._tracked:
-            self._tracking_done = True
-            self._tracked.notify_all()
+        try:
+            while True:
+                frame = self.reader.get()
+                if frame is END:
+                    break
+                self._sync_tracker()
+                rec, T_world_cam = self._track(frame)
+                self.viewer.frame(frame, T_world_cam, rec.anchor if rec.keyframe else None)
+                if progress is not None:
+                    el = max(time.perf_counter() - t0, 1e-9)
+                    progress(rec, {"fps": len(self.frames) / el, "keyframes": len(self.graph),
+                                   "loops": len(self.closer.closures), "dropped": len(self.reader.dropped)})
+            self._raise_worker_error()
+            if self._held is not None:  # the last keyframe: no frame after it
+                self._submit(self._held[0])
+                self._held = None
+        finally:
+            self.stats.tracking(time.perf_counter() - t0, time.thread_time() - cpu0)
+            self.keyframe_log.close()
         self.reader.join()
         if self.reader.error is not None:
             raise self.reader.error
-        self._check_workers()
         if not self.frames:
             if self.reader.skipped:
                 i, why = self.reader.skipped[0]
@@ -522,24 +319,22 @@ class Reconstruction:
 
     def _drain_backend(self) -> None:
         for w in (self.mapping_thread, self.loop_thread):
-            if w.is_alive():
+            if w is not None:
                 w.finish()
-        self._check_workers()
+        self._raise_worker_error()
         self.mapper.finish()
 
     def _final_optimisation(self) -> None:
-        self.final_opt = None
         counts = self.graph.edge_counts()
         if self.config.final_optimisation and (counts.get("local", 0) + counts.get("loop", 0)) > 0:
-            self.graph.optimize(kind="final", iterations=self.config.loop.iterations, loop_scale=self.config.loop.robust_scale)
-            self.final_opt = self.graph.log[-1]
+            self.final_opt = self.graph.optimize(kind="final", iterations=self.config.loop.iterations,
+                                                 loop_scale=self.config.loop.robust_scale)
 
     def _drain_map(self) -> None:
-        if self.map_thread.is_alive():
+        if self.map_thread is not None:
             self.map_thread.finish()
-        self._check_workers()
-        if self.smap is not None:
-            self._correct_map(force=True, everything=True)
+            self._raise_worker_error()
+            self.feeder.correct(everything=True)
 
     # -- tracking thread ---------------------------------------------------------------------
     def _sync_tracker(self) -> None:
@@ -547,19 +342,12 @@ class Reconstruction:
         if self.graph.version == self._synced:
             return
         moved, v = self.graph.changed_since(self._synced)
-        ids = {kf.id for kf in self.tracker.keyframes}
-        poses = {k: T for k, T in moved.items() if k in ids}
+        poses = {k: T for k, T in sorted(moved.items()) if self.tracker.keyframe(k) is not None}
         if poses:
             self.tracker.set_keyframe_poses(poses)
         self._synced = v
 
-    def _tracker_kf(self, kf_id: int):
-        for kf in reversed(self.tracker.keyframes):
-            if kf.id == kf_id:
-                return kf
-        return None
-
-    def _track(self, frame: Frame) -> FrameRecord:
+    def _track(self, frame: Frame) -> tuple[FrameRecord, np.ndarray]:
         tr = self.tracker
         ref = tr.reference
         parent = ref.id if ref is not None and ref.id >= 0 else (tr.last_keyframe.id if tr.last_keyframe else -1)
@@ -582,7 +370,7 @@ class Reconstruction:
             if prev is not None and good:
                 rec.angular_velocity = se3_log(inv_T(prev[1]) @ res.T_world_cam)[3:] / max(frame.timestamp - prev[0], 1e-6)
             self._held = (rec, prev[1] if prev is not None and good else None, prev[0] if prev is not None else 0.0)
-        anchor_kf = self._tracker_kf(res.keyframe_id) if res.keyframe_id >= 0 else None
+        anchor_kf = tr.keyframe(res.keyframe_id) if res.keyframe_id >= 0 else None
         T_wd = res.T_world_depth if res.T_world_depth is not None else res.T_world_cam
         if anchor_kf is not None:
             T_kf_w = inv_T(anchor_kf.T_world_kf)
@@ -595,31 +383,21 @@ class Reconstruction:
         rec = FrameRecord(frame.index, frame.timestamp, res.keyframe_id, T_kf_cam, res.state, res.is_keyframe,
                           res.relocalised, (t1 - t0) * 1e3, (t2 - t1) * 1e3, T_kf_depth=T_kf_depth)
         self.frames.append(rec)
-        with self._tracked:
-            self._kf_counts.append(len(self.graph))
-            self._tracked.notify_all()
-        if (self.smap is not None and res.state != LOST and res.keyframe_id in self.graph
-                and self._map_due(frame.timestamp)):
-            item = _FuseItem(len(self.frames) - 1, frame.index, frame.timestamp, frame.color, frame.depth,
-                             frame.depth_scale, res.keyframe_id, T_kf_depth, rec)
-            if not self.map_thread.put(item, block=not self.config.realtime):
-                self.fuse_dropped += 1
-        return rec
-
-    def _map_due(self, timestamp: float) -> bool:
-        """Whether a tracked frame at ``timestamp`` goes to the dense map (``map_max_hz``)."""
-        hz = self.config.map_max_hz
-        if hz > 0 and self._last_map_t is not None and timestamp - self._last_map_t < 0.75 / hz:
-            return False
-        self._last_map_t = timestamp
-        return True
+        self.keyframe_log.record(len(self.graph))
+        if (self.feeder is not None and res.state != LOST and res.keyframe_id in self.graph
+                and self.feeder.admit(frame.timestamp)):
+            item = FuseItem(len(self.frames) - 1, frame.index, frame.timestamp, frame.color, frame.depth,
+                            frame.depth_scale, res.keyframe_id, T_kf_depth, rec)
+            if not self.map_thread.submit(item, block=not self.config.realtime):
+                self.map_dropped += 1
+        return rec, res.T_world_cam
 
     def _new_keyframe(self, res: TrackResult, parent: int, prepared) -> KeyframeRecord:
         """Add the new keyframe to the graph; its record goes to the back end one frame later
         (:meth:`_submit`), once its angular velocity can be centred on it (rolling shutter)."""
         tr = self.tracker
-        kf = tr.keyframes[-1]
-        pkf = self._tracker_kf(parent) if parent >= 0 else None
+        kf = tr.last_keyframe
+        pkf = tr.keyframe(parent) if parent >= 0 else None
         T_parent_kf = inv_T(pkf.T_world_kf) @ kf.T_world_kf if pkf is not None else np.eye(4)
         c = self.config.mapping
         lvl = min(1, len(kf.levels) - 1)
@@ -629,119 +407,55 @@ class Reconstruction:
                              median_depth=float(kf.levels[lvl].median_depth))
         info = c.information(c.relocalised_weight if res.relocalised else 1.0)
         self.graph.add_keyframe(kf.id, rec.parent, T_parent_kf, kf.T_world_kf, info)
-        excess = len(tr.keyframes) - self.config.keep_tracker_keyframes
-        if excess > 0:
-            del tr.keyframes[:excess]
+        tr.forget_keyframes(keep=self.config.keep_tracker_keyframes)
         return rec
 
     def _submit(self, rec: KeyframeRecord) -> None:
-        """Queue a keyframe record for local mapping and loop closing."""
+        """Hand a keyframe record to local mapping and loop closing (they own it from now on)."""
         block = not self.config.realtime
-        if self.config.mapping.enabled and not self.mapping_thread.put(rec, block=block):
-            self.backend_skipped += 1
-            self.mapping_thread.mark_done()
-        if self.config.loop.enabled and not self.loop_thread.put(rec, block=block):
-            self.backend_skipped += 1
-            self.loop_thread.mark_done()
-        if not self.config.mapping.enabled:
+        for w in (self.mapping_thread, self.loop_thread):
+            if w is not None and not w.submit(rec, block=block):
+                self.backend_skipped += 1
+        if self.mapping_thread is None:
             rec.levels = rec.pyramid = None
-        if not self.config.loop.enabled:
+        if self.loop_thread is None:
             rec.gray8 = rec.depth = None
 
-    def _check_workers(self) -> None:
-        for w in (self.mapping_thread, self.loop_thread, self.map_thread):
+    # -- failures and the end ----------------------------------------------------------------
+    def _on_error(self, error: BaseException) -> None:
+        """A worker failed: stop everything (the tracking thread re-raises the error)."""
+        self._abort()
+
+    def _abort(self) -> None:
+        self.stop.set()
+        self.reader.stop()
+        self.keyframe_log.close()
+        for w in self._workers():
+            w.abort()
+
+    def _raise_worker_error(self) -> None:
+        for w in self._workers():
             if w.error is not None:
                 raise w.error
 
-    # -- back-end threads --------------------------------------------------------------------
-    def _map_keyframe(self, rec: KeyframeRecord) -> None:
-        self.mapper.process(rec)
-
-    def _close_loops(self, rec: KeyframeRecord) -> None:
-        self.closer.process(rec)
-
-    # -- dense-map thread --------------------------------------------------------------------
-    def _wait_for_backend(self, position: int) -> None:
-        """Block until tracking is ``map_lag_frames`` past ``position`` (or done) and the back end has
-        handled every keyframe made until then (see :class:`ReconstructConfig`)."""
-        lag = self.config.map_lag_frames
-        with self._tracked:
-            while not self._tracking_done and len(self._kf_counts) <= position + lag and not self.stop.is_set():
-                self._tracked.wait(0.1)
-            k = self._kf_counts[min(position + lag, len(self._kf_counts) - 1)]
-        for w, on in ((self.mapping_thread, self.config.mapping.enabled), (self.loop_thread, self.config.loop.enabled)):
-            if not on:
-                continue
-            with w.progress:
-                while w.done < k and not self.stop.is_set():
-                    w.progress.wait(0.1)
-
-    def _fuse(self, item: _FuseItem) -> None:
-        t_wait = time.perf_counter()
-        self._wait_for_backend(item.position)
-        t0 = time.perf_counter()
-        self.map_wait_s += t0 - t_wait
-        self._correct_map()
-        anchor = item.anchor
-        A = self._applied.get(anchor)
-        if A is None:
-            A = self.graph.pose(anchor)
-            self._applied[anchor] = A
-        T = A @ item.T_kf_depth
-        color = self.undistort.color(item.color)
-        depth = self.undistort.depth(item.depth).astype(np.float32) * np.float32(item.depth_scale)
-        st = self.smap.integrate(depth, color, T, item.timestamp, item.index, anchor=anchor)
-        item.record.fused = st.status == "fused"
-        item.record.fuse_ms = (time.perf_counter() - t0) * 1e3
-        if item.record.fused:
-            self.fused_poses[item.index] = T
-        self.fusion_frames.append(st)
-
-    def _correct_map(self, force: bool = False, everything: bool = False) -> None:
-        """Move the surfels of keyframes the back end corrected (see ``map_correction_mm``)."""
-        g = self.graph
-        if g.version == self._map_seen and not everything:
-            return
-        moved, v = g.changed_since(self._map_seen)
-        self._map_seen = v
-        self._pending |= set(moved) & set(self._applied)
-        if g.loop_version > self._map_loop_seen:
-            self._map_loop_seen = g.loop_version
-            force = True
-        if everything:
-            self._pending |= set(self._applied)
-        if not self._pending:
-            return
-        t0 = time.perf_counter()
-        P = g.poses(self._pending)
-        thr = self.config.map_correction_mm * 1e-3
-        corr = {}
-        for k, Tn in P.items():
-            C = Tn @ inv_T(self._applied[k])
-            dt, dr = pose_delta(C)
-            if dt + math.radians(dr) * 2.0 > (1e-9 if force else thr):
-                corr[k] = C
-        if not corr:
-            return
-        moved_surfels = self.smap.apply_anchor_corrections(corr)
-        for k in corr:
-            self._applied[k] = P[k]
-            self._pending.discard(k)
-        self.corrections.append({"anchors": len(corr), "surfels": moved_surfels, "forced": force,
-                                 "ms": (time.perf_counter() - t0) * 1e3})
+    def _shutdown(self) -> None:
+        if self.stop.is_set():
+            self._abort()
+        for w in self._workers():
+            w.finish()
+        if self.reader.is_alive():
+            self.reader.stop()
+            self.reader.join()
+        if self.feeder is not None:
+            self.feeder.smap.close()
 
     # -- results -----------------------------------------------------------------------------
-    def _result(self) -> ReconstructionResult:
-        from directfusion.surfel.pipeline import FusionResult, peak_rss_mib
+    def _result(self, error: BaseException | None = None) -> ReconstructionResult:
+        from directfusion.surfel.pipeline import FusionResult
 
         cfg = self.config
-        wall = time.perf_counter() - self.t_start
-        cpu = time.process_time() - self.cpu_start
         P = self.graph.poses()
-        poses = []
-        for f in self.frames:
-            base = P.get(f.anchor)
-            poses.append(base @ f.T_kf_cam if base is not None else f.T_kf_cam)
+        poses = [P[f.anchor] @ f.T_kf_cam if f.anchor in P else f.T_kf_cam for f in self.frames]
         traj = Trajectory.from_poses([f.timestamp for f in self.frames], poses)
         # keyframes at their stamps (graph nodes are exposure poses; a keyframe's T_kf_cam moves
         # its exposure pose to its stamp, CONVENTIONS.md)
@@ -749,96 +463,16 @@ class Reconstruction:
         kf_ids = [k for k in sorted(P) if k in kf_rec]
         kfs = Trajectory.from_poses([kf_rec[k].timestamp for k in kf_ids], [P[k] @ kf_rec[k].T_kf_cam for k in kf_ids])
         fusion = None
-        if self.smap is not None:
+        if self.feeder is not None:
+            smap = self.feeder.smap
             final = {f.index: P[f.anchor] @ f.T_kf_depth for f in self.frames if f.fused and f.anchor in P}
-            fusion = FusionResult(map=self.smap, cloud=self.smap.export(stable_only=not cfg.export_all),
-                                  frames=self.fusion_frames, skipped={}, poses=final, intrinsics=self.intrinsics,
-                                  wall_s=wall, config=cfg.fusion, stable_only=not cfg.export_all)
-        stats = self._stats(wall, cpu, fusion, peak_rss_mib())
-        return ReconstructionResult(traj, kfs, self.frames, fusion, stats, cfg, self.graph)
-
-    def _stats(self, wall: float, cpu: float, fusion, peak) -> dict:
-        def dist(v) -> dict:
-            a = np.asarray(v, np.float64)
-            if not len(a):
-                return {"n": 0}
-            return {"n": int(len(a)), "median_ms": float(np.median(a)), "p95_ms": float(np.percentile(a, 95)),
-                    "max_ms": float(a.max()), "total_s": float(a.sum() / 1e3)}
-
-        fr = self.frames
-        states = [f.state for f in fr]
-        opt = self.graph.log
-        threads = {
-            "reader": {"cpu_s": self.reader.cpu_s},
-            "tracking": {"cpu_s": self.track_cpu_s, "wall_s": getattr(self, "track_wall_s", 0.0)},
-            "local_mapping": {"cpu_s": self.mapping_thread.cpu_s, "busy_s": self.mapping_thread.busy_s},
-            "loop_closing": {"cpu_s": self.loop_thread.cpu_s, "busy_s": self.loop_thread.busy_s},
-            "dense_map": {"cpu_s": self.map_thread.cpu_s, "busy_s": self.map_thread.busy_s,
-                          "waiting_for_backend_s": self.map_wait_s},
-        }
-        named = sum(t["cpu_s"] for t in threads.values())
-        threads["other"] = {"cpu_s": max(cpu - named, 0.0), "note": "OpenCV/numpy helper threads, surfel measurement worker, final steps"}
-        summ = {
-            "frames_in_capture": self.reader._indices(),
-            "frames": len(fr),
-            "dropped_realtime": len(self.reader.dropped),
-            "skipped_unreadable": len(self.reader.skipped),
-            "keyframes": len(self.graph),
-            "ok": states.count(OK), "weak": states.count(WEAK), "lost": states.count(LOST),
-            "relocalised": sum(f.relocalised for f in fr),
-            "fused": sum(f.fused for f in fr),
-            "map_dropped_realtime": self.fuse_dropped,
-            "backend_skipped_realtime": self.backend_skipped,
-            "loop_closures": len(self.closer.closures),
-            "wall_s": wall,
-            "fps": len(fr) / max(wall, 1e-9),
-            "cpu_s": cpu,
-            "cpu_per_wall": cpu / max(wall, 1e-9),
-            "peak_rss_mib": peak,
-        }
-        if fusion is not None:
-            counts = self.smap.counts()
-            summ.update({"surfels_exported": len(fusion.cloud), "surfels": counts["surfels"], "stable": counts["stable"],
-                         "map_bytes": counts["bytes"]})
-        edges = self.graph.edge_counts()
-        return {
-            "summary": summ,
-            "threads": threads,
-            "stages": {
-                "decode": dist(self.reader.decode_ms),
-                "prepare": dist([f.prepare_ms for f in fr]),
-                "track": dist([f.track_ms for f in fr]),
-                "fuse": dist([f.fuse_ms for f in fr if f.fused]),
-                "local_mapping": dist([s["ms"] for s in self.mapper.stats]),
-                "loop_closing": dist([s["ms"] for s in self.closer.stats]),
-                "optimisation_local": dist([o["ms"] for o in opt if o["kind"] == "local"]),
-                "optimisation_loop": dist([o["ms"] for o in opt if o["kind"] in ("loop", "final")]),
-                "map_corrections": dist([c["ms"] for c in self.corrections]),
-            },
-            "graph": {"keyframes": len(self.graph), "edges": edges, "optimisations": len(opt),
-                      "final": getattr(self, "final_opt", None)},
-            "loop_closures": [lc.to_dict() for lc in self.closer.closures],
-            "loop": self.closer.summary(),
-            "map_corrections": {"count": len(self.corrections), "surfels_moved": sum(c["surfels"] for c in self.corrections)},
-            "skipped_frames": [{"index": i, "reason": r} for i, r in self.reader.skipped],
-            "dropped_frames": list(self.reader.dropped),
-        }
-
-    def _shutdown(self) -> None:
-        self.stop.set()
-        for w in (getattr(self, n, None) for n in ("mapping_thread", "loop_thread", "map_thread")):
-            if w is not None and w.is_alive():
-                w.finish()
-        r = getattr(self, "reader", None)
-        if r is not None and r.is_alive():
-            try:  # unblock a reader waiting on a full queue
-                while True:
-                    r.q.get_nowait()
-            except queue.Empty:
-                pass
-            r.join(timeout=5)
-        if getattr(self, "smap", None) is not None:
-            self.smap.close()
+            fusion = FusionResult(map=smap, cloud=smap.export(stable_only=not cfg.export_all),
+                                  frames=self.feeder.frames, skipped={}, poses=final, intrinsics=self.intrinsics,
+                                  wall_s=self.stats.wall_s(), config=cfg.fusion, stable_only=not cfg.export_all)
+        stats = self.stats.collect(self, fusion)
+        msg = None if error is None else (str(error) or type(error).__name__)
+        return ReconstructionResult(traj, kfs, self.frames, fusion, stats, cfg, self.graph,
+                                    complete=error is None, error=msg)
 
 
 def reconstruct(capture: Capture, config: ReconstructConfig | None = None,

@@ -48,7 +48,6 @@ pose at the depth image's exposure (what fusion should use).
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import time
@@ -63,8 +62,8 @@ from directfusion.camera import Intrinsics
 from directfusion.errors import TrackingError
 from directfusion.frame import Capture, Frame
 from directfusion.geometry import as_rigid, exp6, inv_T, log6, orthonormalise, pose_delta
-from directfusion.io.atomic import atomic_write_text
-from directfusion.io.trajectory import Trajectory, write_tum
+from directfusion.io.outputs import write_outputs
+from directfusion.io.trajectory import Trajectory
 from directfusion.rig import Rig
 from directfusion.slam.align import AlignOptions, AlignResult, align
 from directfusion.slam.clock import FrameClock
@@ -236,18 +235,12 @@ class TrackOutput:
         """Write ``keyframes.tum``, ``stats.json`` and, last, ``trajectory.tum`` into ``out_dir``.
 
         Every file is written atomically; ``trajectory.tum`` comes last, so its presence marks a
-        complete run. ``stats.json`` holds ``{"summary": ..., "frames": [...]}``, one frame per line.
+        complete run. ``stats.json`` has the one layout (:mod:`directfusion.io.stats`).
         Returns the paths by name (``trajectory``, ``keyframes``, ``stats``).
         """
-        out = Path(out_dir)
-        paths = {"trajectory": out / "trajectory.tum", "keyframes": out / "keyframes.tum", "stats": out / "stats.json"}
         header = "directfusion track: T_world_cam of the colour camera" + (f"\nsource: {source}" if source else "")
-        write_tum(paths["keyframes"], self.keyframes, header + "\nkeyframes only")
-        frames = ",\n  ".join(json.dumps(st, allow_nan=False) for st in self.stats)
-        text = '{"summary": ' + json.dumps(self.summary(), allow_nan=False) + ',\n "frames": [\n  ' + frames + "\n ]}\n"
-        atomic_write_text(paths["stats"], text)
-        write_tum(paths["trajectory"], self.trajectory, header)  # last: its presence marks a complete run
-        return paths
+        return write_outputs(out_dir, summary=self.summary(), frames=self.stats, trajectory=self.trajectory,
+                             keyframes=self.keyframes, header=header)
 
     def _period_ms(self) -> float | None:
         clock = self.tracker.color_clock if self.tracker is not None else None
@@ -270,6 +263,12 @@ class TrackOutput:
             "p95_ms": float(np.percentile(t, 95)),
             "max_ms": float(t.max()),
         }
+
+
+def _repaired(T: np.ndarray, what: str) -> np.ndarray:
+    """A pose handed in by a back end, its rotation block re-orthonormalised: numerical drift is
+    repaired, never fatal; only a degenerate or non-finite matrix is refused."""
+    return as_rigid(T, what, tol=math.inf)
 
 
 class Tracker:
@@ -337,6 +336,20 @@ class Tracker:
         result.time_ms = (time.perf_counter() - t0) * 1e3
         return result
 
+    def keyframe(self, kf_id: int) -> Keyframe | None:
+        """The tracker's keyframe ``kf_id``, or None once it was forgotten."""
+        for kf in reversed(self.keyframes):
+            if kf.id == kf_id:
+                return kf
+        return None
+
+    def forget_keyframes(self, keep: int) -> None:
+        """Keep only the ``keep`` newest keyframes (older ones live on in a back end's graph):
+        bounds the tracker's memory on long runs."""
+        excess = len(self.keyframes) - int(keep)
+        if excess > 0:
+            del self.keyframes[:excess]
+
     def set_keyframe_poses(self, poses: dict[int, np.ndarray]) -> None:
         """Replace keyframe poses ``{kf_id: T_world_kf}`` (e.g. after pose-graph optimisation).
 
@@ -351,10 +364,10 @@ class Tracker:
         anchor = self.reference if (self.reference is not None and self.reference.id in by_id) else self.last_keyframe
         C = None
         if anchor is not None and anchor.id in poses:
-            new = as_rigid(poses[anchor.id], f"T_world_kf of keyframe {anchor.id}")
+            new = _repaired(poses[anchor.id], f"T_world_kf of keyframe {anchor.id}")
             C = new @ inv_T(anchor.T_world_kf)  # world correction of the anchor
         for kf_id, T in poses.items():
-            by_id[kf_id].T_world_kf = as_rigid(T, f"T_world_kf of keyframe {kf_id}")
+            by_id[kf_id].T_world_kf = _repaired(T, f"T_world_kf of keyframe {kf_id}")
         if C is not None:
             if self._T_wc is not None:
                 self._T_wc = orthonormalise(C @ self._T_wc)

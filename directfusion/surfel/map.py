@@ -394,15 +394,16 @@ class SurfelMap:
         swj = np.take(sel, wj)
         if len(wj):
             urows, ucells = np.take(rows, swj), np.take(cell, wj)
-            words = (_rows4(proj["pc"], swj), snt, mnt)
+            words = (_rows4(proj["pc"], swj), snt, store.gather("cr", urows), mnt)
             # the averaging runs in the worker thread while this one handles violations and new
-            # surfels: they write other rows (and the store waits for it before it would grow)
+            # surfels. It is a pure function of copies (the winners' words, the measurement) and
+            # returns the new words, which this thread writes back afterwards: the worker never
+            # touches the store, so it cannot race the removals or a reallocation meanwhile
             pool = self._worker()
             if pool is not None:
-                job = pool.submit(self._blend, urows, m, ucells, tick, words)
-                store.before_grow = job.result
+                job = pool.submit(self._blend, m, ucells, tick, words)
             else:
-                blended = self._blend(urows, m, ucells, tick, words)
+                blended = self._blend(m, ucells, tick, words)
         st.matched = len(wj)
         if len(rows):  # (the rest of the association, while the worker averages)
             matched[cok[won]] = True
@@ -440,13 +441,14 @@ class SurfelMap:
             self._add(m, nc, tick, anchor)
         st.new = len(nc)
         lap("add")
-        if job is not None:
-            store.before_grow = None
-            # (run here if the worker has not started it)
-            blended = self._blend(urows, m, ucells, tick, words) if job.cancel() else job.result()
+        if job is not None:  # (run here if the worker has not started it)
+            blended = self._blend(m, ucells, tick, words) if job.cancel() else job.result()
         if blended is not None:
-            self._n_stable += blended[0]
-            store.extend_bounds(*blended[1])
+            n_stable, new_words = blended
+            for g, v in zip(("pc", "nt", "cr"), new_words):
+                store.scatter(g, urows, v)
+            self._n_stable += n_stable
+            store.extend_bounds(*store.block_bounds(urows, new_words[0][:, 0:3].T))
         lap("update")  # with threads=2: the wait for the averaging after the new surfels
 
         # 6. maintenance (see _maintain), deferred to the start of the next integrate, where it
@@ -482,25 +484,21 @@ class SurfelMap:
         if st is not None:
             st.removed_unstable, st.compacted = removed, compacted
 
-    def _blend(self, rows: np.ndarray, m: Measurement, cells: np.ndarray, tick: int, words=None):
-        """Confidence-weighted averaging of surfels ``rows`` (increasing) with the measurements of ``cells``.
+    def _blend(self, m: Measurement, cells: np.ndarray, tick: int, words):
+        """Confidence-weighted averaging of surfels' words with the measurements of ``cells``.
 
         ``x <- x + w (x_meas - x)`` with ``w = a / (c + a)`` (``c`` the surfel's confidence, ``a``
         the measurement's), for position, normal (renormalised), colour and radius; ``w = 0``
         when the measurement's radius exceeds ``radius_update_ratio`` times the surfel's. Works on
-        the rows' three word groups (``words``: their ``pc`` and ``nt`` words and the cells' ``nt``
-        words if already gathered), updated in place and scattered back with one write per group. Writes only
-        ``rows`` of the map (it may run in the worker thread); returns the number of surfels that
-        became stable and the new positions' bounds per block (:meth:`SurfelStore.block_bounds`),
-        for the caller to apply to the counts and bounds.
+        the surfels' three word groups and the cells' measured ``nt`` words (``words``: copies of
+        ``pc``, ``nt``, ``cr`` and ``mnt``, updated in place). Reads nothing of the map and writes
+        nothing (it runs in the worker thread): returns the number of surfels that became stable
+        and the new ``(pc, nt, cr)`` words, which the caller writes back.
         """
-        cfg, store = self.config, self.store
-        pc, nt, mnt = words if words is not None else (store.gather("pc", rows), store.gather("nt", rows), None)
-        cr = store.gather("cr", rows)
+        cfg = self.config
+        pc, nt, cr, mnt = words
         # the measurements' words: world point + weight, world normal, colour + radius
         mpc, mcr = _rows4(m.words["pc"], cells), _rows4(m.words["cr"], cells)
-        if mnt is None:
-            mnt = _rows4(m.words["nt"], cells)
         c = pc[:, 3].copy()
         a = mpc[:, 3]
         cn = c + a
@@ -517,10 +515,7 @@ class SurfelMap:
             nt[:, k] *= inv
         pc[:, 3] = cn  # the confidence adds up (the radius, the fourth word of cr, is blended)
         nt.view(np.int32)[:, 3] = tick
-        for g, v in (("pc", pc), ("nt", nt), ("cr", cr)):
-            store.scatter(g, rows, v)
-        bounds = store.block_bounds(rows, pc[:, 0:3].T)
-        return int(np.count_nonzero((c < cfg.stable_confidence) & (cn >= cfg.stable_confidence))), bounds
+        return int(np.count_nonzero((c < cfg.stable_confidence) & (cn >= cfg.stable_confidence))), (pc, nt, cr)
 
     def _add(self, m: Measurement, cells: np.ndarray, tick: int, anchor: int) -> None:
         """New surfels from the measurements of ``cells`` (their words as they are, ticked now)."""

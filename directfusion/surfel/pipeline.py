@@ -246,13 +246,13 @@ def write_outputs(result: FusionResult, out_dir, preview_pose: str = "overview",
     """Write ``map.ply``, ``preview.png`` and ``stats.json`` of a fusion into ``out_dir`` (atomically).
 
     ``preview_pose`` as for :func:`directfusion.surfel.preview.preview_camera`; ``extra`` entries
-    are added to the stats (e.g. the input paths). Returns the stats written.
+    are added to the stats as sections (e.g. the input paths). ``stats.json`` has the one layout
+    (:mod:`directfusion.io.stats`); returns what it holds.
     """
-    import json
     from pathlib import Path
 
-    from directfusion.io.atomic import atomic_write_text
     from directfusion.io.images import write_color
+    from directfusion.io.stats import write_stats
     from directfusion.io.ply import write_surfel_ply
     from directfusion.surfel.preview import render_preview
 
@@ -261,27 +261,14 @@ def write_outputs(result: FusionResult, out_dir, preview_pose: str = "overview",
     rgb, _, T_prev, what = render_preview(result, preview_pose)
     write_surfel_ply(out / "map.ply", cloud, comment=f"directfusion surfel map{' of ' + name if name else ''}")
     write_color(out / "preview.png", rgb)
-    summ = result.summary()
-    stats = {
+    summ = {**result.summary(), "exported_kind": "stable" if result.stable_only else "all",
+            "peak_rss_mib": peak_rss_mib()}
+    sections = {
         **(extra or {}),
-        "frames": {
-            "total": len(result.frames),
-            "fused": summ["fused"],
-            "skipped": summ["skipped"],
-            "skipped_frames": result.skipped,
-            "skip_reasons": SKIP_REASONS,
-        },
-        "surfels": {
-            "exported": len(cloud),
-            "exported_kind": "stable" if result.stable_only else "all",
-            "live": summ["surfels"],
-            "stable": summ["stable"],
-            "map_bytes": summ["map_bytes"],
-        },
-        "timing": {**result.timing(), "wall_s": result.wall_s},
-        "peak_rss_mib": peak_rss_mib(),
+        "skipped_frames": result.skipped,
+        "skip_reasons": SKIP_REASONS,
         "preview": {"view": what, "spec": preview_pose, "T_world_cam": T_prev.tolist()},
-        "per_frame": [f.to_dict() for f in result.frames],
     }
-    atomic_write_text(out / "stats.json", json.dumps(stats, indent=1) + "\n")
-    return stats
+    frames = [f.to_dict() for f in result.frames]
+    write_stats(out / "stats.json", summ, frames, sections)
+    return {"summary": summ, **sections, "frames": frames}

@@ -102,8 +102,6 @@ class SurfelStore:
         self.free_blocks: list[int] = []
         self.n_alive = 0
         self._sweep_next = 0
-        #: called before the arrays are reallocated (a writer in another thread must finish first)
-        self.before_grow = None
         self._grow(max(1, int(initial_blocks)))
 
     # -- capacity ---------------------------------------------------------------------------
@@ -118,8 +116,6 @@ class SurfelStore:
         return int(sum(a.nbytes for a in self.groups.values()) + own + blocks)
 
     def _grow(self, n_blocks: int) -> None:
-        if self.before_grow is not None:
-            self.before_grow()
         old = self.n_blocks_cap
         new = max(n_blocks, 2 * old)
         rows = new * self.B
@@ -164,7 +160,6 @@ class SurfelStore:
         d = self.__dict__.copy()
         d["fields"] = {k: v for k, v in self.fields.items() if k not in _IN_GROUP}
         d.pop("_g128", None)
-        d["before_grow"] = None
         return d
 
     def __setstate__(self, d):

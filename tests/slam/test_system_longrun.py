@@ -77,7 +77,7 @@ def test_3000_frames_keep_memory_surfels_and_keyframes_bounded():
         count[0] += 1
         if count[0] in MARKS:
             gc.collect()
-            c = system.smap.counts()
+            c = system.feeder.smap.counts()
             marks[count[0]] = {
                 "rss_mib": proc.memory_info().rss / 2**20,
                 "live_mib": tracemalloc.get_traced_memory()[0] / 2**20,

@@ -51,13 +51,15 @@ def test_fuse_writes_every_output(cli, tmp_path, scene, room, intr):
         assert (out / name).is_file()
     assert _digest(cap) == before  # the input is untouched
     stats = json.loads((out / "stats.json").read_text())
-    assert stats["frames"]["fused"] == 14 and stats["frames"]["skipped_frames"]["no_pose"] == [5, 6]
-    assert stats["surfels"]["exported_kind"] == "stable"
-    assert len(stats["per_frame"]) == 16 and stats["timing"]["median_ms"] > 0
+    assert list(stats) == ["schema", "summary", "capture", "trajectory", "skipped_frames", "skip_reasons", "preview",
+                           "frames"]  # the one layout of track, fuse and reconstruct (CONVENTIONS.md)
+    assert stats["summary"]["fused"] == 14 and stats["skipped_frames"]["no_pose"] == [5, 6]
+    assert stats["summary"]["exported_kind"] == "stable"
+    assert len(stats["frames"]) == 16 and stats["summary"]["median_ms"] > 0
     cfg = yaml.safe_load((out / "config.yaml").read_text())
     assert cfg["command"] == "fuse" and cfg["config"]["stride"] == 2
     cloud = read_surfel_ply(out / "map.ply")
-    assert len(cloud) == stats["surfels"]["exported"] > 1000
+    assert len(cloud) == stats["summary"]["surfels_exported"] > 1000
     assert room.distance_to_surface(cloud.positions).mean() < 2e-3
     # --all writes more (the unstable ones too); the config file is read back
     r2 = cli("fuse", cap, "-t", traj, "-o", tmp_path / "out2", "--all", "--config", out / "config.yaml")
@@ -146,7 +148,7 @@ def test_depth_all_zero(cli, tmp_path, scene, room, intr):
     r = cli("fuse", cap, "-t", traj, "-o", tmp_path / "out")
     assert r.code == 0, r.stderr
     stats = json.loads((tmp_path / "out" / "stats.json").read_text())
-    assert stats["frames"]["skipped_frames"]["no_depth"] == [3, 4] and stats["frames"]["fused"] == 10
+    assert stats["skipped_frames"]["no_depth"] == [3, 4] and stats["summary"]["fused"] == 10
     assert "2 no_depth" in r.stdout
     for k in range(12):
         write_depth(cap / "depth" / f"{k:06d}.png", np.zeros((intr.height, intr.width), np.uint16))
@@ -162,7 +164,7 @@ def test_fuse_tum_fr1_rpy_cli(cli, tmp_path):
     r = cli("fuse", root, "-t", root / "groundtruth.txt", "-o", out, "--max-frames", "30")
     assert r.code == 0, r.stderr
     stats = json.loads((out / "stats.json").read_text())
-    assert stats["frames"]["fused"] == 30 and sum(stats["frames"]["skipped"].values()) == 0
+    assert stats["summary"]["fused"] == 30 and sum(stats["summary"]["skipped"].values()) == 0
     cloud = read_surfel_ply(out / "map.ply")
     assert len(cloud) > 30000
     preview = read_color(out / "preview.png")

@@ -1,0 +1,175 @@
+"""The dense map's side of ``reconstruct``: which tracked frames are fused, when, and at which pose.
+
+:class:`MapFeeder` owns the surfel map (:class:`~directfusion.surfel.SurfelMap`) and everything
+the map thread decides:
+
+* **admission** (tracking thread, :meth:`MapFeeder.admit`): at most ``map_max_hz`` frames per
+  second of the capture's clock are fused (a frame is taken when it comes at least 3/4 of
+  ``1 / map_max_hz`` after the last one taken);
+* **lag** (map thread): a frame is fused only once tracking is ``map_lag_frames`` frames further
+  and the back end (local mapping, loop closing) has handled every keyframe made until then, so a
+  loop found a few frames later is closed before the frames that revisit the old surface are
+  fused (fusing them at the drifted pose would blend the drift into the old surfels). The
+  tracking thread records the keyframe count after each frame in a :class:`KeyframeLog`; the
+  back-end workers count what they have done (:class:`~.threads.Progress`): both are waited on,
+  not polled;
+* **pose**: a frame is fused at ``T_world_kf(anchor) @ T_kf_depth``, its depth image's pose
+  relative to its keyframe, with the anchor's pose as the map last applied it; its surfels are
+  anchored to that keyframe;
+* **corrections**: when optimisations move keyframes, the surfels of the moved anchors move with
+  them (:meth:`~directfusion.surfel.SurfelMap.apply_anchor_corrections`) before the next frame is
+  fused, once a correction would move a surfel 2 m away by more than ``map_correction_mm`` (loop
+  closures and the end of the run move everything), so a closed loop leaves no doubled walls.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from directfusion.geometry import inv_T
+from directfusion.slam.mapping import MapGraph
+from directfusion.slam.se3 import pose_delta
+from directfusion.slam.threads import Progress
+
+__all__ = ["FuseItem", "KeyframeLog", "MapFeeder"]
+
+
+@dataclass
+class FuseItem:
+    """A tracked frame handed to the map thread (owned by it from then on)."""
+
+    position: int  # order of the frame among the tracked frames
+    index: int
+    timestamp: float
+    color: np.ndarray
+    depth: np.ndarray  # as recorded (units of depth_scale; undistorted in the map thread)
+    depth_scale: float
+    anchor: int
+    T_kf_depth: np.ndarray  # pose of the depth measurement relative to the anchor keyframe
+    record: object = field(repr=False, default=None)  # the frame's FrameRecord (fused, fuse_ms set here)
+
+
+class KeyframeLog:
+    """Keyframes in the graph after each tracked frame: written by the tracking thread, waited on
+    by the map thread (:meth:`keyframes_after`)."""
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition()
+        self._counts: list[int] = []
+        self._closed = False
+
+    def record(self, keyframes: int) -> None:
+        with self._cond:
+            self._counts.append(int(keyframes))
+            self._cond.notify_all()
+
+    def close(self) -> None:
+        """No more frames (the end of tracking, or the run stops)."""
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
+
+    def keyframes_after(self, position: int) -> int:
+        """The keyframe count once frame ``position`` was tracked; waits until it was (or, when
+        tracking ended before, the last count)."""
+        with self._cond:
+            while len(self._counts) <= position and not self._closed:
+                self._cond.wait()
+            if not self._counts:
+                return 0
+            return self._counts[min(position, len(self._counts) - 1)]
+
+
+class MapFeeder:
+    """Fuses tracked frames into ``smap`` (module docstring). :meth:`fuse` is the map thread's step.
+
+    Args:
+        smap: the surfel map (owned by the feeder from now on).
+        graph: the keyframe pose graph (thread-safe; read only).
+        undistort: the capture's :class:`~directfusion.preprocess.Undistorter`.
+        backend: the back-end workers' :class:`~.threads.Progress` (keyframes handled, in order).
+        keyframes: the tracking thread's :class:`KeyframeLog`.
+        lag_frames, correction_mm, max_hz: ``map_lag_frames``, ``map_correction_mm``, ``map_max_hz``.
+    """
+
+    def __init__(self, smap, graph: MapGraph, undistort, backend: list[Progress], keyframes: KeyframeLog, *,
+                 lag_frames: int, correction_mm: float, max_hz: float):
+        self.smap, self.graph, self.undistort = smap, graph, undistort
+        self.backend, self.keyframes = backend, keyframes
+        self.lag_frames, self.correction_m, self.max_hz = int(lag_frames), correction_mm * 1e-3, float(max_hz)
+        self.frames: list = []  # FrameStats of every integrated frame, in order
+        self.corrections: list[dict] = []
+        self.wait_s = 0.0
+        self._last_admitted: float | None = None  # tracking thread's
+        self._applied: dict[int, np.ndarray] = {}  # anchor -> pose its surfels reflect (map thread's)
+        self._pending: set[int] = set()
+        self._seen = 0
+        self._loop_seen = 0
+
+    # -- tracking thread ---------------------------------------------------------------------
+    def admit(self, timestamp: float) -> bool:
+        """Whether a tracked frame at ``timestamp`` goes to the map (``map_max_hz``)."""
+        hz = self.max_hz
+        if hz > 0 and self._last_admitted is not None and timestamp - self._last_admitted < 0.75 / hz:
+            return False
+        self._last_admitted = timestamp
+        return True
+
+    # -- map thread --------------------------------------------------------------------------
+    def fuse(self, item: FuseItem) -> None:
+        t_wait = time.perf_counter()
+        k = self.keyframes.keyframes_after(item.position + self.lag_frames)
+        for done in self.backend:
+            done.wait_for(k)
+        t0 = time.perf_counter()
+        self.wait_s += t0 - t_wait
+        self.correct()
+        A = self._applied.get(item.anchor)
+        if A is None:
+            A = self._applied[item.anchor] = self.graph.pose(item.anchor)
+        T = A @ item.T_kf_depth
+        color = self.undistort.color(item.color)
+        depth = self.undistort.depth(item.depth).astype(np.float32) * np.float32(item.depth_scale)
+        st = self.smap.integrate(depth, color, T, item.timestamp, item.index, anchor=item.anchor)
+        item.record.fused = st.status == "fused"
+        item.record.fuse_ms = (time.perf_counter() - t0) * 1e3
+        self.frames.append(st)
+
+    def correct(self, everything: bool = False) -> None:
+        """Move the surfels of the anchors the back end corrected (module docstring); with
+        ``everything``, every anchor by any correction (the end of the run)."""
+        g = self.graph
+        if g.version == self._seen and not everything:
+            return
+        moved, v = g.changed_since(self._seen)
+        self._seen = v
+        self._pending |= set(moved) & set(self._applied)
+        force = everything
+        if g.loop_version > self._loop_seen:
+            self._loop_seen = g.loop_version
+            force = True
+        if everything:
+            self._pending |= set(self._applied)
+        if not self._pending:
+            return
+        t0 = time.perf_counter()
+        P = g.poses(sorted(self._pending))
+        corr = {}
+        for k in sorted(P):
+            C = P[k] @ inv_T(self._applied[k])
+            dt, dr = pose_delta(C)
+            if dt + math.radians(dr) * 2.0 > (1e-9 if force else self.correction_m):
+                corr[k] = C
+        if not corr:
+            return
+        surfels = self.smap.apply_anchor_corrections(corr)
+        for k in corr:
+            self._applied[k] = P[k]
+            self._pending.discard(k)
+        self.corrections.append({"anchors": len(corr), "surfels": surfels, "forced": force,
+                                 "ms": (time.perf_counter() - t0) * 1e3})
