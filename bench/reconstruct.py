@@ -1,34 +1,25 @@
-"""Benchmark of ``directfusion reconstruct``: the full system on TUM fr1/rpy against chained odometry.
+"""Benchmark of ``directfusion reconstruct`` against ORB odometry alone, CPU time, same frames, same run.
 
-    .venv/bin/python bench/reconstruct.py [--data ../shared/data/tum_fr1_rpy] [--frames 200] [--repeats 1]
-                                          [--shutter rig|global] [--no-open3d] [--no-anchor] [--out DIR]
+    .venv/bin/python bench/reconstruct.py [--data ../shared/data/tum_fr1_rpy] [--rig tum-fr1]
+                                          [--frames 200] [--repeats 2] [--out DIR]
 
-``--shutter rig`` (default, what ``directfusion reconstruct`` does): the back end is chosen for the
-rig's colour camera; the ``tum-fr1`` preset's Kinect is a rolling shutter (``readout_s`` 25 ms: what
-PnP between fr1/rpy keyframe pairs agrees best with, error against the ground truth 15.6 mm /
-0.77 deg at 0 ms, 9.0 mm / 0.54 deg at 25 ms, 10.2 mm / 0.57 deg at 35 ms; about one frame period
-minus blanking), so keyframe ORB features are moved to the centre row's time and ORB + PnP keyframe
-constraints are added (:meth:`directfusion.slam.mapping.MappingConfig.resolved`). ``--shutter
-global``: the camera treated as a global shutter (direct keyframe constraints only).
+Ours: the command itself, ``directfusion reconstruct DATA --rig RIG --max-frames N -o TMP`` in a
+child process (start-up, imports and output writing included), its CPU time (all threads, user +
+system, from ``resource.getrusage(RUSAGE_CHILDREN)``) and wall time. Start-up is a run of the same
+command on the first 2 frames; per-frame CPU is ``(CPU(N frames) - CPU(2 frames)) / (N - 2)``.
+The run's own ``stats.json`` gives the CPU per thread, the wall time from the first read to the
+last surfel (``frames wall``: real time means it is below the video's duration), peak RSS and
+the loop closures; ATE with :mod:`directfusion.evaluation` as ``directfusion evaluate`` computes it.
 
-Ours: :class:`directfusion.slam.system.Reconstruction` (what ``directfusion reconstruct`` runs) on the
-capture folder as stored: PNG decoding (reader thread), tracking, local mapping, loop closing and
-the dense surfel map, from the first read to the last surfel; ``ours_s`` is that wall time (the
-writing of the outputs is timed apart). Real time means ``ours_s`` <= the video's duration
-(``video_s``, from the stamps: 200 frames of fr1/rpy are 6.6 s). Per thread: CPU time
-(``time.thread_time`` in each thread), busy time (wall time spent on items), and the overlap =
-the sum of the threads' CPU time over the wall time (above 1: the threads really ran in parallel
-on the 2 cores). ATE/RPE with :mod:`directfusion.evaluation`, exactly as ``directfusion evaluate``
-computes them (SE(3) alignment, 20 ms association, 1-frame RPE).
+Anchor (issue 13): chained ORB odometry on the same frames, in this process: colour read by
+``cv2.imread`` and converted to grey, depth by ``cv2.imread(IMREAD_UNCHANGED)``,
+``cv2.ORB_create(1000)``, ``BFMatcher(NORM_HAMMING, crossCheck=True)`` between consecutive
+frames, ``solvePnPRansac`` (100 iterations, 2 px) from the previous frame's 3-D keypoints,
+OpenCV's default threads, CPU by ``time.process_time``. ``anchor_ms`` is its CPU per frame.
 
-Anchors, on the same frames in the same run, decoding included:
-
-* ``orb+pnp``: chained ORB + PnP RANSAC odometry (``bench/orb_pnp.py``, what ORB-SLAM2's
-  tracking does frame to frame, without its map), OpenCV on 2 threads;
-* ``open3d``: Open3D's multi-scale hybrid RGB-D odometry, chained (when open3d is installed).
-
-The machine's load average (``uptime``) is printed first: other engineers share the 2 cores, so
-absolute times are inflated by their load; the last line is ONE JSON object with the figures.
+Each repeat runs ours and the anchor back to back, so both see the same load (the machine is
+shared: ``uptime`` is printed with every figure); the ratio of each repeat is listed, the JSON
+reports the median. The LAST line is one JSON object ``{"ours_ms", "anchor_ms", "ratio", ...}``.
 """
 
 from __future__ import annotations
@@ -37,6 +28,8 @@ import argparse
 import json
 import os
 import resource
+import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -46,13 +39,12 @@ import cv2
 import numpy as np
 
 HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE))
 sys.path.insert(0, str(HERE.parent))
 
 from directfusion.evaluation import EvaluationConfig, Evaluator  # noqa: E402
 from directfusion.io import open_capture  # noqa: E402
 from directfusion.io.trajectory import Trajectory, read_tum  # noqa: E402
-from directfusion.slam.system import Reconstruction, ReconstructConfig  # noqa: E402
+from directfusion.io.tum import TumCapture  # noqa: E402
 
 
 def load() -> str:
@@ -62,64 +54,73 @@ def load() -> str:
         return "?"
 
 
-def evaluate(traj: Trajectory, gt: Trajectory) -> dict:
-    r = Evaluator(EvaluationConfig()).run(traj, gt)
-    return {"ate_m": r.ate["rmse"], "rpe_t_m": r.rpe_translation["rmse"], "rpe_r_deg": r.rpe_rotation["rmse"],
-            "matched": r.matched}
-
-
-def run_ours(data: Path, rig: str, n: int, out: Path | None, map_max_hz: float | None = None,
-             shutter: str = "rig") -> dict:
-    cap = open_capture(data, rig=rig)
-    cfg = ReconstructConfig()
-    if map_max_hz is not None:
-        cfg.map_max_hz = map_max_hz
-    if shutter == "global":
-        cfg.mapping.readout_s = 0.0
+def run_command(data: Path, rig: str, n: int, out: Path) -> dict:
+    """``directfusion reconstruct`` on the first ``n`` frames in a child process: CPU, wall, stats."""
+    cmd = [sys.executable, "-m", "directfusion", "reconstruct", str(data), "--rig", rig, "--max-frames", str(n),
+           "-o", str(out)]
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
-    res = Reconstruction(cap.rig, cfg).run(cap, max_frames=n)
+    proc = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "COLUMNS": "200"})
     wall = time.perf_counter() - t0
-    t1 = time.perf_counter()
-    with tempfile.TemporaryDirectory() as tmp:
-        if out is not None:
-            out.mkdir(parents=True, exist_ok=True)
-        res.write(out if out is not None else Path(tmp), str(data))
-    write_s = time.perf_counter() - t1
-    return {"result": res, "wall_s": wall, "write_s": write_s, "capture": cap}
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    if proc.returncode != 0:
+        raise SystemExit(f"reconstruct failed ({proc.returncode}): {proc.stderr.strip()[-2000:]}")
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    stats = json.loads((out / "stats.json").read_text())
+    return {"wall_s": wall, "cpu_s": cpu, "stats": stats, "trajectory": read_tum(out / "trajectory.tum")}
 
 
-class LazyFrames:
-    """Frames decoded as the consumer iterates (the anchors' timing includes decoding); iterated
-    again, it gives the frames' timestamps without decoding them."""
-
-    def __init__(self, cap, n: int):
-        self.cap, self.n, self.done = cap, n, False
-        self.ts = cap.timestamps()[:n]
-
-    def __iter__(self):
-        if self.done:
-            yield from (_Stamp(t) for t in self.ts)
-            return
-        for i in range(self.n):
-            yield self.cap.frame(i)
-        self.done = True
-
-
-class _Stamp:
-    def __init__(self, t: float):
-        self.timestamp = float(t)
-
-
-def run_anchor(name: str, data: Path, rig: str, n: int) -> dict:
-    import track as track_bench  # bench/track.py: the same anchors as the track benchmark
-
+def orb_odometry(data: Path, rig: str, n: int) -> dict:
+    """The issue's anchor (module docstring): CPU (process time) of chained ORB + BF + PnP odometry."""
     cap = open_capture(data, rig=rig)
-    cv2.setNumThreads(2)
+    if not isinstance(cap, TumCapture):
+        raise SystemExit("the anchor reads the image files of a TUM folder (TumCapture.files)")
+    paths = [cap.files(i) for i in range(min(n, len(cap)))]
+    K, scale = cap.rig.color.K, cap.rig.depth_scale
+    ts = cap.timestamps()[:n]
+    orb = cv2.ORB_create(1000)
+    bf = cv2.BFMatcher(cv2.NORM_HAMMING, crossCheck=True)
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    T = np.eye(4)
+    poses, failures = [T.copy()], 0
+    c0 = time.process_time()
     t0 = time.perf_counter()
-    fn = track_bench.run_orb if name == "orb+pnp" else track_bench.run_open3d
-    ts, poses, _, extra = fn(LazyFrames(cap, n), cap.rig) if name == "open3d" else fn(LazyFrames(cap, n), cap.rig, 2)
-    wall = time.perf_counter() - t0
-    return {"wall_s": wall, "trajectory": Trajectory.from_poses(ts, poses), **extra}
+    prev = None
+    for i, (cpath, dpath) in enumerate(paths):
+        gray = cv2.cvtColor(cv2.imread(str(cpath), cv2.IMREAD_COLOR), cv2.COLOR_BGR2GRAY)
+        depth = cv2.imread(str(dpath), cv2.IMREAD_UNCHANGED)
+        kp, des = orb.detectAndCompute(gray, None)
+        if prev is not None:
+            pkp, pdes, pdepth = prev
+            ok = False
+            if des is not None and pdes is not None and len(kp) >= 6:
+                m = bf.match(pdes, des)
+                uv0 = np.array([pkp[x.queryIdx].pt for x in m], np.float64).reshape(-1, 2)
+                uv1 = np.array([kp[x.trainIdx].pt for x in m], np.float64).reshape(-1, 2)
+                ui = np.clip(np.rint(uv0).astype(int), 0, [pdepth.shape[1] - 1, pdepth.shape[0] - 1])
+                z = pdepth[ui[:, 1], ui[:, 0]].astype(np.float64) * scale
+                v = z > 0
+                if v.sum() >= 6:
+                    P = np.stack([(uv0[v, 0] - cx) * z[v] / fx, (uv0[v, 1] - cy) * z[v] / fy, z[v]], axis=1)
+                    ok, rvec, tvec, inl = cv2.solvePnPRansac(P, uv1[v], K, None, iterationsCount=100,
+                                                             reprojectionError=2.0)
+                    if ok and inl is not None and len(inl) >= 6:
+                        T_cur_prev = np.eye(4)
+                        T_cur_prev[:3, :3] = cv2.Rodrigues(rvec)[0]
+                        T_cur_prev[:3, 3] = tvec.ravel()
+                        T = T @ np.linalg.inv(T_cur_prev)
+                    else:
+                        ok = False
+            failures += not ok
+            poses.append(T.copy())
+        prev = (kp, des, depth)
+    cpu = time.process_time() - c0
+    return {"cpu_s": cpu, "wall_s": time.perf_counter() - t0, "failures": failures,
+            "trajectory": Trajectory.from_poses(ts[: len(poses)], poses), "threads": cv2.getNumThreads()}
+
+
+def ate(traj: Trajectory, gt: Trajectory) -> float:
+    return Evaluator(EvaluationConfig()).run(traj, gt).ate["rmse"]
 
 
 def main(argv=None) -> int:
@@ -128,78 +129,71 @@ def main(argv=None) -> int:
     ap.add_argument("--data", type=Path, default=default_data)
     ap.add_argument("--rig", default="tum-fr1")
     ap.add_argument("--frames", type=int, default=200)
-    ap.add_argument("--repeats", type=int, default=1, help="runs of ours; the fastest is reported (all are listed)")
-    ap.add_argument("--map-max-hz", type=float, default=None, help="frames fused per second of video at most (0: all; default: the config's 15)")
-    ap.add_argument("--shutter", choices=("rig", "global"), default="rig",
-                    help="rig: the back end chosen for the rig's colour camera (as directfusion reconstruct); global: readout 0")
-    ap.add_argument("--no-open3d", action="store_true")
-    ap.add_argument("--no-anchor", action="store_true", help="skip both anchors")
-    ap.add_argument("--out", type=Path, default=None, help="write our outputs here (else a temporary folder)")
+    ap.add_argument("--repeats", type=int, default=2, help="pairs of (ours, anchor) runs; the median ratio is reported")
+    ap.add_argument("--out", type=Path, default=None, help="keep the last full run's outputs here")
     args = ap.parse_args(argv)
+    if args.frames < 3:
+        ap.error("--frames must be at least 3 (a 2-frame run is the start-up)")
 
-    print(f"load average before: {load()}  (2 shared cores)")
     gt = read_tum(args.data / "groundtruth.txt")
-    runs = []
-    for rep in range(max(1, args.repeats)):
-        r = run_ours(args.data, args.rig, args.frames, args.out if rep == 0 else None, args.map_max_hz, args.shutter)
-        runs.append(r)
-        print(f"  ours run {rep + 1}: {r['wall_s']:.2f} s (load {load()})")
-    best = min(runs, key=lambda r: r["wall_s"])
-    res = best["result"]
-    s, th, st = res.stats["summary"], res.stats["threads"], res.stats["stages"]
-    ts = res.trajectory.timestamps
-    video_s = float(ts[-1] - ts[0]) + float(np.median(np.diff(ts))) if len(ts) > 1 else 0.0
-    ev = evaluate(res.trajectory, gt)
-    wall = best["wall_s"]
-    named = {k: v for k, v in th.items() if k != "other"}
-    overlap = sum(v["cpu_s"] for v in th.values()) / wall
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    print(f"reconstruct vs ORB odometry, {args.frames} frames of {args.data.name}, rig {args.rig}; "
+          f"2 shared cores, load average {load()}")
+    reps = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for rep in range(max(1, args.repeats)):
+            start = run_command(args.data, args.rig, 2, Path(tmp) / f"s{rep}")
+            full = run_command(args.data, args.rig, args.frames, Path(tmp) / f"f{rep}")
+            anchor = orb_odometry(args.data, args.rig, args.frames)
+            ours_ms = (full["cpu_s"] - start["cpu_s"]) / (args.frames - 2) * 1e3
+            anchor_ms = anchor["cpu_s"] / args.frames * 1e3
+            reps.append({"start": start, "full": full, "anchor": anchor, "ours_ms": ours_ms, "anchor_ms": anchor_ms,
+                         "ratio": ours_ms / anchor_ms, "load": load()})
+            print(f"  repeat {rep + 1}: ours {ours_ms:.1f} ms/frame, anchor {anchor_ms:.1f} ms/frame, ratio "
+                  f"{ours_ms / anchor_ms:.3f}; start-up {start['wall_s']:.2f} s wall / {start['cpu_s']:.2f} s CPU; "
+                  f"load {load()}")
+        if args.out is not None:
+            import shutil
 
-    print(f"\nreconstruct, {s['frames']} frames of {args.data.name} ({video_s:.2f} s of video), rig {args.rig}")
-    print(f"  wall {wall:.2f} s  ({s['fps']:.1f} fps; real-time ratio video/wall {video_s / wall:.2f}); writing outputs {best['write_s']:.2f} s")
-    print(f"  keyframes {s['keyframes']}, states ok/weak/lost {s['ok']}/{s['weak']}/{s['lost']}, loop closures {s['loop_closures']}, "
-          f"fused {s['fused']}, surfels {s.get('surfels_exported', 0)} exported")
-    print(f"  ATE {ev['ate_m'] * 1e3:.2f} mm   RPE {ev['rpe_t_m'] * 1e3:.2f} mm / {ev['rpe_r_deg']:.3f} deg  ({ev['matched']} matched)")
-    print(f"  peak RSS {peak:.0f} MiB (process), CPU {s['cpu_s']:.2f} s, overlap (sum of thread CPU / wall) {overlap:.2f}")
-    print(f"\n  {'thread':<15}{'CPU s':>8}{'busy s':>8}{'wall s':>8}")
-    for k, v in th.items():
-        busy = v.get("busy_s", v.get("wall_s", float("nan")))
-        print(f"  {k:<15}{v['cpu_s']:>8.2f}{busy:>8.2f}{wall:>8.2f}")
+            shutil.copytree(Path(tmp) / f"f{len(reps) - 1}", args.out, dirs_exist_ok=True)
+    last = reps[-1]
+    s = last["full"]["stats"]
+    summ, threads = s["summary"], s["threads"]
+    ts = last["full"]["trajectory"].timestamps
+    video_s = float(ts[-1] - ts[0]) + float(np.median(np.diff(ts)))
+    ours_ate = ate(last["full"]["trajectory"], gt)
+    anchor_ate = ate(last["anchor"]["trajectory"], gt)
+    print(f"\n  {'':<34}{'ours':>12}{'ORB odometry':>14}")
+    print(f"  {'CPU, all threads (s)':<34}{last['full']['cpu_s']:>12.2f}{last['anchor']['cpu_s']:>14.2f}")
+    print(f"  {'  of which start-up (2 frames)':<34}{last['start']['cpu_s']:>12.2f}{'-':>14}")
+    print(f"  {'CPU per frame (ms)':<34}{last['ours_ms']:>12.1f}{last['anchor_ms']:>14.1f}")
+    print(f"  {'wall, whole command (s)':<34}{last['full']['wall_s']:>12.2f}{last['anchor']['wall_s']:>14.2f}")
+    print(f"  {'wall, frames (first read..end) (s)':<34}{summ['wall_s']:>12.2f}{'':>14}   video {video_s:.2f} s "
+          f"(ratio {summ['wall_s'] / video_s:.2f})")
+    print(f"  {'start-up wall (2-frame run) (s)':<34}{last['start']['wall_s']:>12.2f}")
+    print(f"  {'ATE (mm)':<34}{ours_ate * 1e3:>12.2f}{anchor_ate * 1e3:>14.2f}")
+    print(f"  {'peak RSS (MiB)':<34}{summ['peak_rss_mib']:>12.0f}")
+    print(f"  {'loop closures':<34}{summ['loop_closures']:>12}   "
+          + ", ".join(f"{lc['keyframe']}-{lc['candidate']}" for lc in s["loop_closures"]))
+    print(f"  {'keyframes / fused frames':<34}{summ['keyframes']:>8} / {summ['fused']}")
+    print(f"  OpenCV threads of the anchor: {last['anchor']['threads']}; anchor PnP failures: {last['anchor']['failures']}")
+    print(f"\n  {'thread':<16}{'CPU s':>8}{'busy s':>8}")
+    for k, v in threads.items():
+        print(f"  {k:<16}{v['cpu_s']:>8.2f}{v.get('busy_s', v.get('wall_s', float('nan'))):>8.2f}")
     print(f"\n  {'stage':<20}{'n':>5}{'median ms':>11}{'p95 ms':>9}{'total s':>9}")
-    for k, v in st.items():
+    for k, v in s["stages"].items():
         if v.get("n"):
             print(f"  {k:<20}{v['n']:>5}{v['median_ms']:>11.2f}{v['p95_ms']:>9.2f}{v['total_s']:>9.2f}")
-    dm = th["dense_map"].get("waiting_for_backend_s")
-    if dm is not None:
-        print(f"  dense map waited {dm:.2f} s for the back end (map lag)")
-
-    summary = {"shutter": args.shutter, "frames": s["frames"], "ours_s": wall, "video_s": video_s, "realtime_ratio": video_s / wall,
-               "fps": s["frames"] / wall, "ate_m": ev["ate_m"], "rpe_t_m": ev["rpe_t_m"], "rpe_r_deg": ev["rpe_r_deg"],
-               "loop_closures": s["loop_closures"], "keyframes": s["keyframes"], "peak_rss_mib": peak,
-               "overlap": overlap, "thread_cpu_s": {k: v["cpu_s"] for k, v in named.items()},
-               "ours_runs_s": [r["wall_s"] for r in runs], "fused": s["fused"], "load_avg": load()}
-
-    if not args.no_anchor:
-        names = ["orb+pnp"]
-        if not args.no_open3d:
-            try:
-                import open3d  # noqa: F401
-
-                names.append("open3d")
-            except ImportError:
-                print("open3d not installed (pip install -e '.[bench]'): skipped", file=sys.stderr)
-        print(f"\n  {'method':<14}{'wall s':>8}{'fps':>7}{'ATE mm':>8}{'RPE mm':>8}{'RPE deg':>9}")
-        print(f"  {'directfusion':<14}{wall:>8.2f}{s['frames'] / wall:>7.1f}{ev['ate_m'] * 1e3:>8.2f}"
-              f"{ev['rpe_t_m'] * 1e3:>8.2f}{ev['rpe_r_deg']:>9.3f}   (full system, map included)")
-        for name in names:
-            a = run_anchor(name, args.data, args.rig, args.frames)
-            ea = evaluate(a["trajectory"], gt)
-            print(f"  {name:<14}{a['wall_s']:>8.2f}{args.frames / a['wall_s']:>7.1f}{ea['ate_m'] * 1e3:>8.2f}"
-                  f"{ea['rpe_t_m'] * 1e3:>8.2f}{ea['rpe_r_deg']:>9.3f}   (odometry only, {a.get('failures', 0)} failures)")
-            key = "anchor" if name == "orb+pnp" else "open3d"
-            summary.update({f"{key}_s": a["wall_s"], f"{key}_ate_m": ea["ate_m"], f"{key}_rpe_t_m": ea["rpe_t_m"]})
-    print(f"\nload average after: {load()}")
-    print(json.dumps({k: (round(v, 5) if isinstance(v, float) else v) for k, v in summary.items()}))
+    ratios = [r["ratio"] for r in reps]
+    print(f"\nratios per repeat: {', '.join(f'{r:.3f}' for r in ratios)}; load average after: {load()}")
+    out = {"ours_ms": statistics.median(r["ours_ms"] for r in reps),
+           "anchor_ms": statistics.median(r["anchor_ms"] for r in reps),
+           "ratio": statistics.median(ratios), "ratios": ratios, "frames": args.frames,
+           "startup_wall_s": [r["start"]["wall_s"] for r in reps], "startup_cpu_s": [r["start"]["cpu_s"] for r in reps],
+           "frames_wall_s": summ["wall_s"], "video_s": video_s, "command_wall_s": last["full"]["wall_s"],
+           "thread_cpu_s": {k: v["cpu_s"] for k, v in threads.items()}, "peak_rss_mib": summ["peak_rss_mib"],
+           "ate_m": ours_ate, "anchor_ate_m": anchor_ate, "loop_closures": summ["loop_closures"],
+           "load": [r["load"] for r in reps]}
+    print(json.dumps({k: (round(v, 5) if isinstance(v, float) else v) for k, v in out.items()}))
     return 0
 
 

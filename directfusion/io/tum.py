@@ -167,6 +167,10 @@ class TumCapture(Capture):
     def timestamps(self) -> np.ndarray:
         return np.array([t for t, _ in self._rgb], dtype=np.float64)
 
+    def files(self, index: int) -> tuple[Path, Path]:
+        """The colour and depth image files of frame ``index`` (for tools that decode them their own way)."""
+        return self.path / self._rgb[index][1], self.path / self._depth[index][1]
+
     def frame(self, index: int) -> Frame:
         (ts, rp), (dts, dp) = self._rgb[index], self._depth[index]
         color = read_color(self.path / rp, self.rig.color.shape)

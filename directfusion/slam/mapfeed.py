@@ -31,9 +31,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from directfusion.geometry import inv_T
+from directfusion.geometry import inv_T, pose_delta
 from directfusion.slam.mapping import MapGraph
-from directfusion.slam.se3 import pose_delta
 from directfusion.slam.threads import Progress
 
 __all__ = ["FuseItem", "KeyframeLog", "MapFeeder"]

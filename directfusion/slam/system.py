@@ -44,7 +44,7 @@ import numpy as np
 
 from directfusion.errors import TrackingError
 from directfusion.frame import Capture, Frame
-from directfusion.geometry import inv_T, pose_delta, se3_log
+from directfusion.geometry import inv_T, se3_log
 from directfusion.io.trajectory import Trajectory
 from directfusion.slam.loop import LoopCloser, LoopConfig
 from directfusion.slam.mapfeed import FuseItem, KeyframeLog, MapFeeder

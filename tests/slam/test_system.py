@@ -270,3 +270,61 @@ def test_config_checks():
         ReconstructConfig(map_queue=4, map_lag_frames=10)
     with pytest.raises(DirectFusionError, match="realtime_speed"):
         ReconstructConfig(realtime_speed=0)
+
+
+def test_a_run_that_fails_late_keeps_its_trajectory_marked_incomplete(lap, tmp_path, monkeypatch, cli):
+    """The back end fails at its 6th keyframe (as the 694-frame fr1/rpy run once did at keyframe
+    230): the command exits 1 with the error, and the folder holds the trajectory so far
+    (trajectory.partial.tum, header INCOMPLETE), keyframes.tum and stats.json marked incomplete,
+    and no trajectory.tum (which marks a complete run)."""
+    import directfusion.slam.mapping as mapping
+    from directfusion.errors import TrackingError
+    from directfusion.io.capture_folder import CaptureWriter
+    from directfusion.io.trajectory import read_tum
+
+    cap, replay = lap
+    src = tmp_path / "cap"
+    w = CaptureWriter(src, cap.rig, name="lap")
+    frames = [replay.frame(i) for i in range(40)]
+    for f in frames:
+        w.write_frame(f)
+    w.finish([(f.index, f.timestamp) for f in frames])
+    real = mapping.LocalMapper.process
+
+    def failing(self, rec):
+        if len(self.stats) >= 5:
+            raise TrackingError(f"T_world_kf of keyframe {rec.id}: injected failure")
+        return real(self, rec)
+
+    monkeypatch.setattr(mapping.LocalMapper, "process", failing)
+    out = tmp_path / "out"
+    r = cli("reconstruct", src, "-o", out)
+    assert r.code == 1 and "injected failure" in r.stderr and "kept what it had" in r.stderr
+    assert not (out / "trajectory.tum").exists()
+    part = read_tum(out / "trajectory.partial.tum")
+    assert len(part) >= 6 and "INCOMPLETE" in (out / "trajectory.partial.tum").read_text()
+    stats = json.loads((out / "stats.json").read_text())
+    assert stats["summary"]["complete"] is False and "injected failure" in stats["summary"]["error"]
+    assert len(stats["frames"]) == len(part) and (out / "keyframes.tum").is_file() and (out / "config.yaml").is_file()
+
+
+def test_graph_poses_stay_rotations_when_corrections_drift():
+    """Corrections composed thousands of times (each with a rotation block 1e-9 off SO(3), as
+    rounding in a long run makes them) never make the graph store a non-rotation, and the tracker
+    takes such a pose repaired instead of failing."""
+    from directfusion.geometry import make_T
+    from directfusion.slam.mapping import MapGraph
+    from directfusion.slam.tracker import _repaired
+
+    g = MapGraph()
+    info = np.eye(6)
+    g.add_keyframe(0, -1, np.eye(4), np.eye(4), info)
+    step = se3_exp(np.array([0.01, 0.0, 0.0, 0.0, 0.01, 0.0]))
+    step[:3, :3] *= 1 + 1e-9  # not quite a rotation
+    for k in range(1, 3000):
+        g.add_keyframe(k, k - 1, step, np.eye(4), info)
+    R = g.pose(2999)[:3, :3]
+    assert np.abs(R.T @ R - np.eye(3)).max() < 1e-12
+    bad = make_T(g.pose(5)[:3, :3] * 1.02, [0, 0, 0])  # 2 % off: once fatal ("is not a rotation")
+    fixed = _repaired(bad, "T_world_kf of keyframe 5")
+    assert np.abs(fixed[:3, :3].T @ fixed[:3, :3] - np.eye(3)).max() < 1e-12
