@@ -356,17 +356,21 @@ def _rig_from_dict(d: Any) -> Rig:
 
 
 # -- presets ------------------------------------------------------------------------------------
-# The Kinect's colour camera is a rolling shutter: 25 ms from the first row to the last, the value
-# that made keyframe-to-keyframe ORB + PnP constraints agree best with the ground truth on fr1/rpy
-# (15.6 mm / 0.77 deg unrolled at 0 ms, 9.8 at 15 ms, 9.0 / 0.54 at 25 ms, 9.3 at 30 ms; see
-# directfusion/slam/mapping.py), about one frame period of a 30 Hz camera.
+# The Kinect's colour camera is a rolling shutter. Physics bounds its readout time only from above
+# (at most one frame period, 33 ms at 30 Hz, less the vertical blanking, which no datasheet of the
+# TUM sensors gives); the 25 ms of the presets is the value that made keyframe-to-keyframe ORB +
+# PnP constraints agree best with the ground truth of fr1/rpy frames 0-199, i.e. it was FITTED
+# there (KINECT_NOTES, carried in the presets' camera notes and said in the README).
 KINECT_READOUT_S = 0.025
+KINECT_NOTES = ("readout_s 0.025 fitted on TUM fr1/rpy frames 0-199 (ORB + PnP keyframe constraints against the "
+                "ground truth); physics bounds it only by the 33 ms frame period. reconstruct's 4-degree keyframe "
+                "spacing and its rolling-shutter back-end neighbour counts were chosen on the same frames.")
 
 
 def _tum(name: str, fx, fy, cx, cy, coeffs) -> Rig:
     model = "plumb_bob" if any(coeffs) else "none"
     intr = Intrinsics(640, 480, fx, fy, cx, cy, Distortion(model, tuple(coeffs) if any(coeffs) else ()))
-    cam = Camera("rgb", intr, readout_s=KINECT_READOUT_S)
+    cam = Camera("rgb", intr, {"notes": KINECT_NOTES}, readout_s=KINECT_READOUT_S)
     return Rig({"rgb": cam}, depth_camera="rgb", color_camera="rgb", depth_scale=1 / 5000.0, name=name)
 
 
