@@ -1,7 +1,7 @@
 """Benchmark of ``directfusion reconstruct`` against ORB odometry alone, CPU time, same frames, same run.
 
     .venv/bin/python bench/reconstruct.py [--data ../shared/data/tum_fr1_rpy] [--rig tum-fr1]
-                                          [--frames 200] [--repeats 2] [--out DIR]
+                                          [--frames 200] [--repeats 2] [--out DIR] [--rerun]
 
 Ours: the command itself, ``directfusion reconstruct DATA --rig RIG --max-frames N -o TMP`` in a
 child process (start-up, imports and output writing included), its CPU time (all threads, user +
@@ -20,6 +20,12 @@ OpenCV's default threads, CPU by ``time.process_time``. ``anchor_ms`` is its CPU
 Each repeat runs ours and the anchor back to back, so both see the same load (the machine is
 shared: ``uptime`` is printed with every figure); the ratio of each repeat is listed, the JSON
 reports the median. The LAST line is one JSON object ``{"ours_ms", "anchor_ms", "ratio", ...}``.
+
+``--rerun``: each repeat also runs the command with ``--rerun TMP/run.rrd`` (2 and N frames) right
+after the plain runs; the recording's overhead is the ratio of the two N-frame runs' wall times
+(whole command, the .rrd finished and renamed included; and the frames, first read to last
+surfel) and CPU times (all threads, the SDK's own included), and of their CPU per frame with the
+start-up excluded as above (the SDK's import and first use are start-up); medians over the repeats.
 """
 
 from __future__ import annotations
@@ -54,10 +60,10 @@ def load() -> str:
         return "?"
 
 
-def run_command(data: Path, rig: str, n: int, out: Path) -> dict:
+def run_command(data: Path, rig: str, n: int, out: Path, extra: tuple[str, ...] = ()) -> dict:
     """``directfusion reconstruct`` on the first ``n`` frames in a child process: CPU, wall, stats."""
     cmd = [sys.executable, "-m", "directfusion", "reconstruct", str(data), "--rig", rig, "--max-frames", str(n),
-           "-o", str(out)]
+           "-o", str(out), *extra]
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     proc = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "COLUMNS": "200"})
@@ -131,6 +137,7 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=200)
     ap.add_argument("--repeats", type=int, default=2, help="pairs of (ours, anchor) runs; the median ratio is reported")
     ap.add_argument("--out", type=Path, default=None, help="keep the last full run's outputs here")
+    ap.add_argument("--rerun", action="store_true", help="also time each full run with --rerun FILE.rrd (its overhead)")
     args = ap.parse_args(argv)
     if args.frames < 3:
         ap.error("--frames must be at least 3 (a 2-frame run is the start-up)")
@@ -144,10 +151,22 @@ def main(argv=None) -> int:
             start = run_command(args.data, args.rig, 2, Path(tmp) / f"s{rep}")
             full = run_command(args.data, args.rig, args.frames, Path(tmp) / f"f{rep}")
             anchor = orb_odometry(args.data, args.rig, args.frames)
+            rr = None
+            if args.rerun:
+                rrd = Path(tmp) / f"r{rep}.rrd"
+                rr_start = run_command(args.data, args.rig, 2, Path(tmp) / f"rs{rep}", ("--rerun", str(rrd)))
+                rr = run_command(args.data, args.rig, args.frames, Path(tmp) / f"r{rep}", ("--rerun", str(rrd)))
+                rr.update(mib=rrd.stat().st_size / 2**20, wall=rr["wall_s"] / full["wall_s"],
+                          frames=rr["stats"]["summary"]["wall_s"] / full["stats"]["summary"]["wall_s"],
+                          cpu=rr["cpu_s"] / full["cpu_s"], startup_cpu_s=rr_start["cpu_s"] - start["cpu_s"],
+                          per_frame=(rr["cpu_s"] - rr_start["cpu_s"]) / (full["cpu_s"] - start["cpu_s"]))
+                print(f"  repeat {rep + 1} with --rerun: wall x{rr['wall']:.3f} (frames x{rr['frames']:.3f}), "
+                      f"CPU x{rr['cpu']:.3f}, CPU per frame x{rr['per_frame']:.3f}, start-up +{rr['startup_cpu_s']:.2f} s "
+                      f"CPU, {rr['mib']:.0f} MiB .rrd; load {load()}")
             ours_ms = (full["cpu_s"] - start["cpu_s"]) / (args.frames - 2) * 1e3
             anchor_ms = anchor["cpu_s"] / args.frames * 1e3
             reps.append({"start": start, "full": full, "anchor": anchor, "ours_ms": ours_ms, "anchor_ms": anchor_ms,
-                         "ratio": ours_ms / anchor_ms, "load": load()})
+                         "ratio": ours_ms / anchor_ms, "load": load(), "rerun": rr})
             print(f"  repeat {rep + 1}: ours {ours_ms:.1f} ms/frame, anchor {anchor_ms:.1f} ms/frame, ratio "
                   f"{ours_ms / anchor_ms:.3f}; start-up {start['wall_s']:.2f} s wall / {start['cpu_s']:.2f} s CPU; "
                   f"load {load()}")
@@ -183,6 +202,16 @@ def main(argv=None) -> int:
     for k, v in s["stages"].items():
         if v.get("n"):
             print(f"  {k:<20}{v['n']:>5}{v['median_ms']:>11.2f}{v['p95_ms']:>9.2f}{v['total_s']:>9.2f}")
+    if args.rerun:
+        lr = last["rerun"]
+        print(f"\n  {'--rerun FILE.rrd':<34}{'plain':>12}{'with':>10}{'ratio':>8}   (median ratio of {len(reps)})")
+        for name, key, get in (("wall, whole command (s)", "wall", lambda r: r["wall_s"]),
+                               ("wall, frames (s)", "frames", lambda r: r["stats"]["summary"]["wall_s"]),
+                               ("CPU, all threads (s)", "cpu", lambda r: r["cpu_s"])):
+            print(f"  {name:<34}{get(last['full']):>12.2f}{get(lr):>10.2f}"
+                  f"{statistics.median(r['rerun'][key] for r in reps):>8.3f}")
+        print(f"  {'CPU per frame, start-up excluded':<34}{'':>22}{statistics.median(r['rerun']['per_frame'] for r in reps):>8.3f}")
+        print(f"  recording: {lr['mib']:.1f} MiB; its start-up: +{lr['startup_cpu_s']:.2f} s CPU")
     ratios = [r["ratio"] for r in reps]
     print(f"\nratios per repeat: {', '.join(f'{r:.3f}' for r in ratios)}; load average after: {load()}")
     out = {"ours_ms": statistics.median(r["ours_ms"] for r in reps),
@@ -193,6 +222,11 @@ def main(argv=None) -> int:
            "thread_cpu_s": {k: v["cpu_s"] for k, v in threads.items()}, "peak_rss_mib": summ["peak_rss_mib"],
            "ate_m": ours_ate, "anchor_ate_m": anchor_ate, "loop_closures": summ["loop_closures"],
            "load": [r["load"] for r in reps]}
+    if args.rerun:
+        out.update({f"rerun_overhead_{k}": statistics.median(r["rerun"][k] for r in reps)
+                    for k in ("wall", "frames", "cpu", "per_frame")})
+        out.update(rerun_overheads_wall=[r["rerun"]["wall"] for r in reps], rrd_mib=reps[-1]["rerun"]["mib"],
+                   rerun_startup_cpu_s=statistics.median(r["rerun"]["startup_cpu_s"] for r in reps))
     print(json.dumps({k: (round(v, 5) if isinstance(v, float) else v) for k, v in out.items()}))
     return 0
 

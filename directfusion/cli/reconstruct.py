@@ -36,6 +36,7 @@ import typer
 from directfusion.cli import common
 from directfusion.config import load_config_file, write_config
 from directfusion.errors import DirectFusionError
+from directfusion.viz import NULL_VIEWER, RERUN_HELP, Viewer, open_viewer
 
 __all__ = ["command", "load_reconstruct_config", "reconstruct_one"]
 
@@ -51,13 +52,14 @@ def load_reconstruct_config(path: str | Path | None, overrides: dict[str, Any] |
 
 def reconstruct_one(capture: str, out: str | Path, rig: str | None, cfg, arguments: dict[str, Any],
                     max_frames: int | None = None, progress: Callable[..., None] | None = None,
-                    keep_complete: bool = False) -> dict[str, Any]:
+                    keep_complete: bool = False, viewer: Viewer = NULL_VIEWER) -> dict[str, Any]:
     """Reconstruct one capture into ``out`` (the work of one capture, here or on a cluster worker).
 
     ``arguments`` are the command's options (written to ``config.yaml`` with the capture and
     output; ``fps`` and ``depth_scale`` also open image folders). ``keep_complete``: a folder with ``trajectory.tum`` whose ``config.yaml`` has the same
     arguments and options is left as it is (``"state": "kept"``). ``progress(total, rec, info)``
-    is called per frame. Returns the summary rows, the warnings and the state.
+    is called per frame; ``viewer`` is shown the run (``--rerun``, :mod:`directfusion.viz`).
+    Returns the summary rows, the warnings and the state.
     """
     from directfusion.io import open_capture
     from directfusion.io.atomic import prepare_output_dir
@@ -69,7 +71,7 @@ def reconstruct_one(capture: str, out: str | Path, rig: str | None, cfg, argumen
         existed = Path(out).expanduser().exists()
         out_dir = prepare_output_dir(out, inputs=[cap.path])
         n = len(cap) if max_frames is None else min(max_frames, len(cap))
-        system = Reconstruction(cap.rig, cfg)
+        system = Reconstruction(cap.rig, cfg, viewer=viewer)
         cfg = system.config  # as chosen for the camera (written to config.yaml)
         args = {"capture": str(cap.path), "rig": rig, "out": str(out_dir), **arguments}
         if keep_complete and _is_complete(out_dir, args, cfg):
@@ -152,8 +154,12 @@ def command(
     preview_pose: Optional[str] = typer.Option(None, "--preview-pose", help="Preview viewpoint: overview (default), first, last, frame:N or 'tx,ty,tz,qx,qy,qz,qw'."),
     on_bad_frame: Optional[str] = typer.Option(None, "--on-bad-frame", help="skip (default: report and skip unreadable frames) or error (stop)."),
     scheduler: Optional[str] = typer.Option(None, "--scheduler", help="Run one task per capture on a Dask cluster: tcp://HOST:PORT of a `dask scheduler`, or local:N for N local worker processes."),
+    rerun: Optional[str] = typer.Option(None, "--rerun", metavar="FILE.rrd|spawn", help=RERUN_HELP + " One capture, without --scheduler."),
 ) -> None:
     from directfusion.surfel.preview import parse_preview_pose
+
+    if rerun is not None and (len(captures) > 1 or scheduler is not None):
+        raise typer.BadParameter("records one capture run here, not several or on a cluster", param_hint="--rerun")
 
     overrides: dict[str, Any] = {}
     if realtime:
@@ -174,11 +180,16 @@ def command(
                  "all": all_surfels, "preview_pose": preview_pose, "on_bad_frame": on_bad_frame, "fps": fps,
                  "depth_scale": depth_scale}
     if len(captures) == 1 and scheduler is None:
-        with common.progress_bar("reconstruct", None, "{fps:.1f} fps  {state}  kf {kf}  loops {loops}") as bar:
+        if rerun is not None:
+            arguments["rerun"] = rerun
+        # the viewer first: a bad --rerun path is refused before any work, and the Rerun SDK loads
+        # in the viewer's thread while the capture opens
+        with open_viewer(rerun, captures, f"reconstruct {Path(captures[0]).name}") as viewer, \
+                common.progress_bar("reconstruct", None, "{fps:.1f} fps  {state}  kf {kf}  loops {loops}") as bar:
             def progress(total, rec, info) -> None:
                 bar.advance(1, total=total, fps=info["fps"], state=rec.state, kf=info["keyframes"], loops=info["loops"])
 
-            res = reconstruct_one(captures[0], out, rig, cfg, arguments, max_frames, progress)
+            res = reconstruct_one(captures[0], out, rig, cfg, arguments, max_frames, progress, viewer=viewer)
         for w in res["warnings"]:
             common.warn(w)
         common.print_summary(f"reconstruct: {res['out']}", res["rows"])

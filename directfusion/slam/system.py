@@ -22,8 +22,11 @@ Threads hand work to each other through channels and wait through progress count
 poses go back to the tracker between frames (:meth:`~directfusion.slam.tracker.Tracker.set_keyframe_poses`).
 After the last frame the back-end channels drain, the whole graph is optimised once more, the map
 takes the final corrections and the trajectory is made from the final keyframe poses.
-:class:`~.runstats.RunStatistics` gathers what each part measured for ``stats.json``; a viewer
-(:mod:`directfusion.viz`, the null viewer by default) is shown each tracked frame with its pose.
+:class:`~.runstats.RunStatistics` gathers what each part measured for ``stats.json``. A viewer
+(:mod:`directfusion.viz`, the null viewer by default) is shown each tracked frame with its pose
+(tracking thread), each loop closure with the path it corrected (tracking thread, at the next
+frame), and the surfel map whenever the map thread starts on a new keyframe's frames or has moved
+the surfels for a loop closure, and at the end (the final poses and map).
 
 Identical inputs and settings give identical outputs: every hand-over is in frame order, each
 thread's work depends only on what it was handed and on waits for the others' progress (the map
@@ -200,7 +203,7 @@ class Reconstruction:
     Args:
         rig: the registered rig of the captures (its colour camera).
         config: :class:`ReconstructConfig`.
-        viewer: shown each tracked frame with its pose (:mod:`directfusion.viz`; nothing by default).
+        viewer: shown the frames, loop closures and map (:mod:`directfusion.viz`; nothing by default).
     """
 
     def __init__(self, rig, config: ReconstructConfig | None = None, viewer: Viewer = NULL_VIEWER):
@@ -228,6 +231,7 @@ class Reconstruction:
             self._drain_backend()
             self._final_optimisation()
             self._drain_map()
+            self._show_final()
             return self._result()
         except BaseException as e:
             self._abort()
@@ -268,7 +272,7 @@ class Reconstruction:
             self.feeder = MapFeeder(SurfelMap(self.intrinsics, cfg.fusion), self.graph, Undistorter(capture.rig),
                                     backend, self.keyframe_log, lag_frames=cfg.map_lag_frames,
                                     correction_mm=cfg.map_correction_mm, max_hz=cfg.map_max_hz)
-            self.map_thread = Worker("dense-map", self.feeder.fuse, cfg.map_queue, self._on_error)
+            self.map_thread = Worker("dense-map", self._fuse, cfg.map_queue, self._on_error)
         self.stats = RunStatistics()
         self.map_dropped = 0
         self.backend_skipped = 0
@@ -276,6 +280,8 @@ class Reconstruction:
         self._synced = 0  # graph version the tracker's keyframe poses reflect
         self._last_pose: tuple[float, np.ndarray] | None = None  # (timestamp, T_world_cam) of the last tracked frame
         self._held: tuple | None = None  # (record, T_world_cam and timestamp of the frame before) of the newest keyframe
+        self._loops_shown = 0  # loop closures the viewer was shown (tracking thread)
+        self._map_shown: tuple[int, int] = (-1, 0)  # (anchor, map corrections) when the viewer last got the map
 
     def _workers(self) -> list[Worker]:
         return [w for w in (self.mapping_thread, self.loop_thread, self.map_thread) if w is not None]
@@ -297,6 +303,8 @@ class Reconstruction:
                 self._sync_tracker()
                 rec, T_world_cam = self._track(frame)
                 self.viewer.frame(frame, T_world_cam, rec.anchor if rec.keyframe else None)
+                if len(self.closer.closures) > self._loops_shown:
+                    self._show_loops(frame.index)
                 if progress is not None:
                     el = max(time.perf_counter() - t0, 1e-9)
                     progress(rec, {"fps": len(self.frames) / el, "keyframes": len(self.graph),
@@ -335,6 +343,45 @@ class Reconstruction:
             self.map_thread.finish()
             self._raise_worker_error()
             self.feeder.correct(everything=True)
+
+    def _show_final(self) -> None:
+        """The viewer's last picture: every frame at its final pose, the final map."""
+        if self.frames:
+            last = self.frames[-1].index
+            self._show_poses(last, self.graph.poses())
+            if self.feeder is not None:
+                self._show_map(last)
+
+    # -- the viewer --------------------------------------------------------------------------
+    def _show_loops(self, index: int) -> None:
+        """Show the loops closed since the last frame and the path they corrected."""
+        closures = self.closer.closures[self._loops_shown:]
+        self._loops_shown += len(closures)
+        P = self.graph.poses()
+        for lc in closures:
+            if lc.keyframe in P and lc.candidate in P:
+                self.viewer.loop_closure(index, P[lc.keyframe], P[lc.candidate])
+        self._show_poses(index, P)
+
+    def _show_poses(self, index: int, P: dict[int, np.ndarray]) -> None:
+        frames = [f for f in self.frames if f.anchor in P]
+        self.viewer.correct(index, {f.index: P[f.anchor] @ f.T_kf_cam for f in frames},
+                            {f.anchor: P[f.anchor] @ f.T_kf_cam for f in frames if f.keyframe})
+
+    def _show_map(self, index: int) -> None:
+        stable_only = not self.config.export_all
+        self.viewer.surfels(index, lambda: self.feeder.smap.export(stable_only=stable_only))
+
+    # -- map thread --------------------------------------------------------------------------
+    def _fuse(self, item: FuseItem) -> None:
+        """Fuse a frame (:meth:`.mapfeed.MapFeeder.fuse`); show the map when this is the first
+        frame of a new keyframe or the surfels were moved for a loop closure."""
+        self.feeder.fuse(item)
+        corrections = self.feeder.corrections
+        anchor, seen = self._map_shown
+        if item.anchor != anchor or any(c["forced"] for c in corrections[seen:]):
+            self._map_shown = (item.anchor, len(corrections))
+            self._show_map(item.index)
 
     # -- tracking thread ---------------------------------------------------------------------
     def _sync_tracker(self) -> None:

@@ -40,6 +40,7 @@ import os
 import queue
 import tempfile
 import threading
+import time
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
@@ -145,6 +146,7 @@ class RerunViewer:
         self.frames_logged = 0
         self.frames_not_shown = 0
         self.maps_logged = 0
+        self.cpu_s = 0.0  # CPU time of the logging thread (the SDK's own threads not included)
         self.error: BaseException | None = None
         self._closed = False
         self._thread = threading.Thread(target=self._run, name="rerun-viewer", daemon=True)
@@ -204,9 +206,8 @@ class RerunViewer:
                 self._rec.flush()
             finally:
                 self._rec.disconnect()
-        if self.frames_not_shown:
-            log.info("rerun: %d of %d frames not shown (the logging thread was behind)",
-                     self.frames_not_shown, self.frames_not_shown + self.frames_logged)
+        log.info("rerun: %d frames and %d maps logged, %d frames not shown (the logging thread was behind); "
+                 "logging thread CPU %.2f s", self.frames_logged, self.maps_logged, self.frames_not_shown, self.cpu_s)
         if self.error is not None:
             self._remove_tmp()
             if self.target is None:
@@ -249,11 +250,6 @@ class RerunViewer:
         else:
             self.abort()
 
-    def stats(self) -> dict[str, Any]:
-        """What was logged: frames shown and not shown, map refreshes."""
-        return {"frames_logged": self.frames_logged, "frames_not_shown": self.frames_not_shown,
-                "maps_logged": self.maps_logged}
-
     def _remove_tmp(self) -> None:
         if self._tmp is not None:
             try:
@@ -289,6 +285,7 @@ class RerunViewer:
         while True:
             item = self._q.get()
             if item is _END:
+                self.cpu_s = time.thread_time()
                 return
             try:
                 if self.error is None:  # after an error: keep draining, close() reports it

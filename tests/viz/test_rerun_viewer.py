@@ -92,6 +92,42 @@ def test_fuse_recording_has_the_surfel_map(cli, room, tmp_path):
     assert "EncodedImage" in c["/world/camera/image/color"] and "LineStrips3D" in c["/world/path"]
 
 
+def test_reconstruct_recording_has_map_image_path_and_pinhole(cli, room, tmp_path):
+    """What ``reconstruct ... --rerun out.rrd`` must show (issue 15): Points3D, an image, LineStrips3D, Pinhole."""
+    out, rec = tmp_path / "out", tmp_path / "out.rrd"
+    r = cli("reconstruct", room, "-o", out, "--rerun", rec)
+    assert r.code == 0, r.stderr
+    c = contents(rec)
+    assert "Points3D" in c["/world/map"] and "Points3D" in c["/world/keyframes"]
+    assert "EncodedImage" in c["/world/camera/image/color"] and "DepthImage" in c["/world/camera/image/depth"]
+    assert "LineStrips3D" in c["/world/path"] and c["/world/camera/image"] == {"Pinhole"}
+    assert "Transform3D" in c["/world/camera"]
+    frames = {e: [x.get("frame") for x in rs] for e, rs in rows(rec).items()}
+    assert sorted(set(frames["/world/camera"]), key=int) == [str(i) for i in range(FRAMES)]
+    assert frames["/world/map"][-1] == str(FRAMES - 1)  # the final map, after the final optimisation
+    assert (out / "trajectory.tum").is_file() and no_temporaries(tmp_path)
+
+
+@pytest.mark.slow
+@pytest.mark.realdata
+def test_reconstruct_fr1_rpy_recording_verifies_and_shows_map_image_path_and_pinhole(cli, tmp_path):
+    """Issue 15's check: ``reconstruct`` of 60 frames of fr1/rpy with ``--rerun out.rrd``; Rerun's own
+    ``rrd verify`` passes and ``rrd print`` shows Points3D, an image, LineStrips3D and Pinhole."""
+    from conftest import data_path
+
+    seq = data_path("tum_fr1_rpy")
+    out, rec = tmp_path / "out", tmp_path / "out.rrd"
+    r = cli("reconstruct", seq, "--rig", "tum-fr1", "--max-frames", "60", "-o", out, "--rerun", rec)
+    assert r.code == 0, r.stderr
+    c = contents(rec)
+    assert "Points3D" in c["/world/map"] and "EncodedImage" in c["/world/camera/image/color"]
+    assert "DepthImage" in c["/world/camera/image/depth"] and "LineStrips3D" in c["/world/path"]
+    assert c["/world/camera/image"] == {"Pinhole"} and "Transform3D" in c["/world/camera"]
+    maps = [x.get("frame") for x in rows(rec)["/world/map"]]
+    assert len(maps) >= 3 and maps[-1] == "59"  # refreshed during the run, and the final map
+    assert (out / "map.ply").is_file() and no_temporaries(tmp_path)
+
+
 def test_the_recording_holds_what_was_logged(room, tmp_path):
     """Frames, poses, a loop closure and the map as given, on the frame timeline."""
     from directfusion.io import open_capture
@@ -153,6 +189,18 @@ def test_bad_rerun_path_is_one_line_before_any_work(cli, room, tmp_path, target,
     r = cli("track", room, "-o", out, "--rerun", target)
     assert_clean_error(r, needle)
     assert not out.exists()  # refused before the output folder was made
+
+
+def test_reconstruct_refuses_a_bad_rerun_path_before_any_work(cli, room, tmp_path):
+    out = tmp_path / "out"
+    assert_clean_error(cli("reconstruct", room, "-o", out, "--rerun", tmp_path / "out.txt"), "expects a .rrd file")
+    assert not out.exists()
+
+
+def test_reconstruct_records_one_capture_only(cli, room, tmp_path):
+    r = cli("reconstruct", room, room, "-o", tmp_path / "out", "--rerun", tmp_path / "x.rrd")
+    assert r.code == 2 and "--rerun" in r.stderr and "one capture" in r.stderr
+    assert listing(tmp_path) == []
 
 
 def test_an_input_is_never_the_recording(cli, room, tmp_path):
