@@ -37,6 +37,8 @@ from directfusion.calib.averaging import robust_mean_pose
 from directfusion.calib.board import Board, load_board
 from directfusion.calib.detect import Detection, DetectionConfig, ImageRef, detect_images, find_any_board
 from directfusion.calib.model import INTRINSIC_NAMES, project_points
+from directfusion.calib.recording import BoardRecording, choose_views, factory_comparison, no_views_message
+from directfusion.calib.selection import SelectionConfig
 from directfusion.calib.solver import Free, Problem, State, covariance, lm_solve, observation_rms, residuals, solve
 from directfusion.calib.sources import collect_images
 from directfusion.calib.zhang import homographies, intrinsics_from_homographies, poses_from_homographies
@@ -236,6 +238,8 @@ class CalibrationResult:
     detections: list[Detection] = field(default_factory=list)
     solver: dict[str, Any] = field(default_factory=dict)
     cross_check: dict[str, Any] | None = None
+    #: from a board recording: the view selection and the comparison with the factory calibration
+    recording: dict[str, Any] | None = None
 
     def summary_rows(self) -> list[tuple[str, Any]]:
         rows: list[tuple[str, Any]] = [("board", self.board.spec), ("mode", self.config.solver.mode)]
@@ -361,6 +365,46 @@ class Calibrator:
         result.detections = detections
         for cam, refs in images.items():
             result.cameras[cam].images = len(refs)
+        result.timings["total_s"] = time.perf_counter() - t0
+        return result
+
+    def run_recording(self, recording: BoardRecording, selection: SelectionConfig | None = None) -> CalibrationResult:
+        """Calibrate from a board recording (:func:`~directfusion.calib.recording.open_board_recording`):
+        detect the board in every frame, choose the views, solve, compare with the factory calibration."""
+        selection = selection or SelectionConfig()
+        t0 = time.perf_counter()
+        total = recording.total_frames
+        done = [0]
+
+        def tick() -> None:
+            done[0] += 1
+            if self.progress:
+                self.progress("detect", done[0], total)
+
+        recording.detect(self.board, self.config.detection, progress=tick)
+        self.timings["detect_s"] = time.perf_counter() - t0
+        t1 = time.perf_counter()
+        chosen = choose_views(recording, self.board, selection)
+        self.timings["select_s"] = time.perf_counter() - t1
+        if len(chosen.chosen) < self.config.min_views:
+            raise CalibrationError(no_views_message(recording, self.board, chosen)
+                                   + (f"; only {len(chosen.chosen)} distinct view(s) chosen, {self.config.min_views} needed"
+                                      if chosen.chosen else ""), recording.path)
+        if len(chosen.chosen) < selection.views:
+            self.warn(f"only {len(chosen.chosen)} distinct sharp views of the whole board in every camera "
+                      f"({selection.views} asked for): move the board through more poses")
+        cand = {c.key: c for c in recording.candidates(selection.max_time_diff_frames)}
+        observations = {
+            cam: CameraObservations(cam, recording.sizes[cam], {k: cand[k].corners[cam] for k in chosen.chosen})
+            for cam in recording.cameras
+        }
+        result = self.solve(observations)
+        for cam in recording.cameras:
+            result.cameras[cam].images = recording.frames[cam]
+        result.recording = {"path": str(recording.path), "cameras": list(recording.cameras), "frames": dict(recording.frames),
+                            "fps": recording.fps, "selection": chosen.to_dict(),
+                            "factory": factory_comparison(result.rig, recording.factory_rig)}
+        result.timings.update(self.timings)
         result.timings["total_s"] = time.perf_counter() - t0
         return result
 

@@ -83,6 +83,7 @@ def report_dict(result) -> dict[str, Any]:
         "solver": to_plain(result.solver),
         "timings_s": {k: _f(v, 4) for k, v in result.timings.items()},
         "cross_check": result.cross_check,
+        "recording": result.recording,
         "detections": dets,
         "rig": result.rig.to_dict(),
         "config": to_plain(result.config),
@@ -124,6 +125,8 @@ def _markdown(result, d: dict[str, Any], plots: list[str]) -> str:
                      f"{c['cy']:.2f} ({dd['cy']:+.2f}) |")
         for n, e in cc["extrinsics"].items():
             L.append(f"\nT_{ref}_{n}: mrcal − ours = {e['diff_translation_mm']:.3f} mm, {e['diff_rotation_deg']:.4f}°.")
+    if result.recording:
+        L += _recording_markdown(result.recording)
     L += ["", "## Rejected", ""]
     if result.rejections:
         L += [f"- {r.camera} `{r.key}` ({r.stage}): {r.reason}" for r in result.rejections]
@@ -133,6 +136,37 @@ def _markdown(result, d: dict[str, Any], plots: list[str]) -> str:
     L += [f"- {w}" for w in result.warnings] if result.warnings else ["None."]
     L += ["", "## Plots", ""] + [f"![{p}]({p})" for p in plots] + [""]
     return "\n".join(L)
+
+
+def _recording_markdown(rec: dict[str, Any]) -> list[str]:
+    """The board recording's sections: chosen frames, coverage, why the others were not chosen,
+    and ours beside the factory calibration."""
+    sel = rec["selection"]
+    c = sel["counts"]
+    L = ["", "## Views chosen from the recording", "",
+         f"`{rec['path']}`: " + ", ".join(f"{n} {cam} frames" for cam, n in rec["frames"].items())
+         + f" at {rec['fps']:g} fps; {c['framesets']} framesets, {c['board_whole']} with the whole board in every camera, "
+         f"{c['sharp']} sharp, {c['chosen']} chosen: {' '.join(sel['chosen'])}.", "",
+         "Coverage reached (as ROS camera_calibration shows it):", "", "| camera | X | Y | size | skew |", "|---|---|---|---|---|"]
+    for cam, cov in sel["coverage"].items():
+        L.append(f"| {cam} | {cov['X']:.0%} | {cov['Y']:.0%} | {cov['size']:.0%} | {cov['skew']:.0%} |")
+    L += ["", "Framesets not chosen:", ""]
+    L += [f"- `{k}`: {why}" for k, why in sel["rejected"].items()] or ["None."]
+    f = rec.get("factory")
+    if f:
+        L += ["", f"## Ours beside the factory calibration ({f['factory_rig']})", "",
+              "| camera | fx | fy | cx | cy | ours − factory fx fy cx cy (px) |", "|---|---|---|---|---|---|"]
+        for cam, d in f["cameras"].items():
+            fa, dd = d["factory"], d["diff_px"]
+            L.append(f"| {cam} | {fa['fx']:.2f} | {fa['fy']:.2f} | {fa['cx']:.2f} | {fa['cy']:.2f} | "
+                     + " ".join(f"{dd[k]:+.3f}" for k in ("fx", "fy", "cx", "cy")) + " |")
+        if f["extrinsics"]:
+            L += ["", "| extrinsic | baseline ours (mm) | factory (mm) | translation difference (mm) | rotation difference (°) |",
+                  "|---|---|---|---|---|"]
+            for name, e in f["extrinsics"].items():
+                L.append(f"| {name} | {e['baseline_mm']:.3f} | {e['factory_baseline_mm']:.3f} | {e['diff_translation_mm']:.3f} | "
+                         f"{e['diff_rotation_deg']:.4f} |")
+    return L
 
 
 def _save(fig, path: Path) -> None:
