@@ -16,8 +16,10 @@ against the truth. The last line is one JSON object.
 ``--recording``: instead, a rendered board recording (``--frames`` 120 = 4 s at 30 fps; infrared 1,
 infrared 2 and colour written through ``rs.software_device``; the board moving through 16 poses,
 some frames motion-blurred, some partly out of view). Ours: ``calibrate --recording``'s work
-(playback, the board detected in every frame, view selection, the solve); the anchor, in the same
-run: the same playback and OpenCV's ``findChessboardCorners`` + ``cornerSubPix`` on every frame.
+(opening and playback, the board detected in every frame, view selection, the solve); the anchor,
+in the same run: the same opening and playback and OpenCV's ``findChessboardCorners`` +
+``cornerSubPix`` on every frame. Beside it, not timed: OpenCV's ``calibrateCamera`` given every
+frame it found the board in (and ``stereoCalibrate`` on them), the accuracy the issue compares with.
 ``ratio`` is the CPU-time ratio (``time.process_time``; wall times are reported beside it).
 
     .venv/bin/python bench/calibrate.py [--repeat 3] [--workers 2]
@@ -68,36 +70,62 @@ def opencv_script(folders: dict[str, Path], pattern: tuple[int, int], square: fl
 def _errors(K: dict[str, np.ndarray], T_cam_left: dict[str, tuple[np.ndarray, np.ndarray]], truth) -> dict[str, float]:
     from directfusion.geometry import inv_T, so3_log
 
-    out = {"fx_err_pct_max": 0.0, "baseline_err_mm_max": 0.0, "rot_err_deg_max": 0.0}
+    out = {"fx_err_pct_max": 0.0, "baseline_err_mm_max": 0.0, "rot_err_deg_max": 0.0, "baseline_err_mm": {},
+           "translation_err_mm": {}}
     for cam, k in K.items():
         t = truth.intrinsics(cam)
         out["fx_err_pct_max"] = max(out["fx_err_pct_max"], abs(k[0, 0] / t.fx - 1) * 100, abs(k[1, 1] / t.fy - 1) * 100)
     for cam, (R, t) in T_cam_left.items():
         T_true = inv_T(truth.T_ref_cam[cam])
-        out["baseline_err_mm_max"] = max(out["baseline_err_mm_max"], abs(np.linalg.norm(t) - np.linalg.norm(T_true[:3, 3])) * 1000)
+        out["baseline_err_mm"][cam] = abs(np.linalg.norm(t) - np.linalg.norm(T_true[:3, 3])) * 1000
+        out["translation_err_mm"][cam] = float(np.linalg.norm(t - T_true[:3, 3]) * 1000)
+        out["baseline_err_mm_max"] = max(out["baseline_err_mm_max"], out["baseline_err_mm"][cam])
         out["rot_err_deg_max"] = max(out["rot_err_deg_max"], float(np.degrees(np.linalg.norm(so3_log(R @ T_true[:3, :3].T)))))
     return out
 
 
-def opencv_detect_recording(path: Path, pattern: tuple[int, int]) -> dict[str, int]:
+def opencv_detect_recording(path: Path, pattern: tuple[int, int]
+                            ) -> tuple[dict[str, dict[int, np.ndarray]], dict[str, tuple[int, int]]]:
     """The anchor: play the recording's infrared and colour streams and run OpenCV's detector +
-    ``cornerSubPix`` on every frame (one thread), as a script looping over the frames would."""
+    ``cornerSubPix`` on every frame (one thread), as a script looping over the frames would.
+    Returns per camera the corners by frame number, and its image size."""
     from directfusion.calib.recording import STREAM_CAMERAS
     from directfusion.io.realsense import RealSenseCapture
 
     crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 30, 0.001)
     cap = RealSenseCapture(path, rgbd=False)
-    found = {c: 0 for c in STREAM_CAMERAS.values()}
+    found: dict[str, dict[int, np.ndarray]] = {c: {} for c in STREAM_CAMERAS.values()}
+    sizes: dict[str, tuple[int, int]] = {}
     try:
         for sf in cap.stream_frames([s for s in STREAM_CAMERAS if s in cap.streams], decode=True):
             g = cv2.cvtColor(sf.image, cv2.COLOR_RGB2GRAY) if sf.image.ndim == 3 else sf.image
+            sizes[STREAM_CAMERAS[sf.stream]] = g.shape[::-1]
             ok, c = cv2.findChessboardCorners(g, pattern, flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
             if ok:
-                cv2.cornerSubPix(g, c, (11, 11), (-1, -1), crit)
-                found[STREAM_CAMERAS[sf.stream]] += 1
+                found[STREAM_CAMERAS[sf.stream]][sf.frame_number] = cv2.cornerSubPix(g, c, (11, 11), (-1, -1), crit)
     finally:
         cap.close()
-    return found
+    return found, sizes
+
+
+def opencv_calibrate_all(found: dict[str, dict[int, np.ndarray]], sizes: dict[str, tuple[int, int]], pattern: tuple[int, int],
+                         square: float) -> tuple[dict[str, np.ndarray], dict[str, tuple[np.ndarray, np.ndarray]]]:
+    """The accuracy reference of the issue: ``calibrateCamera`` given every frame OpenCV found the
+    board in (no selection: blurred and repeated frames included), then ``stereoCalibrate``
+    (``CALIB_FIX_INTRINSIC``) of each camera against ``left`` on every frame both found."""
+    obj = np.zeros((pattern[0] * pattern[1], 3), np.float32)
+    obj[:, :2] = np.mgrid[0 : pattern[0], 0 : pattern[1]].T.reshape(-1, 2) * square
+    K, D = {}, {}
+    for cam, cs in found.items():
+        keys = sorted(cs)
+        _, K[cam], D[cam], _, _ = cv2.calibrateCamera([obj] * len(keys), [cs[k] for k in keys], sizes[cam], None, None)
+    ext = {}
+    for cam in [c for c in found if c != "left"]:
+        keys = sorted(set(found["left"]) & set(found[cam]))
+        r = cv2.stereoCalibrate([obj] * len(keys), [found["left"][k] for k in keys], [found[cam][k] for k in keys],
+                                K["left"], D["left"], K[cam], D[cam], sizes[cam], flags=cv2.CALIB_FIX_INTRINSIC)
+        ext[cam] = (r[5], r[6].ravel())  # T_cam_left
+    return K, ext
 
 
 def bench_recording(args) -> None:
@@ -118,8 +146,8 @@ def bench_recording(args) -> None:
         cfg = CalibrateConfig(board=board.spec, detection=DetectionConfig(detector="classic", workers=args.workers))
         ours_cpu, ours_wall, cv_cpu, cv_wall = [], [], [], []
         for _ in range(args.repeat):
-            rec = open_board_recording(path)  # the index pass, done before either side's clock starts
             c0, w0 = time.process_time(), time.perf_counter()
+            rec = open_board_recording(path)  # the index pass: inside both sides' clocks
             try:
                 res = Calibrator(cfg, board).run_recording(rec, SelectionConfig(views=args.views))
                 detections = rec.detections
@@ -129,10 +157,14 @@ def bench_recording(args) -> None:
             ours_wall.append(time.perf_counter() - w0)
             cv2.setNumThreads(1)
             c0, w0 = time.process_time(), time.perf_counter()
-            found_cv = opencv_detect_recording(path, board.pattern_size)
+            found_cv, size_cv = opencv_detect_recording(path, board.pattern_size)
             cv_cpu.append(time.process_time() - c0)
             cv_wall.append(time.perf_counter() - w0)
             cv2.setNumThreads(-1)
+    t0 = time.perf_counter()
+    K_cv, ext_cv = opencv_calibrate_all(found_cv, size_cv, board.pattern_size, board.square)
+    cv_calib_s = time.perf_counter() - t0
+    e_cv = _errors(K_cv, ext_cv, truth)
     err = {"focal_pct": 0.0, "rot_deg": 0.0}
     for c in res.rig.cameras:
         a, t = res.rig.intrinsics(c), truth.intrinsics(c)
@@ -148,21 +180,23 @@ def bench_recording(args) -> None:
     rows = [
         ("frames (left, right, rgb)", " ".join(str(v) for v in res.recording["frames"].values()), "same"),
         ("boards found", " ".join(str(sum(d.corners is not None for d in v)) for v in detections.values()),
-         " ".join(str(v) for v in found_cv.values())),
+         " ".join(str(len(v)) for v in found_cv.values())),
         ("views chosen per camera", " ".join(str(len(cr.keys)) for cr in res.cameras.values()), "-"),
         ("CPU s (best of %d)" % args.repeat, f"{ours_c:.3f}", f"{cv_c:.3f}"),
         ("wall s", f"{ours_w:.3f}", f"{cv_w:.3f}"),
         ("  playback + detection s (wall)", f"{tm['detect_s']:.3f}", "-"),
         ("  selection s", f"{tm['select_s']:.3f}", "-"),
         ("  solves s", f"{tm['alone_s'] + tm['joint_s']:.3f}", "-"),
-        ("max |fx, fy error| %", f"{err['focal_pct']:.4f}", "-"),
-        ("left-right baseline error mm", f"{err['right_baseline_mm']:.4f}", "-"),
-        ("rgb translation error mm", f"{err['rgb_translation_mm']:.4f}", "-"),
-        ("max rotation error deg", f"{err['rot_deg']:.4f}", "-"),
+        ("max |fx, fy error| %", f"{err['focal_pct']:.4f}", f"{e_cv['fx_err_pct_max']:.4f}"),
+        ("left-right baseline error mm", f"{err['right_baseline_mm']:.4f}", f"{e_cv['baseline_err_mm'].get('right', float('nan')):.4f}"),
+        ("rgb translation error mm", f"{err['rgb_translation_mm']:.4f}", f"{e_cv['translation_err_mm'].get('rgb', float('nan')):.4f}"),
+        ("max rotation error deg", f"{err['rot_deg']:.4f}", f"{e_cv['rot_err_deg_max']:.4f}"),
     ]
     w0 = max(len(r[0]) for r in rows)
     print(f"recording: {args.frames} frames rendered and written in {render_s:.1f} s")
-    print(f"{'':{w0}}  {'calibrate --recording':>22}  {'OpenCV detect every frame':>26}")
+    print(f"{'':{w0}}  {'calibrate --recording':>22}  {'OpenCV, every frame':>26}")
+    print(f"(OpenCV's errors: calibrateCamera + stereoCalibrate on every frame it found the board in, "
+          f"{cv_calib_s:.1f} s, not in its time)")
     for a, b, c in rows:
         print(f"{a:{w0}}  {b:>22}  {c:>26}")
     print(json.dumps({
@@ -171,6 +205,10 @@ def bench_recording(args) -> None:
         "target_ratio": 1.5, "frames": args.frames, "views": [len(cr.keys) for cr in res.cameras.values()],
         "focal_err_pct_max": round(err["focal_pct"], 5), "baseline_err_mm": round(err["right_baseline_mm"], 5),
         "rgb_translation_err_mm": round(err["rgb_translation_mm"], 5), "rot_err_deg_max": round(err["rot_deg"], 5),
+        "opencv_all_frames_focal_err_pct_max": round(e_cv["fx_err_pct_max"], 5),
+        "opencv_all_frames_baseline_err_mm": round(e_cv["baseline_err_mm"].get("right", float("nan")), 5),
+        "opencv_all_frames_rgb_translation_err_mm": round(e_cv["translation_err_mm"].get("rgb", float("nan")), 5),
+        "opencv_all_frames_rot_err_deg_max": round(e_cv["rot_err_deg_max"], 5),
         "workers": args.workers,
     }))
 
