@@ -25,7 +25,28 @@ import numpy as np
 
 from directfusion.errors import RigError, brief
 
-__all__ = ["DISTORTION_MODELS", "Distortion", "Intrinsics"]
+__all__ = ["DISTORTION_MODELS", "Distortion", "Intrinsics", "MAX_IMAGE_SIDE", "MAX_IMAGE_PIXELS", "FOCAL_RANGE", "image_size_problem"]
+
+# The largest image any stage takes (CONVENTIONS.md, "Cameras and distortion"): a camera of a rig,
+# an image read from a file (its header is checked before it is decoded). 4096 x 3072 is the
+# largest colour mode of the RGB-D cameras we know (Azure Kinect); RealSense colour is at most
+# 1920 x 1080, depth 1280 x 720. A bigger image costs gigabytes and minutes before anything can
+# say it does not fit.
+MAX_IMAGE_SIDE = 8192
+MAX_IMAGE_PIXELS = 4096 * 3072
+# Focal lengths a rig file may give, in units of the camera's larger image side: 0.01 is a field
+# of view of 179.4 degrees (beyond what a pinhole model can describe), 1000 one of 0.06 degrees.
+FOCAL_RANGE = (0.01, 1000.0)
+
+
+def image_size_problem(width: int, height: int) -> str | None:
+    """Why an image of ``width`` x ``height`` pixels is too large for directfusion, or None."""
+    if max(width, height) > MAX_IMAGE_SIDE:
+        return f"{width}x{height} pixels: a side is longer than directfusion takes ({MAX_IMAGE_SIDE})"
+    if width * height > MAX_IMAGE_PIXELS:
+        return (f"{width}x{height} is {width * height / 1e6:.1f} megapixels, more than directfusion takes "
+                f"({MAX_IMAGE_PIXELS / 1e6:.1f}, e.g. 4096x3072)")
+    return None
 
 DISTORTION_MODELS = (
     "none",
@@ -148,6 +169,9 @@ class Intrinsics:
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v <= 0:
                 raise RigError(f"{name}: must be a positive integer, got {brief(v)}")
             object.__setattr__(self, name, int(v))
+        problem = image_size_problem(self.width, self.height)
+        if problem:
+            raise RigError(problem)
         for name in ("fx", "fy", "cx", "cy"):
             v = getattr(self, name)
             try:

@@ -14,7 +14,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from directfusion.camera import Distortion, Intrinsics
+from directfusion.camera import FOCAL_RANGE, Distortion, Intrinsics, image_size_problem
 from directfusion.errors import CaptureError, RigError, brief
 from directfusion.geometry import NonRigidError, as_rigid, inv_T, make_T
 
@@ -25,6 +25,9 @@ _TOP_KEYS = {
     "schema", "name", "reference", "depth_camera", "color_camera", "depth_scale", "cameras",
     "extrinsics", "extrinsics_std", "notes",
 }
+# Metres per depth unit a rig may give: 1e-6 (a 16-bit image then spans 65 mm) to 1 (65 km);
+# RealSense's depth units are 1e-4 to 1e-3, TUM's 2e-4.
+DEPTH_SCALE_RANGE = (1e-6, 1.0)
 _CAM_KEYS = {"width", "height", "fx", "fy", "cx", "cy", "distortion", "readout_s", "rms_px", "views", "std", "notes"}
 
 
@@ -79,6 +82,10 @@ class Rig:
             raise RigError(f"depth_scale: must be a number (metres per depth unit), got {brief(depth_scale)}") from None
         if not math.isfinite(ds) or ds <= 0:
             raise RigError(f"depth_scale: must be a positive number (metres per depth unit), got {brief(depth_scale)}")
+        lo, hi = DEPTH_SCALE_RANGE
+        if not lo <= ds <= hi:
+            raise RigError(f"depth_scale: {ds:g} metres per depth unit is outside [{lo:g}, {hi:g}] "
+                           "(RealSense: 0.001, TUM: 0.0002)")
         self.depth_scale = ds
         self.name = name
         self.extrinsics_std = dict(extrinsics_std or {})
@@ -281,6 +288,9 @@ def _camera_from_dict(cam_name: str, c: Any) -> Camera:
             raise RigError(f"{where}.{k}: missing")
     width = _int(c["width"], f"{where}.width")
     height = _int(c["height"], f"{where}.height")
+    too_large = image_size_problem(width, height)
+    if too_large:
+        raise RigError(f"{where}: {too_large}")
     fx = _num(c["fx"], f"{where}.fx", positive=True)
     fy = _num(c["fy"], f"{where}.fy", positive=True)
     cx = _num(c["cx"], f"{where}.cx")
@@ -293,11 +303,24 @@ def _camera_from_dict(cam_name: str, c: Any) -> Camera:
     if not isinstance(coeffs, list):
         raise RigError(f"{where}.distortion.coeffs: must be a list of numbers")
     coeffs = [_num(x, f"{where}.distortion.coeffs[{i}]") for i, x in enumerate(coeffs)]
+    side = max(width, height)
+    for k, f in (("fx", fx), ("fy", fy)):
+        lo, hi = FOCAL_RANGE[0] * side, FOCAL_RANGE[1] * side
+        if not lo <= f <= hi:
+            raise RigError(f"{where}.{k}: {f:g} pixels is not a focal length of a {width}x{height} camera "
+                           f"(expected {lo:g} to {hi:g})")
+    for k, p, n in (("cx", cx, width), ("cy", cy, height)):
+        if not -n <= p <= 2 * n:
+            raise RigError(f"{where}.{k}: the principal point {p:g} lies more than an image size outside the "
+                           f"image (expected {-n} to {2 * n})")
     try:
         distortion = Distortion(str(model), tuple(coeffs))
-        intr = Intrinsics(width, height, fx, fy, cx, cy, distortion)
     except RigError as e:
         raise RigError(f"{where}.distortion: {e.problem}") from None
+    try:
+        intr = Intrinsics(width, height, fx, fy, cx, cy, distortion)
+    except RigError as e:
+        raise RigError(f"{where}: {e.problem}") from None
     calib = {k: c[k] for k in ("rms_px", "views", "std", "notes") if k in c}
     readout = _num(c.get("readout_s", 0.0), f"{where}.readout_s")
     if not 0.0 <= readout < 1.0:

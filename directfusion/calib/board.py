@@ -31,6 +31,15 @@ _INLINE = re.compile(r"^\s*(\d+)\s*[xX]\s*(\d+)\s*@\s*([0-9]*\.?[0-9]+(?:[eE][-+
 _BOARD_KEYS = {"schema", "type", "name", "inner_corners", "square_m", "notes"}
 
 
+# Inner corners a side: OpenCV's detectors need more than 2; more than 100 is no board anyone
+# prints (the largest shipped is 17x12), and each extra corner costs every detection attempt.
+CORNERS_RANGE = (3, 100)
+# Square sizes: 1 mm (a board on a microscope slide is not what an RGB-D rig sees) to 1 m (a wall).
+# A square outside these leaves the solver's scale ill-conditioned (1e-300 or 1e300 m is an SVD
+# that does not converge) before it can say anything useful.
+SQUARE_RANGE_M = (1e-3, 1.0)
+
+
 class BoardError(InputError):
     """A board file or spec is malformed."""
 
@@ -45,10 +54,13 @@ class Board:
     name: str = ""
 
     def __post_init__(self):
+        lo, hi = CORNERS_RANGE
         for k in ("cols", "rows"):
             v = getattr(self, k)
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 2:
-                raise BoardError(f"board {k}: must be an integer >= 2 (inner corners), got {brief(v)}")
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
+                raise BoardError(f"board {k}: must be an integer (inner corners), got {brief(v)}")
+            if not lo <= v <= hi:
+                raise BoardError(f"board {k}: {v} inner corners; a checkerboard detector needs {lo} to {hi} a side")
             object.__setattr__(self, k, int(v))
         try:
             sq = float(self.square)
@@ -56,6 +68,10 @@ class Board:
             raise BoardError(f"board square size must be a number in metres, got {brief(self.square)}") from None
         if not np.isfinite(sq) or sq <= 0:
             raise BoardError(f"board square size must be positive (metres), got {brief(self.square)}")
+        lo_m, hi_m = SQUARE_RANGE_M
+        if not lo_m <= sq <= hi_m:
+            hint = f" (did you mean {sq:g}mm?)" if 1 < sq <= 1000 else ""
+            raise BoardError(f"board square size {sq:g} m is outside {lo_m * 1000:g} mm to {hi_m:g} m{hint}")
         object.__setattr__(self, "square", sq)
         if not self.name:
             object.__setattr__(self, "name", self.spec)

@@ -337,6 +337,36 @@ class _Single:
     selection: list[dict[str, Any]] = field(default_factory=list)
 
 
+#: a focal length known to no better than this (relative standard deviation) misplaces colour on
+#: depth by as much of the distance from the image centre (16 px at the edge of a 640 px image):
+#: such views are to be retaken, not used
+MAX_FOCAL_STD = 0.05
+#: two views whose corners all lie closer than this are one view: a hand-held board never returns
+#: to within half a pixel, so such a pair is a copied file or two shots without moving anything
+SAME_VIEW_PX = 0.5
+
+
+def repeated_views(corners: Mapping[str, np.ndarray], tol_px: float = SAME_VIEW_PX) -> dict[str, tuple[str, float]]:
+    """``key -> (earlier key, largest corner distance)`` for each view that repeats an earlier one.
+
+    A repeated view adds weight but no constraint: twelve copies of one image solve like one view
+    whose noise is trusted twelve times, and give a confident focal length far from the truth.
+    """
+    keys = sorted(corners)
+    out: dict[str, tuple[str, float]] = {}
+    kept: list[str] = []
+    for k in keys:
+        c = np.asarray(corners[k], dtype=np.float64)
+        for f in kept:
+            d = float(np.max(np.linalg.norm(c - corners[f], axis=-1)))
+            if d < tol_px:
+                out[k] = (f, d)
+                break
+        else:
+            kept.append(k)
+    return out
+
+
 # -- the pipeline --------------------------------------------------------------------------------
 class Calibrator:
     """Builds a rig from checkerboard images per camera (see the module docstring)."""
@@ -424,6 +454,7 @@ class Calibrator:
         else:
             result = self.opencv_style(observations, singles)
         self.timings["joint_s"] = time.perf_counter() - t1
+        self.check_determined(result, observations)
         self.check_coverage(result)
         result.timings.update(self.timings)
         if self.config.backend == "mrcal":
@@ -473,6 +504,11 @@ class Calibrator:
                     obs.paths[d.ref.key] = d.ref.path
             if not obs.corners:
                 raise CalibrationError(self._no_board_message(cam, dets), dets[0].ref.path.parent)
+            for key, (first, dist) in repeated_views(obs.corners).items():
+                self.rejections.append(Rejection(
+                    cam, key, f"the same view as {first} (every corner within {dist:.2f} px): a copy adds no constraint",
+                    "duplicate", str(obs.paths[key])))
+                del obs.corners[key], obs.paths[key]
             out[cam] = obs
         return out
 
@@ -507,9 +543,12 @@ class Calibrator:
         for name, obs in observations.items():
             n = len(obs.corners)
             if n < cfg.min_views:
+                copies = sum(1 for r in self.rejections if r.camera == name and r.stage == "duplicate")
+                why = f" ({copies} more image(s) repeat one of them: copies of one view)" if copies else ""
                 raise CalibrationError(
-                    f"camera {name}: only {n} usable view(s); at least {cfg.min_views} are needed to solve for "
-                    f"K and distortion ({cfg.recommended_views} recommended)")
+                    f"camera {name}: only {n} usable view(s){why}; at least {cfg.min_views} distinct views are needed "
+                    f"to solve for K and distortion ({cfg.recommended_views} recommended)",
+                    next(iter(obs.paths.values())).parent if obs.paths else None)
             if n < cfg.recommended_views:
                 self.warn(f"camera {name}: only {n} usable views ({cfg.recommended_views} recommended)")
 
@@ -921,6 +960,22 @@ class Calibrator:
         return CalibrationResult(rig=rig, board=self.board, reference=ref, cameras=cams, extrinsics=extrinsics, rms_px=rms,
                                  rejections=list(self.rejections), warnings=list(self.warnings), config=cfg,
                                  timings=dict(self.timings), solver=solver_info)
+
+    def check_determined(self, result: CalibrationResult, observations: Mapping[str, CameraObservations]) -> None:
+        """Refuse a focal length the views do not determine (relative standard deviation above
+        :data:`MAX_FOCAL_STD`): boards all seen face-on, or nearly so, constrain it barely at all
+        (Zhang: parallel board planes are degenerate), and the solver then returns a confident-looking
+        number far from the truth."""
+        for n, cr in result.cameras.items():
+            k = cr.intrinsics
+            rel = max(cr.std["fx"] / k.fx, cr.std["fy"] / k.fy)
+            if rel > MAX_FOCAL_STD:
+                paths = observations[n].paths if n in observations else {}
+                raise CalibrationError(
+                    f"camera {n}: the {len(cr.keys)} views do not determine the focal length (fx {k.fx:.1f} ± "
+                    f"{cr.std['fx']:.1f}, fy {k.fy:.1f} ± {cr.std['fy']:.1f}: more than {MAX_FOCAL_STD:.0%}); "
+                    "tilt the board by 20 degrees or more in different directions between views",
+                    next(iter(paths.values())).parent if paths else None)
 
     def check_coverage(self, result: CalibrationResult) -> None:
         for n, cr in result.cameras.items():

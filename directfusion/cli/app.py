@@ -7,6 +7,7 @@ internal error (exit 3). ``--debug`` shows the traceback instead.
 
 from __future__ import annotations
 
+import errno
 import sys
 import traceback
 
@@ -15,7 +16,7 @@ from rich.markup import escape
 
 from directfusion import __version__
 from directfusion.cli import common
-from directfusion.errors import DirectFusionError
+from directfusion.errors import DirectFusionError, InputError
 
 try:  # typer >= 0.20 vendors click as typer._click (click itself need not be installed)
     from typer._click.exceptions import ClickException as _ClickException
@@ -37,6 +38,7 @@ _state = {"debug": False}
 _CLICK_ERRORS = (_ClickException,)
 _EXIT = (typer.Exit,)
 _ABORT = (typer.Abort,)
+_PATH_ERRNOS = {errno.ENAMETOOLONG, errno.ELOOP, errno.EACCES, errno.EPERM, errno.ENOTDIR, errno.EROFS}
 
 
 def _version(value: bool) -> None:
@@ -99,6 +101,12 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as e:  # noqa: BLE001 - the one place that turns surprises into a clean message
         if _state["debug"]:
             traceback.print_exc()
+        if isinstance(e, OSError) and e.filename is not None and e.errno in _PATH_ERRNOS:
+            # the system refused a path for what it is (too long, a symlink loop, no permission):
+            # wherever in the code that surfaced, the path came from the user and is theirs to fix
+            common.err.print(f"[bold red]error:[/] {escape(str(InputError(e.strerror, e.filename)))}",
+                             highlight=False, soft_wrap=True)
+            return 1
         msg = " ".join(f"{type(e).__name__}: {e}".split())
         common.err.print(
             f"[bold red]error:[/] internal error ({escape(msg)}); rerun with --debug for the traceback and please report it",

@@ -16,7 +16,7 @@ import tempfile
 from pathlib import Path
 from typing import Iterable, Iterator
 
-from directfusion.errors import OutputError
+from directfusion.errors import InputError, OutputError
 
 log = logging.getLogger(__name__)
 
@@ -106,6 +106,19 @@ def _is_within(child: Path, parent: Path) -> bool:
         return False
 
 
+def _resolved(p: Path, what: str) -> Path:
+    """``p.resolve()``, or an error naming ``p`` (:class:`OutputError` for the ``output``, else
+    :class:`InputError`) when it cannot be: a symlink loop (Python 3.11 raises RuntimeError), a
+    name longer than the filesystem takes."""
+    error = OutputError if what == "output" else InputError
+    try:
+        return p.resolve()
+    except RuntimeError:
+        raise error(f"{what} path is a symlink loop (a link that points back to itself)", p) from None
+    except OSError as e:
+        raise error(f"unusable {what} path: {_describe_os_error(e)}", p) from None
+
+
 def prepare_output_dir(out: str | Path, inputs: Iterable[str | Path] = ()) -> Path:
     """Check that ``out`` can be an output folder for ``inputs`` and create it.
 
@@ -116,9 +129,9 @@ def prepare_output_dir(out: str | Path, inputs: Iterable[str | Path] = ()) -> Pa
     (:func:`clean_stale_temporaries`; subfolders are their writers' business).
     """
     out_p = Path(out).expanduser()
-    res = out_p.resolve()
+    res = _resolved(out_p, "output")
     for inp in inputs:
-        inp_r = Path(inp).expanduser().resolve()
+        inp_r = _resolved(Path(inp).expanduser(), "input")
         if res == inp_r or (inp_r.is_dir() and _is_within(res, inp_r)):
             raise OutputError(f"output folder is inside the input {inp}; choose a folder outside it", out_p)
         if _is_within(inp_r, res) and res.exists():
@@ -138,9 +151,9 @@ def prepare_output_dir(out: str | Path, inputs: Iterable[str | Path] = ()) -> Pa
 def check_output_file(out: str | Path, inputs: Iterable[str | Path] = ()) -> Path:
     """Check that the file ``out`` may be written: not an input, parent folder creatable."""
     out_p = Path(out).expanduser()
-    res = out_p.resolve()
+    res = _resolved(out_p, "output")
     for inp in inputs:
-        inp_r = Path(inp).expanduser().resolve()
+        inp_r = _resolved(Path(inp).expanduser(), "input")
         if res == inp_r:
             raise OutputError(f"output would overwrite the input {inp}", out_p)
         if inp_r.is_dir() and _is_within(res, inp_r):

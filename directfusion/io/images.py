@@ -13,10 +13,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from directfusion.camera import image_size_problem
 from directfusion.errors import ImageError
 from directfusion.io.atomic import atomic_write_bytes
 
-__all__ = ["read_image_bytes", "read_color", "read_gray", "read_depth", "encode_png", "write_png", "write_color", "write_depth"]
+__all__ = ["read_image_bytes", "image_size", "read_color", "read_gray", "read_depth", "encode_png", "write_png", "write_color", "write_depth"]
 
 _PNG_SIG = b"\x89PNG\r\n\x1a\n"
 _PNG_IEND = b"IEND\xaeB`\x82"
@@ -68,20 +69,98 @@ def _check_png_chunks(data: bytes, p: Path) -> None:
     raise ImageError(f"truncated PNG ({n} bytes, no IEND chunk)", p)
 
 
-def _decode(path: Path, flags: int) -> np.ndarray:
+_JPEG_SOF = set(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}  # frame headers (not DHT, JPG, DAC)
+
+
+def image_size(data: bytes, path: str | Path | None = None) -> tuple[int, int]:
+    """``(width, height)`` from the header of a PNG, JPEG, BMP, TIFF or PNM image, without decoding it.
+
+    A decoder allocates what the header claims before it finds the data missing: a 1 MB PNG that
+    says 20000x20000 costs gigabytes and seconds. So the size is read first and checked, and a
+    format whose header cannot be read here is refused (OpenCV would decode more formats than
+    these five, each with its own header).
+    """
+    def bad(what: str) -> ImageError:
+        return ImageError(f"not a readable image: {what}", path)
+
+    n = len(data)
+    if data.startswith(_PNG_SIG):
+        if n < 24 or data[12:16] != b"IHDR":
+            raise bad("corrupt PNG (no IHDR header chunk first)")
+        return int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+    if data[:2] == b"\xff\xd8":
+        i = 2
+        while i + 4 <= n:
+            if data[i] != 0xFF:
+                raise bad(f"corrupt JPEG (no marker at byte {i})")
+            kind = data[i + 1]
+            if kind == 0xFF:  # fill byte
+                i += 1
+                continue
+            if kind in (0x01, *range(0xD0, 0xD8)):  # markers without a length
+                i += 2
+                continue
+            if kind in (0xD9, 0xDA):  # end of image, start of scan: no frame header before the data
+                break
+            length = int.from_bytes(data[i + 2:i + 4], "big")
+            if kind in _JPEG_SOF:
+                if i + 9 > n:
+                    break
+                return int.from_bytes(data[i + 7:i + 9], "big"), int.from_bytes(data[i + 5:i + 7], "big")
+            i += 2 + length
+        raise bad("corrupt JPEG (no frame header)")
+    if data[:2] == b"BM":
+        if n < 26:
+            raise bad("truncated BMP header")
+        return abs(int.from_bytes(data[18:22], "little", signed=True)), abs(int.from_bytes(data[22:26], "little", signed=True))
+    if data[:4] in (b"II*\x00", b"MM\x00*"):
+        order = "little" if data[:2] == b"II" else "big"
+        ifd = int.from_bytes(data[4:8], order)
+        if ifd + 2 > n:
+            raise bad("corrupt TIFF (the first directory lies past the end of the file)")
+        size: dict[int, int] = {}
+        count = int.from_bytes(data[ifd:ifd + 2], order)
+        for k in range(count):
+            e = ifd + 2 + 12 * k
+            if e + 12 > n:
+                break
+            tag, typ = int.from_bytes(data[e:e + 2], order), int.from_bytes(data[e + 2:e + 4], order)
+            if tag in (256, 257):
+                size[tag] = int.from_bytes(data[e + 8:e + 10], order) if typ == 3 else int.from_bytes(data[e + 8:e + 12], order)
+        if 256 not in size or 257 not in size:
+            raise bad("corrupt TIFF (no image width and length in its first directory)")
+        return size[256], size[257]
+    if data[:1] == b"P" and data[1:2] in b"123456":
+        fields: list[bytes] = []
+        for line in data[2:4096].split(b"\n"):
+            fields += line.split(b"#", 1)[0].split()
+            if len(fields) >= 2:
+                break
+        try:
+            return int(fields[0]), int(fields[1])
+        except (IndexError, ValueError):
+            raise bad("corrupt PNM header (no width and height)") from None
+    raise bad("unsupported format (directfusion reads PNG, JPEG, BMP, TIFF and PNM images)")
+
+
+def _decode(path: Path, flags: int, shape: tuple[int, int] | None = None, what: str = "") -> np.ndarray:
+    """Decode ``path`` once its header's size is known to be ``shape`` (``(H, W)``, when given) and
+    within :func:`~directfusion.camera.image_size_problem`'s bounds: nothing is allocated for a size
+    that would be refused anyway."""
     data = read_image_bytes(path)
+    width, height = image_size(data, path)
+    if shape is not None and (height, width) != tuple(shape):
+        raise ImageError(f"{what} image is {width}x{height}, expected {shape[1]}x{shape[0]} (camera size in the rig)", path)
+    too_large = image_size_problem(width, height)
+    if too_large:
+        raise ImageError(f"image header says {too_large}", path)
     img = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
     if img is None:
         raise ImageError("not a readable image (corrupt or unsupported format)", path)
+    if img.shape[:2] != (height, width):  # the size checks above were made on the header's word
+        raise ImageError(f"not a readable image: the header says {width}x{height}, the data decode to "
+                         f"{img.shape[1]}x{img.shape[0]}", path)
     return img
-
-
-def _check_shape(path: Path, img: np.ndarray, shape: tuple[int, int] | None, what: str) -> None:
-    if shape is not None and img.shape[:2] != tuple(shape):
-        raise ImageError(
-            f"{what} image is {img.shape[1]}x{img.shape[0]}, expected {shape[1]}x{shape[0]} (camera size in the rig)",
-            path,
-        )
 
 
 def read_color(path: str | Path, shape: tuple[int, int] | None = None) -> np.ndarray:
@@ -90,7 +169,7 @@ def read_color(path: str | Path, shape: tuple[int, int] | None = None) -> np.nda
     ``shape`` ``(H, W)``, when given, is checked.
     """
     p = Path(path)
-    img = _decode(p, cv2.IMREAD_UNCHANGED)
+    img = _decode(p, cv2.IMREAD_UNCHANGED, shape, "colour")
     if img.dtype != np.uint8:
         raise ImageError(
             f"is a {img.dtype.itemsize * 8}-bit image, expected 8-bit colour (colour and depth swapped?)", p
@@ -103,7 +182,6 @@ def read_color(path: str | Path, shape: tuple[int, int] | None = None) -> np.nda
         img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGB)
     else:
         raise ImageError(f"has {img.shape[2]} channels, expected 1, 3 or 4", p)
-    _check_shape(p, img, shape, "colour")
     return img
 
 
@@ -124,14 +202,13 @@ def read_gray(path: str | Path) -> np.ndarray:
 def read_depth(path: str | Path, shape: tuple[int, int] | None = None) -> np.ndarray:
     """A 16-bit depth PNG as ``(H, W)`` uint16 raw units."""
     p = Path(path)
-    img = _decode(p, cv2.IMREAD_UNCHANGED)
+    img = _decode(p, cv2.IMREAD_UNCHANGED, shape, "depth")
     if img.dtype != np.uint16:
         raise ImageError(
             f"is an {img.dtype.itemsize * 8}-bit image, expected 16-bit depth (colour and depth swapped?)", p
         )
     if img.ndim != 2:
         raise ImageError(f"has {img.shape[2]} channels, expected single-channel 16-bit depth", p)
-    _check_shape(p, img, shape, "depth")
     return img
 
 

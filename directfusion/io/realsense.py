@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import heapq
 import logging
+import os
 import queue
 import threading
 import time
@@ -144,6 +145,8 @@ class RealSenseCapture(Capture):
             raise CaptureError(f"unknown recording type {self.path.suffix!r}; expected .bag (ROS1) or .db3 (ROS2)", self.path)
         if self.path.stat().st_size == 0:
             raise CaptureError("empty file (0 bytes), not a RealSense recording", self.path)
+        if not os.access(self.path, os.R_OK):  # librealsense would call it corrupt ("SQLite error (14)")
+            raise CaptureError("not readable (permission denied)", self.path)
         rs = _rs()
         #: image messages per stream stored in the file (None when the file's index is unreadable)
         self.stored_frames = stored_frame_counts(self.path)

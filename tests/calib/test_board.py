@@ -25,8 +25,13 @@ def test_shipped_boards_load_by_name_and_file():
 
 @pytest.mark.parametrize("spec,msg", [
     ("9x6", "unknown board"),
-    ("1x6@0.02", "cols: must be an integer >= 2"),
+    ("1x6@0.02", "cols: 1 inner corners; a checkerboard detector needs 3 to 100 a side"),
+    ("2x2@0.025", "cols: 2 inner corners"),
+    ("9x101@0.025", "rows: 101 inner corners"),
     ("9x6@0", "square size must be positive"),
+    ("9x6@1e-300", "square size 1e-300 m is outside 1 mm to 1 m"),
+    ("9x6@1e300", r"square size 1e\+300 m is outside"),
+    ("9x6@25", "did you mean 25mm?"),
     ("nosuch.yaml", "board file not found"),
 ])
 def test_bad_specs(spec, msg):
@@ -48,8 +53,9 @@ def test_bad_board_files(tmp_path):
 
 
 def test_object_points_row_major_cols_fastest():
-    b = Board(3, 2, 0.1)
-    np.testing.assert_allclose(b.object_points(), [[0, 0, 0], [0.1, 0, 0], [0.2, 0, 0], [0, 0.1, 0], [0.1, 0.1, 0], [0.2, 0.1, 0]])
+    b = Board(3, 4, 0.1)
+    np.testing.assert_allclose(b.object_points()[:6], [[0, 0, 0], [0.1, 0, 0], [0.2, 0, 0], [0, 0.1, 0], [0.1, 0.1, 0], [0.2, 0.1, 0]])
+    np.testing.assert_allclose(b.object_points()[-1], [0.2, 0.3, 0])
     assert not Board(9, 6, 1).symmetric and Board(8, 6, 1).symmetric
 
 

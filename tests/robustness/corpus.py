@@ -37,8 +37,10 @@ or ``"write"`` (writing outputs).
 
 from __future__ import annotations
 
+import os
 import shutil
 import struct
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -411,6 +413,24 @@ def _write_raw_png(path: Path, img: np.ndarray) -> None:
     path.write_bytes(buf.tobytes())
 
 
+def png_claiming(width: int, height: int, payload: int = 1_100_000) -> bytes:
+    """A well-formed 8-bit RGB PNG (valid chunks and CRCs) whose header claims ``width`` x ``height``
+    with only ``payload`` bytes of data: what a decoder allocates the full size for before it finds
+    the data missing (a 1.1 MB file claiming 20000x20000 cost 2.4 GB and 10-25 s)."""
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
+    data = np.random.default_rng(0).bytes(payload)
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", data) + chunk(b"IEND", b"")
+
+
+def _png_header_huge(ctx):
+    f = _image_of(ctx, "color", 3)
+    f.write_bytes(png_claiming(20000, 20000))
+    return Effect(_rel_names(f, ctx.path))
+
+
 def _depth_8bit(ctx):
     f = _image_of(ctx, "depth", 1)
     d = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
@@ -669,6 +689,23 @@ def _rig_size_mismatch(ctx):
     return Effect(eff.names + others)
 
 
+def _rig_huge_camera(ctx):
+    def edit(d):
+        for c in d["cameras"].values():
+            c["width"] = c["height"] = 100000
+            c["cx"] = c["cy"] = 50000.0
+            c["fx"] = c["fy"] = 80000.0
+    return _edit_rig(ctx, edit)
+
+
+def _rig_scale_tiny(ctx):
+    return _edit_rig(ctx, lambda d: d.__setitem__("depth_scale", 1e-300))
+
+
+def _rig_focal_tiny(ctx):
+    return _edit_rig(ctx, lambda d: _first_cam(d).__setitem__("fx", 1e-300))
+
+
 def _rig_unknown_preset(ctx):
     ctx.values[ctx.target] = "tum-fr9"
     return Effect(("tum-fr9",))
@@ -764,6 +801,25 @@ def _board_not_boards(ctx):
     return Effect((str(p), p.name))
 
 
+def _board_copies(ctx):
+    """One view copied 12 times: before, exit 0 with a confident focal length 45 % off the truth."""
+    p = ctx.path
+    first = sorted(p.iterdir())[0]
+    data = first.read_bytes()
+    shutil.rmtree(p)
+    p.mkdir(parents=True)
+    for i in range(12):
+        (p / f"view{i:02d}{first.suffix}").write_bytes(data)
+    return Effect((str(p), p.name))
+
+
+def _board_header_huge(ctx):
+    p = ctx.path
+    for f in sorted(p.iterdir()):
+        f.write_bytes(png_claiming(60000, 60000, payload=100_000))
+    return Effect((str(p), p.name))
+
+
 def _board_empty(ctx):
     p = ctx.path
     if p.exists():
@@ -833,6 +889,20 @@ def _disk_full(ctx):
     return Effect((str(mount), new.name), Sandbox("full", mount, free=0))  # any file written there
 
 
+def _out_symlink_loop(ctx):
+    loop = ctx.case_dir / "loop"
+    os.symlink(loop, loop)
+    new = loop / Path(ctx.values[ctx.target]).name if ctx.target == "out_file" else loop
+    ctx.values[ctx.target] = str(new)
+    return Effect((str(new), str(loop)))
+
+
+def _out_name_too_long(ctx):
+    new = ctx.case_dir / ("n" * 300 + Path(ctx.values[ctx.target]).suffix)
+    ctx.values[ctx.target] = str(new)
+    return Effect((str(new)[:200],))
+
+
 def _write_enospc(ctx):
     base = ctx.case_dir / "disk"
     base.mkdir()
@@ -853,6 +923,8 @@ FAULTS: list[Fault] = [
           r"not a readable image|corrupt|not an image", "frames"),
     Fault("png-corrupt-data", CAPTURES, "32 bytes of compressed data inverted in frame 4's colour PNG (bit rot)",
           _png_corrupt_data, r"not a readable image|corrupt|CRC", "frames", subprocess=True),
+    Fault("png-header-huge", CAPTURES, "colour PNG of frame 3: 1.1 MB whose header claims 20000x20000",
+          _png_header_huge, r"20000x20000", "frames", subprocess=True),
     Fault("depth-8bit", CAPTURES, "depth PNG of frame 1 rewritten as 8-bit", _depth_8bit,
           r"8-bit.*16-bit|expected 16-bit", "frames"),
     Fault("color-16bit", CAPTURES, "colour PNG of frame 1 rewritten as 16-bit", _color_16bit,
@@ -901,6 +973,10 @@ FAULTS: list[Fault] = [
           r"rgb2.*not one of the cameras"),
     Fault("rig-size-mismatch", "rig", "every camera 32 px wider than the images", _rig_size_mismatch,
           r"\d+x\d+, expected \d+x\d+|size|match", "frames"),
+    Fault("rig-huge-camera", "rig", "every camera 100000x100000 pixels", _rig_huge_camera,
+          r"100000x100000", subprocess=True),
+    Fault("rig-scale-tiny", "rig", "depth_scale 1e-300", _rig_scale_tiny, r"depth_scale.*outside"),
+    Fault("rig-focal-tiny", "rig", "fx of the first camera 1e-300", _rig_focal_tiny, r"fx.*not a focal length"),
     Fault("rig-unknown-preset", "rig", "--rig tum-fr9", _rig_unknown_preset, r"unknown rig preset|not found"),
     # trajectories
     Fault("traj-nan", "trajectory", "a NaN translation", _traj_nan, r"NaN|infinite|finite"),
@@ -926,6 +1002,9 @@ FAULTS: list[Fault] = [
     # calibration boards
     Fault("board-not-boards", "board", "a folder of room pictures without any board", _board_not_boards,
           r"no (usable )?(\w+ )?board|board.*not found|not detected|too few"),
+    Fault("board-copies", "board", "one view copied 12 times", _board_copies, r"repeat", "frames"),
+    Fault("board-header-huge", "board", "every image's header claims 60000x60000", _board_header_huge,
+          r"60000x60000", "frames", subprocess=True),
     Fault("board-empty", "board", "an empty image folder", _board_empty, r"empty|no image"),
     # outputs
     Fault("out-inside-input", "out_dir", "output folder inside the input folder", _out_inside_input,
@@ -952,6 +1031,10 @@ FAULTS: list[Fault] = [
           r"no space left on device", "write", subprocess=True, needs=("unshare",)),
     Fault("disk-full-file", "out_file", "output file on a full filesystem (tmpfs)", _disk_full,
           r"no space left on device", "write", subprocess=True, needs=("unshare",)),
+    Fault("out-symlink-loop", ("out_dir", "out_file"), "output path through a symlink that points to itself",
+          _out_symlink_loop, r"symlink loop", "write"),
+    Fault("out-name-too-long", ("out_dir", "out_file"), "output name of 300 characters", _out_name_too_long,
+          r"too long", "write"),
     Fault("write-enospc", "out_dir", "writes fail with ENOSPC after 0-1 KiB (injected in-process)", _write_enospc,
           r"no space left on device", "write"),
     Fault("write-enospc-file", "out_file", "writes fail with ENOSPC after 0-1 KiB (injected in-process)", _write_enospc,
