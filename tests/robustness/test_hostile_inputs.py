@@ -224,6 +224,7 @@ def test_names_and_paths_too_long(pristine, tmp_path, cli, where):
 
 def _unreadable(kind: str, pristine, base):
     """``(argv, path made mode 000)`` of one unreadable-input case."""
+    base.mkdir(parents=True)
     if kind == "recording":
         if pristine.recording_db3 is None:
             pytest.skip(pristine.unavailable["recording_db3"])
