@@ -4,7 +4,7 @@ Entities, on the ``frame`` timeline (the frame index; ``time``: seconds since th
 
 ==============================  =====================================================================
 ``world``                       view coordinates RDF (the first camera's optical frame, CONVENTIONS.md)
-``world/camera``                ``Transform3D``: ``T_world_cam`` of the current frame
+``world/camera``                ``Transform3D``: ``T_world_cam`` of the frame shown (``IMAGE_MAX_HZ``)
 ``world/camera/image``          ``Pinhole``: the undistorted colour camera at ``1/IMAGE_STEP`` size, static
 ``world/camera/image/color``    ``EncodedImage``: the undistorted colour frame, JPEG
 ``world/camera/image/depth``    ``DepthImage``: the undistorted depth frame (raw units, ``meter``)
@@ -20,7 +20,12 @@ the surfels are stored block by block, so a stride thins the map evenly in space
 redrawing a few hundred thousand points per refresh stays fluid while the recording stays small.
 
 Logging never holds up the pipeline: calls only queue work for one logging thread, which also
-imports the SDK and opens the recording, so the run starts at once. A frame that arrives while
+imports the SDK and opens the recording, so the run starts at once. The camera and its images
+are shown at most ``IMAGE_MAX_HZ`` times per second of the capture's clock (a frame is shown when
+it comes at least 3/4 of ``1 / IMAGE_MAX_HZ`` after the last one shown, and every keyframe is):
+the images are most of the recording's cost, consecutive 30 Hz frames look nearly the same, and
+the dense map takes frames at the same rate (``map_max_hz``); every frame's position joins the
+path. A frame that arrives while
 ``MAX_PENDING_FRAMES`` are still waiting is not shown (its pose still joins the path; the count
 is logged at the end), and of several map refreshes waiting only the newest is exported. The
 images are resampled once, straight from the raw frame to the undistorted pinhole image at every
@@ -55,7 +60,7 @@ from directfusion.rig import Rig
 
 log = logging.getLogger(__name__)
 
-__all__ = ["RerunViewer", "MAX_PENDING_FRAMES", "JPEG_QUALITY", "IMAGE_STEP", "PATH_EVERY", "MAX_MAP_POINTS",
+__all__ = ["RerunViewer", "MAX_PENDING_FRAMES", "JPEG_QUALITY", "IMAGE_STEP", "IMAGE_MAX_HZ", "PATH_EVERY", "MAX_MAP_POINTS",
            "thin_cloud"]
 
 #: frames waiting for the logging thread beyond which new frames are not shown (they hold no
@@ -65,6 +70,8 @@ MAX_PENDING_FRAMES = 32
 JPEG_QUALITY = 85
 #: the images are logged at every IMAGE_STEP-th pixel in each direction
 IMAGE_STEP = 2
+#: the camera and its images are shown at most this many times per second of the capture's clock
+IMAGE_MAX_HZ = 15.0
 #: the path is logged every PATH_EVERY frames, at keyframes and after corrections
 PATH_EVERY = 5
 #: at most this many surfels are logged per map refresh (:func:`thin_cloud`)
@@ -143,6 +150,7 @@ class RerunViewer:
         self._depth_meter = 1.0
         self._t0: float | None = None
         self._since_path = 0
+        self._last_shown: float | None = None  # timestamp of the last frame shown (IMAGE_MAX_HZ)
         self.frames_logged = 0
         self.frames_not_shown = 0
         self.maps_logged = 0
@@ -163,6 +171,9 @@ class RerunViewer:
             self._stamps[frame.index] = frame.timestamp
             if keyframe_id is not None:
                 self._keyframes[keyframe_id] = T[:3, 3].copy()
+            elif self._last_shown is not None and frame.timestamp - self._last_shown < 0.75 / IMAGE_MAX_HZ:
+                return  # between frames shown (IMAGE_MAX_HZ)
+            self._last_shown = frame.timestamp
             if self._pending_frames >= MAX_PENDING_FRAMES:
                 self.frames_not_shown += 1
                 return

@@ -103,7 +103,9 @@ def test_reconstruct_recording_has_map_image_path_and_pinhole(cli, room, tmp_pat
     assert "LineStrips3D" in c["/world/path"] and c["/world/camera/image"] == {"Pinhole"}
     assert "Transform3D" in c["/world/camera"]
     frames = {e: [x.get("frame") for x in rs] for e, rs in rows(rec).items()}
-    assert sorted(set(frames["/world/camera"]), key=int) == [str(i) for i in range(FRAMES)]
+    shown = sorted({int(i) for i in frames["/world/camera"]})  # 30 Hz frames at IMAGE_MAX_HZ (15): every 2nd or so
+    assert shown[0] == 0 and len(shown) < FRAMES and all(b - a <= 2 for a, b in zip(shown, shown[1:]))
+    assert frames["/world/path"][-1] == str(FRAMES - 1)  # the whole path at the end
     assert frames["/world/map"][-1] == str(FRAMES - 1)  # the final map, after the final optimisation
     assert (out / "trajectory.tum").is_file() and no_temporaries(tmp_path)
 
@@ -149,7 +151,7 @@ def test_the_recording_holds_what_was_logged(room, tmp_path):
     c = contents(path)
     assert "LineStrips3D" in c["/world/loops"] and "Points3D" in c["/world/map"]
     frames = {e: [r.get("frame") for r in rs] for e, rs in rows(path).items()}  # None: static
-    assert frames["/world/camera"] == ["0", "1", "2"]
+    assert frames["/world/camera"] == ["0", "2"]  # frame 1 (33 ms after 0, no keyframe): not shown at 15 Hz
     assert sorted(set(frames["/world/keyframes"])) == ["0", "2"]  # frame 1 made no keyframe
     assert frames["/world/map"] == ["2"] and frames["/world/loops"] == ["2"]
     assert all("log_time" not in r for rs in rows(path).values() for r in rs)  # the frame timeline only
@@ -250,3 +252,22 @@ def test_a_big_map_is_thinned_evenly_with_wider_discs():
     assert len(p) == len(c) == len(r) == 250 and np.array_equal(p, pos[::4]) and np.array_equal(c, col[::4])
     np.testing.assert_allclose(r, 0.008)
     assert np.isclose((r ** 2).sum(), (rad ** 2).sum())  # the same disc area in all
+
+
+def test_frames_are_shown_at_most_image_max_hz_and_every_keyframe(room, tmp_path):
+    """IMAGE_MAX_HZ = 15: a frame less than 3/4 of 1/15 s after the last one shown is left out,
+    unless it made a keyframe; every frame still joins the path."""
+    from directfusion.io import open_capture
+    from directfusion.viz.rerun_viewer import IMAGE_MAX_HZ
+
+    assert IMAGE_MAX_HZ == 15.0
+    path = tmp_path / "hz.rrd"
+    stamps = [(0.0, None), (0.02, 1), (0.04, None), (0.09, None), (0.12, None), (0.16, None)]  # kf at 0.02
+    with open_capture(room) as cap, open_viewer(str(path)) as v:
+        v.camera(cap.rig)
+        f0 = cap.frame(0)
+        for i, (t, kf) in enumerate(stamps):
+            v.frame(Frame(i, t, f0.color, f0.depth, f0.depth_scale), np.eye(4), kf)
+    frames = {e: [r.get("frame") for r in rs] for e, rs in rows(path).items()}
+    assert frames["/world/camera"] == ["0", "1", "3", "5"]  # 2: 20 ms after 1; 4: 30 ms after 3
+    assert frames["/world/path"][-1] == "5"
