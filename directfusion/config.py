@@ -1,4 +1,4 @@
-"""Typed configurations: dataclasses that read from and write to plain dicts / YAML.
+"""Typed configurations: dataclasses built from plain dicts / YAML, their bounds and their one validator.
 
 Every command builds its components from one config dataclass and writes it, as it ran, to
 ``config.yaml`` beside its outputs (kiss-icp style), so that a run can be reproduced from its
@@ -8,17 +8,14 @@ output folder alone.
 from __future__ import annotations
 
 import dataclasses
-import datetime as _dt
 import math
-import platform
-import sys
 from pathlib import Path
 from typing import Any, Mapping, TypeVar
 
 from directfusion.errors import DirectFusionError, brief
-from directfusion.io.atomic import atomic_write_text
+from directfusion.yamlfile import read_yaml_mapping
 
-__all__ = ["ConfigError", "Bounds", "option", "check_value", "validate", "to_plain", "from_mapping", "load_config_file", "write_config", "read_config"]
+__all__ = ["ConfigError", "Bounds", "option", "check_value", "validate", "to_plain", "from_mapping", "load_config_file"]
 
 T = TypeVar("T")
 
@@ -252,8 +249,6 @@ def load_config_file(cls: type[T], path: str | Path | None, command: str, sectio
     :class:`ConfigError` naming the option by its path from ``section``, and the file when the
     value came from it.
     """
-    from directfusion.io.yamlfile import read_yaml_mapping
-
     cfg = None
     if path is not None:
         doc = read_yaml_mapping(path, ConfigError, f"config file of {section} options", empty_ok=True)
@@ -264,28 +259,3 @@ def load_config_file(cls: type[T], path: str | Path | None, command: str, sectio
         except ConfigError as e:
             raise ConfigError(e.problem, path) from None
     return from_mapping(cls, overrides or {}, section, base=cfg) if (overrides or cfg is None) else cfg
-
-
-def write_config(out_dir: str | Path, command: str, config: Any, arguments: Mapping[str, Any] | None = None) -> Path:
-    """Write ``config.yaml``: the command, its arguments, the typed config and the environment."""
-    from directfusion import __version__
-    from directfusion.io.yamlfile import dump_yaml
-
-    doc = {
-        "directfusion": __version__,
-        "command": command,
-        "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
-        "python": sys.version.split()[0],
-        "platform": platform.platform(),
-        "arguments": to_plain(dict(arguments or {})),
-        "config": to_plain(config),
-    }
-    path = Path(out_dir) / "config.yaml"
-    atomic_write_text(path, dump_yaml(doc))
-    return path
-
-
-def read_config(path: str | Path) -> dict[str, Any]:
-    from directfusion.io.yamlfile import read_yaml_mapping
-
-    return read_yaml_mapping(path, ConfigError, "config file")

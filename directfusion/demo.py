@@ -18,8 +18,9 @@ from typing import Any, Callable
 
 import numpy as np
 
-from directfusion.config import option, validate, write_config
+from directfusion.config import option, validate
 from directfusion.io.atomic import prepare_output_dir
+from directfusion.io.runconfig import write_config
 
 log = logging.getLogger(__name__)
 

@@ -17,6 +17,7 @@ import numpy as np
 from directfusion.camera import FOCAL_RANGE, Distortion, Intrinsics, image_size_problem
 from directfusion.errors import CaptureError, RigError, brief
 from directfusion.geometry import NonRigidError, as_rigid, inv_T, make_T
+from directfusion.yamlfile import dump_yaml, read_yaml_mapping
 
 __all__ = ["SCHEMA", "Camera", "Rig", "PRESETS", "load_rig", "resolve_rig"]
 
@@ -196,14 +197,8 @@ class Rig:
         return out
 
     def to_yaml(self) -> str:
-        from directfusion.io.yamlfile import dump_yaml
-
+        """The rig file's text (written by ``directfusion.io.atomic.atomic_write_text``: the core writes no file)."""
         return "# directfusion rig file (see CONVENTIONS.md)\n" + dump_yaml(self.to_dict(), default_flow_style=None, width=120)
-
-    def save(self, path: str | Path) -> None:
-        from directfusion.io.atomic import atomic_write_text
-
-        atomic_write_text(path, self.to_yaml())
 
     @classmethod
     def from_dict(cls, d: Any, source: str = "rig") -> "Rig":
@@ -225,8 +220,6 @@ class Rig:
                 path = path / "rig.yaml"
             else:
                 raise RigError("is a folder without rig.yaml", path)
-        from directfusion.io.yamlfile import read_yaml_mapping
-
         return cls.from_dict(read_yaml_mapping(path, RigError, "rig file"), str(path))
 
     def __repr__(self) -> str:

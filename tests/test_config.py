@@ -1,4 +1,4 @@
-"""Typed configurations: dataclass <-> YAML, validation with the field named, config.yaml."""
+"""Typed configurations: dataclass <-> YAML, declared bounds, validation with the option named."""
 
 from __future__ import annotations
 
@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 import yaml
 
-from directfusion import __version__
-from directfusion.config import ConfigError, from_mapping, option, read_config, to_plain, validate, write_config
+from directfusion.config import ConfigError, from_mapping, option, to_plain, validate
 from directfusion.errors import DirectFusionError
+from directfusion.io.runconfig import write_config
 
 
 @dataclass
@@ -85,29 +85,6 @@ def test_bad_values_name_the_option(data, msg):
     with pytest.raises(ConfigError, match=msg) as e:
         from_mapping(TrackConfig, data, "track")
     assert isinstance(e.value, DirectFusionError)
-
-
-def test_write_and_read_config(tmp_path):
-    path = write_config(tmp_path, "track", TrackConfig(), {"capture": Path("/data/x"), "rig": "tum-fr1"})
-    assert path == tmp_path / "config.yaml"
-    doc = read_config(path)
-    assert doc["directfusion"] == __version__ and doc["command"] == "track"
-    assert doc["arguments"] == {"capture": "/data/x", "rig": "tum-fr1"}
-    assert from_mapping(TrackConfig, doc["config"]) == TrackConfig(out=Path("out"))
-    assert {"created", "python", "platform"} <= set(doc)
-    assert [p.name for p in tmp_path.iterdir()] == ["config.yaml"]  # written atomically, no temporaries
-
-
-def test_read_config_errors(tmp_path):
-    with pytest.raises(ConfigError, match=r"missing\.yaml: config file not found"):
-        read_config(tmp_path / "missing.yaml")
-    (tmp_path / "bad.yaml").write_text("a: [1, 2\n")
-    with pytest.raises(ConfigError, match=r"bad\.yaml: not valid YAML at line 2") as e:
-        read_config(tmp_path / "bad.yaml")
-    assert "\n" not in str(e.value)
-    (tmp_path / "list.yaml").write_text("- 1\n")
-    with pytest.raises(ConfigError, match="expected a YAML mapping"):
-        read_config(tmp_path / "list.yaml")
 
 
 def test_paths_come_back_as_paths():

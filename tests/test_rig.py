@@ -14,6 +14,7 @@ from hypothesis import strategies as st
 from directfusion.camera import Distortion, Intrinsics
 from directfusion.errors import DirectFusionError, RigError
 from directfusion.geometry import make_T
+from directfusion.io.atomic import atomic_write_text
 from directfusion.rig import PRESETS, SCHEMA, Rig, load_rig, resolve_rig
 
 
@@ -102,7 +103,7 @@ def test_yaml_round_trip_keeps_everything(tmp_path):
     rig = rig.with_camera("rgb", rgb)
     rig.cameras["rgb"] = type(cams["rgb"])("rgb", rgb, {"rms_px": 0.21, "views": 24, "std": {"fx": 0.3, "k1": 0.01}})
     rig.extrinsics_std = {"T_left_rgb": {"rotation_deg": [0.01, 0.02, 0.03], "translation_m": [1e-4, 2e-4, 3e-4]}}
-    rig.save(tmp_path / "rig.yaml")
+    atomic_write_text(tmp_path / "rig.yaml", rig.to_yaml())
     text = (tmp_path / "rig.yaml").read_text()
     assert text.startswith("# directfusion rig file") and f"schema: {SCHEMA}" in text
     back = Rig.load(tmp_path / "rig.yaml")
@@ -125,7 +126,7 @@ def test_rolling_shutter_readout_is_a_camera_property(tmp_path):
     assert all(c.readout_s == 0.0 for c in paper.cameras.values())
     assert "readout_s" not in yaml.safe_dump(paper.to_dict())  # global shutter: not written
     p = tmp_path / "rig.yaml"
-    load_rig("tum-fr1").save(p)
+    atomic_write_text(p, load_rig("tum-fr1").to_yaml())
     assert yaml.safe_load(p.read_text())["cameras"]["rgb"]["readout_s"] == 0.025
     back = Rig.load(p)
     assert back.cameras["rgb"].readout_s == 0.025

@@ -48,12 +48,13 @@ import numpy as np
 import yaml
 
 from directfusion.align.register import AlignError, DepthRegistrar, RegisterConfig, check_rig
-from directfusion.config import option, to_plain, validate, write_config
+from directfusion.config import option, to_plain, validate
 from directfusion.errors import DirectFusionError, OutputError
 from directfusion.frame import Capture, Frame
 from directfusion.io.atomic import TMP_PREFIX, atomic_write_bytes, prepare_output_dir
 from directfusion.io.capture_folder import CaptureWriter
 from directfusion.io.images import read_image_bytes, write_color, write_depth
+from directfusion.io.runconfig import write_config
 from directfusion.rig import Rig, resolve_rig
 
 __all__ = ["AlignConfig", "AlignJob", "AlignSummary", "align_capture", "default_workers", "ON_BAD_FRAME",

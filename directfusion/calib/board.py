@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from directfusion.errors import InputError, brief
+from directfusion.yamlfile import read_yaml_mapping
 
 __all__ = ["Board", "BoardError", "load_board", "builtin_boards", "canonical_corner_order", "BOARD_SCHEMA"]
 
@@ -132,8 +133,6 @@ def builtin_boards() -> dict[str, Path]:
 
 
 def _board_from_file(path: Path) -> Board:
-    from directfusion.io.yamlfile import read_yaml_mapping
-
     doc = read_yaml_mapping(path, BoardError, "board file")
     if doc.get("schema") != BOARD_SCHEMA:
         raise BoardError(f"schema: expected {BOARD_SCHEMA!r}, got {brief(doc.get('schema'))}", path)

@@ -17,9 +17,9 @@ import numpy as np
 
 from directfusion.calib.pipeline import CalibrateConfig, CalibrationResult, calibrate
 from directfusion.calib.report import write_report
-from directfusion.config import write_config
 from directfusion.geometry import so3_log
-from directfusion.io.atomic import prepare_output_dir
+from directfusion.io.atomic import atomic_write_text, prepare_output_dir
+from directfusion.io.runconfig import write_config
 from directfusion.rig import Rig
 
 __all__ = ["calibrate_synthetic_d415", "errors_against_truth"]
@@ -36,7 +36,7 @@ def calibrate_synthetic_d415(out: str | Path, seed: int = 0, n_views: int = 12, 
     config = config or CalibrateConfig(board=views.board.spec, name="synthetic D415, calibrated by directfusion demo")
     result = calibrate(folders, board=views.board, config=config)
     result.truth = views.rig  # type: ignore[attr-defined]
-    result.rig.save(root / "rig.yaml")
+    atomic_write_text(root / "rig.yaml", result.rig.to_yaml())
     if report:
         rep = write_report(result, root / "calibration_report")
         write_config(rep, "demo calibrate", config, arguments={"seed": seed, "n_views": n_views, "noise": noise, "blur": blur})

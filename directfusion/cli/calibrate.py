@@ -72,8 +72,8 @@ def command(
     from directfusion.calib.pipeline import SolverConfig
     from directfusion.calib.report import write_report
     from directfusion.calib.sources import collect_images, parse_camera_option
-    from directfusion.config import write_config
-    from directfusion.io.atomic import check_output_file, prepare_output_dir
+    from directfusion.io.atomic import atomic_write_text, check_output_file, prepare_output_dir
+    from directfusion.io.runconfig import write_config
 
     for e in export:
         if e not in EXPORT_FORMATS:
@@ -140,7 +140,7 @@ def command(
         "fix": list(fix), "all_distortion_terms": all_terms, "depth_scale": depth_scale, "workers": workers, "detector": detector,
     })
     written = export_rig(result.rig, out_file, export) if export else []
-    result.rig.save(out_file)
+    atomic_write_text(out_file, result.rig.to_yaml())
 
     for r in result.rejections:
         common.warn(f"rejected {r.camera} {r.key}: {r.reason}")

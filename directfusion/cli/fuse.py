@@ -14,8 +14,9 @@ from typing import Optional
 import typer
 
 from directfusion.cli import common
-from directfusion.config import load_config_file, write_config
+from directfusion.config import load_config_file
 from directfusion.errors import DirectFusionError
+from directfusion.io.runconfig import write_config
 from directfusion.viz import RERUN_HELP, check_rerun_target, open_viewer
 
 __all__ = ["command", "load_fusion_config"]

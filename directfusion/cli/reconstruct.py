@@ -34,8 +34,9 @@ from typing import Any, Callable, List, Optional
 import typer
 
 from directfusion.cli import common
-from directfusion.config import load_config_file, write_config
+from directfusion.config import load_config_file
 from directfusion.errors import DirectFusionError
+from directfusion.io.runconfig import write_config
 from directfusion.viz import NULL_VIEWER, RERUN_HELP, Viewer, open_viewer
 
 __all__ = ["command", "load_reconstruct_config", "reconstruct_one"]

@@ -15,9 +15,10 @@ from typing import Any, Optional
 import typer
 
 from directfusion.cli import common
-from directfusion.config import load_config_file, write_config
+from directfusion.config import load_config_file
 from directfusion.io import open_capture
 from directfusion.io.atomic import prepare_output_dir
+from directfusion.io.runconfig import write_config
 from directfusion.viz import RERUN_HELP, check_rerun_target, open_viewer
 
 # The tracker (torch, kornia) is imported inside the functions: the command table stays cheap to

@@ -20,7 +20,7 @@ import numpy as np
 from directfusion.errors import CaptureError, ImageError, brief
 from directfusion.frame import Capture, Frame
 from directfusion.io.atomic import atomic_write_text, clean_stale_temporaries, prepare_output_dir
-from directfusion.io.yamlfile import dump_yaml, read_yaml_mapping
+from directfusion.yamlfile import dump_yaml, read_yaml_mapping
 from directfusion.io.images import read_color, read_depth, write_color, write_depth
 from directfusion.rig import Rig
 
@@ -235,7 +235,7 @@ class CaptureWriter:
             n += 1
         if n == 0:
             raise CaptureError("no frames to write", self.path)
-        self.rig.save(self.path / "rig.yaml")
+        atomic_write_text(self.path / "rig.yaml", self.rig.to_yaml())
         atomic_write_text(self.path / "frames.txt", "\n".join(lines) + "\n")
         meta = {
             "schema": CAPTURE_SCHEMA,

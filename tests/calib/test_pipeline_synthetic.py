@@ -11,6 +11,7 @@ from directfusion.calib import CalibrateConfig, calibrate_observations
 from directfusion.errors import CalibrationError
 from directfusion.fixtures.boards import project_corners, render_board_views, synthetic_d415_rig
 from directfusion.geometry import inv_T, make_T, so3_exp, so3_log
+from directfusion.io.atomic import atomic_write_text
 
 
 @pytest.fixture(scope="module")
@@ -167,7 +168,7 @@ def test_rig_fields_follow_the_conventions(views, tmp_path):
     rig = res.rig
     assert (rig.reference, rig.depth_camera, rig.color_camera, rig.depth_scale) == ("left", "left", "rgb", 0.00025)
     p = tmp_path / "rig.yaml"
-    rig.save(p)
+    atomic_write_text(p, rig.to_yaml())
     back = Rig.load(p)
     for c in rig.cameras:
         cal = back.cameras[c].calibration

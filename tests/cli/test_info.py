@@ -16,6 +16,7 @@ from clitools import assert_clean_error, checksums, listing
 from conftest import ROOT, data_path
 from directfusion.camera import Intrinsics
 from directfusion.fixtures.realsense import RecordingWriter, write_recording
+from directfusion.io.atomic import atomic_write_text
 from directfusion.io.images import write_color, write_depth
 from directfusion.rig import Rig
 
@@ -71,7 +72,7 @@ def test_info_on_rigs_and_presets(cli, tmp_path):
     d = info_json(cli, "d415-paper")
     assert set(d["rig"]["cameras"]) == {"left", "right", "rgb"}
     assert d["rig"]["cameras"]["right"]["T_left_right"]["translation_m"] == pytest.approx([0.0550154, 0, 0])
-    Rig.save(small_rig(), tmp_path / "my_rig.yaml")
+    atomic_write_text(tmp_path / "my_rig.yaml", small_rig().to_yaml())
     d = info_json(cli, tmp_path / "my_rig.yaml")
     assert d["rig"]["cameras"]["rgb"]["size"] == "32x24"
     r = cli("info", "tum-fr2")
@@ -95,7 +96,7 @@ def make_tum(folder, n=3):
         dl.append(f"{t + 0.002:.6f} depth/{i}.png")
     (folder / "rgb.txt").write_text("# freiburg1\n" + "\n".join(rl) + "\n")
     (folder / "depth.txt").write_text("# freiburg1\n" + "\n".join(dl) + "\n")
-    small_rig().save(folder.parent / "rig.yaml")
+    atomic_write_text(folder.parent / "rig.yaml", small_rig().to_yaml())
     return folder
 
 

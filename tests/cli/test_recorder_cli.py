@@ -15,6 +15,7 @@ from conftest import data_path
 from directfusion.fixtures import write_recorder_folder
 from directfusion.fixtures.captures import registered_rig
 from directfusion.fixtures import SyntheticCapture
+from directfusion.io.atomic import atomic_write_text
 from directfusion.io.images import write_color, write_depth
 from directfusion.io.ply import read_surfel_ply
 from directfusion.io.trajectory import read_tum
@@ -88,7 +89,7 @@ def test_realtime_nanosecond_stems_and_clock_gaps_do_not_hang(cli, tmp_path):
             f = cap.frame(i)
             write_color(folder / "color" / f"{s}.png", f.color)
             write_depth(folder / "depth" / f"{s}.png", f.depth)
-        cap.rig.save(folder / "rig.yaml")
+        atomic_write_text(folder / "rig.yaml", cap.rig.to_yaml())
         t = time.perf_counter()
         r = cli("reconstruct", folder, "--rig", folder / "rig.yaml", "-o", tmp_path / f"out-{name}", "--realtime", "--no-map")
         assert r.code == 0, r.stderr

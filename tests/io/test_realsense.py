@@ -31,6 +31,7 @@ from directfusion.fixtures.realsense import (
 from directfusion.frame import Frame
 from directfusion.geometry import inv_T, make_T
 from directfusion.io import open_capture
+from directfusion.io.atomic import atomic_write_text
 from directfusion.io.realsense import RealSenseCapture
 from directfusion.rig import Rig, load_rig
 
@@ -178,7 +179,7 @@ def test_factory_rig_is_librealsense_bit_for_bit_and_survives_yaml(recording, tm
     assert np.array_equal(cap.rig.T_color_depth, d2c)
     assert np.array_equal(cap.factory_extrinsics[("depth", "color")], d2c)
     # a rig file written and read back keeps it (rotations this close to orthonormal are kept as they are)
-    cap.rig.save(tmp_path / "rig.yaml")
+    atomic_write_text(tmp_path / "rig.yaml", cap.rig.to_yaml())
     back = Rig.load(tmp_path / "rig.yaml")
     assert np.array_equal(back.T_color_depth, d2c)
     assert back.intrinsics("color") == cap.rig.intrinsics("color")

@@ -134,6 +134,7 @@ def build_inputs(root: Path, recording_source: Callable[[], Path] | None = None)
     """Write every pristine input under ``root`` (about 0.3 s)."""
     from directfusion.fixtures import SyntheticCapture, SyntheticRoom, TrajectoryConfig, loop_trajectory
     from directfusion.fixtures.captures import write_synthetic_capture
+    from directfusion.io.atomic import atomic_write_text
     from directfusion.io.trajectory import Trajectory, write_tum
 
     root = Path(root)
@@ -147,9 +148,9 @@ def build_inputs(root: Path, recording_source: Callable[[], Path] | None = None)
     capture = write_synthetic_capture(cap_reg, root / "capture", name="robustness-registered")
     capture_d415 = write_synthetic_capture(cap_d415, root / "capture_d415", name="robustness-d415")
     rig = root / "rig.yaml"
-    reg.save(rig)
+    atomic_write_text(rig, reg.to_yaml())
     rig_d415 = root / "rig_d415.yaml"
-    d415.save(rig_d415)
+    atomic_write_text(rig_d415, d415.to_yaml())
     trajectory = root / "trajectory.tum"
     write_tum(trajectory, traj, header="robustness corpus: ground truth of capture/")
     rng = np.random.default_rng(8)

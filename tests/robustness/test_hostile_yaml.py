@@ -1,6 +1,6 @@
 """Hostile YAML (issue 18, items 4, 8, 10): alias bombs, deep nesting, huge integers, duplicate keys, 1.2 floats.
 
-Every YAML file directfusion reads goes through ``directfusion.io.yamlfile``; each case is tried
+Every YAML file directfusion reads goes through ``directfusion.yamlfile``; each case is tried
 in a rig (``info``), a config (``track --config``) and a board file (``calibrate --board``), through
 the real CLI. The alias bomb runs in a subprocess whose CPU time and peak memory are measured (before
 the fix: minutes and gigabytes); the other cases run in-process.
@@ -130,8 +130,9 @@ def test_one_reader_for_floats_in_every_file(pristine, tmp_path, cli):
 
 def test_written_yaml_reads_back_identically(pristine, tmp_path):
     """What we write reads back unchanged: a string that reads as a 1.2 float (``1e-3``) is quoted."""
-    from directfusion.io.yamlfile import dump_yaml, load_yaml
+    from directfusion.io.atomic import atomic_write_text
     from directfusion.rig import Rig
+    from directfusion.yamlfile import dump_yaml, load_yaml
 
     doc = {"a": [1e-300, 2e-4, 1.5e3, 1e300, 0.1, -0.0, 12, "1e-3", "2E5", ".5", "yes", True, None, float("inf")]}
     assert load_yaml(dump_yaml(doc)) == doc
@@ -139,5 +140,5 @@ def test_written_yaml_reads_back_identically(pristine, tmp_path):
     assert load_yaml(_rig_text(pristine)) == yaml.safe_load(_rig_text(pristine))
     rig = Rig.load(pristine.rig)
     rig.name = "1e5"
-    rig.save(tmp_path / "rig.yaml")
+    atomic_write_text(tmp_path / "rig.yaml", rig.to_yaml())
     assert Rig.load(tmp_path / "rig.yaml").name == "1e5"

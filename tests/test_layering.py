@@ -1,0 +1,132 @@
+"""The package's layering, computed from the source: no import cycle between its rooms, the core
+depends on nothing above it, ``io/`` on the core alone.
+
+A room is a subpackage (``slam``, ``io``, ...) or a top-level module (``rig``, ``config``, ...).
+Every ``import`` counts, function-local ones and ``TYPE_CHECKING`` ones included: a cycle hidden
+inside a function is still a cycle for the reader and for the next refactor.
+"""
+
+from __future__ import annotations
+
+import ast
+from collections import defaultdict
+from pathlib import Path
+
+from conftest import ROOT
+
+PKG = ROOT / "directfusion"
+
+#: the core: plain data types and maths every stage shares; imports only itself
+CORE = {"directfusion", "errors", "camera", "geometry", "rig", "frame", "config", "yamlfile", "preprocess"}
+
+
+def _module(path: Path) -> str:
+    parts = list(path.relative_to(PKG.parent).with_suffix("").parts)
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def _room(module: str) -> str:
+    parts = module.split(".")
+    return parts[1] if len(parts) > 1 else parts[0]
+
+
+def _is_module(name: str) -> bool:
+    p = PKG.parent / name.replace(".", "/")
+    return p.is_dir() or p.with_suffix(".py").is_file()
+
+
+def imports() -> dict[tuple[str, str], list[str]]:
+    """``{(room, imported room): ["module:line imports name", ...]}`` over the whole package."""
+    edges: dict[tuple[str, str], list[str]] = defaultdict(list)
+    for path in sorted(PKG.rglob("*.py")):
+        mod = _module(path)
+        package = mod if path.name == "__init__.py" else mod.rpartition(".")[0]
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.Import):
+                targets = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                base = node.module or ""
+                if node.level:
+                    up = package.split(".")[: len(package.split(".")) - node.level + 1]
+                    base = ".".join(up + ([node.module] if node.module else []))
+                # ``from directfusion import rig`` imports the module directfusion.rig
+                targets = [f"{base}.{a.name}" if _is_module(f"{base}.{a.name}") else base for a in node.names]
+            else:
+                continue
+            for t in targets:
+                if t == "directfusion" or t.startswith("directfusion."):
+                    a, b = _room(mod), _room(t)
+                    if a != b:
+                        edges[(a, b)].append(f"{mod}:{node.lineno} imports {t}")
+    return dict(edges)
+
+
+def cycles(edges) -> list[list[str]]:
+    """The strongly connected components of more than one room (Tarjan), each sorted."""
+    graph: dict[str, set[str]] = defaultdict(set)
+    for a, b in edges:
+        graph[a].add(b)
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    found: list[list[str]] = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        for w in sorted(graph[v]):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                found.append(sorted(comp))
+
+    for v in sorted({r for e in edges for r in e}):
+        if v not in index:
+            visit(v)
+    return found
+
+
+def _report(edges, pairs) -> str:
+    return "\n".join(f"{a} -> {b}: {'; '.join(edges[(a, b)][:3])}" for a, b in pairs)
+
+
+def test_the_analysis_sees_function_local_and_relative_imports(tmp_path, monkeypatch):
+    pkg = tmp_path / "directfusion"
+    (pkg / "io").mkdir(parents=True)
+    (pkg / "__init__.py").write_text("")
+    (pkg / "rig.py").write_text("def load():\n    from directfusion.io import yamlfile\n")
+    (pkg / "io" / "__init__.py").write_text("from ..rig import load\n")
+    (pkg / "io" / "yamlfile.py").write_text("")
+    monkeypatch.setitem(globals(), "PKG", pkg)
+    e = imports()
+    assert set(e) == {("rig", "io"), ("io", "rig")}
+    assert cycles(e) == [["io", "rig"]]
+
+
+def test_no_import_cycle_between_rooms():
+    edges = imports()
+    found = cycles(edges)
+    assert not found, "\n".join(
+        f"cycle {' <-> '.join(c)}:\n" + _report(edges, [(a, b) for a, b in edges if a in c and b in c]) for c in found)
+
+
+def test_the_core_imports_nothing_above_it():
+    edges = imports()
+    bad = sorted((a, b) for a, b in edges if a in CORE and b not in CORE)
+    assert not bad, _report(edges, bad)
+
+
+def test_io_imports_only_the_core():
+    edges = imports()
+    bad = sorted((a, b) for a, b in edges if a == "io" and b not in CORE)
+    assert not bad, _report(edges, bad)
