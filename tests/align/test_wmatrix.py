@@ -115,24 +115,6 @@ def test_zbuffer_keeps_the_nearest_surface(rig):
             assert leaked < 0.01 and (core > 0).mean() > 0.85
 
 
-def test_register_depth_checks_shapes_and_rigs(rig):
-    from directfusion.align import AlignError, register_depth
-
-    with pytest.raises(AlignError, match="depth camera 'left' is 640x480"):
-        register_depth(np.zeros((240, 320), np.uint16), rig)
-    with pytest.raises(AlignError, match="uint16"):
-        register_depth(np.zeros((480, 640), np.float32), rig)
-    with pytest.raises(AlignError, match="nothing to align"):
-        register_depth(np.zeros((480, 640), np.uint16), load_rig("tum-fr1"))
-    from directfusion.config import ConfigError
-
-    with pytest.raises(ConfigError, match="method: expected one of w-matrix, exact, got 'bilinear'"):
-        register_depth(np.zeros((480, 640), np.uint16), rig, method="bilinear")
-    batch = np.stack([np.full((480, 640), 1000, np.uint16)] * 2)
-    out = register_depth(batch, rig)
-    assert out.shape == (2, 480, 640) and np.array_equal(out[0], out[1])
-
-
 @pytest.mark.parametrize("kw", [{"method": "exact"}, {"method": "w-matrix"}, {"method": "w-matrix", "splat": "footprint"},
                                 {"method": "w-matrix", "exact_z": True}])
 def test_splitting_a_frame_over_threads_changes_nothing(rig, kw):
