@@ -1,7 +1,9 @@
 """The package's layering, computed from the source: no import cycle between its rooms, the core
 depends on nothing above it, ``io/`` on the core alone.
 
-A room is a subpackage (``slam``, ``io``, ...) or a top-level module (``rig``, ``config``, ...).
+A room is a subpackage (``slam``, ``io``, ...; ``fixtures`` and ``targets`` too, installed as
+``directfusion.fixtures`` / ``directfusion.targets`` from the repository's top level) or a
+top-level module (``rig``, ``config``, ...).
 Every ``import`` counts, function-local ones and ``TYPE_CHECKING`` ones included: a cycle hidden
 inside a function is still a cycle for the reader and for the next refactor.
 """
@@ -15,13 +17,20 @@ from pathlib import Path
 from conftest import ROOT
 
 PKG = ROOT / "directfusion"
+#: the package's other folders: installed as ``directfusion.<name>`` (pyproject.toml's package-dir)
+EXTRA = ("fixtures", "targets")
 
 #: the core: plain data types and maths every stage shares; imports only itself
 CORE = {"directfusion", "errors", "camera", "geometry", "rig", "frame", "config", "yamlfile", "preprocess"}
 
 
-def _module(path: Path) -> str:
-    parts = list(path.relative_to(PKG.parent).with_suffix("").parts)
+def _sources() -> dict[str, Path]:
+    """``{package name: folder}`` of the package and its extra folders."""
+    return {"directfusion": PKG, **{f"directfusion.{n}": PKG.parent / n for n in EXTRA if (PKG.parent / n).is_dir()}}
+
+
+def _module(name: str, root: Path, path: Path) -> str:
+    parts = [name, *path.relative_to(root).with_suffix("").parts]
     return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
 
 
@@ -31,15 +40,20 @@ def _room(module: str) -> str:
 
 
 def _is_module(name: str) -> bool:
-    p = PKG.parent / name.replace(".", "/")
-    return p.is_dir() or p.with_suffix(".py").is_file()
+    for pkg, root in _sources().items():
+        if name == pkg or name.startswith(pkg + "."):
+            p = root.joinpath(*name[len(pkg):].split(".")[1:])
+            if p.is_dir() or p.with_suffix(".py").is_file():
+                return True
+    return False
 
 
 def imports() -> dict[tuple[str, str], list[str]]:
     """``{(room, imported room): ["module:line imports name", ...]}`` over the whole package."""
     edges: dict[tuple[str, str], list[str]] = defaultdict(list)
-    for path in sorted(PKG.rglob("*.py")):
-        mod = _module(path)
+    files = [(name, root, p) for name, root in _sources().items() for p in sorted(root.rglob("*.py"))]
+    for name, root, path in files:
+        mod = _module(name, root, path)
         package = mod if path.name == "__init__.py" else mod.rpartition(".")[0]
         for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
             if isinstance(node, ast.Import):
@@ -53,7 +67,7 @@ def imports() -> dict[tuple[str, str], list[str]]:
                 targets = [f"{base}.{a.name}" if _is_module(f"{base}.{a.name}") else base for a in node.names]
             else:
                 continue
-            for t in targets:
+            for t in dict.fromkeys(targets):
                 if t == "directfusion" or t.startswith("directfusion."):
                     a, b = _room(mod), _room(t)
                     if a != b:

@@ -6,8 +6,7 @@ Public API:
   :func:`calibrate_observations` (from detected corners), :class:`CalibrateConfig`;
 * :func:`write_report` (report.json, report.md, PNG plots) and :func:`export_rig`
   (OpenCV FileStorage YAML, ORB-SLAM2 settings, mrcal ``.cameramodel``);
-* boards: :class:`Board`, :func:`load_board`;
-* :mod:`directfusion.calib.demo`: the calibration step of ``directfusion demo``.
+* boards: :class:`Board`, :func:`load_board`.
 """
 
 from directfusion.calib.board import Board, load_board

@@ -181,7 +181,7 @@ def test_rig_fields_follow_the_conventions(views, tmp_path):
 
 def test_demo_step_calibrates_the_rendered_d415(tmp_path):
     """What `directfusion demo` runs (issue 3, criterion 6 is wired by the demo)."""
-    from directfusion.calib.demo import calibrate_synthetic_d415, errors_against_truth
+    from directfusion.demo import calibrate_synthetic_d415, errors_against_truth
     from directfusion.rig import Rig
 
     res = calibrate_synthetic_d415(tmp_path / "demo", seed=3)
