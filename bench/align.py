@@ -43,6 +43,8 @@ from directfusion.fixtures.realsense import RsAligner  # noqa: E402
 from directfusion.geometry import make_T  # noqa: E402
 from directfusion.rig import Rig  # noqa: E402
 
+from results import emit  # bench/results.py: RESULTS.md and the JSON line
+
 VARIANTS = {
     "exact": {"method": "exact"},
     "exact 1 thread": {"method": "exact", "threads": 1},
@@ -298,7 +300,7 @@ def main() -> None:
     for k in ("png_ms", "batch_fps", "room_errors", "room_errors_noisy"):
         if k in results:
             summary[k] = results[k]
-    print(json.dumps(summary))
+    emit("align", summary)
 
 
 if __name__ == "__main__":

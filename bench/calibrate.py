@@ -29,7 +29,6 @@ frame it found the board in (and ``stereoCalibrate`` on them), the accuracy the 
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import tempfile
 import time
@@ -37,6 +36,8 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+
+from results import emit  # bench/results.py: RESULTS.md and the JSON line
 
 
 def opencv_script(folders: dict[str, Path], pattern: tuple[int, int], square: float, win: int = 11):
@@ -271,7 +272,7 @@ def main() -> None:
     print(f"{'':{w0}}  {'directfusion':>14}  {'OpenCV (11,11)':>14}  {'OpenCV (5,5)':>14}")
     for a, b, c, d in rows:
         print(f"{a:{w0}}  {b:>14}  {c:>14}  {d:>14}")
-    print(json.dumps({
+    emit("calibrate", {
         "ours_s": round(ours, 4), "opencv_s": round(cv, 4), "ratio": round(ours / cv, 3), "opencv_win5_s": round(cv5, 4),
         "opencv_win5_fx_err_pct_max": round(e_cv5["fx_err_pct_max"], 5), "opencv_win5_rot_err_deg_max": round(e_cv5["rot_err_deg_max"], 5),
         "ours_detect_s": round(tm["detect_s"], 4), "ours_solve_s": round(tm["alone_s"] + tm["joint_s"], 4),
@@ -279,7 +280,7 @@ def main() -> None:
         "ours_fx_err_pct_max": round(e_ours["fx_err_pct_max"], 5), "opencv_fx_err_pct_max": round(e_cv["fx_err_pct_max"], 5),
         "ours_rot_err_deg_max": round(e_ours["rot_err_deg_max"], 5), "opencv_rot_err_deg_max": round(e_cv["rot_err_deg_max"], 5),
         "ours_baseline_err_mm_max": round(e_ours["baseline_err_mm_max"], 5), "opencv_baseline_err_mm_max": round(e_cv["baseline_err_mm_max"], 5),
-    }))
+    })
 
 
 if __name__ == "__main__":

@@ -12,13 +12,14 @@
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import os
 from pathlib import Path
 
 import cv2
 import numpy as np
+
+from results import emit  # bench/results.py: RESULTS.md and the JSON line
 
 
 def opencv_sample(data: Path) -> dict:
@@ -108,7 +109,7 @@ def main() -> None:
           f"({c2['fy_err_pct']:+.3f}%)  RMS {c2['rms_px']:.3f} px  views {c2['views']}  fixed {' '.join(c2['fixed'])}")
     print(f"criterion 3 (synthetic D415, 0.2 px corner noise, {c3['draws']} calibrations)")
     print("  " + "  ".join(f"{k} {v:.4f}" if isinstance(v, float) else f"{k} {v}" for k, v in c3.items()))
-    print(json.dumps({"criterion1": c1, "criterion2": c2, "criterion3": c3}, default=float))
+    emit("calibrate_accuracy", {"criterion1": c1, "criterion2": c2, "criterion3": c3}, default=float)
 
 
 if __name__ == "__main__":

@@ -11,13 +11,14 @@ on one thread. Prints a table and, last, one JSON line.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import time
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
+
+from results import emit  # bench/results.py: RESULTS.md and the JSON line
 
 
 def _room_mesh(room):
@@ -86,10 +87,10 @@ def main() -> None:
         print(f"{name:56s} {v:8.1f}")
     if o3d_t:
         print(f"max |depth ours - open3d| = {max_err:.2e} m")
-    print(json.dumps({"ours_color_ms": round(ms(ours_c), 2), "ours_d415_frame_ms": round(ms(ours_415), 2),
+    emit("fixtures", {"ours_color_ms": round(ms(ours_c), 2), "ours_d415_frame_ms": round(ms(ours_415), 2),
                       "ours_depth_ms": round(ms(ours_d), 2), "anchor_ms": round(ms(o3d_t), 2),
                       "ratio": round(ms(ours_d) / ms(o3d_t), 3) if o3d_t else None,
-                      "max_depth_diff_m": max_err if o3d_t else None}))
+                      "max_depth_diff_m": max_err if o3d_t else None})
 
 
 if __name__ == "__main__":

@@ -34,6 +34,8 @@ from pathlib import Path
 
 import numpy as np
 
+from results import emit  # bench/results.py: RESULTS.md and the JSON line
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -179,11 +181,11 @@ def quality(frames: int, seed: int = 0) -> None:
           f"({ev['seen_points']} points)")
     print(f"same frames fused twice  live {before['surfels']} -> {after['surfels']} ({100 * grow_live:+.2f} %), "
           f"stable {before['stable']} -> {after['stable']} ({100 * grow_stable:+.2f} %); mean distance {ev2['mean_mm']:.2f} mm")
-    print(json.dumps({
+    emit("fuse_quality", {
         "frames": frames, "stable": ev["surfels"], "mean_mm": ev["mean_mm"], "median_mm": ev["median_mm"],
         "p95_mm": ev["p95_mm"], "coverage": ev["coverage"], "twice_live_growth": grow_live,
         "twice_stable_growth": grow_stable, "twice_mean_mm": ev2["mean_mm"],
-    }))
+    })
 
 
 def main() -> None:
@@ -242,7 +244,7 @@ def main() -> None:
           f"peak RSS {ours_peak:.0f} MiB (ours alone), Open3D child {o3d_def['peak_rss_mib']:.0f} MiB")
     for g in grow:
         print(f"map growth: {g['surfels']:>8d} surfels -> {g['median_ms']:6.2f} ms/frame, {g['candidates']} candidates")
-    print(json.dumps({
+    emit("fuse", {
         "frames": int(len(wall)),
         "ours_ms": ours_ms,
         "ours_p10_ms": float(np.percentile(wall, 10)),
@@ -265,7 +267,7 @@ def main() -> None:
         "map_mib": counts["bytes"] / 2**20,
         "peak_rss_mib": ours_peak,
         "growth": grow,
-    }))
+    })
 
 
 if __name__ == "__main__":

@@ -29,6 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
+from results import emit  # bench/results.py: RESULTS.md and the JSON line
+
 ROOT = Path(__file__).resolve().parents[1]
 REF_PKG = "dfref"
 
@@ -132,7 +134,7 @@ def main() -> None:
                   f"after {c['after']['stable']} / {c['after']['surfels']}")
             out[label.replace(" ", "_")] = {"ms": s, "speedup": sp, "counts": c,
                                             "after_over_before": s["after"]["median"] / s["before"]["median"]}
-    print(json.dumps(out))
+    emit("fuse_compare", out)
 
 
 if __name__ == "__main__":

@@ -52,6 +52,8 @@ from directfusion.io import open_capture  # noqa: E402
 from directfusion.io.trajectory import Trajectory, read_tum  # noqa: E402
 from directfusion.io.tum import TumCapture  # noqa: E402
 
+from results import emit  # bench/results.py: RESULTS.md and the JSON line
+
 
 def load() -> str:
     try:
@@ -227,7 +229,7 @@ def main(argv=None) -> int:
                     for k in ("wall", "frames", "cpu", "per_frame")})
         out.update(rerun_overheads_wall=[r["rerun"]["wall"] for r in reps], rrd_mib=reps[-1]["rerun"]["mib"],
                    rerun_startup_cpu_s=statistics.median(r["rerun"]["startup_cpu_s"] for r in reps))
-    print(json.dumps({k: (round(v, 5) if isinstance(v, float) else v) for k, v in out.items()}))
+    emit("reconstruct", {k: (round(v, 5) if isinstance(v, float) else v) for k, v in out.items()})
     return 0
 
 

@@ -16,13 +16,14 @@ from __future__ import annotations
 
 import argparse
 import datetime as dt
-import json
 import os
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+from results import emit  # bench/results.py: RESULTS.md and the JSON line
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
@@ -128,12 +129,12 @@ def main() -> None:
     for o in failed:
         print(f"FAIL {o.case}: {'; '.join(o.violations)}")
     print(f"wrote {args.out} ({len(outcomes)} rows) in {seconds:.1f} s")
-    print(json.dumps({
+    emit("robustness_table", {
         "faults": len(FAULTS), "faults_exercised": len(faults_exercised), "commands_declared": len(commands),
         "commands_covered": covered, "cases_run": len(run), "passed": len(run) - len(failed), "failed": len(failed),
         "not_run": sum(o.result == "not run" for o in outcomes), "n_a": sum(o.result == "n/a" for o in outcomes),
         "subprocess": args.subprocess, "seconds": round(seconds, 1),
-    }))
+    })
 
 
 if __name__ == "__main__":

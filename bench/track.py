@@ -37,7 +37,6 @@ from __future__ import annotations
 
 import argparse
 import copy
-import json
 import os
 import sys
 import time
@@ -56,6 +55,8 @@ from directfusion.io.trajectory import Trajectory, write_tum  # noqa: E402
 from directfusion.slam.prepare import FramePreparer  # noqa: E402
 from directfusion.slam.pyramid import intensity_pyramid  # noqa: E402
 from directfusion.slam.tracker import Tracker, TrackerConfig  # noqa: E402
+
+from results import emit  # bench/results.py: RESULTS.md and the JSON line
 
 
 def stats_ms(t) -> dict:
@@ -498,7 +499,7 @@ def main(argv=None) -> int:
                         "ratio_open3d": o["median_ms"] / ours2["median_ms"]})  # both on both cores
     if args.synthetic:
         summary.update(synthetic(args.synthetic))
-    print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in summary.items()}))
+    emit("track", {k: (round(v, 4) if isinstance(v, float) else v) for k, v in summary.items()})
     return 0
 
 
