@@ -22,7 +22,7 @@ removed when the capture is finished.
   one range per worker thread, each played from its start) and, once its chunks are in, a finish
   task (``frames.txt``, ``capture.yaml``). Same bytes as a local run.
 * ``reconstruct``: one task per capture
-  (:func:`~directfusion.cli.reconstruct.reconstruct_one`). The system runs its own threads, so
+  (the command's ``reconstruct_one``, handed in). The system runs its own threads, so
   workers should have one thread each (``dask worker --nthreads 1``).
 
 Threads: every task limits OpenCV to one thread, align tasks torch too; Dask's nanny already
@@ -161,14 +161,17 @@ class Session:
         return _AlignRun(self, list(captures), list(outs), {"rig": rig, **(open_options or {})}, cfg, progress).run()
 
     # -- reconstruct --------------------------------------------------------------------------
-    def reconstruct(self, captures: Sequence[str], outs: Sequence[Path], rig: str | None, cfg, arguments: dict[str, Any],
-                    max_frames: int | None, progress: ProgressFn | None = None) -> list[dict[str, Any]]:
-        """One task per capture (:func:`~directfusion.cli.reconstruct.reconstruct_one`, complete
-        folders kept). Returns its result per capture, ``{"state": "failed", "reason": ...}`` for
-        a capture that failed. ``progress(1, total=captures, state=...)`` per capture done."""
+    def reconstruct(self, task: Callable[..., dict[str, Any]], captures: Sequence[str], outs: Sequence[Path],
+                    rig: str | None, cfg, arguments: dict[str, Any], max_frames: int | None,
+                    progress: ProgressFn | None = None) -> list[dict[str, Any]]:
+        """One task per capture: ``task(capture, out, rig, cfg, arguments, max_frames,
+        keep_complete=True)`` (the command's per-capture work, ``cli.reconstruct.reconstruct_one``,
+        handed in so that this module depends on no command; complete folders kept). Returns its
+        result per capture, ``{"state": "failed", "reason": ...}`` for a capture that failed.
+        ``progress(1, total=captures, state=...)`` per capture done."""
         from distributed import as_completed
 
-        futs = {self.client.submit(_reconstruct_task, c, str(o), rig, cfg, arguments, max_frames, pure=False): k
+        futs = {self.client.submit(_reconstruct_task, task, c, str(o), rig, cfg, arguments, max_frames, pure=False): k
                 for k, (c, o) in enumerate(zip(captures, outs))}
         results: list[dict[str, Any] | None] = [None] * len(captures)
         for fut in as_completed(list(futs)):
@@ -382,8 +385,7 @@ def _finish_task(job, times: dict, skipped: dict, valid: list, workers: int):
     return finish_align(job, times, skipped, valid, workers)
 
 
-def _reconstruct_task(capture: str, out: str, rig: str | None, cfg, arguments: dict[str, Any], max_frames: int | None):
-    from directfusion.cli.reconstruct import reconstruct_one
-
+def _reconstruct_task(task, capture: str, out: str, rig: str | None, cfg, arguments: dict[str, Any],
+                      max_frames: int | None):
     _one_thread(torch_too=False)
-    return reconstruct_one(capture, out, rig, cfg, arguments, max_frames, keep_complete=True)
+    return task(capture, out, rig, cfg, arguments, max_frames, keep_complete=True)

@@ -205,7 +205,8 @@ def command(
             readable.append(rig)
         with common.cluster_session(scheduler, readable, outs) as session:
             with common.progress_bar("reconstruct on the cluster", None, "{state}") as bar:
-                results = session.reconstruct(captures, outs, rig, cfg, arguments, max_frames, progress=bar.advance)
+                results = session.reconstruct(reconstruct_one, captures, outs, rig, cfg, arguments, max_frames,
+                                              progress=bar.advance)
     else:
         results = []
         for cap, o in zip(captures, outs):
