@@ -19,7 +19,12 @@ the map thread decides:
 * **corrections**: when optimisations move keyframes, the surfels of the moved anchors move with
   them (:meth:`~directfusion.surfel.SurfelMap.apply_anchor_corrections`) before the next frame is
   fused, once a correction would move a surfel 2 m away by more than ``map_correction_mm`` (loop
-  closures and the end of the run move everything), so a closed loop leaves no doubled walls.
+  closures and the end of the run move everything), so a closed loop leaves no doubled walls;
+* **lockstep** (``lockstep``, every run but ``realtime``): the poses a frame is fused at, and the
+  corrections before it, are those the graph had after exactly the back-end steps the frame waited
+  for, not whatever the graph holds when the map thread gets to it: the back end records the
+  changes of each step (:meth:`MapFeeder.backend_step`) and the map thread applies them in order,
+  so two identical runs fuse every frame at identical poses.
 """
 
 from __future__ import annotations
@@ -27,6 +32,7 @@ from __future__ import annotations
 import math
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -94,10 +100,12 @@ class MapFeeder:
         backend: the back-end workers' :class:`~.threads.Progress` (keyframes handled, in order).
         keyframes: the tracking thread's :class:`KeyframeLog`.
         lag_frames, correction_mm, max_hz: ``map_lag_frames``, ``map_correction_mm``, ``map_max_hz``.
+        lockstep: poses from the recorded back-end steps (module docstring); the back end then
+            calls :meth:`backend_step` once per keyframe it handled, before counting it done.
     """
 
     def __init__(self, smap, graph: MapGraph, undistort, backend: list[Progress], keyframes: KeyframeLog, *,
-                 lag_frames: int, correction_mm: float, max_hz: float):
+                 lag_frames: int, correction_mm: float, max_hz: float, lockstep: bool = False):
         self.smap, self.graph, self.undistort = smap, graph, undistort
         self.backend, self.keyframes = backend, keyframes
         self.lag_frames, self.correction_m, self.max_hz = int(lag_frames), correction_mm * 1e-3, float(max_hz)
@@ -109,6 +117,43 @@ class MapFeeder:
         self._pending: set[int] = set()
         self._seen = 0
         self._loop_seen = 0
+        self.lockstep = bool(lockstep) and bool(backend)  # without a back end the graph poses never move
+        self._steps: deque = deque()  # (poses changed, loop closed) per back-end step, not yet applied
+        self._steps_lock = threading.Lock()
+        self._step_version = self._step_nodes = self._step_loop = 0  # back-end thread's
+        self._steps_taken = 0  # map thread's
+        self._view: dict[int, np.ndarray] = {}  # keyframe poses after the steps taken (map thread's)
+        self._view_loop = False
+
+    # -- back-end thread ---------------------------------------------------------------------
+    def backend_step(self) -> None:
+        """Record what one back-end step changed in the graph (lockstep): the poses it moved and
+        the keyframes added since the last step, and whether it closed a loop."""
+        if not self.lockstep:
+            return
+        g = self.graph
+        moved, self._step_version = g.changed_since(self._step_version)
+        new, self._step_nodes = g.nodes_after(self._step_nodes)
+        loop = g.loop_version > self._step_loop
+        self._step_loop = max(self._step_loop, g.loop_version)
+        with self._steps_lock:
+            self._steps.append(({**new, **moved}, loop))
+
+    def _take_steps(self, k: int) -> None:
+        """Apply the recorded back-end steps up to ``k`` to the map thread's view of the poses."""
+        with self._steps_lock:
+            n = min(max(k - self._steps_taken, 0), len(self._steps))
+            taken = [self._steps.popleft() for _ in range(n)]
+        self._steps_taken += n
+        for moved, loop in taken:
+            self._view.update(moved)
+            self._pending |= set(moved) & set(self._applied)
+            self._view_loop |= loop
+
+    def _pose(self, anchor: int) -> np.ndarray:
+        if self.lockstep and anchor in self._view:
+            return self._view[anchor].copy()
+        return self.graph.pose(anchor)
 
     # -- tracking thread ---------------------------------------------------------------------
     def admit(self, timestamp: float) -> bool:
@@ -127,10 +172,12 @@ class MapFeeder:
             done.wait_for(k)
         t0 = time.perf_counter()
         self.wait_s += t0 - t_wait
+        if self.lockstep:
+            self._take_steps(k)
         self.correct()
         A = self._applied.get(item.anchor)
         if A is None:
-            A = self._applied[item.anchor] = self.graph.pose(item.anchor)
+            A = self._applied[item.anchor] = self._pose(item.anchor)
         T = A @ item.T_kf_depth
         color = self.undistort.color(item.color)
         depth = self.undistort.depth(item.depth).astype(np.float32) * np.float32(item.depth_scale)
@@ -143,21 +190,27 @@ class MapFeeder:
         """Move the surfels of the anchors the back end corrected (module docstring); with
         ``everything``, every anchor by any correction (the end of the run)."""
         g = self.graph
-        if g.version == self._seen and not everything:
-            return
-        moved, v = g.changed_since(self._seen)
-        self._seen = v
-        self._pending |= set(moved) & set(self._applied)
-        force = everything
-        if g.loop_version > self._loop_seen:
-            self._loop_seen = g.loop_version
-            force = True
+        if self.lockstep and not everything:  # the view of the steps taken (_take_steps)
+            force, self._view_loop = self._view_loop, False
+        else:
+            if g.version == self._seen and not everything:
+                return
+            moved, v = g.changed_since(self._seen)
+            self._seen = v
+            self._pending |= set(moved) & set(self._applied)
+            force = everything
+            if g.loop_version > self._loop_seen:
+                self._loop_seen = g.loop_version
+                force = True
         if everything:
             self._pending |= set(self._applied)
         if not self._pending:
             return
         t0 = time.perf_counter()
-        P = g.poses(sorted(self._pending))
+        if self.lockstep and not everything:
+            P = {k: self._view[k] for k in sorted(self._pending)}
+        else:
+            P = g.poses(sorted(self._pending))
         corr = {}
         for k in sorted(P):
             C = P[k] @ inv_T(self._applied[k])

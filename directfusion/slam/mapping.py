@@ -277,6 +277,12 @@ class MapGraph:
             keys = self._graph.nodes.keys() if ids is None else [i for i in ids if i in self._graph.nodes]
             return {k: self._graph.nodes[k].copy() for k in keys}
 
+    def nodes_after(self, count: int) -> tuple[dict[int, np.ndarray], int]:
+        """Poses of the nodes added after the first ``count`` (in insertion order) and the node count."""
+        with self._lock:
+            keys = list(self._graph.nodes)[count:]
+            return {k: self._graph.nodes[k].copy() for k in keys}, len(self._graph.nodes)
+
     def changed_since(self, version: int) -> tuple[dict[int, np.ndarray], int]:
         """Poses of the nodes changed after ``version`` (new nodes included) and the current version."""
         with self._lock:

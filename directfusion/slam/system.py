@@ -28,10 +28,14 @@ takes the final corrections and the trajectory is made from the final keyframe p
 frame), and the surfel map whenever the map thread starts on a new keyframe's frames or has moved
 the surfels for a loop closure, and at the end (the final poses and map).
 
-Identical inputs and settings give identical outputs: every hand-over is in frame order, each
-thread's work depends only on what it was handed and on waits for the others' progress (the map
-fuses a frame only after the back end handled the keyframes before it), and optimisations run in
-keyframe order. ``realtime``, which drops frames by the clock, is the exception.
+Identical inputs and settings give byte-identical outputs (without ``realtime``, which drops
+frames by the clock): the threads work in **lockstep**. Every hand-over is in frame order; local
+mapping and loop closing take turns per keyframe (mapping of keyframe k, then its loop check, then
+mapping of k + 1); the tracker adds a keyframe to the graph, and takes the back end's corrections,
+only once the back end has handled every keyframe before it (it overlaps with the back end on the
+frames in between); the dense map fuses a frame at the poses the graph had after a given number
+of back-end steps (:meth:`~.mapfeed.MapFeeder.backend_step` records each step's changes), not at
+whatever the graph holds when the map thread gets to it.
 """
 
 from __future__ import annotations
@@ -259,10 +263,14 @@ class Reconstruction:
         n = len(capture) if max_frames is None else min(len(capture), max_frames)
         self.reader = FrameReader(capture, n, realtime=cfg.realtime, speed=cfg.realtime_speed,
                                   queue_size=cfg.reader_queue, on_bad_frame=cfg.on_bad_frame)
-        self.mapping_thread = Worker("local-mapping", self.mapper.process, cfg.backend_queue, self._on_error) \
+        # without realtime the threads hand over in a fixed order (module docstring: lockstep)
+        self.lockstep = not cfg.realtime
+        self.mapping_thread = Worker("local-mapping", self._map_step, cfg.backend_queue, self._on_error) \
             if cfg.mapping.enabled else None
-        self.loop_thread = Worker("loop-closing", self.closer.process, cfg.backend_queue, self._on_error) \
+        self.loop_thread = Worker("loop-closing", self._loop_step, cfg.backend_queue, self._on_error) \
             if cfg.loop.enabled else None
+        self._mapped = self._closed = self._submitted = 0  # records mapped, loop-checked, handed over
+        self._sync_due = True  # lockstep: the tracker takes the graph's corrections at the next frame
         self.keyframe_log = KeyframeLog()
         self.feeder = self.map_thread = None
         if cfg.map:
@@ -271,7 +279,8 @@ class Reconstruction:
             backend = [w.done for w in (self.mapping_thread, self.loop_thread) if w is not None]
             self.feeder = MapFeeder(SurfelMap(self.intrinsics, cfg.fusion), self.graph, Undistorter(capture.rig),
                                     backend, self.keyframe_log, lag_frames=cfg.map_lag_frames,
-                                    correction_mm=cfg.map_correction_mm, max_hz=cfg.map_max_hz)
+                                    correction_mm=cfg.map_correction_mm, max_hz=cfg.map_max_hz,
+                                    lockstep=self.lockstep)
             self.map_thread = Worker("dense-map", self._fuse, cfg.map_queue, self._on_error)
         self.stats = RunStatistics()
         self.map_dropped = 0
@@ -385,7 +394,12 @@ class Reconstruction:
 
     # -- tracking thread ---------------------------------------------------------------------
     def _sync_tracker(self) -> None:
-        """Hand the tracker the keyframe poses the back end corrected since the last frame."""
+        """Hand the tracker the keyframe poses the back end corrected since the last frame (in
+        lockstep only at the frame after a keyframe was made, when the back end is idle)."""
+        if self.lockstep:
+            if not self._sync_due:
+                return
+            self._sync_due = False
         if self.graph.version == self._synced:
             return
         moved, v = self.graph.changed_since(self._synced)
@@ -453,6 +467,9 @@ class Reconstruction:
                              loop_level=kf.levels[-1], gray8=lambda kf=kf: kf.gray, depth=kf.depth,
                              median_depth=float(kf.levels[lvl].median_depth))
         info = c.information(c.relocalised_weight if res.relocalised else 1.0)
+        if self.lockstep:  # the graph grows only while the back end is idle
+            self._wait_backend()
+            self._sync_due = True
         self.graph.add_keyframe(kf.id, rec.parent, T_parent_kf, kf.T_world_kf, info)
         tr.forget_keyframes(keep=self.config.keep_tracker_keyframes)
         return rec
@@ -460,6 +477,7 @@ class Reconstruction:
     def _submit(self, rec: KeyframeRecord) -> None:
         """Hand a keyframe record to local mapping and loop closing (they own it from now on)."""
         block = not self.config.realtime
+        self._submitted += 1
         for w in (self.mapping_thread, self.loop_thread):
             if w is not None and not w.submit(rec, block=block):
                 self.backend_skipped += 1
@@ -467,6 +485,34 @@ class Reconstruction:
             rec.levels = rec.pyramid = None
         if self.loop_thread is None:
             rec.gray8 = rec.depth = None
+
+    # -- back-end threads (lockstep) ---------------------------------------------------------
+    def _wait_backend(self) -> None:
+        """Until local mapping and loop closing have handled every keyframe handed to them."""
+        for w in (self.mapping_thread, self.loop_thread):
+            if w is not None:
+                w.done.wait_for(self._submitted)
+
+    def _map_step(self, rec: KeyframeRecord) -> None:
+        """Local mapping of one keyframe; in lockstep after loop closing handled the one before."""
+        if self.lockstep and self.loop_thread is not None:
+            self.loop_thread.done.wait_for(self._mapped)
+        self.mapper.process(rec)
+        self._mapped += 1
+        if self.loop_thread is None:
+            self._backend_step_done()
+
+    def _loop_step(self, rec: KeyframeRecord) -> None:
+        """Loop closing of one keyframe; in lockstep after local mapping handled it."""
+        if self.lockstep and self.mapping_thread is not None:
+            self.mapping_thread.done.wait_for(self._closed + 1)
+        self.closer.process(rec)
+        self._closed += 1
+        self._backend_step_done()
+
+    def _backend_step_done(self) -> None:
+        if self.feeder is not None:
+            self.feeder.backend_step()
 
     # -- failures and the end ----------------------------------------------------------------
     def _on_error(self, error: BaseException) -> None:

@@ -132,3 +132,21 @@ def test_fr1_rpy_as_a_global_shutter_camera_has_direct_constraints_only(tmp_path
     assert ev.matched == 200
     assert ev.ate["rmse"] < 0.027
     assert ev.rpe_rotation["rmse"] < 0.40
+
+
+def test_identical_runs_write_byte_identical_outputs(cli, room_folder, tmp_path):
+    """Issue 18 item 7: two runs of the same command on the same input write the same bytes
+    (trajectory, keyframes, map, preview); stats.json and config.yaml hold times and the output
+    path, so only their reproducible parts are compared."""
+    outs = [tmp_path / "a", tmp_path / "b"]
+    for out in outs:
+        res = cli("reconstruct", room_folder, "-o", out)
+        assert res.code == 0, res.stderr
+    for name in ("trajectory.tum", "keyframes.tum", "map.ply", "preview.png"):
+        assert (outs[0] / name).read_bytes() == (outs[1] / name).read_bytes(), name
+    sa, sb = (json.loads((o / "stats.json").read_text()) for o in outs)
+    keep = ("frames", "keyframes", "ok", "weak", "lost", "fused", "loop_closures", "surfels", "surfels_exported")
+    assert {k: sa["summary"][k] for k in keep} == {k: sb["summary"][k] for k in keep}
+    assert sa["loop_closures"] == sb["loop_closures"]
+    assert [(f["index"], f["state"], f["anchor"], f["fused"]) for f in sa["frames"]] == \
+        [(f["index"], f["state"], f["anchor"], f["fused"]) for f in sb["frames"]]

@@ -328,3 +328,36 @@ def test_graph_poses_stay_rotations_when_corrections_drift():
     bad = make_T(g.pose(5)[:3, :3] * 1.02, [0, 0, 0])  # 2 % off: once fatal ("is not a rotation")
     fixed = _repaired(bad, "T_world_kf of keyframe 5")
     assert np.abs(fixed[:3, :3].T @ fixed[:3, :3] - np.eye(3)).max() < 1e-12
+
+
+def test_identical_runs_give_identical_results_whatever_the_threads_timing(lap, monkeypatch):
+    """Issue 18 item 7: the threads work in lockstep, so a run whose back end and dense map are
+    slowed down (as a loaded host slows them, by different amounts in each run) gives bit for bit
+    the trajectory, keyframes and map of an undisturbed run, loop closure included."""
+    import time as _time
+
+    import directfusion.slam.loop as loop_mod
+    import directfusion.slam.mapfeed as mapfeed_mod
+    import directfusion.slam.mapping as mapping_mod
+
+    cap, replay = lap
+    first = reconstruct(replay, ReconstructConfig())
+    assert first.stats["summary"]["loop_closures"] >= 1
+    rng = np.random.default_rng(1)
+
+    def slowed(fn):
+        def step(self, item):
+            _time.sleep(float(rng.uniform(0.0, 0.03)))
+            return fn(self, item)
+        return step
+
+    monkeypatch.setattr(mapping_mod.LocalMapper, "process", slowed(mapping_mod.LocalMapper.process))
+    monkeypatch.setattr(loop_mod.LoopCloser, "process", slowed(loop_mod.LoopCloser.process))
+    monkeypatch.setattr(mapfeed_mod.MapFeeder, "fuse", slowed(mapfeed_mod.MapFeeder.fuse))
+    second = reconstruct(replay, ReconstructConfig())
+    assert np.array_equal(first.trajectory.poses, second.trajectory.poses)
+    assert np.array_equal(first.keyframes.poses, second.keyframes.poses)
+    a, b = first.fusion.cloud, second.fusion.cloud
+    assert np.array_equal(a.positions, b.positions) and np.array_equal(a.normals, b.normals)
+    strip = lambda lcs: [{k: v for k, v in lc.items() if k != "ms"} for lc in lcs]  # noqa: E731 (times vary)
+    assert strip(first.stats["loop_closures"]) == strip(second.stats["loop_closures"])

@@ -169,3 +169,14 @@ def test_fuse_tum_fr1_rpy_cli(cli, tmp_path):
     assert len(cloud) > 30000
     preview = read_color(out / "preview.png")
     assert (preview != 40).any(axis=2).mean() > 0.1
+
+
+def test_identical_runs_write_byte_identical_maps(cli, tmp_path, scene, room, intr):
+    """Issue 18 item 7: the same fuse twice writes the same map.ply and preview.png bytes."""
+    cap, traj = _write_scene(tmp_path, scene, room, intr)
+    outs = [tmp_path / "a", tmp_path / "b"]
+    for out in outs:
+        r = cli("fuse", cap, "--trajectory", traj, "-o", out)
+        assert r.code == 0, r.stderr
+    for name in ("map.ply", "preview.png"):
+        assert (outs[0] / name).read_bytes() == (outs[1] / name).read_bytes(), name
