@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 from pathlib import Path
 from typing import Any, Mapping, TypeVar
 
@@ -165,6 +166,16 @@ def check_value(name: str, value: Any, default: Any, bounds: Bounds = _NO_BOUNDS
     return value
 
 
+def _prototype(f: dataclasses.Field) -> Any:
+    """A value of the type an option whose default is ``None`` holds when set (from its
+    annotation, ``int | None`` -> 0), or None when the annotation does not say."""
+    ann = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type))
+    kinds = {k for k in ("bool", "int", "float", "str") if re.search(rf"\b{k}\b", ann)}
+    if len(kinds) == 1:
+        return {"bool": False, "int": 0, "float": 0.0, "str": ""}[kinds.pop()]
+    return None
+
+
 def validate(obj: Any) -> None:
     """Check every option of the config dataclass ``obj`` against its declared type and bounds
     (:func:`option`), converting in place (ints to floats, lists to tuples, text to paths).
@@ -176,7 +187,10 @@ def validate(obj: Any) -> None:
         if not f.init:
             continue
         value = getattr(obj, f.name)
-        new = check_value(f.name, value, _default(f), f.metadata.get("bounds", _NO_BOUNDS))
+        default = _default(f)
+        if default is None and value is not None:
+            default = _prototype(f)  # an option left open by default: checked once it is given
+        new = check_value(f.name, value, default, f.metadata.get("bounds", _NO_BOUNDS))
         if new is not value:
             object.__setattr__(obj, f.name, new)
 
@@ -224,6 +238,8 @@ def from_mapping(cls: type[T], data: Mapping[str, Any] | None, where: str = "con
         elif dataclasses.is_dataclass(default):
             raise ConfigError(f"{where}.{name}: expected a mapping of options, got {'null' if value is None else brief(value)}")
         else:
+            if default is None and value is not None:
+                default = _prototype(f)
             try:
                 kwargs[name] = check_value(name, value, default, f.metadata.get("bounds", _NO_BOUNDS))
             except ConfigError as e:
@@ -234,7 +250,7 @@ def from_mapping(cls: type[T], data: Mapping[str, Any] | None, where: str = "con
         if e.field is not None:
             raise ConfigError(f"{where}.{e.field}: {e.problem}") from None
         raise ConfigError(f"{where}: {e.problem}") from None
-    except DirectFusionError as e:  # a hand-written check of a config not converted yet (one line already)
+    except DirectFusionError as e:  # a check of a domain value the config holds (already one line)
         raise ConfigError(str(e)) from None
     except (TypeError, ValueError) as e:
         raise ConfigError(f"{where}: {e}") from None

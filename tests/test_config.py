@@ -138,7 +138,8 @@ class Bounded:
     window: int = option(5, ge=1, odd=True)
     mode: str = option("joint", choices=("joint", "opencv"))
     fix: tuple = option((), choices=("fx", "fy", "k1"))
-    limit: float = option(None, none=True)
+    limit: float | None = option(None, none=True)
+    count: int | None = option(None, ge=1, none=True)
     scale: float = option(1.0, ge=0, none=True)
     enabled: bool = True
 
@@ -177,7 +178,15 @@ def test_declared_bounds_admit_and_convert_good_values():
     cfg = from_mapping(Bounded, {"depth": 2, "fix": ["fx", "k1"], "limit": None, "scale": None, "window": 7}, "sec")
     assert cfg.depth == 2.0 and isinstance(cfg.depth, float) and cfg.fix == ("fx", "k1")
     assert cfg.limit is None and cfg.scale is None and cfg.window == 7
-    assert from_mapping(Bounded, {"limit": 3.5}, "sec").limit == 3.5  # a None default takes any value
+    assert from_mapping(Bounded, {"limit": 3.5}, "sec").limit == 3.5
+    assert from_mapping(Bounded, {"limit": 3}, "sec").limit == 3.0  # typed by its annotation, float | None
+    # an option left open (None) by default is checked once given, by its annotation and bounds
+    with pytest.raises(ConfigError, match=r"^sec\.limit: expected a number, got 'x'$"):
+        from_mapping(Bounded, {"limit": "x"}, "sec")
+    with pytest.raises(ConfigError, match=r"^sec\.count: expected an integer >= 1, got 0$"):
+        from_mapping(Bounded, {"count": 0}, "sec")
+    with pytest.raises(ConfigError, match=r"^count: expected an integer >= 1, got 1\.5$"):
+        Bounded(count=1.5)
     # built directly (Python API) the same validator runs: the option is named, the section is not known
     with pytest.raises(ConfigError, match=r"^depth: expected a number > 0, got -1\.0$"):
         Bounded(depth=-1)

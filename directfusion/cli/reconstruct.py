@@ -147,7 +147,7 @@ def command(
     fps: Optional[float] = common.FPS_OPTION,
     depth_scale: Optional[float] = common.DEPTH_SCALE_OPTION,
     realtime: bool = typer.Option(False, "--realtime", help="Play the capture at its frame rate and drop frames the system has no time for, as a live camera would (default: every frame)."),
-    config: Optional[Path] = typer.Option(None, "--config", "-c", help="YAML of options (sections tracker, mapping, loop, fusion; or a config.yaml of a run)."),
+    config: Optional[Path] = typer.Option(None, "--config", "-c", help="YAML of options (sections tracker, mapping, loop, features, fusion; or a config.yaml of a run)."),
     max_frames: Optional[int] = typer.Option(None, "--max-frames", min=1, help="Reconstruct only the first N frames."),
     no_map: bool = typer.Option(False, "--no-map", help="Skip the dense map (trajectory and keyframes only)."),
     no_loop: bool = typer.Option(False, "--no-loop", help="Disable loop closing."),

@@ -45,17 +45,18 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
 
 from directfusion.camera import Intrinsics
+from directfusion.config import ConfigError, option, validate
 from directfusion.errors import TrackingError
 from directfusion.geometry import inv_T, make_T, pose_delta
 from directfusion.slam.align import AlignOptions, align
 from directfusion.slam.keyframe import KeyframeLevel
-from directfusion.slam.mapping import KeyframeRecord, MapGraph, information
+from directfusion.slam.mapping import ConstraintNoise, KeyframeRecord, MapGraph
 from directfusion.slam.relocalise import match_descriptors
 
 log = logging.getLogger(__name__)
@@ -67,49 +68,43 @@ __all__ = ["LoopConfig", "LoopClosure", "PlaceDatabase", "LoopCloser", "thumbnai
 
 @dataclass
 class LoopConfig:
-    """Loop closing (see the module docstring)."""
+    """Loop closing (see the module docstring); ``noise``: the loop constraints' noise model
+    (:class:`~directfusion.slam.mapping.ConstraintNoise`, the type local mapping uses)."""
 
     enabled: bool = True
-    min_age_keyframes: int = 25
-    min_age_s: float = 2.0
+    min_age_keyframes: int = option(25, ge=0)
+    min_age_s: float = option(2.0, ge=0)
     thumbnail: tuple[int, int] = (32, 24)
-    min_similarity: float = 0.75
-    candidates: int = 3
-    max_loops: int = 1  # verified loop constraints added per keyframe (the best candidates first)
-    pose_radius_m: float = 0.5
-    pose_radius_deg: float = 25.0
-    revisit_max_overlap: float = 0.5  # share of a place's keypoints in view below which it was left
-    orb_features: int = 1000
-    ratio: float = 0.8
-    min_inliers: int = 40
-    min_inlier_ratio: float = 0.3
-    reprojection_px: float = 3.0
-    ransac_iterations: int = 100
-    max_point_error_m: float = 0.05
-    min_3d_agreement: float = 0.6
+    min_similarity: float = option(0.75, ge=-1, le=1)
+    candidates: int = option(3, ge=1)
+    max_loops: int = option(1, ge=1)  # verified loop constraints added per keyframe (the best candidates first)
+    pose_radius_m: float = option(0.5, ge=0)
+    pose_radius_deg: float = option(25.0, ge=0)
+    revisit_max_overlap: float = option(0.5, ge=0, le=1)  # share of a place's keypoints in view below which it was left
+    ratio: float = option(0.8, gt=0, le=1)
+    min_inliers: int = option(40, ge=6)  # PnP needs 6
+    min_inlier_ratio: float = option(0.3, ge=0, le=1)
+    reprojection_px: float = option(3.0, gt=0)
+    ransac_iterations: int = option(100, ge=1)
+    max_point_error_m: float = option(0.05, gt=0)
+    min_3d_agreement: float = option(0.6, ge=0, le=1)
     refine: bool = True
-    min_refine_inliers: float = 0.5
-    max_refine_disagreement_m: float = 0.05
-    max_refine_disagreement_deg: float = 3.0
-    sigma_translation: float = 0.01
-    sigma_rotation_deg: float = 0.5
-    robust_scale: float = 3.0
-    optimise_above_m: float = 0.03
-    optimise_above_deg: float = 1.5
-    iterations: int = 20
-    cull_translation: float = 0.1  # fraction of the scene depth
-    cull_rotation_deg: float = 10.0
+    min_refine_inliers: float = option(0.5, ge=0, le=1)
+    max_refine_disagreement_m: float = option(0.05, gt=0)
+    max_refine_disagreement_deg: float = option(3.0, gt=0)
+    noise: ConstraintNoise = field(default_factory=ConstraintNoise)
+    optimise_above_m: float = option(0.03, ge=0)
+    optimise_above_deg: float = option(1.5, ge=0)
+    iterations: int = option(20, ge=1)
+    cull_translation: float = option(0.1, ge=0)  # fraction of the scene depth
+    cull_rotation_deg: float = option(10.0, ge=0)
 
     def __post_init__(self):
+        validate(self)
         self.thumbnail = tuple(int(v) for v in self.thumbnail)
         if len(self.thumbnail) != 2 or min(self.thumbnail) < 4:
-            raise TrackingError(f"loop config: thumbnail must be two sizes >= 4, got {self.thumbnail}")
-        if not -1.0 <= self.min_similarity <= 1.0:
-            raise TrackingError(f"loop config: min_similarity must be in [-1, 1], got {self.min_similarity}")
-        if self.min_inliers < 6:
-            raise TrackingError(f"loop config: min_inliers must be at least 6 (PnP), got {self.min_inliers}")
-        if not 0.0 <= self.revisit_max_overlap <= 1.0:
-            raise TrackingError(f"loop config: revisit_max_overlap must be in [0, 1], got {self.revisit_max_overlap}")
+            raise ConfigError(f"thumbnail: expected two sizes >= 4, got {list(self.thumbnail)}", field="thumbnail",
+                              problem=f"expected two sizes >= 4, got {list(self.thumbnail)}")
 
 
 @dataclass
@@ -200,10 +195,8 @@ def _coarse_levels(level: KeyframeLevel, n_levels: int) -> list[KeyframeLevel]:
 class LoopCloser:
     """Detects and closes loops over the keyframes given to :meth:`process` (module docstring)."""
 
-    def __init__(self, graph: MapGraph, config: LoopConfig, intrinsics: Intrinsics, align_options: AlignOptions,
-                 readout_s: float = 0.0):
+    def __init__(self, graph: MapGraph, config: LoopConfig, intrinsics: Intrinsics, align_options: AlignOptions):
         self.graph = graph
-        self.readout_s = float(readout_s)  # rolling shutter of the keyframes' features (MappingConfig)
         self.config = config
         self.intrinsics = intrinsics
         opts = AlignOptions(**{k: getattr(align_options, k) for k in align_options.__dataclass_fields__})
@@ -218,7 +211,6 @@ class LoopCloser:
         self.culled = 0
         self._view: dict[int, np.ndarray] = {}  # up to _VIEW_POINTS keypoints (keyframe frame) per kept place
         self.stats: list[dict] = []
-        self._orb = cv2.ORB_create(nfeatures=config.orb_features)
 
     # -- per keyframe ------------------------------------------------------------------------
     def process(self, rec: KeyframeRecord) -> LoopClosure | None:
@@ -226,7 +218,7 @@ class LoopCloser:
         c = self.config
         gray = rec.image()  # made on first use (the tracker makes keyframe images lazily)
         if gray is not None:
-            rec.ensure_orb(self.intrinsics, self._orb, c.orb_features, self.readout_s)
+            rec.ensure_orb()
             rec.descriptor = thumbnail_descriptor(gray, c.thumbnail)
         with rec.lock:
             rec.gray8 = rec.depth = None
@@ -383,12 +375,12 @@ class LoopCloser:
         c = self.config
         for lc in found:
             T = lc.__dict__.pop("_T")
-            self.graph.add_edge(lc.candidate, lc.keyframe, T, information(c.sigma_translation, c.sigma_rotation_deg),
+            self.graph.add_edge(lc.candidate, lc.keyframe, T, c.noise.information(),
                                 "loop", robust=True)
         over = [l for l in found if l.error_m > c.optimise_above_m or l.error_deg > c.optimise_above_deg]
         if over:
             lc = max(over, key=lambda l: l.error_m + math.radians(l.error_deg))
-            last = self.graph.optimize(kind="loop", iterations=c.iterations, loop_scale=c.robust_scale)
+            last = self.graph.optimize(kind="loop", iterations=c.iterations, loop_scale=c.noise.robust_scale)
             lc.optimised = True
             lc.correction_m, lc.correction_deg = last["max_correction_m"], last["max_correction_deg"]
         self.closures.extend(found)

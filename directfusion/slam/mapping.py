@@ -24,30 +24,20 @@ With ``orb_neighbours`` > 0 each new keyframe also gets ORB + PnP constraints
 (:func:`directfusion.slam.orbpnp.pnp_constraint`: matching guided by the graph's estimate,
 Levenberg-Marquardt on the inliers, information from the inliers' reprojection errors times
 ``orb_information_scale``) to its ``orb_neighbours`` nearest recent keyframes, parent included.
-With ``readout_s`` > 0 (a rolling-shutter camera) the keyframes' ORB features (shared with loop
-closing) are first moved to the centre row's time with the keyframe's angular velocity
+A keyframe's ORB features are made once, as :class:`FeaturesConfig` says (one setting for local
+mapping and loop closing); on a rolling-shutter camera (``readout_s`` > 0) they are first moved
+to the centre row's time with the keyframe's angular velocity
 (:func:`~directfusion.slam.orbpnp.unroll_features`).
 
-On TUM fr1/rpy (200 frames, 93 keyframes at the tracker's 3 deg keyframe spacing) the tracker alone has an ATE of 27.3 mm; the direct
-constraints and windowed optimisation take it to 26.1 mm, with loop closing (24 closures) the
-system reaches 22.5-23.7 mm (``bench/reconstruct.py --shutter global``): the
-direct pair constraints between keyframes are biased (against the ground truth: 30 mm / 2.1 deg
-RMS over baselines up to 10 deg, a mean of -0.7 deg about x; the Kinect's rolling shutter is the
-likely cause, as for PnP below).
-ORB + PnP constraints without the rolling-shutter model: 17.5-21 mm; with ``readout_s`` 0.025 (PnP
-between keyframe pairs agrees best with the ground truth at 25 ms: 9.0 mm / 0.54 deg instead of
-15.6 mm / 0.77 deg), ``orb_neighbours`` 4, ``neighbours`` 4 and ``optimise_iterations`` 3
-(``bench/reconstruct.py``, the ``tum-fr1`` preset): 11.1-12.6 mm over 6 full-system runs (13.4-17 mm
-without the dense map, whose lag changes how the back-end threads interleave), at the price of a
-1-frame RPE of 6.1-6.5 mm / 0.41-0.42 deg instead of 5.3 mm / 0.37 deg and 15-30 % more wall time.
-``reconstruct`` spaces keyframes at 4 deg (73 keyframes; :class:`~directfusion.slam.system.ReconstructConfig`):
-11.9-12.8 mm with a quarter less back-end work.
-The camera decides (:meth:`MappingConfig.resolved`): ``readout_s`` defaults to the rig's colour
-camera's ``readout_s`` (25 ms in the ``tum-*`` presets, 0 for a global shutter and for rigs that do
-not say), and ``orb_neighbours`` / ``neighbours`` / ``optimise_iterations`` default to 4 / 4 / 3 for
-a rolling-shutter camera and to 0 / 8 / 5 for a global one: on the global-shutter synthetic scenes
-the direct constraints are exact and the ORB ones are not (ATE 3.5 mm instead of 0.6 mm on
-tests/slam/test_system.py's lap). Values given in a config file override both.
+Why both kinds of constraint, and why the camera decides between them: the direct pair
+constraints between keyframes are biased on a rolling-shutter camera (the shutter skews each
+image by the motion during readout; on TUM fr1/rpy they disagree with the ground truth by a mean
+rotation about x), while PnP on unrolled features is not, so there ORB + PnP constraints carry
+the window. On a global shutter the direct constraints are exact and ORB ones only add noise.
+``MappingConfig.strategy`` names the choice (:data:`STRATEGIES`; ``auto`` picks by the rig's
+readout time, 25 ms in the ``tum-*`` presets, 0 for rigs that do not say). The rolling-shutter
+counts and the presets' readout were chosen on TUM fr1/rpy frames 0-199, i.e. fitted there;
+``bench/reconstruct.py`` measures them (bench/RESULTS.md).
 """
 
 from __future__ import annotations
@@ -62,6 +52,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from directfusion.config import ConfigError, option, validate
 from directfusion.errors import TrackingError
 from directfusion.geometry import inv_T, make_T, nearest_rotation, pose_delta
 from directfusion.slam.align import AlignOptions, align
@@ -74,7 +65,67 @@ from directfusion.slam.relocalise import orb_features
 
 log = logging.getLogger(__name__)
 
-__all__ = ["MappingConfig", "KeyframeRecord", "MapGraph", "LocalMapper", "information"]
+__all__ = ["MappingConfig", "ConstraintNoise", "FeaturesConfig", "KeyframeFeatures", "STRATEGIES", "KeyframeRecord",
+           "MapGraph", "LocalMapper", "information"]
+
+
+#: what each back-end strategy sets for the options left at ``None`` (:meth:`MappingConfig.resolved`):
+#: on a rolling-shutter camera the direct pair constraints are biased (the shutter skews the
+#: image), so ORB + PnP constraints on features moved to the centre row's time carry the window
+#: and fewer direct ones are tried; on a global shutter the direct constraints are exact, ORB ones
+#: only add noise. The rolling-shutter counts were chosen on TUM fr1/rpy frames 0-199 (fitted
+#: there), the global-shutter ones on the synthetic scenes of tests/slam/test_system.py.
+STRATEGIES = {
+    "rolling-shutter": {"orb_neighbours": 4, "neighbours": 4, "optimise_iterations": 3},
+    "global-shutter": {"orb_neighbours": 0, "neighbours": 8, "optimise_iterations": 5},
+}
+
+
+@dataclass
+class ConstraintNoise:
+    """The noise model of one relative-pose constraint (local mapping's and loop closing's edges).
+
+    ``sigma_translation`` (m) / ``sigma_rotation_deg``: standard deviations, information
+    ``diag(1/σ²)``; ``robust_scale``: the robust kernel's scale, in those standard deviations, in
+    the optimisations that weigh these edges.
+    """
+
+    sigma_translation: float = option(0.01, gt=0)
+    sigma_rotation_deg: float = option(0.5, gt=0)
+    robust_scale: float = option(3.0, gt=0)
+
+    def __post_init__(self):
+        validate(self)
+
+    def information(self, weight: float = 1.0) -> np.ndarray:
+        return information(self.sigma_translation, self.sigma_rotation_deg, weight)
+
+
+@dataclass
+class FeaturesConfig:
+    """A keyframe's ORB features, made once per keyframe for both back-end threads (local mapping's
+    ORB + PnP constraints and loop closing's verification see the same features).
+
+    ``orb_features``: features per keyframe. ``readout_s``: the colour camera's rolling-shutter
+    readout time, top to bottom row (0: a global shutter); with it the features are moved to the
+    centre row's time (:func:`~directfusion.slam.orbpnp.unroll_features`). ``None``: the rig's.
+    """
+
+    orb_features: int = option(1000, ge=1)
+    readout_s: float | None = option(None, ge=0, none=True)
+
+    def __post_init__(self):
+        validate(self)
+
+
+@dataclass(frozen=True)
+class KeyframeFeatures:
+    """How a keyframe's ORB features are made: fixed when the keyframe record is made, so that they
+    do not depend on which back-end thread asks first (:meth:`KeyframeRecord.ensure_orb`)."""
+
+    intrinsics: Any
+    n_features: int = 1000
+    readout_s: float = 0.0
 
 
 @dataclass
@@ -83,72 +134,60 @@ class MappingConfig:
 
     ``window``: recent keyframes that keep their reference data (pixels, Jacobians, image pyramid)
     for constraints; ``optimise_window``: the most recent keyframes an optimisation moves.
-    ``sigma_translation`` (m) / ``sigma_rotation_deg``: standard deviations of one relative-pose
-    constraint (information ``diag(1/σ²)``); odometry edges of relocalised keyframes get
-    ``relocalised_weight`` of that. Alignment: ``geometric_weight`` (stronger than the tracker's:
-    keyframe pairs are farther apart, where the depth term resolves the rotation-translation
-    ambiguity better), ``iterations`` per level; a pair is accepted when the result is finite, its
-    inlier share is at least ``min_inlier_share`` and it moved the initial guess by less than
-    ``max_correction_m`` / ``max_correction_deg``.
+    ``noise``: the constraints' noise model (:class:`ConstraintNoise`); odometry edges of
+    relocalised keyframes get ``relocalised_weight`` of that information. Alignment:
+    ``geometric_weight`` (stronger than the tracker's: keyframe pairs are farther apart, where the
+    depth term resolves the rotation-translation ambiguity better), ``iterations`` per level; a
+    pair is accepted when the result is finite, its inlier share is at least ``min_inlier_share``
+    and it moved the initial guess by less than ``max_correction_m`` / ``max_correction_deg``.
 
-    ORB + PnP constraints (module docstring): ``orb_neighbours`` per keyframe (0: none), ORB with
-    ``orb_features`` features, accepted with ``orb_min_inliers`` inliers and the same correction
-    bounds, information scaled by ``orb_information_scale`` (neighbouring keypoints' errors are not
-    independent). ``readout_s``: the camera's rolling-shutter readout time, top to bottom row (0: a
-    global shutter). ``None`` (the default) for ``readout_s``, ``orb_neighbours``, ``neighbours``
-    and ``optimise_iterations``: chosen for the camera by :meth:`resolved` (module docstring).
+    ORB + PnP constraints (module docstring): ``orb_neighbours`` per keyframe (0: none), accepted
+    with ``orb_min_inliers`` inliers and the same correction bounds, information scaled by
+    ``orb_information_scale`` (neighbouring keypoints' errors are not independent).
+
+    ``strategy``: ``rolling-shutter`` or ``global-shutter`` (:data:`STRATEGIES`) sets
+    ``orb_neighbours``, ``neighbours`` and ``optimise_iterations`` where they are ``None``;
+    ``auto`` (the default) picks by the camera's readout time (rolling when it is above 0), and
+    :meth:`resolved` writes the choice into the config a run records.
     """
 
     enabled: bool = True
-    window: int = 25
-    neighbours: int | None = None
-    max_rotation_deg: float = 10.0
-    max_translation: float = 0.15  # fraction of the keyframe's median depth
-    geometric_weight: float = 10.0
+    strategy: str = option("auto", choices=("auto", *STRATEGIES))
+    window: int = option(25, ge=2)
+    neighbours: int | None = option(None, ge=0, none=True)
+    max_rotation_deg: float = option(10.0, gt=0)
+    max_translation: float = option(0.15, gt=0)  # fraction of the keyframe's median depth
+    geometric_weight: float = option(10.0, ge=0)
     iterations: tuple[int, ...] = (3, 3, 4)
-    min_inlier_share: float = 0.5
-    max_correction_m: float = 0.1
-    max_correction_deg: float = 5.0
-    sigma_translation: float = 0.01
-    sigma_rotation_deg: float = 0.5
-    relocalised_weight: float = 0.01
-    optimise_window: int = 15
-    optimise_iterations: int | None = None
-    robust_scale: float = 3.0
-    orb_neighbours: int | None = None
-    orb_features: int = 1000
-    orb_min_inliers: int = 30
-    orb_information_scale: float = 0.1
-    readout_s: float | None = None
+    min_inlier_share: float = option(0.5, ge=0, le=1)
+    max_correction_m: float = option(0.1, gt=0)
+    max_correction_deg: float = option(5.0, gt=0)
+    noise: ConstraintNoise = field(default_factory=ConstraintNoise)
+    relocalised_weight: float = option(0.01, gt=0)
+    optimise_window: int = option(15, ge=1)
+    optimise_iterations: int | None = option(None, ge=1, none=True)
+    orb_neighbours: int | None = option(None, ge=0, none=True)
+    orb_min_inliers: int = option(30, ge=6)
+    orb_information_scale: float = option(0.1, gt=0)
 
-    def resolved(self, camera_readout_s: float = 0.0) -> "MappingConfig":
-        """A copy with every ``None`` chosen for a camera whose readout time is ``camera_readout_s``
-        (used when ``readout_s`` is ``None``): ORB + PnP constraints for a rolling shutter."""
-        readout = float(camera_readout_s) if self.readout_s is None else float(self.readout_s)
-        rolling = readout > 0
-        pick = lambda v, r, g: (r if rolling else g) if v is None else v  # noqa: E731
-        return replace(self, readout_s=readout, orb_neighbours=pick(self.orb_neighbours, 4, 0),
-                       neighbours=pick(self.neighbours, 4, 8),
-                       optimise_iterations=pick(self.optimise_iterations, 3, 5))
+    def resolved(self, readout_s: float = 0.0) -> "MappingConfig":
+        """A copy with the strategy chosen (``auto``: by the camera's ``readout_s``) and every
+        ``None`` set by it; a resolved config resolves to itself."""
+        strategy = self.strategy
+        if strategy == "auto":
+            strategy = "rolling-shutter" if readout_s > 0 else "global-shutter"
+        picked = {k: v if getattr(self, k) is None else getattr(self, k) for k, v in STRATEGIES[strategy].items()}
+        return replace(self, strategy=strategy, **picked)
 
     def __post_init__(self):
-        # None: chosen for the camera by resolved(); every given value is checked here
-        if self.orb_neighbours is not None and self.orb_neighbours < 0:
-            raise TrackingError(f"mapping config: orb_neighbours must be >= 0, got {self.orb_neighbours}")
-        if self.orb_min_inliers < 6 or not self.orb_information_scale > 0:
-            raise TrackingError("mapping config: orb_min_inliers >= 6 and orb_information_scale > 0 are needed")
-        if self.readout_s is not None and not (self.readout_s >= 0 and math.isfinite(self.readout_s)):
-            raise TrackingError(f"mapping config: readout_s must be >= 0 (0: global shutter), got {self.readout_s}")
-        if self.window < 2 or self.optimise_window < 1 or (self.neighbours is not None and self.neighbours < 0):
-            raise TrackingError("mapping config: window >= 2, optimise_window >= 1 and neighbours >= 0 are needed")
-        if self.optimise_iterations is not None and self.optimise_iterations < 1:
-            raise TrackingError(f"mapping config: optimise_iterations must be >= 1, got {self.optimise_iterations}")
-        if not (self.sigma_translation > 0 and self.sigma_rotation_deg > 0):
-            raise TrackingError("mapping config: sigma_translation and sigma_rotation_deg must be positive")
+        validate(self)
         self.iterations = tuple(int(v) for v in self.iterations)
+        if not self.iterations or min(self.iterations) < 0:
+            raise ConfigError(f"iterations: expected iterations >= 0 per level, got {list(self.iterations)}",
+                              field="iterations", problem=f"expected iterations >= 0 per level, got {list(self.iterations)}")
 
     def information(self, weight: float = 1.0) -> np.ndarray:
-        return information(self.sigma_translation, self.sigma_rotation_deg, weight)
+        return self.noise.information(weight)
 
 
 def _rigid(T: np.ndarray) -> np.ndarray:
@@ -194,6 +233,7 @@ class KeyframeRecord:
     median_depth: float = 1.0
     culled: bool = False
     angular_velocity: np.ndarray | None = None  # rad/s, body frame, at the keyframe (rolling shutter)
+    features: KeyframeFeatures | None = None  # how its ORB features are made (None: it has none)
     lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
 
     def image(self) -> np.ndarray | None:
@@ -203,16 +243,18 @@ class KeyframeRecord:
                 self.gray8 = self.gray8()
             return self.gray8
 
-    def ensure_orb(self, intrinsics, orb, n_features: int, readout_s: float = 0.0):
-        """The keyframe's ORB features (computed once, by whichever back-end thread asks first),
-        moved to the centre row's time when the keyframe knows its angular velocity and the
-        camera's ``readout_s`` is not 0 (:func:`~directfusion.slam.orbpnp.unroll_features`)."""
-        gray = self.image()
+    def ensure_orb(self):
+        """The keyframe's ORB features as :attr:`features` says (computed once, by the first
+        back-end thread that needs them; the same whichever it is), moved to the centre row's time
+        when the keyframe knows its angular velocity and the camera's ``readout_s`` is not 0
+        (:func:`~directfusion.slam.orbpnp.unroll_features`). None without :attr:`features` or image."""
+        spec = self.features
+        gray = self.image() if spec is not None else None
         with self.lock:
             if self.orb is None and gray is not None:
-                f = orb_features(gray, self.depth, intrinsics, n_features, orb)
-                if readout_s and self.angular_velocity is not None:
-                    f = unroll_features(f, self.angular_velocity, readout_s, intrinsics, gray.shape[0])
+                f = orb_features(gray, self.depth, spec.intrinsics, spec.n_features, cv2.ORB_create(nfeatures=spec.n_features))
+                if spec.readout_s and self.angular_velocity is not None:
+                    f = unroll_features(f, self.angular_velocity, spec.readout_s, spec.intrinsics, gray.shape[0])
                 self.orb = f
             return self.orb
 
@@ -361,10 +403,9 @@ class LocalMapper:
 
     def __init__(self, graph: MapGraph, config: MappingConfig, align_options: AlignOptions, intrinsics=None):
         self.graph = graph
-        config = config.resolved(config.readout_s or 0.0)  # a no-op when resolved for the camera
+        config = config.resolved()  # a no-op when resolved for the camera (auto: global shutter)
         self.config = config
         self.intrinsics = intrinsics
-        self._orb = cv2.ORB_create(nfeatures=config.orb_features)
         self._features: dict[int, Any] = {}  # ORB features of the window's keyframes
         if config.orb_neighbours and intrinsics is None:
             raise TrackingError("local mapping: ORB constraints (orb_neighbours > 0) need the camera intrinsics")
@@ -417,7 +458,7 @@ class LocalMapper:
         if added:
             t1 = time.perf_counter()
             free = [r.id for r in self.window[-c.optimise_window:]]
-            self.graph.optimize(free=free, kind="local", iterations=c.optimise_iterations, loop_scale=c.robust_scale)
+            self.graph.optimize(free=free, kind="local", iterations=c.optimise_iterations, loop_scale=c.noise.robust_scale)
             opt_ms = (time.perf_counter() - t1) * 1e3
         st = {"keyframe": rec.id, "tried": tried, "constraints": added, "orb_ms": t_orb * 1e3,
               "align_ms": (t_align - t_orb) * 1e3, "optimise_ms": opt_ms,
@@ -428,7 +469,7 @@ class LocalMapper:
     def _orb_constraints(self, rec: KeyframeRecord) -> tuple[int, int]:
         """ORB + PnP edges between ``rec`` and its nearest recent keyframes (parent included)."""
         c = self.config
-        f = rec.ensure_orb(self.intrinsics, self._orb, c.orb_features, c.readout_s)
+        f = rec.ensure_orb()
         if f is None:
             return 0, 0
         self._features[rec.id] = f

@@ -41,7 +41,6 @@ whatever the graph holds when the map thread gets to it.
 from __future__ import annotations
 
 import logging
-import math
 import threading
 import time
 from dataclasses import dataclass, field, replace
@@ -49,13 +48,14 @@ from typing import Any, Callable
 
 import numpy as np
 
+from directfusion.config import ConfigError, option, validate
 from directfusion.errors import TrackingError
 from directfusion.frame import Capture, Frame
 from directfusion.geometry import inv_T, se3_log
 from directfusion.io.trajectory import Trajectory
 from directfusion.slam.loop import LoopCloser, LoopConfig
 from directfusion.slam.mapfeed import FuseItem, KeyframeLog, MapFeeder
-from directfusion.slam.mapping import KeyframeRecord, LocalMapper, MapGraph, MappingConfig
+from directfusion.slam.mapping import FeaturesConfig, KeyframeFeatures, KeyframeRecord, LocalMapper, MapGraph, MappingConfig
 from directfusion.slam.runstats import RunStatistics
 from directfusion.slam.threads import END, FrameReader, Worker
 from directfusion.slam.tracker import LOST, Tracker, TrackerConfig, TrackResult
@@ -89,47 +89,44 @@ class ReconstructConfig:
     frame). At 15 Hz a 30 Hz camera has every second frame fused, a 15 Hz one every frame: the
     map is the dominant cost per frame, and consecutive 30 Hz frames see nearly the same surface.
 
+    ``features``: the keyframes' ORB features, one setting for local mapping and loop closing
+    (:class:`~directfusion.slam.mapping.FeaturesConfig`; its ``readout_s`` defaults to the rig's
+    colour camera's, and so does ``mapping.strategy``).
+
     One default differs from the stand-alone ``track`` command's, because here the back end pays
     for every keyframe: ``tracker.keyframe_max_rotation_deg`` is 4 (``track``: 3). Each keyframe
-    costs ORB features, PnP and direct constraints, an optimisation and a place query (~60 ms of
-    CPU), and the back end's constraints make up for the wider spacing (TUM fr1/rpy, 200 frames:
-    73 keyframes instead of 93, CPU 10-11.5 s instead of 12-13 s before the faster fusion, ATE
-    12.0-12.5 mm as with 3 deg; at 4.5 deg the ATE rises to 14.4-15.3 mm).
+    costs ORB features, PnP and direct constraints, an optimisation and a place query, and the
+    back end's constraints make up for the wider spacing; the 4 degrees were chosen on TUM fr1/rpy
+    frames 0-199 (fitted there; ``bench/reconstruct.py`` measures it, bench/RESULTS.md).
     """
 
     tracker: TrackerConfig = field(default_factory=lambda: TrackerConfig(keyframe_max_rotation_deg=4.0))
     mapping: MappingConfig = field(default_factory=MappingConfig)
     loop: LoopConfig = field(default_factory=LoopConfig)
+    features: FeaturesConfig = field(default_factory=FeaturesConfig)
     fusion: FusionConfig = field(default_factory=FusionConfig)
     map: bool = True
     realtime: bool = False
-    realtime_speed: float = 1.0
-    reader_queue: int = 4
-    map_queue: int = 16
-    backend_queue: int = 32
+    realtime_speed: float = option(1.0, gt=0)
+    reader_queue: int = option(4, ge=1)
+    map_queue: int = option(16, ge=1)
+    backend_queue: int = option(32, ge=1)
     final_optimisation: bool = True
-    map_correction_mm: float = 10.0
-    map_lag_frames: int = 10
-    map_max_hz: float = 15.0
-    keep_tracker_keyframes: int = 150
-    on_bad_frame: str = "skip"
+    map_correction_mm: float = option(10.0, ge=0)
+    map_lag_frames: int = option(10, ge=0)
+    map_max_hz: float = option(15.0, ge=0)  # 0: every frame
+    keep_tracker_keyframes: int = option(150, ge=1)
+    on_bad_frame: str = option("skip", choices=ON_BAD_FRAME)
     export_all: bool = False
     preview_pose: str = "overview"
 
     def __post_init__(self):
-        if self.on_bad_frame not in ON_BAD_FRAME:
-            raise TrackingError(f"reconstruct config: on_bad_frame must be skip or error, got {self.on_bad_frame!r}")
-        if not (self.realtime_speed > 0 and math.isfinite(self.realtime_speed)):
-            raise TrackingError(f"reconstruct config: realtime_speed must be positive, got {self.realtime_speed}")
-        for name in ("reader_queue", "map_queue", "backend_queue"):
-            if int(getattr(self, name)) < 1:
-                raise TrackingError(f"reconstruct config: {name} must be at least 1")
-        if not (self.map_max_hz >= 0 and math.isfinite(self.map_max_hz)):
-            raise TrackingError(f"reconstruct config: map_max_hz must be >= 0 (0: every frame), got {self.map_max_hz}")
-        if self.map_lag_frames < 0 or self.map_queue <= self.map_lag_frames:
-            raise TrackingError("reconstruct config: map_queue must be larger than map_lag_frames (>= 0)")
+        validate(self)
+        if self.map_queue <= self.map_lag_frames:
+            raise ConfigError(f"map_queue ({self.map_queue}) must be larger than map_lag_frames ({self.map_lag_frames})")
         if self.keep_tracker_keyframes < self.tracker.relocalise_candidates:
-            raise TrackingError("reconstruct config: keep_tracker_keyframes must cover the tracker's relocalise_candidates")
+            raise ConfigError(f"keep_tracker_keyframes ({self.keep_tracker_keyframes}) must cover the tracker's "
+                              f"relocalise_candidates ({self.tracker.relocalise_candidates})")
 
 
 @dataclass
@@ -214,9 +211,12 @@ class Reconstruction:
         rig.require_registered()
         self.rig = rig
         config = config or ReconstructConfig()
-        # local mapping chosen for the colour camera's shutter (MappingConfig.resolved)
-        readout = rig.cameras[rig.color_camera].readout_s
-        self.config = replace(config, mapping=config.mapping.resolved(readout))
+        # the features' readout time and local mapping's strategy chosen for the colour camera's
+        # shutter where the config leaves them open (written to config.yaml as chosen)
+        f = config.features
+        readout = rig.cameras[rig.color_camera].readout_s if f.readout_s is None else f.readout_s
+        self.config = replace(config, features=replace(f, readout_s=float(readout)),
+                              mapping=config.mapping.resolved(readout))
         self.viewer = viewer
 
     # -- table of contents -------------------------------------------------------------------
@@ -257,7 +257,7 @@ class Reconstruction:
         self.intrinsics = self.tracker.intrinsics
         self.graph = MapGraph()
         self.mapper = LocalMapper(self.graph, cfg.mapping, self.tracker.options, self.intrinsics)
-        self.closer = LoopCloser(self.graph, cfg.loop, self.intrinsics, self.tracker.options, cfg.mapping.readout_s)
+        self.closer = LoopCloser(self.graph, cfg.loop, self.intrinsics, self.tracker.options)
         self.frames: list[FrameRecord] = []
         self.stop = threading.Event()
         n = len(capture) if max_frames is None else min(len(capture), max_frames)
@@ -345,7 +345,7 @@ class Reconstruction:
         counts = self.graph.edge_counts()
         if self.config.final_optimisation and (counts.get("local", 0) + counts.get("loop", 0)) > 0:
             self.final_opt = self.graph.optimize(kind="final", iterations=self.config.loop.iterations,
-                                                 loop_scale=self.config.loop.robust_scale)
+                                                 loop_scale=self.config.loop.noise.robust_scale)
 
     def _drain_map(self) -> None:
         if self.map_thread is not None:
@@ -465,7 +465,9 @@ class Reconstruction:
         rec = KeyframeRecord(kf.id, res.index, res.timestamp, parent if pkf is not None else -1, T_parent_kf,
                              res.relocalised, levels=list(kf.levels), pyramid=prepared.pyramid,
                              loop_level=kf.levels[-1], gray8=lambda kf=kf: kf.gray, depth=kf.depth,
-                             median_depth=float(kf.levels[lvl].median_depth))
+                             median_depth=float(kf.levels[lvl].median_depth),
+                             features=KeyframeFeatures(self.intrinsics, self.config.features.orb_features,
+                                                       self.config.features.readout_s))
         info = c.information(c.relocalised_weight if res.relocalised else 1.0)
         if self.lockstep:  # the graph grows only while the back end is idle
             self._wait_backend()

@@ -59,6 +59,7 @@ import cv2
 import numpy as np
 
 from directfusion.camera import Intrinsics
+from directfusion.config import ConfigError, option, validate
 from directfusion.errors import TrackingError
 from directfusion.frame import Capture, Frame
 from directfusion.geometry import as_rigid, exp6, inv_T, log6, orthonormalise, pose_delta
@@ -92,70 +93,59 @@ class TrackerConfig:
     """
 
     # pyramid and pixel selection
-    levels: int = 3
-    finest_level: int = 0
-    pyramid: str = "opencv"
+    levels: int = option(3, ge=1)
+    finest_level: int = option(0, ge=0)
+    pyramid: str = option("opencv", choices=PYRAMID_METHODS)
     points_per_level: tuple[int, ...] = (1500, 1500, 800)
-    min_gradient: float = 0.01
-    min_depth: float = 0.1
-    max_depth: float = 8.0
+    min_gradient: float = option(0.01, ge=0)
+    min_depth: float = option(0.1, ge=0)
+    max_depth: float = option(8.0, gt=0)
     # Gauss-Newton
     iterations: tuple[int, ...] = (2, 3, 4)
-    robust: str = "student_t"
-    student_t_nu: float = 5.0
-    huber_k: float = 1.345
+    robust: str = option("student_t", choices=("student_t", "huber", "none"))
+    student_t_nu: float = option(5.0, gt=0)
+    huber_k: float = option(1.345, gt=0)
     brightness: bool = True
-    geometric_weight: float = 3.0
-    geometric_levels: int = 2
-    motion_prior: str = "constant_velocity"
+    geometric_weight: float = option(3.0, ge=0)
+    geometric_levels: int = option(2, ge=0)
+    motion_prior: str = option("constant_velocity", choices=("constant_velocity", "none"))
     # timing (module docstring): "regular" estimates each stream's exposure clock from its
     # timestamps (clock.py); "constant_velocity" makes the geometric term constrain the pose at
     # the depth image's time
-    frame_clock: str = "regular"
-    depth_time: str = "none"
+    frame_clock: str = option("regular", choices=("regular", "none"))
+    depth_time: str = option("none", choices=("constant_velocity", "none"))
     # reference and keyframes
-    reference: str = "keyframe"
-    keyframe_min_overlap: float = 0.7
-    keyframe_min_inliers: float = 0.6
-    keyframe_max_translation: float = 0.1
-    keyframe_max_rotation_deg: float = 3.0
-    keyframe_images: int = 100  # the most recent keyframes keeping images and all levels
+    reference: str = option("keyframe", choices=("previous", "keyframe"))
+    keyframe_min_overlap: float = option(0.7, ge=0, le=1)
+    keyframe_min_inliers: float = option(0.6, ge=0, le=1)
+    keyframe_max_translation: float = option(0.1, gt=0)
+    keyframe_max_rotation_deg: float = option(3.0, gt=0)
+    keyframe_images: int = option(100, ge=1)  # the most recent keyframes keeping images and all levels
     # tracking quality
-    inlier_threshold: float = 0.1
-    ok_inlier_share: float = 0.5
-    lost_inlier_share: float = 0.25
-    max_condition: float = 1e6
-    max_correction_m: float = 0.3
-    max_correction_deg: float = 30.0
-    max_gain_change: float = 1.5
-    max_bias_change: float = 0.25
+    inlier_threshold: float = option(0.1, gt=0)
+    ok_inlier_share: float = option(0.5, ge=0, le=1)
+    lost_inlier_share: float = option(0.25, ge=0, le=1)
+    max_condition: float = option(1e6, gt=0)
+    max_correction_m: float = option(0.3, gt=0)
+    max_correction_deg: float = option(30.0, gt=0)
+    max_gain_change: float = option(1.5, gt=0)
+    max_bias_change: float = option(0.25, ge=0)
     # relocalisation
     relocalise: bool = True
-    relocalise_candidates: int = 30
-    orb_features: int = 1000
-    relocalise_min_inliers: int = 25
+    relocalise_candidates: int = option(30, ge=1)
+    orb_features: int = option(1000, ge=1)  # of the frame relocalised (the keyframes' own: reconstruct's features)
+    relocalise_min_inliers: int = option(25, ge=6)
     # runtime
-    threads: int = 1
+    threads: int = option(1, ge=1)
 
     def __post_init__(self):
-        if self.levels < 1 or not 0 <= self.finest_level < self.levels:
-            raise TrackingError(f"tracker config: need 0 <= finest_level < levels, got {self.finest_level} and {self.levels}")
-        if self.pyramid not in PYRAMID_METHODS:
-            raise TrackingError(f"tracker config: pyramid must be one of {', '.join(PYRAMID_METHODS)}, got {self.pyramid!r}")
-        if self.robust not in ("student_t", "huber", "none"):
-            raise TrackingError(f"tracker config: robust must be student_t, huber or none, got {self.robust!r}")
-        if self.motion_prior not in ("constant_velocity", "none"):
-            raise TrackingError(f"tracker config: motion_prior must be constant_velocity or none, got {self.motion_prior!r}")
-        if self.frame_clock not in ("regular", "none"):
-            raise TrackingError(f"tracker config: frame_clock must be regular or none, got {self.frame_clock!r}")
-        if self.depth_time not in ("constant_velocity", "none"):
-            raise TrackingError(f"tracker config: depth_time must be constant_velocity or none, got {self.depth_time!r}")
-        if self.reference not in ("previous", "keyframe"):
-            raise TrackingError(f"tracker config: reference must be previous or keyframe, got {self.reference!r}")
+        validate(self)
+        if self.finest_level >= self.levels:
+            raise ConfigError(f"finest_level ({self.finest_level}) must be below levels ({self.levels})")
         self.points_per_level = tuple(int(v) for v in self.points_per_level)
         self.iterations = tuple(int(v) for v in self.iterations)
         if not self.points_per_level or not self.iterations:
-            raise TrackingError("tracker config: points_per_level and iterations need at least one value")
+            raise ConfigError("points_per_level and iterations need at least one value")
 
     def align_options(self) -> AlignOptions:
         return AlignOptions(

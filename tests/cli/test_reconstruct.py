@@ -103,8 +103,9 @@ def test_fr1_rpy_full_system_meets_the_ate_target(tmp_path, cli):
     st = json.loads((out / "stats.json").read_text())
     s = st["summary"]
     assert s["frames"] == 200 and s["lost"] == 0 and s["loop_closures"] >= 5
-    used = yaml.safe_load((out / "config.yaml").read_text())["config"]["mapping"]
-    assert used["readout_s"] == 0.025 and used["orb_neighbours"] == 4  # chosen for the camera
+    used = yaml.safe_load((out / "config.yaml").read_text())["config"]
+    assert used["features"]["readout_s"] == 0.025  # chosen for the camera, and recorded
+    assert used["mapping"]["strategy"] == "rolling-shutter" and used["mapping"]["orb_neighbours"] == 4
     assert st["graph"]["edges"].get("orb", 0) >= 100
     ev = Evaluator(EvaluationConfig()).run(read_tum(out / "trajectory.tum"), read_tum(data / "groundtruth.txt"))
     assert ev.matched == 200
@@ -114,18 +115,19 @@ def test_fr1_rpy_full_system_meets_the_ate_target(tmp_path, cli):
 
 @pytest.mark.realdata
 def test_fr1_rpy_as_a_global_shutter_camera_has_direct_constraints_only(tmp_path, cli):
-    """The same frames with the camera declared a global shutter (``mapping: {readout_s: 0}``):
+    """The same frames with the camera declared a global shutter (``features: {readout_s: 0}``):
     direct keyframe constraints only, no ORB edges; measured 22.3-23.7 mm (the tracker alone: 27.3 mm)."""
     from directfusion.evaluation import EvaluationConfig, Evaluator
 
     data = data_path("tum_fr1_rpy")
     cfg = tmp_path / "global.yaml"
-    cfg.write_text(yaml.safe_dump({"mapping": {"readout_s": 0.0}}))
+    cfg.write_text(yaml.safe_dump({"features": {"readout_s": 0.0}}))
     out = tmp_path / "o"
     res = cli("reconstruct", data, "--rig", "tum-fr1", "-o", out, "--max-frames", "200", "--config", cfg, "--no-map")
     assert res.code == 0, res.stderr
-    used = yaml.safe_load((out / "config.yaml").read_text())["config"]["mapping"]
-    assert used["readout_s"] == 0.0 and used["orb_neighbours"] == 0 and used["neighbours"] == 8
+    used = yaml.safe_load((out / "config.yaml").read_text())["config"]
+    assert used["features"]["readout_s"] == 0.0 and used["mapping"]["strategy"] == "global-shutter"
+    assert used["mapping"]["orb_neighbours"] == 0 and used["mapping"]["neighbours"] == 8
     st = json.loads((out / "stats.json").read_text())
     assert st["summary"]["lost"] == 0 and st["graph"]["edges"].get("orb", 0) == 0
     ev = Evaluator(EvaluationConfig()).run(read_tum(out / "trajectory.tum"), read_tum(data / "groundtruth.txt"))

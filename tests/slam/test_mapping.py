@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from directfusion.geometry import inv_T, make_T, se3_exp, so3_exp
-from directfusion.slam.mapping import KeyframeRecord, LocalMapper, MapGraph, MappingConfig, information
+from directfusion.slam.mapping import ConstraintNoise, KeyframeRecord, LocalMapper, MapGraph, MappingConfig, information
 from directfusion.slam.optimize import edge_residuals, optimize_pose_graph
 from directfusion.slam.posegraph import PoseGraph
 from directfusion.geometry import pose_delta
@@ -245,20 +245,55 @@ def test_local_mapper_constrains_nearby_keyframes_and_removes_odometry_error():
     assert all(s["ms"] > 0 for s in lm.stats)
 
 
-def test_mapping_config_is_chosen_for_the_camera_shutter():
-    """Unset fields follow the camera: ORB + PnP constraints and unrolled features for a rolling
-    shutter, direct constraints only for a global one; given values always win."""
-    from directfusion.errors import TrackingError
+def test_mapping_strategy_is_chosen_for_the_camera_shutter():
+    """``auto`` follows the camera: ORB + PnP constraints for a rolling shutter, direct constraints
+    only for a global one; an explicit strategy and given values always win."""
+    from directfusion.config import ConfigError
+    from directfusion.slam.mapping import STRATEGIES
 
     rolling = MappingConfig().resolved(0.025)
-    assert (rolling.readout_s, rolling.orb_neighbours, rolling.neighbours, rolling.optimise_iterations) == (0.025, 4, 4, 3)
+    assert rolling.strategy == "rolling-shutter"
+    assert (rolling.orb_neighbours, rolling.neighbours, rolling.optimise_iterations) == (4, 4, 3)
     glob = MappingConfig().resolved(0.0)
-    assert (glob.readout_s, glob.orb_neighbours, glob.neighbours, glob.optimise_iterations) == (0.0, 0, 8, 5)
-    forced = MappingConfig(readout_s=0.0, neighbours=6).resolved(0.025)  # the config says global shutter
-    assert (forced.readout_s, forced.orb_neighbours, forced.neighbours) == (0.0, 0, 6)
+    assert glob.strategy == "global-shutter"
+    assert (glob.orb_neighbours, glob.neighbours, glob.optimise_iterations) == (0, 8, 5)
+    for name, values in STRATEGIES.items():
+        r = MappingConfig(strategy=name).resolved(0.025 if name == "global-shutter" else 0.0)  # the config wins
+        assert r.strategy == name and all(getattr(r, k) == v for k, v in values.items())
+    forced = MappingConfig(strategy="global-shutter", neighbours=6).resolved(0.025)
+    assert (forced.orb_neighbours, forced.neighbours) == (0, 6)
     assert MappingConfig(orb_neighbours=2).resolved(0.03).orb_neighbours == 2
     assert rolling.resolved(0.0) == rolling  # resolving twice changes nothing
-    with pytest.raises(TrackingError, match="readout_s"):
-        MappingConfig(readout_s=-1.0)
-    with pytest.raises(TrackingError, match="optimise_iterations"):
+    with pytest.raises(ConfigError, match=r"^strategy: expected one of auto, rolling-shutter, global-shutter, got 'fast'$"):
+        MappingConfig(strategy="fast")
+    with pytest.raises(ConfigError, match=r"^optimise_iterations: expected an integer >= 1, got 0$"):
         MappingConfig(optimise_iterations=0)
+    with pytest.raises(ConfigError, match=r"^sigma_translation: expected a number > 0"):
+        MappingConfig(noise=ConstraintNoise(sigma_translation=0))
+
+
+def test_keyframe_features_do_not_depend_on_who_asks():
+    """A record's ORB features are made once, as its spec says, whichever thread asks first."""
+    from directfusion.camera import Intrinsics
+    from directfusion.slam.mapping import KeyframeFeatures
+
+    rng = np.random.default_rng(3)
+    gray = (rng.random((120, 160)) * 255).astype(np.uint8)
+    gray = np.kron(gray[::8, ::8], np.ones((8, 8), np.uint8))  # blocky texture: corners to find
+    depth = np.full(gray.shape, 1.5, np.float32)
+    K = Intrinsics(160, 120, 150.0, 150.0, 80.0, 60.0)
+    spec = KeyframeFeatures(K, n_features=200, readout_s=0.0)
+    assert KeyframeRecord(0, 0, 0.0, -1, np.eye(4), gray8=gray, depth=depth).ensure_orb() is None  # no spec: none
+    rec = KeyframeRecord(0, 0, 0.0, -1, np.eye(4), gray8=lambda: gray, depth=depth, features=spec)
+    got = []
+    threads = [threading.Thread(target=lambda: got.append(rec.ensure_orb())) for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(got) == 4 and all(g is got[0] for g in got) and got[0] is not None
+    assert 0 < len(got[0].keypoints) <= 200
+    alone = KeyframeRecord(1, 0, 0.0, -1, np.eye(4), gray8=gray, depth=depth, features=spec).ensure_orb()
+    np.testing.assert_array_equal(alone.keypoints, got[0].keypoints)
+
+

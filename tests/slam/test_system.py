@@ -15,6 +15,7 @@ from directfusion.evaluation import Evaluator, EvaluationConfig
 from directfusion.frame import Capture
 from directfusion.geometry import inv_T, se3_exp
 from directfusion.geometry import pose_delta
+from directfusion.slam.mapping import FeaturesConfig
 from directfusion.slam.system import Reconstruction, ReconstructConfig, reconstruct
 
 
@@ -262,14 +263,31 @@ def test_unregistered_capture_is_refused():
 
 
 def test_config_checks():
-    from directfusion.errors import DirectFusionError
+    from directfusion.config import ConfigError, from_mapping
 
-    with pytest.raises(DirectFusionError, match="on_bad_frame"):
+    with pytest.raises(ConfigError, match=r"^on_bad_frame: expected one of skip, error, got 'ignore'$"):
         ReconstructConfig(on_bad_frame="ignore")
-    with pytest.raises(DirectFusionError, match="map_queue"):
+    with pytest.raises(ConfigError, match=r"^map_queue \(4\) must be larger than map_lag_frames \(10\)$"):
         ReconstructConfig(map_queue=4, map_lag_frames=10)
-    with pytest.raises(DirectFusionError, match="realtime_speed"):
+    with pytest.raises(ConfigError, match=r"^realtime_speed: expected a number > 0, got 0\.0$"):
         ReconstructConfig(realtime_speed=0)
+    # a config file's options are named by their path
+    with pytest.raises(ConfigError, match=r"^reconstruct\.mapping\.noise\.robust_scale: expected a number > 0, got -1\.0$"):
+        from_mapping(ReconstructConfig, {"mapping": {"noise": {"robust_scale": -1}}}, "reconstruct")
+    with pytest.raises(ConfigError, match=r"^reconstruct\.features\.orb_features: expected an integer >= 1, got 0$"):
+        from_mapping(ReconstructConfig, {"features": {"orb_features": 0}}, "reconstruct")
+    with pytest.raises(ConfigError, match=r"^reconstruct\.loop\.min_inliers: expected an integer >= 6, got 3$"):
+        from_mapping(ReconstructConfig, {"loop": {"min_inliers": 3}}, "reconstruct")
+
+
+def test_the_camera_chooses_features_and_strategy_and_the_run_records_it():
+    from directfusion.rig import load_rig
+
+    rolling = Reconstruction(load_rig("tum-fr1"), ReconstructConfig()).config
+    assert rolling.features.readout_s == 0.025 and rolling.mapping.strategy == "rolling-shutter"
+    glob = Reconstruction(load_rig("tum-fr1"), ReconstructConfig(features=FeaturesConfig(readout_s=0.0))).config
+    assert glob.features.readout_s == 0.0 and glob.mapping.strategy == "global-shutter"
+    assert glob.mapping.orb_neighbours == 0 and glob.mapping.neighbours == 8
 
 
 def test_a_run_that_fails_late_keeps_its_trajectory_marked_incomplete(lap, tmp_path, monkeypatch, cli):

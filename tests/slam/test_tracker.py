@@ -215,12 +215,16 @@ def test_unregistered_rig_is_refused():
 
 
 def test_config_validation():
-    with pytest.raises(TrackingError, match="reference"):
+    from directfusion.config import ConfigError
+
+    with pytest.raises(ConfigError, match=r"^reference: expected one of previous, keyframe, got 'nearest'$"):
         TrackerConfig(reference="nearest")
-    with pytest.raises(TrackingError, match="finest_level"):
+    with pytest.raises(ConfigError, match=r"^finest_level \(2\) must be below levels \(2\)$"):
         TrackerConfig(levels=2, finest_level=2)
-    with pytest.raises(TrackingError, match="pyramid"):
+    with pytest.raises(ConfigError, match=r"^pyramid: expected one of"):
         TrackerConfig(pyramid="gpu")
+    with pytest.raises(ConfigError, match=r"^relocalise_min_inliers: expected an integer >= 6, got 3$"):
+        TrackerConfig(relocalise_min_inliers=3)
 
 
 def test_old_keyframes_are_evicted_to_bound_memory(room):
