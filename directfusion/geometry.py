@@ -137,12 +137,18 @@ def _log_D(theta, xp=np):
     return xp.where(series, 1 / 12 + t2 / 720 + t2 * t2 / 30240, (1 - A / (2 * B)) / (th * th))
 
 
+def _series_matrix(w: np.ndarray, i: int, j: int) -> np.ndarray:
+    """``I + c_i W + c_j W²`` with ``W = hat(w)`` and ``(c_0, c_1, c_2) = (A, B, C)`` of
+    :func:`_coeffs` (Rodrigues' exp is ``I + A W + B W²``, the left Jacobian ``I + B W + C W²``)."""
+    w = np.asarray(w, dtype=np.float64)
+    c = _coeffs(np.einsum("...i,...i->...", w, w))
+    W = hat(w)
+    return np.eye(3) + c[i][..., None, None] * W + c[j][..., None, None] * (W @ W)
+
+
 def so3_exp(w: np.ndarray) -> np.ndarray:
     """Rotation matrices ``(..., 3, 3)`` from axis-angle vectors ``(..., 3)`` (Rodrigues)."""
-    w = np.asarray(w, dtype=np.float64)
-    A, B, _ = _coeffs(np.einsum("...i,...i->...", w, w))
-    W = hat(w)
-    return np.eye(3) + A[..., None, None] * W + B[..., None, None] * (W @ W)
+    return _series_matrix(w, 0, 1)
 
 
 def so3_log(R: np.ndarray) -> np.ndarray:
@@ -264,10 +270,7 @@ def se3_exp_torch(xi):
 
 def so3_left_jacobian(w: np.ndarray) -> np.ndarray:
     """Left Jacobians ``(..., 3, 3)`` of SO(3) at rotation vectors ``(..., 3)``: ``I + B W + C W²``."""
-    w = np.asarray(w, dtype=np.float64)
-    _, B, C = _coeffs(np.einsum("...i,...i->...", w, w))
-    W = hat(w)
-    return np.eye(3) + B[..., None, None] * W + C[..., None, None] * (W @ W)
+    return _series_matrix(w, 1, 2)
 
 
 def adjoint(T: np.ndarray) -> np.ndarray:

@@ -183,23 +183,23 @@ def _distort_modified_bc(x: np.ndarray, y: np.ndarray, c: list[np.float32], w: l
     x *= b  # xf
     y *= b  # yf
     np.multiply(x, y, out=xy)
-    np.multiply(x, x, out=a)
-    a *= two
-    a += r2
-    a *= c[3]  # r4
-    np.multiply(xy, c[2], out=t)
-    t *= two
-    t += a
-    np.multiply(y, y, out=a)
-    a *= two
-    a += r2
-    a *= c[2]  # r5
-    np.multiply(xy, c[3], out=b)
-    b *= two
-    b += a
+    _tangential(x, xy, r2, c[3], c[2], two, a, t)  # r4, then dx - xf
+    _tangential(y, xy, r2, c[2], c[3], two, a, b)  # r5, then dy - yf
     x += t  # dx
     y += b  # dy
     return x, y
+
+
+def _tangential(u, xy, r2, c_sq, c_xy, two, a, out) -> None:
+    """``out = 2 c_xy xy + c_sq (r2 + 2 u²)``, one tangential term, in librealsense's float32
+    operation order (``a``: scratch)."""
+    np.multiply(u, u, out=a)
+    a *= two
+    a += r2
+    a *= c_sq
+    np.multiply(xy, c_xy, out=out)
+    out *= two
+    out += a
 
 
 def _check_trunc_semantics() -> bool:

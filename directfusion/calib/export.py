@@ -114,24 +114,22 @@ def _orb_text(write) -> str:
     return w.text()
 
 
+#: ORB-SLAM2's own defaults for the extractor and viewer (its example settings files), written
+#: after the camera so that a settings file runs as it is
+_ORB_DEFAULTS = {
+    "ORBextractor.nFeatures": 1000, "ORBextractor.scaleFactor": 1.2, "ORBextractor.nLevels": 8,
+    "ORBextractor.iniThFAST": 20, "ORBextractor.minThFAST": 7,
+    "Viewer.KeyFrameSize": 0.05, "Viewer.KeyFrameLineWidth": 1, "Viewer.GraphLineWidth": 0.9,
+    "Viewer.PointSize": 2, "Viewer.CameraSize": 0.08, "Viewer.CameraLineWidth": 3,
+    "Viewer.ViewpointX": 0, "Viewer.ViewpointY": -0.7, "Viewer.ViewpointZ": -1.8, "Viewer.ViewpointF": 500,
+}
+
+
 def _orb_common(fs, fps: float) -> None:
     fs.write("Camera.fps", float(fps))
     fs.write("Camera.RGB", 1)
-    fs.write("ORBextractor.nFeatures", 1000)
-    fs.write("ORBextractor.scaleFactor", 1.2)
-    fs.write("ORBextractor.nLevels", 8)
-    fs.write("ORBextractor.iniThFAST", 20)
-    fs.write("ORBextractor.minThFAST", 7)
-    fs.write("Viewer.KeyFrameSize", 0.05)
-    fs.write("Viewer.KeyFrameLineWidth", 1)
-    fs.write("Viewer.GraphLineWidth", 0.9)
-    fs.write("Viewer.PointSize", 2)
-    fs.write("Viewer.CameraSize", 0.08)
-    fs.write("Viewer.CameraLineWidth", 3)
-    fs.write("Viewer.ViewpointX", 0)
-    fs.write("Viewer.ViewpointY", -0.7)
-    fs.write("Viewer.ViewpointZ", -1.8)
-    fs.write("Viewer.ViewpointF", 500)
+    for key, value in _ORB_DEFAULTS.items():
+        fs.write(key, value)
 
 
 def _orb_camera(fs, K: np.ndarray, dist: np.ndarray, width: int, height: int) -> None:

@@ -175,6 +175,20 @@ def _save(fig, path: Path) -> None:
     atomic_write_bytes(path, buf.getvalue())
 
 
+def _image_plot(fig, ax, w: int, h: int, title: str, path: Path) -> str:
+    """Finish a plot over a ``w`` x ``h`` image (pixel centres, y down), save it, return its name."""
+    import matplotlib.pyplot as plt  # heavy (matplotlib): only when a report draws plots
+
+    ax.set_xlim(-0.5, w - 0.5)
+    ax.set_ylim(h - 0.5, -0.5)
+    ax.set_aspect("equal")
+    ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    _save(fig, path)
+    plt.close(fig)
+    return path.name
+
+
 def _plots(result, folder: Path) -> list[str]:
     import matplotlib
 
@@ -211,14 +225,8 @@ def _plots(result, folder: Path) -> list[str]:
         scale = 0.1 * max(w, h) / max(float(np.percentile(np.linalg.norm(r, axis=1), 95)) if len(r) else 1.0, 1e-6)
         ax.quiver(uv[:, 0], uv[:, 1], r[:, 0], r[:, 1], angles="xy", scale_units="xy", scale=1.0 / scale, width=0.002,
                   color="tab:red")
-        ax.set_xlim(-0.5, w - 0.5)
-        ax.set_ylim(h - 0.5, -0.5)
-        ax.set_aspect("equal")
-        ax.set_title(f"{cr.name}: residuals (projected − observed) x{scale:.0f}; RMS {cr.rms_px:.3f} px", fontsize=9)
-        fig.tight_layout()
-        _save(fig, folder / f"residuals_{cr.name}.png")
-        plt.close(fig)
-        names.append(f"residuals_{cr.name}.png")
+        names.append(_image_plot(fig, ax, w, h, f"{cr.name}: residuals (projected − observed) x{scale:.0f}; "
+                                 f"RMS {cr.rms_px:.3f} px", folder / f"residuals_{cr.name}.png"))
         fig, ax = plt.subplots(figsize=(8, 8 * h / w + 0.5))
         for k in cr.keys:
             c = cr.corners[k].reshape(result.board.rows, result.board.cols, 2)
@@ -226,14 +234,8 @@ def _plots(result, folder: Path) -> list[str]:
             ax.plot(outline[:, 0], outline[:, 1], lw=0.8)
             ax.plot(c[..., 0].ravel(), c[..., 1].ravel(), ".", ms=1.5, color="k")
         ax.plot([-0.5, w - 0.5, w - 0.5, -0.5, -0.5], [-0.5, -0.5, h - 0.5, h - 0.5, -0.5], color="0.5")
-        ax.set_xlim(-0.5, w - 0.5)
-        ax.set_ylim(h - 0.5, -0.5)
-        ax.set_aspect("equal")
-        ax.set_title(f"{cr.name}: corner coverage {cr.coverage:.0%} of the image ({len(cr.keys)} views)", fontsize=9)
-        fig.tight_layout()
-        _save(fig, folder / f"coverage_{cr.name}.png")
-        plt.close(fig)
-        names.append(f"coverage_{cr.name}.png")
+        names.append(_image_plot(fig, ax, w, h, f"{cr.name}: corner coverage {cr.coverage:.0%} of the image "
+                                 f"({len(cr.keys)} views)", folder / f"coverage_{cr.name}.png"))
     return names
 
 

@@ -22,6 +22,7 @@ from directfusion.frame import Capture, Frame
 from directfusion.io.atomic import atomic_write_text, clean_stale_temporaries, prepare_output_dir
 from directfusion.yamlfile import dump_yaml, read_yaml_mapping
 from directfusion.io.images import read_color, read_depth, write_color, write_depth
+from directfusion.io.text import is_file, read_text
 from directfusion.rig import Rig
 
 log = logging.getLogger(__name__)
@@ -47,14 +48,6 @@ class FrameRecord(tuple):
     color = property(lambda s: s[2])
     depth = property(lambda s: s[3])
     depth_timestamp = property(lambda s: s[4])
-
-
-def _is_file(p: Path) -> bool:
-    """``Path.is_file()`` that treats unusable names (too long, ...) from an index as absent files."""
-    try:
-        return p.is_file()
-    except (OSError, ValueError):
-        return False
 
 
 def is_capture_folder(path: str | Path) -> bool:
@@ -120,24 +113,19 @@ class CaptureFolder(Capture):
             self.metadata["source"] = meta["source"]
         rig_file = self.path / names["rig"]
         if rig is None:
-            if not _is_file(rig_file):
+            if not is_file(rig_file):
                 raise CaptureError(f"rig file {rig_file.name} is missing", self.path)
             rig = Rig.load(rig_file)
         self.rig = rig
         index_file = self.path / names["index"]
-        try:
-            text = index_file.read_text(encoding="utf-8")
-        except FileNotFoundError:
-            raise CaptureError("frame index is missing", index_file) from None
-        except (OSError, UnicodeDecodeError) as e:
-            raise CaptureError(f"cannot read: {e}", index_file) from None
+        text = read_text(index_file, CaptureError, "frame index is missing")
         self.records = parse_frames_txt(text, str(index_file))
         n_meta = meta.get("frames")
         if n_meta is not None and n_meta != len(self.records):
             raise CaptureError(f"frames: capture.yaml says {n_meta}, {index_file.name} lists {len(self.records)}", meta_path)
         for r in self.records:
             for rel in (r.color, r.depth):
-                if not _is_file(self.path / rel):
+                if not is_file(self.path / rel):
                     raise CaptureError(f"frame {r.index}: file {rel} named in {index_file.name} is missing", self.path)
 
     def __len__(self) -> int:

@@ -15,6 +15,7 @@ import numpy as np
 from directfusion.errors import TrajectoryError
 from directfusion.geometry import R_to_quat, make_T, quat_to_R
 from directfusion.io.atomic import atomic_write_text
+from directfusion.io.text import read_text
 
 __all__ = ["Trajectory", "read_tum", "write_tum", "parse_tum"]
 
@@ -96,12 +97,7 @@ def parse_tum(text: str, source: str = "trajectory") -> Trajectory:
 def read_tum(path: str | Path) -> Trajectory:
     """Read a TUM trajectory file (see :func:`parse_tum`)."""
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise TrajectoryError("trajectory file not found", p) from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise TrajectoryError(f"cannot read trajectory file: {e}", p) from None
+    text = read_text(p, TrajectoryError, "trajectory file not found", "cannot read trajectory file")
     traj = parse_tum(text, str(p))
     if not len(traj):
         raise TrajectoryError("trajectory file holds no poses", p)

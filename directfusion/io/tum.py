@@ -17,6 +17,7 @@ import numpy as np
 from directfusion.errors import CaptureError, RigError
 from directfusion.frame import Capture, Frame
 from directfusion.io.images import read_color, read_depth
+from directfusion.io.text import is_file, read_text
 from directfusion.rig import Rig, load_rig
 
 log = logging.getLogger(__name__)
@@ -27,14 +28,6 @@ ASSOCIATION_FILES = ("rgbd_assoc.txt", "associations.txt", "associate.txt")
 MAX_DIFF = 0.02
 
 
-def _is_file(p: Path) -> bool:
-    """``Path.is_file()`` that treats unusable names (too long, ...) from an index as absent files."""
-    try:
-        return p.is_file()
-    except (OSError, ValueError):
-        return False
-
-
 def is_tum_folder(path: str | Path) -> bool:
     p = Path(path)
     return (p / "rgb.txt").is_file() and (p / "depth.txt").is_file()
@@ -42,12 +35,7 @@ def is_tum_folder(path: str | Path) -> bool:
 
 def read_tum_list(path: Path, columns: int = 2) -> list[list[str]]:
     """Rows of a TUM list file (``#`` comments skipped); each row has at least ``columns`` fields."""
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise CaptureError("file not found", path) from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise CaptureError(f"cannot read: {e}", path) from None
+    text = read_text(path, CaptureError)
     rows = []
     for lineno, raw in enumerate(text.splitlines(), 1):
         line = raw.strip()
@@ -155,7 +143,7 @@ class TumCapture(Capture):
             raise CaptureError(f"RGB timestamps are not increasing at frame {bad[0] + 1} ({float(ts[bad[0] + 1])!r})", self.path)
         for (_, rp), (_, dp) in zip(self._rgb, self._depth):
             for rel in (rp, dp):
-                if not _is_file(self.path / rel):
+                if not is_file(self.path / rel):
                     raise CaptureError(f"file {rel} listed in the index is missing", self.path)
         gt = self.path / "groundtruth.txt"
         if gt.is_file():
