@@ -7,6 +7,8 @@ to do about it. The CLI prints it as ``error: <message>`` and exits with code 1.
 
 from __future__ import annotations
 
+import math
+
 import reprlib
 from pathlib import Path
 from typing import Any
@@ -26,6 +28,18 @@ def brief(value: Any) -> str:
     many times over); a message quotes enough of it to recognise, never all of it.
     """
     return _BRIEF.repr(value)
+
+
+def positive_number(value: Any, error: type, not_number: str, not_positive: str) -> float:
+    """``float(value)`` when it is a finite number above 0; else ``error(f"{not_number}, got …")``
+    (not a number) or ``error(f"{not_positive}, got …")`` (0, negative, inf, nan)."""
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise error(f"{not_number}, got {brief(value)}") from None
+    if not math.isfinite(v) or v <= 0:
+        raise error(f"{not_positive}, got {brief(value)}")
+    return v
 
 
 class DirectFusionError(Exception):

@@ -15,7 +15,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from directfusion.camera import FOCAL_RANGE, Distortion, Intrinsics, image_size_problem
-from directfusion.errors import CaptureError, RigError, brief
+from directfusion.errors import CaptureError, RigError, brief, positive_number
 from directfusion.geometry import NonRigidError, as_rigid, inv_T, make_T
 from directfusion.yamlfile import dump_yaml, read_yaml_mapping
 
@@ -77,12 +77,8 @@ class Rig:
                 raise RigError(f"{role}: {cam_name!r} is not one of the cameras ({', '.join(self.cameras)})")
         self.depth_camera = depth_camera
         self.color_camera = color_camera
-        try:
-            ds = float(depth_scale)
-        except (TypeError, ValueError):
-            raise RigError(f"depth_scale: must be a number (metres per depth unit), got {brief(depth_scale)}") from None
-        if not math.isfinite(ds) or ds <= 0:
-            raise RigError(f"depth_scale: must be a positive number (metres per depth unit), got {brief(depth_scale)}")
+        ds = positive_number(depth_scale, RigError, "depth_scale: must be a number (metres per depth unit)",
+                             "depth_scale: must be a positive number (metres per depth unit)")
         lo, hi = DEPTH_SCALE_RANGE
         if not lo <= ds <= hi:
             raise RigError(f"depth_scale: {ds:g} metres per depth unit is outside [{lo:g}, {hi:g}] "

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from directfusion.errors import InputError, brief
+from directfusion.errors import InputError, brief, positive_number
 from directfusion.yamlfile import read_yaml_mapping
 
 __all__ = ["Board", "BoardError", "load_board", "builtin_boards", "canonical_corner_order", "BOARD_SCHEMA"]
@@ -63,12 +63,8 @@ class Board:
             if not lo <= v <= hi:
                 raise BoardError(f"board {k}: {v} inner corners; a checkerboard detector needs {lo} to {hi} a side")
             object.__setattr__(self, k, int(v))
-        try:
-            sq = float(self.square)
-        except (TypeError, ValueError):
-            raise BoardError(f"board square size must be a number in metres, got {brief(self.square)}") from None
-        if not np.isfinite(sq) or sq <= 0:
-            raise BoardError(f"board square size must be positive (metres), got {brief(self.square)}")
+        sq = positive_number(self.square, BoardError, "board square size must be a number in metres",
+                             "board square size must be positive (metres)")
         lo_m, hi_m = SQUARE_RANGE_M
         if not lo_m <= sq <= hi_m:
             hint = f" (did you mean {sq:g}mm?)" if 1 < sq <= 1000 else ""
