@@ -29,10 +29,10 @@ _MAX = 4
 def default_threads() -> int:
     """Threads that split one frame by default: 1.
 
-    Measured on 2-core machines (bench/align.py, 640x480): one frame on one thread takes
-    1.8 ms (exact) where two threads take 2.5 ms, because waiting for the second part costs more
-    than it saves at this size, and batch runs already use a process per core. Pass
-    ``threads=2`` to split a frame anyway (large frames, an otherwise idle machine).
+    At 640x480 a frame's parts are too small for a second thread to pay for the wait on it (on
+    2 cores one thread is faster: ``bench/align.py``, bench/RESULTS.md), and batch runs already
+    use a process per core. Pass ``threads=2`` to split a frame anyway (large frames, an
+    otherwise idle machine).
     """
     return 1
 

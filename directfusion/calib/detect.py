@@ -9,7 +9,7 @@ image unless fixed (a window reaching the neighbouring corners biases them: Open
 alone is off by 0.2-0.3 px RMS; either detector followed by the adapted ``cornerSubPix`` by
 0.05 px, and the two refined results agree where both find the board (to 0.001 px on OpenCV's
 sample and the D435i set, to a few hundredths of a pixel on noisy renders). ``detector="auto"`` therefore runs the
-classic detector first (3-10 ms per 640x480 image) and SB (40-300 ms) only where the classic one
+classic detector first (an order of magnitude faster) and SB only where the classic one
 fails or its refined grid is irregular; ``"sb-first"`` is the other order (same corners, slower).
 
 Corners are returned in the board's canonical order (:func:`~directfusion.calib.board.canonical_corner_order`).

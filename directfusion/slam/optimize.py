@@ -9,9 +9,10 @@ edges at once,
 
 the normal equations are assembled block-sparse (dense for small windows, ``scipy.sparse`` for the
 whole graph) and the Cauchy loss enters as iteratively re-weighted least squares
-(``w = 1 / (1 + s / c²)``, ``s`` the whitened squared error). A window of 25 keyframes and ~150
-edges takes about 2 ms; :meth:`PoseGraph.optimize` (scipy's trust region with finite-difference
-Jacobians) takes ~300 ms for the same graph. Both reach the same optimum (tests/slam/test_optimize.py).
+(``w = 1 / (1 + s / c²)``, ``s`` the whitened squared error). Analytic Jacobians and the sparse
+normal equations are why this and not :meth:`PoseGraph.optimize` (scipy's trust region with
+finite-difference Jacobians, two orders of magnitude slower on a local window) runs in the back
+end; both reach the same optimum (tests/slam/test_mapping.py).
 
 :func:`optimize_pose_graph` optimises the nodes ``free`` (default: all but ``fixed``) using every
 edge that touches a free node; other nodes stay as they are (a local-mapping window is its

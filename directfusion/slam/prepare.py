@@ -15,9 +15,8 @@ keyframe. What every frame needs is cheap:
 
 The full undistorted level 0 and depth (:attr:`PreparedFrame.pyramid`) are made on first use:
 relocalisation and users of the pyramid; keyframes read their level-0 pixels through the lens as
-well (:class:`LensView`) and resample only the depth. On TUM fr1 this takes the preparation of a
-frame from 1.2-1.4 ms (grey and depth undistorted, then the pyramid) to 0.72 ms, of which the
-depth's metric conversion is 0.3 ms (one thread, median of 40 frames, same run). Pixels of the pinhole image that see no recorded pixel (the corners of a
+well (:class:`LensView`) and resample only the depth: a frame's grey image is never undistorted
+whole unless someone asks for it. Pixels of the pinhole image that see no recorded pixel (the corners of a
 barrel-undistorted image) are NaN, never black: they are neither selected nor matched.
 
 Cameras without distortion use the recorded images directly.

@@ -7,16 +7,16 @@ it covers. That is what OpenCV's ``INTER_AREA`` resize computes for a factor of 
 uses); OpenCV's ``pyrDown`` instead keeps a Gaussian-blurred *even* pixel, which shifts the
 centre by a quarter pixel per level, so it is not used.
 
-Three interchangeable implementations build the intensity pyramid (``method``); medians for
-three 640x480 levels on the shared 2-core development machine (``bench/track.py``):
+Three interchangeable implementations build the intensity pyramid (``method``), fastest first
+(``bench/track.py`` times them, bench/RESULTS.md):
 
-* ``"opencv"`` (default): ``cv2.resize(..., INTER_AREA)``, 0.05 ms;
-* ``"torch"``: ``F.avg_pool2d(x, 2)``, the same numbers, batch-first, 0.9 ms (one thread);
+* ``"opencv"`` (default): ``cv2.resize(..., INTER_AREA)``;
+* ``"torch"``: ``F.avg_pool2d(x, 2)``, the same numbers, batch-first;
 * ``"kornia"``: ``kornia.geometry.transform.build_pyramid`` (5x5 binomial blur + bilinear
-  halving, centre-consistent too), 5.5 ms: above the whole per-frame budget on its own.
+  halving, centre-consistent too): by itself above the whole per-frame budget.
 
-Likewise kornia's ``spatial_gradient`` (2.4 ms at 640x480) is replaced by OpenCV central
-differences (0.18 ms, :func:`image_gradients`), computed only for reference frames.
+Likewise kornia's ``spatial_gradient`` is replaced by OpenCV central differences (an order of
+magnitude faster, :func:`image_gradients`), computed only for reference frames.
 
 Depth is float32 metres with NaN where invalid throughout the tracker: area averages, bilinear
 samples and comparisons that touch a hole are then invalid by themselves, without masks.

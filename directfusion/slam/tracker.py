@@ -32,12 +32,11 @@ a frame becomes a keyframe when the rotation (3 deg) or translation (10 % of the
 from that keyframe, or the overlap or inlier share, crosses a threshold; only keyframes pay for
 building reference data (selected pixels, points, Jacobians). ``reference="previous"`` aligns every
 frame to the previous one instead (reference data built for every frame; keyframes are still
-selected, for relocalisation and a back end). On TUM fr1/rpy, 200 frames (per-frame RPE, evo's
-association): keyframes at 3 deg 4.61 mm / 0.355 deg, ATE 27 mm (46 % of the frames are
-keyframes; the default), at 3.5 deg 4.83 / 0.375 (40 %), at 5 deg 5.12 / 0.386; previous frame
-4.59 / 0.354; the default without the frame clock 4.56 / 0.431, with the depth-time model
-4.78 / 0.361. Distant views differ more in motion blur and rolling shutter. Timings in
-``bench/track.py``.
+selected, for relocalisation and a back end). The 3 degrees trade drift (fewer keyframes, fewer
+re-anchorings) against how different a frame may look from its keyframe: distant views differ
+more in motion blur and rolling shutter. They, the frame clock and the depth-time model were
+compared on TUM fr1/rpy frames 0-199 (chosen there); ``bench/track.py`` measures accuracy and
+time (bench/RESULTS.md).
 
 Poses: ``T_world_cam`` of the colour camera, world = the first keyframe's camera (CONVENTIONS.md).
 A back end can move keyframes (:meth:`Tracker.set_keyframe_poses`); tracking continues from the

@@ -4,8 +4,8 @@ Fusion allocates some tens of MB of short-lived arrays per frame (full-resolutio
 per-cell and per-candidate temporaries), in two threads. glibc's defaults return large freed
 blocks to the kernel (``munmap`` for blocks above the mmap threshold, heap trimming above the
 trim threshold; the measurement thread's arena trims on nearly every frame), so the next frame
-page-faults the same memory back in: measured on fr1/rpy, the measurement thread spent about as
-much time in the kernel as in numpy, and the two-thread pipeline was slower than one thread.
+page-faults the same memory back in, and the measurement thread spends as much time in the
+kernel as in numpy (``bench/fuse.py`` shows the two-thread pipeline losing to one thread then).
 
 :func:`keep_freed_memory` raises both thresholds once per process (``mallopt``; Linux/glibc
 only, a no-op elsewhere). The cost is that up to ``trim_mib`` of freed memory may stay mapped.
