@@ -12,15 +12,9 @@ Public API:
 from directfusion.calib.board import Board, load_board
 from directfusion.calib.detect import DetectionConfig
 from directfusion.calib.export import EXPORT_FORMATS, export_rig
-from directfusion.calib.pipeline import (
-    CalibrateConfig,
-    CalibrationResult,
-    CameraObservations,
-    Calibrator,
-    SolverConfig,
-    calibrate,
-    calibrate_observations,
-)
+from directfusion.calib.observations import CameraObservations
+from directfusion.calib.pipeline import CalibrateConfig, CalibrationResult, Calibrator, calibrate, calibrate_observations
+from directfusion.calib.solver import SolverConfig
 from directfusion.calib.report import report_dict, write_report
 
 __all__ = [

@@ -30,7 +30,8 @@ from directfusion.geometry import inv_T, make_T, so3_exp, so3_log
 
 if TYPE_CHECKING:  # pragma: no cover
     from directfusion.calib.board import Board
-    from directfusion.calib.pipeline import CalibrationResult, CameraObservations
+    from directfusion.calib.observations import CameraObservations
+    from directfusion.calib.pipeline import CalibrationResult
 
 log = logging.getLogger(__name__)
 

@@ -28,10 +28,11 @@ import cv2
 import numpy as np
 
 from directfusion.calib.board import Board
-from directfusion.calib.detect import DetectionConfig, detect_corners
+from directfusion.calib.detect import DetectionConfig, detect_corners, find_any_board
 from directfusion.calib.selection import Candidate, Selection, SelectionConfig, edge_sharpness, select_views
 from directfusion.errors import CalibrationError, CaptureError, DirectFusionError
 from directfusion.geometry import inv_T, rotation_angle_deg
+from directfusion.io.realsense import RealSenseCapture
 from directfusion.io.tum import associate
 from directfusion.rig import Rig
 
@@ -170,8 +171,6 @@ def open_board_recording(path: str | Path) -> BoardRecording:
     Raises :class:`CalibrationError` when it has neither, :class:`CaptureError` when it cannot
     be read (missing, truncated, not a recording).
     """
-    from directfusion.io.realsense import RealSenseCapture
-
     p = Path(path)
     cap = RealSenseCapture(p, rgbd=False)
     streams = [s for s in STREAM_CAMERAS if s in cap.streams and cap.stream_index.get(s)]
@@ -234,8 +233,6 @@ def choose_views(rec: BoardRecording, board: Board, config: SelectionConfig) -> 
 
 def no_views_message(rec: BoardRecording, board: Board, selection: Selection) -> str:
     """Why nothing usable remains, with the board size the frames show when it is another one."""
-    from directfusion.calib.detect import find_any_board
-
     n = selection.counts.get("framesets", 0)
     found = {c: sum(d.corners is not None for d in rec.detections[c]) for c in rec.cameras}
     msg = (f"no usable view: {n} framesets, the whole {board.cols}x{board.rows} board found in "

@@ -29,6 +29,7 @@ import cv2
 import numpy as np
 
 from directfusion.calib.board import Board
+from directfusion.config import option, validate
 
 __all__ = ["SelectionConfig", "Candidate", "Selection", "edge_sharpness", "view_features", "ros_parameters",
            "select_views", "ROS_RANGES"]
@@ -52,16 +53,13 @@ class SelectionConfig:
         max_time_diff_frames: cameras' frames more than this many frame periods apart are not one frameset.
     """
 
-    views: int = 12
-    min_sharpness: float = 0.7
-    min_separation: float = 0.05
-    max_time_diff_frames: float = 0.5
+    views: int = option(12, ge=3, le=1000)
+    min_sharpness: float = option(0.7, gt=0, lt=1)
+    min_separation: float = option(0.05, ge=0)
+    max_time_diff_frames: float = option(0.5, gt=0)
 
     def __post_init__(self):
-        if not (isinstance(self.views, int) and 3 <= self.views <= 1000):
-            raise ValueError(f"views must be a whole number from 3 to 1000, got {self.views!r}")
-        if not 0 < self.min_sharpness < 1:
-            raise ValueError(f"min_sharpness must be between 0 and 1, got {self.min_sharpness}")
+        validate(self)
 
 
 @dataclass

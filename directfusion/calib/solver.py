@@ -22,11 +22,54 @@ import scipy.sparse as sp
 from scipy.optimize import least_squares
 
 from directfusion.calib.model import INTRINSIC_NAMES, project_points, project_with_jacobians
+from directfusion.config import option, validate
 from directfusion.geometry import so3_exp
 
 log = logging.getLogger(__name__)
 
-__all__ = ["Problem", "State", "Free", "SolveInfo", "solve", "lm_solve", "residuals", "covariance", "observation_rms"]
+__all__ = ["SolverConfig", "Problem", "State", "Free", "SolveInfo", "solve", "lm_solve", "residuals", "covariance", "observation_rms"]
+
+
+@dataclass
+class SolverConfig:
+    """Solver settings.
+
+    Attributes:
+        mode: ``joint`` (one solve of every camera together) or ``opencv`` (per-camera
+            ``calibrateCamera``, then ``stereoCalibrate`` with fixed intrinsics against the reference).
+        fix: intrinsics held fixed, from ``fx fy cx cy k1 k2 p1 p2 k3`` (distortion terms at 0;
+            e.g. ``[k3]`` as ROS's default two radial terms).
+        reject_outliers: leave out views whose residual is far above the rest.
+        outlier_factor: a view is an outlier above ``outlier_factor`` x the median view RMS of its
+            camera (and above ``outlier_min_px``).
+        outlier_min_px: RMS below which a view is never an outlier.
+        pair_factor: a paired view is not simultaneous when its extrinsics estimate is more than
+            ``pair_factor`` x the median deviation from the robust mean away (and beyond
+            ``pair_min_deg`` / ``pair_min_squares`` board squares).
+        select_distortion: per camera, drop the distortion terms the data does not support
+            (backward elimination by Wald tests at ``selection_p``: first ``p1 p2`` together or
+            ``k3``, then ``k2``, then ``k1``); off in ``opencv`` mode. A term that is not there
+            (a pinhole IR camera's tangential terms) otherwise only adds variance: free ``p1 p2``
+            trade off against the principal point and so against the extrinsic rotations.
+        selection_p: significance level of those tests (0.001: a term that is not there survives one
+            test in a thousand).
+        max_evaluations: cap on function evaluations per least-squares solve.
+    """
+
+    mode: str = option("joint", choices=("joint", "opencv"))
+    fix: tuple[str, ...] = option((), choices=INTRINSIC_NAMES)
+    select_distortion: bool = True
+    selection_p: float = option(0.001, gt=0, lt=1)
+    reject_outliers: bool = True
+    outlier_factor: float = option(3.0, gt=1)
+    outlier_min_px: float = option(0.5, ge=0)
+    pair_factor: float = option(6.0, gt=0)
+    pair_min_deg: float = option(0.5, ge=0)
+    pair_min_squares: float = option(0.25, ge=0)
+    max_evaluations: int = option(100, ge=1)
+
+    def __post_init__(self):
+        validate(self)
 
 
 @dataclass

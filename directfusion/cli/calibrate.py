@@ -69,7 +69,7 @@ def command(
     from directfusion.calib import CalibrateConfig, Calibrator, load_board
     from directfusion.calib.detect import DetectionConfig
     from directfusion.calib.export import EXPORT_FORMATS, export_rig
-    from directfusion.calib.pipeline import SolverConfig
+    from directfusion.calib import SolverConfig
     from directfusion.calib.report import write_report
     from directfusion.calib.sources import collect_images, parse_camera_option
     from directfusion.io.atomic import atomic_write_text, check_output_file, prepare_output_dir

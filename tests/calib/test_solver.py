@@ -6,7 +6,6 @@ import pytest
 
 from directfusion.calib import CalibrateConfig, SolverConfig, calibrate_observations
 from directfusion.calib.board import load_board
-from directfusion.calib.pipeline import radial_fold
 from directfusion.camera import Distortion, Intrinsics
 from directfusion.fixtures.boards import board_poses, project_corners
 from directfusion.rig import Rig
@@ -65,10 +64,3 @@ def test_fixed_parameters_stay_fixed():
     c = cr.intrinsics.distortion.coeffs
     assert c[2] == c[3] == c[4] == 0.0 and cr.std["k3"] == 0.0
     assert c[0] == pytest.approx(0.1, abs=0.01)
-
-
-def test_radial_fold_detection():
-    assert radial_fold(np.array([600, 600, 320, 240, 0.1, -0.2, 0, 0, 0.0]), (640, 480)) is None
-    # the D435i fit with every term free: k2 = 1.67, k3 = -6.5 folds over near the image corners
-    r = radial_fold(np.array([612.5, 612.9, 317.8, 238.2, -0.031, 1.67, 0, 0, -6.5]), (640, 480))
-    assert r is not None and 0.5 < r < 0.66

@@ -169,7 +169,7 @@ def test_one_image_copied_twelve_times_is_refused(pristine, tmp_path, cli):
 
 
 def test_repeated_views_are_found_and_distinct_ones_kept():
-    from directfusion.calib.pipeline import repeated_views
+    from directfusion.calib.observations import repeated_views
 
     rng = np.random.default_rng(3)
     a, b = rng.uniform(0, 640, (54, 2)), rng.uniform(0, 640, (54, 2))
