@@ -19,7 +19,8 @@ some frames motion-blurred, some partly out of view). Ours: ``calibrate --record
 (opening and playback, the board detected in every frame, view selection, the solve); the anchor,
 in the same run: the same opening and playback and OpenCV's ``findChessboardCorners`` +
 ``cornerSubPix`` on every frame. Beside it, not timed: OpenCV's ``calibrateCamera`` given every
-frame it found the board in (and ``stereoCalibrate`` on them), the accuracy the issue compares with.
+frame it found the board in (and ``stereoCalibrate`` on them), the accuracy the issue compares with,
+its RMS and worst view, and the same without the frames the fixture blurred.
 ``ratio`` is the CPU-time ratio (``time.process_time``; wall times are reported beside it).
 
     .venv/bin/python bench/calibrate.py [--repeat 3] [--workers 2]
@@ -110,23 +111,27 @@ def opencv_detect_recording(path: Path, pattern: tuple[int, int]
 
 
 def opencv_calibrate_all(found: dict[str, dict[int, np.ndarray]], sizes: dict[str, tuple[int, int]], pattern: tuple[int, int],
-                         square: float) -> tuple[dict[str, np.ndarray], dict[str, tuple[np.ndarray, np.ndarray]]]:
+                         square: float, leave_out: frozenset[int] = frozenset()):
     """The accuracy reference of the issue: ``calibrateCamera`` given every frame OpenCV found the
-    board in (no selection: blurred and repeated frames included), then ``stereoCalibrate``
-    (``CALIB_FIX_INTRINSIC``) of each camera against ``left`` on every frame both found."""
+    board in (no selection: blurred and repeated frames included) but ``leave_out``, then
+    ``stereoCalibrate`` (``CALIB_FIX_INTRINSIC``) of each camera against ``left`` on every frame
+    both found. Returns K, ``T_cam_left`` (R, t) and per camera (RMS px, worst view's RMS px)."""
     obj = np.zeros((pattern[0] * pattern[1], 3), np.float32)
     obj[:, :2] = np.mgrid[0 : pattern[0], 0 : pattern[1]].T.reshape(-1, 2) * square
-    K, D = {}, {}
-    for cam, cs in found.items():
+    K, D, rms = {}, {}, {}
+    use = {cam: {k: v for k, v in cs.items() if k not in leave_out} for cam, cs in found.items()}
+    for cam, cs in use.items():
         keys = sorted(cs)
-        _, K[cam], D[cam], _, _ = cv2.calibrateCamera([obj] * len(keys), [cs[k] for k in keys], sizes[cam], None, None)
+        r = cv2.calibrateCameraExtended([obj] * len(keys), [cs[k] for k in keys], sizes[cam], None, None)
+        K[cam], D[cam] = r[1], r[2]
+        rms[cam] = (float(r[0]), float(np.max(r[7])))
     ext = {}
-    for cam in [c for c in found if c != "left"]:
-        keys = sorted(set(found["left"]) & set(found[cam]))
-        r = cv2.stereoCalibrate([obj] * len(keys), [found["left"][k] for k in keys], [found[cam][k] for k in keys],
+    for cam in [c for c in use if c != "left"]:
+        keys = sorted(set(use["left"]) & set(use[cam]))
+        r = cv2.stereoCalibrate([obj] * len(keys), [use["left"][k] for k in keys], [use[cam][k] for k in keys],
                                 K["left"], D["left"], K[cam], D[cam], sizes[cam], flags=cv2.CALIB_FIX_INTRINSIC)
         ext[cam] = (r[5], r[6].ravel())  # T_cam_left
-    return K, ext
+    return K, ext, rms
 
 
 def bench_recording(args) -> None:
@@ -163,9 +168,13 @@ def bench_recording(args) -> None:
             cv_wall.append(time.perf_counter() - w0)
             cv2.setNumThreads(-1)
     t0 = time.perf_counter()
-    K_cv, ext_cv = opencv_calibrate_all(found_cv, size_cv, board.pattern_size, board.square)
+    K_cv, ext_cv, rms_cv = opencv_calibrate_all(found_cv, size_cv, board.pattern_size, board.square)
     cv_calib_s = time.perf_counter() - t0
     e_cv = _errors(K_cv, ext_cv, truth)
+    # the same without the frames the fixture blurred (known from the truth, not a selection)
+    K_sh, ext_sh, rms_sh = opencv_calibrate_all(found_cv, size_cv, board.pattern_size, board.square,
+                                                frozenset(int(f) for f in np.flatnonzero(motion.blurred)))
+    e_sh = _errors(K_sh, ext_sh, truth)
     err = {"focal_pct": 0.0, "rot_deg": 0.0}
     for c in res.rig.cameras:
         a, t = res.rig.intrinsics(c), truth.intrinsics(c)
@@ -192,6 +201,12 @@ def bench_recording(args) -> None:
         ("left-right baseline error mm", f"{err['right_baseline_mm']:.4f}", f"{e_cv['baseline_err_mm'].get('right', float('nan')):.4f}"),
         ("rgb translation error mm", f"{err['rgb_translation_mm']:.4f}", f"{e_cv['translation_err_mm'].get('rgb', float('nan')):.4f}"),
         ("max rotation error deg", f"{err['rot_deg']:.4f}", f"{e_cv['rot_err_deg_max']:.4f}"),
+        ("OpenCV RMS px / worst view px (left right rgb)", "-",
+         " ".join(f"{a:.2f}/{b:.1f}" for a, b in rms_cv.values())),
+        ("OpenCV without the blurred frames: max |fx, fy error| %", "-", f"{e_sh['fx_err_pct_max']:.4f}"),
+        ("  baseline / rgb translation error mm", "-",
+         f"{e_sh['baseline_err_mm'].get('right', float('nan')):.4f} / {e_sh['translation_err_mm'].get('rgb', float('nan')):.4f}"),
+        ("  max rotation error deg", "-", f"{e_sh['rot_err_deg_max']:.4f}"),
     ]
     w0 = max(len(r[0]) for r in rows)
     print(f"recording: {args.frames} frames rendered and written in {render_s:.1f} s")
@@ -210,6 +225,10 @@ def bench_recording(args) -> None:
         "opencv_all_frames_baseline_err_mm": round(e_cv["baseline_err_mm"].get("right", float("nan")), 5),
         "opencv_all_frames_rgb_translation_err_mm": round(e_cv["translation_err_mm"].get("rgb", float("nan")), 5),
         "opencv_all_frames_rot_err_deg_max": round(e_cv["rot_err_deg_max"], 5),
+        "opencv_all_frames_rms_px": {c: round(v[0], 4) for c, v in rms_cv.items()},
+        "opencv_all_frames_worst_view_px": {c: round(v[1], 3) for c, v in rms_cv.items()},
+        "opencv_sharp_frames_focal_err_pct_max": round(e_sh["fx_err_pct_max"], 5),
+        "opencv_sharp_frames_rot_err_deg_max": round(e_sh["rot_err_deg_max"], 5),
         "workers": args.workers,
     }))
 
