@@ -16,7 +16,7 @@ BOARD = load_board("9x6@0.025")
 
 def _det(cam, key, size=(640, 480), problem=None):
     ref = ImageRef(cam, key, Path(f"/nowhere/{cam}/{key}.png"))
-    corners = None if problem or size is None else np.full((BOARD.n_corners, 2), float(len(key)))
+    corners = None if problem or size is None else np.full((BOARD.n_corners, 2), 10.0 * ord(key))
     return ref, Detection(ref, size, corners, "classic" if corners is not None else None, problem)
 
 
@@ -46,3 +46,16 @@ def test_check_views_errors_below_min_and_warns_below_recommended():
     assert findings.warnings == ["camera left: only 5 usable views (12 recommended)"]
     with pytest.raises(CalibrationError, match="only 5 usable view"):
         check_views(obs, 6, 12, Findings())
+
+
+def test_a_copied_image_is_one_view():
+    pairs = [_det("left", "a"), _det("left", "b"), _det("left", "c")]
+    dets = [d for _, d in pairs]
+    dets[2].corners = dets[0].corners + 0.2  # "c" is "a" again, within half a pixel
+    findings = Findings()
+    obs = usable_observations({"left": [r for r, _ in pairs]}, dets, BOARD, findings)
+    assert sorted(obs["left"].corners) == ["a", "b"]
+    (rej,) = findings.rejections
+    assert (rej.key, rej.stage) == ("c", "duplicate") and rej.reason.startswith("the same view as a")
+    with pytest.raises(CalibrationError, match=r"only 2 usable view\(s\) \(1 more image\(s\) repeat one of them"):
+        check_views(obs, 3, 12, findings)
