@@ -25,8 +25,9 @@ takes the final corrections and the trajectory is made from the final keyframe p
 :class:`~.runstats.RunStatistics` gathers what each part measured for ``stats.json``. A viewer
 (:mod:`directfusion.viz`, the null viewer by default) is shown each tracked frame with its pose
 (tracking thread), each loop closure with the path it corrected (tracking thread, at the next
-frame), and the surfel map whenever the map thread starts on a new keyframe's frames or has moved
-the surfels for a loop closure, and at the end (the final poses and map).
+frame), and the surfel map when the map thread fuses a frame of a keyframe newer than the map
+shown last (at most every ``VIEW_MAP_EVERY_S`` of capture time) or has moved the surfels for a
+loop closure, and at the end (the final poses and map).
 
 Identical inputs and settings give byte-identical outputs (without ``realtime``, which drops
 frames by the clock): the threads work in **lockstep**. Every hand-over is in frame order; local
@@ -60,7 +61,7 @@ from directfusion.slam.runstats import RunStatistics
 from directfusion.slam.threads import END, FrameReader, Worker
 from directfusion.slam.tracker import LOST, Tracker, TrackerConfig, TrackResult
 from directfusion.surfel.config import FusionConfig
-from directfusion.viz import NULL_VIEWER, Viewer
+from directfusion.viz import NULL_VIEWER, VIEW_MAP_EVERY_S, Viewer
 
 log = logging.getLogger(__name__)
 
@@ -290,7 +291,8 @@ class Reconstruction:
         self._last_pose: tuple[float, np.ndarray] | None = None  # (timestamp, T_world_cam) of the last tracked frame
         self._held: tuple | None = None  # (record, T_world_cam and timestamp of the frame before) of the newest keyframe
         self._loops_shown = 0  # loop closures the viewer was shown (tracking thread)
-        self._map_shown: tuple[int, int] = (-1, 0)  # (anchor, map corrections) when the viewer last got the map
+        self._map_shown: tuple[int, int, float] = (-1, 0, -math.inf)  # (anchor, map corrections, timestamp)
+        # of the frame whose map the viewer last got
 
     def _workers(self) -> list[Worker]:
         return [w for w in (self.mapping_thread, self.loop_thread, self.map_thread) if w is not None]
@@ -383,13 +385,15 @@ class Reconstruction:
 
     # -- map thread --------------------------------------------------------------------------
     def _fuse(self, item: FuseItem) -> None:
-        """Fuse a frame (:meth:`.mapfeed.MapFeeder.fuse`); show the map when this is the first
-        frame of a new keyframe or the surfels were moved for a loop closure."""
+        """Fuse a frame (:meth:`.mapfeed.MapFeeder.fuse`); show the map when the frame's keyframe
+        is newer than the map shown last and ``VIEW_MAP_EVERY_S`` passed since, or the surfels
+        were moved for a loop closure."""
         self.feeder.fuse(item)
         corrections = self.feeder.corrections
-        anchor, seen = self._map_shown
-        if item.anchor != anchor or any(c["forced"] for c in corrections[seen:]):
-            self._map_shown = (item.anchor, len(corrections))
+        anchor, seen, t = self._map_shown
+        if ((item.anchor != anchor and item.timestamp - t >= VIEW_MAP_EVERY_S)
+                or any(c["forced"] for c in corrections[seen:])):
+            self._map_shown = (item.anchor, len(corrections), item.timestamp)
             self._show_map(item.index)
 
     # -- tracking thread ---------------------------------------------------------------------

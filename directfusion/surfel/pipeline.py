@@ -25,15 +25,11 @@ from directfusion.io.trajectory import Trajectory
 from directfusion.preprocess import Undistorter
 from directfusion.surfel.config import FusionConfig
 from directfusion.surfel.map import FrameStats, FusionError, SurfelMap
-from directfusion.viz import NULL_VIEWER, Viewer
+from directfusion.viz import NULL_VIEWER, VIEW_MAP_EVERY_S, Viewer
 
 log = logging.getLogger(__name__)
 
-__all__ = ["FusionResult", "fuse_capture", "pose_at", "write_outputs", "peak_rss_mib", "SKIP_REASONS", "VIEW_MAP_EVERY_S"]
-
-#: seconds of capture time between two refreshes of the map shown by a viewer (fusion with given
-#: poses has no keyframes to refresh it at); the last frame refreshes it too
-VIEW_MAP_EVERY_S = 1.0
+__all__ = ["FusionResult", "fuse_capture", "pose_at", "write_outputs", "peak_rss_mib", "SKIP_REASONS"]
 
 #: why a frame was not fused
 SKIP_REASONS = {

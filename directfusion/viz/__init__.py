@@ -29,10 +29,17 @@ from directfusion.io.atomic import TMP_PREFIX, check_output_file
 from directfusion.io.ply import SurfelCloud
 from directfusion.rig import Rig
 
-__all__ = ["Viewer", "NullViewer", "NULL_VIEWER", "open_viewer", "check_rerun_target", "SPAWN", "RERUN_HELP"]
+__all__ = ["Viewer", "NullViewer", "NULL_VIEWER", "open_viewer", "check_rerun_target", "SPAWN", "RERUN_HELP",
+           "VIEW_MAP_EVERY_S"]
 
 #: the ``--rerun`` value that starts the live viewer instead of writing a file
 SPAWN = "spawn"
+#: seconds of capture time between two refreshes of the map a pipeline shows its viewer for new
+#: frames (``fuse``: fused frames; ``reconstruct``: new keyframes, which on a turning camera come
+#: every few frames): each refresh sends the whole map (up to ``rerun_viewer.MAX_MAP_POINTS``
+#: surfels), so refreshing at every keyframe made most of a recording's cost; loop closures and
+#: the last frame refresh it too
+VIEW_MAP_EVERY_S = 1.0
 #: the help of every command's ``--rerun`` option
 RERUN_HELP = ("Rerun recording of the run: FILE.rrd (open it with `rerun FILE.rrd`) or 'spawn' for the live "
               "viewer; frames, depth, camera, path, keyframes and the surfel map on a frame timeline.")
