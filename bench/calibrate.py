@@ -215,7 +215,7 @@ def bench_recording(args) -> None:
           f"{cv_calib_s:.1f} s, not in its time)")
     for a, b, c in rows:
         print(f"{a:{w0}}  {b:>22}  {c:>26}")
-    print(json.dumps({
+    emit("calibrate_recording", {
         "ours_ms": round(ours_c * 1000, 1), "anchor_ms": round(cv_c * 1000, 1), "ratio": round(ours_c / cv_c, 3),
         "ours_wall_ms": round(ours_w * 1000, 1), "anchor_wall_ms": round(cv_w * 1000, 1), "wall_ratio": round(ours_w / cv_w, 3),
         "target_ratio": 1.5, "frames": args.frames, "views": [len(cr.keys) for cr in res.cameras.values()],
@@ -230,7 +230,7 @@ def bench_recording(args) -> None:
         "opencv_sharp_frames_focal_err_pct_max": round(e_sh["fx_err_pct_max"], 5),
         "opencv_sharp_frames_rot_err_deg_max": round(e_sh["rot_err_deg_max"], 5),
         "workers": args.workers,
-    }))
+    })
 
 
 def main() -> None:

@@ -54,7 +54,8 @@ def section(name: str, summary: Mapping[str, Any], argv: Sequence[str], when: _d
     when = when or _dt.datetime.now(_dt.timezone.utc)
     cmd = " ".join([f"bench/{name}.py", *argv])
     lines = [f"<!-- bench:{name} -->", f"## {name}", "",
-             f"`{cmd}` on {when:%Y-%m-%d %H:%M} UTC, {platform.machine()} {os.cpu_count()} cores, "
+             f"`{cmd}` on {when:%Y-%m-%d %H:%M} UTC, {platform.machine()} {os.cpu_count()} cores "
+             f"(load average {os.getloadavg()[0]:.1f} at the end: timings on a busy machine are slower), "
              f"Python {platform.python_version()}", "", "| figure | value |", "|---|---|"]
     lines += [f"| {k} | {v.replace('|', '/')} |" for k, v in _rows(summary)]
     return "\n".join(lines + ["", f"<!-- /bench:{name} -->", ""])

@@ -35,6 +35,8 @@ import sys
 import tempfile
 from pathlib import Path
 
+from results import emit  # bench/results.py: RESULTS.md and the JSON line
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
@@ -136,7 +138,7 @@ def main() -> None:
         "frames": frames, "method": a.method, "cpus": os.cpu_count(),
         "load_average_before": load_before[0], "load_average_after": load_after[0],
     }
-    print(json.dumps(summary))
+    emit("scale", summary)
 
 
 if __name__ == "__main__":
