@@ -42,6 +42,7 @@ whatever the graph holds when the map thread gets to it.
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from dataclasses import dataclass, field, replace
