@@ -22,7 +22,7 @@ import numpy as np
 
 from directfusion.camera import Intrinsics
 from directfusion.errors import TrackingError
-from directfusion.geometry import hat, inv_T, make_T
+from directfusion.geometry import hat, inv_T, make_T, so3_exp
 from directfusion.slam.relocalise import OrbFeatures
 
 log = logging.getLogger(__name__)
@@ -73,11 +73,9 @@ def unroll_features(features: OrbFeatures, angular_velocity: np.ndarray, readout
     w = np.asarray(angular_velocity, np.float64).reshape(3)
     if readout_s == 0 or not len(features.keypoints) or not np.all(np.isfinite(w)):
         return features
-    from scipy.spatial.transform import Rotation
-
     uv = features.keypoints.astype(np.float64)
     dt = (uv[:, 1] - intrinsics.cy) / float(height) * float(readout_s)
-    R = Rotation.from_rotvec(dt[:, None] * w[None, :]).as_matrix()
+    R = so3_exp(dt[:, None] * w[None, :])
     ray = np.stack([(uv[:, 0] - intrinsics.cx) / intrinsics.fx, (uv[:, 1] - intrinsics.cy) / intrinsics.fy,
                     np.ones(len(uv))], axis=1)
     r = np.einsum("nab,nb->na", R, ray)
@@ -86,14 +84,64 @@ def unroll_features(features: OrbFeatures, angular_velocity: np.ndarray, readout
     return OrbFeatures(kp.astype(np.float32), features.descriptors, pts)
 
 
+class PointGrid:
+    """2-D points bucketed in square cells of side ``cell``, for the neighbours of many queries
+    within ``cell`` at once (numpy only, no Python loop over points: the same answer as a KD-tree
+    without importing scipy on the reconstruct path)."""
+
+    def __init__(self, points: np.ndarray, cell: float):
+        self.points = np.asarray(points, np.float64).reshape(-1, 2)
+        self.cell = float(cell)
+        ij = np.floor(self.points / self.cell).astype(np.int64) if len(self.points) else np.zeros((0, 2), np.int64)
+        self.origin = ij.min(axis=0) - 2 if len(ij) else np.zeros(2, np.int64)  # two empty cells around
+        ij = ij - self.origin
+        self.shape = (ij.max(axis=0) + 3) if len(ij) else np.ones(2, np.int64)
+        flat = ij[:, 0] * self.shape[1] + ij[:, 1]
+        self.order = np.argsort(flat, kind="stable")  # points by cell
+        counts = np.bincount(flat, minlength=int(self.shape[0] * self.shape[1]))
+        self.start, self.count = np.cumsum(counts) - counts, counts
+
+    def nearest(self, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Pairs ``(query index, point index)``: for each query its up to ``k`` nearest points
+        within ``cell`` (inclusive), by query and then by distance."""
+        q = np.asarray(queries, np.float64).reshape(-1, 2)
+        empty = (np.zeros(0, np.int64), np.zeros(0, np.int64))
+        if not len(q) or not len(self.points):
+            return empty
+        with np.errstate(invalid="ignore"):
+            c = np.floor(q / self.cell) - self.origin
+        # a query whose cell is outside the grid (or not finite) has no point within one cell
+        ok = np.all((c >= 1) & (c <= self.shape - 2), axis=1)
+        qi0 = np.flatnonzero(ok)
+        ij = c[qi0].astype(np.int64)
+        flat = ij[:, 0] * self.shape[1] + ij[:, 1]
+        offs = (np.arange(-1, 2)[:, None] * self.shape[1] + np.arange(-1, 2)[None, :]).ravel()
+        cells = (flat[:, None] + offs).ravel()  # (Q * 9,) neighbouring cells
+        lo, n = self.start[cells], self.count[cells]
+        total = int(n.sum())
+        if not total:
+            return empty
+        qi = np.repeat(np.repeat(qi0, 9), n)
+        # pair p of run r (a query's cell) is sorted point lo[r] + (p - first pair of run r)
+        pj = self.order[np.repeat(lo - (np.cumsum(n) - n), n) + np.arange(total)]
+        e = self.points[pj] - q[qi]
+        d2 = e[:, 0] * e[:, 0] + e[:, 1] * e[:, 1]
+        keep = d2 <= self.cell * self.cell
+        qi, pj, d2 = qi[keep], pj[keep], d2[keep]
+        o = np.argsort(qi * (2.0 * self.cell * self.cell + 1.0) + d2, kind="stable")  # by query, then distance
+        qi, pj = qi[o], pj[o]
+        first = np.r_[0, np.flatnonzero(qi[1:] != qi[:-1]) + 1]
+        rank = np.arange(len(qi)) - np.repeat(first, np.diff(np.r_[first, len(qi)]))
+        sel = rank < k
+        return qi[sel], pj[sel]
+
+
 def guided_matches(ref: OrbFeatures, cur: OrbFeatures, T_cur_ref: np.ndarray, intrinsics: Intrinsics,
                    radius_px: float = 20.0, max_distance: int = 64, ratio: float = 0.9, candidates: int = 8) -> np.ndarray:
     """``(K, 2)`` pairs ``(i_ref, j_cur)``: each ``ref`` keypoint with a 3-D point, projected into ``cur``
     by the guess ``T_cur_ref``, matched to the ``cur`` keypoint within ``radius_px`` of lowest Hamming
     distance (at most ``max_distance``, below ``ratio`` times the second lowest); one ``ref`` point per
     ``cur`` keypoint (the closest in descriptor space wins)."""
-    from scipy.spatial import cKDTree
-
     has3d = np.flatnonzero(np.isfinite(ref.points[:, 2]))
     if not len(has3d) or len(cur.keypoints) < 2:
         return np.zeros((0, 2), np.int64)
@@ -101,17 +149,12 @@ def guided_matches(ref: OrbFeatures, cur: OrbFeatures, T_cur_ref: np.ndarray, in
     front = Y[:, 2] > 0.05
     has3d, Y = has3d[front], Y[front]
     uv = Y[:, :2] / Y[:, 2:3] * [intrinsics.fx, intrinsics.fy] + [intrinsics.cx, intrinsics.cy]
-    tree = cur.__dict__.get("_kdtree")  # built once per feature set (a keyframe is matched to several)
-    if tree is None:
-        tree = cur.__dict__["_kdtree"] = cKDTree(cur.keypoints.astype(np.float64))
-    k = min(candidates, len(cur.keypoints))
-    dist, nb = tree.query(uv, k=k, distance_upper_bound=radius_px)
-    dist, nb = dist.reshape(len(uv), k), nb.reshape(len(uv), k)
-    hit = np.isfinite(dist)
-    if not hit.any():
+    grid = cur.__dict__.get("_grid")  # built once per feature set (a keyframe is matched to several)
+    if grid is None or grid.cell != radius_px:
+        grid = cur.__dict__["_grid"] = PointGrid(cur.keypoints, radius_px)
+    qi, cj = grid.nearest(uv, candidates)
+    if not len(qi):
         return np.zeros((0, 2), np.int64)
-    qi = np.nonzero(hit)[0]
-    cj = nb[hit]
     a = np.ascontiguousarray(ref.descriptors).view(np.uint64)  # (M, 4): 256 bits
     b = np.ascontiguousarray(cur.descriptors).view(np.uint64)
     d = np.bitwise_count(a[has3d[qi]] ^ b[cj]).sum(1, dtype=np.int64)

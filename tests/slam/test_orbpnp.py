@@ -127,3 +127,28 @@ def test_unroll_features_moves_rolling_shutter_keypoints_to_the_centre_row_time(
     assert err.max() < 0.02 and err.max() < 0.02 * shift.max()
     np.testing.assert_allclose(out.points, X, atol=1e-4)
     assert unroll_features(feats, w, 0.0, K, H) is feats  # global shutter: unchanged
+
+
+def test_point_grid_finds_the_k_nearest_within_the_radius_as_brute_force_does():
+    """PointGrid (the guided matcher's neighbour search) against an exhaustive search: the same
+    pairs in the same order (by query, then distance), queries outside the image or not finite
+    have none."""
+    from directfusion.slam.orbpnp import PointGrid
+
+    rng = np.random.default_rng(3)
+    for _ in range(10):
+        P = rng.random((300, 2)) * [320, 240]
+        Q = rng.random((200, 2)) * [400, 320] - 40
+        Q[:3] = [np.inf, 0], [np.nan, 5], [1e300, 1]
+        qi, pj = PointGrid(P, 15.0).nearest(Q, 4)
+        want_q, want_p = [], []
+        for i, q in enumerate(Q):
+            if not np.all(np.isfinite(q)):
+                continue
+            d = np.hypot(*(P - q).T)
+            near = np.flatnonzero(d <= 15.0)
+            near = near[np.argsort(d[near], kind="stable")][:4]
+            want_q += [i] * len(near)
+            want_p += near.tolist()
+        assert qi.tolist() == want_q and pj.tolist() == want_p
+    assert PointGrid(np.zeros((0, 2)), 5.0).nearest(Q, 4)[0].size == 0
