@@ -25,7 +25,7 @@ A run is three steps that need not happen in one process: :func:`start_align` (c
 folder, ``config.yaml``, which frames are left: an :class:`AlignJob`), :func:`process_frames`
 (registers and writes frames; any process that sees the capture and the output folder) and
 :func:`finish_align` (``frames.txt``, ``capture.yaml``). ``align_capture`` runs them here;
-:mod:`directfusion.cluster` runs them as tasks on a Dask cluster.
+:mod:`directfusion.cli.cluster` runs them as tasks on a Dask cluster.
 """
 
 from __future__ import annotations

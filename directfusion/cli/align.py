@@ -3,7 +3,7 @@
 Registers the depth of each capture to its colour camera and writes a directfusion capture folder
 (one capture: ``OUT``; several: ``OUT/<capture name>`` each). Resumable; ``--force`` redoes all.
 ``--scheduler`` sends chunks of frames to the workers of a Dask cluster
-(:mod:`directfusion.cluster`), with the same outputs; there a capture that fails is listed in the
+(:mod:`directfusion.cli.cluster`), with the same outputs; there a capture that fails is listed in the
 summary while the others go on (exit code 1).
 """
 

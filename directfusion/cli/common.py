@@ -177,9 +177,9 @@ def capture_out_dirs(captures: Sequence[str], out: Path, always_subfolders: bool
 
 @contextmanager
 def cluster_session(address: str, readable: Sequence[str | Path], writable: Sequence[str | Path]) -> Iterator[Any]:
-    """A :class:`directfusion.cluster.Session` on ``address`` whose workers were checked to see the
+    """A :class:`directfusion.cli.cluster.Session` on ``address`` whose workers were checked to see the
     paths; prints the scheduler and its dashboard (stderr) once that is known to be fine."""
-    from directfusion import cluster  # imports dask: only for --scheduler
+    from directfusion.cli import cluster  # imports dask: only for --scheduler
 
     with cluster.connect(address) as session:
         session.check_paths(readable, writable)

@@ -18,7 +18,7 @@ align`` first, which registers depth exactly once, with the rig's calibration, a
 aligned frames for reuse.
 
 Several captures: ``OUT/<capture name>/`` each (names made unique as ``align`` does), one after
-the other here or one task per capture on a Dask cluster (``--scheduler``, :mod:`directfusion.cluster`).
+the other here or one task per capture on a Dask cluster (``--scheduler``, :mod:`directfusion.cli.cluster`).
 A capture whose folder holds a complete run of the same arguments and options is kept; a capture
 that fails is listed with its reason while the others go on (exit code 1). One capture without
 ``--scheduler`` rewrites its outputs every time, as it always has.

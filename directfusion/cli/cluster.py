@@ -29,6 +29,10 @@ Threads: every task limits OpenCV to one thread, align tasks torch too; Dask's n
 starts workers with ``OMP_NUM_THREADS=1`` (and MKL, OpenBLAS), so N worker processes use N
 cores, not N².
 
+It lives with the commands because it runs their work (``align``'s frames, ``reconstruct``'s
+:func:`~directfusion.cli.reconstruct.reconstruct_one`) elsewhere: library modules below the
+commands do not know about it.
+
 ``dask`` and ``distributed`` are imported inside the functions that need them (heavy and
 optional: only ``--scheduler`` uses them).
 """

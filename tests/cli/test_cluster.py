@@ -161,6 +161,29 @@ def recon_inputs(tmp_path_factory):
     return caps, refs
 
 
+@pytest.fixture(scope="module")
+def align_reference(align_inputs, tmp_path_factory):
+    """``align_inputs`` aligned without Dask, and the checksums of that output."""
+    local = tmp_path_factory.mktemp("align-ref") / "local"
+    r = run_cli("align", *align_inputs, "-o", local)
+    assert r.returncode == 0, r.stderr
+    return local, checksums(local)
+
+
+def _kill_a_busy_worker(cluster: "DaskProcesses", proc: subprocess.Popen, task: str, started) -> str | None:
+    """SIGKILL a worker while it runs a task whose key holds ``task``, once ``started()`` is true
+    (outputs are being written); the worker's address, or None if none was seen busy in time."""
+    pids = cluster.pids()
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline and proc.poll() is None:
+        busy = [w for w, keys in cluster.client.processing().items() if any(task in k for k in keys)]
+        if busy and started():
+            os.kill(pids[busy[0]], signal.SIGKILL)
+            return busy[0]
+        time.sleep(0.05)
+    return None
+
+
 # -- nothing of Dask without --scheduler ------------------------------------------------------------
 def test_without_scheduler_nothing_of_dask_is_imported(align_inputs, recon_inputs, tmp_path):
     caps, _ = recon_inputs
@@ -180,14 +203,13 @@ def test_without_scheduler_nothing_of_dask_is_imported(align_inputs, recon_input
 
 # -- align --------------------------------------------------------------------------------------
 @slow
-def test_align_on_the_cluster_is_byte_identical_to_a_local_run_and_resumes(dask_cluster, align_inputs, tmp_path):
-    local, remote = tmp_path / "local", tmp_path / "remote"
-    r = run_cli("align", *align_inputs, "-o", local)
-    assert r.returncode == 0, r.stderr
+def test_align_on_the_cluster_is_byte_identical_to_a_local_run_and_resumes(dask_cluster, align_inputs, align_reference,
+                                                                          tmp_path):
+    remote = tmp_path / "remote"
     r = run_cli("align", *align_inputs, "-o", remote, "--scheduler", dask_cluster.address)
     assert r.returncode == 0, r.stderr
     assert "dashboard http://127.0.0.1:" in r.stderr
-    ref = checksums(local)
+    ref = align_reference[1]
     assert len([k for k in ref if k.endswith(".png")]) == 2 * (10 + 10 + 9)
     assert checksums(remote) == ref
     assert temporaries(remote) == []
@@ -206,6 +228,27 @@ def test_align_on_the_cluster_is_byte_identical_to_a_local_run_and_resumes(dask_
     r = run_cli("align", *align_inputs, "-o", remote, "--scheduler", dask_cluster.address)
     assert r.returncode == 0, r.stderr
     assert checksums(remote) == ref
+
+
+@slow
+def test_align_survives_a_worker_killed_mid_run(align_inputs, align_reference, tmp_path):
+    """Two workers align three captures; one is SIGKILLed while it registers frames: its tasks
+    are rerun on the other, and the output is the local run's bytes, without temporaries."""
+    cluster = DaskProcesses(tmp_path / "dask")
+    try:
+        out = tmp_path / "out"
+        proc = subprocess.Popen([sys.executable, "-m", "directfusion", "align", *map(str, align_inputs), "-o", str(out),
+                                 "--scheduler", cluster.address], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                text=True, env={**os.environ, "PYTHONPATH": str(ROOT), "DIRECTFUSION_NO_PROGRESS": "1"})
+        victim = _kill_a_busy_worker(cluster, proc, "_chunk_task", lambda: any(out.glob("*/depth/*.png")))
+        stdout, stderr = proc.communicate(timeout=600)
+        assert victim is not None, "no align chunk was seen running"
+        assert proc.returncode == 0, (stdout, stderr)
+        assert len(cluster.client.nthreads()) == 1
+        assert checksums(out) == align_reference[1]
+        assert temporaries(out) == []
+    finally:
+        cluster.close()
 
 
 @slow
@@ -294,23 +337,14 @@ def test_reconstruct_survives_a_worker_killed_mid_run(recon_inputs, tmp_path):
     caps, refs = recon_inputs
     cluster = DaskProcesses(tmp_path / "dask")
     try:
-        pids = cluster.pids()
         out = tmp_path / "out"
         e = {**os.environ, "PYTHONPATH": str(ROOT), "DIRECTFUSION_NO_PROGRESS": "1"}
         proc = subprocess.Popen([sys.executable, "-m", "directfusion", "reconstruct", *map(str, caps), "-o", str(out),
                                  "--scheduler", cluster.address], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                 text=True, env=e)
-        victim = None
-        deadline = time.monotonic() + 120
-        while victim is None and time.monotonic() < deadline and proc.poll() is None:
-            busy = [w for w, keys in cluster.client.processing().items() if any("reconstruct" in k for k in keys)]
-            started = [c for c in caps if (out / c.name).exists()]
-            if busy and started:
-                time.sleep(1.0)  # well inside a reconstruction (each takes several seconds)
-                victim = busy[0]
-                os.kill(pids[victim], signal.SIGKILL)
-            time.sleep(0.1)
-        stdout, stderr = proc.communicate(timeout=300)
+        # inside a reconstruction: its output folder exists (each takes several seconds)
+        victim = _kill_a_busy_worker(cluster, proc, "reconstruct", lambda: any((out / c.name).exists() for c in caps))
+        stdout, stderr = proc.communicate(timeout=600)
         assert victim is not None, "no reconstruct task was seen running"
         assert proc.returncode == 0, (stdout, stderr)
         assert len(cluster.client.nthreads()) == 1  # the victim is gone; the other worker did the rest
