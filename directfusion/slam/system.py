@@ -60,7 +60,7 @@ from directfusion.slam.mapfeed import FuseItem, KeyframeLog, MapFeeder
 from directfusion.slam.mapping import FeaturesConfig, KeyframeFeatures, KeyframeRecord, LocalMapper, MapGraph, MappingConfig
 from directfusion.slam.runstats import RunStatistics
 from directfusion.slam.threads import END, FrameReader, Worker
-from directfusion.slam.tracker import LOST, Tracker, TrackerConfig, TrackResult
+from directfusion.slam.tracker import LOST, Tracker, TrackerConfig, TrackResult, report_lost
 from directfusion.surfel.config import FusionConfig
 from directfusion.viz import NULL_VIEWER, VIEW_MAP_EVERY_S, Viewer
 
@@ -555,8 +555,11 @@ class Reconstruction:
 
         cfg = self.config
         P = self.graph.poses()
-        poses = [P[f.anchor] @ f.T_kf_cam if f.anchor in P else f.T_kf_cam for f in self.frames]
-        traj = Trajectory.from_poses([f.timestamp for f in self.frames], poses)
+        if error is None:
+            report_lost([f.index for f in self.frames if f.state == LOST], len(self.frames), self.capture.path)
+        tracked = [f for f in self.frames if f.state != LOST]  # a lost frame has no pose (report_lost)
+        poses = [P[f.anchor] @ f.T_kf_cam if f.anchor in P else f.T_kf_cam for f in tracked]
+        traj = Trajectory.from_poses([f.timestamp for f in tracked], poses)
         # keyframes at their stamps (graph nodes are exposure poses; a keyframe's T_kf_cam moves
         # its exposure pose to its stamp, CONVENTIONS.md)
         kf_rec = {f.anchor: f for f in self.frames if f.keyframe}

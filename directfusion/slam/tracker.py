@@ -52,7 +52,7 @@ import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable
+from typing import TYPE_CHECKING, Any, Callable, Sequence
 
 import cv2
 import numpy as np
@@ -145,6 +145,12 @@ class TrackerConfig:
         self.iterations = tuple(int(v) for v in self.iterations)
         if not self.points_per_level or not self.iterations:
             raise ConfigError("points_per_level and iterations need at least one value")
+        if min(self.points_per_level + self.iterations) < 0:
+            raise ConfigError("points_per_level and iterations must be >= 0")
+        if not any(p > 0 and n > 0 for p, n in zip(self.points_per_level, self.iterations)):
+            # every frame would be "lost" without a single step taken
+            raise ConfigError(f"no pyramid level to align on (points_per_level {list(self.points_per_level)}, "
+                              f"iterations {list(self.iterations)}): give some level points and iterations")
 
     def align_options(self) -> AlignOptions:
         return AlignOptions(
@@ -626,6 +632,20 @@ class Tracker:
         return ref
 
 
+def report_lost(lost: Sequence[int], total: int, where: str | Path | None) -> None:
+    """Lost frames get no pose in a trajectory: the pose a lost frame holds is the last one
+    reported, not a measurement, and written out it would be a pose invented for a frame nobody
+    tracked. They are reported here (and in ``stats.json``); a run that tracked no frame at all is
+    an error, not an empty success."""
+    if not lost:
+        return
+    shown = ", ".join(map(str, lost[:8])) + (", ..." if len(lost) > 8 else "")
+    if len(lost) == total:
+        raise TrackingError(f"no frame could be tracked: all {total} frames were lost (frames with too little valid "
+                            "depth or texture to align); no pose is written for a frame that was not tracked", where)
+    log.warning("%s: %d of %d frames lost, no pose written for them (frames %s)", where, len(lost), total, shown)
+
+
 def track_capture(capture: Capture, config: TrackerConfig | None = None,
                   progress: Callable[[TrackResult], None] | None = None, tracker: Tracker | None = None,
                   viewer: Viewer = NULL_VIEWER) -> TrackOutput:
@@ -644,7 +664,9 @@ def track_capture(capture: Capture, config: TrackerConfig | None = None,
             progress(r)
     if not results:
         raise TrackingError("the capture holds no frames", capture.path)
-    traj = Trajectory.from_poses([r.timestamp for r in results], [r.T_world_cam for r in results])
+    report_lost([r.index for r in results if r.state == LOST], len(results), capture.path)
+    tracked = [r for r in results if r.state != LOST]
+    traj = Trajectory.from_poses([r.timestamp for r in tracked], [r.T_world_cam for r in tracked])
     kfs = tracker.keyframes
     kf_traj = Trajectory.from_poses([k.timestamp for k in kfs], [orthonormalise(k.T_world_kf @ k.T_exposure_stamp) for k in kfs])
     return TrackOutput(traj, kf_traj, [r.stats() for r in results], results, tracker)

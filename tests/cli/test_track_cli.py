@@ -74,7 +74,7 @@ def test_unregistered_capture_asks_for_align(cli, tmp_path):
 
 
 @pytest.mark.parametrize("content, message", [
-    ("levels: many\n", "expected a number"),
+    ("levels: many\n", "expected an integer"),
     ("speed: 3\n", "unknown option"),
     ("reference: nearest\n", "reference must be previous or keyframe"),
     ("[1, 2]\n", "expected a YAML mapping"),

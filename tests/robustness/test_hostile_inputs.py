@@ -261,3 +261,62 @@ def test_unreadable_inputs_are_input_errors(pristine, tmp_path, kind):
     assert "ermission denied" in line, line
     assert tree_digest(tmp_path / "in") == before
     assert not (tmp_path / "out").exists() and not (tmp_path / "rig.yaml").exists()
+
+
+# -- item 5: a lost frame is reported, not given an invented pose --------------------------------------
+def _blank(cap, indices, which=("depth",)):
+    for i in indices:
+        for k in which:
+            f = cap / k / f"{i:06d}.png"
+            img = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
+            assert cv2.imwrite(str(f), np.zeros_like(img))
+
+
+@pytest.mark.parametrize("command", ["track", "reconstruct"])
+def test_all_zero_depth_writes_no_identity_poses(pristine, tmp_path, cli, command):
+    """Before: exit 0 and a pose (the identity) for every frame, none of which was tracked."""
+    cap = _copy(pristine.capture, tmp_path / "in" / "capture")
+    _blank(cap, range(len(list((cap / "depth").iterdir()))))
+    before = tree_digest(tmp_path / "in")
+    res = cli(command, cap, "-o", tmp_path / "out")
+    assert res.code == 1, res.stderr
+    assert res.stderr.strip().splitlines()[-1].startswith(f"error: {cap}: no frame could be tracked: all 6 frames were lost")
+    assert not (tmp_path / "out" / "trajectory.tum").exists()
+    partial = tmp_path / "out" / "trajectory.partial.tum"  # reconstruct keeps what a failed run has
+    assert not partial.exists() or not [ln for ln in partial.read_text().splitlines() if not ln.startswith("#")]
+    assert tree_digest(tmp_path / "in") == before
+
+
+def test_lost_frames_are_reported_not_given_a_pose(pristine, tmp_path, cli):
+    import json
+
+    from directfusion.io.trajectory import read_tum
+
+    cap = _copy(pristine.capture, tmp_path / "in" / "capture")
+    _blank(cap, (2, 3), ("depth", "color"))  # nothing to align: black and without depth
+    res = cli("track", cap, "-o", tmp_path / "out")
+    assert res.code == 0, res.stderr
+    warning = [ln for ln in res.stderr.splitlines() if ln.startswith("WARNING")]
+    assert len(warning) == 1 and f"{cap}: 2 of 6 frames lost" in warning[0], res.stderr
+    frames = json.loads((tmp_path / "out" / "stats.json").read_text())["frames"]
+    lost = {round(f["timestamp"], 6) for f in frames if f["state"] == "lost"}
+    assert len(lost) == 2
+    traj = read_tum(tmp_path / "out" / "trajectory.tum")
+    assert len(traj) == 4 and not lost & {round(t, 6) for t in traj.timestamps}
+
+
+# -- item 8: config values null or [0, 0, 0] ------------------------------------------------------------
+@pytest.mark.parametrize("text,needle", [
+    ("levels: null\n", "tracker.levels: expected an integer, got null"),
+    ("levels: [0, 0, 0]\n", "tracker.levels: expected an integer, got [0, 0, 0]"),
+    ("min_depth: null\n", "tracker.min_depth: expected a number, got null"),
+    ("max_depth: [0, 0, 0]\n", "tracker.max_depth: expected a number"),
+    ("iterations: null\n", "tracker.iterations: expected a list, got null"),
+    ("iterations: [0, 0, 0]\n", "no pyramid level to align on"),
+    ("points_per_level: [0, 0, 0]\n", "no pyramid level to align on"),
+])
+def test_tracker_config_values_null_or_zeros(pristine, tmp_path, cli, text, needle):
+    cfg = tmp_path / "config.yaml"
+    cfg.write_text(text)
+    assert_clean_error(cli("track", pristine.capture, "-o", tmp_path / "out", "--config", cfg), str(cfg), needle)
+    assert not (tmp_path / "out").exists()

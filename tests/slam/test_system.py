@@ -215,7 +215,7 @@ def test_realtime_drops_frames_it_has_no_time_for(lap):
     assert s["frames"] + s["dropped_realtime"] == 80
     kept = [f.index for f in res.frames]
     assert kept == sorted(kept) and not set(kept) & set(res.stats["dropped_frames"])
-    assert len(res.trajectory) == s["frames"]
+    assert len(res.trajectory) == s["frames"] - s["lost"]  # a lost frame has no pose
     assert _ate(res, cap) < 0.02 or s["lost"] > 0  # fewer frames, larger motions: still tracked
 
 
