@@ -76,7 +76,7 @@ def test_unregistered_capture_asks_for_align(cli, tmp_path):
 @pytest.mark.parametrize("content, message", [
     ("levels: many\n", "expected an integer"),
     ("speed: 3\n", "unknown option"),
-    ("reference: nearest\n", "reference must be previous or keyframe"),
+    ("reference: nearest\n", "tracker.reference: expected one of previous, keyframe"),
     ("[1, 2]\n", "expected a YAML mapping"),
 ])
 def test_bad_tracker_config(cli, room_folder, tmp_path, content, message):

@@ -306,17 +306,17 @@ def test_lost_frames_are_reported_not_given_a_pose(pristine, tmp_path, cli):
 
 
 # -- item 8: config values null or [0, 0, 0] ------------------------------------------------------------
-@pytest.mark.parametrize("text,needle", [
-    ("levels: null\n", "tracker.levels: expected an integer, got null"),
-    ("levels: [0, 0, 0]\n", "tracker.levels: expected an integer, got [0, 0, 0]"),
-    ("min_depth: null\n", "tracker.min_depth: expected a number, got null"),
-    ("max_depth: [0, 0, 0]\n", "tracker.max_depth: expected a number"),
-    ("iterations: null\n", "tracker.iterations: expected a list, got null"),
-    ("iterations: [0, 0, 0]\n", "no pyramid level to align on"),
-    ("points_per_level: [0, 0, 0]\n", "no pyramid level to align on"),
+@pytest.mark.parametrize("text,needles", [
+    ("levels: null\n", ("tracker.levels: expected an integer", "got null")),
+    ("levels: [0, 0, 0]\n", ("tracker.levels: expected an integer", "got [0, 0, 0]")),
+    ("min_depth: null\n", ("tracker.min_depth: expected a number", "got null")),
+    ("max_depth: [0, 0, 0]\n", ("tracker.max_depth: expected a number", "got [0, 0, 0]")),
+    ("iterations: null\n", ("tracker.iterations: expected a list", "got null")),
+    ("iterations: [0, 0, 0]\n", ("no pyramid level to align on",)),
+    ("points_per_level: [0, 0, 0]\n", ("no pyramid level to align on",)),
 ])
-def test_tracker_config_values_null_or_zeros(pristine, tmp_path, cli, text, needle):
+def test_tracker_config_values_null_or_zeros(pristine, tmp_path, cli, text, needles):
     cfg = tmp_path / "config.yaml"
     cfg.write_text(text)
-    assert_clean_error(cli("track", pristine.capture, "-o", tmp_path / "out", "--config", cfg), str(cfg), needle)
+    assert_clean_error(cli("track", pristine.capture, "-o", tmp_path / "out", "--config", cfg), str(cfg), *needles)
     assert not (tmp_path / "out").exists()
