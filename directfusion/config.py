@@ -16,7 +16,7 @@ from typing import Any, Mapping, TypeVar
 from directfusion.errors import DirectFusionError, brief
 from directfusion.yamlfile import read_yaml_mapping
 
-__all__ = ["ConfigError", "Bounds", "option", "check_value", "validate", "to_plain", "from_mapping", "load_config_file"]
+__all__ = ["ConfigError", "Bounds", "option", "check_value", "validate", "validated", "to_plain", "from_mapping", "load_config_file"]
 
 T = TypeVar("T")
 
@@ -193,6 +193,20 @@ def validate(obj: Any) -> None:
         new = check_value(f.name, value, default, f.metadata.get("bounds", _NO_BOUNDS))
         if new is not value:
             object.__setattr__(obj, f.name, new)
+
+
+def validated(cls: type[T]) -> type[T]:
+    """Class decorator for a config whose options have no rules between them: its
+    ``__post_init__`` is :func:`validate`. Put it under ``@dataclass`` (applied first, so that the
+    generated ``__init__`` calls it); a config with such rules writes its own ``__post_init__``."""
+    if "__post_init__" in cls.__dict__:
+        raise TypeError(f"{cls.__name__} has its own __post_init__: call validate(self) there")
+
+    def __post_init__(self) -> None:
+        validate(self)
+
+    cls.__post_init__ = __post_init__
+    return cls
 
 
 def to_plain(obj: Any) -> Any:

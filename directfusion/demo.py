@@ -20,7 +20,7 @@ import numpy as np
 
 from directfusion.calib.pipeline import CalibrateConfig, CalibrationResult, calibrate
 from directfusion.calib.report import write_report
-from directfusion.config import option, validate
+from directfusion.config import option, validated
 from directfusion.geometry import so3_log
 from directfusion.io.atomic import atomic_write_text, prepare_output_dir
 from directfusion.io.runconfig import write_config
@@ -35,6 +35,7 @@ Progress = Callable[[str, int, int], None]
 
 
 @dataclass
+@validated
 class DemoConfig:
     frames: int = option(150, ge=10)  # synthetic room frames (30 fps: 5 s of video)
     board_views: int = option(12, ge=3)  # checkerboard views per camera
@@ -42,9 +43,6 @@ class DemoConfig:
     seed: int = 0
     align_method: str = option("w-matrix", choices=("w-matrix", "exact"))
     workers: int = option(0, ge=0)  # align worker processes (0: one per core)
-
-    def __post_init__(self):
-        validate(self)
 
 
 @dataclass

@@ -232,3 +232,18 @@ def test_the_command_configs_declare_their_bounds(cls_path, data, msg):
     with pytest.raises(ConfigError, match=r"^cfg\." + msg if not msg.startswith("min_depth") else "^cfg: " + msg):
         from_mapping(cls, data, "cfg")
     assert from_mapping(cls, {}, "cfg") == cls()
+
+
+def test_validated_configs_run_the_validator_and_nothing_else():
+    from directfusion.config import validated
+
+    @dataclass
+    @validated
+    class Small:
+        n: int = option(2, ge=1)
+
+    assert Small(n=3).n == 3
+    with pytest.raises(ConfigError, match=r"^n: expected an integer >= 1, got 0$"):
+        Small(n=0)
+    with pytest.raises(TypeError, match="own __post_init__"):
+        validated(Bounded)

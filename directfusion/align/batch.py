@@ -48,7 +48,7 @@ import numpy as np
 import yaml
 
 from directfusion.align.register import AlignError, DepthRegistrar, RegisterConfig, check_rig
-from directfusion.config import option, to_plain, validate
+from directfusion.config import option, to_plain, validated
 from directfusion.errors import DirectFusionError, OutputError
 from directfusion.frame import Capture, Frame
 from directfusion.io.atomic import TMP_PREFIX, atomic_write_bytes, prepare_output_dir
@@ -75,6 +75,7 @@ def default_workers() -> int:
 
 
 @dataclass
+@validated
 class AlignConfig:
     """Configuration of ``directfusion align`` (written to ``config.yaml``)."""
 
@@ -82,9 +83,6 @@ class AlignConfig:
     workers: int = option(0, ge=0)  # 0: one process per core (one process for fewer than 64 frames to do)
     on_bad_frame: str = option("skip", choices=ON_BAD_FRAME)
     force: bool = False
-
-    def __post_init__(self):
-        validate(self)
 
 
 @dataclass

@@ -22,7 +22,7 @@ import numpy as np
 
 from directfusion.align.exact import ExactAligner, RsExtrinsics
 from directfusion.align.wmatrix import SPLATS, WMatrixAligner
-from directfusion.config import option, validate
+from directfusion.config import option, validated
 from directfusion.errors import DirectFusionError
 from directfusion.rig import Rig
 
@@ -38,6 +38,7 @@ class AlignError(DirectFusionError):
 
 
 @dataclass
+@validated
 class RegisterConfig:
     """How depth is registered to the colour camera.
 
@@ -57,9 +58,6 @@ class RegisterConfig:
     splat: str = option("auto", choices=SPLATS)
     exact_z: bool = False
     threads: int = option(0, ge=0)  # threads splitting one frame's element-wise work (0: automatic, 1 or 2)
-
-    def __post_init__(self):
-        validate(self)
 
 
 def check_rig(rig: Rig, source: str | None = None) -> None:

@@ -32,7 +32,7 @@ import cv2
 import numpy as np
 
 from directfusion.calib.board import Board, canonical_corner_order
-from directfusion.config import option, validate
+from directfusion.config import option, validated
 from directfusion.errors import DirectFusionError
 from directfusion.io.images import read_gray
 
@@ -46,6 +46,7 @@ DETECTORS = {"auto": ("classic", "sb"), "sb-first": ("sb", "classic"), "sb": ("s
 
 
 @dataclass
+@validated
 class DetectionConfig:
     """Corner detection settings.
 
@@ -62,9 +63,6 @@ class DetectionConfig:
     subpix_window: int = option(0, ge=0)
     workers: int = option(0, ge=0)
     check_larger: bool = True
-
-    def __post_init__(self):
-        validate(self)
 
 
 @dataclass(frozen=True)

@@ -45,7 +45,7 @@ from directfusion.calib.selection import SelectionConfig
 from directfusion.calib.single import calibrate_alone
 from directfusion.calib.solver import SolverConfig
 from directfusion.calib.sources import collect_images
-from directfusion.config import option, validate
+from directfusion.config import option, validated
 from directfusion.errors import CalibrationError
 from directfusion.geometry import so3_log
 from directfusion.rig import Camera, Rig
@@ -62,6 +62,7 @@ __all__ = [
 
 # -- configuration -------------------------------------------------------------------------------
 @dataclass
+@validated
 class CalibrateConfig:
     """Everything ``calibrate`` needs besides the images.
 
@@ -89,9 +90,6 @@ class CalibrateConfig:
     name: str = ""
     detection: DetectionConfig = field(default_factory=DetectionConfig)
     solver: SolverConfig = field(default_factory=SolverConfig)
-
-    def __post_init__(self):
-        validate(self)
 
 
 # -- data ----------------------------------------------------------------------------------------

@@ -29,7 +29,7 @@ import cv2
 import numpy as np
 
 from directfusion.calib.board import Board
-from directfusion.config import option, validate
+from directfusion.config import option, validated
 
 __all__ = ["SelectionConfig", "Candidate", "Selection", "edge_sharpness", "view_features", "ros_parameters",
            "select_views", "ROS_RANGES"]
@@ -41,6 +41,7 @@ _TILT_RANGE = 0.25
 
 
 @dataclass
+@validated
 class SelectionConfig:
     """View selection settings.
 
@@ -57,9 +58,6 @@ class SelectionConfig:
     min_sharpness: float = option(0.7, gt=0, lt=1)
     min_separation: float = option(0.05, ge=0)
     max_time_diff_frames: float = option(0.5, gt=0)
-
-    def __post_init__(self):
-        validate(self)
 
 
 @dataclass

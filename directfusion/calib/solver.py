@@ -22,7 +22,7 @@ import scipy.sparse as sp
 from scipy.optimize import least_squares
 
 from directfusion.calib.model import INTRINSIC_NAMES, project_points, project_with_jacobians
-from directfusion.config import option, validate
+from directfusion.config import option, validated
 from directfusion.geometry import so3_exp
 
 log = logging.getLogger(__name__)
@@ -31,6 +31,7 @@ __all__ = ["SolverConfig", "Problem", "State", "Free", "SolveInfo", "solve", "lm
 
 
 @dataclass
+@validated
 class SolverConfig:
     """Solver settings.
 
@@ -67,9 +68,6 @@ class SolverConfig:
     pair_min_deg: float = option(0.5, ge=0)
     pair_min_squares: float = option(0.25, ge=0)
     max_evaluations: int = option(100, ge=1)
-
-    def __post_init__(self):
-        validate(self)
 
 
 @dataclass

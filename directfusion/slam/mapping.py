@@ -52,7 +52,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from directfusion.config import ConfigError, option, validate
+from directfusion.config import ConfigError, option, validate, validated
 from directfusion.errors import TrackingError
 from directfusion.geometry import inv_T, make_T, nearest_rotation, pose_delta
 from directfusion.slam.align import AlignOptions, align
@@ -82,6 +82,7 @@ STRATEGIES = {
 
 
 @dataclass
+@validated
 class ConstraintNoise:
     """The noise model of one relative-pose constraint (local mapping's and loop closing's edges).
 
@@ -94,14 +95,12 @@ class ConstraintNoise:
     sigma_rotation_deg: float = option(0.5, gt=0)
     robust_scale: float = option(3.0, gt=0)
 
-    def __post_init__(self):
-        validate(self)
-
     def information(self, weight: float = 1.0) -> np.ndarray:
         return information(self.sigma_translation, self.sigma_rotation_deg, weight)
 
 
 @dataclass
+@validated
 class FeaturesConfig:
     """A keyframe's ORB features, made once per keyframe for both back-end threads (local mapping's
     ORB + PnP constraints and loop closing's verification see the same features).
@@ -113,9 +112,6 @@ class FeaturesConfig:
 
     orb_features: int = option(1000, ge=1)
     readout_s: float | None = option(None, ge=0, none=True)
-
-    def __post_init__(self):
-        validate(self)
 
 
 @dataclass(frozen=True)
