@@ -292,7 +292,7 @@ class Reconstruction:
         self._last_pose: tuple[float, np.ndarray] | None = None  # (timestamp, T_world_cam) of the last tracked frame
         self._held: tuple | None = None  # (record, T_world_cam and timestamp of the frame before) of the newest keyframe
         self._loops_shown = 0  # loop closures the viewer was shown (tracking thread)
-        self._map_shown: tuple[int, int, float] = (-1, 0, float("-inf"))  # (anchor, map corrections, timestamp)
+        self._map_shown: tuple[int, int, float] = (-1, 0, -math.inf)  # (anchor, map corrections, timestamp)
         # of the frame whose map the viewer last got
 
     def _workers(self) -> list[Worker]:
