@@ -163,7 +163,7 @@ class Demo:
             ("frames fused", s["fused"]),
             ("surfels written", s.get("surfels_exported", 0)),
             ("throughput", f"{s['fps']:.1f} frames/s (CPU/wall {s['cpu_per_wall']:.2f})"),
-        ], [str(out / n) for n in ("trajectory.tum", "keyframes.tum", "map.ply", "preview.png", "stats.json")],
+        ], [str(out / n) for n in ("trajectory.tum", "keyframes.tum", "map.ply", "preview.png", "overview.png", "stats.json")],
             f"directfusion reconstruct {self.aligned_capture} -o {out}")
 
     def evaluate(self) -> StageResult:

@@ -31,7 +31,7 @@ def test_demo_runs_every_stage_and_writes_their_files(demo_results):
     assert (out / "capture_d415" / "capture.yaml").is_file()
     assert (out / "capture_aligned" / "capture.yaml").is_file()
     assert (out / "config.yaml").is_file()
-    for name in ("trajectory.tum", "keyframes.tum", "map.ply", "preview.png", "stats.json", "config.yaml"):
+    for name in ("trajectory.tum", "keyframes.tum", "map.ply", "preview.png", "overview.png", "stats.json", "config.yaml"):
         assert (out / "reconstruction" / name).is_file(), name
 
 

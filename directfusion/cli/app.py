@@ -60,9 +60,9 @@ def _root(
 def _register() -> None:
     # Command modules import their stage (torch, scipy, ...) inside the command function, so this
     # table stays cheap to build (tests/cli/test_startup.py).
-    from directfusion.cli import align, calibrate, demo, evaluate, fuse, info, reconstruct, target, track
+    from directfusion.cli import align, calibrate, demo, evaluate, fuse, info, reconstruct, render, target, track
 
-    # in the order of the chain: calibrate -> align -> track / fuse / reconstruct -> evaluate
+    # in the order of the chain: calibrate -> align -> track / fuse / reconstruct -> render -> evaluate
     app.command("demo", help="Run the whole chain on a synthetic D415 capture with exact ground truth (offline).")(demo.command)
     app.command("calibrate", help="Calibrate a rig (intrinsics, distortion, extrinsics) from checkerboard images.")(calibrate.command)
     app.command("target", help="Write a printable checkerboard (SVG/PDF) at exact scale.")(target.command)
@@ -70,6 +70,7 @@ def _register() -> None:
     app.command("track", help="Track a registered capture with direct photometric Gauss-Newton: trajectory, keyframes, stats.")(track.command)
     app.command("fuse", help="Fuse a registered capture with given poses into a surfel map (map.ply, preview.png).")(fuse.command)
     app.command("reconstruct", help="The full real-time system (tracking, local mapping, loop closing, dense map): trajectory and surfel map.")(reconstruct.command)
+    app.command("render", help="Render a surfel map as the rig's colour camera sees it from a pose (colour and depth PNG).")(render.command)
     app.command("evaluate", help="ATE and RPE of an estimated trajectory against a ground truth (as evo).")(evaluate.command)
     app.command("info", help="Show what a capture, recording or rig holds.")(info.command)
 

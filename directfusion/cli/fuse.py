@@ -1,7 +1,8 @@
 """``directfusion fuse CAPTURE --trajectory T.tum [--rig RIG] -o OUT [--all] [--preview-pose P]``.
 
 Fuses a registered capture with given poses into a surfel map and writes ``OUT/map.ply`` (binary
-PLY, stable surfels unless ``--all``), ``OUT/preview.png`` (the map splatted from ``--preview-pose``),
+PLY, stable surfels unless ``--all``), ``OUT/preview.png`` (the map rendered from ``--preview-pose``,
+by default the first fused frame's pose), ``OUT/overview.png`` (the map seen from outside),
 ``OUT/stats.json`` (counts, skipped frames, per-frame timings, memory) and ``OUT/config.yaml``.
 """
 
@@ -33,12 +34,12 @@ def load_fusion_config(path: Path | None):
 def command(
     capture: str = typer.Argument(..., help="Registered capture: TUM folder or capture folder written by `align`."),
     trajectory: Path = typer.Option(..., "--trajectory", "-t", help="TUM trajectory, T_world_cam of the colour camera (from `track`, or ground truth)."),
-    out: Path = typer.Option(..., "--out", "-o", help="Output folder (map.ply, preview.png, stats.json, config.yaml)."),
+    out: Path = typer.Option(..., "--out", "-o", help="Output folder (map.ply, preview.png, overview.png, stats.json, config.yaml)."),
     rig: Optional[str] = typer.Option(None, "--rig", "-r", help="Rig file or preset (tum-fr1|tum-fr2|tum-fr3|d415-paper) to read the capture with."),
     fps: Optional[float] = common.FPS_OPTION,
     depth_scale: Optional[float] = common.DEPTH_SCALE_OPTION,
     all_surfels: bool = typer.Option(False, "--all", help="Export every surfel, not only the stable ones."),
-    preview_pose: str = typer.Option("overview", "--preview-pose", help="Preview viewpoint: overview, first, last, frame:N or 'tx,ty,tz,qx,qy,qz,qw' (T_world_cam)."),
+    preview_pose: str = typer.Option("first", "--preview-pose", help="Viewpoint of preview.png: first (default), last, frame:N, overview or 'tx,ty,tz,qx,qy,qz,qw' (T_world_cam)."),
     config_file: Optional[Path] = typer.Option(None, "--config", help="YAML of FusionConfig options (or a config.yaml written by fuse)."),
     max_frames: Optional[int] = typer.Option(None, "--max-frames", min=1, help="Fuse only the first N frames."),
     rerun: Optional[str] = typer.Option(None, "--rerun", metavar="FILE.rrd|spawn", help=RERUN_HELP),
@@ -96,7 +97,7 @@ def command(
             ("wall time", f"{result.wall_s:.1f} s (decoding included)"),
             ("map memory", f"{summ['map_bytes'] / 2**20:.1f} MiB" + (f" (peak RSS {peak:.0f} MiB)" if peak else "")),
             ("preview", f"{what}"),
-            ("outputs", "map.ply, preview.png, stats.json, config.yaml"),
+            ("outputs", "map.ply, preview.png, overview.png, stats.json, config.yaml"),
         ],
     )
 

@@ -3,7 +3,8 @@
 Tracking, local mapping, loop closing and the dense surfel map run in their own threads
 (:mod:`directfusion.slam.system`). Writes ``OUT/trajectory.tum`` (``T_world_cam`` of the colour
 camera at every tracked frame, from the final keyframe poses), ``OUT/keyframes.tum``,
-``OUT/map.ply`` (binary PLY, stable surfels unless ``--all``), ``OUT/preview.png``,
+``OUT/map.ply`` (binary PLY, stable surfels unless ``--all``), ``OUT/preview.png`` (first
+frame's view), ``OUT/overview.png``,
 ``OUT/stats.json`` (summary, per-thread CPU time, per-stage timings, loop closures, optimisations,
 tracking state per frame) and ``OUT/config.yaml``; ``trajectory.tum`` comes last (a folder without
 it is an incomplete run; rerunning the same command rewrites every file). A run that fails after
@@ -142,7 +143,7 @@ def _is_complete(out_dir: Path, arguments: dict[str, Any], cfg) -> bool:
 
 def command(
     captures: List[str] = typer.Argument(..., metavar="CAPTURE...", help="Registered capture(s): capture folder (align output), TUM folder, image folder or registered RealSense recording."),
-    out: Path = typer.Option(..., "--out", "-o", help="Output folder (trajectory.tum, keyframes.tum, map.ply, preview.png, stats.json, config.yaml; several captures: one sub-folder each)."),
+    out: Path = typer.Option(..., "--out", "-o", help="Output folder (trajectory.tum, keyframes.tum, map.ply, preview.png, overview.png, stats.json, config.yaml; several captures: one sub-folder each)."),
     rig: Optional[str] = typer.Option(None, "--rig", "-r", help="Rig file or preset (tum-fr1|tum-fr2|tum-fr3|d415-paper)."),
     fps: Optional[float] = common.FPS_OPTION,
     depth_scale: Optional[float] = common.DEPTH_SCALE_OPTION,
@@ -152,12 +153,12 @@ def command(
     no_map: bool = typer.Option(False, "--no-map", help="Skip the dense map (trajectory and keyframes only)."),
     no_loop: bool = typer.Option(False, "--no-loop", help="Disable loop closing."),
     all_surfels: bool = typer.Option(False, "--all", help="Export every surfel, not only the stable ones."),
-    preview_pose: Optional[str] = typer.Option(None, "--preview-pose", help="Preview viewpoint: overview (default), first, last, frame:N or 'tx,ty,tz,qx,qy,qz,qw'."),
+    preview_pose: Optional[str] = typer.Option(None, "--preview-pose", help="Viewpoint of preview.png: first (default), last, frame:N, overview or 'tx,ty,tz,qx,qy,qz,qw'."),
     on_bad_frame: Optional[str] = typer.Option(None, "--on-bad-frame", help="skip (default: report and skip unreadable frames) or error (stop)."),
     scheduler: Optional[str] = typer.Option(None, "--scheduler", help="Run one task per capture on a Dask cluster: tcp://HOST:PORT of a `dask scheduler`, or local:N for N local worker processes."),
     rerun: Optional[str] = typer.Option(None, "--rerun", metavar="FILE.rrd|spawn", help=RERUN_HELP + " One capture, without --scheduler."),
 ) -> None:
-    from directfusion.surfel.preview import parse_preview_pose
+    from directfusion.surfel.render import parse_preview_pose
 
     if rerun is not None and (len(captures) > 1 or scheduler is not None):
         raise typer.BadParameter("records one capture run here, not several or on a cluster", param_hint="--rerun")

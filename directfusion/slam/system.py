@@ -120,7 +120,7 @@ class ReconstructConfig:
     keep_tracker_keyframes: int = option(150, ge=1)
     on_bad_frame: str = option("skip", choices=ON_BAD_FRAME)
     export_all: bool = False
-    preview_pose: str = "overview"
+    preview_pose: str = "first"
 
     def __post_init__(self):
         validate(self)
@@ -177,27 +177,29 @@ class ReconstructionResult:
         return self.stats["summary"]
 
     def write(self, out_dir, source: str = "", extra: dict | None = None) -> dict:
-        """Write ``keyframes.tum``, ``map.ply``, ``preview.png``, ``stats.json`` and, last,
+        """Write ``keyframes.tum``, ``map.ply``, ``preview.png``, ``overview.png``, ``stats.json`` and, last,
         ``trajectory.tum`` (``trajectory.partial.tum`` for an incomplete run) into ``out_dir``
         (:func:`directfusion.io.outputs.write_outputs`)."""
         from directfusion.io.outputs import write_outputs
 
         header = "directfusion reconstruct: T_world_cam of the colour camera" + (f"\nsource: {source}" if source else "")
         sections = {**(extra or {}), **{k: v for k, v in self.stats.items() if k != "summary"}}
-        cloud = preview = None
+        cloud = preview = overview = None
         if self.fusion is not None:
             cloud = self.fusion.cloud
             if len(self.fusion.poses):
-                from directfusion.surfel.preview import render_preview
+                from directfusion.surfel.render import render_previews
 
-                preview, _, T_prev, what = render_preview(self.fusion, self.config.preview_pose)
-                sections["preview"] = {"view": what, "spec": self.config.preview_pose, "T_world_cam": T_prev.tolist()}
+                views, entries = render_previews(self.fusion, self.config.preview_pose)
+                preview, overview = views["preview"], views["overview"]
+                sections.update(entries)
         summary = dict(self.summary)
         if self.error is not None:
             summary["error"] = self.error
         return write_outputs(out_dir, summary=summary, frames=[f.to_dict() for f in self.frames], sections=sections,
                              trajectory=self.trajectory, keyframes=self.keyframes, cloud=cloud, preview=preview,
-                             header=header, map_comment="directfusion reconstruct surfel map", complete=self.complete)
+                             overview=overview, header=header, map_comment="directfusion reconstruct surfel map",
+                             complete=self.complete)
 
 
 class Reconstruction:

@@ -10,25 +10,27 @@ Public API::
     smap.apply_anchor_corrections({kf_id: T_new_world @ inv(T_old_world)})
 
     result = fuse_capture(capture, trajectory, FusionConfig())   # whole capture, skips counted
-    rgb, depth, T, what = render_preview(result)                 # splat from an overview pose
-    stats = write_outputs(result, out_dir)                       # map.ply, preview.png, stats.json
+    rgb, depth = render_cloud(result.cloud, T_world_cam, intrinsics)   # the map seen from a pose
+    stats = write_outputs(result, out_dir)        # map.ply, preview.png, overview.png, stats.json
     evaluate_synthetic(result, synthetic_capture)                # surface error (mm), coverage
 
 Modules: ``config`` (FusionConfig), ``measurement`` (vertex/normal maps, eq. 18 radii, Keller
 confidences), ``store`` (block-structured struct of arrays with frustum-tested block bounds),
-``map`` (SurfelMap), ``pipeline`` (fuse_capture, write_outputs), ``preview`` (splat rendering,
-viewpoints), ``evaluate`` (error and coverage against a known surface).
+``map`` (SurfelMap), ``pipeline`` (fuse_capture, write_outputs), ``render`` (the splat renderer,
+viewpoints, previews), ``evaluate`` (error and coverage against a known surface).
 """
 
 from directfusion.surfel.config import FusionConfig
 from directfusion.surfel.map import NO_ANCHOR, FrameStats, FusionError, SurfelMap
 from directfusion.surfel.evaluate import evaluate_synthetic, surface_error
 from directfusion.surfel.pipeline import SKIP_REASONS, FusionResult, fuse_capture, pose_at, write_outputs
-from directfusion.surfel.preview import (
+from directfusion.surfel.render import (
     overview_pose,
+    parse_pose,
     parse_preview_pose,
     preview_camera,
     preview_intrinsics,
+    render_cloud,
     render_preview,
     splat,
 )
@@ -47,6 +49,8 @@ __all__ = [
     "surface_error",
     "SKIP_REASONS",
     "splat",
+    "render_cloud",
+    "parse_pose",
     "overview_pose",
     "preview_intrinsics",
     "parse_preview_pose",

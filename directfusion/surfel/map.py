@@ -632,10 +632,10 @@ class SurfelMap:
                **splat_options) -> tuple[np.ndarray, np.ndarray]:
         """Splat the map as seen from ``T_world_cam`` (default camera: the map's): ``(rgb, depth)``.
 
-        Only the blocks meeting the view frustum are read (see :func:`directfusion.surfel.preview.splat`
+        Only the blocks meeting the view frustum are read (see :func:`directfusion.surfel.render.splat`
         for the rendering and its options).
         """
-        from directfusion.surfel.preview import splat
+        from directfusion.surfel.render import splat
 
         K = intrinsics or self.intrinsics
         T = as_rigid(T_world_cam, "render pose")

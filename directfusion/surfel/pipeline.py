@@ -237,33 +237,35 @@ def peak_rss_mib() -> float | None:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def write_outputs(result: FusionResult, out_dir, preview_pose: str = "overview", extra: dict | None = None,
+def write_outputs(result: FusionResult, out_dir, preview_pose: str = "first", extra: dict | None = None,
                   name: str = "") -> dict:
-    """Write ``map.ply``, ``preview.png`` and ``stats.json`` of a fusion into ``out_dir`` (atomically).
+    """Write ``map.ply``, ``preview.png``, ``overview.png`` and ``stats.json`` of a fusion into
+    ``out_dir`` (atomically).
 
-    ``preview_pose`` as for :func:`directfusion.surfel.preview.preview_camera`; ``extra`` entries
-    are added to the stats as sections (e.g. the input paths). ``stats.json`` has the one layout
-    (:mod:`directfusion.io.stats`); returns what it holds.
+    ``preview_pose`` is the view of ``preview.png`` (see :func:`directfusion.surfel.render.preview_camera`);
+    ``extra`` entries are added to the stats as sections (e.g. the input paths). ``stats.json`` has
+    the one layout (:mod:`directfusion.io.stats`); returns what it holds.
     """
     from pathlib import Path
 
     from directfusion.io.images import write_color
     from directfusion.io.stats import write_stats
     from directfusion.io.ply import write_surfel_ply
-    from directfusion.surfel.preview import render_preview
+    from directfusion.surfel.render import render_previews
 
     out = Path(out_dir)
     cloud = result.cloud
-    rgb, _, T_prev, what = render_preview(result, preview_pose)
+    views, entries = render_previews(result, preview_pose)  # first: a bad view spec leaves no map behind
     write_surfel_ply(out / "map.ply", cloud, comment=f"directfusion surfel map{' of ' + name if name else ''}")
-    write_color(out / "preview.png", rgb)
+    for view, rgb in views.items():
+        write_color(out / f"{view}.png", rgb)
     summ = {**result.summary(), "exported_kind": "stable" if result.stable_only else "all",
             "peak_rss_mib": peak_rss_mib()}
     sections = {
         **(extra or {}),
         "skipped_frames": result.skipped,
         "skip_reasons": SKIP_REASONS,
-        "preview": {"view": what, "spec": preview_pose, "T_world_cam": T_prev.tolist()},
+        **entries,
     }
     frames = [f.to_dict() for f in result.frames]
     write_stats(out / "stats.json", summ, frames, sections)

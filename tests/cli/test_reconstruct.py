@@ -37,7 +37,7 @@ def test_reconstruct_writes_every_output_and_leaves_the_input_alone(cli, room_fo
     assert np.linalg.norm((np.linalg.inv(rel_gt) @ rel)[:3, 3]) < 3e-3
     cloud = read_surfel_ply(out / "map.ply")
     assert len(cloud) > 1000 and np.isfinite(cloud.positions).all()
-    assert (out / "preview.png").stat().st_size > 1000
+    assert (out / "preview.png").stat().st_size > 1000 and (out / "overview.png").stat().st_size > 1000
     stats = json.loads((out / "stats.json").read_text())
     s = stats["summary"]
     assert s["frames"] == 40 and s["lost"] == 0 and s["keyframes"] == len(kfs)

@@ -23,7 +23,7 @@ def test_reconstruct_stack_imports_no_torch_or_scipy():
     scipy (~1 s) at import; the pieces that need them import them where they are used."""
     code = (
         "import sys, directfusion.cli.reconstruct, directfusion.slam.system, directfusion.surfel.map, "
-        "directfusion.surfel.preview; "
+        "directfusion.surfel.render; "
         "heavy = [m for m in ('torch', 'kornia', 'open3d', 'scipy') if m in sys.modules]; "
         "print(','.join(heavy))"
     )

@@ -47,11 +47,11 @@ def test_fuse_writes_every_output(cli, tmp_path, scene, room, intr):
     r = cli("fuse", cap, "--trajectory", traj, "-o", out, "--preview-pose", "first")
     assert r.code == 0, r.stderr
     assert "frames fused" in r.stdout and "14 of 16" in r.stdout and "2 no_pose" in r.stdout
-    for name in ("map.ply", "preview.png", "stats.json", "config.yaml"):
+    for name in ("map.ply", "preview.png", "overview.png", "stats.json", "config.yaml"):
         assert (out / name).is_file()
     assert _digest(cap) == before  # the input is untouched
     stats = json.loads((out / "stats.json").read_text())
-    assert list(stats) == ["schema", "summary", "capture", "trajectory", "skipped_frames", "skip_reasons", "preview",
+    assert list(stats) == ["schema", "summary", "capture", "trajectory", "skipped_frames", "skip_reasons", "preview", "overview",
                            "frames"]  # the one layout of track, fuse and reconstruct (CONVENTIONS.md)
     assert stats["summary"]["fused"] == 14 and stats["skipped_frames"]["no_pose"] == [5, 6]
     assert stats["summary"]["exported_kind"] == "stable"

@@ -1,4 +1,4 @@
-"""Preview rendering: z-buffered disk splats, back-face culling, viewpoints, --preview-pose parsing."""
+"""The renderer: z-buffered disk splats, back-face culling, viewpoints, pose parsing, previews."""
 
 from __future__ import annotations
 
@@ -6,14 +6,18 @@ import numpy as np
 import pytest
 
 from directfusion.surfel import FusionConfig, SurfelMap
-from directfusion.surfel.preview import (
+from directfusion.surfel.render import (
     BACKGROUND,
-    PreviewPoseError,
+    PoseSpecError,
+    depth_units,
     look_at,
     overview_pose,
+    parse_pose,
     parse_preview_pose,
     preview_intrinsics,
+    render_cloud,
     splat,
+    render_previews,
 )
 
 
@@ -69,9 +73,9 @@ def test_parse_preview_pose():
     assert parse_preview_pose("frame:12") == ("frame", 12)
     kind, T = parse_preview_pose("1,2,3, 0,0,0,1")
     assert kind == "pose" and np.allclose(T[:3, 3], [1, 2, 3]) and np.allclose(T[:3, :3], np.eye(3))
-    with pytest.raises(PreviewPoseError, match="quaternion norm 2"):
+    with pytest.raises(PoseSpecError, match="quaternion norm 2"):
         parse_preview_pose("0 0 0 0 0 0 2")
-    with pytest.raises(PreviewPoseError, match="expected overview"):
+    with pytest.raises(PoseSpecError, match="expected overview"):
         parse_preview_pose("sideways")
 
 
@@ -101,7 +105,7 @@ def test_parse_preview_pose_never_fails_unexpectedly():
     def check(spec):
         try:
             kind, value = parse_preview_pose(spec)
-        except PreviewPoseError as e:
+        except PoseSpecError as e:
             assert "--preview-pose" in str(e) and "\n" not in str(e)
         else:
             assert kind in ("overview", "first", "last", "frame", "pose")
@@ -109,3 +113,87 @@ def test_parse_preview_pose_never_fails_unexpectedly():
                 assert np.all(np.isfinite(value)) and np.allclose(value[:3, :3] @ value[:3, :3].T, np.eye(3))
 
     check()
+
+
+def _fused_room(room, intr, scene, yaws=(0, 8, 16, 24, 32), repeats=3):
+    m = SurfelMap(intr, FusionConfig(stride=1, stable_confidence=0.5))
+    t = 0
+    for yaw in yaws:
+        T = scene.yaw_pose(yaw, (0.05, 0.0, 0.1))
+        depth, color, _ = room.render(T, intr)
+        for _ in range(repeats):
+            m.integrate(depth, color, T, float(t), t)
+            t += 1
+    return m
+
+
+def test_render_cloud_at_an_unfused_pose_matches_the_true_view(room, intr, scene):
+    """A pose between the fused ones, moved sideways: the render is the room's exact view."""
+    cloud = _fused_room(room, intr, scene).export()
+    T = scene.yaw_pose(12, (0.15, 0.0, 0.0))
+    depth, color, _ = room.render(T, intr)
+    rgb, d = render_cloud(cloud, T, intr)
+    inner = (slice(3, -3), slice(3, -3))
+    got = d[inner] > 0
+    assert got.mean() > 0.98
+    err = np.abs(d[inner] - depth[inner])[got]
+    assert np.median(err) < 0.005 and np.percentile(err, 95) < 0.03
+    assert np.abs(rgb[inner].astype(int) - color[inner])[got].mean() < 6
+    # the depth in units of a rig (mm): 0 where nothing was rendered, rounded elsewhere
+    units = depth_units(d, 0.001)
+    assert units.dtype == np.uint16 and np.array_equal(units > 0, d > 0)
+    assert np.abs(units[d > 0] * 0.001 - d[d > 0]).max() <= 0.0005 + 1e-6
+
+
+def test_render_cloud_ignores_lens_distortion(room, intr, scene):
+    """The view is pinhole with the camera's K: a distorted camera renders as its pinhole self."""
+    from directfusion.camera import Distortion, Intrinsics
+
+    cloud = _fused_room(room, intr, scene, yaws=(10,), repeats=2).export()
+    dist = Intrinsics(intr.width, intr.height, intr.fx, intr.fy, intr.cx, intr.cy,
+                      Distortion("plumb_bob", (0.2, -0.3, 0.0, 0.0, 0.1)))
+    T = scene.yaw_pose(10, (0.05, 0.0, 0.1))
+    a = render_cloud(cloud, T, dist)
+    b = render_cloud(cloud, T, intr)
+    assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
+
+
+def test_depth_units_rejects_what_uint16_cannot_hold():
+    d = np.array([[0.0, 1.0, 13.2, np.inf]], np.float32)
+    assert depth_units(d, 0.0002).tolist() == [[0, 5000, 0, 0]]  # 13.2 m is 66000 TUM units
+
+
+def test_parse_pose_tum_order():
+    T = parse_pose("1 2 3 0 0 0.7071068 0.7071068")
+    assert np.allclose(T[:3, 3], [1, 2, 3])
+    assert np.allclose(T[:3, :3], [[0, -1, 0], [1, 0, 0], [0, 0, 1]], atol=1e-6)  # 90 deg about z
+    assert parse_pose("1 2 3") is None and parse_pose("a b c d e f g") is None
+    with pytest.raises(PoseSpecError, match=r"^--pose '0 0 0 0 0 0 0': quaternion norm 0 is not 1$"):
+        parse_pose("0 0 0 0 0 0 0")
+    with pytest.raises(PoseSpecError, match="finite"):
+        parse_pose("1e9 0 0 0 0 0 1")
+
+
+def test_previews_first_view_and_overview(room, intr, scene):
+    from directfusion.surfel import fuse_capture
+
+    items = []
+    for k in range(6):
+        d, c, _ = room.render(scene.yaw_pose(4.0 * k), intr)
+        items.append((float(k), d, c))
+    cap = scene.ArrayCapture(intr, items)
+    from directfusion.io.trajectory import Trajectory
+
+    traj = Trajectory(np.arange(6.0), np.stack([scene.yaw_pose(4.0 * k) for k in range(6)]))
+    res = fuse_capture(cap, traj, FusionConfig(stride=1, stable_confidence=0.5))
+    images, views = render_previews(res)
+    assert set(views) == {"preview", "overview"} and views["preview"]["view"] == "frame 0 (first)"
+    assert np.allclose(views["preview"]["T_world_cam"], scene.yaw_pose(0.0))
+    first = images["preview"]
+    depth, color, _ = room.render(scene.yaw_pose(0.0), intr)
+    got = (first != BACKGROUND).any(axis=2)[4:-4, 4:-4]
+    assert first.shape == color.shape and got.mean() > 0.9
+    assert np.abs(first[4:-4, 4:-4].astype(int) - color[4:-4, 4:-4])[got].mean() < 6
+    over = images["overview"]
+    assert (over != BACKGROUND).any(axis=2).mean() > 0.1
+    assert not np.allclose(views["overview"]["T_world_cam"], views["preview"]["T_world_cam"])

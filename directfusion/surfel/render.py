@@ -1,10 +1,14 @@
-"""Splat rendering of surfel maps (previews) and the choice of a viewpoint.
+"""The one renderer of surfel maps: z-buffered disk splats into a pinhole camera, and viewpoints.
 
-:func:`splat` draws surfels as z-buffered disks of their radius, coloured by the surfels' colours
-with optional Lambertian-like shading by the normal, into a pinhole camera. Back-facing surfels are
-culled, so a room seen from outside shows its inside (its walls face inwards).
-:func:`overview_pose` picks a viewpoint above and behind the trajectory that frames the whole map.
-:func:`parse_preview_pose` reads the ``--preview-pose`` option.
+:func:`splat` draws surfels as disks of their radius, coloured by the surfels' colours (optionally
+shaded by the normal), z-buffered, into a pinhole camera with the given ``K`` and image size (no
+lens distortion: the map is compared with undistorted frames, as tracking and fusion use them).
+Back-facing surfels are culled, so a room seen from outside shows its inside (its walls face
+inwards). It loops over the few pixel offsets of the largest disk, never over surfels or pixels.
+
+Users reach it through ``directfusion render`` (:func:`render_cloud`, poses from :func:`parse_pose`)
+and through the previews ``fuse`` and ``reconstruct`` write (:func:`render_previews`: ``preview.png``
+from a camera pose of the run, ``overview.png`` from outside the scene, :func:`overview_pose`).
 """
 
 from __future__ import annotations
@@ -20,23 +24,27 @@ from directfusion.geometry import as_rigid, make_T, quat_to_R
 
 __all__ = [
     "splat",
+    "render_cloud",
+    "depth_units",
     "overview_pose",
     "look_at",
     "preview_intrinsics",
+    "parse_pose",
     "parse_preview_pose",
     "preview_camera",
     "render_preview",
-    "PreviewPoseError",
+    "render_previews",
+    "PoseSpecError",
     "BACKGROUND",
 ]
 
 
-#: preview background (dark grey, as 3-D viewers use)
+#: background of rendered colour images (dark grey, as 3-D viewers use)
 BACKGROUND = (40, 40, 40)
 
 
-class PreviewPoseError(DirectFusionError):
-    """The ``--preview-pose`` value cannot be understood."""
+class PoseSpecError(DirectFusionError):
+    """A pose given on the command line (``--pose``, ``--preview-pose``) cannot be understood."""
 
 
 def _as_cf(a: np.ndarray, n: int, name: str, dtype=np.float32) -> np.ndarray:
@@ -96,10 +104,13 @@ def splat(
         keep &= cos > 0
     idx = np.flatnonzero(keep)
     zk = z[idx]
-    u = pc[0][idx] / zk * np.float32(intrinsics.fx) + np.float32(intrinsics.cx)
-    v = pc[1][idx] / zk * np.float32(intrinsics.fy) + np.float32(intrinsics.cy)
     f = 0.5 * (intrinsics.fx + intrinsics.fy)
     rpx = np.clip(r[idx] * np.float32(f) / zk, 0.5, max_splat_px)
+    # largest disks first: the surfels that can reach a pixel offset are then a prefix of the list
+    order = np.argsort(-rpx, kind="stable")
+    idx, zk, rpx = idx[order], zk[order], rpx[order]
+    u = pc[0][idx] / zk * np.float32(intrinsics.fx) + np.float32(intrinsics.cx)
+    v = pc[1][idx] / zk * np.float32(intrinsics.fy) + np.float32(intrinsics.cy)
     ui = np.rint(u).astype(np.int64)
     vi = np.rint(v).astype(np.int64)
     # each disk lies in its surfel's plane: depth at a covered pixel is where that pixel's ray meets
@@ -108,13 +119,23 @@ def splat(
     ndotc = nck[0] * pc[0][idx] + nck[1] * pc[1][idx] + nck[2] * zk
     zspan = r[idx] * np.float32(2.0)
     ar = np.arange(len(idx), dtype=np.int64)
+    # z-buffer of keys: the depth's float32 bits (positive floats order as integers) above the
+    # surfel's position in the list, so one minimum gives the nearest disk and its depth
     zbuf = np.full(H * W, np.iinfo(np.int64).max, np.int64)
-    zval = np.zeros(H * W, np.float32)
+    neg_rpx = -rpx
     R_max = int(math.ceil(max_splat_px))
     for dy in range(-R_max, R_max + 1):
         for dx in range(-R_max, R_max + 1):
-            uu, vv = ui + dx, vi + dy
-            cover = ((uu - u) ** 2 + (vv - v) ** 2 <= rpx**2) if (dx or dy) else np.ones(len(idx), bool)
+            # the pixel centre is at most 0.5 px per axis from the disk centre's rounded pixel
+            reach = math.hypot(max(abs(dx) - 0.5, 0.0), max(abs(dy) - 0.5, 0.0))
+            m = int(np.searchsorted(neg_rpx, -reach, side="right"))
+            if m == 0:
+                continue
+            uu, vv = ui[:m] + dx, vi[:m] + dy
+            if dx or dy:
+                cover = (uu - u[:m]) ** 2 + (vv - v[:m]) ** 2 <= rpx[:m] ** 2
+            else:
+                cover = np.ones(m, bool)
             cover &= (uu >= 0) & (uu < W) & (vv >= 0) & (vv < H)
             s = np.flatnonzero(cover)
             if not len(s):
@@ -127,12 +148,8 @@ def splat(
             zp = np.clip(zp, zk[s] - zspan[s], zk[s] + zspan[s]).astype(np.float32)
             ok = zp > 1e-3
             s, zp = s[ok], zp[ok]
-            pix = vv[s] * W + uu[s]
             key = (zp.view(np.int32).astype(np.int64) << 32) | ar[s]
-            np.minimum.at(zbuf, pix, key)
-            # remember the depth of the winning disk at this pixel
-            won = zbuf[pix] == key
-            zval[pix[won]] = zp[won]
+            np.minimum.at(zbuf, vv[s] * W + uu[s], key)
     hit = zbuf != np.iinfo(np.int64).max
     win = (zbuf[hit] & 0xFFFFFFFF).astype(np.int64)
     src = idx[win]
@@ -142,7 +159,8 @@ def splat(
     if shading > 0:
         col *= (1.0 - shading * (1.0 - np.clip(np.abs(cos[src]), 0, 1)))[:, None]
     rgb[hit] = col
-    depth = np.where(hit, zval, np.float32(0))
+    depth = np.zeros(H * W, np.float32)
+    depth[hit] = (zbuf[hit] >> 32).astype(np.int32).view(np.float32)
     return np.clip(np.rint(rgb), 0, 255).astype(np.uint8).reshape(H, W, 3), depth.reshape(H, W)
 
 
@@ -220,6 +238,26 @@ def overview_pose(positions: np.ndarray, cam_poses: np.ndarray, intrinsics: Intr
 _NUM = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
 
 
+def parse_pose(spec: str, option: str = "--pose") -> np.ndarray | None:
+    """``"tx ty tz qx qy qz qw"`` (TUM order, spaces or commas; ``T_world_cam``) -> ``(4, 4)``.
+
+    Returns None when ``spec`` is not seven numbers; raises :class:`PoseSpecError` (naming
+    ``option``) for non-finite values or a quaternion that is not of unit norm (within 1e-3, the
+    tolerance of trajectory files).
+    """
+    parts = [p for p in re.split(r"[,\s]+", spec.strip()) if p]
+    if len(parts) != 7 or not all(re.fullmatch(_NUM, p) for p in parts):
+        return None
+    vals = np.array([float(p) for p in parts])
+    if not np.all(np.isfinite(vals)) or np.abs(vals).max() > 1e6:
+        raise PoseSpecError(f"{option} {spec!r}: values must be finite (metres, unit quaternion)")
+    q = vals[3:]
+    nq = float(np.linalg.norm(q))
+    if abs(nq - 1) > 1e-3:
+        raise PoseSpecError(f"{option} {spec!r}: quaternion norm {nq:.6g} is not 1")
+    return make_T(quat_to_R(q / nq), vals[:3])
+
+
 def parse_preview_pose(spec: str) -> tuple[str, object]:
     """Read ``--preview-pose``: ``overview``, ``first``, ``last``, ``frame:N`` or a TUM pose
     ``tx,ty,tz,qx,qy,qz,qw`` (commas or spaces). Returns ``(kind, value)``."""
@@ -229,17 +267,10 @@ def parse_preview_pose(spec: str) -> tuple[str, object]:
     m = re.fullmatch(r"frame[:=](\d+)", s)
     if m:
         return "frame", int(m.group(1))
-    parts = [p for p in re.split(r"[,\s]+", s) if p]
-    if len(parts) == 7 and all(re.fullmatch(_NUM, p) for p in parts):
-        vals = np.array([float(p) for p in parts])
-        if not np.all(np.isfinite(vals)) or np.abs(vals).max() > 1e6:
-            raise PreviewPoseError(f"--preview-pose {spec!r}: values must be finite (metres, unit quaternion)")
-        q = vals[3:]
-        nq = float(np.linalg.norm(q))
-        if abs(nq - 1) > 1e-3:
-            raise PreviewPoseError(f"--preview-pose {spec!r}: quaternion norm {nq:.6g} is not 1")
-        return "pose", make_T(quat_to_R(q / nq), vals[:3])
-    raise PreviewPoseError(
+    T = parse_pose(s, "--preview-pose")
+    if T is not None:
+        return "pose", T
+    raise PoseSpecError(
         f"--preview-pose {spec!r}: expected overview, first, last, frame:N or 'tx,ty,tz,qx,qy,qz,qw'"
     )
 
@@ -261,7 +292,7 @@ def preview_camera(result, spec: str = "overview") -> tuple[np.ndarray, Intrinsi
     if kind == "frame":
         if value not in result.poses:
             near = min(fused, key=lambda i: abs(i - value))
-            raise PreviewPoseError(f"--preview-pose frame:{value}: that frame was not fused (nearest fused frame: {near})")
+            raise PoseSpecError(f"--preview-pose frame:{value}: that frame was not fused (nearest fused frame: {near})")
         return result.poses[value], intr, f"frame {value}"
     cam = preview_intrinsics(intr.width, intr.height)
     if len(result.cloud) == 0:
@@ -276,3 +307,31 @@ def render_preview(result, spec: str = "overview", **kw) -> tuple[np.ndarray, np
     c = result.cloud
     rgb, depth = splat(c.positions, c.normals, c.colors, c.radii, T, intr, **kw)
     return rgb, depth, T, what
+
+
+def render_cloud(cloud, T_world_cam: np.ndarray, intrinsics: Intrinsics, **kw) -> tuple[np.ndarray, np.ndarray]:
+    """Splat a :class:`~directfusion.io.ply.SurfelCloud` (see :func:`splat`; flat colours unless
+    ``shading`` is given): ``(rgb (H, W, 3) uint8, depth (H, W) float32 metres, 0 = nothing)``."""
+    kw.setdefault("shading", 0.0)
+    return splat(cloud.positions, cloud.normals, cloud.colors, cloud.radii, T_world_cam, intrinsics.pinhole(), **kw)
+
+
+def depth_units(depth_m: np.ndarray, depth_scale: float) -> np.ndarray:
+    """Metres ``(H, W)`` -> uint16 units of ``depth_scale`` metres (0 stays 0; beyond the range of
+    uint16 becomes 0, "no measurement", rather than a wrong clipped depth)."""
+    u = np.rint(np.asarray(depth_m, np.float64) / depth_scale)
+    u[~np.isfinite(u) | (u < 0) | (u > np.iinfo(np.uint16).max)] = 0
+    return u.astype(np.uint16)
+
+
+def render_previews(result, spec: str = "first") -> tuple[dict, dict]:
+    """The two views ``fuse`` and ``reconstruct`` write of a fusion result: ``preview`` (the view
+    ``spec`` of :func:`preview_camera`, flat colours) and ``overview`` (from outside the scene,
+    shaded by the normals so that its shape reads). Returns ``(images, entries)``: the RGB images
+    by name, and their stats sections, each with the view's description, the spec and ``T_world_cam``.
+    """
+    images, entries = {}, {}
+    for name, view, shading in (("preview", spec, 0.0), ("overview", "overview", 0.35)):
+        images[name], _, T, what = render_preview(result, view, shading=shading)
+        entries[name] = {"view": what, "spec": view, "T_world_cam": T.tolist()}
+    return images, entries
