@@ -85,6 +85,18 @@ COMMANDS: list[Command] = [
         issue="issue 7",
     ),
     Command(
+        "render",
+        (
+            Variant("pose", ("render", "{surfel_map}", "--rig", "{rig}", "--pose", "0 0 0 0 0 0 1",
+                             "-o", "{out_file:png}")),
+            Variant("trajectory", ("render", "{surfel_map}", "--rig", "{rig}", "--trajectory", "{trajectory}",
+                                   "--frame", "0", "-o", "{out_file:png}")),
+        ),
+        reads_frames=False,
+        markers=("{out_file}",),
+        issue="issue 15",
+    ),
+    Command(
         "demo",
         (Variant("", ("demo", "-o", "{out}")),),
         baseline=False,  # a full demo run takes up to 2 minutes; its own tests run it

@@ -16,6 +16,7 @@ estimate       a perturbed copy of ``trajectory`` (evaluate's estimate)
 recording      the real D435 ``.bag`` (copied from the shared data only when a case needs it)
 recording_db3  a RealSense ``.db3`` written here through ``rs.software_device`` + ``rs.recorder``
 board          rendered board images when ``directfusion.fixtures.boards`` exists, else None
+surfel_map     a surfel map (``map.ply``) of a plane in front of the trajectory's first camera
 out            an output folder (does not exist yet)
 out_file       an output file (its folder does not exist yet); ``{out_file:json}`` picks the suffix
 ============== ==============================================================================
@@ -77,6 +78,7 @@ PLACEHOLDER_KINDS = {
     "recording": "recording",
     "recording_db3": "recording",
     "board": "board",
+    "surfel_map": "map",  # no faults of its own yet: the PLY reader has its fuzz tests
     "out": "out_dir",
     "out_file": "out_file",
 }
@@ -106,6 +108,7 @@ class Inputs:
     board: Path | None
     recording_source: Callable[[], Path] | None = None  # returns the real .bag (may skip the test)
     unavailable: dict[str, str] = field(default_factory=dict)  # placeholder -> why it is None
+    surfel_map: Path | None = None
 
     def path(self, placeholder: str) -> Path | None:
         if placeholder == "recording":
@@ -168,8 +171,25 @@ def build_inputs(root: Path, recording_source: Callable[[], Path] | None = None)
     if db3 is None:
         unavailable["recording_db3"] = "pyrealsense2 could not write a .db3 here"
     board = _write_boards(root / "board", unavailable)
+    surfel_map = _write_surfel_map(root / "map.ply", traj.poses[0])
     return Inputs(root, capture, capture_d415, tum, rig, rig_d415, trajectory, estimate, db3, board, recording_source,
-                  unavailable)
+                  unavailable, surfel_map)
+
+
+def _write_surfel_map(out: Path, T_world_cam: np.ndarray) -> Path:
+    """A 60x60 grid of 1 cm surfels on a plane 1 m in front of ``T_world_cam``, facing it."""
+    from directfusion.io.ply import SurfelCloud, write_surfel_ply
+
+    g = (np.arange(60) - 29.5) * 0.01
+    x, y = np.meshgrid(g, g)
+    pc = np.stack([x.ravel(), y.ravel(), np.ones(x.size)], 1)
+    R, t = T_world_cam[:3, :3], T_world_cam[:3, 3]
+    n = len(pc)
+    cloud = SurfelCloud((pc @ R.T + t).astype(np.float32), np.tile(-R[:, 2], (n, 1)).astype(np.float32),
+                        np.tile(np.array([200, 120, 60], np.uint8), (n, 1)), np.full(n, 0.008, np.float32),
+                        np.full(n, 5.0, np.float32))
+    write_surfel_ply(out, cloud, comment="robustness corpus: a plane in front of the first camera")
+    return out
 
 
 def _write_tum_folder(out: Path, cap, traj) -> Path:
