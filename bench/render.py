@@ -21,12 +21,12 @@ its pose and Open3D's ray cast, each at half size. The last line of output is on
 from __future__ import annotations
 
 import argparse
-import json
 import time
 
 import numpy as np
 
 from fr1_rpy import DEPTH_MAX_M, data_dir, load, open3d_tsdf
+from results import emit  # bench/results.py: RESULTS.md and the JSON line
 
 POSES = (10, 30, 50, 70, 90)
 REPEATS = 5
@@ -127,12 +127,12 @@ def main() -> None:
         half = [cv2.resize(v, (K.width // 2, K.height // 2), interpolation=cv2.INTER_AREA) for v in views]
         write_color(a.png, np.hstack(half))
         print(f"written: {a.png} (real frame 50 | ours, all surfels | Open3D)")
-    print(json.dumps({
+    emit("render", {
         "ours_ms": ours, "anchor_ms": anchor, "ratio": ours / anchor, "anchor": "open3d_vbg_1cm_ray_cast",
         "surfels": len(s.cloud), "surfels_all": len(s.cloud_all), "median": med, "targets": checks,
         "per_pose": rows,
         "open3d_version": o3d.__version__,
-    }))
+    })
 
 
 if __name__ == "__main__":

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from directfusion.geometry import R_to_quat
+from directfusion.io.atomic import atomic_write_text
 from directfusion.io.images import read_color, read_depth
 from directfusion.io.ply import write_surfel_ply
 from directfusion.io.trajectory import Trajectory, write_tum
@@ -23,7 +24,7 @@ def scene_files(tmp_path, room, intr, scene):
             m.integrate(depth, color, T, float(3 * k + j), 3 * k + j)
     write_surfel_ply(tmp_path / "map.ply", m.export())
     rig = scene.ArrayCapture(intr, []).rig
-    rig.save(tmp_path / "rig.yaml")
+    atomic_write_text(tmp_path / "rig.yaml", rig.to_yaml())
     write_tum(tmp_path / "traj.tum", Trajectory(np.arange(3.0), np.stack(poses)))
     return tmp_path, poses, rig
 
