@@ -18,7 +18,7 @@ infrared 2 and colour written through ``rs.software_device``; the board moving t
 some frames motion-blurred, some partly out of view). Ours: ``calibrate --recording``'s work
 (opening and playback, the board detected in every frame, view selection, the solve); the anchor,
 in the same run: the same opening and playback and OpenCV's ``findChessboardCorners`` +
-``cornerSubPix`` on every frame. Beside it, not timed: OpenCV's ``calibrateCamera`` given every
+``cornerSubPix`` ((5, 5) window) on every frame. Beside it, not timed: OpenCV's ``calibrateCamera`` given every
 frame it found the board in (and ``stereoCalibrate`` on them), the accuracy the issue compares with,
 its RMS and worst view, and the same without the frames the fixture blurred.
 ``ratio`` is the CPU-time ratio (``time.process_time``; wall times are reported beside it).
@@ -89,7 +89,9 @@ def _errors(K: dict[str, np.ndarray], T_cam_left: dict[str, tuple[np.ndarray, np
 def opencv_detect_recording(path: Path, pattern: tuple[int, int]
                             ) -> tuple[dict[str, dict[int, np.ndarray]], dict[str, tuple[int, int]]]:
     """The anchor: play the recording's infrared and colour streams and run OpenCV's detector +
-    ``cornerSubPix`` on every frame (one thread), as a script looping over the frames would.
+    ``cornerSubPix`` on every frame (one thread), as a script looping over the frames would. The
+    (5, 5) window: the tutorial's (11, 11) overlaps the neighbouring corners of these 12 mm squares
+    and leaves 2.5 px RMS residuals (the folder bench above shows both).
     Returns per camera the corners by frame number, and its image size."""
     from directfusion.calib.recording import STREAM_CAMERAS
     from directfusion.io.realsense import RealSenseCapture
@@ -104,7 +106,7 @@ def opencv_detect_recording(path: Path, pattern: tuple[int, int]
             sizes[STREAM_CAMERAS[sf.stream]] = g.shape[::-1]
             ok, c = cv2.findChessboardCorners(g, pattern, flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
             if ok:
-                found[STREAM_CAMERAS[sf.stream]][sf.frame_number] = cv2.cornerSubPix(g, c, (11, 11), (-1, -1), crit)
+                found[STREAM_CAMERAS[sf.stream]][sf.frame_number] = cv2.cornerSubPix(g, c, (5, 5), (-1, -1), crit)
     finally:
         cap.close()
     return found, sizes
