@@ -28,14 +28,23 @@ REQUIRE_DATA = os.environ.get("DIRECTFUSION_REQUIRE_DATA", "") == "1"
 os.environ.setdefault("DIRECTFUSION_NO_PROGRESS", "1")
 
 
+#: markers whose tests the default run leaves out; ``-m`` naming the marker selects them
+#: (``pytest -m slow``: the long cases CI runs as a separate step; ``pytest -m longrun``: the long
+#: memory runs)
+OPT_IN_MARKERS = ("slow", "longrun")
+
+
 def pytest_collection_modifyitems(config, items):
-    """Deselect ``longrun`` tests unless the ``-m`` expression names the marker (``-m longrun``)."""
-    if "longrun" in (config.getoption("markexpr", "") or ""):
+    """Deselect the tests of each :data:`OPT_IN_MARKERS` marker unless the ``-m`` expression names it."""
+    expr = config.getoption("markexpr", "") or ""
+    left_out = [m for m in OPT_IN_MARKERS if m not in expr]
+    if not left_out:
         return
-    dropped = [it for it in items if it.get_closest_marker("longrun") is not None]
+    dropped = [it for it in items if any(it.get_closest_marker(m) is not None for m in left_out)]
     if dropped:
         config.hook.pytest_deselected(items=dropped)
-        items[:] = [it for it in items if it.get_closest_marker("longrun") is None]
+        gone = set(map(id, dropped))
+        items[:] = [it for it in items if id(it) not in gone]
 
 
 def data_path(*parts: str) -> Path:

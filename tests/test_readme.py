@@ -25,6 +25,8 @@ def test_readme_has_the_two_setup_commands():
 def test_ci_runs_the_readme_test_command():
     ci = (ROOT / ".ci" / "run").read_text(encoding="utf-8")
     assert _commands()[1] in ci
+    # the slow tests the README's command leaves out run as a separate step after it
+    assert ci.index(_commands()[1]) < ci.index(".venv/bin/python -m pytest -q -m slow")
     assert "DIRECTFUSION_REQUIRE_DATA=1" in ci
     assert "libusb-1.0-0" in ci
 

@@ -41,6 +41,7 @@ def _outputs(folder: Path) -> dict[str, str]:
     return {k: v for k, v in _checksums(folder).items() if k != "config.yaml"}
 
 
+@pytest.mark.slow
 def test_align_writes_a_registered_capture_folder(d415_capture, tmp_path):
     before = _checksums(d415_capture)
     out = tmp_path / "aligned"
@@ -67,6 +68,7 @@ def test_align_writes_a_registered_capture_folder(d415_capture, tmp_path):
     assert _outputs(out) == outputs
 
 
+@pytest.mark.slow
 def test_two_workers_give_the_same_bytes_as_one(d415_capture, tmp_path):
     a = align_capture(d415_capture, tmp_path / "one", workers=1, method="exact")
     b = align_capture(d415_capture, tmp_path / "two", workers=2, method="exact")
@@ -74,6 +76,7 @@ def test_two_workers_give_the_same_bytes_as_one(d415_capture, tmp_path):
     assert _outputs(tmp_path / "one") == _outputs(tmp_path / "two")
 
 
+@pytest.mark.slow
 def test_sigkill_halfway_then_rerun_is_byte_identical_to_a_clean_run(d415_capture, tmp_path):
     clean, killed = tmp_path / "clean", tmp_path / "killed"
     align_capture(d415_capture, clean, workers=1, method="exact")
@@ -102,6 +105,7 @@ def test_sigkill_halfway_then_rerun_is_byte_identical_to_a_clean_run(d415_captur
     assert _outputs(killed) == _outputs(clean)
 
 
+@pytest.mark.slow
 def test_corrupt_frame_in_the_middle_is_skipped_and_reported_or_an_error(d415_capture, tmp_path, cli):
     bad = tmp_path / "bad"
     shutil.copytree(d415_capture, bad)
@@ -132,6 +136,7 @@ def _one_line_error(r, *needles):
         assert n in lines[0], lines[0]
 
 
+@pytest.mark.slow
 def test_bad_input_gives_one_line_errors_and_loses_nothing(d415_capture, tmp_path, cli):
     before = _checksums(d415_capture)
     # a rig without a colour camera apart from the depth camera
@@ -160,6 +165,7 @@ def test_bad_input_gives_one_line_errors_and_loses_nothing(d415_capture, tmp_pat
     assert _checksums(d415_capture) == before
 
 
+@pytest.mark.slow
 def test_changed_arguments_need_force(d415_capture, tmp_path, cli):
     out = tmp_path / "o"
     assert cli("align", d415_capture, "-o", out, "-j", "1").code == 0
@@ -173,6 +179,7 @@ def test_changed_arguments_need_force(d415_capture, tmp_path, cli):
     assert np.array_equal(d0, DepthRegistrar(src.rig, method="exact")(src.frame(0).depth))
 
 
+@pytest.mark.slow
 def test_a_different_capture_at_the_same_path_needs_force(d415_capture, tmp_path, cli):
     """Resume keeps finished frames only for the same input: new timestamps (another recording copied
     to the same place) make the fingerprint differ."""
@@ -219,6 +226,7 @@ class _Sequential:
         self.capture = Seq()
 
 
+@pytest.mark.slow
 def test_sequential_capture_and_capture_objects_with_a_rig_override(d415_capture, tmp_path):
     src = open_capture(d415_capture)
     seq = _Sequential(src).capture
@@ -246,6 +254,7 @@ def test_sequential_capture_and_capture_objects_with_a_rig_override(d415_capture
     assert e.frames_out == 24 and out_rig.depth_camera == "rgb" and out_rig.color.distortion.model == "plumb_bob"
 
 
+@pytest.mark.slow
 def test_several_captures_go_to_one_sub_folder_each(d415_capture, tmp_path, cli):
     other = tmp_path / "room-d415"
     shutil.copytree(d415_capture, other)

@@ -61,6 +61,7 @@ def test_wide_subpixel_window_biases_small_squares():
     assert e_ours < 0.1 and e_wide > 3 * e_ours
 
 
+@pytest.mark.slow
 def test_smaller_declared_board_is_refused(views):
     g = _gray(views.images["rgb"][0])
     b = views.board

@@ -17,6 +17,7 @@ def _obs(seed=3):
     return v, {cam: ((640, 480), {s: c[cam][i] for i, s in enumerate(v.stems)}) for cam in v.rig.cameras}
 
 
+@pytest.mark.slow
 @needs_mrcal
 def test_mrcal_cross_check_agrees_with_us_and_the_truth():
     v, obs = _obs()

@@ -41,6 +41,7 @@ def _errors(res, rig):
     return out
 
 
+@pytest.mark.slow
 def test_criterion3_synthetic_d415(views):
     rig = views.rig
     for seed in (11, 12, 13):
@@ -179,6 +180,7 @@ def test_rig_fields_follow_the_conventions(views, tmp_path):
     assert inv_T(back.T_ref_cam["right"])[0, 3] == pytest.approx(-0.0550154, abs=2e-4)  # T_right_left, paper eq. 4
 
 
+@pytest.mark.slow
 def test_demo_step_calibrates_the_rendered_d415(tmp_path):
     """What `directfusion demo` runs (issue 3, criterion 6 is wired by the demo)."""
     from directfusion.demo import calibrate_synthetic_d415, errors_against_truth

@@ -23,6 +23,7 @@ def _camera_views(dist=FR1, noise=0.2, seed=0, n=12):
     return k, board, uv + rng.normal(0, noise, uv.shape)
 
 
+@pytest.mark.slow
 def test_single_camera_matches_cv2_calibrateCameraExtended():
     k, board, uv = _camera_views()
     cfg = CalibrateConfig(solver=SolverConfig(select_distortion=False, reject_outliers=False))
@@ -37,6 +38,7 @@ def test_single_camera_matches_cv2_calibrateCameraExtended():
     np.testing.assert_allclose(ours, std.ravel()[:9], rtol=2e-3)
 
 
+@pytest.mark.slow
 def test_strong_distortion_recovered_within_its_uncertainty():
     k, board, uv = _camera_views(seed=4)
     res = calibrate_observations({"cam": (k.size, {f"v{i:02d}": c for i, c in enumerate(uv)})}, board)
@@ -57,6 +59,7 @@ def test_pinhole_camera_drops_every_distortion_term():
     assert [t["dropped"] for t in cr.selection] == [True] * 4
 
 
+@pytest.mark.slow
 def test_fixed_parameters_stay_fixed():
     k, board, uv = _camera_views(dist=(0.1, -0.2, 0, 0, 0), seed=2)
     cfg = CalibrateConfig(solver=SolverConfig(fix=("k3", "p1", "p2"), select_distortion=False))

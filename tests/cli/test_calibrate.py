@@ -52,6 +52,7 @@ def _one_line_error(r, *fragments):
     return errors[0]
 
 
+@pytest.mark.slow
 def test_calibrate_the_synthetic_d415(cli, d415, tmp_path):
     root, views = d415
     before = _checksums(root)
@@ -78,6 +79,7 @@ def test_calibrate_the_synthetic_d415(cli, d415, tmp_path):
     assert "T_left_right: t mm" in r.stdout and "joint RMS px" in r.stdout
 
 
+@pytest.mark.slow
 def test_glob_sources_pair_by_the_wildcard_part(cli, d415, tmp_path):
     """OpenCV-sample style: left01.png / right01.png in one folder, given as quoted globs."""
     root, _ = d415
@@ -94,6 +96,7 @@ def test_glob_sources_pair_by_the_wildcard_part(cli, d415, tmp_path):
     assert "only 6 usable views" in r.stderr
 
 
+@pytest.mark.slow
 def test_no_board_in_any_image(cli, tmp_path):
     for c in ("left", "rgb"):
         (tmp_path / c).mkdir()
@@ -109,6 +112,7 @@ def test_no_board_in_any_image(cli, tmp_path):
     assert {k: v for k, v in _checksums(tmp_path).items() if "/out/" not in k} == before
 
 
+@pytest.mark.slow
 def test_wrong_board_size_names_the_size_seen(cli, d415, tmp_path):
     root, _ = d415
     data = _subset(root, tmp_path / "in", n=2)
@@ -120,6 +124,7 @@ def test_wrong_board_size_names_the_size_seen(cli, d415, tmp_path):
     assert _checksums(data) == before and not (tmp_path / "rig.yaml").exists()
 
 
+@pytest.mark.slow
 def test_mixed_resolutions_and_unreadable_images_are_rejected_with_the_reason(cli, d415, tmp_path):
     root, _ = d415
     data = _subset(root, tmp_path / "in", n=8)
@@ -140,6 +145,7 @@ def test_mixed_resolutions_and_unreadable_images_are_rejected_with_the_reason(cl
     assert _checksums(data) == before
 
 
+@pytest.mark.slow
 def test_empty_folder(cli, d415, tmp_path):
     root, _ = d415
     (tmp_path / "empty").mkdir()
@@ -152,6 +158,7 @@ def test_empty_folder(cli, d415, tmp_path):
     _one_line_error(r, "camera left: folder not found")
 
 
+@pytest.mark.slow
 def test_no_common_stems(cli, d415, tmp_path):
     root, _ = d415
     data = _subset(root, tmp_path / "in", n=5)
@@ -165,6 +172,7 @@ def test_no_common_stems(cli, d415, tmp_path):
     assert _checksums(data) == before and not (tmp_path / "rig.yaml").exists()
 
 
+@pytest.mark.slow
 def test_usage_errors(cli, d415, tmp_path):
     root, _ = d415
     r = cli("calibrate", "--board", BOARD, "--camera", str(root / "left"), "-o", tmp_path / "rig.yaml")

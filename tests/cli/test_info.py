@@ -234,6 +234,7 @@ def _entry_point() -> Path:
     pytest.fail("the directfusion entry point is not installed in .venv/bin (pip install -e .)")
 
 
+@pytest.mark.slow
 def test_the_installed_entry_point(tmp_path):
     exe = _entry_point()
     t = make_tum(tmp_path / "tum")

@@ -21,6 +21,7 @@ def room_folder(tmp_path_factory) -> Path:
     return write_synthetic_capture(loop_start("registered", 40), tmp_path_factory.mktemp("cap") / "room")
 
 
+@pytest.mark.slow
 def test_reconstruct_writes_every_output_and_leaves_the_input_alone(cli, room_folder, tmp_path):
     before = checksums(room_folder)
     out = tmp_path / "out"
@@ -56,6 +57,7 @@ def test_reconstruct_writes_every_output_and_leaves_the_input_alone(cli, room_fo
     assert len(read_tum(out / "trajectory.tum")) == 10
 
 
+@pytest.mark.slow
 def test_reconstruct_reuses_a_config_file(cli, room_folder, tmp_path):
     out = tmp_path / "a"
     conf = tmp_path / "c.yaml"
@@ -87,6 +89,7 @@ def test_reconstruct_errors_are_one_line(cli, tmp_path):
     assert res.code == 1 and res.stderr.count("error:") == 1
 
 
+@pytest.mark.slow
 @pytest.mark.realdata
 def test_fr1_rpy_full_system_meets_the_ate_target(tmp_path, cli):
     """200 frames of TUM fr1/rpy (the issue's criterion 1 data) with the ``tum-fr1`` preset, whose
@@ -113,6 +116,7 @@ def test_fr1_rpy_full_system_meets_the_ate_target(tmp_path, cli):
     assert ev.rpe_rotation["rmse"] < 0.45
 
 
+@pytest.mark.slow
 @pytest.mark.realdata
 def test_fr1_rpy_as_a_global_shutter_camera_has_direct_constraints_only(tmp_path, cli):
     """The same frames with the camera declared a global shutter (``features: {readout_s: 0}``):

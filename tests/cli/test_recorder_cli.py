@@ -29,6 +29,7 @@ def recorder(tmp_path_factory) -> Path:
     return write_recorder_folder(tmp_path_factory.mktemp("rec") / "o3d", cap)
 
 
+@pytest.mark.slow
 def test_info_needs_no_rig(cli, recorder):
     r = cli("info", recorder, "--json")
     assert r.code == 0, r.stderr
@@ -40,6 +41,7 @@ def test_info_needs_no_rig(cli, recorder):
     assert json.loads(r.stdout)["capture"]["fps"] == pytest.approx(15.0)
 
 
+@pytest.mark.slow
 def test_track_fuse_align_reconstruct_need_no_rig(cli, recorder, tmp_path):
     before = checksums(recorder)
     r = cli("track", recorder, "-o", tmp_path / "t")
@@ -62,6 +64,7 @@ def test_track_fuse_align_reconstruct_need_no_rig(cli, recorder, tmp_path):
     assert checksums(recorder) == before
 
 
+@pytest.mark.slow
 def test_bad_options_are_one_line_errors(cli, recorder, tmp_path):
     assert_clean_error(cli("info", recorder, "--fps", "0"), "--fps: must be between")
     assert_clean_error(cli("track", recorder, "-o", tmp_path / "x", "--depth-scale", "-1"), "--depth-scale")
@@ -76,6 +79,7 @@ def test_bad_options_are_one_line_errors(cli, recorder, tmp_path):
     assert_clean_error(cli("info", bad), "camera_intrinsic.json", "column-major")
 
 
+@pytest.mark.slow
 def test_realtime_nanosecond_stems_and_clock_gaps_do_not_hang(cli, tmp_path):
     """ns stems are read as ns (not 1.7e18 s), and a 1000 s gap in a capture's clock is waited out
     for at most a second (``REALTIME_MAX_WAIT_S``), so ``--realtime`` ends."""

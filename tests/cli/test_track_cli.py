@@ -20,6 +20,7 @@ def room_folder(tmp_path_factory) -> Path:
     return write_synthetic_capture(loop_start("registered", 24), tmp_path_factory.mktemp("cap") / "room")
 
 
+@pytest.mark.slow
 def test_track_writes_trajectory_keyframes_stats_and_config(cli, room_folder, tmp_path):
     before = checksums(room_folder)
     out = tmp_path / "out"
@@ -47,6 +48,7 @@ def test_track_writes_trajectory_keyframes_stats_and_config(cli, room_folder, tm
     assert checksums(room_folder) == before  # inputs untouched
 
 
+@pytest.mark.slow
 def test_track_options_config_file_and_max_frames(cli, room_folder, tmp_path):
     conf = tmp_path / "tracker.yaml"
     conf.write_text("levels: 4\niterations: [2, 3, 4, 6]\npoints_per_level: [1000, 500, 250, 120]\n")
@@ -73,6 +75,7 @@ def test_unregistered_capture_asks_for_align(cli, tmp_path):
     assert not (tmp_path / "out" / "trajectory.tum").exists()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("content, message", [
     ("levels: many\n", "expected an integer"),
     ("speed: 3\n", "unknown option"),
@@ -86,6 +89,7 @@ def test_bad_tracker_config(cli, room_folder, tmp_path, content, message):
     assert res.code == 1 and message in res.stderr and "Traceback" not in res.stderr
 
 
+@pytest.mark.slow
 def test_missing_capture_and_output_inside_input(cli, room_folder, tmp_path):
     res = cli("track", tmp_path / "nope", "-o", tmp_path / "out")
     assert res.code == 1 and "not found" in res.stderr

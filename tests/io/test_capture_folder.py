@@ -226,6 +226,7 @@ token = st.one_of(
 )
 
 
+@pytest.mark.slow
 @settings(max_examples=400, deadline=None)
 @given(st.lists(st.lists(token, max_size=7).map(" ".join), max_size=6).map("\n".join))
 def test_fuzz_parse_frames_txt(text):
@@ -247,6 +248,7 @@ values = st.recursive(
 )
 
 
+@pytest.mark.slow
 @settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(st.dictionaries(st.sampled_from(["schema", "name", "frames", "rig", "index", "source", "metadata", "extra"]), values, max_size=8),
        st.booleans())

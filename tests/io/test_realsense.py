@@ -145,6 +145,7 @@ def test_rs_align_reference_reproduces_the_derived_rs_align_output():
 
 
 # -- written recordings: round trips ------------------------------------------------------------
+@pytest.mark.slow
 def test_written_recording_round_trip(recording):
     path, frames = recording
     cap = open_capture(path)
@@ -278,6 +279,7 @@ def test_pairing_depth_at_twice_the_colour_rate_and_dropped_frames(tmp_path):
         RealSenseCapture(path, max_diff=0.0005)
 
 
+@pytest.mark.slow
 def test_reading_is_lazy_memory_does_not_grow_with_length(tmp_path):
     intr = Intrinsics(320, 240, 300.0, 300.0, 159.5, 119.5)
     frame_bytes = 320 * 240 * 5

@@ -95,6 +95,7 @@ number = st.one_of(st.floats(allow_nan=True, allow_infinity=True).map(repr), st.
                    st.sampled_from(["0", "1", "0.7071068", "-0", "1e-3", "x", "", "#", ","]))
 
 
+@pytest.mark.slow
 @settings(max_examples=400, deadline=None)
 @given(st.lists(st.lists(number, min_size=0, max_size=10).map(" ".join), max_size=6).map("\n".join))
 def test_fuzz_parse_tum(text):

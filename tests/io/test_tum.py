@@ -195,6 +195,7 @@ def test_images_of_the_wrong_kind_fail_when_decoded(tmp_path):
         cap.frame(0)
 
 
+@pytest.mark.slow
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(st.lists(st.one_of(
     st.text(alphabet=" \t#,.-+e0123456789abcnaif/\x00", max_size=40),

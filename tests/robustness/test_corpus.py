@@ -19,6 +19,20 @@ FORCE_SUBPROCESS = os.environ.get("DIRECTFUSION_ROBUST_SUBPROCESS", "") == "1"
 CASES = cases(COMMANDS, FAULTS)
 
 
+def _params(all_cases) -> list:
+    """The cases as parameters: the default run keeps each command's good-input cases, each
+    fault's subprocess representative and the first fault of every (command, input kind, fault
+    level); the rest of the matrix is marked ``slow`` (``pytest -m slow``, CI's second step)."""
+    seen: set = set()
+    out = []
+    for c in all_cases:
+        key = (c.command.name, c.fault.kinds[0], c.fault.level) if c.fault else None
+        keep = c.fault is None or c.subprocess or key not in seen
+        seen.add(key)
+        out.append(pytest.param(c, id=c.id, marks=() if keep else pytest.mark.slow))
+    return out
+
+
 def test_corpus_is_large_enough():
     assert len(FAULTS) >= 25
     assert len({f.name for f in FAULTS}) == len(FAULTS)
@@ -46,7 +60,7 @@ def test_the_table_lists_every_fault():
     assert all(f" {c.name} |" in header for c in cmds), "rerun bench/robustness_table.py: commands changed"
 
 
-@pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])
+@pytest.mark.parametrize("case", _params(CASES))
 def test_case(case, pristine, tmp_path, cli):
     if case.command.name not in available_commands():
         pytest.skip(f"command {case.command.name} is not on this branch yet ({case.command.issue})")

@@ -112,6 +112,7 @@ def rpe(cap, idx, res):
     return np.sqrt((e ** 2).mean(0))
 
 
+@pytest.mark.slow
 def test_regular_clock_reports_poses_at_the_stamps(timed):
     """Images exposed on a regular clock, stamped with +-3 ms of jitter: the tracker's pose at each
     stamp (exposure pose moved by the tracked velocity) matches the truth at the stamp; taking the
@@ -132,6 +133,7 @@ def _track(cap, frames, **kw):
     return res
 
 
+@pytest.mark.slow
 def test_depth_time_model(timed):
     """Depth taken 0-13 ms after colour (exact stamps): the geometric term constrains the pose at the
     depth's time; modelling it (``depth_time="constant_velocity"``) removes most of the error.
@@ -150,6 +152,7 @@ def test_depth_time_model(timed):
         assert pose_delta(inv_T(want) @ got)[1] < 0.3 * pose_delta(want)[1] + 0.03
 
 
+@pytest.mark.slow
 def test_motion_prior_without_usable_timestamps(timed):
     """Stamps in milliseconds (or frame numbers) give no velocity in seconds: the prior falls back
     to the last frame's motion and the poses are reported as aligned (no extrapolation)."""

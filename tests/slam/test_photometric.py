@@ -77,6 +77,7 @@ def test_bilinear_gradient_matches_autograd_of_grid_sample():
     np.testing.assert_allclose(grad[0, 0].numpy(), g_auto[0].numpy(), atol=1e-9)
 
 
+@pytest.mark.slow
 def test_photometric_jacobian_matches_autograd():
     img = smooth_image()
     P = scene()

@@ -93,6 +93,7 @@ def _surface_error_mm(result, cap) -> np.ndarray:
     return cap.room.distance_to_surface(P) * 1e3
 
 
+@pytest.mark.slow
 def test_synthetic_loop_is_detected_closed_and_the_map_stays_single(lap):
     cap, replay = lap
     res = reconstruct(replay, ReconstructConfig())
@@ -124,6 +125,7 @@ def test_synthetic_loop_is_detected_closed_and_the_map_stays_single(lap):
     assert all(f.anchor >= 0 for f in res.frames)
 
 
+@pytest.mark.slow
 def test_no_loop_is_closed_without_a_revisit(spot):
     """Place recognition proposes the old keyframes of a camera turning on the spot (they look
     alike and verify geometrically), but the place never went out of view: not a loop. Without the
@@ -142,6 +144,7 @@ def test_no_loop_is_closed_without_a_revisit(spot):
     assert runs[1.0]["summary"]["loop_closures"] >= 2  # the test can fail: the rule is what holds
 
 
+@pytest.mark.slow
 def test_loop_closure_removes_drift_and_moves_the_map(lap, monkeypatch):
     """Local mapping made to drift (a 0.2 deg bias on each of its constraints): without loop closing
     the lap does not close; with it the loop edge pulls the graph back and the map follows."""
@@ -174,6 +177,7 @@ def test_loop_closure_removes_drift_and_moves_the_map(lap, monkeypatch):
     assert len(on.fusion.cloud) < len(off.fusion.cloud)  # the drifted second pass added a layer
 
 
+@pytest.mark.slow
 def test_stats_report_threads_stages_and_states(lap):
     cap, replay = lap
     res = Reconstruction(replay.rig, ReconstructConfig()).run(replay, max_frames=40)
@@ -192,6 +196,7 @@ def test_stats_report_threads_stages_and_states(lap):
     json.dumps(s, allow_nan=False)  # stats.json material
 
 
+@pytest.mark.slow
 def test_trajectory_follows_the_final_keyframe_poses(lap):
     cap, replay = lap
     res = reconstruct(replay, ReconstructConfig(map=False), max_frames=60)
@@ -206,6 +211,7 @@ def test_trajectory_follows_the_final_keyframe_poses(lap):
     assert res.fusion is None and res.stats["summary"]["fused"] == 0
 
 
+@pytest.mark.slow
 def test_realtime_drops_frames_it_has_no_time_for(lap):
     cap, replay = lap
     cfg = ReconstructConfig(realtime=True, realtime_speed=8.0)  # a camera 8x faster than the data
@@ -219,6 +225,7 @@ def test_realtime_drops_frames_it_has_no_time_for(lap):
     assert _ate(res, cap) < 0.02 or s["lost"] > 0  # fewer frames, larger motions: still tracked
 
 
+@pytest.mark.slow
 def test_bad_frames_are_skipped_and_reported_or_stop_the_run(lap):
     from directfusion.errors import DirectFusionError, ImageError
 
@@ -240,6 +247,7 @@ def test_bad_frames_are_skipped_and_reported_or_stop_the_run(lap):
         reconstruct(bad, ReconstructConfig(map=False, on_bad_frame="error"))
 
 
+@pytest.mark.slow
 def test_tracker_keyframes_are_bounded_and_ids_stay_unique(lap):
     cap, replay = lap
     cfg = ReconstructConfig(map=False, keep_tracker_keyframes=30)
@@ -290,6 +298,7 @@ def test_the_camera_chooses_features_and_strategy_and_the_run_records_it():
     assert glob.mapping.orb_neighbours == 0 and glob.mapping.neighbours == 8
 
 
+@pytest.mark.slow
 def test_a_run_that_fails_late_keeps_its_trajectory_marked_incomplete(lap, tmp_path, monkeypatch, cli):
     """The back end fails at its 6th keyframe (as the 694-frame fr1/rpy run once did at keyframe
     230): the command exits 1 with the error, and the folder holds the trajectory so far

@@ -55,6 +55,7 @@ def run(frames, config=None):
     return tr, [tr.track(f) for f in frames]
 
 
+@pytest.mark.slow
 @pytest.mark.realdata
 def test_tum_fr1_rpy_accuracy(tum):
     """Issue 5, done-when 1: per-frame RPE <= 5.0 mm and <= 0.40 deg (DVO's CPU reference: 6.1 mm /
@@ -75,6 +76,7 @@ def test_tum_fr1_rpy_accuracy(tum):
     assert np.abs(offsets).max() < 6e-3 and np.abs(offsets).mean() > 1e-3
 
 
+@pytest.mark.slow
 @pytest.mark.realdata
 def test_tum_keyframe_reference_mode(tum):
     cap, frames, gt = tum
@@ -103,6 +105,7 @@ def pose_error(gt, frames, res, i, anchor=0):
     return pose_delta(inv_T(inv_T(G0) @ G) @ (inv_T(E0) @ E))
 
 
+@pytest.mark.slow
 @pytest.mark.realdata
 def test_robust_to_black_frames(tum):
     """Done-when 4: ten black frames -> lost, then relocalised when the view returns; no NaN."""
@@ -123,6 +126,7 @@ def test_robust_to_black_frames(tum):
     assert dt < dt_clean + 0.07 and dr < dr_clean + 4.0
 
 
+@pytest.mark.slow
 @pytest.mark.realdata
 def test_robust_to_a_sudden_jump(tum):
     cap, frames, gt = tum
@@ -135,6 +139,7 @@ def test_robust_to_a_sudden_jump(tum):
     assert dt < 0.08 and dr < 4.0
 
 
+@pytest.mark.slow
 @pytest.mark.realdata
 def test_frames_without_depth(tum):
     """No depth at the start: lost until depth arrives; in the middle: tracked photometrically (weak
@@ -160,6 +165,7 @@ def room():
     return cap, [cap.frame(i) for i in range(75)]
 
 
+@pytest.mark.slow
 def test_synthetic_room_noise_free(room):
     """Done-when 2 (short): noise-free synthetic room, ATE far below 2 mm (bench/track.py: full loop)."""
     cap, frames = room

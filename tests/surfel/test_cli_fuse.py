@@ -70,6 +70,7 @@ def test_fuse_writes_every_output(cli, tmp_path, scene, room, intr):
     assert (preview != 40).any(axis=2).mean() > 0.4  # the stable part of the first view
 
 
+@pytest.mark.slow
 def test_map_ply_opens_in_trimesh_and_open3d_with_every_field(cli, tmp_path, scene, room, intr):
     trimesh = pytest.importorskip("trimesh")
     o3d = pytest.importorskip("open3d")
@@ -157,6 +158,7 @@ def test_depth_all_zero(cli, tmp_path, scene, room, intr):
     assert not (tmp_path / "none").exists()
 
 
+@pytest.mark.slow
 @pytest.mark.realdata
 def test_fuse_tum_fr1_rpy_cli(cli, tmp_path):
     root = data_path("tum_fr1_rpy")

@@ -85,6 +85,7 @@ def test_noisy_frames_average_towards_the_surface(room, intr, scene):
     assert len(m) < 1.6 * cells
 
 
+@pytest.mark.slow
 def test_fusing_the_same_frames_twice_adds_no_layer(room, intr, scene):
     cfg = FusionConfig(stable_confidence=6.0)
     m = SurfelMap(intr, cfg)
@@ -199,6 +200,7 @@ def test_map_needs_pinhole_intrinsics():
         SurfelMap(d)
 
 
+@pytest.mark.slow
 def test_per_frame_work_does_not_grow_with_the_map(room, intr, scene):
     """Candidates touched per frame depend on the view, not on the surfels elsewhere."""
     m = SurfelMap(intr, FusionConfig(stable_confidence=3.0))

@@ -102,6 +102,7 @@ def test_continuing_into_an_existing_map(scene, room, intr):
     assert again.map.counts()["surfels"] < 1.05 * n1
 
 
+@pytest.mark.slow
 @pytest.mark.realdata
 def test_tum_fr1_rpy_with_ground_truth():
     root = data_path("tum_fr1_rpy")

@@ -21,6 +21,7 @@ def noisy_room():
     return cap, res
 
 
+@pytest.mark.slow
 def test_stable_surfels_lie_on_the_surface_and_cover_what_was_seen(noisy_room):
     cap, res = noisy_room
     assert not any(res.skipped.values())
@@ -37,6 +38,7 @@ def test_stable_surfels_lie_on_the_surface_and_cover_what_was_seen(noisy_room):
     assert surface_error(raw, cap.room.distance_to_surface)["mean_mm"] > ev["mean_mm"]
 
 
+@pytest.mark.slow
 def test_fusing_the_same_frames_twice_adds_no_layer(noisy_room):
     cap, res = noisy_room
     before = res.map.counts()
@@ -47,6 +49,7 @@ def test_fusing_the_same_frames_twice_adds_no_layer(noisy_room):
     assert surface_error(again.cloud, cap.room.distance_to_surface)["mean_mm"] <= 5.0
 
 
+@pytest.mark.slow
 def test_evaluation_helpers_on_exact_points(noisy_room):
     cap, res = noisy_room
     pts = seen_surface_points(cap, [0], step=16)

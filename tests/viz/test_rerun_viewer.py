@@ -71,6 +71,7 @@ def no_temporaries(folder: Path) -> bool:
     return not [p for p in folder.iterdir() if p.name.startswith(".tmp-")]
 
 
+@pytest.mark.slow
 def test_track_recording_has_images_camera_path_and_keyframes(cli, room, tmp_path):
     out, rec = tmp_path / "out", tmp_path / "track.rrd"
     r = cli("track", room, "-o", out, "--rerun", rec)
@@ -83,6 +84,7 @@ def test_track_recording_has_images_camera_path_and_keyframes(cli, room, tmp_pat
     assert no_temporaries(tmp_path)
 
 
+@pytest.mark.slow
 def test_fuse_recording_has_the_surfel_map(cli, room, tmp_path):
     out, rec = tmp_path / "out", tmp_path / "sub" / "fuse.rrd"  # its folder is created
     r = cli("fuse", room, "--trajectory", room / "groundtruth.tum", "-o", out, "--rerun", rec, "--max-frames", "6")
@@ -130,6 +132,7 @@ def test_reconstruct_fr1_rpy_recording_verifies_and_shows_map_image_path_and_pin
     assert (out / "map.ply").is_file() and no_temporaries(tmp_path)
 
 
+@pytest.mark.slow
 def test_the_recording_holds_what_was_logged(room, tmp_path):
     """Frames, poses, a loop closure and the map as given, on the frame timeline."""
     from directfusion.io import open_capture
@@ -211,6 +214,7 @@ def test_an_input_is_never_the_recording(cli, room, tmp_path):
     assert not (room / "x.rrd").exists()
 
 
+@pytest.mark.slow
 def test_without_rerun_nothing_imports_it(room, tmp_path):
     """The null viewer: a pipeline run without ``--rerun`` never loads the SDK."""
     code = (
