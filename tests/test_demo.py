@@ -8,6 +8,8 @@ import pytest
 
 from directfusion.demo import Demo, DemoConfig
 
+pytestmark = pytest.mark.slow  # every case runs the whole demo chain
+
 
 @pytest.fixture(scope="module")
 def demo_results(tmp_path_factory):

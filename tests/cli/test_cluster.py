@@ -185,6 +185,7 @@ def _kill_a_busy_worker(cluster: "DaskProcesses", proc: subprocess.Popen, task: 
 
 
 # -- nothing of Dask without --scheduler ------------------------------------------------------------
+@slow
 def test_without_scheduler_nothing_of_dask_is_imported(align_inputs, recon_inputs, tmp_path):
     caps, _ = recon_inputs
     code = (
