@@ -22,7 +22,7 @@ from directfusion.calib.pipeline import CalibrateConfig, CalibrationResult, cali
 from directfusion.calib.report import write_report
 from directfusion.config import option, validated
 from directfusion.geometry import so3_log
-from directfusion.io.atomic import atomic_write_text, prepare_output_dir
+from directfusion.io.atomic import OutputFolder, atomic_write_text, fingerprint_of, prepare_output_dir
 from directfusion.io.runconfig import write_config
 from directfusion.rig import Rig
 
@@ -59,7 +59,8 @@ class Demo:
 
     def __init__(self, out: str | Path, config: DemoConfig | None = None, progress: Progress | None = None):
         self.config = config or DemoConfig()
-        self.out = prepare_output_dir(out)
+        self.folder = OutputFolder.claim(out, "demo", fingerprint=fingerprint_of(self.config))
+        self.out = self.folder.path
         self.progress = progress or (lambda stage, done, total: None)
         self.results: list[StageResult] = []
         self.rig = None
@@ -69,12 +70,14 @@ class Demo:
 
     # -- table of contents ------------------------------------------------------------------
     def run(self) -> list[StageResult]:
-        write_config(self.out, "demo", self.config, arguments={"out": str(self.out)})
-        self._stage("calibrate", self.calibrate)
-        self._stage("render room", self.render_room)
-        self._stage("align", self.align)
-        self._stage("reconstruct", self.reconstruct)
-        self._stage("evaluate", self.evaluate)
+        with self.folder.begin():
+            write_config(self.out, "demo", self.config, arguments={"out": str(self.out)})
+            self._stage("calibrate", self.calibrate)
+            self._stage("render room", self.render_room)
+            self._stage("align", self.align)
+            self._stage("reconstruct", self.reconstruct)
+            self._stage("evaluate", self.evaluate)
+            self.folder.finish()
         return self.results
 
     # -- stages -----------------------------------------------------------------------------

@@ -53,6 +53,14 @@ class DirectFusionError(Exception):
             text = f"{text[:MAX_MESSAGE * 2 // 3]} ... {text[-MAX_MESSAGE // 3:]}"
         super().__init__(text)
 
+    def about(self, path: str | Path) -> "DirectFusionError":
+        """This error, naming ``path`` when it names no file yet (a stage's error about the command's input)."""
+        if self.path is not None:
+            return self
+        new = type(self).__new__(type(self))
+        DirectFusionError.__init__(new, self.problem, path)
+        return new
+
 
 class InputError(DirectFusionError):
     """A file or folder is missing, unreadable, truncated or of the wrong kind."""
@@ -92,3 +100,14 @@ class DependencyError(DirectFusionError):
 
 class ClusterError(DirectFusionError):
     """A Dask scheduler cannot be reached, has no workers, or its workers cannot see a path."""
+
+
+class Interrupted(KeyboardInterrupt):
+    """Ctrl-C during a run, with one line saying what was kept and how to resume.
+
+    A ``KeyboardInterrupt`` (not a :class:`DirectFusionError`): the user stopped the run, the input
+    is not at fault. The CLI prints ``interrupted: <message>`` and exits with 130.
+    """
+
+    def __init__(self, message: str):
+        super().__init__(" ".join(message.split()))

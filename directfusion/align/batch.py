@@ -5,12 +5,17 @@
 :class:`~directfusion.io.capture_folder.CaptureWriter`: colour frames unchanged, registered depth
 as 16-bit PNG in the same depth scale, the rig ``rig.registered_to_color()``, timestamps kept.
 
-Resumability: ``config.yaml`` (the run's configuration and a fingerprint of everything that
-determines the output: source path, frame count and timestamps, registration settings, rig) is written first and ``capture.yaml`` last. A rerun with the same
-arguments keeps every frame whose two images exist and decode at the right size (writes are
-atomic, so such a frame is complete) and redoes the rest; the encoder is deterministic, so the
-result is byte-identical to an uninterrupted run. A rerun with different arguments is refused
-unless ``force``; ``force`` redoes every frame.
+Resumability: the output folder is claimed under the output-folder rule
+(:class:`~directfusion.io.atomic.OutputFolder`, fingerprint of everything that determines the
+output: source path, frame count and timestamps, registration settings, rig); ``config.yaml`` is
+written first and ``capture.yaml`` last. Each registered frame's input signature (a hash of its
+decoded images and timestamps) goes to ``.align-sources``. A rerun with the same arguments keeps
+every frame whose two images exist and decode at the right size (writes are atomic, so such a
+frame is complete) and whose input still has the recorded signature (a frame changed under the
+same name is registered again), and redoes the rest; the encoder is deterministic, so the result
+is byte-identical to an uninterrupted run. A rerun with different arguments is refused unless
+``force``; ``force`` replaces the whole earlier output (no frame of it is left). Ctrl-C stops at
+a frame boundary, keeps what is complete and says how to resume.
 
 Bad frames (unreadable, truncated, wrong size in the middle of a capture) are skipped and listed
 (summary, log, ``capture.yaml`` metadata ``skipped_frames``) with ``on_bad_frame="skip"``, or stop
@@ -49,9 +54,9 @@ import yaml
 
 from directfusion.align.register import AlignError, DepthRegistrar, RegisterConfig, check_rig
 from directfusion.config import option, to_plain, validated
-from directfusion.errors import DirectFusionError, OutputError
+from directfusion.errors import DirectFusionError, Interrupted
 from directfusion.frame import Capture, Frame
-from directfusion.io.atomic import TMP_PREFIX, atomic_write_bytes, prepare_output_dir
+from directfusion.io.atomic import OutputFolder, atomic_write_bytes, atomic_write_text
 from directfusion.io.capture_folder import CaptureWriter
 from directfusion.io.images import read_image_bytes, write_color, write_depth
 from directfusion.io.runconfig import write_config
@@ -62,6 +67,7 @@ __all__ = ["AlignConfig", "AlignJob", "AlignSummary", "align_capture", "default_
 
 log = logging.getLogger(__name__)
 
+SOURCES = ".align-sources"  # per-frame input signatures: what a resume compares
 ON_BAD_FRAME = ("skip", "error")
 ProgressFn = Callable[..., None]
 
@@ -129,8 +135,11 @@ _W: dict[str, Any] = {}
 
 def _init_worker(state: bytes) -> None:
     """Process-pool initializer: unpickle the capture (if workers read it) and build the registrar."""
+    import signal
+
     import torch
 
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the main process's to handle
     torch.set_num_threads(1)
     st = pickle.loads(state)
     _W.clear()
@@ -165,7 +174,7 @@ def _rgb8_png_source(capture: Capture | None, index: int) -> Path | None:
 
 def _process(st: dict[str, Any], index: int, frame: Frame | None) -> tuple[int, str, Any]:
     """Register and write one frame with the worker state ``st`` (capture, registrar, output).
-    Returns ``(index, "ok", (ts, dts, valid))`` or ``(index, "bad", reason)``."""
+    Returns ``(index, "ok", (ts, dts, valid, signature))`` or ``(index, "bad", reason)``."""
     try:
         if frame is None:
             frame = st["capture"].frame(index)
@@ -189,7 +198,7 @@ def _process(st: dict[str, Any], index: int, frame: Frame | None) -> tuple[int, 
         write_color(out / c, color)
     write_depth(out / d, depth)
     valid = float(np.count_nonzero(depth)) / depth.size
-    return index, "ok", (float(frame.timestamp), frame.depth_timestamp, valid)
+    return index, "ok", (float(frame.timestamp), frame.depth_timestamp, valid, frame_signature(frame))
 
 
 def _process_batch(indices: list[int]) -> list[tuple[int, str, Any]]:
@@ -204,10 +213,11 @@ def process_frames(job: "AlignJob", capture: Capture, indices: list[int], lo: in
                    registrar: DepthRegistrar | None = None) -> list[tuple[int, str, Any]]:
     """Register and write the frames ``indices`` of ``job`` (the capture opened by the caller).
 
-    Random-access captures: one result per index, ``(index, "ok", (ts, dts, valid))`` or
+    Random-access captures: one result per index, ``(index, "ok", (ts, dts, valid, signature))`` or
     ``(index, "bad", reason)``. Sequential readers are played from the start to frame ``hi``
     (default: the end); every frame of ``[lo, hi)`` gets a result, those not in ``indices`` (kept
-    from an earlier run) ``(index, "kept", (ts, dts))``. Rerunning it rewrites the same bytes.
+    from an earlier run) ``(index, "kept", (ts, dts))`` unless their input changed since (then they
+    are registered again). Rerunning it rewrites the same bytes.
     """
     st = job.worker_state(capture, registrar)
     if capture.random_access:
@@ -218,7 +228,7 @@ def process_frames(job: "AlignJob", capture: Capture, indices: list[int], lo: in
     times: dict[int, tuple[float, float | None]] = {}
     skipped: dict[int, str] = {}
     keep_going = AlignConfig(register=job.config.register, on_bad_frame="skip")
-    for i, f in _iter_frames(capture, wanted, skipped, times, keep_going, lambda **_: None, stop=hi):
+    for i, f in _iter_frames(capture, wanted, skipped, times, job.recorded, keep_going, lambda **_: None, stop=hi):
         results.append(_process(st, i, f))
     results += [(i, "kept", times[i]) for i in range(lo, hi) if i in times]
     results += [(i, "bad", skipped[i]) for i in range(lo, hi) if i in skipped]
@@ -230,36 +240,34 @@ def _fingerprint(doc: dict[str, Any]) -> str:
     return hashlib.sha256(yaml.safe_dump(doc, sort_keys=True).encode()).hexdigest()[:16]
 
 
-def _is_empty_output(path: Path) -> bool:
-    """True when ``path`` holds nothing but (empty) color/ depth/ folders and stale temporaries."""
-    for p in path.iterdir():
-        if p.name.startswith(TMP_PREFIX):
-            continue
-        if p.is_dir() and p.name in ("color", "depth") and all(q.name.startswith(TMP_PREFIX) for q in p.iterdir()):
-            continue
-        return False
-    return True
+def frame_signature(frame: Frame) -> str:
+    """A hash of what a frame's registration depends on in the input: both images and the timestamps."""
+    h = hashlib.blake2b(digest_size=12)
+    h.update(np.array([frame.timestamp, np.nan if frame.depth_timestamp is None else frame.depth_timestamp],
+                      dtype="<f8").tobytes())
+    for img in (frame.color, frame.depth):
+        h.update(repr((img.dtype.str, img.shape)).encode())
+        h.update(np.ascontiguousarray(img).tobytes())
+    return h.hexdigest()
 
 
-def _check_previous_run(out: Path, fingerprint: str, force: bool) -> None:
-    if not out.exists():
-        return
-    cfg = out / "config.yaml"
-    if cfg.is_file():
-        try:
-            doc = yaml.safe_load(cfg.read_text(encoding="utf-8")) or {}
-        except (OSError, yaml.YAMLError, UnicodeDecodeError):
-            doc = {}
-        if doc.get("command") != "align":
-            raise OutputError(f"holds the output of another command ({doc.get('command')!r}); choose a new folder", out)
-        old = (doc.get("arguments") or {}).get("fingerprint")
-        if old != fingerprint and not force:
-            raise OutputError("holds an align run with different inputs or options; rerun with --force to redo it "
-                              "or choose another output folder", out)
-        return
-    if not _is_empty_output(out):
-        raise OutputError("output folder exists and is not empty (and is not an earlier align run); "
-                          "choose a new or empty folder", out)
+def _read_sources(out: Path) -> dict[int, str]:
+    """The signatures ``.align-sources`` recorded (lines ``index signature``; anything else is ignored)."""
+    try:
+        text = (out / SOURCES).read_text(encoding="ascii")
+    except (OSError, UnicodeDecodeError):
+        return {}
+    rec: dict[int, str] = {}
+    for line in text.splitlines():
+        parts = line.split()
+        if len(parts) == 2 and parts[0].isdigit():
+            rec[int(parts[0])] = parts[1]
+    return rec
+
+
+def _write_sources(out: Path, signatures: dict[int, str]) -> None:
+    atomic_write_text(out / SOURCES, "# frame input-signature (blake2b of the decoded images and timestamps)\n"
+                      + "".join(f"{i} {sig}\n" for i, sig in sorted(signatures.items())))
 
 
 def _preflight(capture: Capture, registrar: DepthRegistrar, rig: Rig) -> None:
@@ -282,15 +290,6 @@ def _preflight(capture: Capture, registrar: DepthRegistrar, rig: Rig) -> None:
         return
     if errors:
         raise AlignError(f"cannot read the first frames: {errors[0]}", capture.path)
-
-
-def _times_of(capture: Capture, index: int) -> tuple[float, float | None]:
-    """``(timestamp, depth_timestamp)`` of an input frame, without decoding when the reader knows them."""
-    recs = getattr(capture, "records", None)
-    if recs is not None and index < len(recs) and hasattr(recs[index], "depth_timestamp"):
-        return float(recs[index].timestamp), recs[index].depth_timestamp
-    f = capture.frame(index)
-    return float(f.timestamp), f.depth_timestamp
 
 
 def _pool_context():
@@ -367,6 +366,8 @@ class AlignJob:
     writer_name: str
     writer_metadata: dict[str, Any]
     started: float  # time.time() when the run began
+    folder: OutputFolder | None = None  # the claimed output folder (the marker is finished with the run)
+    recorded: dict[int, str] = field(default_factory=dict)  # input signatures of the frames kept so far
 
     @property
     def reused(self) -> int:
@@ -385,8 +386,9 @@ class AlignJob:
 
 
 def start_align(capture: Capture, out: Path, rig: Rig, cfg: AlignConfig) -> AlignJob:
-    """Check the capture, prepare ``out`` (refusing another run's folder), write ``config.yaml``
-    and find the frames left to do (``cfg.force``: all)."""
+    """Check the capture, claim ``out`` (the output-folder rule; another run's folder is refused
+    unless ``cfg.force``, which replaces it), write ``config.yaml`` and find the frames left to do:
+    those not complete in the folder or whose input changed since they were registered."""
     t_start = time.time()
     src = str(capture.path)
     check_rig(rig, src)
@@ -403,8 +405,11 @@ def start_align(capture: Capture, out: Path, rig: Rig, cfg: AlignConfig) -> Alig
         "rig": rig.to_dict(),
     })
     _preflight(capture, registrar, rig)  # before anything is created
-    out = prepare_output_dir(out, inputs=[capture.path])
-    _check_previous_run(out, fingerprint, cfg.force)
+    folder = OutputFolder.claim(out, "align", inputs=[capture.path], fingerprint=fingerprint, resume=True,
+                                force=cfg.force)
+    out = folder.path
+    recorded = _read_sources(out) if folder.resumed else {}
+    folder.begin()
     write_config(out, "align", cfg, arguments={"source": src, "rig": rig.name, "fingerprint": fingerprint})
     meta = {
         "aligned_by": "directfusion align",
@@ -418,29 +423,50 @@ def start_align(capture: Capture, out: Path, rig: Rig, cfg: AlignConfig) -> Alig
     writer = CaptureWriter(out, out_rig, inputs=[capture.path], name=getattr(capture, "metadata", {}).get("name") or out.name,
                            source=src, metadata=meta)
 
-    todo = [i for i in range(n) if cfg.force or not writer.has_frame(i, verify=True)]
-    todo_set = set(todo)
-    kept = {i: _times_of(capture, i) for i in range(n) if i not in todo_set} if capture.random_access else {}
+    recorded = {i: sig for i, sig in recorded.items() if i < n and writer.has_frame(i, verify=True)}
+    kept: dict[int, tuple[float, float | None]] = {}
+    if capture.random_access:  # the input of a kept frame is checked now; sequential readers check it while playing
+        for i in sorted(recorded):
+            try:
+                f = capture.frame(i)
+            except DirectFusionError:
+                f = None
+            if f is not None and frame_signature(f) == recorded[i]:
+                kept[i] = (float(f.timestamp), f.depth_timestamp)
+            else:  # changed (or now unreadable) under the same name: register it again
+                del recorded[i]
+    todo = [i for i in range(n) if i not in recorded]
     return AlignJob(source=src, out=out, rig=rig, config=cfg, frames=n, todo=todo, kept_times=kept,
-                    random_access=capture.random_access, writer_name=writer.name, writer_metadata=meta, started=t_start)
+                    random_access=capture.random_access, writer_name=writer.name, writer_metadata=meta, started=t_start,
+                    folder=folder, recorded=recorded)
 
 
 def finish_align(job: AlignJob, times: dict[int, tuple[float, float | None]], skipped: dict[int, str],
-                 valid: list[float], workers: int, writer: CaptureWriter | None = None) -> AlignSummary:
+                 valid: list[float], workers: int, writer: CaptureWriter | None = None,
+                 signatures: dict[int, str] | None = None) -> AlignSummary:
     """Write ``frames.txt`` and ``capture.yaml`` of the frames in ``times`` (in input order).
 
     ``times`` holds every good frame's ``(timestamp, depth_timestamp)``, ``skipped`` the bad ones'
     reasons, ``valid`` the depth coverage of the frames written now. Without ``writer`` the
     folder is opened afresh, which removes the temporaries of a process killed while writing a
-    frame (another process may have redone that frame).
+    frame (another process may have redone that frame). ``signatures`` are the input signatures
+    of the frames registered now (``.align-sources`` with those of the kept frames; a frame without
+    one is registered again by a resume); the marker then records the complete output.
     """
     writer = writer or job.writer()
     n = job.frames
     good = [i for i in range(n) if i in times]
     if not good:
         raise AlignError(f"no frame could be read ({len(skipped)} bad); nothing written", job.source)
+    for i in skipped:  # an earlier run's images of a frame that is bad now: not part of this output
+        for rel in CaptureWriter.relpaths(i):
+            (job.out / rel).unlink(missing_ok=True)
+    kept = set(good)
+    _write_sources(job.out, {i: sig for i, sig in {**job.recorded, **(signatures or {})}.items() if i in kept})
     writer.metadata["skipped_frames"] = [{"index": i, "reason": skipped[i]} for i in sorted(skipped)]
     writer.finish([(k, times[i][0], times[i][1], i) for k, i in enumerate(good)])
+    if job.folder is not None:
+        job.folder.finish()
     return AlignSummary(
         out_dir=job.out, source=job.source, method=job.config.register.method, frames_in=n, frames_out=len(good),
         written=len(valid), reused=job.reused, skipped=sorted(skipped.items()), workers=workers,
@@ -450,6 +476,12 @@ def finish_align(job: AlignJob, times: dict[int, tuple[float, float | None]], sk
 
 def _align(capture: Capture, out: Path, rig: Rig, cfg: AlignConfig, progress: ProgressFn | None) -> AlignSummary:
     job = start_align(capture, out, rig, cfg)
+    with job.folder:  # a run that fails or is stopped before any frame leaves no folder it created
+        return _run(job, capture, rig, cfg, progress)
+
+
+def _run(job: AlignJob, capture: Capture, rig: Rig, cfg: AlignConfig, progress: ProgressFn | None) -> AlignSummary:
+    out = job.out
     writer = job.writer()
     n, todo = job.frames, job.todo
     todo_set = set(todo)
@@ -473,13 +505,15 @@ def _align(capture: Capture, out: Path, rig: Rig, cfg: AlignConfig, progress: Pr
         nworkers = max(1, min(default_workers(), len(todo) // 32))
     nworkers = max(1, min(nworkers, len(todo))) if todo else 1
     valid: list[float] = []
+    signatures: dict[int, str] = {}
 
     def handle(res: tuple[int, str, Any]) -> None:
         idx, status, payload = res
         if status == "ok":
-            ts, dts, v = payload
+            ts, dts, v, sig = payload
             times[idx] = (ts, dts)
             valid.append(v)
+            signatures[idx] = sig
             report(state="ok")
         else:
             if cfg.on_bad_frame == "error":
@@ -488,7 +522,25 @@ def _align(capture: Capture, out: Path, rig: Rig, cfg: AlignConfig, progress: Pr
             skipped[idx] = payload
             report(state="skipped")
 
-    state = {"rig": rig, "register": cfg.register, "out": str(out), "color_shape": rig.color.shape}
+    try:
+        _register_frames(job, capture, rig, cfg, nworkers, registrar, handle, skipped, times, report)
+    except KeyboardInterrupt:
+        if not signatures and not job.recorded:  # nothing complete: leave the folder as it was found
+            job.folder.discard()
+            raise Interrupted(f"align stopped before any frame was complete; nothing kept in {job.folder.display}") from None
+        _write_sources(out, {**job.recorded, **signatures})  # what a resume may keep
+        raise Interrupted(f"align stopped; {len(job.recorded) + len(signatures)} of {n} frames are registered and kept "
+                          f"in {job.folder.display}; rerun the same command to resume") from None
+    return finish_align(job, times, skipped, valid, nworkers, writer, signatures)
+
+
+def _register_frames(job: AlignJob, capture: Capture, rig: Rig, cfg: AlignConfig, nworkers: int,
+                     registrar: DepthRegistrar, handle: Callable[[tuple[int, str, Any]], None],
+                     skipped: dict[int, str], times: dict[int, tuple[float, float | None]],
+                     report: Callable[..., None]) -> None:
+    """Register the frames ``job.todo`` inline or in a process pool; ``handle`` takes each result."""
+    todo, todo_set = job.todo, set(job.todo)
+    state = {"rig": rig, "register": cfg.register, "out": str(job.out), "color_shape": rig.color.shape}
     if todo:
         if nworkers == 1:
             st = job.worker_state(capture, registrar)
@@ -496,7 +548,7 @@ def _align(capture: Capture, out: Path, rig: Rig, cfg: AlignConfig, progress: Pr
                 for i in todo:
                     handle(_process(st, i, None))
             else:
-                for i, f in _iter_frames(capture, todo_set, skipped, times, cfg, report):
+                for i, f in _iter_frames(capture, todo_set, skipped, times, job.recorded, cfg, report):
                     handle(_process(st, i, f))
         else:
             cap_bytes = _picklable(capture) if capture.random_access else None
@@ -515,7 +567,7 @@ def _align(capture: Capture, out: Path, rig: Rig, cfg: AlignConfig, progress: Pr
                                 handle(res)
                     else:
                         inflight: deque = deque()
-                        for i, f in _iter_frames(capture, todo_set, skipped, times, cfg, report):
+                        for i, f in _iter_frames(capture, todo_set, skipped, times, job.recorded, cfg, report):
                             inflight.append(pool.submit(_process_frame, i, f))
                             while len(inflight) >= 2 * nworkers:
                                 handle(inflight.popleft().result())
@@ -525,18 +577,18 @@ def _align(capture: Capture, out: Path, rig: Rig, cfg: AlignConfig, progress: Pr
                     pool.shutdown(wait=True, cancel_futures=True)
                     raise
     elif not capture.random_access:  # nothing to register: play the recording for the kept frames' times
-        for _ in _iter_frames(capture, todo_set, skipped, times, cfg, report):
-            pass
-    return finish_align(job, times, skipped, valid, nworkers, writer)
+        for i, f in _iter_frames(capture, todo_set, skipped, times, job.recorded, cfg, report):
+            handle(_process(job.worker_state(capture, registrar), i, f))  # a kept frame whose input changed
 
 
 def _iter_frames(capture: Capture, wanted: set[int], skipped: dict[int, str],
-                 times: dict[int, tuple[float, float | None]], cfg: AlignConfig,
+                 times: dict[int, tuple[float, float | None]], recorded: dict[int, str], cfg: AlignConfig,
                  report: Callable[..., None], stop: int | None = None) -> Iterator[tuple[int, Frame]]:
     """Frames of a sequential reader with the indices in ``wanted``, up to ``stop`` (default: all);
     read errors become bad frames.
 
-    Frames not wanted (kept from an earlier run) only have their timestamps recorded.
+    A frame not wanted (kept from an earlier run) only has its timestamps recorded, unless its
+    signature differs from the one ``recorded``: then it changed and is yielded to be registered again.
     """
     it = iter(capture)
     i = 0
@@ -547,7 +599,7 @@ def _iter_frames(capture: Capture, wanted: set[int], skipped: dict[int, str],
         except StopIteration:
             break
         except DirectFusionError as e:
-            if i in wanted:
+            if i in wanted or i in recorded:
                 if cfg.on_bad_frame == "error":
                     raise AlignError(f"frame {i}: {e}", capture.path) from None
                 log.warning("skipping frame %d: %s", i, e)
@@ -555,7 +607,7 @@ def _iter_frames(capture: Capture, wanted: set[int], skipped: dict[int, str],
                 report(state="skipped")
             i += 1
             continue
-        if i in wanted:
+        if i in wanted or (i in recorded and frame_signature(f) != recorded[i]):
             yield i, f
         else:
             times[i] = (float(f.timestamp), f.depth_timestamp)

@@ -22,7 +22,7 @@ from directfusion.rig import resolve_rig
 
 def command(
     captures: List[str] = typer.Argument(..., metavar="CAPTURE...", help="RealSense .bag/.db3, capture folder, or image folder (with --rig)."),
-    out: Path = typer.Option(..., "--out", "-o", help="Output capture folder (several captures: one sub-folder each)."),
+    out: Path = typer.Option(..., "--out", "-o", help="Output capture folder (several captures: one sub-folder each).", readable=False),
     rig: Optional[str] = typer.Option(None, "--rig", "-r", help="Rig file or preset; replaces the capture's own calibration (e.g. a calibrate result)."),
     fps: Optional[float] = common.FPS_OPTION,
     depth_scale: Optional[float] = common.DEPTH_SCALE_OPTION,
@@ -64,7 +64,8 @@ def command(
                 def progress(done: int, total: int, **fields) -> None:
                     bar.advance(1, **fields)
 
-                summary = align_capture(capture, o, rig=rig_obj, config=cfg, progress=progress)
+                with common.about(cap):
+                    summary = align_capture(capture, o, rig=rig_obj, config=cfg, progress=progress)
         for idx, reason in summary.skipped:
             common.warn(f"{cap}: frame {idx} skipped: {reason}")
         rows.append(summary)

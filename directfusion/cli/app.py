@@ -8,6 +8,7 @@ internal error (exit 3). ``--debug`` shows the traceback instead.
 from __future__ import annotations
 
 import errno
+import functools
 import sys
 import traceback
 
@@ -16,7 +17,7 @@ from rich.markup import escape
 
 from directfusion import __version__
 from directfusion.cli import common
-from directfusion.errors import DirectFusionError, InputError
+from directfusion.errors import DirectFusionError, InputError, Interrupted
 
 try:  # typer >= 0.20 vendors click as typer._click (click itself need not be installed)
     from typer._click.exceptions import ClickException as _ClickException
@@ -32,7 +33,7 @@ app = typer.Typer(
     context_settings={"help_option_names": ["-h", "--help"]},
 )
 
-_state = {"debug": False}
+_state: dict = {"debug": False, "interrupt": None}
 
 # usage errors (exit 2), typer.Exit / typer.Abort (click's own classes in older typer)
 _CLICK_ERRORS = (_ClickException,)
@@ -57,43 +58,69 @@ def _root(
     common.setup_logging(2 if debug and verbose < 2 else verbose)
 
 
+def _guard(fn):
+    """Keep a command's Ctrl-C account (:class:`Interrupted`): typer swallows the exception itself."""
+
+    @functools.wraps(fn)
+    def run(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except KeyboardInterrupt as e:
+            _state["interrupt"] = e
+            raise
+
+    return run
+
+
 def _register() -> None:
     # Command modules import their stage (torch, scipy, ...) inside the command function, so this
     # table stays cheap to build (tests/cli/test_startup.py).
     from directfusion.cli import align, calibrate, demo, evaluate, fuse, info, reconstruct, render, target, track
 
     # in the order of the chain: calibrate -> align -> track / fuse / reconstruct -> render -> evaluate
-    app.command("demo", help="Run the whole chain on a synthetic D415 capture with exact ground truth (offline).")(demo.command)
-    app.command("calibrate", help="Calibrate a rig (intrinsics, distortion, extrinsics) from checkerboard images.")(calibrate.command)
-    app.command("target", help="Write a printable checkerboard (SVG/PDF) at exact scale.")(target.command)
-    app.command("align", help="Register depth to the colour camera (the paper's W matrix, or exactly as rs.align).")(align.command)
-    app.command("track", help="Track a registered capture with direct photometric Gauss-Newton: trajectory, keyframes, stats.")(track.command)
-    app.command("fuse", help="Fuse a registered capture with given poses into a surfel map (map.ply, preview.png).")(fuse.command)
-    app.command("reconstruct", help="The full real-time system (tracking, local mapping, loop closing, dense map): trajectory and surfel map.")(reconstruct.command)
-    app.command("render", help="Render a surfel map as the rig's colour camera sees it from a pose (colour and depth PNG).")(render.command)
-    app.command("evaluate", help="ATE and RPE of an estimated trajectory against a ground truth (as evo).")(evaluate.command)
-    app.command("info", help="Show what a capture, recording or rig holds.")(info.command)
+    app.command("demo", help="Run the whole chain on a synthetic D415 capture with exact ground truth (offline).")(_guard(demo.command))
+    app.command("calibrate", help="Calibrate a rig (intrinsics, distortion, extrinsics) from checkerboard images.")(_guard(calibrate.command))
+    app.command("target", help="Write a printable checkerboard (SVG/PDF) at exact scale.")(_guard(target.command))
+    app.command("align", help="Register depth to the colour camera (the paper's W matrix, or exactly as rs.align).")(_guard(align.command))
+    app.command("track", help="Track a registered capture with direct photometric Gauss-Newton: trajectory, keyframes, stats.")(_guard(track.command))
+    app.command("fuse", help="Fuse a registered capture with given poses into a surfel map (map.ply, preview.png).")(_guard(fuse.command))
+    app.command("reconstruct", help="The full real-time system (tracking, local mapping, loop closing, dense map): trajectory and surfel map.")(_guard(reconstruct.command))
+    app.command("render", help="Render a surfel map as the rig's colour camera sees it from a pose (colour and depth PNG).")(_guard(render.command))
+    app.command("evaluate", help="ATE and RPE of an estimated trajectory against a ground truth (as evo).")(_guard(evaluate.command))
+    app.command("info", help="Show what a capture, recording or rig holds.")(_guard(info.command))
 
 _register()
+
+
+def _interrupted(e: KeyboardInterrupt) -> int:
+    """Ctrl-C: one line, what the command kept and how to resume (:class:`~directfusion.errors.Interrupted`)."""
+    what = str(e) if isinstance(e, Interrupted) and str(e) else "stopped before the end; nothing half-written"
+    common.err.print(f"interrupted: {escape(what)}", highlight=False, soft_wrap=True)
+    return 130
 
 
 def main(argv: list[str] | None = None) -> int:
     args = list(sys.argv[1:] if argv is None else argv)
     _state["debug"] = "--debug" in args
     try:
+        _state["interrupt"] = None
         rv = app(args=args, prog_name="directfusion", standalone_mode=False)
+        if rv == 130:  # typer returns Ctrl-C as exit code 130; the command's account is kept by _guard
+            return _interrupted(_state["interrupt"] or KeyboardInterrupt())
         return int(rv) if isinstance(rv, int) else 0
     except _EXIT as e:
         return e.exit_code
-    except _ABORT:
+    except _ABORT as e:  # click turns Ctrl-C into Abort; the command's own account is the cause
+        cause = e.__cause__ or e.__context__
+        if isinstance(cause, KeyboardInterrupt):
+            return _interrupted(cause)
         common.err.print("aborted", highlight=False)
         return 130
     except _CLICK_ERRORS as e:
         e.show(file=sys.stderr)
         return e.exit_code
-    except KeyboardInterrupt:
-        common.err.print("interrupted", highlight=False)
-        return 130
+    except KeyboardInterrupt as e:
+        return _interrupted(e)
     except DirectFusionError as e:
         if _state["debug"]:
             traceback.print_exc()

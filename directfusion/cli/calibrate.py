@@ -23,7 +23,7 @@ import typer
 
 from directfusion.cli import common
 from directfusion.config import ConfigError
-from directfusion.errors import InputError
+from directfusion.errors import InputError, Interrupted
 
 
 def recording_rows(rec: dict) -> list[tuple[str, object]]:
@@ -51,10 +51,10 @@ def recording_rows(rec: dict) -> list[tuple[str, object]]:
 def command(
     board: str = typer.Option(..., "--board", "-b", help="Board file in targets/, shipped board name, or COLSxROWS@SQUARE (inner corners, metres), e.g. 9x6@0.025."),
     camera: List[str] = typer.Option([], "--camera", "-c", help="NAME=FOLDER (or NAME='dir/glob*.png'); repeat per camera; the first is the reference (D415: left)."),
-    recording: Optional[Path] = typer.Option(None, "--recording", help="A RealSense board recording (.bag/.db3) with infrared and/or colour streams, instead of --camera folders."),
+    recording: Optional[Path] = typer.Option(None, "--recording", help="A RealSense board recording (.bag/.db3) with infrared and/or colour streams, instead of --camera folders.", readable=False),
     views: int = typer.Option(12, "--views", min=3, max=1000, help="With --recording: views to choose (every camera gets each)."),
-    out: Path = typer.Option(..., "--out", "-o", help="Rig file to write (rig.yaml)."),
-    report: Optional[Path] = typer.Option(None, "--report", help="Report folder (default: <rig stem>_report beside the rig)."),
+    out: Path = typer.Option(..., "--out", "-o", help="Rig file to write (rig.yaml).", readable=False),
+    report: Optional[Path] = typer.Option(None, "--report", help="Report folder (default: <rig stem>_report beside the rig).", readable=False),
     export: List[str] = typer.Option([], "--export", "-e", help="Also write opencv | orbslam2 | mrcal files next to the rig (repeatable)."),
     backend: str = typer.Option("directfusion", "--backend", help="directfusion, or mrcal: also run mrcal-calibrate-cameras on the same detections and report both."),
     mode: str = typer.Option("joint", "--mode", help="joint (one solve of all cameras) or opencv (calibrateCamera per camera + stereoCalibrate with fixed intrinsics, for comparisons)."),
@@ -72,7 +72,7 @@ def command(
     from directfusion.calib import SolverConfig
     from directfusion.calib.report import write_report
     from directfusion.calib.sources import collect_images, parse_camera_option
-    from directfusion.io.atomic import atomic_write_text, check_output_file, prepare_output_dir
+    from directfusion.io.atomic import OutputFolder, atomic_write_text, check_output_file, fingerprint_of
     from directfusion.io.runconfig import write_config
 
     for e in export:
@@ -114,31 +114,39 @@ def command(
             p = Path(src)
             inputs.append(p if not any(ch in src for ch in "*?[") else p.parent)
 
+    arguments = {"board": board, "camera": list(camera), "recording": str(recording) if recording else None,
+                 "views": views, "export": list(export), "backend": backend, "mode": mode, "fix": list(fix),
+                 "all_distortion_terms": all_terms, "depth_scale": depth_scale, "workers": workers, "detector": detector}
     try:
         out_file = check_output_file(out, inputs=inputs)
         report_dir = report if report is not None else out_file.parent / f"{out_file.stem}_report"
-        report_dir = prepare_output_dir(report_dir, inputs=inputs)
-        if rec is not None:
-            from directfusion.calib.selection import SelectionConfig
+        arguments["out"] = str(out_file)
+        folder = OutputFolder.claim(report_dir, "calibrate", inputs=inputs, fingerprint=fingerprint_of(arguments))
+        report_dir = folder.path
+        with folder:
+            try:
+                if rec is not None:
+                    from directfusion.calib.selection import SelectionConfig
 
-            with common.progress_bar("detecting the board in every frame", total=rec.total_frames) as bar:
-                result = Calibrator(config, b, progress=lambda stage, done, total: bar.advance()).run_recording(
-                    rec, SelectionConfig(views=views))
-        else:
-            images = collect_images(sources)  # type: ignore[arg-type]
-            with common.progress_bar("detecting corners", total=sum(len(v) for v in images.values())) as bar:
-                result = Calibrator(config, b, progress=lambda stage, done, total: bar.advance()).run_images(images)
+                    with common.progress_bar("detecting the board in every frame", total=rec.total_frames) as bar:
+                        result = Calibrator(config, b, progress=lambda stage, done, total: bar.advance()).run_recording(
+                            rec, SelectionConfig(views=views))
+                else:
+                    images = collect_images(sources)  # type: ignore[arg-type]
+                    with common.progress_bar("detecting corners", total=sum(len(v) for v in images.values())) as bar:
+                        result = Calibrator(config, b, progress=lambda stage, done, total: bar.advance()).run_images(images)
+            except KeyboardInterrupt:
+                raise Interrupted(f"calibrate stopped before the end; nothing written ({out_file} and "
+                                  f"{folder.display} unchanged); rerun the same command to start again") from None
+            # The report, config and exports first, the rig file last: a failure on the way (disk full)
+            # leaves any earlier rig.yaml untouched, and a rig.yaml always comes with its report.
+            folder.begin()
+            write_report(result, report_dir, plots=not no_plots)
+            write_config(report_dir, "calibrate", config, arguments={**arguments, "report": str(report_dir)})
+            folder.finish()
     finally:
         if rec is not None:
             rec.close()
-    # The report, config and exports first, the rig file last: a failure on the way (disk full)
-    # leaves any earlier rig.yaml untouched, and a rig.yaml always comes with its report.
-    write_report(result, report_dir, plots=not no_plots)
-    write_config(report_dir, "calibrate", config, arguments={
-        "board": board, "camera": list(camera), "recording": str(recording) if recording else None, "views": views,
-        "out": str(out_file), "report": str(report_dir), "export": list(export), "backend": backend, "mode": mode,
-        "fix": list(fix), "all_distortion_terms": all_terms, "depth_scale": depth_scale, "workers": workers, "detector": detector,
-    })
     written = export_rig(result.rig, out_file, export) if export else []
     atomic_write_text(out_file, result.rig.to_yaml())
 

@@ -212,6 +212,7 @@ class _AlignCapture:
     times: dict = None
     skipped: dict = None
     valid: list = None
+    signatures: dict = None  # input signatures of the frames registered now (align's .align-sources)
     result: Any = None
 
 
@@ -266,7 +267,7 @@ class _AlignRun:
 
     def _chunks(self, k: int, job) -> None:
         c = self.caps[k]
-        c.job, c.times, c.skipped, c.valid = job, dict(job.kept_times), {}, []
+        c.job, c.times, c.skipped, c.valid, c.signatures = job, dict(job.kept_times), {}, [], {}
         self.total += job.frames
         self._advance(len(job.kept_times), state="kept")
         if job.random_access:
@@ -288,9 +289,10 @@ class _AlignRun:
         c.pending -= 1
         for idx, status, payload in results:
             if status == "ok":
-                ts, dts, v = payload
+                ts, dts, v, sig = payload
                 c.times[idx] = (ts, dts)
                 c.valid.append(v)
+                c.signatures[idx] = sig
             elif status == "kept":
                 c.times[idx] = tuple(payload)
             else:
@@ -307,7 +309,8 @@ class _AlignRun:
 
     def _finish(self, k: int) -> None:
         c = self.caps[k]
-        self._submit("finish", k, None, _finish_task, c.job, c.times, c.skipped, c.valid, self.s.threads)
+        self._submit("finish", k, None, _finish_task, c.job, c.times, c.skipped, c.valid, self.s.threads,
+                     c.signatures)
 
 
 # -- what the workers run -------------------------------------------------------------------------
@@ -383,10 +386,10 @@ def _chunk_task(job, opening: dict[str, Any], indices: list[int], lo: int | None
     return process_frames(job, capture, indices, lo=lo, hi=hi, registrar=registrar)
 
 
-def _finish_task(job, times: dict, skipped: dict, valid: list, workers: int):
+def _finish_task(job, times: dict, skipped: dict, valid: list, workers: int, signatures: dict):
     from directfusion.align.batch import finish_align
 
-    return finish_align(job, times, skipped, valid, workers)
+    return finish_align(job, times, skipped, valid, workers, signatures=signatures)
 
 
 def _reconstruct_task(task, capture: str, out: str, rig: str | None, cfg, arguments: dict[str, Any],

@@ -161,15 +161,18 @@ def _fmt(v: Any) -> str:
 
 def capture_out_dirs(captures: Sequence[str], out: Path, always_subfolders: bool = False) -> list[Path]:
     """The output folder of each capture: ``out`` for a single one (unless ``always_subfolders``),
-    else ``out/<capture name>`` (file stem or folder name; repeated names get ``-2``, ``-3``, ...)."""
+    else ``out/<capture name>``: the file stem or folder name of the capture's resolved path
+    (``dir/sub/..`` is ``dir``), never ``..``, absolute or hidden, unique regardless of case
+    (repeated names get ``-2``, ``-3``, ...); every one lies inside ``out``."""
     if len(captures) == 1 and not always_subfolders:
         return [out]
     names: list[str] = []
     for c in captures:
-        p = Path(c)
-        base = (p.stem if p.is_file() else p.name) or "capture"
+        p = Path(c).expanduser().resolve()
+        base = p.stem if p.is_file() else p.name
+        base = "".join(ch if ch.isalnum() or ch in "-_.+@" else "_" for ch in base).strip(".") or "capture"
         name, k = base, 2
-        while name in names:
+        while name.lower() in {x.lower() for x in names}:
             name, k = f"{base}-{k}", k + 1
         names.append(name)
     return [out / n for n in names]
@@ -186,6 +189,20 @@ def cluster_session(address: str, readable: Sequence[str | Path], writable: Sequ
         err.print(f"Dask scheduler {address}: {session.threads} worker thread(s); dashboard "
                   f"{session.dashboard or 'off (the scheduler runs without one)'}", highlight=False)
         yield session
+
+
+@contextmanager
+def about(path: Any) -> Iterator[None]:
+    """Errors raised inside that name no file are about ``path``, the command's input: the message
+    names it (``error: <file>: <problem>``)."""
+    from directfusion.errors import DirectFusionError
+
+    try:
+        yield
+    except DirectFusionError as e:
+        if e.path is None and str(path) not in str(e):
+            raise e.about(path) from None
+        raise
 
 
 def warn(message: str) -> None:

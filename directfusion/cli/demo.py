@@ -9,7 +9,7 @@ from directfusion.cli import common
 
 
 def command(
-    out: Path = typer.Option(Path("directfusion-demo"), "--out", "-o", help="Folder for the demo's files (boards, rig, captures, map)."),
+    out: Path = typer.Option(Path("directfusion-demo"), "--out", "-o", help="Folder for the demo's files (boards, rig, captures, map).", readable=False),
     frames: int = typer.Option(150, "--frames", "-n", min=10, help="Frames of the synthetic room capture (30 fps)."),
     noise: bool = typer.Option(True, "--noise/--no-noise", help="Sensor-like depth noise on the room capture."),
     seed: int = typer.Option(0, "--seed", help="Seed of the synthetic scene and board poses."),

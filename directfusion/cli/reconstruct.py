@@ -28,7 +28,6 @@ that fails is listed with its reason while the others go on (exit code 1). One c
 from __future__ import annotations
 
 import os
-import shutil
 from pathlib import Path
 from typing import Any, Callable, List, Optional
 
@@ -36,7 +35,7 @@ import typer
 
 from directfusion.cli import common
 from directfusion.config import load_config_file
-from directfusion.errors import DirectFusionError
+from directfusion.errors import DirectFusionError, Interrupted
 from directfusion.io.runconfig import write_config
 from directfusion.viz import NULL_VIEWER, RERUN_HELP, Viewer, open_viewer
 
@@ -58,47 +57,71 @@ def reconstruct_one(capture: str, out: str | Path, rig: str | None, cfg, argumen
     """Reconstruct one capture into ``out`` (the work of one capture, here or on a cluster worker).
 
     ``arguments`` are the command's options (written to ``config.yaml`` with the capture and
-    output; ``fps`` and ``depth_scale`` also open image folders). ``keep_complete``: a folder with ``trajectory.tum`` whose ``config.yaml`` has the same
-    arguments and options is left as it is (``"state": "kept"``). ``progress(total, rec, info)``
+    output; ``fps`` and ``depth_scale`` also open image folders). The output folder is claimed
+    under the output-folder rule (:class:`~directfusion.io.atomic.OutputFolder`). ``keep_complete``:
+    a folder whose marker records a complete run of the same arguments and options is left as it
+    is (``"state": "kept"``). ``progress(total, rec, info)``
     is called per frame; ``viewer`` is shown the run (``--rerun``, :mod:`directfusion.viz`).
     Returns the summary rows, the warnings and the state.
     """
     from directfusion.io import open_capture
-    from directfusion.io.atomic import prepare_output_dir
+    from directfusion.io.atomic import OutputFolder, fingerprint_of
 
     with open_capture(capture, rig=rig, fps=arguments.get("fps"), depth_scale=arguments.get("depth_scale")) as cap:
         cap.rig.require_registered(cap.path)
         from directfusion.slam.system import Reconstruction
 
-        existed = Path(out).expanduser().exists()
-        out_dir = prepare_output_dir(out, inputs=[cap.path])
         n = len(cap) if max_frames is None else min(max_frames, len(cap))
         system = Reconstruction(cap.rig, cfg, viewer=viewer)
         cfg = system.config  # as chosen for the camera (written to config.yaml)
-        args = {"capture": str(cap.path), "rig": rig, "out": str(out_dir), **arguments}
-        if keep_complete and _is_complete(out_dir, args, cfg):
+        args = {"capture": str(cap.path), "rig": rig, **arguments}
+        folder = OutputFolder.claim(out, "reconstruct", inputs=[cap.path], fingerprint=fingerprint_of([args, cfg]))
+        out_dir = folder.path
+        args["out"] = str(out_dir)
+        if keep_complete and folder.complete_earlier_run:
             return {"state": "kept", "out": str(out_dir), "rows": [], "warnings": [], "frames": 0}
         warnings = []
-        try:
-            def keep_partial(partial) -> None:
-                write_config(out_dir, "reconstruct", cfg, args)
-                partial.write(out_dir, str(cap.path), extra={"capture": str(cap.path)})
-                common.warn(f"the run failed after {len(partial.frames)} frames; kept what it had in {out_dir} "
-                            "(trajectory.partial.tum, keyframes.tum, stats.json)")
+        tracked = [0]
 
-            result = system.run(cap, None if progress is None else (lambda rec, info: progress(n, rec, info)),
-                                max_frames=max_frames, on_failure=keep_partial)
+        def on_frame(rec, info) -> None:
+            tracked[0] += 1
+            if progress is not None:
+                progress(n, rec, info)
+
+        partial_frames: list[int] = []
+
+        def keep_partial(partial) -> None:  # a failed or interrupted run keeps the trajectory so far
+            folder.begin()
+            write_config(out_dir, "reconstruct", cfg, args)
+            partial.write(out_dir, str(cap.path), extra={"capture": str(cap.path)})
+            partial_frames.append(len(partial.frames))
+
+        with folder:
+            try:
+                with common.about(cap.path):
+                    result = system.run(cap, on_frame, max_frames=max_frames, on_failure=keep_partial)
+            except KeyboardInterrupt:
+                if partial_frames:
+                    raise Interrupted(f"reconstruct stopped after {partial_frames[0]} of {n} frames; kept the "
+                                      f"trajectory so far in {folder.display} (trajectory.partial.tum, keyframes.tum, "
+                                      "stats.json); rerun the same command to start again") from None
+                kept = "left unchanged" if folder.has_previous else "removed" if folder.created else "left empty"
+                raise Interrupted(f"reconstruct stopped after {tracked[0]} of {n} frames; nothing written "
+                                  f"({folder.display} {kept}); rerun the same command to start again") from None
+            except Exception:
+                if partial_frames:
+                    common.warn(f"the run failed after {partial_frames[0]} frames; kept what it had in {out_dir} "
+                                "(trajectory.partial.tum, keyframes.tum, stats.json)")
+                raise
             for idx, reason in [(s["index"], s["reason"]) for s in result.stats["skipped_frames"]]:
                 warnings.append(f"{cap.path}: frame {idx} skipped: {reason}")
             if result.fusion is not None and len(result.fusion.cloud) == 0:
                 warnings.append(f"the map has no {'' if cfg.export_all else 'stable '}surfels after "
                                 f"{result.summary['fused']} fused frames" + ("" if cfg.export_all else "; pass --all to export all"))
+            folder.begin()
             write_config(out_dir, "reconstruct", cfg, args)
             paths = result.write(out_dir, str(cap.path), extra={"capture": str(cap.path)})
-        except DirectFusionError:
-            if not existed and out_dir.is_dir() and not any(out_dir.iterdir()):
-                shutil.rmtree(out_dir, ignore_errors=True)  # leave nothing behind for a failed run
-            raise
+            folder.finish()
     s = result.summary
     th = result.stats["threads"]
     realtime = bool(arguments.get("realtime"))
@@ -125,30 +148,14 @@ def reconstruct_one(capture: str, out: str | Path, rig: str | None, cfg, argumen
             "keyframes": s["keyframes"], "loops": s["loop_closures"], "fps": s["fps"]}
 
 
-def _is_complete(out_dir: Path, arguments: dict[str, Any], cfg) -> bool:
-    """``out_dir`` holds a finished run (``trajectory.tum`` is written last) of these arguments and options."""
-    import yaml
-
-    from directfusion.config import to_plain
-
-    if not (out_dir / "trajectory.tum").is_file():
-        return False
-    try:
-        doc = yaml.safe_load((out_dir / "config.yaml").read_text(encoding="utf-8")) or {}
-    except (OSError, yaml.YAMLError, UnicodeDecodeError):
-        return False
-    return (isinstance(doc, dict) and doc.get("command") == "reconstruct"
-            and doc.get("arguments") == to_plain(arguments) and doc.get("config") == to_plain(cfg))
-
-
 def command(
     captures: List[str] = typer.Argument(..., metavar="CAPTURE...", help="Registered capture(s): capture folder (align output), TUM folder, image folder or registered RealSense recording."),
-    out: Path = typer.Option(..., "--out", "-o", help="Output folder (trajectory.tum, keyframes.tum, map.ply, preview.png, overview.png, stats.json, config.yaml; several captures: one sub-folder each)."),
+    out: Path = typer.Option(..., "--out", "-o", help="Output folder (trajectory.tum, keyframes.tum, map.ply, preview.png, overview.png, stats.json, config.yaml; several captures: one sub-folder each).", readable=False),
     rig: Optional[str] = typer.Option(None, "--rig", "-r", help="Rig file or preset (tum-fr1|tum-fr2|tum-fr3|d415-paper)."),
     fps: Optional[float] = common.FPS_OPTION,
     depth_scale: Optional[float] = common.DEPTH_SCALE_OPTION,
     realtime: bool = typer.Option(False, "--realtime", help="Play the capture at its frame rate and drop frames the system has no time for, as a live camera would (default: every frame)."),
-    config: Optional[Path] = typer.Option(None, "--config", "-c", help="YAML of options (sections tracker, mapping, loop, features, fusion; or a config.yaml of a run)."),
+    config: Optional[Path] = typer.Option(None, "--config", "-c", help="YAML of options (sections tracker, mapping, loop, features, fusion; or a config.yaml of a run).", readable=False),
     max_frames: Optional[int] = typer.Option(None, "--max-frames", min=1, help="Reconstruct only the first N frames."),
     no_map: bool = typer.Option(False, "--no-map", help="Skip the dense map (trajectory and keyframes only)."),
     no_loop: bool = typer.Option(False, "--no-loop", help="Disable loop closing."),

@@ -12,7 +12,7 @@ from directfusion.errors import OutputError
 
 def command(
     board: str = typer.Argument(..., help="Board file, shipped board name (e.g. checkerboard-9x6-25mm) or COLSxROWS@SQUARE."),
-    out: Path = typer.Option(..., "--out", "-o", help="Output file: .svg or .pdf."),
+    out: Path = typer.Option(..., "--out", "-o", help="Output file: .svg or .pdf.", readable=False),
     paper: str = typer.Option("A4", "--paper", help="A4 or A3 (orientation chosen to fit)."),
 ) -> None:
     """Write a printable checkerboard (SVG or PDF) at exact scale."""

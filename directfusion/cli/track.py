@@ -16,8 +16,9 @@ import typer
 
 from directfusion.cli import common
 from directfusion.config import load_config_file
+from directfusion.errors import Interrupted
 from directfusion.io import open_capture
-from directfusion.io.atomic import prepare_output_dir
+from directfusion.io.atomic import OutputFolder, fingerprint_of
 from directfusion.io.runconfig import write_config
 from directfusion.viz import RERUN_HELP, check_rerun_target, open_viewer
 
@@ -42,11 +43,11 @@ def write_outputs(out: Path, result, source: str) -> dict[str, Path]:
 
 def command(
     capture: str = typer.Argument(..., help="Registered capture: capture folder (align output), TUM folder or image folder."),
-    out: Path = typer.Option(..., "--out", "-o", help="Output folder (created if needed)."),
+    out: Path = typer.Option(..., "--out", "-o", help="Output folder (created if needed).", readable=False),
     rig: Optional[str] = typer.Option(None, "--rig", "-r", help="Rig file or preset (tum-fr1|tum-fr2|tum-fr3|d415-paper)."),
     fps: Optional[float] = common.FPS_OPTION,
     depth_scale: Optional[float] = common.DEPTH_SCALE_OPTION,
-    config: Optional[Path] = typer.Option(None, "--config", "-c", help="YAML file of tracker options (see config.yaml of a run)."),
+    config: Optional[Path] = typer.Option(None, "--config", "-c", help="YAML file of tracker options (see config.yaml of a run).", readable=False),
     reference: Optional[str] = typer.Option(None, "--reference", help="Align each frame to the last 'keyframe' (default) or to the 'previous' frame."),
     max_frames: Optional[int] = typer.Option(None, "--max-frames", min=1, help="Track only the first N frames."),
     rerun: Optional[str] = typer.Option(None, "--rerun", metavar="FILE.rrd|spawn", help=RERUN_HELP),
@@ -59,22 +60,33 @@ def command(
     cfg = load_tracker_config(config, overrides)
     with open_capture(capture, rig=rig, fps=fps, depth_scale=depth_scale) as cap:
         cap.rig.require_registered(cap.path)
-        out_dir = prepare_output_dir(out, inputs=[cap.path])
+        arguments = {"capture": str(cap.path), "rig": rig, "config": str(config) if config else None,
+                     "max_frames": max_frames, "fps": fps, "depth_scale": depth_scale, "rerun": rerun}
+        folder = OutputFolder.claim(out, "track", inputs=[cap.path], fingerprint=fingerprint_of([arguments, cfg]))
+        out_dir = folder.path
         n = len(cap) if max_frames is None else min(max_frames, len(cap))
         view = _Limited(cap, n)
         t0 = time.perf_counter()
-        with common.progress_bar("track", n, "{fps:.1f} fps  {state}") as bar, \
-                open_viewer(rerun, [cap.path], f"track {cap.path.name}") as viewer:
-            def progress(r) -> None:
-                elapsed = max(time.perf_counter() - t0, 1e-9)
-                bar.advance(1, fps=(r.index + 1) / elapsed, state=r.state)
+        with folder:
+            if folder.holds(rerun):
+                folder.begin()  # the recording is written during the run: the earlier set goes first
+            try:
+                with common.progress_bar("track", n, "{fps:.1f} fps  {state}") as bar, \
+                        open_viewer(rerun, [cap.path], f"track {cap.path.name}") as viewer:
+                    def progress(r) -> None:
+                        elapsed = max(time.perf_counter() - t0, 1e-9)
+                        bar.advance(1, fps=(r.index + 1) / elapsed, state=r.state)
 
-            result = track_capture(view, cfg, progress, viewer=viewer)
-        wall = time.perf_counter() - t0
-        write_config(out_dir, "track", cfg, {"capture": str(cap.path), "rig": rig, "out": str(out_dir),
-                                             "config": str(config) if config else None, "max_frames": max_frames,
-                                             "fps": fps, "depth_scale": depth_scale, "rerun": rerun})
-        paths = write_outputs(out_dir, result, str(cap.path))  # trajectory.tum last: marks completion
+                    with common.about(cap.path):
+                        result = track_capture(view, cfg, progress, viewer=viewer)
+            except KeyboardInterrupt:
+                raise Interrupted(f"track stopped before the end; nothing written to {folder.display}; rerun the "
+                                  "same command to start again") from None
+            wall = time.perf_counter() - t0
+            folder.begin()
+            write_config(out_dir, "track", cfg, {**arguments, "out": str(out_dir)})
+            paths = write_outputs(out_dir, result, str(cap.path))  # trajectory.tum last: marks completion
+            folder.finish()
     s = result.summary()
     common.print_summary(
         f"track: {cap.path}",

@@ -41,13 +41,36 @@ def test_unwritable_places_raise_output_error(tmp_path):
         prepare_output_dir(tmp_path / "file" / "sub")
 
 
-def test_clean_stale_temporaries(tmp_path):
-    (tmp_path / ".tmp-a.png.123").write_bytes(b"")
-    (tmp_path / ".tmp-b").write_bytes(b"")
+def _dead_pid() -> int:
+    import subprocess
+    import sys
+
+    p = subprocess.Popen([sys.executable, "-c", "pass"])
+    p.wait()
+    return p.pid
+
+
+def test_clean_stale_temporaries_removes_only_those_of_ended_runs(tmp_path):
+    dead = _dead_pid()
+    (tmp_path / f".tmp-df{dead}-a.png.123").write_bytes(b"")
+    (tmp_path / f".tmp-df{dead}-b.ab").write_bytes(b"")
+    (tmp_path / f".tmp-df{os.getpid()}-c.png.1").write_bytes(b"")  # this (live) process is writing it
+    (tmp_path / ".tmp-b").write_bytes(b"")  # another program's
     (tmp_path / "keep.png").write_bytes(b"")
     assert clean_stale_temporaries(tmp_path) == 2
-    assert os.listdir(tmp_path) == ["keep.png"]
+    assert sorted(os.listdir(tmp_path)) == [".tmp-b", f".tmp-df{os.getpid()}-c.png.1", "keep.png"]
     assert clean_stale_temporaries(tmp_path / "missing") == 0
+
+
+def test_outputs_get_the_permissions_of_new_files(tmp_path):
+    old = os.umask(0o027)
+    try:
+        atomic_write_text(tmp_path / "a.txt", "x")
+        assert (tmp_path / "a.txt").stat().st_mode & 0o777 == 0o640
+    finally:
+        os.umask(old)
+    atomic_write_text(tmp_path / "b.txt", "x")
+    assert (tmp_path / "b.txt").stat().st_mode & 0o777 == 0o666 & ~old
 
 
 def test_prepare_output_dir_protects_inputs(tmp_path):
@@ -69,12 +92,78 @@ def test_prepare_output_dir_protects_inputs(tmp_path):
 def test_prepare_output_dir_removes_what_a_killed_run_left(tmp_path):
     out = tmp_path / "out"
     (out / "sub").mkdir(parents=True)
-    (out / ".tmp-stats.json.ab12cd").write_bytes(b"half a file")  # SIGKILL during an atomic write
-    (out / "sub" / ".tmp-x").write_bytes(b"")
+    dead = _dead_pid()
+    (out / f".tmp-df{dead}-stats.json.ab12cd").write_bytes(b"half a file")  # SIGKILL during an atomic write
+    (out / "sub" / f".tmp-df{dead}-x").write_bytes(b"")
+    (out / ".tmp-draft.txt").write_bytes(b"not ours")
     (out / "map.ply").write_bytes(b"ply")
     prepare_output_dir(out)
-    assert sorted(p.name for p in out.iterdir()) == ["map.ply", "sub"]
-    assert (out / "sub" / ".tmp-x").exists()  # subfolders belong to their writers
+    assert sorted(p.name for p in out.iterdir()) == [".tmp-draft.txt", "map.ply", "sub"]
+    assert (out / "sub" / f".tmp-df{dead}-x").exists()  # subfolders belong to their writers
+
+
+def test_output_folder_rule(tmp_path):
+    from directfusion.io.atomic import MARKER, OutputFolder, read_marker
+
+    out = tmp_path / "a" / "b" / "out"
+    with pytest.raises(RuntimeError):
+        with OutputFolder.claim(out, "track", fingerprint="f1").begin():
+            raise RuntimeError("failed before writing anything")
+    assert not (tmp_path / "a").exists()  # the folders the claim created are gone again
+
+    with OutputFolder.claim(out, "track", fingerprint="f1").begin() as folder:
+        (out / "x.txt").write_text("1")
+        (out / "sub").mkdir()
+        (out / "sub" / "y.txt").write_text("2")
+        folder.finish()
+    assert read_marker(out)["files"] == ["sub/y.txt", "x.txt"]
+    (out / "mine.txt").write_text("the user's")
+    with pytest.raises(OutputError, match="holds the output of `track`"):
+        OutputFolder.claim(out, "fuse")
+    # a rerun replaces the earlier set at begin(), not before: a run stopped earlier leaves it
+    folder = OutputFolder.claim(out, "track", fingerprint="f2")
+    assert (out / "x.txt").exists() and folder.has_previous
+    with folder.begin():
+        assert sorted(p.name for p in out.iterdir()) == [MARKER, "mine.txt"]
+        (out / "z.txt").write_text("3")
+        folder.finish()
+    assert read_marker(out)["files"] == ["z.txt"] and (out / "mine.txt").read_text() == "the user's"
+    # resumable commands: same fingerprint keeps, another one is refused unless forced
+    with OutputFolder.claim(out, "track", fingerprint="f2", resume=True).begin() as folder:
+        assert folder.resumed and (out / "z.txt").exists()
+        folder.finish()
+    with pytest.raises(OutputError, match="--force"):
+        OutputFolder.claim(out, "track", fingerprint="f3", resume=True)
+    with OutputFolder.claim(out, "track", fingerprint="f3", resume=True, force=True).begin() as folder:
+        assert not (out / "z.txt").exists()
+        folder.finish()
+    # a hostile marker cannot make a rerun delete anything outside the folder
+    victim = tmp_path / "victim.txt"
+    victim.write_text("keep")
+    (out / MARKER).write_text('{"schema": "directfusion.output/1", "command": "track", "state": "complete", '
+                              '"files": ["../victim.txt", "/etc/hostname", "mine.txt/../../victim.txt"]}')
+    OutputFolder.claim(out, "track").begin()
+    assert victim.read_text() == "keep" and (out / "mine.txt").exists()
+    (out / MARKER).write_text("{not json")
+    with pytest.raises(OutputError, match="output marker"):
+        OutputFolder.claim(out, "track")
+
+
+def test_output_folder_refuses_foreign_files(tmp_path):
+    from directfusion.io.atomic import OutputFolder
+
+    out = tmp_path / "mine"
+    out.mkdir()
+    (out / "config.yaml").write_text("mine")
+    with pytest.raises(OutputError, match="not empty and holds no earlier `track` output"):
+        OutputFolder.claim(out, "track")
+    assert os.listdir(out) == ["config.yaml"]
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(KeyboardInterrupt):
+        with OutputFolder.claim(empty, "track").begin():
+            raise KeyboardInterrupt
+    assert empty.is_dir() and os.listdir(empty) == []  # an empty folder the user made stays, empty
 
 
 def test_check_output_file(tmp_path):

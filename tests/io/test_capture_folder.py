@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import tempfile
 from pathlib import Path
 
@@ -86,7 +89,9 @@ def test_writer_is_resumable_and_writes_capture_yaml_last(tmp_path):
         (tmp_path / "out" / "frames.txt").write_text("")
         open_capture(tmp_path / "out")
     (tmp_path / "out" / "frames.txt").unlink()
-    (tmp_path / "out" / "color" / ".tmp-000002.png.abc").write_bytes(b"half")  # a killed run's leftover
+    killed = subprocess.Popen([sys.executable, "-c", "pass"])
+    killed.wait()
+    (tmp_path / "out" / "color" / f".tmp-df{killed.pid}-000002.png.abc").write_bytes(b"half")  # a killed run's leftover
     w2 = CaptureWriter(tmp_path / "out", rig)  # resume
     assert not list((tmp_path / "out").rglob(".tmp-*"))
     assert w2.has_frame(0) and w2.has_frame(1) and not w2.has_frame(2)

@@ -1,0 +1,116 @@
+"""Ctrl-C (issue 18 item 9): a real subprocess sent SIGINT mid-run exits 130 with one line saying
+what was kept and how to resume; nothing half-written; no empty ``-o`` folder left by a run that
+wrote nothing; a resumed ``align`` completes from what was kept."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+
+from robustness.harness import TMP_PREFIX, _child_env, subprocess_argv, validate_tree
+
+FRAMES = 40
+
+
+@pytest.fixture(scope="module")
+def captures(tmp_path_factory):
+    """``(registered, d415)``: 40 frames of each form at 160x120 (long enough to be stopped mid-way)."""
+    from directfusion.fixtures import SyntheticCapture
+    from directfusion.fixtures.captures import write_synthetic_capture
+    from robustness.corpus import small_rigs
+
+    d415, reg = small_rigs()
+    root = tmp_path_factory.mktemp("interrupt")
+    return (write_synthetic_capture(SyntheticCapture(seed=6, form="registered", rig=reg, frames=FRAMES), root / "reg"),
+            write_synthetic_capture(SyntheticCapture(seed=6, form="d415", rig=d415, frames=FRAMES), root / "d415"))
+
+
+def _interrupt_when(argv: list[str], cwd: Path, ready, timeout: float = 120.0) -> tuple[int, str, bool]:
+    """Run the CLI, send SIGINT once ``ready()`` holds; returns (exit code, stderr, whether it was sent mid-run)."""
+    p = subprocess.Popen([*subprocess_argv(), *argv], cwd=cwd, env=_child_env(), stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE)
+    sent = False
+    t0 = time.monotonic()
+    try:
+        while p.poll() is None and time.monotonic() - t0 < timeout:
+            if ready():
+                p.send_signal(signal.SIGINT)
+                sent = True
+                break
+            time.sleep(0.02)
+        _, err = p.communicate(timeout=timeout)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    return p.returncode, err.decode("utf-8", "replace"), sent
+
+
+def _one_line(stderr: str) -> str:
+    lines = [ln for ln in stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1, stderr
+    return lines[0]
+
+
+def test_ctrl_c_in_align_keeps_finished_frames_and_says_how_to_resume(captures, tmp_path):
+    _, d415 = captures
+    out = tmp_path / "aligned"
+    depth = out / "depth"
+
+    def two_frames_done() -> bool:  # a third depth image: two frames are recorded (-j 1: one in flight)
+        try:
+            return sum(1 for p in os.scandir(depth) if not p.name.startswith(TMP_PREFIX)) >= 3
+        except OSError:
+            return False
+
+    code, err, sent = _interrupt_when(["align", str(d415), "-o", str(out), "-j", "1"], tmp_path, two_frames_done)
+    if not sent:
+        pytest.skip("the run ended before it could be interrupted")
+    assert code == 130, err
+    line = _one_line(err)
+    assert line.startswith("interrupted: align stopped;") and "rerun the same command to resume" in line, line
+    assert str(out) in line
+    kept = int(line.split("; ")[1].split(" of ")[0])
+    assert 2 <= kept < FRAMES
+    assert not list(out.rglob(TMP_PREFIX + "*"))  # nothing half-written
+    assert validate_tree(out) == []
+    assert not (out / "capture.yaml").exists()  # and not marked complete
+    res = subprocess.run([*subprocess_argv(), "align", str(d415), "-o", str(out), "-j", "1"], cwd=tmp_path,
+                         env=_child_env(), capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    row = next(ln for ln in res.stdout.splitlines() if "kept from an earlier run" in ln)
+    assert int(row.split("│")[2]) >= kept
+    assert len(list(depth.glob("*.png"))) == FRAMES and (out / "capture.yaml").is_file()
+
+
+def test_ctrl_c_in_reconstruct_leaves_no_empty_folder(captures, tmp_path):
+    reg, _ = captures
+    out = tmp_path / "m" / "rec"
+    seen: list[float] = []
+
+    def running() -> bool:  # the folder is claimed just before the run starts
+        if out.is_dir():
+            seen.append(time.monotonic())
+            return time.monotonic() - seen[0] > 0.3
+        return False
+
+    code, err, sent = _interrupt_when(["reconstruct", str(reg), "-o", str(out)], tmp_path, running)
+    if not sent:
+        pytest.skip("the run ended before it could be interrupted")
+    assert code == 130, err
+    line = _one_line(err)
+    assert line.startswith("interrupted: reconstruct stopped after "), line
+    assert "rerun the same command" in line, line
+    if (out / "trajectory.tum").exists():
+        pytest.skip("the run finished writing before the signal arrived")
+    if "kept the trajectory so far" in line:  # frames were tracked: what the run had is kept, marked partial
+        assert (out / "trajectory.partial.tum").is_file() and not list(out.rglob(TMP_PREFIX + "*"))
+        assert '"complete": false' in (out / "stats.json").read_text()
+    else:
+        assert "nothing written" in line, line
+        assert not out.exists() and not (tmp_path / "m").exists(), list(tmp_path.rglob("*"))

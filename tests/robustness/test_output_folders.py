@@ -1,0 +1,202 @@
+"""Existing output folders (issue 18 items 1, 2, 3, 6): nothing of the user's is lost, nothing stale is left.
+
+The output-folder rule (``directfusion.io.atomic.OutputFolder``, README "Output folders"): a command
+writes only into a folder that is new, empty, or holds its own earlier output (the marker
+``.directfusion-output``); it removes only temporary files a killed run of directfusion left; a
+rerun replaces the whole earlier output set, or (``align`` with other inputs or options) refuses
+unless ``--force``. Each case checks the exit code, the one-line message, and that the inputs and
+every file not the command's own are byte-identical afterwards.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from clitools import checksums, listing
+from robustness.harness import subprocess_argv
+
+MARKER = ".directfusion-output"
+
+
+def _one_error(res, *needles: str, code: int = 1) -> str:
+    assert res.code == code, (res.code, res.stdout[-400:], res.stderr[-800:])
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    errors = [ln for ln in lines if ln.startswith("error:")]
+    assert len(errors) == 1 and lines[-1] == errors[0], res.stderr
+    for n in needles:
+        assert n in errors[0], (n, errors[0])
+    return errors[0]
+
+
+def _user_folder(path: Path) -> Path:
+    """A folder of the user's own files, named like outputs (the issue's data-loss case)."""
+    path.mkdir(parents=True)
+    (path / "config.yaml").write_text("my: own settings\n")
+    (path / "trajectory.tum").write_text("# my hand-made trajectory\n0 0 0 0 0 0 0 1\n")
+    (path / ".tmp-draft.txt").write_text("a draft another program keeps here\n")
+    (path / "notes").mkdir()
+    (path / "notes" / "a.txt").write_text("x")
+    return path
+
+
+def _commands(p, out: Path) -> dict[str, list[str]]:
+    return {
+        "align": ["align", p.capture_d415, "-o", out, "-j", "1"],
+        "track": ["track", p.capture, "-o", out],
+        "fuse": ["fuse", p.capture, "--trajectory", p.trajectory, "-o", out],
+        "reconstruct": ["reconstruct", p.capture, "-o", out, "--no-loop"],
+        "demo": ["demo", "-o", out, "--frames", "10"],
+    }
+
+
+@pytest.mark.parametrize("command", ["align", "track", "fuse", "reconstruct", "demo", "calibrate"])
+def test_a_folder_of_user_files_is_refused_and_kept(command, pristine, tmp_path, cli):
+    out = _user_folder(tmp_path / "mine")
+    before = checksums(out, pristine.root)
+    if command == "calibrate":
+        if pristine.board is None:
+            pytest.skip(pristine.unavailable.get("board", "no board images"))
+        argv = ["calibrate", "--board", "9x6@0.025", "--camera", f"rgb={pristine.board}", "-o", tmp_path / "rig.yaml",
+                "--report", out]
+    else:
+        argv = _commands(pristine, out)[command]
+    t0 = time.perf_counter()
+    res = cli(*argv)
+    assert time.perf_counter() - t0 < 15
+    _one_error(res, str(out), "not empty", "choose a new or empty folder")
+    assert checksums(out, pristine.root) == before
+    assert not (out / MARKER).exists() and not (tmp_path / "rig.yaml").exists()
+
+
+def test_track_into_an_align_output_refuses_and_align_still_resumes(pristine, tmp_path, cli):
+    out = tmp_path / "aligned"
+    assert cli("align", pristine.capture_d415, "-o", out, "-j", "1").code == 0
+    before = checksums(out)
+    res = cli("track", pristine.capture, "-o", out)
+    _one_error(res, str(out), "holds the output of `align`")
+    assert checksums(out) == before  # its config.yaml is not replaced
+    res = cli("align", pristine.capture_d415, "-o", out, "-j", "1")
+    assert res.code == 0, res.stderr
+    assert "kept from an earlier run" in res.stdout and checksums(out).keys() == before.keys()
+    res = cli("align", pristine.capture_d415, "-o", out, "-j", "1", "--force")
+    assert res.code == 0, res.stderr
+    assert checksums(out).keys() == before.keys()
+
+
+def test_only_temporaries_of_ended_runs_are_removed(pristine, tmp_path, cli):
+    """A killed run's ``.tmp-df<pid>-*`` goes; another program's ``.tmp-*`` and a live run's stay."""
+    out = tmp_path / "out"
+    assert cli("track", pristine.capture, "-o", out).code == 0
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    (out / f".tmp-df{dead.pid}-stats.json.abc123").write_text("half a file")
+    (out / f".tmp-df{os.getpid()}-live.txt.abc123").write_text("being written")
+    (out / ".tmp-draft.txt").write_text("someone else's")
+    (out / "my-notes.txt").write_text("added by the user after the run")
+    res = cli("track", pristine.capture, "-o", out)
+    assert res.code == 0, res.stderr
+    names = {p.name for p in out.iterdir()}
+    assert f".tmp-df{dead.pid}-stats.json.abc123" not in names
+    assert {f".tmp-df{os.getpid()}-live.txt.abc123", ".tmp-draft.txt", "my-notes.txt"} <= names
+    assert (out / "my-notes.txt").read_text() == "added by the user after the run"
+
+
+def test_reconstruct_rerun_with_other_inputs_replaces_the_whole_output(pristine, tmp_path, cli):
+    out = tmp_path / "X"
+    res = cli("reconstruct", pristine.capture, "-o", out, "--no-loop")
+    assert res.code == 0, res.stderr
+    assert (out / "map.ply").is_file() and (out / "preview.png").is_file()
+    (out / "my-notes.txt").write_text("mine")
+    res = cli("reconstruct", pristine.tum, "--rig", pristine.rig, "--no-map", "--no-loop", "-o", out)
+    assert res.code == 0, res.stderr
+    names = set(listing(out))
+    assert "map.ply" not in names and "preview.png" not in names, names
+    assert {"trajectory.tum", "keyframes.tum", "stats.json", "config.yaml", "my-notes.txt"} <= names
+    assert str(pristine.tum) in (out / "config.yaml").read_text()
+    marker = json.loads((out / MARKER).read_text())
+    assert marker["command"] == "reconstruct" and marker["state"] == "complete"
+    assert "my-notes.txt" not in marker["files"] and "trajectory.tum" in marker["files"]
+
+
+@pytest.fixture(scope="module")
+def d415_30(tmp_path_factory):
+    """30 frames of the d415 form at 160x120."""
+    from directfusion.fixtures import SyntheticCapture
+    from directfusion.fixtures.captures import write_synthetic_capture
+    from robustness.corpus import small_rigs
+
+    cap = SyntheticCapture(seed=3, form="d415", rig=small_rigs()[0], frames=30)
+    return write_synthetic_capture(cap, tmp_path_factory.mktemp("d415_30") / "d415")
+
+
+def test_align_force_with_fewer_frames_leaves_no_orphans(pristine, d415_30, tmp_path, cli):
+    out = tmp_path / "aligned"
+    assert cli("align", d415_30, "-o", out, "-j", "1").code == 0
+    assert len(list((out / "depth").glob("*.png"))) == 30
+    before = checksums(out)
+    res = cli("align", pristine.capture_d415, "-o", out, "-j", "1")
+    _one_error(res, str(out), "other inputs or options", "--force")
+    assert checksums(out) == before
+    res = cli("align", pristine.capture_d415, "-o", out, "-j", "1", "--force")
+    assert res.code == 0, res.stderr
+    assert sorted(p.name for p in (out / "depth").iterdir()) == [f"{i:06d}.png" for i in range(6)]
+    assert sorted(p.name for p in (out / "color").iterdir()) == [f"{i:06d}.png" for i in range(6)]
+    from directfusion.io import open_capture
+
+    with open_capture(out) as cap:
+        assert len(cap) == 6
+
+
+def test_align_resume_registers_a_frame_changed_under_the_same_name(pristine, tmp_path, cli):
+    src = tmp_path / "in"
+    shutil.copytree(pristine.capture_d415, src)
+    out = tmp_path / "aligned"
+    assert cli("align", src, "-o", out, "-j", "1").code == 0
+    old = (out / "color" / "000002.png").read_bytes()
+    # new pixels, same name, same size and mtime (a resume by path, size or mtime would keep the old frame)
+    from directfusion.io.images import read_color, write_color
+
+    f = src / "color" / "000002.png"
+    st = f.stat()
+    img = read_color(f)
+    write_color(f, np.ascontiguousarray(255 - img))
+    os.utime(f, ns=(st.st_atime_ns, st.st_mtime_ns))
+    res = cli("align", src, "-o", out, "-j", "1")
+    assert res.code == 0, res.stderr
+    rows = {ln.split("│")[1].strip(): ln.split("│")[2].strip() for ln in res.stdout.splitlines() if ln.count("│") >= 3}
+    assert rows["registered now"] == "1" and rows["kept from an earlier run"] == "5", res.stdout
+    assert (out / "color" / "000002.png").read_bytes() != old
+    fresh = tmp_path / "fresh"
+    assert cli("align", src, "-o", fresh, "-j", "1").code == 0
+    for sub in ("color", "depth"):
+        for p in sorted((fresh / sub).iterdir()):
+            assert (out / sub / p.name).read_bytes() == p.read_bytes(), p
+
+
+def test_align_several_captures_stay_inside_out(pristine, tmp_path, cli):
+    """``align dir/sub/.. other -o m/out``: every capture under ``m/out``, names safe and unique."""
+    w = tmp_path / "w"
+    shutil.copytree(pristine.capture_d415, w / "dir")
+    (w / "dir" / "sub").mkdir()
+    shutil.copytree(pristine.capture_d415, w / "other")
+    shutil.copytree(pristine.capture_d415, w / "x" / "DIR")
+    shutil.copytree(pristine.capture_d415, w / "..hidden")
+    before = checksums(w)
+    m = tmp_path / "m"
+    res = cli("align", f"{w}/dir/sub/..", w / "other", w / "x" / "DIR", w / "..hidden", "-o", m / "out", "-j", "1")
+    assert res.code == 0, res.stderr
+    assert [p.name for p in m.iterdir()] == ["out"]  # nothing beside -o
+    subs = sorted(p.name for p in (m / "out").iterdir())
+    assert subs == ["DIR-2", "dir", "hidden", "other"], subs
+    for s in subs:
+        assert (m / "out" / s / "capture.yaml").is_file()
+    assert checksums(w) == before
