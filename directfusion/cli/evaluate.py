@@ -17,10 +17,10 @@ from directfusion.io.trajectory import read_tum
 
 
 def command(
-    est: Path = typer.Argument(..., help="Estimated trajectory, TUM format (timestamp tx ty tz qx qy qz qw)."),
-    gt: Path = typer.Option(..., "--gt", help="Ground-truth trajectory, TUM format."),
-    plot: Optional[Path] = typer.Option(None, "--plot", help="Write a top view of both trajectories (PNG/PDF/SVG)."),
-    json_out: Optional[Path] = typer.Option(None, "--json", help="Write the figures as JSON."),
+    est: Path = typer.Argument(..., help="Estimated trajectory, TUM format (timestamp tx ty tz qx qy qz qw).", readable=False),
+    gt: Path = typer.Option(..., "--gt", help="Ground-truth trajectory, TUM format.", readable=False),
+    plot: Optional[Path] = typer.Option(None, "--plot", help="Write a top view of both trajectories (PNG/PDF/SVG).", readable=False),
+    json_out: Optional[Path] = typer.Option(None, "--json", help="Write the figures as JSON.", readable=False),
     sim3: bool = typer.Option(False, "--sim3", help="Align with scale (Sim(3)), e.g. for monocular estimates."),
     max_diff: float = typer.Option(0.02, "--max-diff", help="Largest timestamp difference of associated poses (s)."),
     delta: int = typer.Option(1, "--delta", help="RPE pose-pair distance in frames."),

@@ -22,7 +22,7 @@ from directfusion.frame import Capture, Frame
 from directfusion.io.atomic import atomic_write_text, clean_stale_temporaries, prepare_output_dir
 from directfusion.yamlfile import dump_yaml, read_yaml_mapping
 from directfusion.io.images import read_color, read_depth, write_color, write_depth
-from directfusion.io.text import is_file, read_text
+from directfusion.io.text import file_problem, is_file, read_text
 from directfusion.rig import Rig
 
 log = logging.getLogger(__name__)
@@ -125,8 +125,9 @@ class CaptureFolder(Capture):
             raise CaptureError(f"frames: capture.yaml says {n_meta}, {index_file.name} lists {len(self.records)}", meta_path)
         for r in self.records:
             for rel in (r.color, r.depth):
-                if not is_file(self.path / rel):
-                    raise CaptureError(f"frame {r.index}: file {rel} named in {index_file.name} is missing", self.path)
+                problem = file_problem(self.path / rel)
+                if problem is not None:
+                    raise CaptureError(f"frame {r.index}: file {rel} named in {index_file.name} is {problem}", self.path)
 
     def __len__(self) -> int:
         return len(self.records)

@@ -4,11 +4,13 @@ unreadable), so that every reader reports them the same way."""
 
 from __future__ import annotations
 
+import os
+import stat
 from pathlib import Path
 
 from directfusion.errors import DirectFusionError
 
-__all__ = ["is_file", "read_text"]
+__all__ = ["file_problem", "is_file", "read_text"]
 
 
 def is_file(p: Path) -> bool:
@@ -17,6 +19,25 @@ def is_file(p: Path) -> bool:
         return p.is_file()
     except (OSError, ValueError):
         return False
+
+
+def file_problem(p: Path) -> str | None:
+    """What keeps the file ``p`` (named by an index) from being read, or None: ``missing``, ``not
+    readable (permission denied)`` (the file or a folder on its way, e.g. a ``depth/`` of mode 000),
+    ``not a file``, or the system's reason."""
+    try:
+        st = os.stat(p)
+    except (FileNotFoundError, NotADirectoryError):
+        return "missing"
+    except PermissionError:
+        return "not readable (permission denied)"
+    except (OSError, ValueError) as e:
+        return f"not usable ({getattr(e, 'strerror', None) or e})"
+    if not stat.S_ISREG(st.st_mode):
+        return "not a file"
+    if not os.access(p, os.R_OK):
+        return "not readable (permission denied)"
+    return None
 
 
 def read_text(path: Path, error: type[DirectFusionError], missing: str = "file not found",
@@ -28,4 +49,4 @@ def read_text(path: Path, error: type[DirectFusionError], missing: str = "file n
     except FileNotFoundError:
         raise error(missing, path) from None
     except (OSError, UnicodeDecodeError) as e:
-        raise error(f"{unreadable}: {e}", path) from None
+        raise error(f"{unreadable}: {getattr(e, 'strerror', None) or e}", path) from None

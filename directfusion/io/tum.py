@@ -17,7 +17,7 @@ import numpy as np
 from directfusion.errors import CaptureError, RigError
 from directfusion.frame import Capture, Frame
 from directfusion.io.images import read_color, read_depth
-from directfusion.io.text import is_file, read_text
+from directfusion.io.text import file_problem, read_text
 from directfusion.rig import Rig, load_rig
 
 log = logging.getLogger(__name__)
@@ -143,8 +143,9 @@ class TumCapture(Capture):
             raise CaptureError(f"RGB timestamps are not increasing at frame {bad[0] + 1} ({float(ts[bad[0] + 1])!r})", self.path)
         for (_, rp), (_, dp) in zip(self._rgb, self._depth):
             for rel in (rp, dp):
-                if not is_file(self.path / rel):
-                    raise CaptureError(f"file {rel} listed in the index is missing", self.path)
+                problem = file_problem(self.path / rel)
+                if problem is not None:
+                    raise CaptureError(f"file {rel} listed in the index is {problem}", self.path)
         gt = self.path / "groundtruth.txt"
         if gt.is_file():
             self.metadata["groundtruth"] = str(gt)
