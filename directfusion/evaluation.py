@@ -94,8 +94,15 @@ def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool = False) -> tuple
     if src.shape != dst.shape or src.ndim != 2 or src.shape[1] != 3:
         raise TrajectoryError(f"alignment needs two (N, 3) point sets, got {src.shape} and {dst.shape}")
     n = len(src)
-    mu_s, mu_d = src.mean(0), dst.mean(0)
+    mu_s, mu_d = _mean(src), _mean(dst)
     xs, xd = src - mu_s, dst - mu_d
+    # The spreads are divided by their largest coordinate first: squares of huge coordinates would
+    # overflow, and R and s do not depend on a common scale of both point sets.
+    k = max(float(np.abs(xs).max(initial=0.0)), float(np.abs(xd).max(initial=0.0)))
+    if not np.isfinite(k):
+        raise TrajectoryError(f"cannot align: the {n} associated positions spread beyond double precision")
+    if k > 0:
+        xs, xd = xs / k, xd / k
     var_s = float((xs * xs).sum()) / n
     cov = xd.T @ xs / n
     U, d, Vt = np.linalg.svd(cov)
@@ -111,6 +118,12 @@ def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool = False) -> tuple
     return R, t, s
 
 
+def _mean(x: np.ndarray) -> np.ndarray:
+    """Column means of ``x`` ``(N, 3)`` that do not overflow for coordinates near the float limit."""
+    k = float(np.abs(x).max(initial=0.0))
+    return x.mean(0) if not (np.isfinite(k) and k > 1e300 / max(len(x), 1)) else (x / k).mean(0) * k
+
+
 def apply_alignment(poses: np.ndarray, R: np.ndarray, t: np.ndarray, s: float = 1.0) -> np.ndarray:
     """Poses ``(N, 4, 4)`` with translations scaled by ``s``, then mapped by ``[R t]`` (left)."""
     P = np.array(poses, dtype=np.float64, copy=True)
@@ -120,7 +133,12 @@ def apply_alignment(poses: np.ndarray, R: np.ndarray, t: np.ndarray, s: float = 
 
 def ate_errors(gt_positions: np.ndarray, est_positions: np.ndarray) -> np.ndarray:
     """``(N,)`` distances between positions ``(N, 3)``."""
-    return np.linalg.norm(np.asarray(est_positions) - np.asarray(gt_positions), axis=-1)
+    return _length(np.asarray(est_positions) - np.asarray(gt_positions))
+
+
+def _length(v: np.ndarray) -> np.ndarray:
+    """Euclidean lengths of vectors ``(..., 3)`` by ``hypot``: no overflow of the squares of huge coordinates."""
+    return np.hypot(np.hypot(v[..., 0], v[..., 1]), v[..., 2])
 
 
 def rpe_errors(gt_poses: np.ndarray, est_poses: np.ndarray, delta: int = 1) -> tuple[np.ndarray, np.ndarray]:
@@ -138,17 +156,19 @@ def rpe_errors(gt_poses: np.ndarray, est_poses: np.ndarray, delta: int = 1) -> t
     Q_rel = inv_T(Q[i]) @ Q[j]
     P_rel = inv_T(P[i]) @ P[j]
     E = inv_T(Q_rel) @ P_rel
-    return np.linalg.norm(E[:, :3, 3], axis=-1), rotation_angle_deg(E[:, :3, :3])
+    return _length(E[:, :3, 3]), rotation_angle_deg(E[:, :3, :3])
 
 
 def statistics(errors: np.ndarray) -> dict[str, float]:
     """rmse, mean, median, std, min, max of ``errors`` ``(N,)`` (N > 0)."""
     e = np.asarray(errors, dtype=np.float64)
+    k = float(np.max(e))  # squares are taken of e / max(e): no overflow for huge errors
+    u = e / k if np.isfinite(k) and k > 0 else e
     return {
-        "rmse": float(np.sqrt(np.mean(e * e))),
-        "mean": float(np.mean(e)),
+        "rmse": float(np.sqrt(np.mean(u * u)) * (k if u is not e else 1.0)),
+        "mean": float(np.mean(u) * (k if u is not e else 1.0)),
         "median": float(np.median(e)),
-        "std": float(np.std(e)),
+        "std": float(np.std(u) * (k if u is not e else 1.0)),
         "min": float(np.min(e)),
         "max": float(np.max(e)),
     }
@@ -207,16 +227,28 @@ class Evaluator:
         cfg = self.config
         i_gt, i_est = self.associate(est, gt, est_name, gt_name)
         gt_poses, est_poses = gt.poses[i_gt], est.poses[i_est]
-        R, t, s = umeyama(est_poses[:, :3, 3], gt_poses[:, :3, 3], with_scale=cfg.sim3)
-        aligned = apply_alignment(est_poses, R, t, s)
-        rpe_t, rpe_r = self.relative_errors(gt_poses, aligned, len(i_gt))
-        return EvaluationResult(
-            config=cfg, matched=len(i_gt), est_poses=len(est), gt_poses=len(gt),
-            timestamps=gt.timestamps[i_gt], gt=gt_poses, est_aligned=aligned,
-            rotation=R, translation=t, scale=s,
-            ate=statistics(ate_errors(gt_poses[:, :3, 3], aligned[:, :3, 3])),
-            rpe_translation=statistics(rpe_t), rpe_rotation=statistics(rpe_r), rpe_pairs=len(rpe_t),
-        )
+        # Overflow in the pose algebra of coordinates near the float limit is found below, by the
+        # figures it leaves non-finite, and reported as the input's fault, not as numpy warnings.
+        with np.errstate(over="ignore", invalid="ignore"):
+            R, t, s = umeyama(est_poses[:, :3, 3], gt_poses[:, :3, 3], with_scale=cfg.sim3)
+            aligned = apply_alignment(est_poses, R, t, s)
+            rpe_t, rpe_r = self.relative_errors(gt_poses, aligned, len(i_gt))
+            result = EvaluationResult(
+                config=cfg, matched=len(i_gt), est_poses=len(est), gt_poses=len(gt),
+                timestamps=gt.timestamps[i_gt], gt=gt_poses, est_aligned=aligned,
+                rotation=R, translation=t, scale=s,
+                ate=statistics(ate_errors(gt_poses[:, :3, 3], aligned[:, :3, 3])),
+                rpe_translation=statistics(rpe_t), rpe_rotation=statistics(rpe_r), rpe_pairs=len(rpe_t),
+            )
+        figures = [*result.ate.values(), *result.rpe_translation.values(), *result.rpe_rotation.values(), s,
+                   *np.ravel(t)]
+        if not np.all(np.isfinite(figures)):
+            big_est = float(np.abs(est_poses[:, :3, 3]).max())
+            big_gt = float(np.abs(gt_poses[:, :3, 3]).max())
+            name, big = (est_name, big_est) if big_est >= big_gt else (gt_name, big_gt)
+            raise TrajectoryError(f"positions up to {big:.3g} m are too large to evaluate (the errors overflow "
+                                  "double precision)", name)
+        return result
 
     def associate(self, est: Trajectory, gt: Trajectory, est_name: str, gt_name: str) -> tuple[np.ndarray, np.ndarray]:
         i_gt, i_est = associate(gt.timestamps, est.timestamps, self.config.max_diff)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import logging
 import os
+import warnings
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Iterable, Iterator, Sequence, TypeVar
@@ -50,6 +51,20 @@ def setup_logging(verbose: int) -> None:
     root.handlers[:] = [RichHandler(console=err, show_time=False, show_path=verbose > 1, markup=False)]
     root.setLevel(level)
     root.propagate = False
+    warnings.showwarning = _show_warning
+
+
+_SHOW_WARNING = warnings.showwarning
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """numpy's floating-point RuntimeWarnings (overflow, invalid value) go to the debug log (``-vv``),
+    not to stderr: code that can overflow checks the results it uses (non-finite figures are errors
+    naming the file), so the warning tells a user nothing. Other warnings are shown as Python shows them."""
+    if issubclass(category, RuntimeWarning):
+        logging.getLogger("directfusion").debug("%s:%s: %s: %s", filename, lineno, category.__name__, message)
+        return
+    _SHOW_WARNING(message, category, filename, lineno, file, line)
 
 
 def progress_enabled() -> bool:

@@ -36,7 +36,8 @@ def command(
     fmt = plot_format(plot) if plot is not None else None
     est_traj = read_tum(est)
     gt_traj = read_tum(gt)
-    result = evaluator.run(est_traj, gt_traj, est_name=str(est), gt_name=str(gt))
+    with common.about(est):  # an alignment that fails is about the estimate
+        result = evaluator.run(est_traj, gt_traj, est_name=str(est), gt_name=str(gt))
     # everything is computed before the first file is written: an error leaves nothing behind
     image = render_plot(result, fmt, title=f"{est.name} vs {gt.name}") if plot is not None else None
     if json_out is not None:
@@ -49,13 +50,18 @@ def command(
         ("matched poses", f"{result.matched} of {result.est_poses} (max diff {max_diff:g} s)"),
         ("alignment", ("Sim(3)" if sim3 else "SE(3)") + (f", scale {result.scale:.6g}" if sim3 else "")),
         ("ATE RMSE (m)", ate["rmse"]),
-        ("ATE mean / median / max (m)", f"{ate['mean']:.6f} / {ate['median']:.6f} / {ate['max']:.6f}"),
+        ("ATE mean / median / max (m)", f"{_num(ate['mean'])} / {_num(ate['median'])} / {_num(ate['max'])}"),
         (f"RPE translation RMSE (m, delta {delta})", rt["rmse"]),
         (f"RPE rotation RMSE (deg, delta {delta})", rr["rmse"]),
         ("RPE pose pairs", result.rpe_pairs),
     ]
     rows += [(f"written: {p}", "") for p in outputs]
-    common.print_summary(f"evaluate: {est}", [(k, f"{v:.6f}" if isinstance(v, float) else v) for k, v in rows])
+    common.print_summary(f"evaluate: {est}", [(k, _num(v) if isinstance(v, float) else v) for k, v in rows])
+
+
+def _num(v: float) -> str:
+    """Micrometres for ordinary figures; an exponent for huge ones (a table cell, not 300 digits)."""
+    return f"{v:.6f}" if abs(v) < 1e9 else f"{v:.6e}"
 
 
 __all__ = ["command"]

@@ -63,35 +63,52 @@ class Trajectory:
 
 
 def parse_tum(text: str, source: str = "trajectory") -> Trajectory:
-    """Parse TUM trajectory text; raises :class:`TrajectoryError` naming ``source`` and the line."""
-    ts: list[float] = []
-    poses: list[np.ndarray] = []
+    """Parse TUM trajectory text; raises :class:`TrajectoryError` naming ``source`` and the line.
+
+    Lines are split in one pass and checked as arrays (finite values, unit quaternions, increasing
+    timestamps), so long trajectories cost a split and a float per value, not numpy calls per line;
+    the error names the first bad line, as a line-by-line check would.
+    """
+    rows: list[list[float]] = []
+    linenos: list[int] = []
+    stamps: list[str] = []  # the timestamps as written, for messages
+    syntax: TrajectoryError | None = None  # the first line that is not 8 numbers
     for lineno, raw in enumerate(text.splitlines(), 1):
         line = raw.strip()
         if not line or line.startswith("#"):
             continue
         parts = line.replace(",", " ").split()
         if len(parts) != 8:
-            raise TrajectoryError(f"line {lineno}: expected 8 values 'timestamp tx ty tz qx qy qz qw', got {len(parts)}", source)
+            syntax = TrajectoryError(f"line {lineno}: expected 8 values 'timestamp tx ty tz qx qy qz qw', got {len(parts)}", source)
+            break
         try:
-            vals = np.array([float(p) for p in parts])
+            rows.append([float(p) for p in parts])
         except ValueError:
-            raise TrajectoryError(f"line {lineno}: not a number in {line[:60]!r}", source) from None
-        if not np.all(np.isfinite(vals)):
-            raise TrajectoryError(f"line {lineno}: NaN or infinite value", source)
-        q = vals[4:]
-        with np.errstate(over="ignore"):  # huge values: an infinite norm, rejected below
-            n = float(np.linalg.norm(q))
-        if abs(n - 1.0) > QUAT_NORM_TOL:
-            raise TrajectoryError(f"line {lineno}: quaternion norm {n:.6g} is not 1 (not a rotation)", source)
-        if ts and vals[0] <= ts[-1]:
-            raise TrajectoryError(
-                f"line {lineno}: timestamp {parts[0]} is not after the previous one {float(ts[-1])!r} (timestamps must increase)",
-                source,
-            )
-        ts.append(vals[0])
-        poses.append(make_T(quat_to_R(q / n), vals[1:4]))
-    return Trajectory(np.array(ts), np.array(poses).reshape(-1, 4, 4))
+            syntax = TrajectoryError(f"line {lineno}: not a number in {line[:60]!r}", source)
+            break
+        linenos.append(lineno)
+        stamps.append(parts[0])
+    vals = np.array(rows, dtype=np.float64).reshape(-1, 8)
+    finite = np.isfinite(vals).all(axis=1)
+    with np.errstate(over="ignore", invalid="ignore"):  # huge or non-finite values: rejected below
+        norms = np.linalg.norm(vals[:, 4:], axis=1)
+    unit = finite & (np.abs(norms - 1.0) <= QUAT_NORM_TOL)
+    increasing = np.ones(len(vals), dtype=bool)
+    increasing[1:] = vals[1:, 0] > vals[:-1, 0]
+    bad = np.flatnonzero(~(finite & unit & increasing))
+    if len(bad):  # the first bad line, with the first problem of that line
+        k = int(bad[0])
+        if not finite[k]:
+            problem = "NaN or infinite value"
+        elif not unit[k]:
+            problem = f"quaternion norm {float(norms[k]):.6g} is not 1 (not a rotation)"
+        else:
+            problem = (f"timestamp {stamps[k]} is not after the previous one {float(vals[k - 1, 0])!r} "
+                       "(timestamps must increase)")
+        raise TrajectoryError(f"line {linenos[k]}: {problem}", source)
+    if syntax is not None:
+        raise syntax
+    return Trajectory(vals[:, 0], make_T(quat_to_R(vals[:, 4:] / norms[:, None]), vals[:, 1:4]))
 
 
 def read_tum(path: str | Path) -> Trajectory:

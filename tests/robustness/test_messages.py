@@ -6,69 +6,42 @@
 * an index naming files in a ``depth/`` of mode 000 reports them "not readable", not "missing";
 * an error a stage raises without a file names the command's input.
 
-Unreadable files need a process without the capabilities that let root read anything
-(``CAP_DAC_OVERRIDE``, ``CAP_DAC_READ_SEARCH``): as root the CLI runs in a subprocess that drops
-them from its bounding set before ``exec`` (``prctl(PR_CAPBSET_DROP)``); as another user, chmod
-alone does it.
+* ``evaluate`` on huge coordinates gives finite figures or exit 1 naming the file, never ATE inf
+  with exit 0, and no numpy warning reaches stderr; 40 000 poses are evaluated within the bounds.
+
+Unreadable files need a process without the capabilities that let root read anything: the CLI
+runs through :func:`robustness.bounded.run_bounded` with ``drop_dac=True``.
 """
 
 from __future__ import annotations
 
-import ctypes
 import os
 import shutil
 import stat
 import subprocess
-import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from clitools import checksums
-from robustness.harness import _child_env, subprocess_argv
-
-PR_CAPBSET_DROP = 24
-CAP_DAC_OVERRIDE, CAP_DAC_READ_SEARCH = 1, 2
-
-
-def _drop_read_override() -> None:  # runs in the child between fork and exec
-    if os.geteuid() == 0:
-        libc = ctypes.CDLL(None, use_errno=True)
-        for cap in (CAP_DAC_OVERRIDE, CAP_DAC_READ_SEARCH):
-            if libc.prctl(PR_CAPBSET_DROP, cap, 0, 0, 0) != 0:
-                raise OSError(ctypes.get_errno(), "prctl(PR_CAPBSET_DROP)")
-
-
-def _run_unprivileged(argv: list, cwd: Path) -> subprocess.CompletedProcess:
-    t0 = time.perf_counter()
-    res = subprocess.run([*subprocess_argv(), *map(str, argv)], cwd=cwd, env=_child_env(), capture_output=True,
-                         text=True, timeout=120, preexec_fn=_drop_read_override)
-    res.seconds = time.perf_counter() - t0  # type: ignore[attr-defined]
-    return res
+from robustness.bounded import assert_clean_error, can_drop_dac, run_bounded, tree_digest
 
 
 @pytest.fixture
 def unreadable_works(tmp_path):
-    probe = tmp_path / "probe"
+    if not can_drop_dac():
+        pytest.skip("cannot drop root's file-access override here (no setpriv)")
+    probe = tmp_path / "probe.yaml"
     probe.write_text("x")
     probe.chmod(0)
+    drop = ["setpriv", "--bounding-set=-dac_override,-dac_read_search"] if os.geteuid() == 0 else []
     try:
-        r = subprocess.run(["cat", str(probe)], capture_output=True, preexec_fn=_drop_read_override)
-    except OSError as e:
-        pytest.skip(f"cannot drop the read capabilities here: {e}")
+        res = subprocess.run([*drop, "cat", str(probe)], capture_output=True)
     finally:
         probe.chmod(0o644)
-    if r.returncode == 0:
+    if res.returncode == 0:
         pytest.skip("a mode-000 file is readable here even without CAP_DAC_OVERRIDE")
-
-
-def _one_error(res, *needles: str, code: int = 1) -> str:
-    assert res.returncode == code, (res.returncode, res.stderr[-800:])
-    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
-    assert len(lines) == 1 and lines[0].startswith("error: "), res.stderr
-    for n in needles:
-        assert n in lines[0], (n, lines[0])
-    return lines[0]
 
 
 @pytest.mark.parametrize("umask", [0o022, 0o027, 0o077])
@@ -103,12 +76,11 @@ def test_an_unreadable_config_or_trajectory_is_an_input_error(which, pristine, t
     args, bad = argv
     bad.chmod(0)
     try:
-        res = _run_unprivileged(args, tmp_path)
+        res = run_bounded(args, tmp_path, drop_dac=True)
     finally:
         bad.chmod(0o644)
-    assert "permission denied" in _one_error(res, f"error: {bad}: ").lower()
+    assert "permission denied" in assert_clean_error(res, f"error: {bad}: ").lower()
     assert not out.exists()
-    assert res.seconds < 60  # bounded (the 15 s budget is for an idle 2-core machine; imports dominate)
 
 
 def test_a_mode_000_depth_folder_is_not_readable_not_missing(pristine, tmp_path, unreadable_works):
@@ -118,8 +90,8 @@ def test_a_mode_000_depth_folder_is_not_readable_not_missing(pristine, tmp_path,
     (cap / "depth").chmod(0)
     try:
         for argv in (["info", cap], ["track", cap, "-o", tmp_path / "out"]):
-            res = _run_unprivileged(argv, tmp_path)
-            msg = _one_error(res, str(cap), "depth/000000.png", "not readable")
+            res = run_bounded(argv, tmp_path, drop_dac=True)
+            msg = assert_clean_error(res, str(cap), "depth/000000.png", "not readable")
             assert "missing" not in msg
     finally:
         (cap / "depth").chmod(0o755)
@@ -137,3 +109,51 @@ def test_stage_errors_name_the_input(pristine, tmp_path, cli):
     assert res.code == 1, res.stderr
     line = [ln for ln in res.stderr.splitlines() if ln.startswith("error:")][-1]
     assert str(pristine.capture) in line or str(far) in line, line
+
+
+def _write_tum(path: Path, t: np.ndarray, p: np.ndarray, q: np.ndarray) -> Path:
+    path.write_text("".join(f"{a!r} {x!r} {y!r} {z!r} {qx!r} {qy!r} {qz!r} {qw!r}\n"
+                            for a, (x, y, z), (qx, qy, qz, qw) in zip(t.tolist(), p.tolist(), q.tolist())))
+    return path
+
+
+@pytest.mark.parametrize("scale", [1e150, 1e200, 1e300])
+def test_evaluate_on_huge_coordinates_is_finite_or_an_error(scale, tmp_path):
+    """Squares of such coordinates overflow: figures are computed without them, or refused (exit 1)."""
+    rng = np.random.default_rng(1)
+    n = 50
+    t = np.arange(n) / 30.0
+    p = rng.uniform(-1, 1, (n, 3)) * scale
+    q = np.tile([0.0, 0.0, 0.0, 1.0], (n, 1))
+    gt = _write_tum(tmp_path / "gt.tum", t, p, q)
+    est = _write_tum(tmp_path / "est.tum", t, p + rng.normal(size=(n, 3)) * scale * 1e-3, q)
+    before = tree_digest(gt, est)
+    res = run_bounded(["evaluate", est, "--gt", gt, "--json", tmp_path / "e.json"], tmp_path)
+    assert tree_digest(gt, est) == before
+    if res.code == 0:
+        assert res.stderr.strip() == "", res.stderr  # no numpy warning
+        import json
+
+        doc = json.loads((tmp_path / "e.json").read_text())
+        ate = doc["ate_m"]["rmse"]
+        assert np.isfinite(ate) and 0 < ate < scale * 1e-2, ate  # the noise, not the spread
+        assert all(np.isfinite(v) for v in doc["rpe_translation_m"].values())
+    else:
+        assert_clean_error(res, "too large")
+        assert not (tmp_path / "e.json").exists()
+
+
+def test_evaluate_40k_poses_within_the_bounds(tmp_path):
+    """A 22-minute trajectory at 30 Hz: parsed and evaluated as arrays (it took 25 s line by line)."""
+    rng = np.random.default_rng(2)
+    n = 40_000
+    t = np.arange(n) / 30.0
+    p = np.cumsum(rng.normal(size=(n, 3)) * 0.01, axis=0)
+    q = rng.normal(size=(n, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    gt = _write_tum(tmp_path / "gt.tum", t, p, q)
+    est = _write_tum(tmp_path / "est.tum", t, p + 0.01, q)
+    res = run_bounded(["evaluate", est, "--gt", gt], tmp_path)
+    assert res.code == 0, res.stderr
+    assert res.cpu_s < 15 and res.peak_rss_mib < 1024, (res.cpu_s, res.peak_rss_mib)
+    assert "40000 of 40000" in res.stdout and res.stderr.strip() == ""
