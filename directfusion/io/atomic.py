@@ -45,6 +45,7 @@ __all__ = [
     "prepare_output_dir",
     "check_output_file",
     "clean_stale_temporaries",
+    "temporary_beside",
     "OutputFolder",
     "MARKER",
     "read_marker",
@@ -71,6 +72,25 @@ def _umask() -> int:
     return mask
 
 
+def _temporary_beside(path: Path) -> tuple[int, str]:
+    """A new temporary file beside ``path`` named for this process, with the permissions of a new
+    file (mkstemp's 0600 would make every output private): ``(fd, its path)``."""
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=_tmp_prefix(path.name), dir=path.parent)
+        os.fchmod(fd, 0o666 & ~_umask())
+    except OSError as e:
+        raise OutputError(f"cannot write here: {_describe_os_error(e)}", path) from e
+    return fd, tmp
+
+
+def temporary_beside(path: str | Path) -> str:
+    """The path of a new, empty temporary file beside ``path`` for a writer that renames it into
+    place itself (e.g. the Rerun recording): named and permitted as :func:`atomic_open`'s."""
+    fd, tmp = _temporary_beside(Path(path))
+    os.close(fd)
+    return tmp
+
+
 def _describe_os_error(e: OSError) -> str:
     if e.errno == errno.ENOSPC:
         return "no space left on device"
@@ -89,13 +109,9 @@ def atomic_open(path: str | Path, mode: str = "wb", fsync: bool = False) -> Iter
     path = Path(path)
     if "w" not in mode:
         raise ValueError("atomic_open writes only")
-    try:
-        fd, tmp = tempfile.mkstemp(prefix=_tmp_prefix(path.name), dir=path.parent)
-    except OSError as e:
-        raise OutputError(f"cannot write here: {_describe_os_error(e)}", path) from e
+    fd, tmp = _temporary_beside(path)
     try:
         with os.fdopen(fd, mode) as f:
-            os.fchmod(f.fileno(), 0o666 & ~_umask())  # mkstemp's 0600 would make every output private
             yield f
             f.flush()
             if fsync:

@@ -43,7 +43,6 @@ import importlib.util
 import logging
 import os
 import queue
-import tempfile
 import threading
 import time
 from pathlib import Path
@@ -54,7 +53,7 @@ import numpy as np
 
 from directfusion.errors import DependencyError, OutputError
 from directfusion.frame import Frame
-from directfusion.io.atomic import TMP_PREFIX
+from directfusion.io.atomic import temporary_beside
 from directfusion.io.ply import SurfelCloud
 from directfusion.rig import Rig
 
@@ -81,12 +80,6 @@ _END = object()
 _KEYFRAME_COLOR = (255, 160, 0)
 _LOOP_COLOR = (255, 0, 255)
 _PATH_COLOR = (0, 200, 255)
-
-
-def _umask() -> int:
-    mask = os.umask(0o022)
-    os.umask(mask)
-    return mask
 
 
 def thin_cloud(positions: np.ndarray, colors: np.ndarray, radii: np.ndarray,
@@ -130,12 +123,7 @@ class RerunViewer:
         self.name = name
         self._tmp: str | None = None
         if target is not None:
-            try:
-                fd, self._tmp = tempfile.mkstemp(prefix=TMP_PREFIX + target.name + ".", dir=target.parent)
-                os.fchmod(fd, 0o666 & ~_umask())  # as open() would create it (mkstemp: 0600)
-                os.close(fd)
-            except OSError as e:
-                raise OutputError(f"cannot write the Rerun recording: {e.strerror or e}", target) from None
+            self._tmp = temporary_beside(target)
         self._rr: Any = None
         self._rec: Any = None
         self._q: queue.Queue = queue.Queue()

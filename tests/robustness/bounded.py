@@ -17,6 +17,7 @@ import os
 import shutil
 import signal
 import subprocess
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,6 +30,24 @@ __all__ = ["Bounded", "run_bounded", "can_drop_dac", "tree_digest", "assert_clea
 
 CPU_LIMIT_S = 15.0
 RSS_LIMIT_MIB = 1024.0
+
+# The command runs as the child of this small reaper, not of pytest: Linux carries a process's peak
+# RSS across fork and exec (``ru_maxrss`` of a child forked from a 1.2 GB pytest reads 1.2 GB even
+# for ``python -c pass``), so the command must be forked from a process that is small already. The
+# reaper reports the command's own rusage in a file and exits as the command did.
+_REAPER = """
+import os, signal, sys
+pid = os.fork()
+if pid == 0:
+    os.execvp(sys.argv[2], sys.argv[2:])
+_, status, ru = os.wait4(pid, 0)
+with open(sys.argv[1], "w") as f:
+    f.write(f"{ru.ru_utime + ru.ru_stime} {ru.ru_maxrss}")
+if os.WIFSIGNALED(status):
+    signal.signal(os.WTERMSIG(status), signal.SIG_DFL)
+    os.kill(os.getpid(), os.WTERMSIG(status))
+sys.exit(os.waitstatus_to_exitcode(status))
+"""
 
 
 @dataclass
@@ -59,7 +78,8 @@ def run_bounded(argv: Sequence[str | os.PathLike], cwd: Path, timeout: float = 1
     cmd = list(subprocess_argv()) + [str(a) for a in argv]
     if drop_dac and os.geteuid() == 0:
         cmd = ["setpriv", "--bounding-set=-dac_override,-dac_read_search"] + cmd
-    out_p, err_p = cwd / ".bounded.stdout", cwd / ".bounded.stderr"
+    out_p, err_p, ru_p = cwd / ".bounded.stdout", cwd / ".bounded.stderr", cwd / ".bounded.rusage"
+    cmd = [sys.executable, "-c", _REAPER, str(ru_p)] + cmd
     t0 = time.perf_counter()
     with open(out_p, "wb") as fo, open(err_p, "wb") as fe:
         proc = subprocess.Popen(cmd, cwd=cwd, env=_child_env(), stdout=fo, stderr=fe, start_new_session=True)
@@ -76,8 +96,13 @@ def run_bounded(argv: Sequence[str | os.PathLike], cwd: Path, timeout: float = 1
         time.sleep(0.05)
     proc.returncode = code if code is not None else -9  # reaped by wait4; keep Popen from waiting again
     wall = time.perf_counter() - t0
-    res = Bounded(code, out_p.read_text(errors="replace"), err_p.read_text(errors="replace"),
-                  ru.ru_utime + ru.ru_stime, wall, ru.ru_maxrss / 1024.0)
+    cpu, rss_kib = ru.ru_utime + ru.ru_stime, ru.ru_maxrss  # killed at the timeout: the reaper's (an upper bound)
+    if ru_p.exists():
+        cpu_s, rss_s = ru_p.read_text().split()
+        cpu, rss_kib = float(cpu_s), int(rss_s)
+        ru_p.unlink()
+    res = Bounded(code, out_p.read_text(errors="replace"), err_p.read_text(errors="replace"), cpu, wall,
+                  rss_kib / 1024.0)
     out_p.unlink()
     err_p.unlink()
     return res

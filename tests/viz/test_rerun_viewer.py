@@ -177,7 +177,7 @@ def test_an_interrupted_run_leaves_no_file(room, tmp_path, stop):
         with open_capture(room) as cap, open_viewer(str(path)) as v:
             v.camera(cap.rig)
             v.frame(cap.frame(0), np.eye(4))
-            assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".tmp-run.rrd.")]  # being written
+            assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".tmp-") and "-run.rrd." in p.name]  # being written
             raise stop()
     assert listing(tmp_path) == []
 
