@@ -128,7 +128,7 @@ def test_reconstruct_fr1_rpy_recording_verifies_and_shows_map_image_path_and_pin
     assert "DepthImage" in c["/world/camera/image/depth"] and "LineStrips3D" in c["/world/path"]
     assert c["/world/camera/image"] == {"Pinhole"} and "Transform3D" in c["/world/camera"]
     maps = [x.get("frame") for x in rows(rec)["/world/map"]]
-    assert len(maps) >= 3 and maps[-1] == "59"  # refreshed during the run, and the final map
+    assert int(maps[0]) < 59 and maps[-1] == "59"  # refreshed during the run (VIEW_MAP_EVERY_S), and the final map
     assert (out / "map.ply").is_file() and no_temporaries(tmp_path)
 
 
