@@ -75,7 +75,7 @@ def _guard(fn):
 def _register() -> None:
     # Command modules import their stage (torch, scipy, ...) inside the command function, so this
     # table stays cheap to build (tests/cli/test_startup.py).
-    from directfusion.cli import align, calibrate, demo, evaluate, fuse, info, reconstruct, render, target, track
+    from directfusion.cli import align, calibrate, demo, evaluate, fuse, info, mesh, reconstruct, render, target, track
 
     # in the order of the chain: calibrate -> align -> track / fuse / reconstruct -> render -> evaluate
     app.command("demo", help="Run the whole chain on a synthetic D415 capture with exact ground truth (offline).")(_guard(demo.command))
@@ -86,6 +86,7 @@ def _register() -> None:
     app.command("fuse", help="Fuse a registered capture with given poses into a surfel map (map.ply, preview.png).")(_guard(fuse.command))
     app.command("reconstruct", help="The full real-time system (tracking, local mapping, loop closing, dense map): trajectory and surfel map.")(_guard(reconstruct.command))
     app.command("render", help="Render a surfel map as the rig's colour camera sees it from a pose (colour and depth PNG).")(_guard(render.command))
+    app.command("mesh", help="Make a triangle mesh with vertex colours of a surfel map (binary PLY for MeshLab, Blender, Open3D).")(_guard(mesh.command))
     app.command("evaluate", help="ATE and RPE of an estimated trajectory against a ground truth (as evo).")(_guard(evaluate.command))
     app.command("info", help="Show what a capture, recording or rig holds.")(_guard(info.command))
 

@@ -4,7 +4,7 @@ Tracking, local mapping, loop closing and the dense surfel map run in their own 
 (:mod:`directfusion.slam.system`). Writes ``OUT/trajectory.tum`` (``T_world_cam`` of the colour
 camera at every tracked frame, from the final keyframe poses), ``OUT/keyframes.tum``,
 ``OUT/map.ply`` (binary PLY, stable surfels unless ``--all``), ``OUT/preview.png`` (first
-frame's view), ``OUT/overview.png``,
+frame's view), ``OUT/overview.png``, ``OUT/mesh.ply`` (``--mesh``),
 ``OUT/stats.json`` (summary, per-thread CPU time, per-stage timings, loop closures, optimisations,
 tracking state per frame) and ``OUT/config.yaml``; ``trajectory.tum`` comes last (a folder without
 it is an incomplete run; rerunning the same command rewrites every file). A run that fails after
@@ -120,6 +120,7 @@ def reconstruct_one(capture: str, out: str | Path, rig: str | None, cfg, argumen
                                 f"{result.summary['fused']} fused frames" + ("" if cfg.export_all else "; pass --all to export all"))
             folder.begin()
             write_config(out_dir, "reconstruct", cfg, args)
+            mesh_info = _write_mesh(result, out_dir, warnings) if arguments.get("mesh") else None
             paths = result.write(out_dir, str(cap.path), extra={"capture": str(cap.path)})
             folder.finish()
     s = result.summary
@@ -143,9 +144,28 @@ def reconstruct_one(capture: str, out: str | Path, rig: str | None, cfg, argumen
         rows.append(("surfels written", f"{s['surfels_exported']} ({'all' if cfg.export_all else 'stable'}; {s['surfels']} live)"))
     if s.get("peak_rss_mib"):
         rows.append(("peak memory", f"{s['peak_rss_mib']:.0f} MiB"))
-    rows.append(("outputs", ", ".join(p.name for p in paths.values()) + ", config.yaml"))
+    if mesh_info:
+        rows.append(("mesh", f"{mesh_info['faces']} faces, {mesh_info['vertices']} vertices ({mesh_info['seconds']:.1f} s)"))
+    names = [p.name for p in paths.values()] + (["mesh.ply"] if mesh_info else []) + ["config.yaml"]
+    rows.append(("outputs", ", ".join(names)))
     return {"state": "done", "out": str(out_dir), "rows": rows, "warnings": warnings, "frames": s["frames"],
             "keyframes": s["keyframes"], "loops": s["loop_closures"], "fps": s["fps"]}
+
+
+def _write_mesh(result, out_dir: Path, warnings: list[str]) -> dict | None:
+    """``mesh.ply`` of the run's map, written before ``trajectory.tum`` (which marks a complete
+    run); a map with no surface to mesh is a warning, not a failed reconstruction."""
+    from directfusion.cli.mesh import write_mesh
+    from directfusion.surfel.mesh import MeshError
+
+    if result.fusion is None or len(result.fusion.cloud) == 0:
+        warnings.append("no mesh.ply: the map is empty")
+        return None
+    try:
+        return write_mesh(result.fusion.cloud, out_dir / "mesh.ply", 0.01, source="reconstruct map")
+    except MeshError as e:
+        warnings.append(f"no mesh.ply: {e}")
+        return None
 
 
 def command(
@@ -162,6 +182,7 @@ def command(
     all_surfels: bool = typer.Option(False, "--all", help="Export every surfel, not only the stable ones."),
     preview_pose: Optional[str] = typer.Option(None, "--preview-pose", help="Viewpoint of preview.png: first (default), last, frame:N, overview or 'tx,ty,tz,qx,qy,qz,qw'."),
     on_bad_frame: Optional[str] = typer.Option(None, "--on-bad-frame", help="skip (default: report and skip unreadable frames) or error (stop)."),
+    mesh: bool = typer.Option(False, "--mesh", help="Also write mesh.ply: a triangle mesh of the map (1 cm TSDF, as `directfusion mesh`)."),
     scheduler: Optional[str] = typer.Option(None, "--scheduler", help="Run one task per capture on a Dask cluster: tcp://HOST:PORT of a `dask scheduler`, or local:N for N local worker processes."),
     rerun: Optional[str] = typer.Option(None, "--rerun", metavar="FILE.rrd|spawn", help=RERUN_HELP + " One capture, without --scheduler."),
 ) -> None:
@@ -170,6 +191,8 @@ def command(
     if rerun is not None and (len(captures) > 1 or scheduler is not None):
         raise typer.BadParameter("records one capture run here, not several or on a cluster", param_hint="--rerun")
 
+    if mesh and no_map:
+        raise typer.BadParameter("--mesh needs the dense map; drop --no-map", param_hint="--mesh")
     overrides: dict[str, Any] = {}
     if realtime:
         overrides["realtime"] = True
@@ -187,7 +210,7 @@ def command(
         cfg.loop.enabled = False
     arguments = {"realtime": realtime, "config": config, "max_frames": max_frames, "no_map": no_map, "no_loop": no_loop,
                  "all": all_surfels, "preview_pose": preview_pose, "on_bad_frame": on_bad_frame, "fps": fps,
-                 "depth_scale": depth_scale}
+                 "depth_scale": depth_scale, "mesh": mesh}
     if len(captures) == 1 and scheduler is None:
         if rerun is not None:
             arguments["rerun"] = rerun

@@ -18,7 +18,7 @@ import numpy as np
 from directfusion.errors import InputError
 from directfusion.io.atomic import atomic_open
 
-__all__ = ["SurfelCloud", "SURFEL_DTYPE", "write_surfel_ply", "read_surfel_ply"]
+__all__ = ["SurfelCloud", "SURFEL_DTYPE", "write_surfel_ply", "read_surfel_ply", "write_mesh_ply", "MESH_VERTEX_DTYPE"]
 
 SURFEL_DTYPE = np.dtype(
     [
@@ -115,3 +115,53 @@ def read_surfel_ply(path: str | Path) -> SurfelCloud:
         raise InputError(f"truncated PLY: {n} vertices announced, {len(body) // SURFEL_DTYPE.itemsize} present", p)
     rec = np.frombuffer(body, SURFEL_DTYPE, count=n)
     return SurfelCloud.from_records(rec)
+
+
+#: vertex layout of triangle meshes (``write_mesh_ply``): position, normal, colour
+MESH_VERTEX_DTYPE = np.dtype(
+    [
+        ("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
+        ("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4"),
+        ("red", "u1"), ("green", "u1"), ("blue", "u1"),
+    ]
+)
+_FACE_DTYPE = np.dtype([("n", "u1"), ("v", "<i4", (3,))])
+
+
+def write_mesh_ply(path: str | Path, vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray,
+                   normals: np.ndarray, comment: str | None = None) -> None:
+    """Atomically write a triangle mesh as binary little-endian PLY (what MeshLab, Open3D, trimesh
+    and Blender read): vertices ``float x y z nx ny nz; uchar red green blue``, faces
+    ``list uchar int vertex_indices``.
+
+    Shapes: ``vertices``, ``normals`` ``(V, 3)``, ``colors`` ``(V, 3)`` uint8, ``faces`` ``(F, 3)``
+    indices into the vertices.
+    """
+    v = np.asarray(vertices)
+    f = np.asarray(faces)
+    n_v = len(v)
+    for name, a, shape in (("vertices", v, (n_v, 3)), ("normals", np.asarray(normals), (n_v, 3)),
+                           ("colors", np.asarray(colors), (n_v, 3)), ("faces", f, (len(f), 3))):
+        if a.shape != shape:
+            raise ValueError(f"{name}: expected shape {shape}, got {a.shape}")
+    if len(f) and (f.min() < 0 or f.max() >= n_v):
+        raise ValueError("faces: vertex index out of range")
+    rec = np.empty(n_v, MESH_VERTEX_DTYPE)
+    for i, k in enumerate("xyz"):
+        rec[k] = v[:, i]
+        rec["n" + k] = np.asarray(normals)[:, i]
+    for i, k in enumerate(("red", "green", "blue")):
+        rec[k] = np.asarray(colors)[:, i]
+    fr = np.empty(len(f), _FACE_DTYPE)
+    fr["n"] = 3
+    fr["v"] = f
+    lines = ["ply", "format binary_little_endian 1.0"]
+    if comment:
+        lines += [f"comment {c}" for c in comment.splitlines()]
+    lines.append(f"element vertex {n_v}")
+    lines += [f"property {_PLY_TYPES[MESH_VERTEX_DTYPE[k].str.replace('|', '')]} {k}" for k in MESH_VERTEX_DTYPE.names]
+    lines += [f"element face {len(f)}", "property list uchar int vertex_indices", "end_header"]
+    with atomic_open(path, "wb") as fh:
+        fh.write(("\n".join(lines) + "\n").encode("ascii"))
+        fh.write(rec.tobytes())
+        fh.write(fr.tobytes())

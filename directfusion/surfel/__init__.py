@@ -17,7 +17,7 @@ Public API::
 Modules: ``config`` (FusionConfig), ``measurement`` (vertex/normal maps, eq. 18 radii, Keller
 confidences), ``store`` (block-structured struct of arrays with frustum-tested block bounds),
 ``map`` (SurfelMap), ``pipeline`` (fuse_capture, write_outputs), ``render`` (the splat renderer,
-viewpoints, previews), ``evaluate`` (error and coverage against a known surface).
+viewpoints, previews), ``mesh`` (triangle mesh from the surfels), ``evaluate`` (error and coverage against a known surface).
 """
 
 from directfusion.surfel.config import FusionConfig

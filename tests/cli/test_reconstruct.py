@@ -25,9 +25,9 @@ def room_folder(tmp_path_factory) -> Path:
 def test_reconstruct_writes_every_output_and_leaves_the_input_alone(cli, room_folder, tmp_path):
     before = checksums(room_folder)
     out = tmp_path / "out"
-    res = cli("reconstruct", room_folder, "-o", out)
+    res = cli("reconstruct", room_folder, "-o", out, "--mesh")
     assert res.code == 0, res.stderr
-    for row in ("frames tracked", "keyframes", "loop closures", "wall time", "CPU time per thread", "surfels written"):
+    for row in ("mesh", "frames tracked", "keyframes", "loop closures", "wall time", "CPU time per thread", "surfels written"):
         assert row in res.stdout
     assert checksums(room_folder) == before
     traj, kfs = read_tum(out / "trajectory.tum"), read_tum(out / "keyframes.tum")
@@ -39,6 +39,12 @@ def test_reconstruct_writes_every_output_and_leaves_the_input_alone(cli, room_fo
     cloud = read_surfel_ply(out / "map.ply")
     assert len(cloud) > 1000 and np.isfinite(cloud.positions).all()
     assert (out / "preview.png").stat().st_size > 1000 and (out / "overview.png").stat().st_size > 1000
+    import trimesh
+    from scipy.spatial import cKDTree
+
+    mesh = trimesh.load(out / "mesh.ply", process=False)
+    assert len(mesh.faces) > 500 and mesh.visual.vertex_colors.shape == (len(mesh.vertices), 4)
+    assert np.median(cKDTree(cloud.positions).query(mesh.vertices)[0]) < 0.01  # on the map's surface
     stats = json.loads((out / "stats.json").read_text())
     s = stats["summary"]
     assert s["frames"] == 40 and s["lost"] == 0 and s["keyframes"] == len(kfs)

@@ -97,6 +97,13 @@ COMMANDS: list[Command] = [
         issue="issue 15",
     ),
     Command(
+        "mesh",
+        (Variant("", ("mesh", "{surfel_map}", "-o", "{out_file:ply}")),),
+        reads_frames=False,
+        markers=("{out_file}",),
+        issue="issue 15",
+    ),
+    Command(
         "demo",
         (Variant("", ("demo", "-o", "{out}")),),
         baseline=False,  # a full demo run takes up to 2 minutes; its own tests run it
