@@ -30,10 +30,16 @@ def captures(tmp_path_factory):
             write_synthetic_capture(SyntheticCapture(seed=6, form="d415", rig=d415, frames=FRAMES), root / "d415"))
 
 
+def _default_sigint() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _interrupt_when(argv: list[str], cwd: Path, ready, timeout: float = 120.0) -> tuple[int, str, bool]:
     """Run the CLI, send SIGINT once ``ready()`` holds; returns (exit code, stderr, whether it was sent mid-run)."""
+    # the child gets Ctrl-C's default disposition: a test run started in the background of a
+    # non-interactive shell ignores SIGINT, and a child inherits that (Python then never raises it)
     p = subprocess.Popen([*subprocess_argv(), *argv], cwd=cwd, env=_child_env(), stdout=subprocess.PIPE,
-                         stderr=subprocess.PIPE)
+                         stderr=subprocess.PIPE, preexec_fn=_default_sigint)
     sent = False
     t0 = time.monotonic()
     try:
