@@ -90,3 +90,13 @@ def open3d_tsdf(s: Fr1Rpy):
         vbg.integrate(coords, depth, color, K, K, ext, 1.0 / s.depth_scale, DEPTH_MAX_M)
         t += time.perf_counter() - t0
     return vbg, t
+
+
+def timed(fn, repeats: int):
+    """``(fn(), median wall ms over repeats)``: the last call's result and the median time."""
+    out, ts = None, []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = fn()
+        ts.append((time.perf_counter() - t0) * 1e3)
+    return out, float(np.median(ts))

@@ -16,24 +16,16 @@ first camera pose pulled back) for the README. The last line of output is one JS
 from __future__ import annotations
 
 import argparse
-import time
 
 import numpy as np
 from scipy.spatial import cKDTree
 
-from fr1_rpy import data_dir, load, open3d_tsdf
+from fr1_rpy import data_dir, load, open3d_tsdf, timed
 from results import emit  # bench/results.py: RESULTS.md and the JSON line
 
 REPEATS = 3
 
 
-def timed(fn):
-    out, ts = None, []
-    for _ in range(REPEATS):
-        t0 = time.perf_counter()
-        out = fn()
-        ts.append((time.perf_counter() - t0) * 1e3)
-    return out, float(np.median(ts))
 
 
 def picture(mesh, T_world_cam, intrinsics, path) -> None:
@@ -76,8 +68,8 @@ def main() -> None:
 
     s = load(data_dir(a.data), a.frames)
     vbg, _ = open3d_tsdf(s)
-    mesh, ours = timed(lambda: mesh_from_surfels(s.cloud, 0.01))
-    ref, anchor = timed(lambda: vbg.extract_triangle_mesh(weight_threshold=1.0))
+    mesh, ours = timed(lambda: mesh_from_surfels(s.cloud, 0.01), REPEATS)
+    ref, anchor = timed(lambda: vbg.extract_triangle_mesh(weight_threshold=1.0), REPEATS)
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(ref.vertex.positions.to(o3d.core.float32), ref.triangle.indices.to(o3d.core.uint32))
     d_mesh = scene.compute_distance(o3d.core.Tensor(mesh.vertices.astype(np.float32))).numpy()

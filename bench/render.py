@@ -21,11 +21,10 @@ its pose and Open3D's ray cast, each at half size. The last line of output is on
 from __future__ import annotations
 
 import argparse
-import time
 
 import numpy as np
 
-from fr1_rpy import DEPTH_MAX_M, data_dir, load, open3d_tsdf
+from fr1_rpy import DEPTH_MAX_M, data_dir, load, open3d_tsdf, timed
 from results import emit  # bench/results.py: RESULTS.md and the JSON line
 
 POSES = (10, 30, 50, 70, 90)
@@ -47,13 +46,6 @@ def score(depth: np.ndarray, rgb: np.ndarray, real_depth: np.ndarray, real_rgb: 
     }
 
 
-def timed(fn):
-    out, ts = None, []
-    for _ in range(REPEATS):
-        t0 = time.perf_counter()
-        out = fn()
-        ts.append((time.perf_counter() - t0) * 1e3)
-    return out, float(np.median(ts))
 
 
 def main() -> None:
@@ -82,7 +74,7 @@ def main() -> None:
     for i in POSES:
         T = s.poses[i]
         real_depth, real_rgb = s.frames[i]
-        (rgb, depth), ms = timed(lambda: render_cloud(s.cloud, T, K))
+        (rgb, depth), ms = timed(lambda: render_cloud(s.cloud, T, K), REPEATS)
         ours_ms.append(ms)
         rgb_all, depth_all = render_cloud(s.cloud_all, T, K)
         ext = o3c.Tensor(inv_T(T), o3c.float64)
@@ -91,7 +83,7 @@ def main() -> None:
             return vbg.ray_cast(coords, Kt, ext, K.width, K.height, render_attributes=["depth", "color"],
                                 depth_scale=1.0, depth_min=0.1, depth_max=DEPTH_MAX_M, weight_threshold=1.0)
 
-        r, ms = timed(ray_cast)
+        r, ms = timed(ray_cast, REPEATS)
         o3d_ms.append(ms)
         o3d_depth = np.nan_to_num(r["depth"].numpy()[..., 0].astype(np.float32))
         o3d_depth[(o3d_depth <= 0) | (o3d_depth >= DEPTH_MAX_M)] = 0
