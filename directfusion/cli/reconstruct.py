@@ -122,6 +122,9 @@ def reconstruct_one(capture: str, out: str | Path, rig: str | None, cfg, argumen
             write_config(out_dir, "reconstruct", cfg, args)
             mesh_info = _write_mesh(result, out_dir, warnings) if arguments.get("mesh") else None
             paths = result.write(out_dir, str(cap.path), extra={"capture": str(cap.path)})
+            # the recording is complete and in place before the output set is recorded: one inside
+            # the folder (`--rerun OUT/run.rrd`) is listed in the marker, so a rerun replaces it
+            viewer.close()
             folder.finish()
     s = result.summary
     th = result.stats["threads"]

@@ -200,3 +200,37 @@ def test_align_several_captures_stay_inside_out(pristine, tmp_path, cli):
     for s in subs:
         assert (m / "out" / s / "capture.yaml").is_file()
     assert checksums(w) == before
+
+
+@pytest.mark.parametrize("command", ["track", "fuse", "reconstruct"])
+def test_a_recording_inside_out_is_part_of_the_output_set(command, pristine, tmp_path, cli):
+    """``--rerun OUT/run.rrd``: the recording is listed in the marker and replaced by a rerun like
+    the other outputs (a later run does not take it for a file of the user's)."""
+    pytest.importorskip("rerun")
+    out = tmp_path / "out"
+    argv = _commands(pristine, out)[command]
+    res = cli(*argv, "--rerun", out / "run.rrd")
+    assert res.code == 0, res.stderr
+    marker = json.loads((out / MARKER).read_text())
+    assert marker["state"] == "complete" and "run.rrd" in marker["files"], marker
+    assert marker["foreign"] == []
+    # the same run again replaces it (a user file would make the folder refused or be kept)
+    res = cli(*argv, "--rerun", out / "run.rrd")
+    assert res.code == 0, res.stderr
+    assert "run.rrd" in json.loads((out / MARKER).read_text())["files"]
+    # a rerun without --rerun removes the earlier recording with the rest of the earlier output set
+    res = cli(*argv)
+    assert res.code == 0, res.stderr
+    assert not (out / "run.rrd").exists()
+    assert "run.rrd" not in json.loads((out / MARKER).read_text())["files"]
+
+
+def test_a_recording_outside_out_stays_the_users(pristine, tmp_path, cli):
+    pytest.importorskip("rerun")
+    out = tmp_path / "out"
+    rrd = tmp_path / "run.rrd"
+    argv = _commands(pristine, out)["track"]
+    assert cli(*argv, "--rerun", rrd).code == 0
+    assert rrd.is_file()
+    assert cli(*argv).code == 0
+    assert rrd.is_file()  # not part of the output set: a rerun leaves it
