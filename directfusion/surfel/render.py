@@ -5,6 +5,8 @@ shaded by the normal), z-buffered, into a pinhole camera with the given ``K`` an
 lens distortion: the map is compared with undistorted frames, as tracking and fusion use them).
 Back-facing surfels are culled, so a room seen from outside shows its inside (its walls face
 inwards). It loops over the few pixel offsets of the largest disk, never over surfels or pixels.
+The pinholes and cracks left between the disks of one surface are then filled in screen space
+(:func:`fill_gaps`, bounded by depth discontinuities), as point-based renderers do.
 
 Users reach it through ``directfusion render`` (:func:`render_cloud`, poses from :func:`parse_pose`)
 and through the previews ``fuse`` and ``reconstruct`` write (:func:`render_previews`: ``preview.png``
@@ -24,6 +26,7 @@ from directfusion.geometry import as_rigid, make_T, quat_to_R
 
 __all__ = [
     "splat",
+    "fill_gaps",
     "render_cloud",
     "depth_units",
     "overview_pose",
@@ -67,6 +70,7 @@ def splat(
     shading: float = 0.35,
     backface_cull: bool = True,
     max_splat_px: int = 4,
+    gap_px: int = 2,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Render surfels into a pinhole camera.
 
@@ -78,6 +82,8 @@ def splat(
         intrinsics: its pinhole intrinsics (image size).
         shading: 0 = flat colours; s darkens by ``1 - s (1 - |cos|)`` with the angle to the view ray.
         max_splat_px: largest disk radius drawn, in pixels.
+        gap_px: empty pixels enclosed by surface within this many pixels are filled
+            (:func:`fill_gaps`; 0 = off).
 
     Returns ``(rgb (H, W, 3) uint8, depth (H, W) float32 metres, 0 where empty)``. Each surfel is a
     disk of its radius (at least half a pixel) in its own plane; the nearest disk wins each pixel.
@@ -161,7 +167,79 @@ def splat(
     rgb[hit] = col
     depth = np.zeros(H * W, np.float32)
     depth[hit] = (zbuf[hit] >> 32).astype(np.int32).view(np.float32)
-    return np.clip(np.rint(rgb), 0, 255).astype(np.uint8).reshape(H, W, 3), depth.reshape(H, W)
+    rgb, depth = rgb.reshape(H, W, 3), depth.reshape(H, W)
+    if gap_px > 0:
+        fill_gaps(rgb, depth, gap_px)
+    return np.clip(np.rint(rgb), 0, 255).astype(np.uint8), depth
+
+
+#: the eight directions :func:`fill_gaps` looks along (dx, dy), counter-clockwise
+_DIRECTIONS = ((1, 0), (1, 1), (0, 1), (-1, 1), (-1, 0), (-1, -1), (0, -1), (1, -1))
+
+
+def fill_gaps(rgb: np.ndarray, depth: np.ndarray, gap_px: int = 2, min_lines: int = 2,
+              depth_jump: float = 0.05) -> int:
+    """Fill, in place, the empty pixels of a splatted view that lie inside the surface.
+
+    Disks of eq. 18's radius just touch on a regular grid of surfel centres; a fused map's centres
+    are not regular (the map spawns no surfel in a cell next to a matched one, averaging moves
+    centres, the render pose is not a fused one), so pinholes and cracks a few pixels wide open
+    between disks that belong to one surface. An empty pixel is filled when, on at least
+    ``min_lines`` of the four lines through it (the two axes and the two diagonals), drawn pixels
+    of one surface lie on both sides within ``gap_px`` pixels: it is then inside that surface's
+    outline, locally. "One surface": depths within ``depth_jump`` (relative) of the nearest drawn
+    pixel found, the depth discontinuity test the measurement uses for edges
+    (``FusionConfig.edge_jump``), so a crack between a surface and one behind it stays open. A
+    pixel outside a convex outline has surface on one side of every line through it, so
+    silhouettes do not grow. Cracks up to ``gap_px`` pixels wide close, and their crossings; of
+    one up to ``2 gap_px - 1`` wide the middle does; wider gaps stay open. The filled depth and
+    colour are the inverse-distance weighted means of the drawn pixels found (one pass: filled
+    pixels do not feed others).
+
+    ``rgb`` ``(H, W, 3)`` float32, ``depth`` ``(H, W)`` float32 metres (0 = empty). Returns the
+    number of pixels filled.
+    """
+    H, W = depth.shape
+    ye, xe = np.nonzero(depth == 0)
+    if not len(ye) or gap_px < 1:
+        return 0
+    g = int(gap_px)
+    pad = np.zeros((H + 2 * g, W + 2 * g), np.float32)
+    pad[g:-g, g:-g] = depth
+    n_dir = len(_DIRECTIONS)
+    hz = np.zeros((n_dir, len(ye)), np.float32)  # first drawn pixel along each direction: depth,
+    hs = np.zeros((n_dir, len(ye)), np.int32)  # its step (0 = none within gap_px)
+    for k, (dx, dy) in enumerate(_DIRECTIONS):
+        for s in range(g, 0, -1):  # nearest last: it overwrites farther ones
+            z = pad[ye + g + dy * s, xe + g + dx * s]
+            m = z > 0
+            hz[k, m] = z[m]
+            hs[k, m] = s
+    got = hs > 0
+    zmin = np.where(got, hz, np.inf).min(axis=0)
+    same = got & (hz <= zmin * np.float32(1 + depth_jump))
+    half = n_dir // 2  # direction k + half is opposite direction k
+    bridged = same[:half] & same[half:]
+    do = np.flatnonzero(bridged.sum(axis=0) >= min_lines)
+    if not len(do):
+        return 0
+    bridged, hz, hs = bridged[:, do], hz[:, do], hs[:, do]
+    # linear interpolation along each bridged line (the far side weighs less), averaged over them
+    a, b = hs[:half].astype(np.float32), hs[half:].astype(np.float32)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        wa = np.where(bridged, b / (a + b), np.float32(0))
+        wb = np.where(bridged, a / (a + b), np.float32(0))
+    w = np.concatenate([wa, wb])
+    wsum = w.sum(axis=0)
+    y, x = ye[do], xe[do]
+    col = np.zeros((len(do), 3), np.float32)
+    for k, (dx, dy) in enumerate(_DIRECTIONS):
+        sy = np.clip(y + dy * hs[k], 0, H - 1)
+        sx = np.clip(x + dx * hs[k], 0, W - 1)
+        col += w[k, :, None] * rgb[sy, sx]
+    depth[y, x] = (w * hz).sum(axis=0) / wsum
+    rgb[y, x] = col / wsum[:, None]
+    return len(do)
 
 
 def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:

@@ -10,6 +10,7 @@ from directfusion.surfel.render import (
     BACKGROUND,
     PoseSpecError,
     depth_units,
+    fill_gaps,
     look_at,
     overview_pose,
     parse_pose,
@@ -47,6 +48,41 @@ def test_splat_zbuffer_and_backface_culling(intr):
     assert tuple(rgb3[cy, cx]) == (0, 0, 255)
     with pytest.raises(ValueError, match="colors"):
         splat(P, N, C[:-1], r, np.eye(4), intr)
+
+
+def test_fill_gaps_closes_cracks_not_gaps_or_outlines():
+    H, W = 60, 90
+    v, u = np.mgrid[0:H, 0:W]
+    depth = (1.0 + 0.002 * u).astype(np.float32)  # a plane sloping away to the right
+    rgb = np.repeat((u * 2.0)[..., None], 3, axis=2).astype(np.float32)
+    depth[:, 20:22] = 0  # a crack 2 px wide: filled (its pixels are within 2 px of both sides)
+    depth[:, 50:56] = 0  # a gap 6 px wide: stays open
+    depth[30, 70] = depth[10, 80] = 0  # pinholes
+    depth[40:, 60:] += 1.0  # a step of 1 m: the surface behind ...
+    depth[40, 60:] = 0  # ... and a crack along the step: both sides are not one surface
+    truth = (1.0 + 0.002 * u).astype(np.float32)
+    n = fill_gaps(rgb, depth, gap_px=2)
+    assert n == 2 * (H - 2) + 2  # the crack's ends on the image's edge have surface on one line only
+    assert np.allclose(depth[1:-1, 20:22], truth[1:-1, 20:22], atol=1e-5) and (depth[0, 20:22] == 0).all()
+    assert np.allclose(rgb[1:-1, 21, 0], 42.0, atol=1e-3)  # colours interpolated too
+    assert depth[30, 70] == pytest.approx(truth[30, 70], abs=1e-5)
+    assert (depth[:, 50:56] == 0).all() and (depth[40, 60:] == 0).all()
+    # the outline of a surface does not grow: a square alone in an empty view gets nothing
+    sq = np.zeros((H, W), np.float32)
+    sq[20:40, 30:60] = 1.0
+    assert fill_gaps(np.zeros((H, W, 3), np.float32), sq, gap_px=3) == 0 and (sq > 0).sum() == 600
+
+
+def test_splat_fills_cracks_between_disks_of_one_surface(intr):
+    """Disks smaller than their spacing leave cracks; ``gap_px`` closes them at the plane's depth."""
+    P, N, C, r = _grid(2.0, (0, 200, 0), spacing=0.02)
+    r = np.full(len(P), 0.006)  # 0.006 m at 2 m is < 1 px below the half spacing: cracks open
+    cy, cx = intr.height // 2, intr.width // 2
+    _, d0 = splat(P, N, C, r, np.eye(4), intr, shading=0.0, gap_px=0)
+    rgb, d = splat(P, N, C, r, np.eye(4), intr, shading=0.0)
+    patch = (slice(cy - 10, cy + 10), slice(cx - 10, cx + 10))
+    assert not (d0[patch] > 0).all() and (d[patch] > 0).all()
+    assert np.allclose(d[patch], 2.0, atol=1e-4) and (rgb[patch] == (0, 200, 0)).all()
 
 
 def test_look_at_and_overview_frame_the_map(intr):
