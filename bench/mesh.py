@@ -7,6 +7,14 @@ median distance of our vertices to the surface of Open3D's mesh (and, for refere
 own distance to it), and times our meshing (TSDF from the surfels + marching cubes) beside Open3D's
 ``extract_triangle_mesh`` (median of 3 runs each). Targets: >= 20k faces, median distance <= 5 mm.
 
+Where the distance comes from: vertices are spread evenly over the surface (one per voxel face)
+while surfels are dense where the camera was close (their radius grows with depth), so the surfels'
+median is taken mostly near the camera. The bench therefore also reports the surfels' median
+weighted by their area (``radius^2``: the per-area figure comparable with the vertices'), both
+medians by range (distance to the nearest camera position of the trajectory), and which of the two
+meshes the measurements agree with: the median distance of the frames' depth points (3000 per
+frame, back-projected at the poses) to each mesh, over the points within 5 cm of both.
+
     .venv/bin/python bench/mesh.py [--data ../shared/data] [--frames 100] [--png docs/mesh.png]
 
 ``--png`` also writes a small picture of the mesh (flat-shaded, vertex colours, seen from the
@@ -24,6 +32,39 @@ from fr1_rpy import data_dir, load, open3d_tsdf, timed
 from results import emit  # bench/results.py: RESULTS.md and the JSON line
 
 REPEATS = 3
+RANGES_M = ((0.0, 1.0), (1.0, 2.0), (2.0, 3.0), (3.0, 99.0))
+RAW_PER_FRAME = 3000
+
+
+def by_range(d: np.ndarray, rng: np.ndarray) -> dict:
+    """``{"a-b m": {"share": ..., "median_mm": ...}}`` of distances ``d`` binned by range ``rng``."""
+    out = {}
+    for a, b in RANGES_M:
+        m = (rng >= a) & (rng < b)
+        name = f"{a:g}-{b:g} m" if b < 99 else f">{a:g} m"
+        out[name] = {"share": float(m.mean()), "median_mm": float(np.median(d[m]) * 1e3) if m.any() else float("nan")}
+    return out
+
+
+def weighted_median(x: np.ndarray, w: np.ndarray) -> float:
+    o = np.argsort(x)
+    c = np.cumsum(w[o])
+    return float(x[o][np.searchsorted(c, 0.5 * c[-1])])
+
+
+def depth_points(s) -> np.ndarray:
+    """``RAW_PER_FRAME`` back-projected depth points of every frame, world frame (fixed seed)."""
+    rng = np.random.default_rng(0)
+    K, out = s.intrinsics, []
+    for i, (d, _) in sorted(s.frames.items()):
+        v, u = np.nonzero(d > 0)
+        k = rng.choice(len(v), min(RAW_PER_FRAME, len(v)), replace=False)
+        v, u = v[k], u[k]
+        z = d[v, u].astype(np.float64)
+        X = np.stack([(u - K.cx) / K.fx * z, (v - K.cy) / K.fy * z, z], 1)
+        T = s.poses[i]
+        out.append(X @ T[:3, :3].T + T[:3, 3])
+    return np.vstack(out).astype(np.float32)
 
 
 
@@ -79,12 +120,26 @@ def main() -> None:
     off = np.einsum("vkj,vkj->vk", mesh.vertices[:, None, :] - s.cloud.positions[nn], s.cloud.normals[nn])
     wn = np.exp(-(dn / 0.01) ** 2) + 1e-12
     plane_mm = float(np.median(np.abs((off * wn).sum(1) / wn.sum(1))) * 1e3)
+    cams = cKDTree(np.stack([T[:3, 3] for T in s.poses.values()]))
+    # the depth points against both meshes, where both have a surface within 5 cm
+    ours_scene = o3d.t.geometry.RaycastingScene()
+    ours_scene.add_triangles(o3d.core.Tensor(mesh.vertices.astype(np.float32)), o3d.core.Tensor(mesh.faces.astype(np.uint32)))
+    pts = depth_points(s)
+    raw_ours = ours_scene.compute_distance(o3d.core.Tensor(pts)).numpy()
+    raw_ref = scene.compute_distance(o3d.core.Tensor(pts)).numpy()
+    both = (raw_ours < 0.05) & (raw_ref < 0.05)
     fig = {
         "faces": int(len(mesh.faces)), "vertices": int(len(mesh.vertices)),
         "median_vertex_to_open3d_mm": float(np.median(d_mesh) * 1e3),
         "p90_vertex_to_open3d_mm": float(np.percentile(d_mesh, 90) * 1e3),
         "median_surfel_to_open3d_mm": float(np.median(d_surf) * 1e3),
         "median_vertex_to_surfel_planes_mm": plane_mm,
+        "median_surfel_to_open3d_area_weighted_mm": weighted_median(d_surf, np.asarray(s.cloud.radii, np.float64) ** 2) * 1e3,
+        "vertex_to_open3d_by_range": by_range(d_mesh, cams.query(mesh.vertices)[0]),
+        "surfel_to_open3d_by_range": by_range(d_surf, cams.query(s.cloud.positions)[0]),
+        "depth_points_near_both": float(both.mean()),
+        "median_depth_point_to_ours_mm": float(np.median(raw_ours[both]) * 1e3),
+        "median_depth_point_to_open3d_mm": float(np.median(raw_ref[both]) * 1e3),
         "open3d_faces": int(ref.triangle.indices.shape[0]), "surfels": len(s.cloud),
     }
     fig["faces_ok"] = fig["faces"] >= 20000
@@ -95,6 +150,13 @@ def main() -> None:
           f"themselves {fig['median_surfel_to_open3d_mm']:.2f} mm; to the surfels' own planes "
           f"{plane_mm:.2f} mm), {ours:.0f} ms")
     print(f"Open3D: {fig['open3d_faces']} faces, extract_triangle_mesh {anchor:.0f} ms")
+    print(f"surfels to Open3D per area (radius^2 weighted): {fig['median_surfel_to_open3d_area_weighted_mm']:.2f} mm")
+    for k in fig["vertex_to_open3d_by_range"]:
+        v, u = fig["vertex_to_open3d_by_range"][k], fig["surfel_to_open3d_by_range"][k]
+        print(f"  range {k:>7}: vertices {v['share']:.2f} of them, median {v['median_mm']:.2f} mm; "
+              f"surfels {u['share']:.2f}, median {u['median_mm']:.2f} mm")
+    print(f"depth points ({fig['depth_points_near_both']:.2f} of them near both meshes): median distance to ours "
+          f"{fig['median_depth_point_to_ours_mm']:.2f} mm, to Open3D's {fig['median_depth_point_to_open3d_mm']:.2f} mm")
     if a.png:
         first = min(s.poses)
         T = s.poses[first].copy()
