@@ -133,6 +133,37 @@ def test_reconstruct_fr1_rpy_recording_verifies_and_shows_map_image_path_and_pin
 
 
 @pytest.mark.slow
+def test_reconstruct_of_a_lap_records_its_loop_closures(cli, tmp_path):
+    """End to end (issue 15): ``reconstruct --rerun`` of a synthetic lap that comes back to its start
+    closes a loop, and the recording shows it on ``/world/loops`` from the frame it was closed on."""
+    import json
+
+    from directfusion.fixtures import SyntheticCapture, TrajectoryConfig
+    from directfusion.fixtures.captures import registered_rig
+    from directfusion.rig import Rig
+
+    base = registered_rig()
+    rig = Rig({"rgb": base.color.scaled(0.5)}, depth_camera="rgb", color_camera="rgb", depth_scale=base.depth_scale,
+              name="synthetic 320x240")  # the lap of tests/slam/test_system.py, written as a capture folder
+    lap = write_synthetic_capture(SyntheticCapture(seed=0, form="registered", rig=rig, noise=True,
+                                                   trajectory=TrajectoryConfig(frames=150, fps=15.0)),
+                                  tmp_path / "lap")
+    out, rec = tmp_path / "out", tmp_path / "lap.rrd"
+    r = cli("reconstruct", lap, "-o", out, "--rerun", rec)
+    assert r.code == 0, r.stderr
+    stats = json.loads((out / "stats.json").read_text())
+    closures = stats["loop_closures"]
+    assert closures, "the lap closed no loop"
+    c = contents(rec)
+    assert "LineStrips3D" in c["/world/loops"]
+    logged = sorted(int(x["frame"]) for x in rows(rec)["/world/loops"])
+    # one row per closing step (all segments so far), each at a frame after the closure's keyframe
+    made = {f["anchor"]: f["index"] for f in stats["frames"] if f["keyframe"]}
+    assert 1 <= len(logged) <= len(closures) and logged[-1] <= 149
+    assert logged[0] >= min(made[lc["keyframe"]] for lc in closures)
+
+
+@pytest.mark.slow
 def test_the_recording_holds_what_was_logged(room, tmp_path):
     """Frames, poses, a loop closure and the map as given, on the frame timeline."""
     from directfusion.io import open_capture
