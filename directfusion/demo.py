@@ -18,13 +18,19 @@ from typing import Any, Callable
 
 import numpy as np
 
+from directfusion.align import align_capture
 from directfusion.calib.pipeline import CalibrateConfig, CalibrationResult, calibrate
 from directfusion.calib.report import write_report
 from directfusion.config import option, validated
+from directfusion.evaluation import EvaluationConfig, Evaluator
+from directfusion.fixtures import SyntheticCapture, write_synthetic_capture
+from directfusion.fixtures.boards import render_board_views, write_board_folders
 from directfusion.geometry import so3_log
+from directfusion.io import open_capture
 from directfusion.io.atomic import OutputFolder, atomic_write_text, fingerprint_of, prepare_output_dir
 from directfusion.io.runconfig import write_config
 from directfusion.rig import Rig
+from directfusion.slam.system import Reconstruction, ReconstructConfig
 
 log = logging.getLogger(__name__)
 
@@ -100,8 +106,6 @@ class Demo:
                            f"--camera right={out}/boards/right --camera rgb={out}/boards/rgb -o {out}/rig.yaml")
 
     def render_room(self) -> StageResult:
-        from directfusion.fixtures import SyntheticCapture, write_synthetic_capture
-
         out = self.out / "capture_d415"
         cap = SyntheticCapture(seed=self.config.seed, form="d415", frames=self.config.frames,
                                noise=self.config.noise, rig=self.truth_rig)
@@ -118,9 +122,6 @@ class Demo:
         ], [str(out)])
 
     def align(self) -> StageResult:
-        from directfusion.align import align_capture
-        from directfusion.io import open_capture
-
         out = self.out / "capture_aligned"
         with open_capture(self.raw_capture) as cap:
             summary = align_capture(cap, out, rig=self.rig, method=self.config.align_method,
@@ -138,9 +139,6 @@ class Demo:
         ], [str(out)], f"directfusion align {self.raw_capture} --rig {self.out}/calibration/rig.yaml -o {out}")
 
     def reconstruct(self) -> StageResult:
-        from directfusion.io import open_capture
-        from directfusion.slam.system import Reconstruction, ReconstructConfig
-
         out = self.out / "reconstruction"
         cfg = ReconstructConfig()
         with open_capture(self.aligned_capture) as cap:
@@ -173,8 +171,6 @@ class Demo:
         """ATE/RPE against the synthetic ground truth (as ``directfusion evaluate``) and the map's
         distance to the true room surfaces, the map taken into the room frame by the ATE's SE(3)
         alignment."""
-        from directfusion.evaluation import EvaluationConfig, Evaluator
-
         res = self._reconstruction
         truth = self._synthetic.groundtruth
         ev = Evaluator(EvaluationConfig()).run(res.trajectory, truth, "reconstruction", "ground truth")
@@ -197,8 +193,6 @@ class Demo:
     # -- helpers -----------------------------------------------------------------------------
     def _alignment_error(self, aligned: Path, samples: int = 5) -> dict[str, float]:
         """Registered depth against the exact depth in the colour camera, on a few frames."""
-        from directfusion.io import open_capture
-
         errs = []
         with open_capture(aligned) as cap:
             for i in np.linspace(0, len(cap) - 1, min(samples, len(cap))).astype(int):
@@ -237,8 +231,6 @@ class Demo:
 def calibrate_synthetic_d415(out: str | Path, seed: int = 0, n_views: int = 12, noise: float = 1.5, blur: float = 0.5,
                              config: CalibrateConfig | None = None, report: bool = True) -> CalibrationResult:
     """Render, calibrate and save; returns the :class:`CalibrationResult` (``.rig`` is the rig)."""
-    from directfusion.fixtures.boards import render_board_views, write_board_folders
-
     root = prepare_output_dir(out)
     views = render_board_views(n_views=n_views, seed=seed, noise=noise, blur=blur)
     folders = write_board_folders(root / "boards", views)

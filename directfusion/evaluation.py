@@ -18,6 +18,7 @@ Statistics (:func:`statistics`) are rmse, mean, median, std, min and max, as evo
 
 from __future__ import annotations
 
+import io
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,6 +28,7 @@ import numpy as np
 
 from directfusion.errors import OutputError, TrajectoryError
 from directfusion.geometry import inv_T, make_T, rotation_angle_deg
+from directfusion.io.atomic import atomic_write_bytes
 from directfusion.io.trajectory import Trajectory
 
 log = logging.getLogger(__name__)
@@ -279,8 +281,6 @@ def render_plot(result: EvaluationResult, fmt: str = "png", title: str = "") -> 
     The view is the plane of the two axes along which the ground truth spreads most (x-y for a
     camera carried around a room with z up; other planes for other world frames).
     """
-    import io
-
     import matplotlib
 
     matplotlib.use("Agg", force=True)
@@ -325,6 +325,4 @@ def plot_format(path: str | Path) -> str:
 
 def plot_trajectories(result: EvaluationResult, path: str | Path, title: str = "") -> None:
     """Write :func:`render_plot` to ``path`` atomically (format from the suffix)."""
-    from directfusion.io.atomic import atomic_write_bytes
-
     atomic_write_bytes(path, render_plot(result, plot_format(path), title))

@@ -41,6 +41,7 @@ import logging
 import multiprocessing as mp
 import os
 import pickle
+import signal
 import sys
 import threading
 import time
@@ -56,6 +57,7 @@ from directfusion.align.register import AlignError, DepthRegistrar, RegisterConf
 from directfusion.config import option, to_plain, validated
 from directfusion.errors import DirectFusionError, Interrupted
 from directfusion.frame import Capture, Frame
+from directfusion.io import open_capture
 from directfusion.io.atomic import OutputFolder, atomic_write_bytes, atomic_write_text
 from directfusion.io.capture_folder import CaptureWriter
 from directfusion.io.images import read_image_bytes, write_color, write_depth
@@ -135,8 +137,6 @@ _W: dict[str, Any] = {}
 
 def _init_worker(state: bytes) -> None:
     """Process-pool initializer: unpickle the capture (if workers read it) and build the registrar."""
-    import signal
-
     import torch
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the main process's to handle
@@ -339,8 +339,6 @@ def align_capture(
     rig_obj = resolve_rig(rig)
     owns_capture = not isinstance(capture, Capture)
     if owns_capture:
-        from directfusion.io import open_capture
-
         capture = open_capture(capture, rig=rig_obj)
     try:
         return _align(capture, Path(out_dir), rig_obj or capture.rig, cfg, progress)

@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+import directfusion.targets as targets
 from directfusion.errors import InputError, brief, positive_number
 from directfusion.yamlfile import read_yaml_mapping
 
@@ -118,8 +119,6 @@ class Board:
 
 
 def _targets_dir() -> Path:
-    import directfusion.targets as targets
-
     return Path(targets.__file__).resolve().parent
 
 

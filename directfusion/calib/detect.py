@@ -23,6 +23,7 @@ OpenCV releases the GIL, so a thread pool parallelises detection.
 from __future__ import annotations
 
 import logging
+import os
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,6 +33,7 @@ import cv2
 import numpy as np
 
 from directfusion.calib.board import Board, canonical_corner_order
+from directfusion.calib.zhang import homographies
 from directfusion.config import option, validated
 from directfusion.errors import DirectFusionError
 from directfusion.io.images import read_gray
@@ -115,8 +117,6 @@ def _continues_beyond(gray: np.ndarray, corners: np.ndarray, board: Board) -> li
     intensities alternate in phase with the checker pattern, with at least half the board's
     contrast, the board is larger than declared.
     """
-    from directfusion.calib.zhang import homographies
-
     q = board.square
     obj = board.object_points()[:, :2] / q  # board units = squares
     H = homographies(obj[None], corners[None])[0]
@@ -283,8 +283,6 @@ def detect_images(
     progress: Callable[[Detection], None] | None = None,
 ) -> list[Detection]:
     """Detect ``board`` in every image (thread pool); results in the order of ``refs``."""
-    import os
-
     workers = config.workers or os.cpu_count() or 1
     workers = max(1, min(workers, len(refs)))
     out: list[Detection] = []

@@ -34,7 +34,7 @@ def command(
     exact_z: bool = typer.Option(False, "--exact-z", help="w-matrix: exact projection and colour-frame depth instead of d_RGB ≈ d_d."),
     scheduler: Optional[str] = typer.Option(None, "--scheduler", help="Run on a Dask cluster: tcp://HOST:PORT of a `dask scheduler`, or local:N for N local worker processes (--workers is then unused)."),
 ) -> None:
-    # heavy imports (torch) inside the command keep every other command's start-up fast
+    # the align stage (torch, OpenCV) is imported inside the command: every other command's start-up stays fast
     from directfusion.align import METHODS, ON_BAD_FRAME, SPLATS, AlignConfig, RegisterConfig, align_capture
     from directfusion.align.register import AlignError
 

@@ -24,6 +24,8 @@ import typer
 from directfusion.cli import common
 from directfusion.config import ConfigError
 from directfusion.errors import InputError, Interrupted
+from directfusion.io.atomic import OutputFolder, atomic_write_text, check_output_file, fingerprint_of
+from directfusion.io.runconfig import write_config
 
 
 def recording_rows(rec: dict) -> list[tuple[str, object]]:
@@ -66,14 +68,15 @@ def command(
     no_plots: bool = typer.Option(False, "--no-plots", help="Skip the PNG plots of the report."),
 ) -> None:
     """Calibrate a camera rig (intrinsics, distortion, extrinsics) from checkerboard images."""
-    from directfusion.calib import CalibrateConfig, Calibrator, load_board
+    # the calibration stage (OpenCV, scipy) is imported when the command runs, not when the
+    # command table is built: every other command's start-up stays fast (tests/cli/test_startup.py)
+    from directfusion.calib import CalibrateConfig, Calibrator, SolverConfig, load_board
     from directfusion.calib.detect import DetectionConfig
     from directfusion.calib.export import EXPORT_FORMATS, export_rig
-    from directfusion.calib import SolverConfig
+    from directfusion.calib.recording import open_board_recording
     from directfusion.calib.report import write_report
+    from directfusion.calib.selection import SelectionConfig
     from directfusion.calib.sources import collect_images, parse_camera_option
-    from directfusion.io.atomic import OutputFolder, atomic_write_text, check_output_file, fingerprint_of
-    from directfusion.io.runconfig import write_config
 
     for e in export:
         if e not in EXPORT_FORMATS:
@@ -99,8 +102,6 @@ def command(
     inputs: list[Path] = []
     rec = None
     if recording is not None:
-        from directfusion.calib.recording import open_board_recording
-
         if not recording.exists():
             raise InputError("recording not found", recording)
         inputs.append(recording)
@@ -126,8 +127,6 @@ def command(
         with folder:
             try:
                 if rec is not None:
-                    from directfusion.calib.selection import SelectionConfig
-
                     with common.progress_bar("detecting the board in every frame", total=rec.total_frames) as bar:
                         result = Calibrator(config, b, progress=lambda stage, done, total: bar.advance()).run_recording(
                             rec, SelectionConfig(views=views))

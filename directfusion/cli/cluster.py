@@ -48,6 +48,7 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 from directfusion.errors import ClusterError, DirectFusionError
+from directfusion.io import open_capture
 
 __all__ = ["Session", "connect", "parse_address"]
 
@@ -342,7 +343,7 @@ def _one_thread(torch_too: bool = True) -> None:
 
     cv2.setNumThreads(1)
     if torch_too:
-        import torch
+        import torch  # heavy: already loaded on a worker that ran an align task
 
         if torch.get_num_threads() != 1:
             torch.set_num_threads(1)
@@ -353,8 +354,8 @@ _local = threading.local()  # per worker thread: the capture and registrar of th
 
 def _opened(job, opening: dict[str, Any]):
     """The capture and registrar of ``job`` on this worker thread (kept for the next chunk of the same capture)."""
+    # the align stage (torch) is imported by the align tasks only: a reconstruct session never loads it
     from directfusion.align.register import DepthRegistrar
-    from directfusion.io import open_capture
 
     key = (job.source, str(job.out))
     entry = getattr(_local, "align", None)
@@ -368,8 +369,7 @@ def _opened(job, opening: dict[str, Any]):
 
 
 def _plan_task(source: str, out: str, opening: dict[str, Any], cfg):
-    from directfusion.align.batch import start_align
-    from directfusion.io import open_capture
+    from directfusion.align.batch import start_align  # torch: in the align tasks only (see _opened)
 
     _one_thread()
     with open_capture(source, **opening) as capture:
@@ -377,7 +377,7 @@ def _plan_task(source: str, out: str, opening: dict[str, Any], cfg):
 
 
 def _chunk_task(job, opening: dict[str, Any], indices: list[int], lo: int | None, hi: int | None) -> list:
-    from directfusion.align.batch import process_frames
+    from directfusion.align.batch import process_frames  # torch: in the align tasks only (see _opened)
 
     _one_thread()
     capture, registrar = _opened(job, opening)
@@ -387,7 +387,7 @@ def _chunk_task(job, opening: dict[str, Any], indices: list[int], lo: int | None
 
 
 def _finish_task(job, times: dict, skipped: dict, valid: list, workers: int, signatures: dict):
-    from directfusion.align.batch import finish_align
+    from directfusion.align.batch import finish_align  # torch: in the align tasks only (see _opened)
 
     return finish_align(job, times, skipped, valid, workers, signatures=signatures)
 

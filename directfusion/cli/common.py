@@ -27,6 +27,9 @@ from rich.progress import (
 from rich.table import Table
 import typer
 
+from directfusion.cli import cluster
+from directfusion.errors import DirectFusionError
+
 T = TypeVar("T")
 
 #: ``--fps`` and ``--depth-scale`` of every command that reads captures: only image folders take
@@ -197,8 +200,6 @@ def capture_out_dirs(captures: Sequence[str], out: Path, always_subfolders: bool
 def cluster_session(address: str, readable: Sequence[str | Path], writable: Sequence[str | Path]) -> Iterator[Any]:
     """A :class:`directfusion.cli.cluster.Session` on ``address`` whose workers were checked to see the
     paths; prints the scheduler and its dashboard (stderr) once that is known to be fine."""
-    from directfusion.cli import cluster  # imports dask: only for --scheduler
-
     with cluster.connect(address) as session:
         session.check_paths(readable, writable)
         err.print(f"Dask scheduler {address}: {session.threads} worker thread(s); dashboard "
@@ -210,8 +211,6 @@ def cluster_session(address: str, readable: Sequence[str | Path], writable: Sequ
 def about(path: Any) -> Iterator[None]:
     """Errors raised inside that name no file are about ``path``, the command's input: the message
     names it (``error: <file>: <problem>``)."""
-    from directfusion.errors import DirectFusionError
-
     try:
         yield
     except DirectFusionError as e:

@@ -15,6 +15,7 @@ def command(
     seed: int = typer.Option(0, "--seed", help="Seed of the synthetic scene and board poses."),
     workers: int = typer.Option(0, "--workers", "-j", min=0, help="Align worker processes (0: one per core)."),
 ) -> None:
+    # the whole chain (torch, scipy, OpenCV) is imported when the command runs, not at CLI start-up
     from directfusion.demo import Demo, DemoConfig
 
     cfg = DemoConfig(frames=frames, noise=noise, seed=seed, workers=workers)

@@ -16,7 +16,10 @@ import typer
 from directfusion.cli import common
 from directfusion.config import load_config_file
 from directfusion.errors import Interrupted
+from directfusion.io import open_capture
+from directfusion.io.atomic import OutputFolder, fingerprint_of
 from directfusion.io.runconfig import write_config
+from directfusion.io.trajectory import read_tum
 from directfusion.viz import RERUN_HELP, check_rerun_target, open_viewer
 
 __all__ = ["command", "load_fusion_config"]
@@ -25,7 +28,7 @@ __all__ = ["command", "load_fusion_config"]
 def load_fusion_config(path: Path | None):
     """A :class:`FusionConfig` from a YAML file of its fields, or from a ``config.yaml`` that ``fuse``
     wrote (its ``config`` section); defaults when ``path`` is None."""
-    from directfusion.surfel import FusionConfig
+    from directfusion.surfel import FusionConfig  # OpenCV: on use, not at CLI start-up
 
     return load_config_file(FusionConfig, path, "fuse", "fusion")
 
@@ -43,10 +46,7 @@ def command(
     max_frames: Optional[int] = typer.Option(None, "--max-frames", min=1, help="Fuse only the first N frames."),
     rerun: Optional[str] = typer.Option(None, "--rerun", metavar="FILE.rrd|spawn", help=RERUN_HELP),
 ) -> None:
-    # the stage is imported here, not at the top, so that building the command table stays cheap
-    from directfusion.io import open_capture
-    from directfusion.io.atomic import OutputFolder, fingerprint_of
-    from directfusion.io.trajectory import read_tum
+    # the stage (OpenCV) is imported here, not at the top, so that building the command table stays cheap
     from directfusion.surfel import fuse_capture, parse_preview_pose
     from directfusion.surfel.pipeline import write_outputs
 

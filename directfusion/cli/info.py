@@ -11,8 +11,9 @@ import typer
 
 from directfusion.cli import common
 from directfusion.errors import DirectFusionError
-from directfusion.io import open_capture
-from directfusion.rig import PRESETS, Rig, load_rig
+from directfusion.geometry import rotation_angle_deg
+from directfusion.io import REALSENSE_SUFFIXES, open_capture
+from directfusion.rig import PRESETS, Rig, load_rig, resolve_rig
 
 
 def rig_summary(rig: Rig) -> dict[str, Any]:
@@ -27,7 +28,6 @@ def rig_summary(rig: Rig) -> dict[str, Any]:
         }
         if name != rig.reference:
             T = rig.T_ref_cam[name]
-            from directfusion.geometry import rotation_angle_deg
 
             d[f"T_{rig.reference}_{name}"] = {
                 "translation_m": T[:3, 3].tolist(),
@@ -138,12 +138,9 @@ def _open(path: str, rig: Optional[str], fps: Optional[float], depth_scale: Opti
     """The capture at ``path``; a RealSense recording opens without depth or colour too (a board
     recording of the infrared and colour streams): ``info`` then lists its streams, frame counts
     and factory calibration."""
-    from directfusion.io import REALSENSE_SUFFIXES
-
     p = Path(path)
     if p.is_file() and p.suffix.lower() in REALSENSE_SUFFIXES and fps is None and depth_scale is None:
-        from directfusion.io.realsense import RealSenseCapture
-        from directfusion.rig import resolve_rig
+        from directfusion.io.realsense import RealSenseCapture  # OpenCV, librealsense: recordings only
 
         return RealSenseCapture(p, rig=resolve_rig(rig), rgbd=False)
     return open_capture(path, rig=rig, fps=fps, depth_scale=depth_scale)

@@ -13,6 +13,8 @@ from pathlib import Path
 import typer
 
 from directfusion.cli import common
+from directfusion.io.atomic import check_output_file
+from directfusion.io.ply import read_surfel_ply, write_mesh_ply
 
 __all__ = ["command", "write_mesh"]
 
@@ -20,8 +22,7 @@ __all__ = ["command", "write_mesh"]
 def write_mesh(cloud, out: Path, voxel_m: float, source: str = "") -> dict:
     """Mesh ``cloud`` and write it to ``out``; returns counts and the time taken (also used by
     ``reconstruct --mesh``)."""
-    from directfusion.io.ply import write_mesh_ply
-    from directfusion.surfel.mesh import mesh_from_surfels
+    from directfusion.surfel.mesh import mesh_from_surfels  # OpenCV: on use, not at CLI start-up
 
     t0 = time.perf_counter()
     mesh = mesh_from_surfels(cloud, voxel_m)
@@ -36,9 +37,7 @@ def command(
     out: Path = typer.Option(..., "--out", "-o", help="Output mesh (binary PLY with vertex colours)."),
     voxel: float = typer.Option(0.01, "--voxel", help="TSDF voxel size in metres (about the size of a face)."),
 ) -> None:
-    # the stage is imported here, not at the top, so that building the command table stays cheap
-    from directfusion.io.atomic import check_output_file
-    from directfusion.io.ply import read_surfel_ply
+    # the stage (OpenCV) is imported here, not at the top, so that building the command table stays cheap
     from directfusion.surfel.mesh import MeshError
 
     if not 5e-4 < voxel <= 1.0:  # before reading the map: the option, not the map, is wrong

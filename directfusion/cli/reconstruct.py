@@ -34,8 +34,11 @@ from typing import Any, Callable, List, Optional
 import typer
 
 from directfusion.cli import common
+from directfusion.cli.mesh import write_mesh
 from directfusion.config import load_config_file
 from directfusion.errors import DirectFusionError, Interrupted
+from directfusion.io import open_capture
+from directfusion.io.atomic import OutputFolder, fingerprint_of
 from directfusion.io.runconfig import write_config
 from directfusion.viz import NULL_VIEWER, RERUN_HELP, Viewer, open_viewer
 
@@ -46,7 +49,7 @@ def load_reconstruct_config(path: str | Path | None, overrides: dict[str, Any] |
     """A :class:`~directfusion.slam.system.ReconstructConfig` from an optional YAML file (a mapping
     of options, nested sections ``tracker``, ``mapping``, ``loop``, ``fusion``; or a ``config.yaml``
     written by ``reconstruct``, whose ``config`` section is used) and explicit overrides."""
-    from directfusion.slam.system import ReconstructConfig
+    from directfusion.slam.system import ReconstructConfig  # OpenCV: on use, not at CLI start-up
 
     return load_config_file(ReconstructConfig, path, "reconstruct", "reconstruct", overrides)
 
@@ -64,12 +67,9 @@ def reconstruct_one(capture: str, out: str | Path, rig: str | None, cfg, argumen
     is called per frame; ``viewer`` is shown the run (``--rerun``, :mod:`directfusion.viz`).
     Returns the summary rows, the warnings and the state.
     """
-    from directfusion.io import open_capture
-    from directfusion.io.atomic import OutputFolder, fingerprint_of
-
     with open_capture(capture, rig=rig, fps=arguments.get("fps"), depth_scale=arguments.get("depth_scale")) as cap:
         cap.rig.require_registered(cap.path)
-        from directfusion.slam.system import Reconstruction
+        from directfusion.slam.system import Reconstruction  # OpenCV: on use, not at CLI start-up
 
         n = len(cap) if max_frames is None else min(max_frames, len(cap))
         system = Reconstruction(cap.rig, cfg, viewer=viewer)
@@ -158,8 +158,7 @@ def reconstruct_one(capture: str, out: str | Path, rig: str | None, cfg, argumen
 def _write_mesh(result, out_dir: Path, warnings: list[str]) -> dict | None:
     """``mesh.ply`` of the run's map, written before ``trajectory.tum`` (which marks a complete
     run); a map with no surface to mesh is a warning, not a failed reconstruction."""
-    from directfusion.cli.mesh import write_mesh
-    from directfusion.surfel.mesh import MeshError
+    from directfusion.surfel.mesh import MeshError  # OpenCV: on use, not at CLI start-up
 
     if result.fusion is None or len(result.fusion.cloud) == 0:
         warnings.append("no mesh.ply: the map is empty")
@@ -189,7 +188,7 @@ def command(
     scheduler: Optional[str] = typer.Option(None, "--scheduler", help="Run one task per capture on a Dask cluster: tcp://HOST:PORT of a `dask scheduler`, or local:N for N local worker processes."),
     rerun: Optional[str] = typer.Option(None, "--rerun", metavar="FILE.rrd|spawn", help=RERUN_HELP + " One capture, without --scheduler."),
 ) -> None:
-    from directfusion.surfel.render import parse_preview_pose
+    from directfusion.surfel.render import parse_preview_pose  # OpenCV: on use, not at CLI start-up
 
     if rerun is not None and (len(captures) > 1 or scheduler is not None):
         raise typer.BadParameter("records one capture run here, not several or on a cluster", param_hint="--rerun")

@@ -16,6 +16,11 @@ import typer
 
 from directfusion.cli import common
 from directfusion.errors import OutputError
+from directfusion.geometry import as_rigid
+from directfusion.io.atomic import check_output_file
+from directfusion.io.ply import read_surfel_ply
+from directfusion.io.trajectory import read_tum
+from directfusion.rig import load_rig
 
 __all__ = ["command"]
 
@@ -29,13 +34,8 @@ def command(
     frame: Optional[int] = typer.Option(None, "--frame", help="Which pose of --trajectory: its N-th line (0-based, comments skipped)."),
     depth: Optional[Path] = typer.Option(None, "--depth", help="Also write the rendered depth: 16-bit PNG in the rig's depth units, 0 = nothing."),
 ) -> None:
-    # the stage is imported here, not at the top, so that building the command table stays cheap
-    from directfusion.geometry import as_rigid
-    from directfusion.io.atomic import check_output_file
+    # the stage (OpenCV) is imported here, not at the top, so that building the command table stays cheap
     from directfusion.io.images import write_color, write_depth
-    from directfusion.io.ply import read_surfel_ply
-    from directfusion.io.trajectory import read_tum
-    from directfusion.rig import load_rig
     from directfusion.surfel.render import PoseSpecError, depth_units, parse_pose, render_cloud
 
     if (pose is None) == (trajectory is None):

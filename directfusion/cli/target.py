@@ -8,6 +8,7 @@ import typer
 
 from directfusion.cli import common
 from directfusion.errors import OutputError
+from directfusion.io.atomic import atomic_write_bytes, atomic_write_text, check_output_file
 
 
 def command(
@@ -16,9 +17,9 @@ def command(
     paper: str = typer.Option("A4", "--paper", help="A4 or A3 (orientation chosen to fit)."),
 ) -> None:
     """Write a printable checkerboard (SVG or PDF) at exact scale."""
+    # the calibration stage (OpenCV, scipy) is imported when the command runs, not at CLI start-up
     from directfusion.calib import load_board
     from directfusion.calib.target import board_pdf, board_svg, layout
-    from directfusion.io.atomic import atomic_write_bytes, atomic_write_text, check_output_file
 
     b = load_board(board)
     suffix = out.suffix.lower()

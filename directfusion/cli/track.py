@@ -31,7 +31,7 @@ __all__ = ["command", "load_tracker_config", "write_outputs"]
 def load_tracker_config(path: str | Path | None, overrides: dict[str, Any] | None = None):
     """A :class:`~directfusion.slam.TrackerConfig` from an optional YAML file (a mapping of options,
     or a ``config.yaml`` written by ``track``, whose ``config`` section is used) and explicit overrides."""
-    from directfusion.slam.tracker import TrackerConfig
+    from directfusion.slam.tracker import TrackerConfig  # OpenCV: on use, not at CLI start-up
 
     return load_config_file(TrackerConfig, path, "track", "tracker", overrides)
 
@@ -52,7 +52,7 @@ def command(
     max_frames: Optional[int] = typer.Option(None, "--max-frames", min=1, help="Track only the first N frames."),
     rerun: Optional[str] = typer.Option(None, "--rerun", metavar="FILE.rrd|spawn", help=RERUN_HELP),
 ) -> None:
-    from directfusion.slam.tracker import track_capture
+    from directfusion.slam.tracker import track_capture  # OpenCV: on use, not at CLI start-up
 
     if rerun is not None:
         check_rerun_target(rerun, [capture])  # a bad path is refused before the long run

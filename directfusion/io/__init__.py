@@ -34,6 +34,8 @@ def open_capture(
     if not p.exists():
         raise CaptureError("capture not found", p)
     if fps is not None or depth_scale is not None:
+        # the readers (OpenCV's image codecs) are imported when a capture is opened, not with
+        # directfusion.io: the CLI's start-up and io's light parts (atomic, trajectory) stay cheap
         from directfusion.io.capture_folder import is_capture_folder
         from directfusion.io.image_folder import is_image_folder
         from directfusion.io.tum import is_tum_folder
@@ -44,10 +46,11 @@ def open_capture(
                                f"{'timestamps' if fps is not None else 'depth units'}", p)
     if p.is_file():
         if p.suffix.lower() in REALSENSE_SUFFIXES:
-            from directfusion.io.realsense import RealSenseCapture
+            from directfusion.io.realsense import RealSenseCapture  # OpenCV, librealsense: see above
 
             return RealSenseCapture(p, rig=rig_obj)
         raise CaptureError(f"unknown capture file type {p.suffix!r}; expected a RealSense .bag/.db3 or a folder", p)
+    # the readers (OpenCV's image codecs): imported here, not with directfusion.io (see above)
     from directfusion.io.capture_folder import CaptureFolder, is_capture_folder
     from directfusion.io.image_folder import ImageFolderCapture, RecorderFolderCapture, is_image_folder, is_recorder_folder
     from directfusion.io.tum import TumCapture, is_tum_folder

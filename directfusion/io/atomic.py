@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import hashlib
 import json
 import logging
 import os
@@ -437,8 +438,6 @@ class OutputFolder:
 
 def fingerprint_of(doc: Any) -> str:
     """A short hash of a JSON-able description of a run's inputs and settings (for the marker)."""
-    import hashlib
-
     text = json.dumps(doc, sort_keys=True, default=str)
     return hashlib.sha256(text.encode("utf-8")).hexdigest()[:16]
 

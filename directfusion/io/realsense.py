@@ -38,6 +38,8 @@ import heapq
 import logging
 import os
 import queue
+import sqlite3
+import struct
 import threading
 import time
 import weakref
@@ -627,8 +629,6 @@ def stored_frame_counts(path: str | Path) -> dict[str, int] | None:
 
 
 def _db3_counts(p: Path) -> dict[str, int]:
-    import sqlite3
-
     con = sqlite3.connect(f"file:{p}?mode=ro", uri=True)
     try:
         try:
@@ -651,8 +651,6 @@ def _db3_counts(p: Path) -> dict[str, int]:
 
 def _bag_counts(p: Path) -> dict[str, int]:
     """Message counts per image stream from a ROS1 bag v2.0 index (connection + chunk-info records)."""
-    import struct
-
     with open(p, "rb") as f:
         if f.read(13) != b"#ROSBAG V2.0\n":
             raise ValueError("not a ROS bag v2.0")
