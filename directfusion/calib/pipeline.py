@@ -33,7 +33,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
-from directfusion.calib._threads import blas_threads
+from directfusion.blas import blas_threads
 from directfusion.calib.board import Board, load_board
 from directfusion.calib.detect import Detection, DetectionConfig, ImageRef
 from directfusion.calib.findings import Findings, Rejection

@@ -33,7 +33,10 @@ log = logging.getLogger(__name__)
 
 __all__ = ["optimize_pose_graph", "edge_residuals", "adjoints"]
 
-_DENSE_MAX = 240  # unknowns up to which the normal equations are solved dense
+# unknowns (100 free keyframes) up to which the normal equations are solved dense: on one BLAS
+# thread (reconstruct runs on one, directfusion.blas) such a dense solve takes milliseconds, less
+# than importing scipy.sparse for the first whole-graph optimisation of a run costs
+_DENSE_MAX = 600
 
 
 def adjoints(T: np.ndarray) -> np.ndarray:

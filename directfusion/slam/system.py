@@ -50,6 +50,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from directfusion.blas import blas_threads
 from directfusion.config import ConfigError, option, validate
 from directfusion.errors import TrackingError
 from directfusion.frame import Capture, Frame
@@ -233,6 +234,12 @@ class Reconstruction:
         (``complete`` False: the trajectory so far) before the error propagates.
         """
         self._setup(capture, max_frames)
+        # one BLAS thread for the whole run: the back end's solves are small and every core is
+        # taken by the pipeline's own threads (directfusion.blas)
+        with blas_threads(1):
+            return self._run(progress, on_failure)
+
+    def _run(self, progress, on_failure) -> ReconstructionResult:
         try:
             self._start_threads()
             self._track_all(progress)

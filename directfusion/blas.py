@@ -1,6 +1,10 @@
 """Run small linear algebra on one BLAS thread.
 
-The solvers' vectors (10-20 thousand residuals) cross OpenBLAS's threading threshold, and on a
+Used by the calibration solvers and by ``reconstruct`` (:meth:`directfusion.slam.system.Reconstruction.run`),
+whose back end solves pose graphs of some hundred unknowns while four other threads keep the cores
+busy: OpenBLAS's threads then spin waiting for a core and cost more CPU than the solve itself.
+
+The calibration solvers' vectors (10-20 thousand residuals) cross OpenBLAS's threading threshold, and on a
 loaded 2-core machine a multithreaded ``ddot`` of that size waits milliseconds for its threads:
 ``np.linalg.norm`` inside scipy's ``lsmr`` made one joint solve 15 s instead of 0.9 s. This
 context manager sets the thread count of every OpenBLAS loaded in the process (numpy's and
