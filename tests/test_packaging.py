@@ -55,7 +55,7 @@ def test_entry_point_and_extras():
     project = tomllib.loads((ROOT / "pyproject.toml").read_text(encoding="utf-8"))["project"]
     assert project["scripts"]["directfusion"] == "directfusion.cli.app:main"
     deps = " ".join(project["dependencies"])
-    for d in ("numpy", "scipy", "opencv-contrib-python-headless", "torch", "kornia", "trimesh", "pyrealsense2", "pyyaml", "typer", "rich"):
+    for d in ("numpy", "scipy", "opencv-contrib-python-headless", "imagecodecs", "torch", "kornia", "trimesh", "pyrealsense2", "pyyaml", "typer", "rich"):
         assert d in deps, d
     extras = project["optional-dependencies"]
     assert any(x.startswith("evo") for x in extras["dev"]) and any(x.startswith("hypothesis") for x in extras["dev"])

@@ -3,14 +3,22 @@
 Errors name the file and say what is wrong with it (missing, empty, truncated, not an image, wrong
 bit depth, channel count or size). Writes are atomic and byte-deterministic (same array, same
 bytes), which resumable commands rely on.
+
+PNGs are decoded by libpng through ``imagecodecs`` rather than through OpenCV: the same pixels
+(the tests compare them), in RGB order already, faster on the 640x480 frames of an RGB-D capture
+(``bench/decode.py``), with the GIL released as OpenCV does, and every libpng error (a CRC
+mismatch, damaged compressed data) comes back as an exception: OpenCV's libpng prints its own
+``libpng error: ...`` lines on stderr before it gives up, which needed a walk over every chunk's
+CRC in Python before each decode to keep them off the terminal (and still let damaged data with
+valid CRCs through). Other formats go through OpenCV.
 """
 
 from __future__ import annotations
 
-import zlib
 from pathlib import Path
 
 import cv2
+import imagecodecs
 import numpy as np
 
 from directfusion.camera import image_size_problem
@@ -39,34 +47,10 @@ def read_image_bytes(path: str | Path) -> bytes:
     if data.startswith(_PNG_SIG):
         if not data.rstrip(b"\x00").endswith(_PNG_IEND):
             raise ImageError(f"truncated PNG ({len(data)} bytes, no IEND chunk)", p)
-        _check_png_chunks(data, p)
     elif data[:2] == b"\xff\xd8":
         if b"\xff\xd9" not in data[-64:]:
             raise ImageError(f"truncated JPEG ({len(data)} bytes, no end marker)", p)
     return data
-
-
-def _check_png_chunks(data: bytes, p: Path) -> None:
-    """Walk the PNG chunks and check their CRCs (~3 % of a decode).
-
-    Damaged data is reported here, naming the chunk, instead of reaching libpng, which prints its
-    own "libpng error: ..." lines on stderr before OpenCV gives up.
-    """
-    view, n, i = memoryview(data), len(data), len(_PNG_SIG)
-    while i + 12 <= n:
-        length = int.from_bytes(view[i:i + 4], "big")
-        end = i + 12 + length
-        if end > n:
-            raise ImageError(f"not a readable image: corrupt PNG (the chunk at byte {i} claims {length} bytes, "
-                             "past the end of the file)", p)
-        kind = bytes(view[i + 4:i + 8])
-        if zlib.crc32(view[i + 4:i + 8 + length]) != int.from_bytes(view[i + 8 + length:end], "big"):
-            raise ImageError(f"not a readable image: corrupt PNG (CRC error in the {kind.decode('latin-1')!r} chunk "
-                             f"at byte {i}; the file is damaged)", p)
-        if kind == b"IEND":
-            return
-        i = end
-    raise ImageError(f"truncated PNG ({n} bytes, no IEND chunk)", p)
 
 
 _JPEG_SOF = set(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}  # frame headers (not DHT, JPG, DAC)
@@ -143,10 +127,11 @@ def image_size(data: bytes, path: str | Path | None = None) -> tuple[int, int]:
     raise bad("unsupported format (directfusion reads PNG, JPEG, BMP, TIFF and PNM images)")
 
 
-def _decode(path: Path, flags: int, shape: tuple[int, int] | None = None, what: str = "") -> np.ndarray:
-    """Decode ``path`` once its header's size is known to be ``shape`` (``(H, W)``, when given) and
-    within :func:`~directfusion.camera.image_size_problem`'s bounds: nothing is allocated for a size
-    that would be refused anyway."""
+def _decode(path: Path, shape: tuple[int, int] | None = None, what: str = "") -> np.ndarray:
+    """Decode ``path`` as stored (bit depth and channels unchanged, colour in **RGB(A)** order) once
+    its header's size is known to be ``shape`` (``(H, W)``, when given) and within
+    :func:`~directfusion.camera.image_size_problem`'s bounds: nothing is allocated for a size that
+    would be refused anyway."""
     data = read_image_bytes(path)
     width, height = image_size(data, path)
     if shape is not None and (height, width) != tuple(shape):
@@ -154,9 +139,23 @@ def _decode(path: Path, flags: int, shape: tuple[int, int] | None = None, what: 
     too_large = image_size_problem(width, height)
     if too_large:
         raise ImageError(f"image header says {too_large}", path)
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
-    if img is None:
-        raise ImageError("not a readable image (corrupt or unsupported format)", path)
+    if data.startswith(_PNG_SIG):
+        try:
+            img = imagecodecs.png_decode(data)
+        except (imagecodecs.PngError, UnicodeDecodeError):
+            # libpng refused the data (a CRC mismatch, damaged compressed data). Its message is not
+            # quoted: imagecodecs reads it after libpng left the function that formatted it, so it
+            # may be garbled, or not even decode as text (the UnicodeDecodeError).
+            raise ImageError("not a readable image: corrupt PNG (a checksum or the compressed data is damaged)",
+                             path) from None
+        if img.ndim == 3 and img.shape[2] == 2:  # grey + alpha, as OpenCV expands it
+            img = np.dstack([img[..., 0], img[..., 0], img[..., 0], img[..., 1]])
+    else:
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+        if img is None:
+            raise ImageError("not a readable image (corrupt or unsupported format)", path)
+        if img.ndim == 3 and img.shape[2] in (3, 4):
+            img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB if img.shape[2] == 3 else cv2.COLOR_BGRA2RGBA)
     if img.shape[:2] != (height, width):  # the size checks above were made on the header's word
         raise ImageError(f"not a readable image: the header says {width}x{height}, the data decode to "
                          f"{img.shape[1]}x{img.shape[0]}", path)
@@ -169,18 +168,16 @@ def read_color(path: str | Path, shape: tuple[int, int] | None = None) -> np.nda
     ``shape`` ``(H, W)``, when given, is checked.
     """
     p = Path(path)
-    img = _decode(p, cv2.IMREAD_UNCHANGED, shape, "colour")
+    img = _decode(p, shape, "colour")
     if img.dtype != np.uint8:
         raise ImageError(
             f"is a {img.dtype.itemsize * 8}-bit image, expected 8-bit colour (colour and depth swapped?)", p
         )
     if img.ndim == 2:
         img = cv2.cvtColor(img, cv2.COLOR_GRAY2RGB)
-    elif img.shape[2] == 3:
-        img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
     elif img.shape[2] == 4:
-        img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGB)
-    else:
+        img = cv2.cvtColor(img, cv2.COLOR_RGBA2RGB)
+    elif img.shape[2] != 3:
         raise ImageError(f"has {img.shape[2]} channels, expected 1, 3 or 4", p)
     return img
 
@@ -188,13 +185,13 @@ def read_color(path: str | Path, shape: tuple[int, int] | None = None) -> np.nda
 def read_gray(path: str | Path) -> np.ndarray:
     """An 8-bit image as ``(H, W)`` uint8 grey (calibration images: IR or colour)."""
     p = Path(path)
-    img = _decode(p, cv2.IMREAD_UNCHANGED)
+    img = _decode(p)
     if img.dtype == np.uint16:
         img = (img >> 8).astype(np.uint8)
     elif img.dtype != np.uint8:
         raise ImageError(f"unsupported pixel type {img.dtype}", p)
     if img.ndim == 3:
-        code = cv2.COLOR_BGRA2GRAY if img.shape[2] == 4 else cv2.COLOR_BGR2GRAY
+        code = cv2.COLOR_RGBA2GRAY if img.shape[2] == 4 else cv2.COLOR_RGB2GRAY
         img = cv2.cvtColor(img, code)
     return img
 
@@ -202,7 +199,7 @@ def read_gray(path: str | Path) -> np.ndarray:
 def read_depth(path: str | Path, shape: tuple[int, int] | None = None) -> np.ndarray:
     """A 16-bit depth PNG as ``(H, W)`` uint16 raw units."""
     p = Path(path)
-    img = _decode(p, cv2.IMREAD_UNCHANGED, shape, "depth")
+    img = _decode(p, shape, "depth")
     if img.dtype != np.uint16:
         raise ImageError(
             f"is an {img.dtype.itemsize * 8}-bit image, expected 16-bit depth (colour and depth swapped?)", p
