@@ -70,17 +70,17 @@ def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
 
 
 def hat(w: np.ndarray) -> np.ndarray:
-    """Skew-symmetric matrices ``(..., 3, 3)`` of vectors ``(..., 3)``: ``hat(w) @ x == cross(w, x)``."""
+    """Skew-symmetric matrices ``(..., 3, 3)`` of vectors ``(..., 3)``: ``hat(w) @ x == cross(w, x)``.
+
+    Filled in place rather than stacked: the pose-graph solver calls it on every iteration, where
+    nested ``np.stack`` calls cost more than the arithmetic."""
     w = np.asarray(w, dtype=np.float64)
-    z = np.zeros(w.shape[:-1])
-    return np.stack(
-        [
-            np.stack([z, -w[..., 2], w[..., 1]], -1),
-            np.stack([w[..., 2], z, -w[..., 0]], -1),
-            np.stack([-w[..., 1], w[..., 0], z], -1),
-        ],
-        -2,
-    )
+    W = np.zeros(w.shape[:-1] + (3, 3))
+    x, y, z = w[..., 0], w[..., 1], w[..., 2]
+    W[..., 0, 1], W[..., 0, 2] = -z, y
+    W[..., 1, 0], W[..., 1, 2] = z, -x
+    W[..., 2, 0], W[..., 2, 1] = -y, x
+    return W
 
 
 # Series thresholds of the coefficients below, shared by the batched, single-vector and torch maps
@@ -152,8 +152,30 @@ def so3_exp(w: np.ndarray) -> np.ndarray:
 
 
 def so3_log(R: np.ndarray) -> np.ndarray:
-    """Axis-angle vectors ``(..., 3)`` of rotation matrices ``(..., 3, 3)``; stable near 0 and π."""
+    """Axis-angle vectors ``(..., 3)`` of rotation matrices ``(..., 3, 3)``; stable near 0 and π.
+
+    The formula of :func:`log6`: θ from ``atan2(|R - Rᵀ|/2, (tr R - 1)/2)`` (exact at every angle),
+    the axis from the antisymmetric part; rotations within 1e-3 of π take the quaternion route
+    (:func:`_so3_log_quat`), because the axis needs the symmetric part of R there. The quaternion
+    route everywhere costs several times more, and the pose-graph solver takes this log of every
+    edge on every cost evaluation."""
     R = np.asarray(R, dtype=np.float64)
+    a = R[..., 2, 1] - R[..., 1, 2]
+    b = R[..., 0, 2] - R[..., 2, 0]
+    d = R[..., 1, 0] - R[..., 0, 1]
+    s2 = 0.5 * np.sqrt(a * a + b * b + d * d)  # sin θ
+    th = np.arctan2(s2, (R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2] - 1.0) * 0.5)
+    small = th < _SERIES_A
+    k = np.where(small, 0.5 + th * th / 12.0, th / (2.0 * np.where(small, 1.0, s2)))  # θ / (2 sin θ)
+    w = np.stack([a * k, b * k, d * k], -1)
+    near_pi = th > math.pi - 1e-3
+    if np.any(near_pi):
+        w[near_pi] = _so3_log_quat(R[near_pi])
+    return w
+
+
+def _so3_log_quat(R: np.ndarray) -> np.ndarray:
+    """:func:`so3_log` through the quaternion (stable at every angle, π included)."""
     q = R_to_quat(R)  # (x, y, z, w), w >= 0
     v = q[..., :3]
     s = np.linalg.norm(v, axis=-1)

@@ -26,7 +26,7 @@ from typing import Iterable
 
 import numpy as np
 
-from directfusion.geometry import hat, inv_T, orthonormalise, se3_exp, se3_log
+from directfusion.geometry import hat, orthonormalise, se3_exp, se3_log
 from directfusion.slam.posegraph import Edge, PoseGraph, PoseGraphResult
 
 log = logging.getLogger(__name__)
@@ -51,17 +51,30 @@ def adjoints(T: np.ndarray) -> np.ndarray:
 
 def _jr_inv(r: np.ndarray) -> np.ndarray:
     """``(E, 6, 6)`` first-order inverse right Jacobians ``I + ½ ad(r)`` of twists ``(E, 6)``."""
-    v, w = hat(r[:, :3]), hat(r[:, 3:])
-    J = np.tile(np.eye(6), (len(r), 1, 1))
-    J[:, :3, :3] += 0.5 * w
-    J[:, :3, 3:] += 0.5 * v
-    J[:, 3:, 3:] += 0.5 * w
+    hv, hw = hat(0.5 * r[:, :3]), hat(0.5 * r[:, 3:])
+    J = np.zeros((len(r), 6, 6))
+    J[:, :3, :3] = hw
+    J[:, :3, 3:] = hv
+    J[:, 3:, 3:] = hw
+    d = np.arange(6)
+    J[:, d, d] += 1.0
     return J
+
+
+def _relative(Ti: np.ndarray, Tj: np.ndarray) -> np.ndarray:
+    """``T_i⁻¹ T_j`` of poses ``(E, 4, 4)`` from the blocks (``Rᵢᵀ Rⱼ``, ``Rᵢᵀ (tⱼ - tᵢ)``): one product
+    of rotations instead of an inverse and a 4x4 product."""
+    Rit = Ti[:, :3, :3].transpose(0, 2, 1)
+    out = np.zeros_like(Ti)
+    out[:, :3, :3] = Rit @ Tj[:, :3, :3]
+    out[:, :3, 3] = (Rit @ (Tj[:, :3, 3] - Ti[:, :3, 3])[:, :, None])[:, :, 0]
+    out[:, 3, 3] = 1.0
+    return out
 
 
 def edge_residuals(Ti: np.ndarray, Tj: np.ndarray, Zinv: np.ndarray) -> np.ndarray:
     """Unwhitened residuals ``(E, 6)`` ``log(Z⁻¹ T_i⁻¹ T_j)`` of edges (poses ``(E, 4, 4)``)."""
-    return se3_log(Zinv @ inv_T(Ti) @ Tj)
+    return se3_log(Zinv @ _relative(Ti, Tj))
 
 
 def optimize_pose_graph(
@@ -102,9 +115,10 @@ def optimize_pose_graph(
     jj = np.array([e.j for e in edges])
     ci = np.array([col.get(e.i, -1) for e in edges])
     cj = np.array([col.get(e.j, -1) for e in edges])
-    Zinv = inv_T(np.stack([e.T_i_j for e in edges]))
-    L = np.linalg.cholesky(np.stack([e.information for e in edges]) + 1e-12 * np.eye(6)).transpose(0, 2, 1)  # whitening
+    Zinv = np.stack([e.T_j_i for e in edges])
+    L = np.stack([e.whitening for e in edges])
     robust = np.array([e.robust for e in edges])
+    any_robust = bool(robust.any())
     c2 = float(loop_scale) ** 2
     # the poses involved as one (N, 4, 4) array: the free nodes first (in column order), then the
     # fixed ones the edges reach; edges index it
@@ -114,6 +128,25 @@ def optimize_pose_graph(
     poses = np.stack([np.asarray(graph.nodes[n], dtype=np.float64) for n in order])
     pi = np.array([at[i] for i in ii.tolist()])
     pj = np.array([at[j] for j in jj.tolist()])
+    n = 6 * F
+    # where each edge's blocks go: the normal equations are assembled by one bincount over flat
+    # indices (blocks of a node pair summed in edge order), not a scatter per block kind
+    mi, mj = ci >= 0, cj >= 0
+    both = mi & mj
+    ar = np.arange(6)
+    dense = n <= _DENSE_MAX
+
+    def flat_blocks(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        rr = (a[:, None, None] * 6 + ar[None, :, None]) + np.zeros((1, 1, 6), np.int64)
+        cc = (b[:, None, None] * 6 + ar[None, None, :]) + np.zeros((1, 6, 1), np.int64)
+        return rr.ravel(), cc.ravel()
+
+    blocks = [flat_blocks(ci[mi], ci[mi]), flat_blocks(cj[mj], cj[mj]), flat_blocks(ci[both], cj[both]),
+              flat_blocks(cj[both], ci[both])]
+    rows = np.concatenate([b[0] for b in blocks])
+    cols = np.concatenate([b[1] for b in blocks])
+    flat = rows * n + cols
+    grows = np.concatenate([(ci[mi, None] * 6 + ar).ravel(), (cj[mj, None] * 6 + ar).ravel()])
 
     def stack(P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return P[pi], P[pj]
@@ -121,10 +154,10 @@ def optimize_pose_graph(
     def cost_of(P: np.ndarray) -> tuple[float, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         Ti, Tj = stack(P)
         r = edge_residuals(Ti, Tj, Zinv)
-        rw = np.einsum("eab,eb->ea", L, r)
+        rw = (L @ r[:, :, None])[:, :, 0]
         s = (rw * rw).sum(1)
         rho = s.copy()
-        if robust.any():
+        if any_robust:
             rho[robust] = c2 * np.log1p(s[robust] / c2)
         return 0.5 * float(rho.sum()), r, rw, s, (Ti, Tj)
 
@@ -132,55 +165,30 @@ def optimize_pose_graph(
     cost = cost0
     lam = 1e-4
     solves = 0
-    n = 6 * F
     for _ in range(int(iterations)):
         w = np.ones(E)
-        if robust.any():
+        if any_robust:
             w[robust] = 1.0 / (1.0 + s[robust] / c2)
-        Jr = _jr_inv(r)
-        Jj = np.einsum("eab,ebc->eac", L, Jr)  # whitened d r / d delta_j
-        Ji = -np.einsum("eab,ebc->eac", Jj, adjoints(inv_T(Tj) @ Ti))
-        Jiw, Jjw = Ji * w[:, None, None], Jj * w[:, None, None]
-        Hii = np.einsum("eba,ebc->eac", Jiw, Ji)
-        Hjj = np.einsum("eba,ebc->eac", Jjw, Jj)
-        Hij = np.einsum("eba,ebc->eac", Jiw, Jj)
-        gi = np.einsum("eba,eb->ea", Jiw, rw)
-        gj = np.einsum("eba,eb->ea", Jjw, rw)
-        g = np.zeros(n)
-        mi, mj = ci >= 0, cj >= 0
-        np.add.at(g.reshape(F, 6), ci[mi], gi[mi])
-        np.add.at(g.reshape(F, 6), cj[mj], gj[mj])
-        if n <= _DENSE_MAX:
-            Hb = np.zeros((F, F, 6, 6))
-            np.add.at(Hb, (ci[mi], ci[mi]), Hii[mi])
-            np.add.at(Hb, (cj[mj], cj[mj]), Hjj[mj])
-            both = mi & mj
-            np.add.at(Hb, (ci[both], cj[both]), Hij[both])
-            np.add.at(Hb, (cj[both], ci[both]), Hij[both].transpose(0, 2, 1))
-            Hd = Hb.transpose(0, 2, 1, 3).reshape(n, n)
+        Jj = L @ _jr_inv(r)  # whitened d r / d delta_j
+        Ji = -(Jj @ adjoints(_relative(Tj, Ti)))
+        JiwT = (Ji * w[:, None, None]).transpose(0, 2, 1)
+        JjwT = (Jj * w[:, None, None]).transpose(0, 2, 1)
+        Hij = JiwT @ Jj
+        vals = np.concatenate([(JiwT @ Ji)[mi].ravel(), (JjwT @ Jj)[mj].ravel(), Hij[both].ravel(),
+                               Hij[both].transpose(0, 2, 1).ravel()])
+        gi = (JiwT @ rw[:, :, None])[:, :, 0]
+        gj = (JjwT @ rw[:, :, None])[:, :, 0]
+        g = np.bincount(grows, weights=np.concatenate([gi[mi].ravel(), gj[mj].ravel()]), minlength=n)
+        if dense:
+            Hd = np.bincount(flat, weights=vals, minlength=n * n).reshape(n, n)
         else:
             import scipy.sparse as sp  # heavy (~0.5 s): only graphs too large for the dense solve
             from scipy.sparse.linalg import spsolve
 
-            rows, cols, vals = [], [], []
-            ar = np.arange(6)
-
-            def put(a: np.ndarray, b: np.ndarray, blocks: np.ndarray) -> None:
-                rr = (a[:, None, None] * 6 + ar[None, :, None]) + np.zeros((1, 1, 6), np.int64)
-                cc = (b[:, None, None] * 6 + ar[None, None, :]) + np.zeros((1, 6, 1), np.int64)
-                rows.append(rr.ravel())
-                cols.append(cc.ravel())
-                vals.append(blocks.ravel())
-
-            put(ci[mi], ci[mi], Hii[mi])
-            put(cj[mj], cj[mj], Hjj[mj])
-            both = mi & mj
-            put(ci[both], cj[both], Hij[both])
-            put(cj[both], ci[both], Hij[both].transpose(0, 2, 1))
-            Hs = sp.csc_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n))
+            Hs = sp.csc_matrix((vals, (rows, cols)), shape=(n, n))
         improved = converged = False
         for _attempt in range(6):
-            if n <= _DENSE_MAX:
+            if dense:
                 A = Hd + lam * np.diag(np.diag(Hd) + 1e-9)
                 try:
                     delta = -np.linalg.solve(A, g)

@@ -85,63 +85,101 @@ def unroll_features(features: OrbFeatures, angular_velocity: np.ndarray, readout
 
 
 class PointGrid:
-    """2-D points bucketed in square cells of side ``cell``, for the neighbours of many queries
-    within ``cell`` at once (numpy only, no Python loop over points: the same answer as a KD-tree
-    without importing scipy on the reconstruct path)."""
+    """2-D points bucketed in square cells as wide as ``radius``, for the up to ``k`` nearest
+    points within ``radius`` of many queries at once (numpy only, no Python loop over points: the
+    answer of a KD-tree without importing scipy on the reconstruct path). A query's candidates are
+    the points of the 3x3 cells around its own; the grid has two empty cells around the points,
+    so that a query whose neighbourhood leaves the grid has no point within the radius and is
+    dropped.
+    """
 
-    def __init__(self, points: np.ndarray, cell: float):
+    def __init__(self, points: np.ndarray, radius: float):
         self.points = np.asarray(points, np.float64).reshape(-1, 2)
-        self.cell = float(cell)
-        ij = np.floor(self.points / self.cell).astype(np.int64) if len(self.points) else np.zeros((0, 2), np.int64)
-        self.origin = ij.min(axis=0) - 2 if len(ij) else np.zeros(2, np.int64)  # two empty cells around
+        self.radius = float(radius)
+        ij = np.floor(self.points / self.radius).astype(np.int64) if len(self.points) else np.zeros((0, 2), np.int64)
+        self.origin = ij.min(axis=0) - 2 if len(ij) else np.zeros(2, np.int64)
         ij = ij - self.origin
         self.shape = (ij.max(axis=0) + 3) if len(ij) else np.ones(2, np.int64)
         flat = ij[:, 0] * self.shape[1] + ij[:, 1]
-        self.order = np.argsort(flat, kind="stable")  # points by cell
+        self.order = np.argsort(flat, kind="stable")  # points by cell, by index within a cell
+        self._x = self.points[self.order, 0].copy()  # coordinates in that order, for 1-D gathers
+        self._y = self.points[self.order, 1].copy()
         counts = np.bincount(flat, minlength=int(self.shape[0] * self.shape[1]))
         self.start, self.count = np.cumsum(counts) - counts, counts
+        r = np.arange(-1, 2)
+        self._offsets = (r[:, None] * self.shape[1] + r[None, :]).ravel()
 
     def nearest(self, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         """Pairs ``(query index, point index)``: for each query its up to ``k`` nearest points
-        within ``cell`` (inclusive), by query and then by distance."""
+        within ``radius`` (inclusive; equal distances: the lower point index first), grouped by
+        query in increasing order; within a query the pairs are in no particular order (the
+        guided matcher takes minima, and a sort per query would cost more than the search).
+
+        The ``k`` nearest are found without sorting: in a query with more than ``k`` candidates,
+        the ``k``-th smallest squared distance (``np.partition`` on a padded table) is the
+        threshold; candidates below it are taken, and of those equal to it the lowest indices."""
         q = np.asarray(queries, np.float64).reshape(-1, 2)
         empty = (np.zeros(0, np.int64), np.zeros(0, np.int64))
-        if not len(q) or not len(self.points):
+        if not len(q) or not len(self.points) or k < 1:
             return empty
         with np.errstate(invalid="ignore"):
-            c = np.floor(q / self.cell) - self.origin
-        # a query whose cell is outside the grid (or not finite) has no point within one cell
+            c = np.floor(q / self.radius) - self.origin
+        # not finite, or too far from the points for any to be within the radius
         ok = np.all((c >= 1) & (c <= self.shape - 2), axis=1)
         qi0 = np.flatnonzero(ok)
         ij = c[qi0].astype(np.int64)
-        flat = ij[:, 0] * self.shape[1] + ij[:, 1]
-        offs = (np.arange(-1, 2)[:, None] * self.shape[1] + np.arange(-1, 2)[None, :]).ravel()
-        cells = (flat[:, None] + offs).ravel()  # (Q * 9,) neighbouring cells
+        cells = ((ij[:, 0] * self.shape[1] + ij[:, 1])[:, None] + self._offsets).ravel()
         lo, n = self.start[cells], self.count[cells]
         total = int(n.sum())
         if not total:
             return empty
-        qi = np.repeat(np.repeat(qi0, 9), n)
-        # pair p of run r (a query's cell) is sorted point lo[r] + (p - first pair of run r)
-        pj = self.order[np.repeat(lo - (np.cumsum(n) - n), n) + np.arange(total)]
-        e = self.points[pj] - q[qi]
-        d2 = e[:, 0] * e[:, 0] + e[:, 1] * e[:, 1]
-        keep = d2 <= self.cell * self.cell
-        qi, pj, d2 = qi[keep], pj[keep], d2[keep]
-        o = np.argsort(qi * (2.0 * self.cell * self.cell + 1.0) + d2, kind="stable")  # by query, then distance
-        qi, pj = qi[o], pj[o]
-        first = np.r_[0, np.flatnonzero(qi[1:] != qi[:-1]) + 1]
-        rank = np.arange(len(qi)) - np.repeat(first, np.diff(np.r_[first, len(qi)]))
-        sel = rank < k
-        return qi[sel], pj[sel]
+        qi = np.repeat(qi0, n.reshape(len(qi0), -1).sum(1))
+        # pair p of run r (a cell of a query) is sorted point lo[r] + (p - first pair of run r)
+        pos = np.repeat(lo - (np.cumsum(n) - n), n) + np.arange(total)
+        dx = self._x[pos] - q[:, 0][qi]
+        dy = self._y[pos] - q[:, 1][qi]
+        d2 = dx * dx + dy * dy
+        keep = np.flatnonzero(d2 <= self.radius * self.radius)
+        if not len(keep):
+            return empty
+        qi, pos, d2 = qi[keep], pos[keep], d2[keep]
+        first = np.flatnonzero(np.r_[True, qi[1:] != qi[:-1]])
+        size = np.diff(np.r_[first, len(qi)])
+        big = np.flatnonzero(size > k)
+        if len(big):
+            g = np.repeat(np.arange(len(first)), size)  # group (query) of each pair
+            row = np.full(len(first), -1)
+            row[big] = np.arange(len(big))
+            inbig = np.flatnonzero(row[g] >= 0)
+            table = np.full((len(big), int(size[big].max())), np.inf)
+            table[row[g[inbig]], inbig - first[g[inbig]]] = d2[inbig]
+            thr = np.full(len(first), np.inf)
+            thr[big] = np.partition(table, k - 1, axis=1)[:, k - 1]
+            t = thr[g]
+            sel = d2 < t
+            tie = np.flatnonzero(d2 == t)  # at least one per big group
+            n_less = np.bincount(g[sel], minlength=len(first))
+            pidx = self.order[pos[tie]]
+            tie = tie[np.lexsort((pidx, g[tie]))]  # by group, then point index
+            tg = g[tie]
+            tfirst = np.flatnonzero(np.r_[True, tg[1:] != tg[:-1]])
+            trank = np.arange(len(tie)) - np.repeat(tfirst, np.diff(np.r_[tfirst, len(tie)]))
+            sel[tie[n_less[tg] + trank < k]] = True
+            qi, pos = qi[sel], pos[sel]
+        return qi, self.order[pos]
 
 
 def guided_matches(ref: OrbFeatures, cur: OrbFeatures, T_cur_ref: np.ndarray, intrinsics: Intrinsics,
                    radius_px: float = 20.0, max_distance: int = 64, ratio: float = 0.9, candidates: int = 8) -> np.ndarray:
     """``(K, 2)`` pairs ``(i_ref, j_cur)``: each ``ref`` keypoint with a 3-D point, projected into ``cur``
-    by the guess ``T_cur_ref``, matched to the ``cur`` keypoint within ``radius_px`` of lowest Hamming
-    distance (at most ``max_distance``, below ``ratio`` times the second lowest); one ``ref`` point per
-    ``cur`` keypoint (the closest in descriptor space wins)."""
+    by the guess ``T_cur_ref``, matched to the one of its ``candidates`` nearest ``cur`` keypoints
+    within ``radius_px`` of lowest Hamming distance (at most ``max_distance``, below ``ratio``
+    times the second lowest); one ``ref`` point per ``cur`` keypoint (the closest in descriptor
+    space wins, the lower ``ref`` index on a tie), in increasing ``j_cur``.
+
+    The best and second best distance of each ref point are minima over its group of candidates
+    (``np.minimum.reduceat``), not a sort: a tie for the best fails the ratio test whichever of the
+    tied keypoints is taken, so the order within a group cannot change the result."""
     has3d = np.flatnonzero(np.isfinite(ref.points[:, 2]))
     if not len(has3d) or len(cur.keypoints) < 2:
         return np.zeros((0, 2), np.int64)
@@ -150,7 +188,7 @@ def guided_matches(ref: OrbFeatures, cur: OrbFeatures, T_cur_ref: np.ndarray, in
     has3d, Y = has3d[front], Y[front]
     uv = Y[:, :2] / Y[:, 2:3] * [intrinsics.fx, intrinsics.fy] + [intrinsics.cx, intrinsics.cy]
     grid = cur.__dict__.get("_grid")  # built once per feature set (a keyframe is matched to several)
-    if grid is None or grid.cell != radius_px:
+    if grid is None or grid.radius != radius_px:
         grid = cur.__dict__["_grid"] = PointGrid(cur.keypoints, radius_px)
     qi, cj = grid.nearest(uv, candidates)
     if not len(qi):
@@ -158,17 +196,18 @@ def guided_matches(ref: OrbFeatures, cur: OrbFeatures, T_cur_ref: np.ndarray, in
     a = np.ascontiguousarray(ref.descriptors).view(np.uint64)  # (M, 4): 256 bits
     b = np.ascontiguousarray(cur.descriptors).view(np.uint64)
     d = np.bitwise_count(a[has3d[qi]] ^ b[cj]).sum(1, dtype=np.int64)
-    # best and second best per ref point
-    order = np.argsort(qi * 512 + d, kind="stable")  # by ref point, then distance (d <= 256)
-    qi, cj, d = qi[order], cj[order], d[order]
-    first = np.flatnonzero(np.r_[True, qi[1:] != qi[:-1]])
-    second_d = np.full(len(first), 256)
-    has2 = np.r_[first[1:], len(qi)] - first > 1
-    second_d[has2] = d[first[has2] + 1]
-    keep = (d[first] <= max_distance) & (d[first] < ratio * second_d)
-    q, j, dd = qi[first[keep]], cj[first[keep]], d[first[keep]]
-    if not len(q):
+    first = np.flatnonzero(np.r_[True, qi[1:] != qi[:-1]])  # nearest() groups the pairs by ref point
+    best = np.minimum.reduceat(d, first)
+    g = np.repeat(np.arange(len(first)), np.diff(np.r_[first, len(qi)]))
+    is_best = d == best[g]
+    second = np.minimum.reduceat(np.where(is_best, 256, d), first)  # 256 when the best is alone
+    tied = np.add.reduceat(is_best.astype(np.int64), first) > 1
+    second[tied] = best[tied]
+    keep = (best <= max_distance) & (best < ratio * second)
+    at = np.flatnonzero(is_best & keep[g])  # one per kept ref point (its best is unique)
+    if not len(at):
         return np.zeros((0, 2), np.int64)
+    q, j, dd = qi[at], cj[at], d[at]
     # one ref point per cur keypoint
     o = np.argsort(j * 512 + dd, kind="stable")
     q, j = q[o], j[o]

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 
@@ -32,6 +33,19 @@ class Edge:
     information: np.ndarray  # (6, 6), tangent order (v, w)
     kind: str = "odometry"  # odometry | local | loop
     robust: bool = False  # Cauchy loss on this edge (loop closures)
+
+    # An edge is optimised in every window that reaches it (a keyframe's edges in up to
+    # ``optimise_window`` local optimisations, then in each loop closure's), so what the solvers
+    # derive from its measurement alone is derived once.
+    @cached_property
+    def T_j_i(self) -> np.ndarray:
+        """The measurement's inverse ``Z⁻¹`` (the residual is ``log(Z⁻¹ T_i⁻¹ T_j)``)."""
+        return inv_T(self.T_i_j)
+
+    @cached_property
+    def whitening(self) -> np.ndarray:
+        """``Lᵀ`` of the information's Cholesky factor ``L Lᵀ``: ``Lᵀ r`` is the whitened residual."""
+        return np.linalg.cholesky(self.information + 1e-12 * np.eye(6)).T
 
 
 @dataclass
@@ -74,8 +88,8 @@ class PoseGraph:
         )
 
     def _prepare(self) -> None:
-        self._Zinv = inv_T(np.stack([e.T_i_j for e in self.edges]))
-        self._sqrt_info = np.stack([np.linalg.cholesky(e.information + 1e-12 * np.eye(6)).T for e in self.edges])
+        self._Zinv = np.stack([e.T_j_i for e in self.edges])
+        self._sqrt_info = np.stack([e.whitening for e in self.edges])
 
     def _whitened(self, Ti: np.ndarray, Tj: np.ndarray) -> np.ndarray:
         Zinv = self._Zinv

@@ -131,24 +131,31 @@ def test_unroll_features_moves_rolling_shutter_keypoints_to_the_centre_row_time(
 
 def test_point_grid_finds_the_k_nearest_within_the_radius_as_brute_force_does():
     """PointGrid (the guided matcher's neighbour search) against an exhaustive search: the same
-    pairs in the same order (by query, then distance), queries outside the image or not finite
-    have none."""
+    pairs, grouped by query in increasing order, ties at the k-th distance broken by the lower
+    point index; queries outside the image or not finite have none."""
     from directfusion.slam.orbpnp import PointGrid
 
     rng = np.random.default_rng(3)
-    for _ in range(10):
+    for trial in range(10):
         P = rng.random((300, 2)) * [320, 240]
+        if trial % 2:  # clusters with exact duplicates (ORB keeps one corner at several scales): ties
+            P[150:] = P[rng.integers(0, 150, 150)]
         Q = rng.random((200, 2)) * [400, 320] - 40
         Q[:3] = [np.inf, 0], [np.nan, 5], [1e300, 1]
         qi, pj = PointGrid(P, 15.0).nearest(Q, 4)
-        want_q, want_p = [], []
+        assert np.all(np.diff(qi) >= 0)
+        got = {}
+        for q, p in zip(qi.tolist(), pj.tolist()):
+            got.setdefault(q, set()).add(p)
+        want = {}
         for i, q in enumerate(Q):
             if not np.all(np.isfinite(q)):
                 continue
             d = np.hypot(*(P - q).T)
             near = np.flatnonzero(d <= 15.0)
             near = near[np.argsort(d[near], kind="stable")][:4]
-            want_q += [i] * len(near)
-            want_p += near.tolist()
-        assert qi.tolist() == want_q and pj.tolist() == want_p
+            if len(near):
+                want[i] = set(near.tolist())
+        assert got == want
+        assert len(qi) == sum(len(v) for v in want.values())
     assert PointGrid(np.zeros((0, 2)), 5.0).nearest(Q, 4)[0].size == 0
