@@ -18,6 +18,7 @@ from __future__ import annotations
 import math
 import re
 
+import cv2
 import numpy as np
 
 from directfusion.camera import Intrinsics
@@ -200,10 +201,15 @@ def fill_gaps(rgb: np.ndarray, depth: np.ndarray, gap_px: int = 2, min_lines: in
     number of pixels filled.
     """
     H, W = depth.shape
-    ye, xe = np.nonzero(depth == 0)
-    if not len(ye) or gap_px < 1:
+    if gap_px < 1:
         return 0
     g = int(gap_px)
+    drawn = (depth > 0).astype(np.uint8)
+    # only empty pixels with something drawn within gap_px can be filled (skips the background)
+    near = cv2.dilate(drawn, np.ones((2 * g + 1, 2 * g + 1), np.uint8))
+    ye, xe = np.nonzero(near > drawn)
+    if not len(ye):
+        return 0
     pad = np.zeros((H + 2 * g, W + 2 * g), np.float32)
     pad[g:-g, g:-g] = depth
     n_dir = len(_DIRECTIONS)
