@@ -61,7 +61,7 @@ from directfusion.camera import Intrinsics
 from directfusion.config import ConfigError, option, validate
 from directfusion.errors import TrackingError
 from directfusion.frame import Capture, Frame
-from directfusion.geometry import as_rigid, exp6, inv_T, log6, orthonormalise, pose_delta
+from directfusion.geometry import KEEP_EXACT_TOL, as_rigid, exp6, inv_T, log6, nearest_rotation, orthonormalise, pose_delta
 from directfusion.io.outputs import write_outputs
 from directfusion.io.trajectory import Trajectory
 from directfusion.rig import Rig
@@ -266,6 +266,28 @@ def _repaired(T: np.ndarray, what: str) -> np.ndarray:
     return as_rigid(T, what, tol=math.inf)
 
 
+def _repaired_keyframe_poses(poses: dict[int, np.ndarray]) -> dict[int, np.ndarray]:
+    """:func:`_repaired` of every ``{kf_id: T_world_kf}`` at once, the same matrices bit for bit.
+
+    A back end hands over every keyframe an optimisation moved (dozens, after each keyframe);
+    one batched SVD costs about what one pose costs alone. A batch holding a matrix
+    :func:`~directfusion.geometry.as_rigid` refuses goes pose by pose, so that the error names it.
+    """
+    ids = list(poses)
+    try:
+        Ts = np.array([poses[k] for k in ids], dtype=np.float64)
+    except (TypeError, ValueError):
+        Ts = None
+    if (Ts is None or Ts.shape[1:] != (4, 4) or not np.isfinite(Ts).all()
+            or np.abs(Ts[:, 3] - (0.0, 0.0, 0.0, 1.0)).max() > 1e-9 or (np.linalg.det(Ts[:, :3, :3]) <= 0).any()):
+        return {k: _repaired(poses[k], f"T_world_kf of keyframe {k}") for k in ids}
+    R = nearest_rotation(Ts[:, :3, :3])
+    moved = np.linalg.norm(R - Ts[:, :3, :3], axis=(1, 2)) > KEEP_EXACT_TOL  # as_rigid keeps the others exact
+    Ts[moved, :3, :3] = R[moved]
+    Ts[:, 3] = (0.0, 0.0, 0.0, 1.0)
+    return dict(zip(ids, Ts))
+
+
 class Tracker:
     """Direct RGB-D tracker (see the module docstring).
 
@@ -357,12 +379,12 @@ class Tracker:
             if kf_id not in by_id:
                 raise TrackingError(f"set_keyframe_poses: no keyframe with id {kf_id}")
         anchor = self.reference if (self.reference is not None and self.reference.id in by_id) else self.last_keyframe
+        poses = _repaired_keyframe_poses(poses)
         C = None
         if anchor is not None and anchor.id in poses:
-            new = _repaired(poses[anchor.id], f"T_world_kf of keyframe {anchor.id}")
-            C = new @ inv_T(anchor.T_world_kf)  # world correction of the anchor
+            C = poses[anchor.id] @ inv_T(anchor.T_world_kf)  # world correction of the anchor
         for kf_id, T in poses.items():
-            by_id[kf_id].T_world_kf = _repaired(T, f"T_world_kf of keyframe {kf_id}")
+            by_id[kf_id].T_world_kf = T
         if C is not None:
             if self._T_wc is not None:
                 self._T_wc = orthonormalise(C @ self._T_wc)

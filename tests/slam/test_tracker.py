@@ -197,6 +197,30 @@ def test_set_keyframe_poses_moves_tracking(room):
     assert kf.id == kf2.id
 
 
+def test_keyframe_poses_are_repaired_in_one_batch_as_one_by_one():
+    """The batched repair of a back end's poses gives as_rigid's matrices bit for bit, and its errors."""
+    from directfusion.geometry import NonRigidError
+    from directfusion.slam.tracker import _repaired, _repaired_keyframe_poses
+
+    rng = np.random.default_rng(3)
+    poses = {}
+    for k in range(12):
+        T = se3_exp(rng.normal(size=6))
+        T[:3, :3] += rng.normal(size=(3, 3)) * (10.0 ** -rng.integers(4, 16))  # drift from 1e-4 to 1e-15
+        poses[k] = T
+    got = _repaired_keyframe_poses(poses)
+    assert list(got) == list(poses)
+    for k, T in poses.items():
+        assert np.array_equal(got[k], _repaired(T, "x")), k
+    bad = dict(poses)
+    bad[7] = np.diag([1.0, 1.0, -1.0, 1.0])  # a reflection
+    with pytest.raises(NonRigidError, match="T_world_kf of keyframe 7: rotation block has a non-positive determinant"):
+        _repaired_keyframe_poses(bad)
+    bad[7] = np.full((4, 4), np.nan)
+    with pytest.raises(NonRigidError, match="T_world_kf of keyframe 7: contains NaN"):
+        _repaired_keyframe_poses(bad)
+
+
 def test_residual_jacobian_api_matches_autograd(room):
     cap, frames = room
     tr = Tracker(cap.rig, TrackerConfig())
