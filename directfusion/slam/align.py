@@ -8,9 +8,12 @@ float32 arrays (``N`` = the level's selected points):
    the image come out NaN and need no separate test);
 3. residuals ``r = I_cur(w) - (g I_ref + b)`` and their robust weights (Student-t as DVO, or Huber);
 4. one ``(9, N) x (N, 9)`` product that yields the normal equations, the gradient and the
-   weighted error at once (the reference's ``system`` rows are ``[J, I_ref, 1, r]``).
+   weighted error at once (the reference's ``system`` rows are ``[J, I_ref, 1, r]``). The rows are
+   scaled by the square roots of the weights, so that the product is ``A A^T`` of one array, which
+   BLAS computes as a symmetric rank-k update: half the multiplications of a general product.
 
-The 8x8 solve (pose + affine brightness) and the pose update are float64. The Jacobian is the
+The 8x8 solve (pose + affine brightness, a Cholesky factorisation: the damped normal equations are
+positive definite) and the pose update are float64. The Jacobian is the
 reference's (inverse-compositional, :func:`directfusion.slam.keyframe.build_levels`); the increment
 ``delta`` found on the reference side is applied as ``T_cur_ref <- T_cur_ref exp(-delta)``, the
 left-multiplicative update ``exp(xi) T_cur_ref`` of CONVENTIONS.md with
@@ -130,8 +133,12 @@ def _t_scale2(rr: np.ndarray, nu: float, iterations: int = 5) -> float:
     """DVO's fixed point for the Student-t scale: ``s^2 = mean((nu + 1) r^2 / (nu + r^2 / s^2))``."""
     n = max(float(rr.size), 1.0)
     s2 = max(rr.sum() / n, 1e-10)
+    c = rr * ((nu + 1.0) / n)
+    d = np.empty_like(rr)
     for _ in range(iterations):
-        s2 = max(((nu + 1.0) * rr / (nu + rr / s2)).sum() / n, 1e-10)
+        np.multiply(rr, 1.0 / s2, out=d)
+        d += nu
+        s2 = max(float(np.divide(c, d, out=d).sum()), 1e-10)
     return s2
 
 
@@ -199,6 +206,7 @@ def align(
         K = lv.intrinsics.K
         max_it = opt.iterations[min(lvl, len(opt.iterations) - 1)]
         geo = _GeoLevel(lv, lvl, opt, geo_pose) if use_geo and lvl < opt.finest_level + opt.geometric_levels else None
+        A = np.empty_like(S)
         sigma2 = None
         n_valid = 0.0
         for it in range(max_it):
@@ -218,10 +226,11 @@ def align(
                 sigma2, n_valid = _initial_scale2(r, opt)
                 if n_valid < 10:
                     break
-            w = _weights(r, sigma2, opt)
+            w = np.sqrt(_weights(r, sigma2, opt))
             np.copyto(S[8], r)
             np.copyto(S[8], np.float32(0.0), where=np.isnan(r))
-            HH = ((S * w) @ S.T).astype(np.float64)
+            np.multiply(S, w, out=A)
+            HH = (A @ A.T).astype(np.float64)  # = (S * w^2) @ S.T, by a symmetric rank-k update
             H = HH[:nb, :nb] + damp * (HH[0, 0] + HH[3, 3] + 1e-12)
             gvec = HH[:nb, 8]
             if student:
@@ -234,11 +243,11 @@ def align(
                     gvec = gvec.copy()
                     gvec[:6] += scale * gg
             last = (lvl, HH, n_valid, N, sigma2)
-            try:
-                theta = np.linalg.solve(H, gvec)
-            except np.linalg.LinAlgError:
-                break
-            if not math.isfinite(float(theta.sum())):
+            ok, theta = cv2.solve(H, gvec.reshape(nb, 1), flags=cv2.DECOMP_CHOLESKY)
+            theta = theta[:, 0]
+            if not ok or not math.isfinite(float(theta.sum())):
+                if not ok and math.isfinite(float(H.sum())):
+                    break  # not positive definite (no information on some direction): keep the pose
                 finite = False
                 break
             delta = theta[:6] / g
@@ -293,7 +302,10 @@ class _GeoLevel:
         K = lv.intrinsics
         self.scale = np.float32(1 << level)  # level pixel -> level-0 pixel: u0 = (u + 0.5) 2^l - 0.5
         self.off = np.float32(0.5 * (1 << level) - 0.5)
-        self.fx, self.fy, self.cx, self.cy = K.fx, K.fy, K.cx, K.cy
+        # B @ R gives the rows (a, b, e) of n'.ray = a u + b v + e, n' = R n, and (row 3 = t) f = n'.t
+        self.B = np.array([[1.0 / K.fx, 0.0, 0.0], [0.0, 1.0 / K.fy, 0.0], [-K.cx / K.fx, -K.cy / K.fy, 1.0],
+                           [0.0, 0.0, 0.0]])
+        self.A = np.empty_like(self.G) if self.G is not None else None
         self.nu = opt.student_t_nu
         self.sigma2: float | None = None
         self.n_ok = 0.0
@@ -319,14 +331,9 @@ class _GeoLevel:
             z = cv2.remap(depth, u0[None], v0[None], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=_NAN)[0]
         else:
             z = depth.sample(u0[None], v0[None], lens_uv if self.scale == 1 else None)
-        R, t = T[:3, :3], T[:3, 3]
-        # rows: n'.ray = a u + b v + e, and f = n'.t, with n' = R n
-        M = np.empty((4, 3))
-        M[0] = R[0] / self.fx
-        M[1] = R[1] / self.fy
-        M[2] = R[2] - self.cx * M[0] - self.cy * M[1]
-        M[3] = t @ R
-        abef = M.astype(np.float32) @ lv.normals
+        B = self.B
+        B[3] = T[:3, 3]
+        abef = (B @ T[:3, :3]).astype(np.float32) @ lv.normals
         r = abef[0] * u
         r += abef[1] * v
         r += abef[2]
@@ -341,11 +348,13 @@ class _GeoLevel:
             return None, None, 0.0
         w = r * r
         w += np.float32(self.nu * self.sigma2)
+        np.sqrt(w, out=w)
         np.reciprocal(w, out=w)
-        np.fmax(w, np.float32(0.0), out=w)
+        np.fmax(w, np.float32(0.0), out=w)  # square roots of the weights, 0 where r is NaN
         np.copyto(G[6], r)
         np.copyto(G[6], np.float32(0.0), where=np.isnan(r))
-        HH = ((G * w) @ G.T).astype(np.float64) * self.sigma2  # weights 1 / (nu + r^2 / s^2)
+        np.multiply(G, w, out=self.A)
+        HH = (self.A @ self.A.T).astype(np.float64) * self.sigma2  # weights 1 / (nu + r^2 / s^2)
         used = self.sigma2
         self.sigma2 = max((self.nu + 1.0) * HH[6, 6] / self.n_ok, 1e-10)
         H, g = HH[:6, :6], -HH[:6, 6]
