@@ -357,10 +357,13 @@ class MapGraph:
         with self._opt_lock:
             t0 = time.perf_counter()
             with self._lock:
+                # the graph's pose arrays are never changed in place (an update stores a new array,
+                # and optimize_pose_graph replaces the free nodes' entries), so the snapshot shares
+                # them: a node the solver did not move is still the very array of ``before``
                 snap = PoseGraph()
-                snap.nodes = {k: v.copy() for k, v in self._graph.nodes.items()}
+                snap.nodes = dict(self._graph.nodes)
                 snap.edges = list(self._graph.edges)
-                before = {k: v.copy() for k, v in snap.nodes.items()}
+                before = dict(snap.nodes)
             first = min(snap.nodes) if snap.nodes else None
             if free is not None:
                 free = [k for k in free if k != first]  # the gauge: the first keyframe never moves
@@ -374,7 +377,7 @@ class MapGraph:
                 corr: dict[int, np.ndarray] = {}
                 moved = 0
                 for k in sorted(res.poses):
-                    if k in before and not np.array_equal(res.poses[k], before[k]):
+                    if k in before and res.poses[k] is not before[k] and not np.array_equal(res.poses[k], before[k]):
                         T = _rigid(res.poses[k])
                         corr[k] = T @ inv_T(before[k])
                         self._graph.nodes[k] = T
@@ -425,17 +428,18 @@ class LocalMapper:
         if rec.pyramid is not None and rec.id in self.graph:
             P = self.graph.poses([r.id for r in self.window] + [rec.id])
             Pj = P[rec.id]
+            Pj_inv = inv_T(Pj)
             cands = []
             for r in self.window:
                 if r.id == rec.parent or r.levels is None or r.id not in P:
                     continue
-                dt, dr = pose_delta(inv_T(Pj) @ P[r.id])
+                dt, dr = pose_delta(Pj_inv @ P[r.id])
                 if dr < c.max_rotation_deg and dt < c.max_translation * max(r.median_depth, 0.3):
                     cands.append((dr, r))
             cands.sort(key=lambda x: x[0])
             for _, r in cands[: c.neighbours]:
                 tried += 1
-                T_init = inv_T(Pj) @ P[r.id]
+                T_init = Pj_inv @ P[r.id]
                 res = align(r.levels, rec.pyramid.gray, T_init, (1.0, 0.0), self.options, rec.pyramid.depth)
                 if not res.finite or res.inlier_share < c.min_inlier_share:
                     continue
@@ -471,19 +475,20 @@ class LocalMapper:
         self._features[rec.id] = f
         P = self.graph.poses([r.id for r in self.window] + [rec.id])
         Pj = P[rec.id]
+        Pj_inv = inv_T(Pj)
         cands = []
         for r in self.window:
             g = self._features.get(r.id)  # kept while in the window (the loop closer may cull r.orb)
             if r.id not in P or g is None:
                 continue
-            dt, dr = pose_delta(inv_T(Pj) @ P[r.id])
+            dt, dr = pose_delta(Pj_inv @ P[r.id])
             if dr < 2 * c.max_rotation_deg and dt < 2 * c.max_translation * max(r.median_depth, 0.3):
                 cands.append((dr + math.degrees(dt / max(r.median_depth, 0.3)), r, g))
         cands.sort(key=lambda x: x[0])
         added = tried = 0
         for _, r, g in cands[: c.orb_neighbours]:
             tried += 1
-            pc = pnp_constraint(g, f, self.intrinsics, inv_T(Pj) @ P[r.id], min_inliers=c.orb_min_inliers)
+            pc = pnp_constraint(g, f, self.intrinsics, Pj_inv @ P[r.id], min_inliers=c.orb_min_inliers)
             if pc is None:
                 continue
             ddt, ddr = pose_delta(inv_T(P[r.id] @ pc.T_ref_cur) @ Pj)
