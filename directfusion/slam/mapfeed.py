@@ -114,7 +114,8 @@ class MapFeeder:
         self.wait_s = 0.0
         self._last_admitted: float | None = None  # tracking thread's
         self._applied: dict[int, np.ndarray] = {}  # anchor -> pose its surfels reflect (map thread's)
-        self._pending: set[int] = set()
+        self._pending: set[int] = set()  # anchors whose graph pose differs from the one applied
+        self._dirty: set[int] = set()  # of them, those whose pose changed since correct() last looked
         self._seen = 0
         self._loop_seen = 0
         self.lockstep = bool(lockstep) and bool(backend)  # without a back end the graph poses never move
@@ -147,7 +148,9 @@ class MapFeeder:
         self._steps_taken += n
         for moved, loop in taken:
             self._view.update(moved)
-            self._pending |= set(moved) & set(self._applied)
+            changed = set(moved) & set(self._applied)
+            self._pending |= changed
+            self._dirty |= changed
             self._view_loop |= loop
 
     def _pose(self, anchor: int) -> np.ndarray:
@@ -197,7 +200,9 @@ class MapFeeder:
                 return
             moved, v = g.changed_since(self._seen)
             self._seen = v
-            self._pending |= set(moved) & set(self._applied)
+            changed = set(moved) & set(self._applied)
+            self._pending |= changed
+            self._dirty |= changed
             force = everything
             if g.loop_version > self._loop_seen:
                 self._loop_seen = g.loop_version
@@ -206,11 +211,17 @@ class MapFeeder:
             self._pending |= set(self._applied)
         if not self._pending:
             return
+        # a pending anchor whose pose did not change since the last look stays below the
+        # threshold: only a forced correction looks at it again
+        look = sorted(self._pending if force or everything else self._dirty & self._pending)
+        self._dirty.clear()
+        if not look:
+            return
         t0 = time.perf_counter()
         if self.lockstep and not everything:
-            P = {k: self._view[k] for k in sorted(self._pending)}
+            P = {k: self._view[k] for k in look}
         else:
-            P = g.poses(sorted(self._pending))
+            P = g.poses(look)
         corr = {}
         for k in sorted(P):
             C = P[k] @ inv_T(self._applied[k])

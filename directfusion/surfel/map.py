@@ -576,8 +576,15 @@ class SurfelMap:
 
         ``corrections[k]`` is ``T_new_world @ inv(T_old_world)`` of that keyframe, i.e. the
         transform taking the keyframe's old world coordinates to its new ones. Positions and normals
-        move; block bounds are refreshed. Returns the number of surfels moved. Touches the whole map
-        (loop closures are rare); vectorised over surfels.
+        move; the bounds of the blocks holding moved surfels are refreshed. Returns the number of
+        surfels moved.
+
+        Finding the moved surfels reads one anchor per live surfel (a table look-up from anchor to
+        correction, so the cost does not grow with the number of corrections); only the moved
+        ones are gathered, transformed (each correction's coefficients gathered per surfel, no
+        per-surfel matrices) and written back, two 16-byte-word scatters, and only their blocks'
+        bounds are recomputed: a correction of the few keyframes local mapping moved touches
+        their surfels, not the map.
         """
         if not corrections:
             return 0
@@ -585,25 +592,36 @@ class SurfelMap:
         Ts = np.stack([as_rigid(corrections[k], f"anchor correction of keyframe {k}") for k in keys.tolist()])
         with self._lock:
             self._maintain()
-            store, F = self.store, self.store.fields
+            store = self.store
             rows = store.all_rows()
             if not len(rows):
                 return 0
-            anc = F["anchor"][rows].astype(np.int64)
-            idx = np.clip(np.searchsorted(keys, anc), 0, len(keys) - 1)
-            hit = keys[idx] == anc
-            rows, idx = rows[hit], idx[hit]
-            if not len(rows):
+            anc = store.fields["anchor"][rows]
+            lo, hi = int(anc.min()), int(anc.max())
+            use = (keys >= lo) & (keys <= hi)
+            if not use.any():
                 return 0
-            Rk = Ts[idx, :3, :3]  # (n, 3, 3) float64
-            tk = Ts[idx, :3, 3]
-            p = store.take("position", rows).astype(np.float64)
-            n = store.take("normal", rows).astype(np.float64)
-            store.put("position", rows, [(Rk[:, k, 0] * p[0] + Rk[:, k, 1] * p[1] + Rk[:, k, 2] * p[2] + tk[:, k])
-                                         .astype(np.float32) for k in range(3)])
-            store.put("normal", rows, [(Rk[:, k, 0] * n[0] + Rk[:, k, 1] * n[1] + Rk[:, k, 2] * n[2])
-                                       .astype(np.float32) for k in range(3)])
-            store.refresh_all_bounds()
+            lut = np.full(hi - lo + 1, -1, np.int32)  # anchor - lo -> index into keys (-1: not corrected)
+            lut[keys[use] - lo] = np.flatnonzero(use)
+            anc -= lo
+            idx = np.take(lut, anc)
+            hit = np.flatnonzero(idx >= 0)
+            if not len(hit):
+                return 0
+            rows, idx = np.take(rows, hit), np.take(idx, hit)  # rows stay increasing
+            coef = Ts[:, :3, :].reshape(len(Ts), 12)
+            c = [np.take(coef[:, k], idx) for k in range(12)]  # R row-major (r00 r01 r02 t0 r10 ...)
+            pc, nt = store.gather("pc", rows), store.gather("nt", rows)
+            p = pc[:, 0:3].T.astype(np.float64)
+            n = nt[:, 0:3].T.astype(np.float64)
+            for k in range(3):
+                r0, r1, r2, t = c[4 * k : 4 * k + 4]
+                pc[:, k] = r0 * p[0] + r1 * p[1] + r2 * p[2] + t
+                nt[:, k] = r0 * n[0] + r1 * n[1] + r2 * n[2]
+            store.scatter("pc", rows, pc)
+            store.scatter("nt", rows, nt)
+            b = rows // store.B
+            store.refresh_bounds(b[np.r_[True, b[1:] != b[:-1]]])
             return int(len(rows))
 
     # -- output ------------------------------------------------------------------------------

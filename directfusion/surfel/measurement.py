@@ -321,7 +321,13 @@ def measure(depth: np.ndarray, color: np.ndarray, intrinsics: Intrinsics, config
     nz += ny * g["yb"]
     nz += eb
     np.negative(nz, out=nz)
-    norm = cv2.magnitude(cv2.magnitude(nx, ny), nz)
+    # numpy, not cv2.magnitude: OpenCV's result varies in the last bit from call to call (its
+    # vectorised and scalar paths round differently and the split between them is not fixed),
+    # which made two identical runs fuse different normals and radii
+    norm = nx * nx
+    norm += ny * ny
+    norm += nz * nz
+    np.sqrt(norm, out=norm)
     ok &= norm > f32(1e-20)
     inv = f32(1) / np.maximum(norm, f32(1e-20))  # (nx = ny = nz = 0 where norm = 0)
     eb *= inv

@@ -164,3 +164,25 @@ def test_grid_subsampling_picks_the_cells_pixels(stride):
     for phase in range(stride):
         ref = img[phase : phase + stride * Hs : stride, phase : phase + stride * Ws : stride]
         assert np.array_equal(_subsample(img, phase, stride, Hs, Ws), ref)
+
+
+def test_measure_is_bitwise_repeatable():
+    """Two identical runs must fuse identical maps: the same frame measures to the same bits
+    every time, wherever its buffers happen to start in memory (OpenCV's magnitude did not: its
+    vectorised and scalar paths round differently, and which elements take which depends on the
+    buffers' alignment)."""
+    intr = Intrinsics(640, 480, 525.0, 525.0, 319.5, 239.5)
+    rng = np.random.default_rng(3)
+    # a wall facing the camera: the normals' x and y components are exactly 0 at its centre
+    depth = np.full(intr.shape, 1.8, np.float32)
+    color = rng.integers(0, 255, intr.shape + (3,), dtype=np.uint8)
+    T = np.eye(4)
+    T[:3, 3] = (0.1, -0.2, 0.3)
+    cfg = FusionConfig(stride=2)
+    first = measure(depth, color, intr, cfg, 1, T)
+    keep = []
+    for k in range(16):
+        keep.append(np.empty(300_000 + 16 * k, np.uint8))  # the next buffers start at other offsets
+        m = measure(depth, color, intr, cfg, 1, T)
+        for g in ("pc", "nt", "cr"):
+            assert m.words[g].tobytes() == first.words[g].tobytes(), (k, g)
