@@ -369,7 +369,8 @@ class MapGraph:
                 free = [k for k in free if k != first]  # the gauge: the first keyframe never moves
             elif fixed is None:
                 fixed = [first] if first is not None else []
-            res = optimize_pose_graph(snap, fixed=fixed, free=free, iterations=iterations, loop_scale=loop_scale)
+            res = optimize_pose_graph(snap, fixed=fixed, free=free, iterations=iterations, loop_scale=loop_scale,
+                                      edge_errors=False)
             with self._lock:
                 self.version += 1
                 if kind == "loop":

@@ -84,6 +84,7 @@ def optimize_pose_graph(
     iterations: int = 20,
     loop_scale: float = 1.0,
     tolerance: float = 1e-9,
+    edge_errors: bool = True,
 ) -> PoseGraphResult:
     """Optimise ``graph``'s free nodes in place (see the module docstring); returns the result.
 
@@ -95,8 +96,11 @@ def optimize_pose_graph(
         iterations: Levenberg-Marquardt iterations at most.
         loop_scale: Cauchy scale (whitened units) of robust edges.
         tolerance: stop when the largest step component falls below it.
+        edge_errors: list every edge used with its error at the result (``PoseGraphResult.edge_errors``);
+            a caller that does not read them (local mapping, after every keyframe) saves the
+            residuals' last evaluation.
 
-    ``PoseGraphResult.iterations`` counts the linear solves; ``edge_errors`` lists every edge used.
+    ``PoseGraphResult.iterations`` counts the linear solves.
     """
     ids = sorted(graph.nodes)
     fixed_set = set(int(i) for i in fixed) if fixed is not None else set()
@@ -217,10 +221,12 @@ def optimize_pose_graph(
             break
     poses[:F] = orthonormalise(poses[:F])  # the free rotations drift from accumulated increments
     graph.nodes.update({node: poses[k].copy() for k, node in enumerate(free_ids)})
-    Ti, Tj = stack(poses)
-    raw = edge_residuals(Ti, Tj, Zinv)
-    et = np.linalg.norm(raw[:, :3], axis=1).tolist()
-    er = np.degrees(np.linalg.norm(raw[:, 3:], axis=1)).tolist()
-    errs = [(e.i, e.j, e.kind, et[k], er[k]) for k, e in enumerate(edges)]
+    errs = []
+    if edge_errors:
+        Ti, Tj = stack(poses)
+        raw = edge_residuals(Ti, Tj, Zinv)
+        et = np.linalg.norm(raw[:, :3], axis=1).tolist()
+        er = np.degrees(np.linalg.norm(raw[:, 3:], axis=1)).tolist()
+        errs = [(e.i, e.j, e.kind, et[k], er[k]) for k, e in enumerate(edges)]
     log.debug("pose graph: %d free nodes, %d edges, cost %.4g -> %.4g in %d solves", F, E, cost0, cost, solves)
     return PoseGraphResult(dict(graph.nodes), cost0, cost, solves, errs)
