@@ -5,9 +5,10 @@ Every hand-over is a :class:`Channel` (a bounded FIFO with one producer and one 
 and nobody reads another thread's private state. A thread owns what it created until it puts it
 into a channel; from then on the consumer owns it.
 
-* :class:`FrameReader` decodes the capture's frames ahead into its channel (PNG decoding in
-  OpenCV releases the GIL), or, with ``realtime``, plays them at the capture's clock into a
-  one-frame slot where the newest frame replaces one not yet taken (a live camera's behaviour);
+* :class:`FrameReader` decodes the capture's frames ahead into its channel (PNG decoding by
+  libpng through imagecodecs, like OpenCV's for other formats, releases the GIL), or, with
+  ``realtime``, plays them at the capture's clock into a one-frame slot where the newest frame
+  replaces one not yet taken (a live camera's behaviour);
 * :class:`Worker` runs one step per item of its channel (local mapping, loop closing, the dense
   map) and counts the items it has finished in :attr:`Worker.done`.
 
