@@ -53,7 +53,7 @@ import numpy as np
 from directfusion.camera import Intrinsics
 from directfusion.config import ConfigError, option, validate
 from directfusion.errors import TrackingError
-from directfusion.geometry import inv_T, make_T, pose_delta
+from directfusion.geometry import inv_T, make_T, pose_delta, rotation_angle_deg
 from directfusion.slam.align import AlignOptions, align
 from directfusion.slam.keyframe import KeyframeLevel
 from directfusion.slam.mapping import ConstraintNoise, KeyframeRecord, MapGraph
@@ -185,6 +185,13 @@ class PlaceDatabase:
         return [(int(ids[b]), float(sim[b])) for b in best]
 
 
+def _deltas(T_ref: np.ndarray, poses: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Translations (m) and rotations (deg) of ``poses`` relative to ``T_ref``, all at once: the
+    candidate and cull tests compare a keyframe with every older one, once per keyframe."""
+    D = inv_T(T_ref) @ np.stack(poses)
+    return np.linalg.norm(D[:, :3, 3], axis=1), rotation_angle_deg(D[:, :3, :3])
+
+
 def _coarse_levels(level: KeyframeLevel, n_levels: int) -> list[KeyframeLevel]:
     """A level list with only the coarsest level filled (the finer ones empty: skipped by align)."""
     empty = KeyframeLevel(level.intrinsics, np.zeros((0, 2), np.int64), np.zeros((4, 0), np.float32),
@@ -258,17 +265,13 @@ class LoopCloser:
         max_id = max(old)
         old_set = set(old)
         out = [(k, s) for k, s in self.db.query(rec.descriptor, max_id, c.candidates, c.min_similarity) if k in old_set]
-        # the old keyframe nearest in the current estimate
+        # the old keyframe nearest in the current estimate (all old keyframes at once)
         P = self.graph.poses(old + [rec.id])
-        if rec.id in P:
-            Tj = P[rec.id]
-            best, best_d = None, None
-            for k in old:
-                if k not in P:
-                    continue
-                dt, dr = pose_delta(inv_T(Tj) @ P[k])
-                if dt < c.pose_radius_m and dr < c.pose_radius_deg and (best_d is None or dr + 100 * dt < best_d):
-                    best, best_d = k, dr + 100 * dt
+        ks = [k for k in old if k in P]
+        if rec.id in P and ks:
+            dt, dr = _deltas(P[rec.id], [P[k] for k in ks])
+            near = np.flatnonzero((dt < c.pose_radius_m) & (dr < c.pose_radius_deg))
+            best = ks[int(near[np.argmin(dr[near] + 100 * dt[near])])] if len(near) else None
             if best is not None and best not in [k for k, _ in out]:
                 d = self.records[best].descriptor
                 out.append((best, float(d @ rec.descriptor) if d is not None else float("nan")))
@@ -292,8 +295,8 @@ class LoopCloser:
             return False
         intr = self.intrinsics
         Pw = pts @ P[cand][:3, :3].T + P[cand][:3, 3]  # (N, 3) world
-        T_k_w = np.stack([inv_T(P[k]) for k in between])  # (B, 4, 4)
-        X = np.einsum("bij,nj->bni", T_k_w[:, :3, :3], Pw) + T_k_w[:, None, :3, 3]  # (B, N, 3)
+        T_k_w = inv_T(np.stack([P[k] for k in between]))  # (B, 4, 4)
+        X = Pw @ np.swapaxes(T_k_w[:, :3, :3], 1, 2) + T_k_w[:, None, :3, 3]  # (B, N, 3), one batched product
         z = X[..., 2]
         with np.errstate(divide="ignore", invalid="ignore"):
             u = intr.fx * X[..., 0] / z + intr.cx
@@ -406,18 +409,17 @@ class LoopCloser:
         P = self.graph.poses(older + [k])
         if k not in P:
             return
-        Tk = P[k]
         lim = c.cull_translation * max(rec.median_depth, 0.3)
-        for o in older:
-            if o in P:
-                dt, dr = pose_delta(inv_T(Tk) @ P[o])
-                if dt < lim and dr < c.cull_rotation_deg:
-                    rec.orb = rec.descriptor = rec.loop_level = None
-                    rec.culled = True
-                    self._view.pop(k, None)
-                    self.db.remove(k)
-                    self.culled += 1
-                    return
+        kept = [o for o in older if o in P]
+        if not kept:
+            return
+        dt, dr = _deltas(P[k], [P[o] for o in kept])
+        if ((dt < lim) & (dr < c.cull_rotation_deg)).any():
+            rec.orb = rec.descriptor = rec.loop_level = None
+            rec.culled = True
+            self._view.pop(k, None)
+            self.db.remove(k)
+            self.culled += 1
 
     def summary(self) -> dict:
         return {
