@@ -11,6 +11,8 @@ inside a function is still a cycle for the reader and for the next refactor.
 from __future__ import annotations
 
 import ast
+import io
+import tokenize
 from collections import defaultdict
 from pathlib import Path
 
@@ -144,3 +146,84 @@ def test_io_imports_only_the_core():
     edges = imports()
     bad = sorted((a, b) for a, b in edges if a == "io" and b not in CORE)
     assert not bad, _report(edges, bad)
+
+
+#: third-party modules that are slow to import (torch ~3 s, scipy's solvers ~0.5 s, Open3D, Dask,
+#: the Rerun SDK...; tests/cli/test_startup.py keeps them off the CLI's start-up and reconstruct's
+#: frame path): a function-local import of one of these is its own reason
+HEAVY = frozenset({"torch", "kornia", "open3d", "dask", "distributed", "rerun", "skimage", "scipy", "matplotlib",
+                   "pyrealsense2", "mrcal"})
+_NOT_A_REASON = ("noqa", "type:", "pragma", "fmt:")
+
+
+def _comments(text: str) -> dict[int, str]:
+    """``{line: comment text}`` of ``text`` (tokenize: a ``#`` inside a string is no comment)."""
+    out: dict[int, str] = {}
+    for tok in tokenize.generate_tokens(io.StringIO(text).readline):
+        if tok.type == tokenize.COMMENT:
+            body = tok.string.lstrip("#").strip()
+            if body and not body.startswith(_NOT_A_REASON):
+                out[tok.start[0]] = body
+    return out
+
+
+def unexplained_local_imports() -> list[str]:
+    """Function-local imports in the package that are neither of a :data:`HEAVY` module nor explained
+    by a comment: on the statement's own line(s), or on the comment line just above the run of
+    import statements it belongs to. Everything else belongs at the module's top."""
+    bad = []
+    for name, root in _sources().items():
+        for path in sorted(root.rglob("*.py")):
+            text = path.read_text(encoding="utf-8")
+            lines = text.splitlines()
+            comments = _comments(text)
+            tree = ast.parse(text)
+            ends = {n.end_lineno: n for n in ast.walk(tree) if isinstance(n, (ast.Import, ast.ImportFrom))}
+            local = [n for f in ast.walk(tree) if isinstance(f, (ast.FunctionDef, ast.AsyncFunctionDef))
+                     for n in ast.walk(f) if isinstance(n, (ast.Import, ast.ImportFrom))]
+            for node in dict.fromkeys(local):
+                mods = [a.name for a in node.names] if isinstance(node, ast.Import) else [node.module or ""]
+                if getattr(node, "level", 0) == 0 and all(m.split(".")[0] in HEAVY for m in mods):
+                    continue
+                if any(i in comments for i in range(node.lineno, node.end_lineno + 1)):
+                    continue
+                above = node.lineno - 1  # the line above the run of imports this one is part of
+                while above in ends:
+                    above = ends[above].lineno - 1
+                if above in comments and lines[above - 1].lstrip().startswith("#"):
+                    continue
+                bad.append(f"{path.relative_to(ROOT)}:{node.lineno}: {lines[node.lineno - 1].strip()}")
+    return bad
+
+
+def test_the_local_import_check_sees_reasons_and_heavy_modules(tmp_path, monkeypatch):
+    pkg = tmp_path / "directfusion"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    (pkg / "a.py").write_text(
+        "import os\n\n\n"
+        "def f():\n"
+        "    import torch\n"                                   # heavy: fine
+        "    import json\n"                                    # no reason: flagged
+        "    import re  # noqa: F401\n"                        # a linter pragma is no reason: flagged
+        "    s = '# not a comment'; import csv\n"              # '#' in a string: flagged
+        "    # the stage pulls OpenCV: on use only\n"
+        "    from directfusion import b\n"                     # the comment above: fine
+        "    from directfusion.b import (\n        c,\n    )\n"  # the run the comment heads: fine
+        "\n"
+        "    from directfusion.b import d  # why: here\n"      # its own comment: fine
+        "    import scipy.sparse, pickle\n"                    # not all heavy: flagged
+    )
+    monkeypatch.setitem(globals(), "ROOT", tmp_path)
+    monkeypatch.setitem(globals(), "PKG", pkg)
+    monkeypatch.setitem(globals(), "EXTRA", ())
+    got = [line.split(": ", 1)[1] for line in unexplained_local_imports()]
+    assert got == ["import json", "import re  # noqa: F401", "s = '# not a comment'; import csv",
+                   "import scipy.sparse, pickle"]
+
+
+def test_function_local_imports_are_heavy_or_explained():
+    """Function-local imports only for heavy modules or with a comment saying why (issue 17):
+    a local import hides a dependency from the reader and from the layering checks above."""
+    bad = unexplained_local_imports()
+    assert not bad, "move these to the module's top, or say why they are local:\n" + "\n".join(bad)

@@ -13,6 +13,7 @@ import time
 import numpy as np
 
 from directfusion.slam.tracker import LOST, OK, WEAK
+from directfusion.surfel.pipeline import peak_rss_mib
 
 __all__ = ["RunStatistics", "distribution"]
 
@@ -46,8 +47,6 @@ class RunStatistics:
     def collect(self, run, fusion) -> dict:
         """``{"summary": ..., sections...}`` of ``run`` (a :class:`~directfusion.slam.system.Reconstruction`
         at its end, or when it failed); ``fusion`` its map's result (None without a map)."""
-        from directfusion.surfel.pipeline import peak_rss_mib
-
         wall = self.wall_s()
         cpu = time.process_time() - self._cpu0 if self._cpu0 is not None else 0.0
         reader, graph, closer, feeder = run.reader, run.graph, run.closer, run.feeder

@@ -55,7 +55,9 @@ from directfusion.config import ConfigError, option, validate
 from directfusion.errors import TrackingError
 from directfusion.frame import Capture, Frame
 from directfusion.geometry import inv_T, se3_log
+from directfusion.io.outputs import write_outputs
 from directfusion.io.trajectory import Trajectory
+from directfusion.preprocess import Undistorter
 from directfusion.slam.loop import LoopCloser, LoopConfig
 from directfusion.slam.mapfeed import FuseItem, KeyframeLog, MapFeeder
 from directfusion.slam.mapping import FeaturesConfig, KeyframeFeatures, KeyframeRecord, LocalMapper, MapGraph, MappingConfig
@@ -63,6 +65,9 @@ from directfusion.slam.runstats import RunStatistics
 from directfusion.slam.threads import END, FrameReader, Worker
 from directfusion.slam.tracker import LOST, Tracker, TrackerConfig, TrackResult, report_lost
 from directfusion.surfel.config import FusionConfig
+from directfusion.surfel.map import SurfelMap
+from directfusion.surfel.pipeline import FusionResult
+from directfusion.surfel.render import render_previews
 from directfusion.viz import NULL_VIEWER, VIEW_MAP_EVERY_S, Viewer
 
 log = logging.getLogger(__name__)
@@ -181,16 +186,12 @@ class ReconstructionResult:
         """Write ``keyframes.tum``, ``map.ply``, ``preview.png``, ``overview.png``, ``stats.json`` and, last,
         ``trajectory.tum`` (``trajectory.partial.tum`` for an incomplete run) into ``out_dir``
         (:func:`directfusion.io.outputs.write_outputs`)."""
-        from directfusion.io.outputs import write_outputs
-
         header = "directfusion reconstruct: T_world_cam of the colour camera" + (f"\nsource: {source}" if source else "")
         sections = {**(extra or {}), **{k: v for k, v in self.stats.items() if k != "summary"}}
         cloud = preview = overview = None
         if self.fusion is not None:
             cloud = self.fusion.cloud
             if len(self.fusion.poses):
-                from directfusion.surfel.render import render_previews
-
                 views, entries = render_previews(self.fusion, self.config.preview_pose)
                 preview, overview = views["preview"], views["overview"]
                 sections.update(entries)
@@ -258,8 +259,6 @@ class Reconstruction:
 
     # -- stages ------------------------------------------------------------------------------
     def _setup(self, capture: Capture, max_frames: int | None) -> None:
-        from directfusion.preprocess import Undistorter
-
         cfg = self.config
         capture.rig.require_registered(capture.path)
         self.capture = capture
@@ -285,8 +284,6 @@ class Reconstruction:
         self.keyframe_log = KeyframeLog()
         self.feeder = self.map_thread = None
         if cfg.map:
-            from directfusion.surfel.map import SurfelMap
-
             backend = [w.done for w in (self.mapping_thread, self.loop_thread) if w is not None]
             self.feeder = MapFeeder(SurfelMap(self.intrinsics, cfg.fusion), self.graph, Undistorter(capture.rig),
                                     backend, self.keyframe_log, lag_frames=cfg.map_lag_frames,
@@ -560,8 +557,6 @@ class Reconstruction:
 
     # -- results -----------------------------------------------------------------------------
     def _result(self, error: BaseException | None = None) -> ReconstructionResult:
-        from directfusion.surfel.pipeline import FusionResult
-
         cfg = self.config
         P = self.graph.poses()
         if error is None:

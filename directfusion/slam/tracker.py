@@ -405,7 +405,7 @@ class Tracker:
         """
         import torch  # heavy (~3 s): the differentiable residuals only, never the frame path
 
-        from directfusion.slam.photometric import photometric_jacobian, photometric_residuals
+        from directfusion.slam.photometric import photometric_jacobian, photometric_residuals  # torch, as above
 
         if self.config.threads > 0:
             torch.set_num_threads(self.config.threads)

@@ -38,6 +38,7 @@ import logging
 import math
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from typing import Mapping
 
@@ -51,6 +52,7 @@ from directfusion.io.ply import SurfelCloud
 from directfusion.surfel.alloc import keep_freed_memory
 from directfusion.surfel.config import FusionConfig
 from directfusion.surfel.measurement import Measurement, check_frame, measure
+from directfusion.surfel.render import splat
 from directfusion.surfel.store import SurfelStore
 
 log = logging.getLogger(__name__)
@@ -264,8 +266,6 @@ class SurfelMap:
         if self.config.threads <= 1:
             return None
         if self._pool is None:
-            from concurrent.futures import ThreadPoolExecutor
-
             self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="surfel-measure")
         return self._pool
 
@@ -653,8 +653,6 @@ class SurfelMap:
         Only the blocks meeting the view frustum are read (see :func:`directfusion.surfel.render.splat`
         for the rendering and its options).
         """
-        from directfusion.surfel.render import splat
-
         K = intrinsics or self.intrinsics
         T = as_rigid(T_world_cam, "render pose")
         with self._lock:

@@ -12,6 +12,7 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Callable
 
 import numpy as np
@@ -20,11 +21,14 @@ from directfusion.camera import Intrinsics
 from directfusion.errors import CaptureError
 from directfusion.frame import Capture
 from directfusion.geometry import NonRigidError, as_rigid, make_T, so3_exp, so3_log
-from directfusion.io.ply import SurfelCloud
+from directfusion.io.images import write_color
+from directfusion.io.ply import SurfelCloud, write_surfel_ply
+from directfusion.io.stats import write_stats
 from directfusion.io.trajectory import Trajectory
 from directfusion.preprocess import Undistorter
 from directfusion.surfel.config import FusionConfig
 from directfusion.surfel.map import FrameStats, FusionError, SurfelMap
+from directfusion.surfel.render import render_previews
 from directfusion.viz import NULL_VIEWER, VIEW_MAP_EVERY_S, Viewer
 
 log = logging.getLogger(__name__)
@@ -231,7 +235,7 @@ def fuse_capture(
 def peak_rss_mib() -> float | None:
     """Peak resident memory of this process so far (MiB), where the platform tells it."""
     try:
-        import resource
+        import resource  # POSIX only: elsewhere the peak is not known
     except ImportError:  # pragma: no cover - not on POSIX
         return None
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
@@ -246,13 +250,6 @@ def write_outputs(result: FusionResult, out_dir, preview_pose: str = "first", ex
     ``extra`` entries are added to the stats as sections (e.g. the input paths). ``stats.json`` has
     the one layout (:mod:`directfusion.io.stats`); returns what it holds.
     """
-    from pathlib import Path
-
-    from directfusion.io.images import write_color
-    from directfusion.io.stats import write_stats
-    from directfusion.io.ply import write_surfel_ply
-    from directfusion.surfel.render import render_previews
-
     out = Path(out_dir)
     cloud = result.cloud
     views, entries = render_previews(result, preview_pose)  # first: a bad view spec leaves no map behind
