@@ -1,8 +1,8 @@
 """The one ``stats.json`` layout of ``track``, ``fuse`` and ``reconstruct`` (CONVENTIONS.md).
 
-``{"summary": {...}, <sections>, "frames": [...]}``: ``summary`` is a flat mapping of the run's
-figures (counts, times, memory), each further section is a JSON value a command adds (e.g. per
-thread CPU, loop closures), and ``frames`` (always last) holds one mapping per input frame, in
+``{"schema": "directfusion.stats/1", "summary": {...}, <sections>, "frames": [...]}``: ``summary``
+is a flat mapping of the run's figures (counts, times, memory), each further section is a JSON
+value a command adds (e.g. per thread CPU, loop closures), and ``frames`` (always last) holds one mapping per input frame, in
 frame order. One line per section and per frame, so that the file reads and diffs line by line
 and two identical runs give identical bytes (the keys keep their insertion order).
 """
