@@ -29,6 +29,7 @@ class Undistorter:
         self.source: Intrinsics = cam
         self.intrinsics: Intrinsics = cam.pinhole()
         self.identity = cam.distortion.is_identity
+        self._grid_maps: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}  # (stride, phase) -> maps
         if not self.identity:
             mx, my = cam.undistort_maps()
             self._m1, self._m2 = cv2.convertMaps(mx, my, cv2.CV_16SC2)
@@ -42,6 +43,21 @@ class Undistorter:
         if self.identity:
             return rgb
         return cv2.remap(rgb, self._m1, self._m2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+
+    def color_at_grid(self, rgb: np.ndarray, stride: int, phase: int) -> np.ndarray:
+        """The undistorted colour at pixels ``(phase + stride j, phase + stride i)`` only,
+        ``(H // stride, W // stride, 3)`` uint8: the same values as :meth:`color` there (the same
+        interpolation maps, subsampled), for fusion, which samples colour on that grid only."""
+        H, W = self.intrinsics.shape
+        rows, cols = slice(phase, phase + stride * (H // stride), stride), slice(phase, phase + stride * (W // stride), stride)
+        if self.identity:
+            return np.ascontiguousarray(rgb[rows, cols])
+        key = (int(stride), int(phase))
+        maps = self._grid_maps.get(key)
+        if maps is None:
+            maps = self._grid_maps[key] = (np.ascontiguousarray(self._m1[rows, cols]),
+                                           np.ascontiguousarray(self._m2[rows, cols]))
+        return cv2.remap(rgb, maps[0], maps[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
 
     def depth(self, depth: np.ndarray) -> np.ndarray:
         """``(H, W)`` depth (any dtype) -> undistorted, nearest neighbour; outside the image -> 0."""

@@ -67,3 +67,16 @@ def test_undistorter_matches_cv2_undistort():
     assert fr3.color(img) is img
     with pytest.raises(CaptureError, match="run `directfusion align`"):
         Undistorter(load_rig("d415-paper"))
+
+
+def test_undistorter_colour_at_the_stride_grid_is_the_full_colour_subsampled():
+    rng = np.random.default_rng(2)
+    img = rng.integers(0, 256, (480, 640, 3), dtype=np.uint8)
+    for name in ("tum-fr1", "tum-fr3"):  # distorted, and passed through
+        u = Undistorter(load_rig(name))
+        full = u.color(img)
+        for stride, phase in ((2, 0), (2, 1), (3, 2)):
+            g = u.color_at_grid(img, stride, phase)
+            assert g.shape == (480 // stride, 640 // stride, 3)
+            assert np.array_equal(g, full[phase : phase + stride * (480 // stride) : stride,
+                                          phase : phase + stride * (640 // stride) : stride])

@@ -182,7 +182,8 @@ class MapFeeder:
         if A is None:
             A = self._applied[item.anchor] = self._pose(item.anchor)
         T = A @ item.T_kf_depth
-        color = self.undistort.color(item.color)
+        # the colour is resampled at the pixels fusion samples only (a quarter of them at stride 2)
+        color = self.undistort.color_at_grid(item.color, self.smap.config.stride, self.smap.next_phase)
         depth = self.undistort.depth(item.depth).astype(np.float32) * np.float32(item.depth_scale)
         st = self.smap.integrate(depth, color, T, item.timestamp, item.index, anchor=item.anchor)
         item.record.fused = st.status == "fused"

@@ -165,6 +165,12 @@ class SurfelMap:
         """Frames integrated so far (the map's clock, in ticks)."""
         return self._tick
 
+    @property
+    def next_phase(self) -> int:
+        """The stride grid's phase of the next frame :meth:`integrate` fuses (the phase alternates
+        from frame to frame, see :mod:`~directfusion.surfel.measurement`)."""
+        return self._tick % self.config.stride
+
     def __len__(self) -> int:
         with self._lock:
             self._maintain()
@@ -199,7 +205,9 @@ class SurfelMap:
 
         Args:
             depth_m: ``(H, W)`` float depth in metres on the map's camera grid, 0 = no measurement.
-            color: ``(H, W, 3)`` uint8 RGB, registered to the depth.
+            color: ``(H, W, 3)`` uint8 RGB, registered to the depth; or only its pixels on this
+                frame's stride grid, ``(H // stride, W // stride, 3)`` at phase :attr:`next_phase`
+                (see :func:`~directfusion.surfel.measurement.measure`).
             T_world_cam: ``(4, 4)`` pose of the camera (``p_world = T @ p_cam``).
             timestamp: seconds (the last-seen time of the surfels this frame updates or creates).
             frame_index: the frame's index in its capture (reported in the stats).
@@ -212,7 +220,7 @@ class SurfelMap:
         """
         t0 = time.perf_counter()
         T = as_rigid(T_world_cam, f"frame {frame_index}: T_world_cam")
-        depth, color = check_frame(depth_m, color, self.intrinsics)
+        depth, color = check_frame(depth_m, color, self.intrinsics, self.config.stride)
         ts = float(timestamp)
         if not math.isfinite(ts):
             raise FusionError(f"frame {frame_index}: timestamp {timestamp!r} is not finite")

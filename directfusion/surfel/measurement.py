@@ -37,10 +37,12 @@ __all__ = [
 SQRT2 = math.sqrt(2.0)
 
 
-def check_frame(depth_m, color, intrinsics: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
-    """Validate one frame at the boundary; returns ``(depth (H, W) float32, color (H, W, 3) uint8)``.
+def check_frame(depth_m, color, intrinsics: Intrinsics, stride: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Validate one frame at the boundary; returns ``(depth (H, W) float32, color uint8)``.
 
-    Non-finite depths are treated as "no measurement" (0), as are negative ones.
+    The colour is ``(H, W, 3)`` RGB, or with ``stride`` > 1 also ``(H // stride, W // stride, 3)``:
+    the colour at the stride grid's pixels only (see :func:`measure`). Non-finite depths are
+    treated as "no measurement" (0), as are negative ones.
     """
     depth = np.asarray(depth_m)
     color = np.asarray(color)
@@ -49,8 +51,10 @@ def check_frame(depth_m, color, intrinsics: Intrinsics) -> tuple[np.ndarray, np.
         raise ImageError(f"depth is {'x'.join(map(str, depth.shape[::-1]))}, the camera is {W}x{H}")
     if not np.issubdtype(depth.dtype, np.floating):
         raise ImageError(f"depth must be float metres, got {depth.dtype} (use Frame.depth_m())")
-    if color.shape != (H, W, 3) or color.dtype != np.uint8:
-        raise ImageError(f"colour must be ({H}, {W}, 3) uint8 RGB, got {color.shape} {color.dtype}")
+    grid = (H // stride, W // stride, 3)
+    if color.shape not in ((H, W, 3), grid) or color.dtype != np.uint8:
+        also = f" (or {grid} at the stride grid's pixels)" if stride > 1 else ""
+        raise ImageError(f"colour must be ({H}, {W}, 3) uint8 RGB{also}, got {color.shape} {color.dtype}")
     depth = depth.astype(np.float32, copy=False)
     if not np.isfinite(depth).all():
         depth = np.where(np.isfinite(depth), depth, np.float32(0))
@@ -238,7 +242,9 @@ def measure(depth: np.ndarray, color: np.ndarray, intrinsics: Intrinsics, config
 
     Args:
         depth: ``(H, W)`` float32 metres, 0 = none (checked by :func:`check_frame`).
-        color: ``(H, W, 3)`` uint8 RGB.
+        color: ``(H, W, 3)`` uint8 RGB, or ``(H // s, W // s, 3)``: the colour at the grid's pixels
+            only (for this ``phase``; an undistorting caller resamples only those, a quarter of
+            the image at stride 2: :meth:`~directfusion.preprocess.Undistorter.color_at_grid`).
         intrinsics: pinhole camera of both images.
         config: fusion parameters (depth range, stride, smoothing, edge and grazing thresholds).
         phase: grid offset in pixels, ``0 <= phase < stride``.
@@ -342,8 +348,11 @@ def measure(depth: np.ndarray, color: np.ndarray, intrinsics: Intrinsics, config
     # eq. 18 radii (0 where not valid) and the cells' colours (sampled as 4-byte pixels)
     radius = surfel_radius(dc, nz, 0.5 * (intrinsics.fx + intrinsics.fy), config.radius_max_factor)
     radius *= ok
-    rgba = cv2.cvtColor(color, cv2.COLOR_RGB2RGBA).view(np.uint32).reshape(H, W)
-    col_c = np.ascontiguousarray(rgba[phase : phase + s * Hs : s, phase : phase + s * Ws : s]).view(np.uint8)
+    if color.shape[:2] == (Hs, Ws):  # already the grid's pixels
+        col_c = cv2.cvtColor(np.ascontiguousarray(color), cv2.COLOR_RGB2RGBA)
+    else:
+        rgba = cv2.cvtColor(color, cv2.COLOR_RGB2RGBA).view(np.uint32).reshape(H, W)
+        col_c = np.ascontiguousarray(rgba[phase : phase + s * Hs : s, phase : phase + s * Ws : s]).view(np.uint8)
     cr = col_c.reshape(Ng, 4).astype(f32)
     cr[:, 3] = radius.reshape(Ng)
     col = col_c.reshape(Ng, 4)[:, 0:3].T  # (3, Ng) view

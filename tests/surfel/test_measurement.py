@@ -186,3 +186,22 @@ def test_measure_is_bitwise_repeatable():
         m = measure(depth, color, intr, cfg, 1, T)
         for g in ("pc", "nt", "cr"):
             assert m.words[g].tobytes() == first.words[g].tobytes(), (k, g)
+
+
+def test_measure_takes_the_colour_at_the_grid_pixels_only():
+    intr = Intrinsics(64, 48, 50.0, 50.0, 31.5, 23.5)
+    rng = np.random.default_rng(5)
+    depth = np.full(intr.shape, 1.5, np.float32)
+    color = rng.integers(0, 255, intr.shape + (3,), dtype=np.uint8)
+    cfg = FusionConfig(stride=2)
+    for phase in (0, 1):
+        full = measure(depth, color, intr, cfg, phase, np.eye(4))
+        grid = measure(depth, np.ascontiguousarray(color[phase::2, phase::2]), intr, cfg, phase, np.eye(4))
+        for g in ("pc", "nt", "cr"):
+            assert full.words[g].tobytes() == grid.words[g].tobytes()
+    d, c = check_frame(depth, color[::2, ::2], intr, stride=2)
+    assert c.shape == (24, 32, 3)
+    with pytest.raises(ImageError, match="at the stride grid"):
+        check_frame(depth, color[::2, ::2], intr, stride=3)
+    with pytest.raises(ImageError, match="colour must be"):
+        check_frame(depth, color[::2, ::2], intr)
