@@ -156,7 +156,7 @@ def _level_data(K: Intrinsics, uv: np.ndarray, z: np.ndarray, inten: np.ndarray,
     system[8] = 0.0
     geo = offset = None
     if with_normals and n:
-        normals = surface_normals(P[:3].T.astype(np.float64), uv, depth, K).T
+        normals = surface_normals(P[:3].T, uv, depth, K).T  # float32 points: only their depth is read
         unknown = (normals[0] == 0) & (normals[1] == 0) & (normals[2] == 0)
         geo = np.zeros((7, n), np.float32)
         geo[:3] = normals
@@ -201,12 +201,16 @@ def refine_children(parent_uv: np.ndarray, gray: np.ndarray, depth: np.ndarray, 
     u = (parent_uv[:, 0:1] * 2 + np.array([[0, 1, 0, 1]])).reshape(-1)
     v = (parent_uv[:, 1:2] * 2 + np.array([[0, 0, 1, 1]])).reshape(-1)
     inside = (u >= margin) & (u < w - margin) & (v >= margin) & (v < h - margin)
-    if not inside.all():
+    # one gather of the 12 distinct pixels the four children's central differences read (their
+    # 2x2 block widened by one pixel left, right, up and down), not 5 taps per child
+    tu = parent_uv[:, 0:1] * 2 + _TAP_DX
+    tv = parent_uv[:, 1:2] * 2 + _TAP_DY
+    if not inside.all():  # children off the margin are never chosen: their taps need only exist
         u, v = np.clip(u, 1, w - 2), np.clip(v, 1, h - 2)
-    m = len(u)
-    taps = gray[np.concatenate([v, v, v + 1, v - 1, v]), np.concatenate([u + 1, u - 1, u, u, u])]  # one gather
-    gx = (taps[:m] - taps[m : 2 * m]) * np.float32(0.5)
-    gy = (taps[2 * m : 3 * m] - taps[3 * m : 4 * m]) * np.float32(0.5)
+        tu, tv = np.clip(tu, 0, w - 1), np.clip(tv, 0, h - 1)
+    taps = gray[tv, tu]
+    gx = ((taps[:, _TAP_RIGHT] - taps[:, _TAP_LEFT]) * np.float32(0.5)).reshape(-1)
+    gy = ((taps[:, _TAP_DOWN] - taps[:, _TAP_UP]) * np.float32(0.5)).reshape(-1)
     z = depth[v, u]
     with np.errstate(invalid="ignore"):
         ok = inside & (z > min_depth) & (z < max_depth)
@@ -227,7 +231,19 @@ def refine_children(parent_uv: np.ndarray, gray: np.ndarray, depth: np.ndarray, 
     rows = rows[score.reshape(-1)[rows] > 0]
     rows.sort()
     out = np.stack([u[rows], v[rows]], 1).astype(np.int64), gx[rows], gy[rows]
-    return out + (taps[4 * m :][rows],) if with_intensity else out
+    return out + (taps[:, _TAP_CENTRE].reshape(-1)[rows],) if with_intensity else out
+
+
+# refine_children's taps around a parent's children block (2x, 2y)..(2x+1, 2y+1): rows 2y and
+# 2y+1 at columns 2x-1..2x+2 (taps 0-7), then (2x, 2y-1), (2x+1, 2y-1), (2x, 2y+2), (2x+1, 2y+2);
+# and, per child (dx, dy) in (0, 0), (1, 0), (0, 1), (1, 1), which taps are it and its neighbours
+_TAP_DX = np.array([[-1, 0, 1, 2, -1, 0, 1, 2, 0, 1, 0, 1]])
+_TAP_DY = np.array([[0, 0, 0, 0, 1, 1, 1, 1, -1, -1, 2, 2]])
+_TAP_CENTRE = [1, 2, 5, 6]
+_TAP_RIGHT = [2, 3, 6, 7]
+_TAP_LEFT = [0, 1, 4, 5]
+_TAP_DOWN = [5, 6, 10, 11]
+_TAP_UP = [8, 9, 1, 2]
 
 
 def build_levels(

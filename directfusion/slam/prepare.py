@@ -82,8 +82,10 @@ class LensView:
     the whole resampled image; :meth:`full` makes it when it does.
     """
 
-    def __init__(self, image: np.ndarray, map_x: np.ndarray, map_y: np.ndarray):
+    def __init__(self, image: np.ndarray, map_x: np.ndarray, map_y: np.ndarray, map_xy: np.ndarray | None = None):
         self.image, self.map_x, self.map_y = image, map_x, map_y
+        # both maps interleaved ``(H * W, 2)``: one gather gives the two-channel map remap takes
+        self.map_xy = map_xy if map_xy is not None else np.stack([map_x, map_y], -1).reshape(-1, 2)
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -93,10 +95,9 @@ class LensView:
         v, u = key
         v, u = np.asarray(v), np.asarray(u)
         shape = np.broadcast(v, u).shape
-        idx = (v * self.map_x.shape[1] + u).reshape(1, -1)
-        ud = np.take(self.map_x.reshape(-1), idx)
-        vd = np.take(self.map_y.reshape(-1), idx)
-        out = cv2.remap(self.image, ud, vd, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=_NAN)
+        idx = (v * self.map_x.shape[1] + u).reshape(-1)
+        uv = np.take(self.map_xy, idx, axis=0).reshape(1, -1, 2)
+        out = cv2.remap(self.image, uv, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=_NAN)
         return out.reshape(shape)
 
     def full(self) -> np.ndarray:
@@ -122,6 +123,7 @@ class PreparedFrame:
     _preparer: "FramePreparer | None" = field(default=None, repr=False)
     _pyramid: ImagePyramid | None = field(default=None, repr=False)
     _depth0: np.ndarray | None = field(default=None, repr=False)
+    _raw8: np.ndarray | None = field(default=None, repr=False)
 
     @property
     def pyramid(self) -> ImagePyramid:
@@ -145,8 +147,19 @@ class PreparedFrame:
         if self._pyramid is not None or not self.distorted:
             return self.pyramid
         d0 = self._undistorted_depth() if isinstance(self.depth, DistortedImage) else self.depth
-        view = LensView(self.images[0].image, self._preparer._mx, self._preparer._my)
+        prep = self._preparer
+        view = LensView(self.images[0].image, prep._mx, prep._my, prep._mxy)
         return ImagePyramid([view] + list(self.images[1:]), d0, self.intrinsics)
+
+    def backend_pyramid(self) -> ImagePyramid:
+        """What local mapping and loop closing align against when this frame is a keyframe: the
+        undistorted depth the keyframe keeps, and level 0 as a :class:`DistortedImage` (sampled
+        through the lens, as tracking samples every frame) unless the undistorted image exists
+        already: a keyframe's grey image is not resampled whole just to be handed on."""
+        if self._pyramid is not None or not self.distorted:
+            return self.pyramid
+        d0 = self._undistorted_depth() if isinstance(self.depth, DistortedImage) else self.depth
+        return ImagePyramid(list(self.images), d0, self.intrinsics)
 
     def _undistorted_depth(self) -> np.ndarray:
         if self._depth0 is None:
@@ -158,7 +171,7 @@ class PreparedFrame:
         if not self.distorted:
             g8 = self.gray8()
             return lambda: g8
-        raw8 = cv2.convertScaleAbs(self.images[0].image, alpha=255.0)
+        raw8 = self._raw8 if self._raw8 is not None else cv2.convertScaleAbs(self.images[0].image, alpha=255.0)
         mx, my = self._preparer._mx, self._preparer._my
         return lambda: cv2.remap(raw8, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
@@ -194,6 +207,7 @@ class FramePreparer:
             self._mx, self._my = intrinsics.undistort_maps()
             self._nx = np.rint(self._mx).astype(np.float32)
             self._ny = np.rint(self._my).astype(np.float32)
+            self._mxy = np.stack([self._mx, self._my], -1).reshape(-1, 2)  # read-only, shared by every LensView
             self.lens = Lens(self._mx, self._my)
             if levels > 1:
                 # level-1 pinhole pixel (u1, v1) is centred on level-0 pixel (2 u1 + 0.5, 2 v1 + 0.5);
@@ -208,6 +222,11 @@ class FramePreparer:
     # -- whole images ------------------------------------------------------------------------
     def gray_raw(self, color: np.ndarray) -> np.ndarray:
         """``(H, W, 3)`` uint8 RGB (or ``(H, W)`` grey) -> recorded ``(H, W)`` float32 in [0, 1] (not undistorted)."""
+        return self._gray_raw(color)[0]
+
+    def _gray_raw(self, color: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """:meth:`gray_raw` and the recorded uint8 grey image it was converted from, when this made
+        it (else None): a keyframe's uint8 image for ORB is that one, not the float image scaled back."""
         if color.ndim == 3:
             if color.shape[2] != 3:
                 raise TrackingError(f"expected an RGB image, got {color.shape[2]} channels")
@@ -217,8 +236,10 @@ class FramePreparer:
         else:
             raise TrackingError(f"expected an (H, W, 3) colour image, got shape {color.shape}")
         if g8.dtype == np.uint8:
-            return g8.astype(np.float32) * np.float32(1 / 255.0)
-        return g8.astype(np.float32)
+            # one pass, no uint8 -> float temporary; only an image made here is handed on (the
+            # caller's own buffer may be reused for its next frame)
+            return np.multiply(g8, np.float32(1 / 255.0), dtype=np.float32), (g8 if g8 is not color else None)
+        return g8.astype(np.float32), None
 
     def depth_raw(self, depth: np.ndarray, depth_scale: float) -> np.ndarray:
         """Raw depth (units of ``depth_scale``) -> recorded float32 metres, **NaN = invalid**.
@@ -266,7 +287,7 @@ class FramePreparer:
                 f"depth image is {depth.shape[1]}x{depth.shape[0]}, colour camera is {k.width}x{k.height}; "
                 "is the capture registered? run `directfusion align` first"
             )
-        g = self.gray_raw(color)
+        g, g8 = self._gray_raw(color)
         z = self.depth_raw(depth, depth_scale)
         n_levels = len(self.levels)
         if depth.dtype == np.uint16:
@@ -285,4 +306,4 @@ class FramePreparer:
         half = cv2.resize(g[: h // 2 * 2, : w // 2 * 2], (w // 2, h // 2), interpolation=cv2.INTER_AREA)
         g1 = cv2.remap(half, self._m1x, self._m1y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=_NAN)
         images = [DistortedImage(g, self.lens)] + intensity_pyramid(g1, n_levels - 1, self.method)
-        return PreparedFrame(images, DistortedImage(z, self.lens), share, self.levels, self)
+        return PreparedFrame(images, DistortedImage(z, self.lens), share, self.levels, self, _raw8=g8)

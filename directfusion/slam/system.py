@@ -474,7 +474,7 @@ class Reconstruction:
         c = self.config.mapping
         lvl = min(1, len(kf.levels) - 1)
         rec = KeyframeRecord(kf.id, res.index, res.timestamp, parent if pkf is not None else -1, T_parent_kf,
-                             res.relocalised, levels=list(kf.levels), pyramid=prepared.pyramid,
+                             res.relocalised, levels=list(kf.levels), pyramid=prepared.backend_pyramid(),
                              loop_level=kf.levels[-1], gray8=lambda kf=kf: kf.gray, depth=kf.depth,
                              median_depth=float(kf.levels[lvl].median_depth),
                              features=KeyframeFeatures(self.intrinsics, self.config.features.orb_features,
