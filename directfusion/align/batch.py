@@ -36,6 +36,7 @@ folder, ``config.yaml``, which frames are left: an :class:`AlignJob`), :func:`pr
 from __future__ import annotations
 
 import concurrent.futures as cf
+import contextlib
 import hashlib
 import logging
 import multiprocessing as mp
@@ -394,7 +395,6 @@ def start_align(capture: Capture, out: Path, rig: Rig, cfg: AlignConfig) -> Alig
     n = len(capture)
     if n == 0:
         raise AlignError("capture has no frames", capture.path)
-    out_rig = rig.registered_to_color()
     fingerprint = _fingerprint({
         "source": os.path.abspath(src),
         "frames": n,
@@ -405,8 +405,17 @@ def start_align(capture: Capture, out: Path, rig: Rig, cfg: AlignConfig) -> Alig
     _preflight(capture, registrar, rig)  # before anything is created
     folder = OutputFolder.claim(out, "align", inputs=[capture.path], fingerprint=fingerprint, resume=True,
                                 force=cfg.force)
+    with folder:  # a failure before the frames (disk full) leaves no folder it created
+        return _start(capture, folder, rig, cfg, registrar, n, fingerprint, t_start)
+
+
+def _start(capture: Capture, folder: OutputFolder, rig: Rig, cfg: AlignConfig, registrar: DepthRegistrar, n: int,
+           fingerprint: str, t_start: float) -> AlignJob:
+    """:func:`start_align` once the folder is claimed: the config, the writer, the frames to do."""
+    src = str(capture.path)
     out = folder.path
     recorded = _read_sources(out) if folder.resumed else {}
+    out_rig = rig.registered_to_color()
     folder.begin()
     write_config(out, "align", cfg, arguments={"source": src, "rig": rig.name, "fingerprint": fingerprint})
     meta = {
@@ -522,14 +531,19 @@ def _run(job: AlignJob, capture: Capture, rig: Rig, cfg: AlignConfig, progress: 
 
     try:
         _register_frames(job, capture, rig, cfg, nworkers, registrar, handle, skipped, times, report)
-    except KeyboardInterrupt:
+        return finish_align(job, times, skipped, valid, nworkers, writer, signatures)
+    except BaseException as e:  # stopped (Ctrl-C) or failed (a bad frame with on_bad_frame=error, disk full)
         if not signatures and not job.recorded:  # nothing complete: leave the folder as it was found
             job.folder.discard()
-            raise Interrupted(f"align stopped before any frame was complete; nothing kept in {job.folder.display}") from None
-        _write_sources(out, {**job.recorded, **signatures})  # what a resume may keep
-        raise Interrupted(f"align stopped; {len(job.recorded) + len(signatures)} of {n} frames are registered and kept "
-                          f"in {job.folder.display}; rerun the same command to resume") from None
-    return finish_align(job, times, skipped, valid, nworkers, writer, signatures)
+            if isinstance(e, KeyboardInterrupt):
+                raise Interrupted(f"align stopped before any frame was complete; nothing kept in {job.folder.display}") from None
+            raise
+        with contextlib.suppress(DirectFusionError):  # the first error is the one to report
+            _write_sources(out, {**job.recorded, **signatures})  # what a resume may keep
+        if isinstance(e, KeyboardInterrupt):
+            raise Interrupted(f"align stopped; {len(job.recorded) + len(signatures)} of {n} frames are registered and "
+                              f"kept in {job.folder.display}; rerun the same command to resume") from None
+        raise
 
 
 def _register_frames(job: AlignJob, capture: Capture, rig: Rig, cfg: AlignConfig, nworkers: int,

@@ -40,7 +40,7 @@ from directfusion.errors import DirectFusionError, Interrupted
 from directfusion.io import open_capture
 from directfusion.io.atomic import OutputFolder, fingerprint_of
 from directfusion.io.runconfig import write_config
-from directfusion.viz import NULL_VIEWER, RERUN_HELP, Viewer, open_viewer
+from directfusion.viz import RERUN_HELP, check_rerun_target, open_viewer
 
 __all__ = ["command", "load_reconstruct_config", "reconstruct_one"]
 
@@ -56,7 +56,7 @@ def load_reconstruct_config(path: str | Path | None, overrides: dict[str, Any] |
 
 def reconstruct_one(capture: str, out: str | Path, rig: str | None, cfg, arguments: dict[str, Any],
                     max_frames: int | None = None, progress: Callable[..., None] | None = None,
-                    keep_complete: bool = False, viewer: Viewer = NULL_VIEWER) -> dict[str, Any]:
+                    keep_complete: bool = False, rerun: str | None = None) -> dict[str, Any]:
     """Reconstruct one capture into ``out`` (the work of one capture, here or on a cluster worker).
 
     ``arguments`` are the command's options (written to ``config.yaml`` with the capture and
@@ -64,7 +64,10 @@ def reconstruct_one(capture: str, out: str | Path, rig: str | None, cfg, argumen
     under the output-folder rule (:class:`~directfusion.io.atomic.OutputFolder`). ``keep_complete``:
     a folder whose marker records a complete run of the same arguments and options is left as it
     is (``"state": "kept"``). ``progress(total, rec, info)``
-    is called per frame; ``viewer`` is shown the run (``--rerun``, :mod:`directfusion.viz`).
+    is called per frame; ``rerun`` (``--rerun FILE.rrd|spawn``) records the run (:mod:`directfusion.viz`):
+    the recording starts once the folder is claimed, so a folder it lies in is created as the
+    output folder (and removed again when the run keeps nothing), and it is complete before the
+    marker records the output set (one inside the folder is part of it; a rerun replaces it).
     Returns the summary rows, the warnings and the state.
     """
     with open_capture(capture, rig=rig, fps=arguments.get("fps"), depth_scale=arguments.get("depth_scale")) as cap:
@@ -72,7 +75,7 @@ def reconstruct_one(capture: str, out: str | Path, rig: str | None, cfg, argumen
         from directfusion.slam.system import Reconstruction  # OpenCV: on use, not at CLI start-up
 
         n = len(cap) if max_frames is None else min(max_frames, len(cap))
-        system = Reconstruction(cap.rig, cfg, viewer=viewer)
+        system = Reconstruction(cap.rig, cfg)
         cfg = system.config  # as chosen for the camera (written to config.yaml)
         args = {"capture": str(cap.path), "rig": rig, **arguments}
         folder = OutputFolder.claim(out, "reconstruct", inputs=[cap.path], fingerprint=fingerprint_of([args, cfg]))
@@ -91,12 +94,15 @@ def reconstruct_one(capture: str, out: str | Path, rig: str | None, cfg, argumen
         partial_frames: list[int] = []
 
         def keep_partial(partial) -> None:  # a failed or interrupted run keeps the trajectory so far
+            if len(partial.trajectory) == 0:
+                return  # every frame was lost: an empty trajectory is nothing worth keeping
             folder.begin()
             write_config(out_dir, "reconstruct", cfg, args)
             partial.write(out_dir, str(cap.path), extra={"capture": str(cap.path)})
             partial_frames.append(len(partial.frames))
 
-        with folder:
+        with folder, open_viewer(rerun, [cap.path], f"reconstruct {cap.path.name}") as viewer:
+            system.viewer = viewer
             try:
                 with common.about(cap.path):
                     result = system.run(cap, on_frame, max_frames=max_frames, on_failure=keep_partial)
@@ -216,14 +222,12 @@ def command(
     if len(captures) == 1 and scheduler is None:
         if rerun is not None:
             arguments["rerun"] = rerun
-        # the viewer first: a bad --rerun path is refused before any work, and the Rerun SDK loads
-        # in the viewer's thread while the capture opens
-        with open_viewer(rerun, captures, f"reconstruct {Path(captures[0]).name}") as viewer, \
-                common.progress_bar("reconstruct", None, "{fps:.1f} fps  {state}  kf {kf}  loops {loops}") as bar:
+            check_rerun_target(rerun, captures)  # a bad path is refused before any work
+        with common.progress_bar("reconstruct", None, "{fps:.1f} fps  {state}  kf {kf}  loops {loops}") as bar:
             def progress(total, rec, info) -> None:
                 bar.advance(1, total=total, fps=info["fps"], state=rec.state, kf=info["keyframes"], loops=info["loops"])
 
-            res = reconstruct_one(captures[0], out, rig, cfg, arguments, max_frames, progress, viewer=viewer)
+            res = reconstruct_one(captures[0], out, rig, cfg, arguments, max_frames, progress, rerun=rerun)
         for w in res["warnings"]:
             common.warn(w)
         common.print_summary(f"reconstruct: {res['out']}", res["rows"])

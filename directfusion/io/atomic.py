@@ -47,6 +47,8 @@ __all__ = [
     "check_output_file",
     "clean_stale_temporaries",
     "temporary_beside",
+    "make_folders",
+    "remove_created_folders",
     "OutputFolder",
     "MARKER",
     "read_marker",
@@ -73,23 +75,59 @@ def _umask() -> int:
     return mask
 
 
-def _temporary_beside(path: Path) -> tuple[int, str]:
+def _temporary_beside(path: Path) -> tuple[int, str, Path | None]:
     """A new temporary file beside ``path`` named for this process, with the permissions of a new
-    file (mkstemp's 0600 would make every output private): ``(fd, its path)``."""
+    file (mkstemp's 0600 would make every output private): ``(fd, its path, the outermost folder
+    created for it or None)``. A missing parent folder is created here, at the first write, not
+    when the path was checked (:func:`check_output_file`): a command that fails before writing
+    leaves no empty folder behind."""
+    created = None
     try:
-        fd, tmp = tempfile.mkstemp(prefix=_tmp_prefix(path.name), dir=path.parent)
+        try:
+            fd, tmp = tempfile.mkstemp(prefix=_tmp_prefix(path.name), dir=path.parent)
+        except FileNotFoundError:
+            created = make_folders(path.parent)
+            fd, tmp = tempfile.mkstemp(prefix=_tmp_prefix(path.name), dir=path.parent)
         os.fchmod(fd, 0o666 & ~_umask())
     except OSError as e:
+        remove_created_folders(path.parent, created)
         raise OutputError(f"cannot write here: {_describe_os_error(e)}", path) from e
-    return fd, tmp
+    return fd, tmp, created
 
 
-def temporary_beside(path: str | Path) -> str:
-    """The path of a new, empty temporary file beside ``path`` for a writer that renames it into
-    place itself (e.g. the Rerun recording): named and permitted as :func:`atomic_open`'s."""
-    fd, tmp = _temporary_beside(Path(path))
+def temporary_beside(path: str | Path) -> tuple[str, Path | None]:
+    """A new, empty temporary file beside ``path`` for a writer that renames it into place itself
+    (e.g. the Rerun recording), named and permitted as :func:`atomic_open`'s: ``(its path, the
+    outermost folder created for it or None)``; a writer that gives up removes the file and then
+    the folders with :func:`remove_created_folders`."""
+    fd, tmp, created = _temporary_beside(Path(path))
     os.close(fd)
-    return tmp
+    return tmp, created
+
+
+def make_folders(folder: str | Path) -> Path | None:
+    """Create ``folder`` and its missing parents; the outermost one created (None if it existed)."""
+    folder = Path(folder)
+    top = None
+    p = folder
+    while not p.exists() and p.parent != p:
+        top, p = p, p.parent
+    folder.mkdir(parents=True, exist_ok=True)
+    return top
+
+
+def remove_created_folders(folder: str | Path, top: Path | None) -> None:
+    """Remove ``folder`` and its parents up to ``top`` (what :func:`make_folders` created), each
+    only while empty: a failed writer leaves no empty folder it made, and never removes anything else."""
+    if top is None:
+        return
+    p, top = Path(folder), Path(top)
+    while p == top or top in p.parents:
+        try:
+            p.rmdir()
+        except OSError:
+            return
+        p = p.parent
 
 
 def _describe_os_error(e: OSError) -> str:
@@ -110,7 +148,7 @@ def atomic_open(path: str | Path, mode: str = "wb", fsync: bool = False) -> Iter
     path = Path(path)
     if "w" not in mode:
         raise ValueError("atomic_open writes only")
-    fd, tmp = _temporary_beside(path)
+    fd, tmp, created = _temporary_beside(path)
     try:
         with os.fdopen(fd, mode) as f:
             yield f
@@ -120,9 +158,11 @@ def atomic_open(path: str | Path, mode: str = "wb", fsync: bool = False) -> Iter
         os.replace(tmp, path)
     except OSError as e:
         _silent_unlink(tmp)
+        remove_created_folders(path.parent, created)
         raise OutputError(f"cannot write: {_describe_os_error(e)}", path) from e
     except BaseException:
         _silent_unlink(tmp)
+        remove_created_folders(path.parent, created)
         raise
 
 
@@ -232,7 +272,11 @@ def prepare_output_dir(out: str | Path, inputs: Iterable[str | Path] = ()) -> Pa
 
 
 def check_output_file(out: str | Path, inputs: Iterable[str | Path] = ()) -> Path:
-    """Check that the file ``out`` may be written: not an input, parent folder creatable."""
+    """Check that the file ``out`` may be written: not an input, its folder writable or creatable.
+
+    Nothing is created here: a missing folder is made by the first write into it (:func:`atomic_open`),
+    so a command refused or failing before its output leaves no empty folder. Returns the resolved path.
+    """
     out_p = Path(out).expanduser()
     res = _resolved(out_p, "output")
     for inp in inputs:
@@ -241,13 +285,38 @@ def check_output_file(out: str | Path, inputs: Iterable[str | Path] = ()) -> Pat
             raise OutputError(f"output would overwrite the input {inp}", out_p)
         if inp_r.is_dir() and _is_within(res, inp_r):
             raise OutputError(f"output file is inside the input folder {inp}", out_p)
+    _check_creatable(res, out_p)
     if res.is_dir():
         raise OutputError("output path is a folder, expected a file", out_p)
-    try:
-        res.parent.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise OutputError(f"cannot create folder: {_describe_os_error(e)}", out_p.parent) from e
     return res
+
+
+def _check_creatable(res: Path, display: Path) -> None:
+    """Check, creating nothing, that the file ``res`` can be made: the nearest existing folder
+    above it is a writable folder on a writable file system, and no name is too long for it."""
+    base = res.parent
+    missing = False
+    while True:
+        try:
+            os.stat(base)
+            break
+        except (FileNotFoundError, NotADirectoryError):  # not there (yet), or below a file: look higher
+            missing, base = True, base.parent
+        except OSError as e:  # a name too long, a symlink loop, a folder that cannot be searched
+            raise OutputError(f"cannot write: {_describe_os_error(e)}", display) from None
+    if not base.is_dir():
+        raise OutputError(f"cannot create folder: {base} is not a folder", display.parent)
+    try:
+        name_max = os.pathconf(base, "PC_NAME_MAX")
+        read_only = bool(os.statvfs(base).f_flag & os.ST_RDONLY)
+    except OSError as e:
+        raise OutputError(f"cannot write: {_describe_os_error(e)}", display) from None
+    if len(os.fsencode(res.name)) > name_max:
+        raise OutputError(f"cannot write: the file name is too long ({len(os.fsencode(res.name))} bytes; the file "
+                          f"system takes {name_max})", display)
+    if read_only or not os.access(base, os.W_OK | os.X_OK):
+        where = f"folder {base} (to create {display.parent} in)" if missing else "folder"
+        raise OutputError(f"cannot write: the {where} is not writable (permission denied or read-only)", display)
 
 
 # -- the output-folder rule ----------------------------------------------------------------------
@@ -351,7 +420,11 @@ class OutputFolder:
         if not self._begun:
             if not self.resumed:
                 self._remove(self._previous)
-            self._write_marker("running", [])
+            try:
+                self._write_marker("running", [])
+            except BaseException:  # (disk full) before the context is entered: leave no folder it made
+                self.abandon()
+                raise
             self._begun = True
         return self
 

@@ -120,8 +120,10 @@ def check_rerun_target(spec: str, inputs: Iterable[str | Path] = ()) -> Path | N
     p = Path(spec).expanduser()
     if p.suffix.lower() != ".rrd":
         raise OutputError(f"--rerun expects a .rrd file or '{SPAWN}'", p)
-    res = check_output_file(p, inputs)
-    try:  # the real test (a read-only file system refuses even root; os.access does not tell)
+    res = check_output_file(p, inputs)  # creates nothing: the recording makes its folder when it starts
+    if not res.parent.is_dir():
+        return res
+    try:  # the real test in an existing folder (an ACL, a quota, a FUSE mount may still refuse)
         fd, probe = tempfile.mkstemp(prefix=TMP_PREFIX + res.name + ".", dir=res.parent)
     except OSError as e:
         raise OutputError(f"cannot write the Rerun recording here: {e.strerror or e}", res.parent) from None

@@ -53,7 +53,7 @@ import numpy as np
 
 from directfusion.errors import DependencyError, OutputError
 from directfusion.frame import Frame
-from directfusion.io.atomic import temporary_beside
+from directfusion.io.atomic import remove_created_folders, temporary_beside
 from directfusion.io.ply import SurfelCloud
 from directfusion.rig import Rig
 
@@ -122,8 +122,9 @@ class RerunViewer:
         self.target = target
         self.name = name
         self._tmp: str | None = None
+        self._created: Path | None = None  # the folders made for the file: removed again by abort()
         if target is not None:
-            self._tmp = temporary_beside(target)
+            self._tmp, self._created = temporary_beside(target)
         self._rr: Any = None
         self._rec: Any = None
         self._q: queue.Queue = queue.Queue()
@@ -221,7 +222,7 @@ class RerunViewer:
             self._tmp = None
 
     def abort(self) -> None:
-        """Stop logging and remove the temporary file."""
+        """Stop logging and remove the temporary file (and the folders made for it, when empty)."""
         if self._closed:
             return
         self._closed = True
@@ -250,12 +251,15 @@ class RerunViewer:
             self.abort()
 
     def _remove_tmp(self) -> None:
+        """Remove the unfinished file and any folder made for it that is now empty."""
         if self._tmp is not None:
             try:
                 os.unlink(self._tmp)
             except OSError:
                 pass
             self._tmp = None
+            if self.target is not None:
+                remove_created_folders(self.target.parent, self._created)
 
     # -- the logging thread ------------------------------------------------------------------
     def _open(self) -> None:

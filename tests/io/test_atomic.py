@@ -14,6 +14,8 @@ from directfusion.io.atomic import (
     check_output_file,
     clean_stale_temporaries,
     prepare_output_dir,
+    remove_created_folders,
+    temporary_beside,
 )
 
 
@@ -177,4 +179,48 @@ def test_check_output_file(tmp_path):
     with pytest.raises(OutputError, match="is a folder, expected a file"):
         check_output_file(src)
     out = check_output_file(tmp_path / "a" / "b" / "f.json", inputs=[src])
-    assert out.parent.is_dir() and not out.exists()
+    assert not (tmp_path / "a").exists()  # checked, not created: the first write makes the folders
+    atomic_write_text(out, "{}")
+    assert out.read_text() == "{}"
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(OutputError, match="is not a folder"):
+        check_output_file(tmp_path / "file" / "sub" / "f.json")
+    with pytest.raises(OutputError, match="too long"):
+        check_output_file(tmp_path / ("n" * 300) / "f.json")
+    with pytest.raises(OutputError, match="file name is too long"):
+        check_output_file(tmp_path / ("n" * 300 + ".json"))
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o555)
+    try:
+        if not os.access(ro, os.W_OK):  # root writes anyway (the read-only mount cases run elsewhere)
+            with pytest.raises(OutputError, match="not writable"):
+                check_output_file(ro / "new" / "f.json")
+    finally:
+        ro.chmod(0o755)
+
+
+def test_a_failed_write_removes_the_folders_it_created(tmp_path):
+    target = tmp_path / "a" / "b" / "f.txt"
+    with pytest.raises(RuntimeError):
+        with atomic_open(target) as f:
+            f.write(b"half")
+            raise RuntimeError("stop")
+    assert os.listdir(tmp_path) == []
+    (tmp_path / "a").mkdir()
+    (tmp_path / "a" / "keep.txt").write_text("mine")
+    with pytest.raises(RuntimeError):
+        with atomic_open(target) as f:
+            raise RuntimeError("stop")
+    assert sorted(os.listdir(tmp_path / "a")) == ["keep.txt"]  # only what the write created goes
+
+
+def test_temporary_beside_reports_the_folders_it_made(tmp_path):
+    tmp, created = temporary_beside(tmp_path / "x" / "y" / "run.rrd")
+    assert created == tmp_path / "x" and os.path.isfile(tmp)
+    os.unlink(tmp)
+    remove_created_folders(tmp_path / "x" / "y", created)
+    assert os.listdir(tmp_path) == []
+    tmp, created = temporary_beside(tmp_path / "run.rrd")
+    assert created is None
+    os.unlink(tmp)

@@ -818,6 +818,15 @@ def _check(case: Case, oc: Outcome, res: Any, effect: Effect, values: dict[str, 
     for m in markers_rel:
         if m in out_after and out_before.get(m) != out_after[m]:
             v.append(f"failed run left the completion marker {m}")
+    # a folder the failed run created holds something useful (a late failure's partial output), or is gone
+    made = [k for k, h in out_after.items() if h == "<dir>" and k not in out_before and not k.startswith("cwd")]
+    empty = [k for k in made if not any(out_after[f] != "<dir>" and Path(f).is_relative_to(k) for f in out_after)]
+    if empty:
+        v.append(f"failed run left an empty folder it created: {', '.join(sorted(empty)[:3])}")
+    # what was there before (an earlier output, the user's files) is byte-identical after a failure
+    changed = [k for k, h in out_before.items() if not k.startswith("cwd") and out_after.get(k) != h]
+    if changed:
+        v.append(f"failed run changed what was there before: {', '.join(sorted(changed)[:3])}")
     if case.fault is not None and case.fault.level == "open":
         if new:
             v.append(f"bad input detected on opening, yet files were written: {', '.join(sorted(new)[:3])}")

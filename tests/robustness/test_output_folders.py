@@ -234,3 +234,100 @@ def test_a_recording_outside_out_stays_the_users(pristine, tmp_path, cli):
     assert rrd.is_file()
     assert cli(*argv).code == 0
     assert rrd.is_file()  # not part of the output set: a rerun leaves it
+
+
+# -- a failed run leaves no empty folder it created, and what was there before as it was ---------------
+def _all_depth_zero(src: Path, dst: Path) -> Path:
+    import cv2
+
+    shutil.copytree(src, dst)
+    for f in sorted((dst / "depth").iterdir()):
+        img = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
+        assert cv2.imwrite(str(f), np.zeros_like(img))
+    return dst
+
+
+def _failing(command: str, p, tmp_path: Path, out: Path) -> tuple[list, str]:
+    """argv of a run of ``command`` that fails after claiming its output, and the expected message."""
+    if command in ("track", "reconstruct"):
+        cap = _all_depth_zero(p.capture, tmp_path / "in" / "zero")
+        return [command, cap, "-o", out], "no frame could be tracked"
+    if command == "fuse":  # poses nowhere near the frames' timestamps: nothing to fuse
+        traj = tmp_path / "in" / "far.tum"
+        traj.parent.mkdir(parents=True, exist_ok=True)
+        traj.write_text("".join(f"{1e6 + i} 0 0 0 0 0 0 1\n" for i in range(3)))
+        return ["fuse", p.capture, "--trajectory", traj, "-o", out], "no frame"
+    if command == "calibrate":  # images without a board
+        return ["calibrate", "--board", "9x6@0.025", "--camera", f"rgb={p.capture / 'color'}", "-o",
+                out / "rig.yaml"], "board"
+    if command == "mesh":  # a map with no surface to mesh
+        from directfusion.io.ply import read_surfel_ply, write_surfel_ply
+
+        cloud = read_surfel_ply(p.surfel_map)
+        one = tmp_path / "in" / "one.ply"
+        one.parent.mkdir(parents=True, exist_ok=True)
+        write_surfel_ply(one, cloud[:1] if hasattr(cloud, "__getitem__") else cloud)
+        return ["mesh", one, "-o", out / "mesh.ply"], str(one)
+    raise AssertionError(command)
+
+
+@pytest.mark.parametrize("command", ["track", "reconstruct", "fuse", "calibrate"])
+@pytest.mark.parametrize("where", ["new", "existing"])
+def test_a_failed_run_leaves_no_folder_it_created(command, where, pristine, tmp_path, cli):
+    """A run that fails after claiming its output (all frames lost, no board found) removes the
+    folders it created (``-o a/b/c``: all three) and leaves a folder that was there byte-identical."""
+    base = tmp_path / "w"
+    base.mkdir()
+    if where == "existing":
+        (base / "a").mkdir()
+        (base / "a" / "mine.txt").write_text("the user's")
+    out = base / "a" / "b" / "c"
+    argv, needle = _failing(command, pristine, tmp_path, out)
+    if command == "calibrate" and pristine.board is None:
+        pytest.skip(pristine.unavailable.get("board", "no board images"))
+    before = checksums(base)
+    res = cli(*argv)
+    _one_error(res, needle)
+    after = sorted(str(p.relative_to(base)) for p in base.rglob("*"))
+    assert after == ([] if where == "new" else ["a", "a/mine.txt"]), after
+    assert checksums(base) == before
+
+
+@pytest.mark.parametrize("command", ["track", "reconstruct"])
+def test_a_failed_run_with_a_recording_leaves_no_folder(command, pristine, tmp_path, cli):
+    """``--rerun`` into -o or into a new folder elsewhere: a failed run leaves neither folder."""
+    pytest.importorskip("rerun")
+    out = tmp_path / "w" / "out"
+    argv, needle = _failing(command, pristine, tmp_path, out)
+    for rrd in (out / "run.rrd", tmp_path / "w" / "rec" / "deep" / "run.rrd"):
+        res = cli(*argv, "--rerun", rrd)
+        _one_error(res, needle)
+        assert not (tmp_path / "w").exists() or not any((tmp_path / "w").iterdir()), list((tmp_path / "w").rglob("*"))
+
+
+def test_a_failed_rerun_keeps_the_earlier_output(pristine, tmp_path, cli):
+    """A run into its own earlier output that fails before writing leaves that output byte-identical."""
+    out = tmp_path / "out"
+    assert cli("track", pristine.capture, "-o", out).code == 0
+    before = checksums(out)
+    argv, needle = _failing("track", pristine, tmp_path, out)
+    _one_error(cli(*argv), needle)
+    assert checksums(out) == before
+
+
+def test_align_failing_late_keeps_what_it_registered_for_a_resume(pristine, tmp_path, cli):
+    """``--on-bad-frame error`` stops at a bad frame: the frames registered before it are kept,
+    marked incomplete (no capture.yaml), and a rerun after the input is fixed resumes them."""
+    src = tmp_path / "in"
+    shutil.copytree(pristine.capture_d415, src)
+    bad = src / "depth" / "000003.png"
+    good = bad.read_bytes()
+    bad.write_bytes(b"")
+    out = tmp_path / "aligned"
+    _one_error(cli("align", src, "-o", out, "-j", "1", "--on-bad-frame", "error"), str(bad), "frame 3")
+    assert not (out / "capture.yaml").exists() and (out / ".align-sources").is_file()
+    bad.write_bytes(good)
+    res = cli("align", src, "-o", out, "-j", "1", "--on-bad-frame", "error")
+    assert res.code == 0, res.stderr
+    rows = {ln.split("│")[1].strip(): ln.split("│")[2].strip() for ln in res.stdout.splitlines() if ln.count("│") >= 3}
+    assert rows["kept from an earlier run"] == "3" and rows["registered now"] == "3", res.stdout
