@@ -53,8 +53,8 @@ class Bounds:
     def describe(self) -> str:
         if self.choices is not None:
             return "one of " + ", ".join(str(c) for c in self.choices)
-        lo = f"{self.ge:g}" if self.ge is not None else f"{self.gt:g}" if self.gt is not None else None
-        hi = f"{self.le:g}" if self.le is not None else f"{self.lt:g}" if self.lt is not None else None
+        lo = _bound(self.ge if self.ge is not None else self.gt)
+        hi = _bound(self.le if self.le is not None else self.lt)
         if lo is not None and hi is not None:
             return f"in {'[' if self.ge is not None else '('}{lo}, {hi}{']' if self.le is not None else ')'}"
         if lo is not None:
@@ -69,6 +69,13 @@ class Bounds:
 
 
 _NO_BOUNDS = Bounds()
+
+
+def _bound(x: float | None) -> str | None:
+    """A bound as the user would type it: whole numbers in full (``4294967295``, not ``4.29497e+09``)."""
+    if x is None:
+        return None
+    return str(int(x)) if float(x).is_integer() and abs(x) < 1e15 else f"{x:g}"
 
 
 def option(default: Any = dataclasses.MISSING, *, default_factory: Any = dataclasses.MISSING,

@@ -43,10 +43,10 @@ Progress = Callable[[str, int, int], None]
 @dataclass
 @validated
 class DemoConfig:
-    frames: int = option(150, ge=10)  # synthetic room frames (30 fps: 5 s of video)
+    frames: int = option(150, ge=10, le=3600)  # synthetic room frames (30 fps: 5 s of video; at most 2 minutes)
     board_views: int = option(12, ge=3)  # checkerboard views per camera
     noise: bool = True  # sensor-like depth noise on the room capture
-    seed: int = 0
+    seed: int = option(0, ge=0, le=2**32 - 1)  # numpy's seeds: whole numbers of 32 bits
     align_method: str = option("w-matrix", choices=("w-matrix", "exact"))
     workers: int = option(0, ge=0)  # align worker processes (0: one per core)
 

@@ -222,7 +222,7 @@ def test_load_config_file_names_the_file_of_a_bad_value(tmp_path):
     ("directfusion.calib.pipeline:CalibrateConfig", {"min_views": 1}, r"min_views: expected an integer >= 2, got 1"),
     ("directfusion.calib.pipeline:CalibrateConfig", {"solver": {"fix": ["k4"]}}, r"solver\.fix: expected items from fx"),
     ("directfusion.calib.pipeline:CalibrateConfig", {"detection": {"detector": "x"}}, r"detection\.detector: expected one of auto"),
-    ("directfusion.demo:DemoConfig", {"frames": 5}, r"frames: expected an integer >= 10, got 5"),
+    ("directfusion.demo:DemoConfig", {"frames": 5}, r"frames: expected an integer in \[10, 3600\], got 5"),
 ])
 def test_the_command_configs_declare_their_bounds(cls_path, data, msg):
     import importlib

@@ -48,7 +48,7 @@ from directfusion.calib.sources import collect_images
 from directfusion.config import option, validated
 from directfusion.errors import CalibrationError
 from directfusion.geometry import so3_log
-from directfusion.rig import Camera, Rig
+from directfusion.rig import DEPTH_SCALE_RANGE, Camera, Rig
 
 __all__ = [
     "MAX_FOCAL_STD",
@@ -80,7 +80,7 @@ class CalibrateConfig:
     """
 
     board: str = "checkerboard-9x6-25mm"
-    depth_scale: float = option(0.001, gt=0)
+    depth_scale: float = option(0.001, ge=DEPTH_SCALE_RANGE[0], le=DEPTH_SCALE_RANGE[1])  # the rig's bounds
     depth_camera: str = ""
     color_camera: str = ""
     min_views: int = option(3, ge=2)

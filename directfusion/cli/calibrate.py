@@ -22,7 +22,6 @@ from typing import List, Optional
 import typer
 
 from directfusion.cli import common
-from directfusion.config import ConfigError
 from directfusion.errors import InputError, Interrupted
 from directfusion.io.atomic import OutputFolder, atomic_write_text, check_output_file, fingerprint_of
 from directfusion.io.runconfig import write_config
@@ -89,13 +88,13 @@ def command(
         raise typer.BadParameter("give either --camera folders or --recording, not both", param_hint="--recording")
     if recording is None and not camera:
         raise typer.BadParameter("give at least one --camera NAME=FOLDER (the first is the reference) or --recording", param_hint="--camera")
-    try:
+    # every option's bounds before any work (the configs check them when made)
+    with common.option_errors(depth_scale="--depth-scale", workers="--workers", detector="--detector", fix="--fix",
+                              mode="--mode", backend="--backend", board="--board"):
         solver = SolverConfig(mode=mode, fix=tuple(fix), select_distortion=not all_terms)
         detector = detector or ("classic" if recording is not None else "auto")
         config = CalibrateConfig(board=board, depth_scale=depth_scale, backend=backend,
                                  detection=DetectionConfig(workers=workers, detector=detector), solver=solver)
-    except ConfigError as e:
-        raise typer.BadParameter(str(e)) from None
     b = load_board(board)
 
     sources: dict[str, object] = {}

@@ -219,5 +219,22 @@ def about(path: Any) -> Iterator[None]:
         raise
 
 
+@contextmanager
+def option_errors(**flags: str) -> Iterator[None]:
+    """A config made from command-line options names the option at fault, not its field:
+    ``option_errors(depth_scale="--depth-scale")`` turns ``depth_scale: expected a number >= 1e-06``
+    into ``error: --depth-scale: expected a number >= 1e-06, got 1e-300`` (exit 1, one line).
+    Configs check their declared bounds when they are made, so the command calls this before any work."""
+    from directfusion.config import ConfigError
+    from directfusion.errors import InputError
+
+    try:
+        yield
+    except ConfigError as e:
+        if e.field in flags:
+            raise InputError(f"{flags[e.field]}: {e.problem}") from None
+        raise
+
+
 def warn(message: str) -> None:
     err.print(f"[yellow]warning:[/] {message}", highlight=False)

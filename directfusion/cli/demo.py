@@ -18,7 +18,8 @@ def command(
     # the whole chain (torch, scipy, OpenCV) is imported when the command runs, not at CLI start-up
     from directfusion.demo import Demo, DemoConfig
 
-    cfg = DemoConfig(frames=frames, noise=noise, seed=seed, workers=workers)
+    with common.option_errors(frames="--frames", seed="--seed", workers="--workers"):  # before any work
+        cfg = DemoConfig(frames=frames, noise=noise, seed=seed, workers=workers)
     with common.StageProgress() as bars:
         results = Demo(out, cfg, progress=bars.update).run()
     rows = []
