@@ -78,6 +78,13 @@ class Capture(abc.ABC):
         """Decode frame ``index``. Raises :class:`CaptureError` where the reader is sequential-only."""
         raise CaptureError(f"{self.kind} does not support random access; iterate over it", self.path)
 
+    def frame_files(self, index: int) -> tuple[Path, ...] | None:
+        """The files frame ``index`` is made from (its images and the index giving its timestamps),
+        without reading them; None when the reader cannot say (a recording, a synthetic capture).
+        A resume compares their size, mtime and inode to skip decoding frames that did not change
+        (``align``, :func:`directfusion.align.batch.file_facts`)."""
+        return None
+
     @property
     def random_access(self) -> bool:
         return type(self).frame is not Capture.frame

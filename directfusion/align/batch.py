@@ -8,12 +8,19 @@ as 16-bit PNG in the same depth scale, the rig ``rig.registered_to_color()``, ti
 Resumability: the output folder is claimed under the output-folder rule
 (:class:`~directfusion.io.atomic.OutputFolder`, fingerprint of everything that determines the
 output: source path, frame count and timestamps, registration settings, rig); ``config.yaml`` is
-written first and ``capture.yaml`` last. Each registered frame's input signature (a hash of its
-decoded images and timestamps) goes to ``.align-sources``. A rerun with the same arguments keeps
-every frame whose two images exist and decode at the right size (writes are atomic, so such a
-frame is complete) and whose input still has the recorded signature (a frame changed under the
-same name is registered again), and redoes the rest; the encoder is deterministic, so the result
-is byte-identical to an uninterrupted run. A rerun with different arguments is refused unless
+written first and ``capture.yaml`` last. Each registered frame's input signature goes to
+``.align-sources`` (:class:`FrameSource`): a hash of its decoded images and timestamps, and the
+size, mtime, ctime and inode of the files it was read from and of the two it was written to. A rerun
+with the same arguments keeps every frame whose two images exist and decode at the right size
+(writes are atomic, so such a frame is complete) and whose input still has the recorded content
+(a frame changed under the same name is registered again), and redoes the rest; the encoder is
+deterministic, so the result is byte-identical to an uninterrupted run. Decoding every kept
+frame twice (its input to hash it, its output to check it) made a resume cost as much CPU as
+reading the whole capture, so the file facts are compared first and only a frame whose files
+differ in one of them is decoded: a rewrite (new inode), an edit in place (new mtime and ctime)
+and ``touch``/``utime`` (new ctime) all differ. What the cheap check cannot see is a change of
+content that keeps size, mtime, ctime and inode: that takes resetting the clock or writing the
+disk beneath the file system (CONVENTIONS.md, "Batch output"). A rerun with different arguments is refused unless
 ``force``; ``force`` replaces the whole earlier output (no frame of it is left). Ctrl-C stops at
 a frame boundary, keeps what is complete and says how to resume.
 
@@ -49,7 +56,7 @@ import time
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any, Callable, Iterator, NamedTuple, Sequence
 
 import numpy as np
 import yaml
@@ -66,11 +73,11 @@ from directfusion.io.runconfig import write_config
 from directfusion.rig import Rig, resolve_rig
 
 __all__ = ["AlignConfig", "AlignJob", "AlignSummary", "align_capture", "default_workers", "ON_BAD_FRAME",
-           "finish_align", "process_frames", "start_align"]
+           "finish_align", "process_frames", "start_align", "FrameSource", "file_facts"]
 
 log = logging.getLogger(__name__)
 
-SOURCES = ".align-sources"  # per-frame input signatures: what a resume compares
+SOURCES = ".align-sources"  # per-frame input signatures (FrameSource): what a resume compares
 ON_BAD_FRAME = ("skip", "error")
 ProgressFn = Callable[..., None]
 
@@ -175,9 +182,12 @@ def _rgb8_png_source(capture: Capture | None, index: int) -> Path | None:
 
 def _process(st: dict[str, Any], index: int, frame: Frame | None) -> tuple[int, str, Any]:
     """Register and write one frame with the worker state ``st`` (capture, registrar, output).
-    Returns ``(index, "ok", (ts, dts, valid, signature))`` or ``(index, "bad", reason)``."""
+    Returns ``(index, "ok", (ts, dts, valid, FrameSource))`` or ``(index, "bad", reason)``."""
+    facts = None
     try:
         if frame is None:
+            # the files' facts before decoding: a change during the read then shows at the next resume
+            facts = file_facts(st["capture"].frame_files(index))
             frame = st["capture"].frame(index)
         depth = st["registrar"](frame.depth)
     except DirectFusionError as e:
@@ -199,7 +209,8 @@ def _process(st: dict[str, Any], index: int, frame: Frame | None) -> tuple[int, 
         write_color(out / c, color)
     write_depth(out / d, depth)
     valid = float(np.count_nonzero(depth)) / depth.size
-    return index, "ok", (float(frame.timestamp), frame.depth_timestamp, valid, frame_signature(frame))
+    source = FrameSource(frame_signature(frame), facts, float(frame.timestamp), frame.depth_timestamp)
+    return index, "ok", (float(frame.timestamp), frame.depth_timestamp, valid, source)
 
 
 def _process_batch(indices: list[int]) -> list[tuple[int, str, Any]]:
@@ -214,7 +225,7 @@ def process_frames(job: "AlignJob", capture: Capture, indices: list[int], lo: in
                    registrar: DepthRegistrar | None = None) -> list[tuple[int, str, Any]]:
     """Register and write the frames ``indices`` of ``job`` (the capture opened by the caller).
 
-    Random-access captures: one result per index, ``(index, "ok", (ts, dts, valid, signature))`` or
+    Random-access captures: one result per index, ``(index, "ok", (ts, dts, valid, FrameSource))`` or
     ``(index, "bad", reason)``. Sequential readers are played from the start to frame ``hi``
     (default: the end); every frame of ``[lo, hi)`` gets a result, those not in ``indices`` (kept
     from an earlier run) ``(index, "kept", (ts, dts))`` unless their input changed since (then they
@@ -252,23 +263,78 @@ def frame_signature(frame: Frame) -> str:
     return h.hexdigest()
 
 
-def _read_sources(out: Path) -> dict[int, str]:
-    """The signatures ``.align-sources`` recorded (lines ``index signature``; anything else is ignored)."""
+class FrameSource(NamedTuple):
+    """What ``.align-sources`` records of a registered frame (one line: ``index content inputs
+    timestamp depth_timestamp outputs``, ``-`` for none).
+
+    ``content`` is :func:`frame_signature` (the truth a resume goes by); ``inputs`` and ``outputs``
+    are :func:`file_facts` of the files the frame was read from (None where the reader cannot say,
+    e.g. a recording) and of its two output images; the timestamps are the frame's, so a frame
+    whose files are unchanged is kept without decoding it.
+    """
+
+    content: str
+    inputs: str | None
+    timestamp: float
+    depth_timestamp: float | None
+    outputs: str | None = None
+
+
+def file_facts(paths: Sequence[str | Path] | None) -> str | None:
+    """A hash of the name, size, mtime, ctime, inode and device of each file (symlinks followed), or None
+    when there are no paths or one cannot be read. Any write changes one of them: a rewrite through
+    a new file the inode, an edit in place mtime and ctime, restoring mtime (``utime``) the ctime."""
+    if not paths:
+        return None
+    h = hashlib.blake2b(digest_size=12)
+    for p in paths:
+        try:
+            st = os.stat(p)
+        except OSError:
+            return None
+        h.update(os.fsencode(str(p)))
+        h.update(np.array([st.st_size, st.st_mtime_ns, st.st_ctime_ns, st.st_ino, st.st_dev], dtype="<i8").tobytes())
+    return h.hexdigest()
+
+
+def _opt(text: str) -> str | None:
+    return None if text == "-" else text
+
+
+def _read_sources(out: Path) -> dict[int, FrameSource]:
+    """The frames ``.align-sources`` recorded (:class:`FrameSource`; a line of an older run, ``index
+    content``, has no file facts and is checked by content; anything else is ignored)."""
     try:
         text = (out / SOURCES).read_text(encoding="ascii")
     except (OSError, UnicodeDecodeError):
         return {}
-    rec: dict[int, str] = {}
+    rec: dict[int, FrameSource] = {}
     for line in text.splitlines():
         parts = line.split()
-        if len(parts) == 2 and parts[0].isdigit():
-            rec[int(parts[0])] = parts[1]
+        if not parts or not parts[0].isdigit():
+            continue
+        if len(parts) == 2:
+            rec[int(parts[0])] = FrameSource(parts[1], None, float("nan"), None)
+        elif len(parts) == 6:
+            try:
+                ts, dts = float(parts[3]), _opt(parts[4])
+                rec[int(parts[0])] = FrameSource(parts[1], _opt(parts[2]), ts, None if dts is None else float(dts),
+                                                 _opt(parts[5]))
+            except ValueError:
+                continue
     return rec
 
 
-def _write_sources(out: Path, signatures: dict[int, str]) -> None:
-    atomic_write_text(out / SOURCES, "# frame input-signature (blake2b of the decoded images and timestamps)\n"
-                      + "".join(f"{i} {sig}\n" for i, sig in sorted(signatures.items())))
+def _write_sources(out: Path, sources: dict[int, FrameSource]) -> None:
+    """Write ``.align-sources``, with the file facts of each frame's output images as they are now."""
+    lines = []
+    for i, s in sorted(sources.items()):
+        outputs = file_facts([out / rel for rel in CaptureWriter.relpaths(i)])
+        dts = "-" if s.depth_timestamp is None else repr(float(s.depth_timestamp))
+        lines.append(f"{i} {s.content} {s.inputs or '-'} {float(s.timestamp)!r} {dts} {outputs or '-'}\n")
+    atomic_write_text(out / SOURCES, "# frame content-hash input-file-facts timestamp depth-timestamp output-file-facts "
+                      "(align's resume: blake2b of the decoded images and timestamps; size, mtime, ctime, inode)\n"
+                      + "".join(lines))
 
 
 def _preflight(capture: Capture, registrar: DepthRegistrar, rig: Rig) -> None:
@@ -366,7 +432,7 @@ class AlignJob:
     writer_metadata: dict[str, Any]
     started: float  # time.time() when the run began
     folder: OutputFolder | None = None  # the claimed output folder (the marker is finished with the run)
-    recorded: dict[int, str] = field(default_factory=dict)  # input signatures of the frames kept so far
+    recorded: dict[int, FrameSource] = field(default_factory=dict)  # input signatures of the frames kept so far
 
     @property
     def reused(self) -> int:
@@ -430,16 +496,26 @@ def _start(capture: Capture, folder: OutputFolder, rig: Rig, cfg: AlignConfig, r
     writer = CaptureWriter(out, out_rig, inputs=[capture.path], name=getattr(capture, "metadata", {}).get("name") or out.name,
                            source=src, metadata=meta)
 
-    recorded = {i: sig for i, sig in recorded.items() if i < n and writer.has_frame(i, verify=True)}
+    # an output whose files are as they were written is complete; any other is decoded to tell
+    recorded = {i: s for i, s in recorded.items() if i < n and (
+        (s.outputs is not None and file_facts([out / rel for rel in CaptureWriter.relpaths(i)]) == s.outputs)
+        or writer.has_frame(i, verify=True))}
     kept: dict[int, tuple[float, float | None]] = {}
     if capture.random_access:  # the input of a kept frame is checked now; sequential readers check it while playing
         for i in sorted(recorded):
+            s = recorded[i]
+            if s.inputs is not None and file_facts(capture.frame_files(i)) == s.inputs:
+                kept[i] = (s.timestamp, s.depth_timestamp)  # the files it was read from are unchanged
+                continue
             try:
+                facts = file_facts(capture.frame_files(i))
                 f = capture.frame(i)
             except DirectFusionError:
                 f = None
-            if f is not None and frame_signature(f) == recorded[i]:
+            if f is not None and frame_signature(f) == s.content:
                 kept[i] = (float(f.timestamp), f.depth_timestamp)
+                # same content (copied, touched, or recorded by an older run): the facts as they are now
+                recorded[i] = FrameSource(s.content, facts, float(f.timestamp), f.depth_timestamp)
             else:  # changed (or now unreadable) under the same name: register it again
                 del recorded[i]
     todo = [i for i in range(n) if i not in recorded]
@@ -450,7 +526,7 @@ def _start(capture: Capture, folder: OutputFolder, rig: Rig, cfg: AlignConfig, r
 
 def finish_align(job: AlignJob, times: dict[int, tuple[float, float | None]], skipped: dict[int, str],
                  valid: list[float], workers: int, writer: CaptureWriter | None = None,
-                 signatures: dict[int, str] | None = None) -> AlignSummary:
+                 signatures: dict[int, FrameSource] | None = None) -> AlignSummary:
     """Write ``frames.txt`` and ``capture.yaml`` of the frames in ``times`` (in input order).
 
     ``times`` holds every good frame's ``(timestamp, depth_timestamp)``, ``skipped`` the bad ones'
@@ -512,7 +588,7 @@ def _run(job: AlignJob, capture: Capture, rig: Rig, cfg: AlignConfig, progress: 
         nworkers = max(1, min(default_workers(), len(todo) // 32))
     nworkers = max(1, min(nworkers, len(todo))) if todo else 1
     valid: list[float] = []
-    signatures: dict[int, str] = {}
+    signatures: dict[int, FrameSource] = {}
 
     def handle(res: tuple[int, str, Any]) -> None:
         idx, status, payload = res
@@ -594,7 +670,7 @@ def _register_frames(job: AlignJob, capture: Capture, rig: Rig, cfg: AlignConfig
 
 
 def _iter_frames(capture: Capture, wanted: set[int], skipped: dict[int, str],
-                 times: dict[int, tuple[float, float | None]], recorded: dict[int, str], cfg: AlignConfig,
+                 times: dict[int, tuple[float, float | None]], recorded: dict[int, FrameSource], cfg: AlignConfig,
                  report: Callable[..., None], stop: int | None = None) -> Iterator[tuple[int, Frame]]:
     """Frames of a sequential reader with the indices in ``wanted``, up to ``stop`` (default: all);
     read errors become bad frames.
@@ -619,7 +695,7 @@ def _iter_frames(capture: Capture, wanted: set[int], skipped: dict[int, str],
                 report(state="skipped")
             i += 1
             continue
-        if i in wanted or (i in recorded and frame_signature(f) != recorded[i]):
+        if i in wanted or (i in recorded and frame_signature(f) != recorded[i].content):
             yield i, f
         else:
             times[i] = (float(f.timestamp), f.depth_timestamp)

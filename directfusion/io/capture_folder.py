@@ -120,6 +120,7 @@ class CaptureFolder(Capture):
         index_file = self.path / names["index"]
         text = read_text(index_file, CaptureError, "frame index is missing")
         self.records = parse_frames_txt(text, str(index_file))
+        self._index_file = index_file
         n_meta = meta.get("frames")
         if n_meta is not None and n_meta != len(self.records):
             raise CaptureError(f"frames: capture.yaml says {n_meta}, {index_file.name} lists {len(self.records)}", meta_path)
@@ -134,6 +135,10 @@ class CaptureFolder(Capture):
 
     def timestamps(self) -> np.ndarray:
         return np.array([r.timestamp for r in self.records], dtype=np.float64)
+
+    def frame_files(self, index: int) -> tuple[Path, ...]:
+        r = self.records[index]
+        return self.path / r.color, self.path / r.depth, self._index_file
 
     def frame(self, index: int) -> Frame:
         r = self.records[index]

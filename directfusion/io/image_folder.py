@@ -224,6 +224,10 @@ class ImageFolderCapture(Capture):
     def timestamps(self) -> np.ndarray:
         return self._ts.copy()
 
+    def frame_files(self, index: int) -> tuple[Path, ...]:
+        s = self._stems[index]  # the timestamps come from the names
+        return self._colors[s], self._depths[s]
+
     def frame(self, index: int) -> Frame:
         s = self._stems[index]
         color = read_color(self._colors[s], self.rig.color.shape)

@@ -122,6 +122,7 @@ class TumCapture(Capture):
             self._rgb = [(float(r[0]), r[1]) for r in rows]
             self._depth = [(float(r[2]), r[3]) for r in rows]
             self.metadata["association"] = assoc.name
+            self._index_files = (assoc,)
         else:
             rgb = [(float(r[0]), r[1]) for r in read_tum_list(self.path / "rgb.txt")]
             dep = [(float(r[0]), r[1]) for r in read_tum_list(self.path / "depth.txt")]
@@ -133,6 +134,7 @@ class TumCapture(Capture):
                                        "(timestamps must increase)", self.path / name)
             pairs = associate(np.array([t for t, _ in rgb]), np.array([t for t, _ in dep]), max_diff)
             self._rgb = [rgb[i] for i, _ in pairs]
+            self._index_files = (self.path / "rgb.txt", self.path / "depth.txt")
             self._depth = [dep[j] for _, j in pairs]
             self.metadata["association"] = f"nearest timestamp, max {max_diff} s"
         if not self._rgb:
@@ -159,6 +161,9 @@ class TumCapture(Capture):
     def files(self, index: int) -> tuple[Path, Path]:
         """The colour and depth image files of frame ``index`` (for tools that decode them their own way)."""
         return self.path / self._rgb[index][1], self.path / self._depth[index][1]
+
+    def frame_files(self, index: int) -> tuple[Path, ...]:
+        return (*self.files(index), *self._index_files)
 
     def frame(self, index: int) -> Frame:
         (ts, rp), (dts, dp) = self._rgb[index], self._depth[index]

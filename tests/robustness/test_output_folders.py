@@ -331,3 +331,117 @@ def test_align_failing_late_keeps_what_it_registered_for_a_resume(pristine, tmp_
     assert res.code == 0, res.stderr
     rows = {ln.split("│")[1].strip(): ln.split("│")[2].strip() for ln in res.stdout.splitlines() if ln.count("│") >= 3}
     assert rows["kept from an earlier run"] == "3" and rows["registered now"] == "3", res.stdout
+
+
+# -- align's resume: file facts first, content when they differ ------------------------------------------
+def _resume_rows(res) -> dict[str, str]:
+    return {ln.split("│")[1].strip(): ln.split("│")[2].strip() for ln in res.stdout.splitlines() if ln.count("│") >= 3}
+
+
+def test_align_resume_of_unchanged_files_decodes_nothing(pristine, tmp_path, cli, monkeypatch):
+    """A resume whose inputs and outputs have the recorded size, mtime, ctime and inode keeps every
+    frame without decoding one (it decoded each kept frame's input and output before)."""
+    from directfusion.io import images
+
+    src = tmp_path / "in"
+    shutil.copytree(pristine.capture_d415, src)
+    out = tmp_path / "aligned"
+    assert cli("align", src, "-o", out, "-j", "1").code == 0
+    decoded = []
+    for name in ("read_color", "read_depth"):
+        real = getattr(images, name)
+        monkeypatch.setattr(images, name, lambda *a, _real=real, **k: decoded.append(a[0]) or _real(*a, **k))
+    import directfusion.io.capture_folder as cf
+    for name in ("read_color", "read_depth"):
+        monkeypatch.setattr(cf, name, getattr(images, name))
+    from directfusion.align import batch
+
+    monkeypatch.setattr(batch, "frame_signature", lambda f: pytest.fail("a kept frame was hashed"))
+    res = cli("align", src, "-o", out, "-j", "1")
+    assert res.code == 0, res.stderr
+    assert _resume_rows(res)["kept from an earlier run"] == "6"
+    kept_reads = [p for p in decoded if "in" in Path(p).parts or "aligned" in Path(p).parts]
+    assert len(kept_reads) <= 2, kept_reads  # the first frame's check before any work (_preflight), nothing per frame
+
+
+@pytest.mark.parametrize("how", ["rewritten, mtime restored", "in place, same size, mtime restored",
+                                 "touched, same content"])
+def test_align_resume_checks_content_when_the_facts_differ(how, pristine, tmp_path, cli):
+    """A frame changed under the same name is registered again whatever was kept of its file's
+    facts (size and mtime restored: the inode or the ctime differ, so its content is hashed); a
+    file only touched is hashed, found unchanged and kept."""
+    import cv2
+
+    src = tmp_path / "in"
+    shutil.copytree(pristine.capture_d415, src)
+    f = src / "color" / "000002.png"
+    img = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
+    stored = [cv2.IMWRITE_PNG_COMPRESSION, 0]  # zlib's stored blocks: any pixels give the same file size
+    assert cv2.imwrite(str(f), img, stored)
+    out = tmp_path / "aligned"
+    assert cli("align", src, "-o", out, "-j", "1").code == 0
+    st = f.stat()
+    if how.startswith("rewritten"):  # a new file renamed over it: a new inode
+        tmp = f.with_name("new.png")
+        assert cv2.imwrite(str(tmp), 255 - img)
+        os.replace(tmp, f)
+    elif how.startswith("in place"):  # same inode, same size: only the ctime tells
+        ok, enc = cv2.imencode(".png", 255 - img, stored)
+        assert ok and len(enc) == st.st_size
+        with open(f, "r+b") as fh:
+            fh.write(enc.tobytes())
+    else:
+        os.utime(f, None)
+    if not how.startswith("touched"):
+        os.utime(f, ns=(st.st_atime_ns, st.st_mtime_ns))
+        assert f.stat().st_mtime_ns == st.st_mtime_ns
+        if how.startswith("in place"):
+            assert (f.stat().st_size, f.stat().st_ino) == (st.st_size, st.st_ino)
+    res = cli("align", src, "-o", out, "-j", "1")
+    assert res.code == 0, res.stderr
+    rows = _resume_rows(res)
+    again = "0" if how.startswith("touched") else "1"
+    assert rows["registered now"] == again and rows["kept from an earlier run"] == str(6 - int(again)), res.stdout
+    fresh = tmp_path / "fresh"
+    assert cli("align", src, "-o", fresh, "-j", "1").code == 0
+    for sub in ("color", "depth"):
+        for p in sorted((fresh / sub).iterdir()):
+            assert (out / sub / p.name).read_bytes() == p.read_bytes(), p
+    if how.startswith("touched"):  # the new facts are recorded: the next resume is cheap again
+        from directfusion.align.batch import file_facts
+        from directfusion.io import open_capture
+
+        lines = {ln.split()[0]: ln.split() for ln in (out / ".align-sources").read_text().splitlines()
+                 if not ln.startswith("#")}
+        with open_capture(src) as cap:
+            assert lines["2"][2] == file_facts(cap.frame_files(2))
+
+
+def test_align_resume_rechecks_an_output_frame_changed_behind_its_back(pristine, tmp_path, cli):
+    src = tmp_path / "in"
+    shutil.copytree(pristine.capture_d415, src)
+    out = tmp_path / "aligned"
+    assert cli("align", src, "-o", out, "-j", "1").code == 0
+    (out / "depth" / "000004.png").write_bytes(b"truncated")
+    res = cli("align", src, "-o", out, "-j", "1")
+    assert res.code == 0, res.stderr
+    assert _resume_rows(res)["registered now"] == "1"
+    fresh = tmp_path / "fresh"
+    assert cli("align", src, "-o", fresh, "-j", "1").code == 0
+    assert (out / "depth" / "000004.png").read_bytes() == (fresh / "depth" / "000004.png").read_bytes()
+
+
+def test_align_resume_of_an_older_run_checks_content_and_records_the_facts(pristine, tmp_path, cli):
+    """``.align-sources`` of a run before the facts were recorded (``index content``): checked by content."""
+    src = tmp_path / "in"
+    shutil.copytree(pristine.capture_d415, src)
+    out = tmp_path / "aligned"
+    assert cli("align", src, "-o", out, "-j", "1").code == 0
+    sources = out / ".align-sources"
+    lines = [ln.split() for ln in sources.read_text().splitlines() if not ln.startswith("#")]
+    sources.write_text("".join(f"{p[0]} {p[1]}\n" for p in lines))
+    res = cli("align", src, "-o", out, "-j", "1")
+    assert res.code == 0, res.stderr
+    assert _resume_rows(res)["kept from an earlier run"] == "6"
+    assert [ln.split()[:4] for ln in sources.read_text().splitlines() if not ln.startswith("#")] == \
+        [p[:4] for p in lines]
