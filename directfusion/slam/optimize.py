@@ -7,8 +7,8 @@ edges at once,
 
     ∂r/∂δ_j = J_r⁻¹(r),    ∂r/∂δ_i = -J_r⁻¹(r) Ad(T_j⁻¹ T_i),    J_r⁻¹(r) ≈ I + ½ ad(r),
 
-the normal equations are assembled block-sparse (dense for small windows, ``scipy.sparse`` for the
-whole graph) and the Cauchy loss enters as iteratively re-weighted least squares
+the normal equations are assembled block-sparse (solved dense up to ``_DENSE_MAX`` unknowns, a
+local window or the whole graph of a short run; ``scipy.sparse`` beyond) and the Cauchy loss enters as iteratively re-weighted least squares
 (``w = 1 / (1 + s / c²)``, ``s`` the whitened squared error). Analytic Jacobians and the sparse
 normal equations are why this and not :meth:`PoseGraph.optimize` (scipy's trust region with
 finite-difference Jacobians, two orders of magnitude slower on a local window) runs in the back
