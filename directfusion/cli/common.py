@@ -28,7 +28,8 @@ from rich.table import Table
 import typer
 
 from directfusion.cli import cluster
-from directfusion.errors import DirectFusionError
+from directfusion.config import ConfigError
+from directfusion.errors import DirectFusionError, InputError
 
 T = TypeVar("T")
 
@@ -225,9 +226,6 @@ def option_errors(**flags: str) -> Iterator[None]:
     ``option_errors(depth_scale="--depth-scale")`` turns ``depth_scale: expected a number >= 1e-06``
     into ``error: --depth-scale: expected a number >= 1e-06, got 1e-300`` (exit 1, one line).
     Configs check their declared bounds when they are made, so the command calls this before any work."""
-    from directfusion.config import ConfigError
-    from directfusion.errors import InputError
-
     try:
         yield
     except ConfigError as e:
