@@ -74,8 +74,11 @@ def match_descriptors(query: np.ndarray, train: np.ndarray, ratio: float = 0.8, 
     qi = np.flatnonzero((nn[:, 0] >= 0) & (nn[:, 1] >= 0) & (d[:, 0] < ratio * d[:, 1].astype(np.float64)))
     tj = nn[qi, 0].astype(np.int64)
     if mutual and len(qi):
-        _, back = cv2.batchDistance(t, q, cv2.CV_32S, normType=cv2.NORM_HAMMING, K=1)
-        keep = back[tj, 0] == qi
+        # the nearest query of only the train descriptors some query chose (a row's nearest does
+        # not depend on the other rows; loop candidates match a few hundred of a thousand)
+        hit, at = np.unique(tj, return_inverse=True)
+        _, back = cv2.batchDistance(np.ascontiguousarray(t[hit]), q, cv2.CV_32S, normType=cv2.NORM_HAMMING, K=1)
+        keep = back[at.reshape(-1), 0] == qi
         qi, tj = qi[keep], tj[keep]
     return np.stack([qi.astype(np.int64), tj], axis=1)
 
