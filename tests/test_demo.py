@@ -12,9 +12,35 @@ pytestmark = pytest.mark.slow  # every case runs the whole demo chain
 
 
 @pytest.fixture(scope="module")
-def demo_results(tmp_path_factory):
+def demo_run(tmp_path_factory):
+    """One ``directfusion demo -o OUT --frames 20 --seed 1`` (in-process, progress bars included):
+    its exit code, its stdout, and the stage results the command printed (kept by wrapping
+    ``Demo.run``; the chain itself runs untouched). Every test here reads this one run."""
+    import contextlib
+    import io
+
+    from directfusion.cli.app import main
+
     out = tmp_path_factory.mktemp("demo")
-    return out, Demo(out, DemoConfig(frames=20, seed=1)).run()
+    kept: list = []
+    real = Demo.run
+
+    def run(self):
+        kept.extend(real(self))
+        return kept
+
+    text = io.StringIO()
+    with pytest.MonkeyPatch.context() as mp, contextlib.redirect_stdout(text):
+        mp.setattr(Demo, "run", run)
+        code = main(["demo", "-o", str(out), "--frames", "20", "--seed", "1"])
+    return out, kept, code, text.getvalue()
+
+
+@pytest.fixture(scope="module")
+def demo_results(demo_run):
+    out, results, code, _ = demo_run
+    assert code == 0
+    return out, results
 
 
 def _figure(results, stage, name):
@@ -75,9 +101,29 @@ def test_demo_evaluation_matches_directfusion_evaluate(demo_results, cli):
     assert abs(ate_mm - _num(_figure(results, "evaluate", "ATE (RMSE)"))) < 0.01
 
 
-def test_demo_cli_prints_the_summary_table(cli, tmp_path):
-    r = cli("demo", "-o", tmp_path / "d", "--frames", "10", "--no-noise")
-    assert r.code == 0, r.stderr
-    assert "directfusion demo" in r.stdout and "focal length error" in r.stdout
+def test_demo_cli_prints_the_summary_table(demo_run):
+    _, results, code, stdout = demo_run
+    assert code == 0
+    assert "directfusion demo" in stdout and "focal length error" in stdout
     for figure in ("ATE", "surface error", "fps"):
-        assert figure in r.stdout
+        assert figure in stdout
+    for r in results:  # every stage's row, with its figures' values as the stages gave them
+        assert r.name in stdout
+        assert all(str(v) in stdout for _, v in r.figures if len(str(v)) < 40), r.name
+
+
+def test_demo_cli_options_reach_the_demo(cli, tmp_path, monkeypatch):
+    """--frames, --no-noise, --seed and --workers end up in the DemoConfig the command runs (the
+    chain itself is the module's one run above; here only what the command hands it is looked at)."""
+    seen = []
+
+    def run(self):
+        seen.append(self.config)
+        return []
+
+    monkeypatch.setattr(Demo, "run", run)
+    r = cli("demo", "-o", tmp_path / "d", "--frames", "10", "--no-noise", "--seed", "3", "-j", "1")
+    assert r.code == 0, r.stderr
+    assert seen == [DemoConfig(frames=10, noise=False, seed=3, workers=1)]
+    r = cli("demo", "-o", tmp_path / "e", "--frames", "9")
+    assert r.code == 2 and seen == [DemoConfig(frames=10, noise=False, seed=3, workers=1)]  # below the minimum: refused
