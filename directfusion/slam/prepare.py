@@ -15,8 +15,9 @@ keyframe. What every frame needs is cheap:
 
 The full undistorted level 0 and depth (:attr:`PreparedFrame.pyramid`) are made on first use:
 relocalisation and users of the pyramid; keyframes read their level-0 pixels through the lens as
-well (:class:`LensView`) and resample only the depth: a frame's grey image is never undistorted
-whole unless someone asks for it. Pixels of the pinhole image that see no recorded pixel (the corners of a
+well (:class:`LensView`) and resample only the depth, and local mapping aligns against a keyframe's
+level 0 through the lens too (:meth:`PreparedFrame.backend_pyramid`): a frame's grey image is never
+undistorted whole unless someone asks for it. Pixels of the pinhole image that see no recorded pixel (the corners of a
 barrel-undistorted image) are NaN, never black: they are neither selected nor matched.
 
 Cameras without distortion use the recorded images directly.
@@ -202,7 +203,7 @@ class FramePreparer:
         self.method = method
         self.min_depth, self.max_depth = float(min_depth), float(max_depth)
         self.identity = intrinsics.distortion.is_identity
-        self._luts: dict[float, np.ndarray] = {}
+        self._ranges: dict[float, tuple[int, int]] = {}
         if not self.identity:
             self._mx, self._my = intrinsics.undistort_maps()
             self._nx = np.rint(self._mx).astype(np.float32)
@@ -245,20 +246,35 @@ class FramePreparer:
         """Raw depth (units of ``depth_scale``) -> recorded float32 metres, **NaN = invalid**.
 
         Zero and out-of-range depths become NaN, so that bilinear samples, area averages and
-        comparisons touching a hole are invalid without a separate mask. uint16 depth goes
-        through a 65536-entry lookup table (one gather, cheaper than scaling and masking).
+        comparisons touching a hole are invalid without a separate mask.
         """
         if depth.dtype == np.uint16:
-            lut = self._luts.get(depth_scale)
-            if lut is None:
-                lut = np.arange(65536, dtype=np.float64) * depth_scale
-                lut[(lut < self.min_depth) | (lut > self.max_depth)] = np.nan
-                lut = self._luts.setdefault(depth_scale, lut.astype(np.float32))
-            return np.take(lut, depth)
+            return self._depth_raw_u16(depth, depth_scale)[0]
         z = depth.astype(np.float32) * np.float32(depth_scale)
         with np.errstate(invalid="ignore"):
             z[~((z >= self.min_depth) & (z <= self.max_depth))] = np.nan
         return z
+
+    def _depth_raw_u16(self, depth: np.ndarray, depth_scale: float) -> tuple[np.ndarray, int]:
+        """:meth:`depth_raw` of uint16 depth and the number of valid pixels.
+
+        Streaming OpenCV passes, no gather: the raw values in range (``[lo, hi]``, the raw values
+        whose metres ``raw * scale`` lie in ``[min_depth, max_depth]``) as a mask, which also gives
+        the count; ``raw * scale`` in float32 (OpenCV scales in double and rounds once, as
+        ``float32(raw * scale)`` does); NaN written where the mask is off.
+        """
+        rng = self._ranges.get(depth_scale)
+        if rng is None:
+            metres = np.arange(65536, dtype=np.float64) * depth_scale
+            ok = np.flatnonzero((metres >= self.min_depth) & (metres <= self.max_depth))  # contiguous: raw * scale is monotone
+            rng = self._ranges.setdefault(depth_scale, (int(ok[0]), int(ok[-1])) if len(ok) else (1, 0))
+        lo, hi = rng
+        if lo > hi:
+            return np.full(depth.shape, np.nan, np.float32), 0
+        valid = cv2.inRange(depth, lo, hi)
+        z = cv2.multiply(depth, float(depth_scale), dtype=cv2.CV_32F)
+        cv2.add(z, _NAN, dst=z, mask=cv2.bitwise_not(valid))
+        return z, cv2.countNonZero(valid)
 
     def undistort(self, image: np.ndarray, linear: bool = True) -> np.ndarray:
         """Resample a recorded float32 image into the pinhole camera (bilinear, or nearest for
@@ -288,13 +304,11 @@ class FramePreparer:
                 "is the capture registered? run `directfusion align` first"
             )
         g, g8 = self._gray_raw(color)
-        z = self.depth_raw(depth, depth_scale)
         n_levels = len(self.levels)
         if depth.dtype == np.uint16:
-            lo = int(np.ceil(self.min_depth / depth_scale - 1e-9))
-            hi = int(np.floor(self.max_depth / depth_scale + 1e-9))
-            valid = cv2.countNonZero(cv2.inRange(depth, lo, hi)) if lo <= hi else 0
+            z, valid = self._depth_raw_u16(depth, depth_scale)
         else:
+            z = self.depth_raw(depth, depth_scale)
             valid = z.size - int(np.count_nonzero(np.isnan(z)))
         share = float(valid) / z.size
         if self.identity or n_levels == 1:

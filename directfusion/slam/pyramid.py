@@ -169,7 +169,10 @@ class ImagePyramid:
     """A frame prepared for tracking: undistorted intensities per level and metric depth.
 
     Attributes:
-        gray: per level ``(H_l, W_l)`` float32 intensities in [0, 1].
+        gray: per level ``(H_l, W_l)`` float32 intensities in [0, 1]. Level 0 of a distorted
+            camera may instead be read through the lens: a
+            :class:`~directfusion.slam.prepare.LensView` (keyframe building) or a
+            :class:`~directfusion.slam.prepare.DistortedImage` (what the solver samples).
         depth: ``(H, W)`` float32 metres at level 0, NaN where invalid.
         intrinsics: per level pinhole intrinsics.
     """
