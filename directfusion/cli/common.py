@@ -27,7 +27,6 @@ from rich.progress import (
 from rich.table import Table
 import typer
 
-from directfusion.cli import cluster
 from directfusion.config import ConfigError
 from directfusion.errors import DirectFusionError, InputError
 
@@ -201,6 +200,10 @@ def capture_out_dirs(captures: Sequence[str], out: Path, always_subfolders: bool
 def cluster_session(address: str, readable: Sequence[str | Path], writable: Sequence[str | Path]) -> Iterator[Any]:
     """A :class:`directfusion.cli.cluster.Session` on ``address`` whose workers were checked to see the
     paths; prints the scheduler and its dashboard (stderr) once that is known to be fine."""
+    # only for --scheduler: the cluster's Session code stays off every other command's start-up
+    # (-X importtime: its module costs about as much as hashlib); it imports dask itself, in connect()
+    from directfusion.cli import cluster
+
     with cluster.connect(address) as session:
         session.check_paths(readable, writable)
         err.print(f"Dask scheduler {address}: {session.threads} worker thread(s); dashboard "
