@@ -254,13 +254,14 @@ def test_align_survives_a_worker_killed_mid_run(align_inputs, align_reference, t
 
 @slow
 def test_align_on_the_cluster_of_the_d435_bag_is_byte_identical(dask_cluster, tmp_path):
+    """A real .bag read on a worker, with the exact method (pyrealsense2's align in the worker
+    process). The default w-matrix method on the cluster is the synthetic captures' case above."""
     bag = data_path("realsense_d435_bag", "unit-tests", "resources", "single_depth_color_640x480.bag")
-    for method in ("exact", "w-matrix"):
-        a, b = tmp_path / f"local-{method}", tmp_path / f"remote-{method}"
-        assert run_cli("align", bag, "-o", a, "-m", method).returncode == 0
-        r = run_cli("align", bag, "-o", b, "-m", method, "--scheduler", dask_cluster.address)
-        assert r.returncode == 0, r.stderr
-        assert checksums(a) == checksums(b) and any(k.startswith("depth/") for k in checksums(a))
+    a, b = tmp_path / "local", tmp_path / "remote"
+    assert run_cli("align", bag, "-o", a, "-m", "exact").returncode == 0
+    r = run_cli("align", bag, "-o", b, "-m", "exact", "--scheduler", dask_cluster.address)
+    assert r.returncode == 0, r.stderr
+    assert checksums(a) == checksums(b) and any(k.startswith("depth/") for k in checksums(a))
 
 
 @slow
