@@ -64,7 +64,16 @@ def test_demo_runs_every_stage_and_writes_their_files(demo_results):
 
 
 def test_demo_calibration_recovers_the_synthetic_rig(demo_results):
-    _, results = demo_results
+    """The demo's calibrate step (demo.calibrate_synthetic_d415: rendered board images of the
+    synthetic D415, calibrated as ``directfusion calibrate`` would): the rig it writes, its report
+    and the board folders, and the errors against the true rig (issue 3, criterion 6)."""
+    from directfusion.rig import Rig
+
+    out, results = demo_results
+    rig = Rig.load(out / "calibration" / "rig.yaml")
+    assert list(rig.cameras) == ["left", "right", "rgb"] and (rig.depth_camera, rig.color_camera) == ("left", "rgb")
+    assert (out / "calibration" / "calibration_report" / "report.md").is_file()
+    assert sorted(p.name for p in (out / "calibration" / "boards").iterdir()) == ["board.yaml", "left", "rgb", "right", "truth.yaml"]
     assert _num(_figure(results, "calibrate", "focal length error (max)")) < 0.1
     assert _num(_figure(results, "calibrate", "baseline error (max)")) < 0.2
     assert _num(_figure(results, "calibrate", "rotation error (max)")) < 0.05

@@ -178,18 +178,3 @@ def test_rig_fields_follow_the_conventions(views, tmp_path):
     assert set(back.extrinsics_std) == {"T_left_right", "T_left_rgb"}
     np.testing.assert_allclose(back.T_ref_cam["right"], rig.T_ref_cam["right"], atol=1e-12)
     assert inv_T(back.T_ref_cam["right"])[0, 3] == pytest.approx(-0.0550154, abs=2e-4)  # T_right_left, paper eq. 4
-
-
-@pytest.mark.slow
-def test_demo_step_calibrates_the_rendered_d415(tmp_path):
-    """What `directfusion demo` runs (issue 3, criterion 6 is wired by the demo)."""
-    from directfusion.demo import calibrate_synthetic_d415, errors_against_truth
-    from directfusion.rig import Rig
-
-    res = calibrate_synthetic_d415(tmp_path / "demo", seed=3)
-    rig = Rig.load(tmp_path / "demo" / "rig.yaml")
-    assert list(rig.cameras) == ["left", "right", "rgb"] and (rig.depth_camera, rig.color_camera) == ("left", "rgb")
-    e = errors_against_truth(res, res.truth)
-    assert e["focal_error_pct"] < 0.1 and e["baseline_error_mm"] < 0.2 and e["rotation_error_deg"] < 0.05
-    assert (tmp_path / "demo" / "calibration_report" / "report.md").is_file()
-    assert sorted(p.name for p in (tmp_path / "demo" / "boards").iterdir()) == ["board.yaml", "left", "rgb", "right", "truth.yaml"]
