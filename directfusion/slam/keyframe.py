@@ -293,7 +293,13 @@ def build_levels(
             if not isinstance(gray, np.ndarray):  # a LensView: this level needs the whole image
                 gray = gray.full()
             gx, gy = image_gradients(gray)
-            mag = cv2.patchNaNs(cv2.magnitude(gx, gy), 0.0)  # NaN: pixels the camera does not see
+            # numpy, not cv2.magnitude: OpenCV's vectorised and scalar paths round the last bit
+            # differently and the split between them is not fixed, so identical runs could select
+            # different pixels (surfel/measurement.py avoids it for the same reason)
+            mag = gx * gx
+            mag += gy * gy
+            np.sqrt(mag, out=mag)
+            mag = cv2.patchNaNs(mag, 0.0)  # NaN: pixels the camera does not see
             valid = cv2.inRange(depth, float(min_depth), float(max_depth))
             uv = select_pixels(mag, valid, budget, min_grad=min_gradient)
             if lvl > 0 and len(uv):
