@@ -168,7 +168,9 @@ def _random_rig(rng: np.random.Generator, coarse: bool) -> Rig:
     return Rig({"d": depth, "c": color}, "d", "c", 0.001, {"d": T}, reference="c")
 
 
-@pytest.mark.parametrize("seed", range(4))
+# seeds 0, 1, 3: coarse depth grid + distortion + 1 thread, fine + none + 2 threads, fine +
+# distortion + 2 threads (seed 2 repeated seed 0's combination with another random rig)
+@pytest.mark.parametrize("seed", (0, 1, 3))
 def test_the_fast_path_agrees_with_the_general_one(seed):
     """Fixed point (2^-12 px) against float32 then floor: identical except at the odd pixel whose
     coordinate lies within 2^-12 px of a rounding boundary."""
