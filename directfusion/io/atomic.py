@@ -333,6 +333,12 @@ def _files_under(root: Path) -> list[str]:
     return sorted(found)
 
 
+def _dirs_under(root: Path) -> list[Path]:
+    """Every folder below ``root`` (symlinked folders not followed)."""
+    return [Path(d) / x for d, dirs, _ in os.walk(root, followlinks=False) for x in dirs
+            if not os.path.islink(os.path.join(d, x))]
+
+
 def _safe_relpath(rel: Any) -> bool:
     """A marker's file name is trusted only when it stays inside the folder."""
     if not isinstance(rel, str) or not rel or "\0" in rel or rel.startswith("/") or "\\" in rel:
@@ -369,6 +375,7 @@ class OutputFolder:
         self._previous: list[str] = []  # the earlier output set, removed by begin() unless resumed
         self._begun = False
         self.complete_earlier_run = False  # the folder holds a complete run with the same fingerprint
+        self._dirs_before = set(_dirs_under(path))  # sub-folders that were there: never this run's to remove
 
     # -- claiming -------------------------------------------------------------------------------
     @classmethod
@@ -491,7 +498,7 @@ class OutputFolder:
             return
         _silent_unlink(self.path / MARKER)
         for d, _, _ in sorted(os.walk(self.path), key=lambda t: len(t[0]), reverse=True):
-            if Path(d) != self.path or self.created:  # a folder that existed (empty) stays
+            if (Path(d) != self.path or self.created) and Path(d) not in self._dirs_before:  # one that existed stays
                 with contextlib.suppress(OSError):
                     os.rmdir(d)  # only empty ones
         if self.created and self._top is not None:  # and the parents `-o a/b/c` created
@@ -507,6 +514,17 @@ class OutputFolder:
     def __exit__(self, exc_type, exc, tb) -> None:
         if exc_type is not None:
             self.abandon()
+            self._prune()
+
+    def _prune(self) -> None:
+        """After a failed run that kept something: remove the sub-folders it created and left empty
+        (writers that made a folder each and failed together: nothing of the run is in them)."""
+        if not self.path.is_dir():
+            return
+        for d in sorted(_dirs_under(self.path), key=lambda q: len(q.parts), reverse=True):
+            if d not in self._dirs_before:
+                with contextlib.suppress(OSError):
+                    d.rmdir()  # only when empty
 
 
 def fingerprint_of(doc: Any) -> str:

@@ -224,3 +224,27 @@ def test_temporary_beside_reports_the_folders_it_made(tmp_path):
     tmp, created = temporary_beside(tmp_path / "run.rrd")
     assert created is None
     os.unlink(tmp)
+
+
+def test_a_failed_run_removes_the_empty_sub_folders_it_made_and_only_those(tmp_path):
+    from directfusion.io.atomic import OutputFolder
+
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "mine-empty").mkdir()  # the user's empty folder: stays
+    with pytest.raises(RuntimeError):
+        with OutputFolder.claim(out, "demo").begin() as folder:
+            atomic_write_text(folder.path / "config.yaml", "x: 1\n")
+            (folder.path / "calibration" / "boards" / "left").mkdir(parents=True)  # writers that then failed
+            raise RuntimeError("disk full")
+    assert sorted(p.name for p in out.iterdir()) == [".directfusion-output", "config.yaml", "mine-empty"]
+    with pytest.raises(RuntimeError):
+        with OutputFolder.claim(tmp_path / "empty", "track") as folder:
+            (tmp_path / "empty").mkdir(exist_ok=True)
+            raise RuntimeError("before any write")
+    assert not (tmp_path / "empty").exists()
+    (tmp_path / "e2" / "sub").mkdir(parents=True)  # an empty folder holding an empty folder: both stay
+    with pytest.raises(RuntimeError):
+        with OutputFolder.claim(tmp_path / "e2", "track").begin():
+            raise RuntimeError("stopped")
+    assert (tmp_path / "e2" / "sub").is_dir() and os.listdir(tmp_path / "e2") == ["sub"]
