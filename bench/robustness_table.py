@@ -117,7 +117,8 @@ def main() -> None:
         "Promises checked per case (tests/robustness/harness.py): exit != 0 (or a reported skip where the "
         "command's policy is to skip), one `error:` line naming the file and the problem, no traceback / internal "
         "error, no `.tmp-*` left, every output file complete and valid, no completion marker after a failure, "
-        "nothing written when the fault is found on opening, every input byte-identical (sha256).",
+        "nothing written when the fault is found on opening, every input byte-identical (sha256); after a failure "
+        "no empty folder the run created is left and everything that was there before is byte-identical.",
     ])
     md = render_markdown(outcomes, FAULTS, commands, header=header)
     args.out.write_text(md)
