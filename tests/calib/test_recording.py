@@ -157,10 +157,12 @@ def test_edge_sharpness_sees_motion_blur():
     assert edge_sharpness(img, c, board) == pytest.approx(s)
 
 
-@pytest.mark.slow
+@pytest.mark.longrun
 def test_120_frame_recording_accuracy(cli, tmp_path):
     """The issue's figure: 4 s (120 frames), 12 views per camera, focal < 0.2 %, baseline < 0.3 mm,
-    colour translation < 0.5 mm, rotations < 0.1 deg (also measured by ``bench/calibrate.py --recording``)."""
+    colour translation < 0.5 mm, rotations < 0.1 deg (also measured by ``bench/calibrate.py --recording``).
+    Opt-in (``-m longrun``, the slowest case CI had): CI checks the same bounds on 12 views chosen
+    from a 36-frame recording with blurred and partial frames (test_calibrate_from_a_board_recording)."""
     m = board_motion(frames=120, seed=0)
     path = write_board_recording(tmp_path / "board120.db3", m)
     r = cli("calibrate", "--board", BOARD, "--recording", path, "-o", tmp_path / "rig.yaml", "--no-plots")
