@@ -105,7 +105,9 @@ class Result:
 
 
 def checksums(folder: Path) -> dict[str, str]:
-    """Every file under ``folder`` (relative) -> SHA-256; config.yaml without its creation time."""
+    """Every file under ``folder`` (relative) -> SHA-256; config.yaml without its creation time,
+    ``.align-sources`` without the file-system facts (inode, mtime, ...) it records for a cheap
+    resume, which no two runs share: its index, content hash and timestamps columns."""
     out = {}
     for p in sorted(folder.rglob("*")):
         if not p.is_file():
@@ -115,6 +117,9 @@ def checksums(folder: Path) -> dict[str, str]:
             doc = yaml.safe_load(data)
             doc.pop("created", None)
             data = yaml.safe_dump(doc).encode()
+        elif p.name == ".align-sources":  # index content inputs timestamp depth_timestamp outputs
+            rows = [ln.split() for ln in data.decode().splitlines()]
+            data = "\n".join(" ".join(r[:2] + r[3:5]) for r in rows).encode()
         out[str(p.relative_to(folder))] = hashlib.sha256(data).hexdigest()
     return out
 
