@@ -17,6 +17,14 @@ def checksums(*paths: str | Path) -> dict[str, str]:
     return out
 
 
+def align_sources_identity(data: bytes) -> bytes:
+    """What two identical ``align`` runs share of an ``.align-sources`` file: each line's index,
+    content hash and timestamps, not the file-system facts (inode, size, times of the files) it
+    records so that a resume need not decode (CONVENTIONS.md, Reproducibility)."""
+    rows = [ln.split() for ln in data.decode().splitlines()]  # index content inputs t t_depth outputs
+    return "\n".join(" ".join(r[:2] + r[3:5]) for r in rows).encode()
+
+
 def loop_start(form: str, n: int):
     """The first ``n`` frames of the synthetic room's 300-frame loop (a realistic 30 fps motion), as a
     :class:`~directfusion.fixtures.SyntheticCapture` of ``form`` (``registered`` or ``d415``)."""

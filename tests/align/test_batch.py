@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 import yaml
 
+from clitools import align_sources_identity
 from directfusion.align import DepthRegistrar, align_capture
 from directfusion.io import open_capture
 from directfusion.io.images import read_depth
@@ -32,8 +33,14 @@ def d415_capture(tmp_path_factory):
 
 
 def _checksums(folder: Path) -> dict[str, str]:
-    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(folder.rglob("*")) if p.is_file()}
+    """Every file's SHA-256; ``.align-sources`` by what identical runs share of it."""
+    out = {}
+    for p in sorted(folder.rglob("*")):
+        if p.is_file():
+            data = p.read_bytes()
+            out[str(p.relative_to(folder))] = hashlib.sha256(
+                align_sources_identity(data) if p.name == ".align-sources" else data).hexdigest()
+    return out
 
 
 def _outputs(folder: Path) -> dict[str, str]:

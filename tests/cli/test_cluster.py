@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 import yaml
 
-from clitools import assert_clean_error, listing
+from clitools import align_sources_identity, assert_clean_error, listing
 from conftest import ROOT, data_path
 
 pytest.importorskip("distributed")
@@ -117,9 +117,8 @@ def checksums(folder: Path) -> dict[str, str]:
             doc = yaml.safe_load(data)
             doc.pop("created", None)
             data = yaml.safe_dump(doc).encode()
-        elif p.name == ".align-sources":  # index content inputs timestamp depth_timestamp outputs
-            rows = [ln.split() for ln in data.decode().splitlines()]
-            data = "\n".join(" ".join(r[:2] + r[3:5]) for r in rows).encode()
+        elif p.name == ".align-sources":
+            data = align_sources_identity(data)
         out[str(p.relative_to(folder))] = hashlib.sha256(data).hexdigest()
     return out
 

@@ -17,6 +17,7 @@ embed it (a capture's name) still compare equal.
 
 from __future__ import annotations
 
+import hashlib
 import os
 import signal
 import subprocess
@@ -28,6 +29,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from clitools import align_sources_identity
 from robustness.harness import TMP_PREFIX, _child_env, subprocess_argv, tree_state, validate_tree
 
 __all__ = ["KilledRun", "ResumeReport", "start", "kill_when", "count_files", "crash_resume", "compare_trees"]
@@ -118,6 +120,9 @@ def compare_trees(a: Path, b: Path, ignore: Sequence[str] = ()) -> list[str]:
     """Differences between two output trees (files and folders, by sha256); ``ignore``: relative paths."""
     sa = {k: v for k, v in tree_state(a).items() if k not in ignore}
     sb = {k: v for k, v in tree_state(b).items() if k not in ignore}
+    for root, state in ((a, sa), (b, sb)):  # what identical runs share of a resume record
+        for k in [k for k in state if Path(k).name == ".align-sources"]:
+            state[k] = hashlib.sha256(align_sources_identity((root / k).read_bytes())).hexdigest()
     out = []
     for k in sorted(set(sa) | set(sb)):
         if k not in sb:
