@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 
+from directfusion.io.atomic import MARKER
 from robustness.harness import TMP_PREFIX, _child_env, subprocess_argv, validate_tree
 
 FRAMES = 40
@@ -35,7 +36,7 @@ def _default_sigint() -> None:
 
 
 def _interrupt_when(argv: list[str], cwd: Path, ready, timeout: float = 120.0) -> tuple[int, str, bool]:
-    """Run the CLI, send SIGINT once ``ready()`` holds; returns (exit code, stderr, whether it was sent mid-run)."""
+    """Run the CLI, send SIGINT once ``ready(pid)`` holds; returns (exit code, stderr, whether it was sent mid-run)."""
     # the child gets Ctrl-C's default disposition: a test run started in the background of a
     # non-interactive shell ignores SIGINT, and a child inherits that (Python then never raises it)
     p = subprocess.Popen([*subprocess_argv(), *argv], cwd=cwd, env=_child_env(), stdout=subprocess.PIPE,
@@ -44,7 +45,7 @@ def _interrupt_when(argv: list[str], cwd: Path, ready, timeout: float = 120.0) -
     t0 = time.monotonic()
     try:
         while p.poll() is None and time.monotonic() - t0 < timeout:
-            if ready():
+            if ready(p.pid):
                 p.send_signal(signal.SIGINT)
                 sent = True
                 break
@@ -68,7 +69,7 @@ def test_ctrl_c_in_align_keeps_finished_frames_and_says_how_to_resume(captures, 
     out = tmp_path / "aligned"
     depth = out / "depth"
 
-    def two_frames_done() -> bool:  # a third depth image: two frames are recorded (-j 1: one in flight)
+    def two_frames_done(_pid: int) -> bool:  # a third depth image: two frames are recorded (-j 1: one in flight)
         try:
             return sum(1 for p in os.scandir(depth) if not p.name.startswith(TMP_PREFIX)) >= 3
         except OSError:
@@ -94,29 +95,41 @@ def test_ctrl_c_in_align_keeps_finished_frames_and_says_how_to_resume(captures, 
     assert len(list(depth.glob("*.png"))) == FRAMES and (out / "capture.yaml").is_file()
 
 
+def _threads(pid: int) -> int:
+    try:
+        return len(os.listdir(f"/proc/{pid}/task"))
+    except OSError:
+        return 0
+
+
 def test_ctrl_c_in_reconstruct_leaves_no_empty_folder(captures, tmp_path):
+    """Stopped while tracking (its reader and back-end threads are running, nothing is written yet):
+    nothing written and no folder left; stopped while writing: the whole files written are kept,
+    and the run is not marked finished."""
     reg, _ = captures
-    out = tmp_path / "m" / "rec"
-    seen: list[float] = []
+    for phase in ("tracking", "writing"):
+        out = tmp_path / phase / "m" / "rec"
 
-    def running() -> bool:  # the folder is claimed just before the run starts
-        if out.is_dir():
-            seen.append(time.monotonic())
-            return time.monotonic() - seen[0] > 0.3
-        return False
+        def ready(pid: int) -> bool:
+            if phase == "writing":  # the first output beside the folder's marker
+                return out.is_dir() and any(q.name != MARKER for q in out.iterdir())
+            return _threads(pid) >= 6  # main, reader, tracking, local mapping, loop closing, dense map
 
-    code, err, sent = _interrupt_when(["reconstruct", str(reg), "-o", str(out)], tmp_path, running)
-    if not sent:
-        pytest.skip("the run ended before it could be interrupted")
-    assert code == 130, err
-    line = _one_line(err)
-    assert line.startswith("interrupted: reconstruct stopped after "), line
-    assert "rerun the same command" in line, line
-    if (out / "trajectory.tum").exists():
-        pytest.skip("the run finished writing before the signal arrived")
-    if "kept the trajectory so far" in line:  # frames were tracked: what the run had is kept, marked partial
-        assert (out / "trajectory.partial.tum").is_file() and not list(out.rglob(TMP_PREFIX + "*"))
-        assert '"complete": false' in (out / "stats.json").read_text()
-    else:
-        assert "nothing written" in line, line
-        assert not out.exists() and not (tmp_path / "m").exists(), list(tmp_path.rglob("*"))
+        code, err, sent = _interrupt_when(["reconstruct", str(reg), "-o", str(out)], tmp_path, ready)
+        if not sent:
+            pytest.skip("the run ended before it could be interrupted")
+        assert code == 130, err
+        line = _one_line(err)
+        assert not list(out.parent.parent.rglob(TMP_PREFIX + "*"))  # nothing half-written
+        if (out / "trajectory.tum").exists():
+            continue  # the run finished writing before the signal arrived
+        assert line.startswith("interrupted: reconstruct stopped "), (line, sorted(q.name for q in out.iterdir()))
+        assert "rerun the same command" in line, line
+        if "while writing its outputs" in line:
+            assert out.is_dir() and validate_tree(out) == []
+        elif "kept the trajectory so far" in line:  # frames were tracked: what the run had is kept, marked partial
+            assert (out / "trajectory.partial.tum").is_file()
+            assert '"complete": false' in (out / "stats.json").read_text()
+        else:
+            assert phase == "tracking" and "nothing written" in line, line
+            assert not out.exists() and not out.parent.exists(), list(out.parent.parent.rglob("*"))
