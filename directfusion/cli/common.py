@@ -28,7 +28,7 @@ from rich.table import Table
 import typer
 
 from directfusion.config import ConfigError
-from directfusion.errors import DirectFusionError, InputError
+from directfusion.errors import DirectFusionError, InputError, Interrupted
 
 T = TypeVar("T")
 
@@ -235,6 +235,20 @@ def option_errors(**flags: str) -> Iterator[None]:
         if e.field in flags:
             raise InputError(f"{flags[e.field]}: {e.problem}") from None
         raise
+
+
+@contextmanager
+def writing_outputs(command: str, folder: Any) -> Iterator[None]:
+    """The write phase of ``command`` into ``folder`` (an :class:`~directfusion.io.atomic.OutputFolder`).
+    Each file is written atomically, so a Ctrl-C here leaves whole files and no temporary; the
+    folder's marker still says the run is unfinished. The one line says so, and how to resume."""
+    try:
+        yield
+    except Interrupted:
+        raise
+    except KeyboardInterrupt:
+        raise Interrupted(f"{command} stopped while writing its outputs; the files written so far are kept whole in "
+                          f"{folder.display}, not marked as a finished run; rerun the same command to start again") from None
 
 
 def warn(message: str) -> None:

@@ -82,11 +82,12 @@ def command(
             if len(cloud) == 0:
                 common.warn(f"the map has no {'' if all_surfels else 'stable '}surfels after {len(result.fused)} "
                             "fused frames" + ("" if all_surfels else "; fuse more frames or pass --all"))
-            folder.begin()
-            stats = write_outputs(result, out_dir, preview_pose, name=cap.path.name,
-                                  extra={"capture": str(cap.path), "trajectory": str(trajectory)})
-            write_config(out_dir, "fuse", cfg, arguments={**arguments, "out": out})
-            folder.finish()
+            with common.writing_outputs("fuse", folder):
+                folder.begin()
+                stats = write_outputs(result, out_dir, preview_pose, name=cap.path.name,
+                                      extra={"capture": str(cap.path), "trajectory": str(trajectory)})
+                write_config(out_dir, "fuse", cfg, arguments={**arguments, "out": out})
+                folder.finish()
         summ, peak, what = result.summary(), stats["summary"]["peak_rss_mib"], stats["preview"]["view"]
 
     t = result.timing()

@@ -124,7 +124,7 @@ def reconstruct_one(capture: str, out: str | Path, rig: str | None, cfg, argumen
             if result.fusion is not None and len(result.fusion.cloud) == 0:
                 warnings.append(f"the map has no {'' if cfg.export_all else 'stable '}surfels after "
                                 f"{result.summary['fused']} fused frames" + ("" if cfg.export_all else "; pass --all to export all"))
-            try:
+            with common.writing_outputs("reconstruct", folder):
                 folder.begin()
                 write_config(out_dir, "reconstruct", cfg, args)
                 mesh_info = _write_mesh(result, out_dir, warnings) if arguments.get("mesh") else None
@@ -133,10 +133,6 @@ def reconstruct_one(capture: str, out: str | Path, rig: str | None, cfg, argumen
                 # the folder (`--rerun OUT/run.rrd`) is listed in the marker, so a rerun replaces it
                 viewer.close()
                 folder.finish()
-            except KeyboardInterrupt:  # every file is written atomically: those done are whole
-                raise Interrupted(f"reconstruct stopped while writing its outputs after all {tracked[0]} frames; the "
-                                  f"files written so far are kept in {folder.display}, not a finished run (no "
-                                  "trajectory.tum); rerun the same command to start again") from None
     s = result.summary
     th = result.stats["threads"]
     realtime = bool(arguments.get("realtime"))

@@ -83,10 +83,11 @@ def command(
                 raise Interrupted(f"track stopped before the end; nothing written to {folder.display}; rerun the "
                                   "same command to start again") from None
             wall = time.perf_counter() - t0
-            folder.begin()
-            write_config(out_dir, "track", cfg, {**arguments, "out": str(out_dir)})
-            paths = write_outputs(out_dir, result, str(cap.path))  # trajectory.tum last: marks completion
-            folder.finish()
+            with common.writing_outputs("track", folder):
+                folder.begin()
+                write_config(out_dir, "track", cfg, {**arguments, "out": str(out_dir)})
+                paths = write_outputs(out_dir, result, str(cap.path))  # trajectory.tum last: marks completion
+                folder.finish()
     s = result.summary()
     common.print_summary(
         f"track: {cap.path}",

@@ -123,7 +123,7 @@ def test_ctrl_c_in_reconstruct_leaves_no_empty_folder(captures, tmp_path):
         assert not list(out.parent.parent.rglob(TMP_PREFIX + "*"))  # nothing half-written
         if (out / "trajectory.tum").exists():
             continue  # the run finished writing before the signal arrived
-        assert line.startswith("interrupted: reconstruct stopped "), (line, sorted(q.name for q in out.iterdir()))
+        assert line.startswith("interrupted: reconstruct stopped "), (line, list(out.parent.parent.rglob("*")))
         assert "rerun the same command" in line, line
         if "while writing its outputs" in line:
             assert out.is_dir() and validate_tree(out) == []
@@ -133,3 +133,22 @@ def test_ctrl_c_in_reconstruct_leaves_no_empty_folder(captures, tmp_path):
         else:
             assert phase == "tracking" and "nothing written" in line, line
             assert not out.exists() and not out.parent.exists(), list(out.parent.parent.rglob("*"))
+
+
+def test_a_ctrl_c_while_writing_says_what_is_kept(tmp_path):
+    """track, fuse and reconstruct write their outputs inside ``writing_outputs``: the line names the
+    command and the folder and says the files are whole and the run unfinished; an ``Interrupted``
+    with its own line passes through unchanged."""
+    from directfusion.cli.common import writing_outputs
+    from directfusion.errors import Interrupted
+    from directfusion.io.atomic import OutputFolder
+
+    folder = OutputFolder.claim(tmp_path / "out", "fuse")
+    with pytest.raises(Interrupted) as e:
+        with writing_outputs("fuse", folder):
+            raise KeyboardInterrupt
+    assert str(e.value).startswith("fuse stopped while writing its outputs; the files written so far are kept whole in ")
+    assert str(folder.display) in str(e.value) and str(e.value).endswith("rerun the same command to start again")
+    with pytest.raises(Interrupted, match="^own line$"):
+        with writing_outputs("fuse", folder):
+            raise Interrupted("own line")
