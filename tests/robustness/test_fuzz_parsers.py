@@ -26,6 +26,7 @@ from hypothesis import strategies as st
 
 from conftest import data_path
 from directfusion.errors import DirectFusionError
+from directfusion.geometry import KEEP_EXACT_TOL
 from directfusion.io.capture_folder import CaptureFolder, parse_frames_txt
 from directfusion.io.trajectory import parse_tum
 from directfusion.io.tum import TumCapture, read_tum_list
@@ -94,7 +95,9 @@ def _check_rig(r: Rig) -> None:
     assert r.depth_scale > 0 and math.isfinite(r.depth_scale)
     for name, T in r.T_ref_cam.items():
         assert np.all(np.isfinite(T))
-        np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-9)
+        # a rotation block within KEEP_EXACT_TOL (Frobenius) of a rotation is kept bit for bit
+        # (factory float32 extrinsics, as_rigid); then |R R^T - I| <= 2 tol + tol^2 per element
+        np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=2 * KEEP_EXACT_TOL + KEEP_EXACT_TOL**2 + 1e-12)
     for cam in r.cameras.values():
         k = cam.intrinsics
         assert k.width > 0 and k.height > 0 and k.fx > 0 and k.fy > 0
