@@ -9,14 +9,7 @@ map's size, the tracker's keyframes, the loop closer's kept places and the pose 
 map must grow with new surface, not with frames: the gaze turns once around the room over the
 five laps, so the map keeps growing until the room is covered (about 2,000 frames), then stops.
 
-Measured once (2 shared cores, 320x240): 130 s (23 fps); surfels 101k / 153k / 159k at 1,000 /
-2,000 / 3,000 frames (map store 14 / 28.5 / 28.5 MiB); RSS 449 / 472 / 549 MiB, peak 577 MiB;
-tracker keyframes 150 (the cap) of 179 / 337 / 513 in the graph; places kept 70 / 118 / 171;
-43 loop closures; ATE 11.9 mm. A tracemalloc comparison of frames 800 and 1,600 lists as live
-growth only the surfel store's new blocks (14 MiB), the loop closer's coarse levels and ORB
-features (2.5 MiB): the rest of the RSS growth is the allocator's (glibc arenas of 6 threads).
-With tracemalloc on (this test; 289 s at load 3): live memory 129 / 150 / 150 MiB, RSS 455 / 479 /
-562 MiB, surfels 101k / 153k / 159k, 44 loop closures, ATE 11.7 mm.
+The test prints its figures at each mark (``-s`` shows them).
 """
 
 from __future__ import annotations
