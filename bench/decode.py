@@ -14,7 +14,6 @@ The LAST line is one JSON object ``{"ours_ms", "anchor_ms", "ratio", ...}`` (per
 
 from __future__ import annotations
 
-import argparse
 import statistics
 import sys
 import time
@@ -29,7 +28,7 @@ sys.path.insert(0, str(HERE.parent))
 from directfusion.io.tum import TumCapture  # noqa: E402
 from directfusion.rig import load_rig  # noqa: E402
 
-from fr1_rpy import data_dir  # noqa: E402
+from fr1_rpy import arguments, data_dir  # noqa: E402
 from results import emit  # noqa: E402
 
 
@@ -49,9 +48,7 @@ def anchor(cap: TumCapture, n: int) -> tuple[float, list]:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--data", default=None, help="shared data folder (default: $DIRECTFUSION_DATA or ../shared/data)")
-    ap.add_argument("--frames", type=int, default=200)
+    ap = arguments(__doc__, 200)
     ap.add_argument("--repeats", type=int, default=3)
     a = ap.parse_args()
     cv2.setNumThreads(1)

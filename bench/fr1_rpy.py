@@ -1,4 +1,5 @@
-"""Shared set-up of ``bench/render.py`` and ``bench/mesh.py`` (issue 15, done-when 1 and 2).
+"""Shared set-up of the benches on TUM fr1/rpy: their options (:func:`arguments`) for ``bench/decode.py``,
+``bench/render.py`` and ``bench/mesh.py``, and for the last two (issue 15, done-when 1 and 2) the fused map:
 
 The first ``n`` frames of TUM fr1/rpy fused by ``fuse_capture`` (what ``directfusion fuse`` runs,
 default ``FusionConfig``; its stable surfels and all of them) at the ground-truth poses, and Open3D's TSDF
@@ -9,6 +10,7 @@ the same undistorted pinhole frames; nothing here is tuned to this sequence.
 
 from __future__ import annotations
 
+import argparse
 import os
 import time
 from dataclasses import dataclass
@@ -23,6 +25,17 @@ DEPTH_MAX_M = 4.0
 
 def data_dir(arg: str | None) -> Path:
     return Path(arg or os.environ.get("DIRECTFUSION_DATA") or ROOT.parent / "shared" / "data")
+
+
+def arguments(doc: str, frames: int, png: str | None = None) -> argparse.ArgumentParser:
+    """The options every fr1/rpy bench takes: ``--data`` (see :func:`data_dir`), ``--frames`` (default
+    ``frames``), and ``--png`` (help ``png``) for a bench that also draws a picture for the README."""
+    ap = argparse.ArgumentParser(description=doc.split("\n")[0])
+    ap.add_argument("--data", default=None, help="shared data folder (default: $DIRECTFUSION_DATA or ../shared/data)")
+    ap.add_argument("--frames", type=int, default=frames)
+    if png is not None:
+        ap.add_argument("--png", default=None, help=png)
+    return ap
 
 
 @dataclass

@@ -23,12 +23,11 @@ first camera pose pulled back) for the README. The last line of output is one JS
 
 from __future__ import annotations
 
-import argparse
 
 import numpy as np
 from scipy.spatial import cKDTree
 
-from fr1_rpy import data_dir, load, open3d_tsdf, timed
+from fr1_rpy import arguments, data_dir, load, open3d_tsdf, timed
 from results import emit  # bench/results.py: RESULTS.md and the JSON line
 
 REPEATS = 3
@@ -97,11 +96,7 @@ def picture(mesh, T_world_cam, intrinsics, path) -> None:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--data", default=None, help="shared data folder (default: $DIRECTFUSION_DATA or ../shared/data)")
-    ap.add_argument("--frames", type=int, default=100)
-    ap.add_argument("--png", default=None, help="also write a picture of the mesh (README)")
-    a = ap.parse_args()
+    a = arguments(__doc__, 100, png="also write a picture of the mesh (README)").parse_args()
 
     import open3d as o3d  # heavy: the anchor
 

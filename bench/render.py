@@ -20,11 +20,10 @@ its pose and Open3D's ray cast, each at half size. The last line of output is on
 
 from __future__ import annotations
 
-import argparse
 
 import numpy as np
 
-from fr1_rpy import DEPTH_MAX_M, data_dir, load, open3d_tsdf, timed
+from fr1_rpy import DEPTH_MAX_M, arguments, data_dir, load, open3d_tsdf, timed
 from results import emit  # bench/results.py: RESULTS.md and the JSON line
 
 POSES = (10, 30, 50, 70, 90)
@@ -46,14 +45,8 @@ def score(depth: np.ndarray, rgb: np.ndarray, real_depth: np.ndarray, real_rgb: 
     }
 
 
-
-
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--data", default=None, help="shared data folder (default: $DIRECTFUSION_DATA or ../shared/data)")
-    ap.add_argument("--frames", type=int, default=100)
-    ap.add_argument("--png", default=None, help="also write real | ours | Open3D at frame 50 (README)")
-    a = ap.parse_args()
+    a = arguments(__doc__, 100, png="also write real | ours | Open3D at frame 50 (README)").parse_args()
 
     import open3d as o3d  # heavy: the anchor
     import open3d.core as o3c
