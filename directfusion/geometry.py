@@ -9,6 +9,7 @@ their docstring shows ``(..., )`` shapes.
 from __future__ import annotations
 
 import math
+from typing import Callable
 
 import numpy as np
 
@@ -34,6 +35,7 @@ __all__ = [
     "R_to_quat",
     "nearest_rotation",
     "as_rigid",
+    "as_rigid_many",
     "rotation_angle_deg",
     "NonRigidError",
 ]
@@ -418,6 +420,31 @@ def as_rigid(T, what: str = "pose", tol: float = 1e-2) -> np.ndarray:
     if err <= KEEP_EXACT_TOL:
         return make_T(T[:3, :3], T[:3, 3])
     return make_T(R, T[:3, 3])
+
+
+def as_rigid_many(Ts, what_of: Callable[[int], str], tol: float = 1e-2) -> np.ndarray:
+    """:func:`as_rigid` of ``N`` poses at once (one batched SVD): ``(N, 4, 4)``, bit for bit what
+    :func:`as_rigid` returns for each. When one of them would be refused, :func:`as_rigid` runs
+    pose by pose, so that the error is its own and names the pose (``what_of(i)``)."""
+    try:
+        T = np.array(Ts, dtype=np.float64)
+    except (TypeError, ValueError):
+        T = None
+    ok = T is not None and T.ndim == 3 and T.shape[1:] == (4, 4)
+    if ok and len(T):
+        ok = bool(np.isfinite(T).all()) and np.abs(T[:, 3] - (0.0, 0.0, 0.0, 1.0)).max() <= 1e-9 \
+            and bool((np.linalg.det(T[:, :3, :3]) > 0).all())
+    if ok and len(T):
+        R = nearest_rotation(T[:, :3, :3])
+        err = np.linalg.norm(R - T[:, :3, :3], axis=(1, 2))
+        ok = bool((err <= tol).all())
+    if not ok:
+        return np.array([as_rigid(t, what_of(i), tol) for i, t in enumerate(Ts)]).reshape(-1, 4, 4)
+    if len(T):
+        moved = err > KEEP_EXACT_TOL  # the others are kept exactly, as as_rigid keeps them
+        T[moved, :3, :3] = R[moved]
+        T[:, 3] = (0.0, 0.0, 0.0, 1.0)
+    return T
 
 
 def rotation_angle_deg(R: np.ndarray) -> np.ndarray:

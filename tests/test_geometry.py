@@ -286,3 +286,26 @@ def test_pose_delta_hand_computed():
     dt, dr = pose_delta(T)
     assert dr == pytest.approx(10.0, abs=1e-9)
     assert dt == pytest.approx(np.linalg.norm(T[:3, 3]))
+
+
+def test_as_rigid_many_is_as_rigid_of_each_and_names_the_refused_one():
+    from directfusion.geometry import NonRigidError, as_rigid, as_rigid_many
+
+    rng = np.random.default_rng(5)
+    Ts = []
+    for k in range(6):
+        T = make_T(so3_exp(rng.normal(size=3)), rng.normal(size=3))
+        if k % 3 == 1:
+            T[:3, :3] += 3e-3 * rng.normal(size=(3, 3))  # printed: repaired
+        elif k % 3 == 2:
+            T = T.astype(np.float32).astype(np.float64)  # float32 factory values: kept exactly
+        Ts.append(T)
+    got = as_rigid_many(Ts, lambda i: f"pose {i}")
+    want = np.stack([as_rigid(T, f"pose {i}") for i, T in enumerate(Ts)])
+    assert got.tobytes() == want.tobytes()
+    bad = list(Ts)
+    bad[4] = 1.5 * bad[4]
+    bad[4][3] = (0, 0, 0, 1)
+    with pytest.raises(NonRigidError, match="^pose 4: rotation block is not a rotation"):
+        as_rigid_many(bad, lambda i: f"pose {i}")
+    assert as_rigid_many([], lambda i: "none").shape == (0, 4, 4)

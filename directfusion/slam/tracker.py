@@ -61,7 +61,7 @@ from directfusion.camera import Intrinsics
 from directfusion.config import ConfigError, option, validate
 from directfusion.errors import TrackingError
 from directfusion.frame import Capture, Frame
-from directfusion.geometry import KEEP_EXACT_TOL, as_rigid, exp6, inv_T, log6, nearest_rotation, orthonormalise, pose_delta
+from directfusion.geometry import as_rigid, as_rigid_many, exp6, inv_T, log6, orthonormalise, pose_delta
 from directfusion.io.outputs import write_outputs
 from directfusion.io.trajectory import Trajectory
 from directfusion.rig import Rig
@@ -267,24 +267,11 @@ def _repaired(T: np.ndarray, what: str) -> np.ndarray:
 
 
 def _repaired_keyframe_poses(poses: dict[int, np.ndarray]) -> dict[int, np.ndarray]:
-    """:func:`_repaired` of every ``{kf_id: T_world_kf}`` at once, the same matrices bit for bit.
-
-    A back end hands over every keyframe an optimisation moved (dozens, after each keyframe);
-    one batched SVD costs about what one pose costs alone. A batch holding a matrix
-    :func:`~directfusion.geometry.as_rigid` refuses goes pose by pose, so that the error names it.
-    """
+    """:func:`_repaired` of every ``{kf_id: T_world_kf}`` at once: a back end hands over every
+    keyframe an optimisation moved (dozens, after each keyframe), and one batched SVD
+    (:func:`~directfusion.geometry.as_rigid_many`) costs about what one pose costs alone."""
     ids = list(poses)
-    try:
-        Ts = np.array([poses[k] for k in ids], dtype=np.float64)
-    except (TypeError, ValueError):
-        Ts = None
-    if (Ts is None or Ts.shape[1:] != (4, 4) or not np.isfinite(Ts).all()
-            or np.abs(Ts[:, 3] - (0.0, 0.0, 0.0, 1.0)).max() > 1e-9 or (np.linalg.det(Ts[:, :3, :3]) <= 0).any()):
-        return {k: _repaired(poses[k], f"T_world_kf of keyframe {k}") for k in ids}
-    R = nearest_rotation(Ts[:, :3, :3])
-    moved = np.linalg.norm(R - Ts[:, :3, :3], axis=(1, 2)) > KEEP_EXACT_TOL  # as_rigid keeps the others exact
-    Ts[moved, :3, :3] = R[moved]
-    Ts[:, 3] = (0.0, 0.0, 0.0, 1.0)
+    Ts = as_rigid_many([poses[k] for k in ids], lambda i: f"T_world_kf of keyframe {ids[i]}", tol=math.inf)
     return dict(zip(ids, Ts))
 
 
