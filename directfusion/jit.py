@@ -1,0 +1,30 @@
+"""Compiled kernels: the one place that says how directfusion compiles its hot loops.
+
+Why: the per-frame stages (direct alignment, guided matching, fusion) are chains of many small array
+operations. In numpy each one is a call, a temporary and a pass over memory, and on 640x480 frames
+with a few thousand selected pixels or features the calls, not the arithmetic, dominate. A kernel is
+the same computation written as one loop over the elements and compiled by numba: one pass, no
+temporaries. Every kernel keeps a plain-numpy reference in its tests, which it must match.
+
+Decorate with :data:`kernel`. Its settings, and why:
+
+- ``cache=True``: the machine code is stored beside the module (in ``__pycache__``, or numba's user
+  cache where the package is read-only) and loaded by later runs, so compiling (seconds) happens on
+  the first run after an install or a code change, not on every start-up.
+- ``nogil=True``: a kernel releases the GIL, so the tracker, local mapper and map threads run theirs
+  on both cores at once.
+- ``error_model="numpy"``: a division by zero gives inf/nan as numpy does, with no per-division check;
+  kernels guard their own denominators where that matters.
+- no ``fastmath`` and no ``parallel``: results do not depend on the host's vector width or thread
+  count (two runs of ``reconstruct`` give the same bytes), and the CPU a kernel reports is the CPU it
+  used.
+
+Kernels take and return numpy arrays of explicit dtypes (float64 unless a test says float32 is
+exact enough) and contiguous layouts; callers convert once, outside loops.
+"""
+
+from __future__ import annotations
+
+import numba
+
+kernel = numba.njit(cache=True, nogil=True, error_model="numpy")
