@@ -17,6 +17,10 @@ Anchor (issue 13): chained ORB odometry on the same frames, in this process: col
 frames, ``solvePnPRansac`` (100 iterations, 2 px) from the previous frame's 3-D keypoints,
 OpenCV's default threads, CPU by ``time.process_time``. ``anchor_ms`` is its CPU per frame.
 
+A first full run comes before the repeats and is reported apart: it compiles numba's kernels when
+their cache is cold (the first run after an install or a change, :mod:`directfusion.jit`), and the
+repeats then measure what every later run costs.
+
 Each repeat runs ours and the anchor back to back, so both see the same load (the machine is
 shared: ``uptime`` is printed with every figure); the ratio of each repeat is listed, the JSON
 reports the median. The LAST line is one JSON object ``{"ours_ms", "anchor_ms", "ratio", ...}``.
@@ -149,6 +153,11 @@ def main(argv=None) -> int:
           f"2 shared cores, load average {load()}")
     reps = []
     with tempfile.TemporaryDirectory() as tmp:
+        # numba compiles the kernels on the first run after an install or a change and caches them
+        # (directfusion/jit.py): that run is timed apart, and every measured run below loads them
+        first = run_command(args.data, args.rig, args.frames, Path(tmp) / "first")
+        print(f"  first run (compiles the kernels if their cache is cold): {first['wall_s']:.2f} s wall, "
+              f"{first['cpu_s']:.2f} s CPU; load {load()}")
         for rep in range(max(1, args.repeats)):
             start = run_command(args.data, args.rig, 2, Path(tmp) / f"s{rep}")
             full = run_command(args.data, args.rig, args.frames, Path(tmp) / f"f{rep}")
@@ -223,7 +232,7 @@ def main(argv=None) -> int:
            "frames_wall_s": summ["wall_s"], "video_s": video_s, "command_wall_s": last["full"]["wall_s"],
            "thread_cpu_s": {k: v["cpu_s"] for k, v in threads.items()}, "peak_rss_mib": summ["peak_rss_mib"],
            "ate_m": ours_ate, "anchor_ate_m": anchor_ate, "loop_closures": summ["loop_closures"],
-           "load": [r["load"] for r in reps]}
+           "load": [r["load"] for r in reps], "first_run_wall_s": first["wall_s"], "first_run_cpu_s": first["cpu_s"]}
     if args.rerun:
         out.update({f"rerun_overhead_{k}": statistics.median(r["rerun"][k] for r in reps)
                     for k in ("wall", "frames", "cpu", "per_frame")})

@@ -25,6 +25,29 @@ exact enough) and contiguous layouts; callers convert once, outside loops.
 
 from __future__ import annotations
 
+from typing import Callable
+
 import numba
 
-kernel = numba.njit(cache=True, nogil=True, error_model="numpy")
+_KERNELS: list = []
+
+
+def kernel(fn: Callable) -> Callable:
+    """``fn`` compiled with the settings above (a numba dispatcher, called as ``fn`` is)."""
+    dispatcher = numba.njit(cache=True, nogil=True, error_model="numpy")(fn)
+    _KERNELS.append(dispatcher)
+    return dispatcher
+
+
+def compiled() -> dict[str, float]:
+    """``{module.name: seconds}`` of the kernels this process compiled rather than loaded from the cache.
+
+    Empty on every run but the first after an install or a change of a kernel's module; the CLI logs
+    it so that a slow first run explains itself."""
+    out: dict[str, float] = {}
+    for d in _KERNELS:
+        if not sum(d.stats.cache_misses.values()):
+            continue
+        secs = sum((c.metadata or {}).get("timers", {}).get("compiler_lock", 0.0) for c in d.overloads.values())
+        out[f"{d.py_func.__module__}.{d.py_func.__qualname__}"] = secs
+    return out

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import errno
 import functools
+import logging
 import sys
 import traceback
 
@@ -32,6 +33,8 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
     context_settings={"help_option_names": ["-h", "--help"]},
 )
+
+log = logging.getLogger(__name__)
 
 _state: dict = {"debug": False, "interrupt": None}
 
@@ -100,12 +103,22 @@ def _interrupted(e: KeyboardInterrupt) -> int:
     return 130
 
 
+def _log_compiles() -> None:
+    """Say where a first run's extra seconds went: kernels compiled (then cached) by this run."""
+    jit = sys.modules.get("directfusion.jit")  # only commands that ran kernels imported it
+    done = jit.compiled() if jit is not None else {}
+    if done:
+        log.info("compiled %d kernels in %.1f s (the first run after an install or a change; later runs load "
+                 "them from numba's cache)", len(done), sum(done.values()))
+
+
 def main(argv: list[str] | None = None) -> int:
     args = list(sys.argv[1:] if argv is None else argv)
     _state["debug"] = "--debug" in args
     try:
         _state["interrupt"] = None
         rv = app(args=args, prog_name="directfusion", standalone_mode=False)
+        _log_compiles()
         if rv == 130:  # typer returns Ctrl-C as exit code 130; the command's account is kept by _guard
             return _interrupted(_state["interrupt"] or KeyboardInterrupt())
         return int(rv) if isinstance(rv, int) else 0
