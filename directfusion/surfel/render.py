@@ -4,8 +4,8 @@
 shaded by the normal), z-buffered, into a pinhole camera with the given ``K`` and image size (no
 lens distortion: the map is compared with undistorted frames, as tracking and fusion use them).
 Back-facing surfels are culled, so a room seen from outside shows its inside (its walls face
-inwards). It loops over the few pixel offsets of the largest disk, never over surfels or pixels.
-The pinholes and cracks left between the disks of one surface are then filled in screen space
+inwards). The z-buffer, the images and the crack filling are compiled kernels
+(:mod:`directfusion.jit`): one pass over the surfels and their pixels, no temporaries. The pinholes and cracks left between the disks of one surface are then filled in screen space
 (:func:`fill_gaps`, bounded by depth discontinuities), as point-based renderers do.
 
 Users reach it through ``directfusion render`` (:func:`render_cloud`, poses from :func:`parse_pose`)
@@ -18,12 +18,12 @@ from __future__ import annotations
 import math
 import re
 
-import cv2
 import numpy as np
 
 from directfusion.camera import Intrinsics
 from directfusion.errors import DirectFusionError
 from directfusion.geometry import as_rigid, make_T, quat_to_R
+from directfusion.jit import kernel
 
 __all__ = [
     "splat",
@@ -57,6 +57,98 @@ def _as_cf(a: np.ndarray, n: int, name: str, dtype=np.float32) -> np.ndarray:
     if a.shape != (n, 3):
         raise ValueError(f"{name}: expected shape ({n}, 3), got {a.shape}")
     return np.ascontiguousarray(a.T, dtype=dtype)
+
+
+_EMPTY = np.iinfo(np.int64).max
+
+
+@kernel
+def _zbuffer(P, N, r, R, t, fx, fy, cx, cy, W, H, max_splat_px, backface_cull):
+    """The z-buffer of :func:`splat`: ``(H W,)`` int64 keys (:data:`_EMPTY` where no disk falls), the
+    surfel of each key's rank, and each surfel's cosine to its view ray ``(N,)`` float32 (0 for the culled).
+
+    ``P``, ``N`` ``(3, N)`` float32 world positions and normals, ``r`` ``(N,)`` radii, ``R``, ``t``
+    the float32 rotation and translation of ``T_world_cam``. A key is the depth's float32 bits
+    (positive floats order as integers) above the surfel's index, so the minimum over the disks
+    covering a pixel gives the nearest one and its depth. Surfel ``i`` covers the pixels whose
+    centres are within its radius in pixels ``rpx`` (clamped to ``[0.5, max_splat_px]``) of its
+    projected centre ``(u, v)``, and the pixel it rounds to; its depth at a pixel is where the
+    pixel's ray meets the surfel's plane (oblique surfaces z-test correctly), clamped to twice
+    its radius around its centre's depth. Per-surfel maths is float32 and per-pixel maths float64,
+    as numpy promotes the same expressions."""
+    n = r.size
+    cosines = np.zeros(n, np.float32)
+    fx32, fy32, cx32, cy32 = np.float32(fx), np.float32(fy), np.float32(cx), np.float32(cy)
+    f32 = np.float32(0.5 * (fx + fy))
+    rmax = np.float32(max_splat_px)
+    # pass 1, per surfel: camera-frame centre and normal, cull, disk radius in pixels
+    kept = np.empty(n, np.int64)
+    cam = np.empty((n, 7), np.float32)  # x, y, z, normal (3), radius in pixels
+    m = 0
+    for i in range(n):
+        q0, q1, q2 = P[0, i] - t[0], P[1, i] - t[1], P[2, i] - t[2]
+        x = q0 * R[0, 0] + q1 * R[1, 0] + q2 * R[2, 0]
+        y = q0 * R[0, 1] + q1 * R[1, 1] + q2 * R[2, 1]
+        z = q0 * R[0, 2] + q1 * R[1, 2] + q2 * R[2, 2]
+        if not z > 1e-3:
+            continue
+        m0 = N[0, i] * R[0, 0] + N[1, i] * R[1, 0] + N[2, i] * R[2, 0]
+        m1 = N[0, i] * R[0, 1] + N[1, i] * R[1, 1] + N[2, i] * R[2, 1]
+        m2 = N[0, i] * R[0, 2] + N[1, i] * R[1, 2] + N[2, i] * R[2, 2]
+        dist = np.sqrt(x * x + y * y + z * z)
+        c = -(m0 * x + m1 * y + m2 * z) / max(dist, np.float32(1e-9))
+        if backface_cull and not c > 0:
+            continue
+        cosines[i] = c
+        kept[m] = i
+        cam[m, 0], cam[m, 1], cam[m, 2], cam[m, 3], cam[m, 4], cam[m, 5] = x, y, z, m0, m1, m2
+        cam[m, 6] = min(max(r[i] * f32 / z, np.float32(0.5)), rmax)
+        m += 1
+    # largest disks first (stable): of two disks meeting a pixel at one depth, the larger wins
+    rank = np.argsort(-cam[:m, 6], kind="mergesort")
+    surfel = kept[:m][rank]
+    # pass 2, per disk: the pixels it covers
+    zbuf = np.full(H * W, _EMPTY, np.int64)
+    R_max = int(math.ceil(max_splat_px))
+    depth32 = np.empty(1, np.float32)
+    bits = depth32.view(np.int32)  # the float32's bits as an integer
+    for k in range(m):
+        j = rank[k]
+        x, y, z, m0, m1, m2, rpx = cam[j, 0], cam[j, 1], cam[j, 2], cam[j, 3], cam[j, 4], cam[j, 5], cam[j, 6]
+        u = x / z * fx32 + cx32
+        v = y / z * fy32 + cy32
+        ui, vi = int(np.rint(u)), int(np.rint(v))
+        ndotc = m0 * x + m1 * y + m2 * z
+        zspan = r[surfel[k]] * np.float32(2.0)
+        lo, hi = np.float64(z - zspan), np.float64(z + zspan)
+        r2 = np.float64(rpx * rpx)
+        # a pixel centre is within 0.5 px per axis of the rounded centre: farther offsets cannot be reached
+        reach = min(R_max, int(math.floor(rpx + 0.5)))
+        for dy in range(-reach, reach + 1):
+            vv = vi + dy
+            if vv < 0 or vv >= H:
+                continue
+            for dx in range(-reach, reach + 1):
+                uu = ui + dx
+                if uu < 0 or uu >= W:
+                    continue
+                if dx != 0 or dy != 0:
+                    du = np.float64(uu) - np.float64(u)
+                    dv = np.float64(vv) - np.float64(v)
+                    if du * du + dv * dv > r2:
+                        continue
+                rx = (np.float64(uu) - np.float64(cx32)) / np.float64(fx32)
+                ry = (np.float64(vv) - np.float64(cy32)) / np.float64(fy32)
+                den = np.float64(m0) * rx + np.float64(m1) * ry + np.float64(m2)
+                zp = np.float64(ndotc) / den if abs(den) > 1e-6 else np.float64(z)
+                depth32[0] = min(max(zp, lo), hi)
+                if not depth32[0] > 1e-3:
+                    continue
+                key = (np.int64(bits[0]) << 32) | k
+                p = vv * W + uu
+                if key < zbuf[p]:
+                    zbuf[p] = key
+    return zbuf, surfel, cosines
 
 
 def splat(
@@ -100,78 +192,49 @@ def splat(
     R = T[:3, :3].astype(np.float32)
     t = T[:3, 3].astype(np.float32)
     H, W = intrinsics.shape
-    q = P - t[:, None]
-    pc = [q[0] * R[0, k] + q[1] * R[1, k] + q[2] * R[2, k] for k in range(3)]
-    nc = [N[0] * R[0, k] + N[1] * R[1, k] + N[2] * R[2, k] for k in range(3)]
-    z = pc[2]
-    keep = z > 1e-3
-    dist = np.sqrt(pc[0] ** 2 + pc[1] ** 2 + z**2)
-    cos = -(nc[0] * pc[0] + nc[1] * pc[1] + nc[2] * z) / np.maximum(dist, 1e-9)
-    if backface_cull:
-        keep &= cos > 0
-    idx = np.flatnonzero(keep)
-    zk = z[idx]
-    f = 0.5 * (intrinsics.fx + intrinsics.fy)
-    rpx = np.clip(r[idx] * np.float32(f) / zk, 0.5, max_splat_px)
-    # largest disks first: the surfels that can reach a pixel offset are then a prefix of the list
-    order = np.argsort(-rpx, kind="stable")
-    idx, zk, rpx = idx[order], zk[order], rpx[order]
-    u = pc[0][idx] / zk * np.float32(intrinsics.fx) + np.float32(intrinsics.cx)
-    v = pc[1][idx] / zk * np.float32(intrinsics.fy) + np.float32(intrinsics.cy)
-    ui = np.rint(u).astype(np.int64)
-    vi = np.rint(v).astype(np.int64)
-    # each disk lies in its surfel's plane: depth at a covered pixel is where that pixel's ray meets
-    # the plane (clamped to the disk's extent), so oblique surfaces z-test correctly
-    nck = [nc[k][idx] for k in range(3)]
-    ndotc = nck[0] * pc[0][idx] + nck[1] * pc[1][idx] + nck[2] * zk
-    zspan = r[idx] * np.float32(2.0)
-    ar = np.arange(len(idx), dtype=np.int64)
-    # z-buffer of keys: the depth's float32 bits (positive floats order as integers) above the
-    # surfel's position in the list, so one minimum gives the nearest disk and its depth
-    zbuf = np.full(H * W, np.iinfo(np.int64).max, np.int64)
-    neg_rpx = -rpx
-    R_max = int(math.ceil(max_splat_px))
-    for dy in range(-R_max, R_max + 1):
-        for dx in range(-R_max, R_max + 1):
-            # the pixel centre is at most 0.5 px per axis from the disk centre's rounded pixel
-            reach = math.hypot(max(abs(dx) - 0.5, 0.0), max(abs(dy) - 0.5, 0.0))
-            m = int(np.searchsorted(neg_rpx, -reach, side="right"))
-            if m == 0:
-                continue
-            uu, vv = ui[:m] + dx, vi[:m] + dy
-            if dx or dy:
-                cover = (uu - u[:m]) ** 2 + (vv - v[:m]) ** 2 <= rpx[:m] ** 2
-            else:
-                cover = np.ones(m, bool)
-            cover &= (uu >= 0) & (uu < W) & (vv >= 0) & (vv < H)
-            s = np.flatnonzero(cover)
-            if not len(s):
-                continue
-            rx = (uu[s] - np.float32(intrinsics.cx)) / np.float32(intrinsics.fx)
-            ry = (vv[s] - np.float32(intrinsics.cy)) / np.float32(intrinsics.fy)
-            den = nck[0][s] * rx + nck[1][s] * ry + nck[2][s]
-            with np.errstate(divide="ignore", invalid="ignore"):
-                zp = np.where(np.abs(den) > 1e-6, ndotc[s] / den, zk[s])
-            zp = np.clip(zp, zk[s] - zspan[s], zk[s] + zspan[s]).astype(np.float32)
-            ok = zp > 1e-3
-            s, zp = s[ok], zp[ok]
-            key = (zp.view(np.int32).astype(np.int64) << 32) | ar[s]
-            np.minimum.at(zbuf, vv[s] * W + uu[s], key)
-    hit = zbuf != np.iinfo(np.int64).max
-    win = (zbuf[hit] & 0xFFFFFFFF).astype(np.int64)
-    src = idx[win]
-    rgb = np.empty((H * W, 3), np.float32)
-    rgb[:] = np.asarray(background, np.float32)
-    col = C[src].astype(np.float32)
-    if shading > 0:
-        col *= (1.0 - shading * (1.0 - np.clip(np.abs(cos[src]), 0, 1)))[:, None]
-    rgb[hit] = col
-    depth = np.zeros(H * W, np.float32)
-    depth[hit] = (zbuf[hit] >> 32).astype(np.int32).view(np.float32)
-    rgb, depth = rgb.reshape(H, W, 3), depth.reshape(H, W)
+    zbuf, surfel, cos = _zbuffer(P, N, r, R, t, float(intrinsics.fx), float(intrinsics.fy), float(intrinsics.cx),
+                                 float(intrinsics.cy), W, H, float(max_splat_px), bool(backface_cull))
+    rgb, depth = _resolve(zbuf, surfel, C, cos, np.float32(shading), np.asarray(background, np.float32), H, W)
     if gap_px > 0:
         fill_gaps(rgb, depth, gap_px)
-    return np.clip(np.rint(rgb), 0, 255).astype(np.uint8), depth
+    return _to_uint8(rgb), depth
+
+
+@kernel
+def _resolve(zbuf, surfel, colors, cosines, shading, background, H, W):
+    """The images of a z-buffer: ``(rgb (H, W, 3) float32, depth (H, W) float32)``, the background
+    and 0 where it is empty; colours darkened by ``1 - shading (1 - |cos|)`` when shading > 0."""
+    rgb = np.empty((H, W, 3), np.float32)
+    depth = np.zeros((H, W), np.float32)
+    bits = np.empty(1, np.int32)
+    as_float = bits.view(np.float32)
+    one = np.float32(1.0)
+    for p in range(H * W):
+        y, x = p // W, p % W
+        key = zbuf[p]
+        if key == _EMPTY:
+            rgb[y, x, 0], rgb[y, x, 1], rgb[y, x, 2] = background[0], background[1], background[2]
+            continue
+        i = surfel[key & 0xFFFFFFFF]
+        bits[0] = np.int32(key >> 32)
+        depth[y, x] = as_float[0]
+        f = one
+        if shading > 0:
+            f = one - shading * (one - min(max(abs(cosines[i]), np.float32(0)), one))
+        for ch in range(3):
+            c = np.float32(colors[i, ch])
+            rgb[y, x, ch] = c * f if shading > 0 else c
+    return rgb, depth
+
+
+@kernel
+def _to_uint8(rgb):
+    """Float RGB -> uint8, rounded half to even and clamped to 0..255."""
+    out = np.empty(rgb.shape, np.uint8)
+    flat, src = out.reshape(-1), rgb.reshape(-1)
+    for k in range(src.size):
+        flat[k] = np.uint8(min(max(np.rint(src[k]), np.float32(0)), np.float32(255)))
+    return out
 
 
 #: the eight directions :func:`fill_gaps` looks along (dx, dy), counter-clockwise
@@ -203,49 +266,66 @@ def fill_gaps(rgb: np.ndarray, depth: np.ndarray, gap_px: int = 2, min_lines: in
     H, W = depth.shape
     if gap_px < 1:
         return 0
-    g = int(gap_px)
-    drawn = (depth > 0).astype(np.uint8)
-    # only empty pixels with something drawn within gap_px can be filled (skips the background)
-    near = cv2.dilate(drawn, np.ones((2 * g + 1, 2 * g + 1), np.uint8))
-    ye, xe = np.nonzero(near > drawn)
-    if not len(ye):
-        return 0
-    pad = np.zeros((H + 2 * g, W + 2 * g), np.float32)
-    pad[g:-g, g:-g] = depth
-    n_dir = len(_DIRECTIONS)
-    hz = np.zeros((n_dir, len(ye)), np.float32)  # first drawn pixel along each direction: depth,
-    hs = np.zeros((n_dir, len(ye)), np.int32)  # its step (0 = none within gap_px)
-    for k, (dx, dy) in enumerate(_DIRECTIONS):
-        for s in range(g, 0, -1):  # nearest last: it overwrites farther ones
-            z = pad[ye + g + dy * s, xe + g + dx * s]
-            m = z > 0
-            hz[k, m] = z[m]
-            hs[k, m] = s
-    got = hs > 0
-    zmin = np.where(got, hz, np.inf).min(axis=0)
-    same = got & (hz <= zmin * np.float32(1 + depth_jump))
+    return _fill_gaps(rgb, depth, int(gap_px), int(min_lines), np.float32(1 + depth_jump), np.array(_DIRECTIONS))
+
+
+@kernel
+def _fill_gaps(rgb, depth, g, min_lines, jump, directions):
+    """:func:`fill_gaps`' work: the fills are computed from the drawn pixels only, then written.
+    ``directions``: the 8 of :data:`_DIRECTIONS`, opposite ones 4 apart."""
+    H, W = depth.shape
+    n_dir = directions.shape[0]
     half = n_dir // 2  # direction k + half is opposite direction k
-    bridged = same[:half] & same[half:]
-    do = np.flatnonzero(bridged.sum(axis=0) >= min_lines)
-    if not len(do):
-        return 0
-    bridged, hz, hs = bridged[:, do], hz[:, do], hs[:, do]
-    # linear interpolation along each bridged line (the far side weighs less), averaged over them
-    a, b = hs[:half].astype(np.float32), hs[half:].astype(np.float32)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        wa = np.where(bridged, b / (a + b), np.float32(0))
-        wb = np.where(bridged, a / (a + b), np.float32(0))
-    w = np.concatenate([wa, wb])
-    wsum = w.sum(axis=0)
-    y, x = ye[do], xe[do]
-    col = np.zeros((len(do), 3), np.float32)
-    for k, (dx, dy) in enumerate(_DIRECTIONS):
-        sy = np.clip(y + dy * hs[k], 0, H - 1)
-        sx = np.clip(x + dx * hs[k], 0, W - 1)
-        col += w[k, :, None] * rgb[sy, sx]
-    depth[y, x] = (w * hz).sum(axis=0) / wsum
-    rgb[y, x] = col / wsum[:, None]
-    return len(do)
+    hz = np.zeros(n_dir, np.float32)  # first drawn pixel along each direction: depth,
+    hs = np.zeros(n_dir, np.int64)  # its step (0 = none within g)
+    w = np.zeros(n_dir, np.float32)
+    wz = np.zeros(n_dir, np.float32)
+    fills = []  # (pixel, depth, r, g, b)
+    for y in range(H):
+        for x in range(W):
+            if depth[y, x] > 0:
+                continue
+            zmin = np.float32(np.inf)
+            for k in range(n_dir):
+                hs[k] = 0
+                for s in range(1, g + 1):
+                    yy, xx = y + directions[k, 1] * s, x + directions[k, 0] * s
+                    if yy < 0 or yy >= H or xx < 0 or xx >= W:
+                        break
+                    if depth[yy, xx] > 0:
+                        hz[k], hs[k] = depth[yy, xx], s
+                        zmin = min(zmin, hz[k])
+                        break
+            if zmin == np.inf:
+                continue
+            lines = 0
+            for k in range(half):
+                w[k] = w[k + half] = 0
+                if (hs[k] > 0 and hs[k + half] > 0 and hz[k] <= zmin * jump and hz[k + half] <= zmin * jump):
+                    lines += 1
+                    a, b = np.float32(hs[k]), np.float32(hs[k + half])
+                    w[k], w[k + half] = b / (a + b), a / (a + b)
+            if lines < min_lines:
+                continue
+            # numpy's order for a sum of 8 (its pairwise summation), so the kernel and a plain-numpy
+            # version of it agree to the bit
+            for k in range(n_dir):
+                wz[k] = w[k] * hz[k]
+            wsum = ((w[0] + w[1]) + (w[2] + w[3])) + ((w[4] + w[5]) + (w[6] + w[7]))
+            zsum = ((wz[0] + wz[1]) + (wz[2] + wz[3])) + ((wz[4] + wz[5]) + (wz[6] + wz[7]))
+            c0 = c1 = c2 = np.float32(0)
+            for k in range(n_dir):
+                if w[k] != 0:
+                    sy, sx = y + directions[k, 1] * hs[k], x + directions[k, 0] * hs[k]
+                    c0 += w[k] * rgb[sy, sx, 0]
+                    c1 += w[k] * rgb[sy, sx, 1]
+                    c2 += w[k] * rgb[sy, sx, 2]
+            fills.append((y * W + x, zsum / wsum, c0 / wsum, c1 / wsum, c2 / wsum))
+    for p, z, c0, c1, c2 in fills:
+        y, x = p // W, p % W
+        depth[y, x] = z
+        rgb[y, x, 0], rgb[y, x, 1], rgb[y, x, 2] = c0, c1, c2
+    return len(fills)
 
 
 def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import math
+
+import cv2
 import numpy as np
 import pytest
 
@@ -233,3 +236,186 @@ def test_previews_first_view_and_overview(room, intr, scene):
     over = images["overview"]
     assert (over != BACKGROUND).any(axis=2).mean() > 0.1
     assert not np.allclose(views["overview"]["T_world_cam"], views["preview"]["T_world_cam"])
+
+
+# -- plain-numpy references of the renderer's kernels (the implementation before they were compiled)
+
+def _splat_reference(positions, normals, colors, radii, T_world_cam, intrinsics, *, background=BACKGROUND,
+                     shading=0.35, backface_cull=True, max_splat_px=4, gap_px=2):
+    n = len(np.asarray(radii).reshape(-1))
+    P = np.ascontiguousarray(np.asarray(positions).T, np.float32)
+    N = np.ascontiguousarray(np.asarray(normals).T, np.float32)
+    C = np.asarray(colors)
+    if C.shape != (n, 3):
+        raise ValueError(f"colors: expected shape ({n}, 3), got {C.shape}")
+    r = np.asarray(radii, np.float32).reshape(n)
+    T = np.asarray(T_world_cam, np.float64)
+    R = T[:3, :3].astype(np.float32)
+    t = T[:3, 3].astype(np.float32)
+    H, W = intrinsics.shape
+    q = P - t[:, None]
+    pc = [q[0] * R[0, k] + q[1] * R[1, k] + q[2] * R[2, k] for k in range(3)]
+    nc = [N[0] * R[0, k] + N[1] * R[1, k] + N[2] * R[2, k] for k in range(3)]
+    z = pc[2]
+    keep = z > 1e-3
+    dist = np.sqrt(pc[0] ** 2 + pc[1] ** 2 + z**2)
+    cos = -(nc[0] * pc[0] + nc[1] * pc[1] + nc[2] * z) / np.maximum(dist, 1e-9)
+    if backface_cull:
+        keep &= cos > 0
+    idx = np.flatnonzero(keep)
+    zk = z[idx]
+    f = 0.5 * (intrinsics.fx + intrinsics.fy)
+    rpx = np.clip(r[idx] * np.float32(f) / zk, 0.5, max_splat_px)
+    # largest disks first: the surfels that can reach a pixel offset are then a prefix of the list
+    order = np.argsort(-rpx, kind="stable")
+    idx, zk, rpx = idx[order], zk[order], rpx[order]
+    u = pc[0][idx] / zk * np.float32(intrinsics.fx) + np.float32(intrinsics.cx)
+    v = pc[1][idx] / zk * np.float32(intrinsics.fy) + np.float32(intrinsics.cy)
+    ui = np.rint(u).astype(np.int64)
+    vi = np.rint(v).astype(np.int64)
+    # each disk lies in its surfel's plane: depth at a covered pixel is where that pixel's ray meets
+    # the plane (clamped to the disk's extent), so oblique surfaces z-test correctly
+    nck = [nc[k][idx] for k in range(3)]
+    ndotc = nck[0] * pc[0][idx] + nck[1] * pc[1][idx] + nck[2] * zk
+    zspan = r[idx] * np.float32(2.0)
+    ar = np.arange(len(idx), dtype=np.int64)
+    # z-buffer of keys: the depth's float32 bits (positive floats order as integers) above the
+    # surfel's position in the list, so one minimum gives the nearest disk and its depth
+    zbuf = np.full(H * W, np.iinfo(np.int64).max, np.int64)
+    neg_rpx = -rpx
+    R_max = int(math.ceil(max_splat_px))
+    for dy in range(-R_max, R_max + 1):
+        for dx in range(-R_max, R_max + 1):
+            # the pixel centre is at most 0.5 px per axis from the disk centre's rounded pixel
+            reach = math.hypot(max(abs(dx) - 0.5, 0.0), max(abs(dy) - 0.5, 0.0))
+            m = int(np.searchsorted(neg_rpx, -reach, side="right"))
+            if m == 0:
+                continue
+            uu, vv = ui[:m] + dx, vi[:m] + dy
+            if dx or dy:
+                cover = (uu - u[:m]) ** 2 + (vv - v[:m]) ** 2 <= rpx[:m] ** 2
+            else:
+                cover = np.ones(m, bool)
+            cover &= (uu >= 0) & (uu < W) & (vv >= 0) & (vv < H)
+            s = np.flatnonzero(cover)
+            if not len(s):
+                continue
+            rx = (uu[s] - np.float32(intrinsics.cx)) / np.float32(intrinsics.fx)
+            ry = (vv[s] - np.float32(intrinsics.cy)) / np.float32(intrinsics.fy)
+            den = nck[0][s] * rx + nck[1][s] * ry + nck[2][s]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                zp = np.where(np.abs(den) > 1e-6, ndotc[s] / den, zk[s])
+            zp = np.clip(zp, zk[s] - zspan[s], zk[s] + zspan[s]).astype(np.float32)
+            ok = zp > 1e-3
+            s, zp = s[ok], zp[ok]
+            key = (zp.view(np.int32).astype(np.int64) << 32) | ar[s]
+            np.minimum.at(zbuf, vv[s] * W + uu[s], key)
+    hit = zbuf != np.iinfo(np.int64).max
+    win = (zbuf[hit] & 0xFFFFFFFF).astype(np.int64)
+    src = idx[win]
+    rgb = np.empty((H * W, 3), np.float32)
+    rgb[:] = np.asarray(background, np.float32)
+    col = C[src].astype(np.float32)
+    if shading > 0:
+        col *= (1.0 - shading * (1.0 - np.clip(np.abs(cos[src]), 0, 1)))[:, None]
+    rgb[hit] = col
+    depth = np.zeros(H * W, np.float32)
+    depth[hit] = (zbuf[hit] >> 32).astype(np.int32).view(np.float32)
+    rgb, depth = rgb.reshape(H, W, 3), depth.reshape(H, W)
+    if gap_px > 0:
+        _fill_gaps_reference(rgb, depth, gap_px)
+    return np.clip(np.rint(rgb), 0, 255).astype(np.uint8), depth
+
+
+_DIRECTIONS = ((1, 0), (1, 1), (0, 1), (-1, 1), (-1, 0), (-1, -1), (0, -1), (1, -1))
+
+
+def _fill_gaps_reference(rgb, depth, gap_px=2, min_lines=2, depth_jump=0.05):
+    H, W = depth.shape
+    if gap_px < 1:
+        return 0
+    g = int(gap_px)
+    drawn = (depth > 0).astype(np.uint8)
+    # only empty pixels with something drawn within gap_px can be filled (skips the background)
+    near = cv2.dilate(drawn, np.ones((2 * g + 1, 2 * g + 1), np.uint8))
+    ye, xe = np.nonzero(near > drawn)
+    if not len(ye):
+        return 0
+    pad = np.zeros((H + 2 * g, W + 2 * g), np.float32)
+    pad[g:-g, g:-g] = depth
+    n_dir = len(_DIRECTIONS)
+    hz = np.zeros((n_dir, len(ye)), np.float32)  # first drawn pixel along each direction: depth,
+    hs = np.zeros((n_dir, len(ye)), np.int32)  # its step (0 = none within gap_px)
+    for k, (dx, dy) in enumerate(_DIRECTIONS):
+        for s in range(g, 0, -1):  # nearest last: it overwrites farther ones
+            z = pad[ye + g + dy * s, xe + g + dx * s]
+            m = z > 0
+            hz[k, m] = z[m]
+            hs[k, m] = s
+    got = hs > 0
+    zmin = np.where(got, hz, np.inf).min(axis=0)
+    same = got & (hz <= zmin * np.float32(1 + depth_jump))
+    half = n_dir // 2  # direction k + half is opposite direction k
+    bridged = same[:half] & same[half:]
+    do = np.flatnonzero(bridged.sum(axis=0) >= min_lines)
+    if not len(do):
+        return 0
+    bridged, hz, hs = bridged[:, do], hz[:, do], hs[:, do]
+    # linear interpolation along each bridged line (the far side weighs less), averaged over them
+    a, b = hs[:half].astype(np.float32), hs[half:].astype(np.float32)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        wa = np.where(bridged, b / (a + b), np.float32(0))
+        wb = np.where(bridged, a / (a + b), np.float32(0))
+    w = np.concatenate([wa, wb])
+    wsum = w.sum(axis=0)
+    y, x = ye[do], xe[do]
+    col = np.zeros((len(do), 3), np.float32)
+    for k, (dx, dy) in enumerate(_DIRECTIONS):
+        sy = np.clip(y + dy * hs[k], 0, H - 1)
+        sx = np.clip(x + dx * hs[k], 0, W - 1)
+        col += w[k, :, None] * rgb[sy, sx]
+    depth[y, x] = (w * hz).sum(axis=0) / wsum
+    rgb[y, x] = col / wsum[:, None]
+    return len(do)
+
+
+def _room_view(room, intr, scene):
+    """The map of a small yaw sweep of the room and the middle view's pose."""
+    m = SurfelMap(intr, FusionConfig(stride=1, stable_confidence=0.5))
+    for k in range(5):
+        T = scene.yaw_pose(6.0 * k)
+        depth, color, _ = room.render(T, intr)
+        m.integrate(depth, color, T, k, k)
+    return m.export(), scene.yaw_pose(12.0)
+
+
+@pytest.mark.parametrize("shading", [0.0, 0.35])
+def test_splat_kernels_match_the_numpy_reference(room, intr, scene, shading):
+    """Bit for bit, ties between disks meeting a pixel at one depth (common on a plane) included."""
+    cloud, T = _room_view(room, intr, scene)
+    T = T @ np.array([[1, 0, 0, 0.05], [0, 1, 0, -0.03], [0, 0, 1, 0.1], [0, 0, 0, 1.0]])  # an unfused view
+    args = (cloud.positions, cloud.normals, cloud.colors, cloud.radii, T, intr)
+    rgb, depth = splat(*args, shading=shading, gap_px=0)
+    rgb_ref, depth_ref = _splat_reference(*args, shading=shading, gap_px=0)
+    assert (depth > 0).mean() > 0.5
+    np.testing.assert_array_equal(depth, depth_ref)
+    np.testing.assert_array_equal(rgb, rgb_ref)
+    rgb, depth = splat(*args, shading=shading)  # and with the cracks filled
+    rgb_ref, depth_ref = _splat_reference(*args, shading=shading)
+    np.testing.assert_array_equal(depth, depth_ref)
+    np.testing.assert_array_equal(rgb, rgb_ref)
+
+
+def test_fill_gaps_kernel_matches_the_numpy_reference(room, intr, scene):
+    cloud, T = _room_view(room, intr, scene)
+    rgb8, depth = splat(cloud.positions, cloud.normals, cloud.colors, cloud.radii, T, intr, gap_px=0)
+    rng = np.random.default_rng(3)
+    holes = rng.random(depth.shape) < 0.15  # pinholes and short cracks everywhere
+    depth[holes] = 0
+    rgb = rgb8.astype(np.float32)
+    rgb_ref, depth_ref = rgb.copy(), depth.copy()
+    n = fill_gaps(rgb, depth, 2)
+    n_ref = _fill_gaps_reference(rgb_ref, depth_ref, 2)
+    assert n == n_ref > 100
+    np.testing.assert_array_equal(depth, depth_ref)
+    np.testing.assert_array_equal(rgb, rgb_ref)
