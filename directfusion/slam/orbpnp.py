@@ -23,6 +23,7 @@ import numpy as np
 from directfusion.camera import Intrinsics
 from directfusion.errors import TrackingError
 from directfusion.geometry import hat, inv_T, make_T, so3_exp
+from directfusion.jit import kernel
 from directfusion.slam.relocalise import OrbFeatures
 
 log = logging.getLogger(__name__)
@@ -86,11 +87,10 @@ def unroll_features(features: OrbFeatures, angular_velocity: np.ndarray, readout
 
 class PointGrid:
     """2-D points bucketed in square cells as wide as ``radius``, for the up to ``k`` nearest
-    points within ``radius`` of many queries at once (numpy only, no Python loop over points: the
-    answer of a KD-tree without importing scipy on the reconstruct path). A query's candidates are
-    the points of the 3x3 cells around its own; the grid has two empty cells around the points,
-    so that a query whose neighbourhood leaves the grid has no point within the radius and is
-    dropped.
+    points within ``radius`` of many queries at once (the answer of a KD-tree without importing
+    scipy on the reconstruct path). A query's candidates are the points of the 3x3 cells around its
+    own; the grid has two empty cells around the points, so that a query whose neighbourhood
+    leaves the grid has no point within the radius and is dropped.
     """
 
     def __init__(self, points: np.ndarray, radius: float):
@@ -102,71 +102,128 @@ class PointGrid:
         self.shape = (ij.max(axis=0) + 3) if len(ij) else np.ones(2, np.int64)
         flat = ij[:, 0] * self.shape[1] + ij[:, 1]
         self.order = np.argsort(flat, kind="stable")  # points by cell, by index within a cell
-        self._x = self.points[self.order, 0].copy()  # coordinates in that order, for 1-D gathers
+        self._x = self.points[self.order, 0].copy()  # coordinates in that order
         self._y = self.points[self.order, 1].copy()
         counts = np.bincount(flat, minlength=int(self.shape[0] * self.shape[1]))
         self.start, self.count = np.cumsum(counts) - counts, counts
-        r = np.arange(-1, 2)
-        self._offsets = (r[:, None] * self.shape[1] + r[None, :]).ravel()
 
     def nearest(self, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         """Pairs ``(query index, point index)``: for each query its up to ``k`` nearest points
-        within ``radius`` (inclusive; equal distances: the lower point index first), grouped by
-        query in increasing order; within a query the pairs are in no particular order (the
-        guided matcher takes minima, and a sort per query would cost more than the search).
-
-        The ``k`` nearest are found without sorting: in a query with more than ``k`` candidates,
-        the ``k``-th smallest squared distance (``np.partition`` on a padded table) is the
-        threshold; candidates below it are taken, and of those equal to it the lowest indices."""
-        q = np.asarray(queries, np.float64).reshape(-1, 2)
-        empty = (np.zeros(0, np.int64), np.zeros(0, np.int64))
+        within ``radius`` (inclusive), grouped by query in increasing order, within a query nearest
+        first (equal distances: the lower point index first). One compiled pass over the queries
+        (:func:`_grid_nearest`)."""
+        q = np.ascontiguousarray(np.asarray(queries, np.float64).reshape(-1, 2))
         if not len(q) or not len(self.points) or k < 1:
-            return empty
-        with np.errstate(invalid="ignore"):
-            c = np.floor(q / self.radius) - self.origin
-        # not finite, or too far from the points for any to be within the radius
-        ok = np.all((c >= 1) & (c <= self.shape - 2), axis=1)
-        qi0 = np.flatnonzero(ok)
-        ij = c[qi0].astype(np.int64)
-        cells = ((ij[:, 0] * self.shape[1] + ij[:, 1])[:, None] + self._offsets).ravel()
-        lo, n = self.start[cells], self.count[cells]
-        total = int(n.sum())
-        if not total:
-            return empty
-        qi = np.repeat(qi0, n.reshape(len(qi0), -1).sum(1))
-        # pair p of run r (a cell of a query) is sorted point lo[r] + (p - first pair of run r)
-        pos = np.repeat(lo - (np.cumsum(n) - n), n) + np.arange(total)
-        dx = self._x[pos] - q[:, 0][qi]
-        dy = self._y[pos] - q[:, 1][qi]
-        d2 = dx * dx + dy * dy
-        keep = np.flatnonzero(d2 <= self.radius * self.radius)
-        if not len(keep):
-            return empty
-        qi, pos, d2 = qi[keep], pos[keep], d2[keep]
-        first = np.flatnonzero(np.r_[True, qi[1:] != qi[:-1]])
-        size = np.diff(np.r_[first, len(qi)])
-        big = np.flatnonzero(size > k)
-        if len(big):
-            g = np.repeat(np.arange(len(first)), size)  # group (query) of each pair
-            row = np.full(len(first), -1)
-            row[big] = np.arange(len(big))
-            inbig = np.flatnonzero(row[g] >= 0)
-            table = np.full((len(big), int(size[big].max())), np.inf)
-            table[row[g[inbig]], inbig - first[g[inbig]]] = d2[inbig]
-            thr = np.full(len(first), np.inf)
-            thr[big] = np.partition(table, k - 1, axis=1)[:, k - 1]
-            t = thr[g]
-            sel = d2 < t
-            tie = np.flatnonzero(d2 == t)  # at least one per big group
-            n_less = np.bincount(g[sel], minlength=len(first))
-            pidx = self.order[pos[tie]]
-            tie = tie[np.lexsort((pidx, g[tie]))]  # by group, then point index
-            tg = g[tie]
-            tfirst = np.flatnonzero(np.r_[True, tg[1:] != tg[:-1]])
-            trank = np.arange(len(tie)) - np.repeat(tfirst, np.diff(np.r_[tfirst, len(tie)]))
-            sel[tie[n_less[tg] + trank < k]] = True
-            qi, pos = qi[sel], pos[sel]
-        return qi, self.order[pos]
+            return np.zeros(0, np.int64), np.zeros(0, np.int64)
+        return _grid_nearest(q, self._x, self._y, self.order, self.start, self.count,
+                             float(self.origin[0]), float(self.origin[1]), int(self.shape[0]), int(self.shape[1]),
+                             self.radius, int(k))
+
+
+@kernel
+def _grid_nearest(q, xs, ys, order, start, count, origin0, origin1, shape0, shape1, radius, k):
+    """:meth:`PointGrid.nearest`'s search: per query, the candidates of its 3x3 cells within the
+    radius, the ``k`` smallest by (squared distance, point index) kept sorted by insertion (ORB
+    keypoints cluster: a query can have a hundred candidates, most of them rejected by one
+    comparison with the k-th best so far)."""
+    nq = q.shape[0]
+    qi = np.empty(nq * k, np.int64)
+    pj = np.empty(nq * k, np.int64)
+    kd = np.empty(k, np.float64)  # one query's k best so far, by (squared distance, point index)
+    kp = np.empty(k, np.int64)
+    r2 = radius * radius
+    n = 0
+    for a in range(nq):
+        qx, qy = q[a, 0], q[a, 1]
+        c0 = np.floor(qx / radius) - origin0
+        c1 = np.floor(qy / radius) - origin1
+        # not finite (NaN fails every comparison), or too far from the points for any to be within the radius
+        if not (c0 >= 1 and c0 <= shape0 - 2 and c1 >= 1 and c1 <= shape1 - 2):
+            continue
+        i0, i1 = int(c0), int(c1)
+        m = 0
+        for r0 in range(-1, 2):
+            for r1 in range(-1, 2):
+                cell = (i0 + r0) * shape1 + (i1 + r1)
+                for pos in range(start[cell], start[cell] + count[cell]):
+                    dx = xs[pos] - qx
+                    dy = ys[pos] - qy
+                    d2 = dx * dx + dy * dy
+                    if d2 > r2:
+                        continue
+                    p = order[pos]
+                    if m == k and (d2 > kd[k - 1] or (d2 == kd[k - 1] and p > kp[k - 1])):
+                        continue  # not among the k best
+                    t = m if m < k else k - 1  # insertion into the sorted k best, the worst dropped
+                    while t > 0 and (d2 < kd[t - 1] or (d2 == kd[t - 1] and p < kp[t - 1])):
+                        kd[t] = kd[t - 1]
+                        kp[t] = kp[t - 1]
+                        t -= 1
+                    kd[t] = d2
+                    kp[t] = p
+                    if m < k:
+                        m += 1
+        for t in range(m):
+            qi[n] = a
+            pj[n] = kp[t]
+            n += 1
+    return qi[:n].copy(), pj[:n].copy()
+
+
+# bits set in each byte value: Hamming distances of ORB descriptors byte by byte
+_POPCOUNT = np.array([bin(v).count("1") for v in range(256)], np.int64)
+
+
+@kernel
+def _match_groups(qi, cj, rows, a, b, popcount, max_distance, ratio, n_cur):
+    """The guided matcher's choice (:func:`guided_matches`) from the candidate pairs ``(qi, cj)``
+    grouped by query, ``rows[qi]`` the query's descriptor row in ``a``: per query the candidate of
+    lowest Hamming distance when at most ``max_distance``, unique and below ``ratio`` times the
+    second lowest (256 when it is alone); then per ``cur`` keypoint the query of lowest distance
+    (the first, i.e. lowest, query on a tie). Returns ``(query, j_cur)`` in increasing ``j_cur``."""
+    owner = np.full(n_cur, -1, np.int64)
+    dist = np.zeros(n_cur, np.int64)
+    nbytes = a.shape[1]
+    n = qi.shape[0]
+    s = 0
+    while s < n:
+        e = s
+        while e < n and qi[e] == qi[s]:
+            e += 1
+        row = rows[qi[s]]
+        best, second, nbest, jbest = 257, 256, 0, -1
+        for p in range(s, e):
+            j = cj[p]
+            d = 0
+            for c in range(nbytes):
+                d += popcount[a[row, c] ^ b[j, c]]
+            if d < best:
+                if nbest > 0:
+                    second = best
+                best, nbest, jbest = d, 1, j
+            elif d == best:
+                nbest += 1
+            elif d < second:
+                second = d
+        if nbest > 1:
+            second = best
+        if best <= max_distance and best < ratio * second:
+            if owner[jbest] < 0 or best < dist[jbest]:
+                owner[jbest] = qi[s]
+                dist[jbest] = best
+        s = e
+    m = 0
+    for j in range(n_cur):
+        if owner[j] >= 0:
+            m += 1
+    out = np.empty((m, 2), np.int64)
+    m = 0
+    for j in range(n_cur):
+        if owner[j] >= 0:
+            out[m, 0] = owner[j]
+            out[m, 1] = j
+            m += 1
+    return out
 
 
 def guided_matches(ref: OrbFeatures, cur: OrbFeatures, T_cur_ref: np.ndarray, intrinsics: Intrinsics,
@@ -177,9 +234,9 @@ def guided_matches(ref: OrbFeatures, cur: OrbFeatures, T_cur_ref: np.ndarray, in
     times the second lowest); one ``ref`` point per ``cur`` keypoint (the closest in descriptor
     space wins, the lower ``ref`` index on a tie), in increasing ``j_cur``.
 
-    The best and second best distance of each ref point are minima over its group of candidates
-    (``np.minimum.reduceat``), not a sort: a tie for the best fails the ratio test whichever of the
-    tied keypoints is taken, so the order within a group cannot change the result."""
+    The best and second best distance of each ref point are minima over its group of candidates,
+    not a sort: a tie for the best fails the ratio test whichever of the tied keypoints is taken,
+    so the order within a group cannot change the result."""
     has3d = np.flatnonzero(np.isfinite(ref.points[:, 2]))
     if not len(has3d) or len(cur.keypoints) < 2:
         return np.zeros((0, 2), np.int64)
@@ -193,26 +250,11 @@ def guided_matches(ref: OrbFeatures, cur: OrbFeatures, T_cur_ref: np.ndarray, in
     qi, cj = grid.nearest(uv, candidates)
     if not len(qi):
         return np.zeros((0, 2), np.int64)
-    a = np.ascontiguousarray(ref.descriptors).view(np.uint64)  # (M, 4): 256 bits
-    b = np.ascontiguousarray(cur.descriptors).view(np.uint64)
-    d = np.bitwise_count(a[has3d[qi]] ^ b[cj]).sum(1, dtype=np.int64)
-    first = np.flatnonzero(np.r_[True, qi[1:] != qi[:-1]])  # nearest() groups the pairs by ref point
-    best = np.minimum.reduceat(d, first)
-    g = np.repeat(np.arange(len(first)), np.diff(np.r_[first, len(qi)]))
-    is_best = d == best[g]
-    second = np.minimum.reduceat(np.where(is_best, 256, d), first)  # 256 when the best is alone
-    tied = np.add.reduceat(is_best.astype(np.int64), first) > 1
-    second[tied] = best[tied]
-    keep = (best <= max_distance) & (best < ratio * second)
-    at = np.flatnonzero(is_best & keep[g])  # one per kept ref point (its best is unique)
-    if not len(at):
-        return np.zeros((0, 2), np.int64)
-    q, j, dd = qi[at], cj[at], d[at]
-    # one ref point per cur keypoint
-    o = np.argsort(j * 512 + dd, kind="stable")
-    q, j = q[o], j[o]
-    uniq = np.r_[True, j[1:] != j[:-1]]
-    return np.stack([has3d[q[uniq]], j[uniq]], axis=1)
+    pairs = _match_groups(qi, cj, has3d, np.ascontiguousarray(ref.descriptors, np.uint8),
+                          np.ascontiguousarray(cur.descriptors, np.uint8), _POPCOUNT, int(max_distance), float(ratio),
+                          len(cur.keypoints))
+    pairs[:, 0] = has3d[pairs[:, 0]]
+    return pairs
 
 
 def _project(X: np.ndarray, T: np.ndarray, intrinsics: Intrinsics) -> tuple[np.ndarray, np.ndarray]:

@@ -131,8 +131,8 @@ def test_unroll_features_moves_rolling_shutter_keypoints_to_the_centre_row_time(
 
 def test_point_grid_finds_the_k_nearest_within_the_radius_as_brute_force_does():
     """PointGrid (the guided matcher's neighbour search) against an exhaustive search: the same
-    pairs, grouped by query in increasing order, ties at the k-th distance broken by the lower
-    point index; queries outside the image or not finite have none."""
+    pairs, grouped by query in increasing order, nearest first, ties broken by the lower point
+    index; queries outside the image or not finite have none."""
     from directfusion.slam.orbpnp import PointGrid
 
     rng = np.random.default_rng(3)
@@ -146,16 +146,106 @@ def test_point_grid_finds_the_k_nearest_within_the_radius_as_brute_force_does():
         assert np.all(np.diff(qi) >= 0)
         got = {}
         for q, p in zip(qi.tolist(), pj.tolist()):
-            got.setdefault(q, set()).add(p)
+            got.setdefault(q, []).append(p)
         want = {}
         for i, q in enumerate(Q):
             if not np.all(np.isfinite(q)):
                 continue
-            d = np.hypot(*(P - q).T)
-            near = np.flatnonzero(d <= 15.0)
-            near = near[np.argsort(d[near], kind="stable")][:4]
+            dx, dy = P[:, 0] - q[0], P[:, 1] - q[1]
+            with np.errstate(over="ignore"):  # the query at 1e300
+                d2 = dx * dx + dy * dy
+            near = np.flatnonzero(d2 <= 15.0 * 15.0)
+            near = near[np.lexsort((near, d2[near]))][:4]  # nearest first, the lower index on a tie
             if len(near):
-                want[i] = set(near.tolist())
+                want[i] = near.tolist()
         assert got == want
         assert len(qi) == sum(len(v) for v in want.values())
     assert PointGrid(np.zeros((0, 2)), 5.0).nearest(Q, 4)[0].size == 0
+
+
+def _guided_matches_reference(ref, cur, T, K, radius_px=20.0, max_distance=64, ratio=0.9, candidates=8):
+    """Plain numpy guided matching (the compiled matcher's reference): brute-force k nearest by
+    (squared distance, index), then per ref point the best / second best Hamming distance by
+    reductions over its group and one ref point per cur keypoint by a stable sort."""
+    has3d = np.flatnonzero(np.isfinite(ref.points[:, 2]))
+    if not len(has3d) or len(cur.keypoints) < 2:
+        return np.zeros((0, 2), np.int64)
+    Y = ref.points[has3d] @ T[:3, :3].T + T[:3, 3]
+    front = Y[:, 2] > 0.05
+    has3d, Y = has3d[front], Y[front]
+    uv = Y[:, :2] / Y[:, 2:3] * [K.fx, K.fy] + [K.cx, K.cy]
+    P = cur.keypoints.astype(np.float64)
+    qi, cj = [], []
+    for a, (x, y) in enumerate(uv):
+        dx, dy = P[:, 0] - x, P[:, 1] - y
+        d2 = dx * dx + dy * dy
+        near = np.flatnonzero(d2 <= radius_px * radius_px)
+        near = near[np.lexsort((near, d2[near]))][:candidates]
+        qi += [a] * len(near)
+        cj += near.tolist()
+    qi, cj = np.array(qi, np.int64), np.array(cj, np.int64)
+    if not len(qi):
+        return np.zeros((0, 2), np.int64)
+    a = np.ascontiguousarray(ref.descriptors).view(np.uint64)
+    b = np.ascontiguousarray(cur.descriptors).view(np.uint64)
+    d = np.bitwise_count(a[has3d[qi]] ^ b[cj]).sum(1, dtype=np.int64)
+    first = np.flatnonzero(np.r_[True, qi[1:] != qi[:-1]])
+    best = np.minimum.reduceat(d, first)
+    g = np.repeat(np.arange(len(first)), np.diff(np.r_[first, len(qi)]))
+    is_best = d == best[g]
+    second = np.minimum.reduceat(np.where(is_best, 256, d), first)
+    tied = np.add.reduceat(is_best.astype(np.int64), first) > 1
+    second[tied] = best[tied]
+    keep = (best <= max_distance) & (best < ratio * second)
+    at = np.flatnonzero(is_best & keep[g])
+    if not len(at):
+        return np.zeros((0, 2), np.int64)
+    q, j, dd = qi[at], cj[at], d[at]
+    o = np.argsort(j * 512 + dd, kind="stable")
+    q, j = q[o], j[o]
+    uniq = np.r_[True, j[1:] != j[:-1]]
+    return np.stack([has3d[q[uniq]], j[uniq]], axis=1)
+
+
+def test_guided_matches_choose_as_the_numpy_reference_with_ties_everywhere():
+    """The compiled matcher (grid search + Hamming selection) against the plain numpy reference,
+    exactly, on scenes built for ties: cur keypoints are ref points seen again (a few bits off)
+    among distractors drawn from a few descriptor prototypes (equal best distances, cur keypoints
+    claimed by several ref points), some duplicated (ORB keeps a corner at several scales); ref
+    points duplicated (equal claims: the lower index wins), behind the camera or without depth,
+    projections off the image."""
+    rng = np.random.default_rng(4)
+    T = make_T(cv2.Rodrigues(np.array([0.02, -0.03, 0.01]))[0], np.array([0.05, 0.0, -0.02]))
+    matched = 0
+    for trial in range(12):
+        n, m = int(rng.integers(50, 400)), int(rng.integers(2, 400))
+        X = np.column_stack([rng.uniform(-1.5, 1.5, n), rng.uniform(-1, 1, n), rng.uniform(-0.5, 3.0, n)])
+        X[rng.random(n) < 0.2, 2] = np.nan
+        protos = rng.integers(0, 256, (6, 32), dtype=np.uint8)
+        dref = protos[rng.integers(0, 6, n)]
+        dref[np.arange(n), rng.integers(0, 32, n)] ^= rng.integers(0, 256, n).astype(np.uint8)
+        if trial % 3 == 0:  # ref points twice, same point and descriptor: they claim the same cur keypoint
+            to, src = rng.choice(n, n // 3, replace=False), rng.integers(0, n, n // 3)
+            X[to], dref[to] = X[src], dref[src]
+        seen = rng.choice(n, min(n, m), replace=False)  # the ref points cur sees again
+        Y = X[seen] @ T[:3, :3].T + T[:3, 3]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            kp = Y[:, :2] / Y[:, 2:3] * [K.fx, K.fy] + [K.cx, K.cy] + rng.normal(0, 1.0, (len(seen), 2))
+        dcur = dref[seen].copy()
+        dcur[np.arange(len(seen)), rng.integers(0, 32, len(seen))] ^= rng.integers(0, 4, len(seen)).astype(np.uint8)
+        bad = ~np.all(np.isfinite(kp), axis=1)
+        kp[bad] = rng.random((int(bad.sum()), 2)) * [320, 240]  # distractors where a point was not seen
+        extra = m - len(seen)
+        kp = np.vstack([kp, rng.random((extra, 2)) * [320, 240]]).astype(np.float32)
+        dcur = np.vstack([dcur, protos[rng.integers(0, 6, extra)]])
+        if trial % 2:  # duplicated keypoints, same descriptor
+            dup = rng.integers(0, m, m // 4)
+            kp[rng.integers(0, m, m // 4)] = kp[dup]
+        ref = OrbFeatures(np.zeros((n, 2), np.float32), dref, X)
+        cur = OrbFeatures(kp, dcur, np.full((m, 3), np.nan))
+        radius, k, max_d = float(rng.choice([5.0, 20.0, 60.0])), int(rng.integers(1, 10)), int(rng.choice([2, 64]))
+        got = guided_matches(ref, cur, T, K, radius_px=radius, max_distance=max_d, candidates=k)
+        want = _guided_matches_reference(ref, cur, T, K, radius_px=radius, max_distance=max_d, candidates=k)
+        assert got.dtype == np.int64 and np.array_equal(got, want), trial
+        matched += len(want)
+    assert matched > 300  # the scenes do match (the comparison is not between empty answers)
