@@ -8,6 +8,7 @@ output folder alone.
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 import re
 from pathlib import Path
@@ -16,7 +17,10 @@ from typing import Any, Mapping, TypeVar
 from directfusion.errors import DirectFusionError, brief
 from directfusion.yamlfile import read_yaml_mapping
 
-__all__ = ["ConfigError", "Bounds", "option", "check_value", "validate", "validated", "to_plain", "from_mapping", "load_config_file"]
+__all__ = ["ConfigError", "Bounds", "option", "check_value", "validate", "validated", "to_plain", "from_mapping",
+           "load_config_file"]
+
+log = logging.getLogger(__name__)
 
 T = TypeVar("T")
 
@@ -239,9 +243,15 @@ def from_mapping(cls: type[T], data: Mapping[str, Any] | None, where: str = "con
     own ``tracker`` defaults), not from the nested class's bare defaults. Every value is checked by
     :func:`check_value` (the validator each config's ``__post_init__`` runs too), and every error
     names the option by its path from ``where``.
+
+    Options that moved into a sub-config are listed by the class in ``MOVED_KEYS`` (a ``ClassVar``
+    ``{"old_name": "section.new_name"}``): such a key of an earlier ``config.yaml`` is read in its
+    new place, with one warning naming each, so that the files earlier runs wrote still load; one
+    given in both places is refused.
     """
     data = dict(data or {})
     fields = {f.name: f for f in dataclasses.fields(cls)}
+    _move_keys(data, getattr(cls, "MOVED_KEYS", {}), fields, where)
     unknown = set(data) - set(fields)
     if unknown:
         raise ConfigError(f"{where}: unknown option(s) {', '.join(sorted(unknown))}; known: {', '.join(fields)}")
@@ -275,6 +285,25 @@ def from_mapping(cls: type[T], data: Mapping[str, Any] | None, where: str = "con
         raise ConfigError(str(e)) from None
     except (TypeError, ValueError) as e:
         raise ConfigError(f"{where}: {e}") from None
+
+
+def _move_keys(data: dict, moved: Mapping[str, str], fields: Mapping[str, Any], where: str) -> None:
+    """Put the keys of ``data`` that ``moved`` lists (a class's ``MOVED_KEYS``) into their sub-config
+    sections, in place; one warning lists them. A key given in both places is a :class:`ConfigError`
+    naming the new one."""
+    found = [k for k in data if k in moved and k not in fields]
+    for old in found:
+        section, _, key = moved[old].partition(".")
+        sub = data.get(section, {})
+        if not isinstance(sub, Mapping):
+            raise ConfigError(f"{where}.{section}: expected a mapping of options, got {'null' if sub is None else brief(sub)}")
+        if key in sub:
+            raise ConfigError(f"{where}.{old}: given twice, also as {where}.{moved[old]} (its place now); keep only "
+                              f"{where}.{moved[old]}")
+        data[section] = {**sub, key: data.pop(old)}
+    if found:
+        log.warning("%s: options of an earlier layout read in their new places: %s", where,
+                    ", ".join(f"{old} -> {moved[old]}" for old in found))
 
 
 def load_config_file(cls: type[T], path: str | Path | None, command: str, section: str,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 import pytest
@@ -85,6 +86,46 @@ def test_bad_values_name_the_option(data, msg):
     with pytest.raises(ConfigError, match=msg) as e:
         from_mapping(TrackConfig, data, "track")
     assert isinstance(e.value, DirectFusionError)
+
+
+@dataclass
+class Regrouped:
+    """A config whose ``pyramid_levels`` and ``scale`` moved into ``pyramid`` (as ``levels`` and ``scale``)."""
+
+    name: str = "dvo"
+    pyramid: Pyramid = field(default_factory=lambda: Pyramid(levels=4))
+
+    MOVED_KEYS: ClassVar[dict[str, str]] = {"pyramid_levels": "pyramid.levels", "scale": "pyramid.scale"}
+
+
+def test_options_that_moved_into_a_sub_config_are_read_there_with_a_warning(caplog):
+    with caplog.at_level("WARNING", logger="directfusion.config"):
+        cfg = from_mapping(Regrouped, {"name": "x", "pyramid_levels": 5}, "track")
+    assert cfg == Regrouped(name="x", pyramid=Pyramid(levels=5))
+    assert [r.getMessage() for r in caplog.records] == [
+        "track: options of an earlier layout read in their new places: pyramid_levels -> pyramid.levels"]
+    # the section's other options keep the enclosing class's defaults for it (levels 4, not 3)
+    assert from_mapping(Regrouped, {"scale": 0.25}, "track").pyramid == Pyramid(levels=4, scale=0.25)
+    assert from_mapping(Regrouped, {"scale": 0.25, "pyramid": {"levels": 2}}, "track").pyramid == Pyramid(2, 0.25)
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="directfusion.config"):
+        assert from_mapping(Regrouped, {"pyramid": {"levels": 6}}, "track").pyramid == Pyramid(levels=6)
+    assert not caplog.records  # the current layout: nothing to say
+    # checked in the new place, and named by it
+    with pytest.raises(ConfigError, match=r"^track\.pyramid\.scale: expected a number, got 'half'$"):
+        from_mapping(Regrouped, {"scale": "half"}, "track")
+
+
+@pytest.mark.parametrize("data,msg", [
+    ({"pyramid_levels": 5, "pyramid": {"levels": 6}},
+     "track.pyramid_levels: given twice, also as track.pyramid.levels (its place now); keep only track.pyramid.levels"),
+    ({"scale": 0.5, "pyramid": None}, "track.pyramid: expected a mapping of options, got null"),
+    ({"levels": 5}, "track: unknown option(s) levels; known: name, pyramid"),  # only what the class lists moves
+])
+def test_a_moved_option_given_in_both_places_is_refused_in_one_line(data, msg):
+    with pytest.raises(ConfigError) as e:
+        from_mapping(Regrouped, data, "track")
+    assert str(e.value) == msg
 
 
 def test_paths_come_back_as_paths():

@@ -27,8 +27,9 @@ Each keyframe (:meth:`LoopCloser.process`):
    inliers' own 3-D points (the keyframe's depth) agreeing with the candidate's transformed points
    (``max_point_error_m``) for at least ``min_3d_agreement`` of them. The PnP pose is then
    refined by direct alignment against the candidate's coarsest pyramid level, and kept only when
-   both agree (``max_refine_disagreement_*``): two independent methods (features, and photometry +
-   depth) have to tell the same story;
+   both agree (``refine_gate``, the :class:`~directfusion.slam.mapping.ConstraintGate` local
+   mapping's constraints pass too, here with the PnP pose as the estimate): two independent
+   methods (features, and photometry + depth) have to tell the same story;
 4. the verified constraint enters the graph as a robust (Cauchy) ``loop`` edge; when it disagrees
    with the current poses by more than ``optimise_above_m`` / ``optimise_above_deg``, the whole
    graph is optimised (:meth:`~directfusion.slam.mapping.MapGraph.optimize`), which moves the
@@ -46,6 +47,7 @@ import logging
 import math
 import time
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import cv2
 import numpy as np
@@ -56,7 +58,7 @@ from directfusion.errors import TrackingError
 from directfusion.geometry import inv_T, make_T, pose_delta, rotation_angle_deg
 from directfusion.slam.align import AlignOptions, align
 from directfusion.slam.keyframe import KeyframeLevel
-from directfusion.slam.mapping import ConstraintNoise, KeyframeRecord, MapGraph
+from directfusion.slam.mapping import ConstraintGate, ConstraintNoise, KeyframeRecord, MapGraph
 from directfusion.slam.relocalise import match_descriptors
 
 log = logging.getLogger(__name__)
@@ -69,7 +71,10 @@ __all__ = ["LoopConfig", "LoopClosure", "PlaceDatabase", "LoopCloser", "thumbnai
 @dataclass
 class LoopConfig:
     """Loop closing (see the module docstring); ``noise``: the loop constraints' noise model
-    (:class:`~directfusion.slam.mapping.ConstraintNoise`, the type local mapping uses)."""
+    (:class:`~directfusion.slam.mapping.ConstraintNoise`, the type local mapping uses);
+    ``refine_gate``: when the direct refinement of a PnP pose counts (its inlier share) and when it
+    disagrees with it (the bounds on its correction), a
+    :class:`~directfusion.slam.mapping.ConstraintGate` as local mapping's ``gate``."""
 
     enabled: bool = True
     min_age_keyframes: int = option(25, ge=0)
@@ -89,15 +94,18 @@ class LoopConfig:
     max_point_error_m: float = option(0.05, gt=0)
     min_3d_agreement: float = option(0.6, ge=0, le=1)
     refine: bool = True
-    min_refine_inliers: float = option(0.5, ge=0, le=1)
-    max_refine_disagreement_m: float = option(0.05, gt=0)
-    max_refine_disagreement_deg: float = option(3.0, gt=0)
+    refine_gate: ConstraintGate = field(default_factory=lambda: ConstraintGate(max_correction_m=0.05, max_correction_deg=3.0))
     noise: ConstraintNoise = field(default_factory=ConstraintNoise)
     optimise_above_m: float = option(0.03, ge=0)
     optimise_above_deg: float = option(1.5, ge=0)
     iterations: int = option(20, ge=1)
     cull_translation: float = option(0.1, ge=0)  # fraction of the scene depth
     cull_rotation_deg: float = option(10.0, ge=0)
+
+    #: options of earlier config.yaml files that live in a sub-config now (read there, with a warning)
+    MOVED_KEYS: ClassVar[dict[str, str]] = {"min_refine_inliers": "refine_gate.min_inlier_share",
+                                            "max_refine_disagreement_m": "refine_gate.max_correction_m",
+                                            "max_refine_disagreement_deg": "refine_gate.max_correction_deg"}
 
     def __post_init__(self):
         validate(self)
@@ -342,9 +350,9 @@ class LoopCloser:
         if c.refine and coarse is not None and coarse.n >= 20 and pyr is not None:
             levels = _coarse_levels(coarse, pyr.levels)
             res = align(levels, pyr.gray, T_rec_cand, (1.0, 0.0), self.options, None)
-            if res.finite and res.inlier_share >= c.min_refine_inliers:
+            if c.refine_gate.converged(res):
                 dt, dr = pose_delta(res.T_cur_ref @ inv_T(T_rec_cand))
-                if dt > c.max_refine_disagreement_m or dr > c.max_refine_disagreement_deg:
+                if not c.refine_gate.admits(dt, dr):
                     log.info("loop %d-%d: PnP and direct alignment disagree (%.3f m, %.2f deg); rejected",
                              cand.id, rec.id, dt, dr)
                     self.rejected += 1

@@ -47,7 +47,7 @@ import math
 import threading
 import time
 from dataclasses import dataclass, field, replace
-from typing import Any
+from typing import Any, ClassVar
 
 import cv2
 import numpy as np
@@ -65,7 +65,7 @@ from directfusion.slam.relocalise import orb_features
 
 log = logging.getLogger(__name__)
 
-__all__ = ["MappingConfig", "ConstraintNoise", "FeaturesConfig", "KeyframeFeatures", "STRATEGIES", "KeyframeRecord",
+__all__ = ["MappingConfig", "ConstraintNoise", "ConstraintGate", "FeaturesConfig", "KeyframeFeatures", "STRATEGIES", "KeyframeRecord",
            "MapGraph", "LocalMapper", "information"]
 
 
@@ -97,6 +97,29 @@ class ConstraintNoise:
 
     def information(self, weight: float = 1.0) -> np.ndarray:
         return information(self.sigma_translation, self.sigma_rotation_deg, weight)
+
+
+@dataclass
+@validated
+class ConstraintGate:
+    """When a relative pose found from an estimate of it is kept (local mapping's constraints, loop
+    closing's direct refinement of a PnP pose): the alignment converged with an inlier share of at
+    least ``min_inlier_share`` (:meth:`converged`) and moved the estimate by at most
+    ``max_correction_m`` / ``max_correction_deg`` (:meth:`admits`). A larger move means it settled
+    on another pose than the one it was started near, which the estimate (the graph's poses, or a
+    PnP pose from other evidence) says is unlikely."""
+
+    min_inlier_share: float = option(0.5, ge=0, le=1)
+    max_correction_m: float = option(0.1, gt=0)
+    max_correction_deg: float = option(5.0, gt=0)
+
+    def converged(self, res) -> bool:
+        """Whether the :class:`~directfusion.slam.align.AlignResult` ``res`` is finite with enough inliers."""
+        return res.finite and res.inlier_share >= self.min_inlier_share
+
+    def admits(self, moved_m: float, moved_deg: float) -> bool:
+        """Whether a correction of the estimate by ``moved_m`` metres and ``moved_deg`` degrees is within the gate."""
+        return not (moved_m > self.max_correction_m or moved_deg > self.max_correction_deg)
 
 
 @dataclass
@@ -134,11 +157,11 @@ class MappingConfig:
     relocalised keyframes get ``relocalised_weight`` of that information. Alignment:
     ``geometric_weight`` (stronger than the tracker's: keyframe pairs are farther apart, where the
     depth term resolves the rotation-translation ambiguity better), ``iterations`` per level; a
-    pair is accepted when the result is finite, its inlier share is at least ``min_inlier_share``
-    and it moved the initial guess by less than ``max_correction_m`` / ``max_correction_deg``.
+    pair is accepted when it passes ``gate`` (:class:`ConstraintGate`: converged with enough
+    inliers, and it moved the graph's estimate of the pair by little enough).
 
     ORB + PnP constraints (module docstring): ``orb_neighbours`` per keyframe (0: none), accepted
-    with ``orb_min_inliers`` inliers and the same correction bounds, information scaled by
+    with ``orb_min_inliers`` inliers and the same gate's correction bounds, information scaled by
     ``orb_information_scale`` (neighbouring keypoints' errors are not independent).
 
     ``strategy``: ``rolling-shutter`` or ``global-shutter`` (:data:`STRATEGIES`) sets
@@ -155,9 +178,7 @@ class MappingConfig:
     max_translation: float = option(0.15, gt=0)  # fraction of the keyframe's median depth
     geometric_weight: float = option(10.0, ge=0)
     iterations: tuple[int, ...] = (3, 3, 4)
-    min_inlier_share: float = option(0.5, ge=0, le=1)
-    max_correction_m: float = option(0.1, gt=0)
-    max_correction_deg: float = option(5.0, gt=0)
+    gate: ConstraintGate = field(default_factory=ConstraintGate)
     noise: ConstraintNoise = field(default_factory=ConstraintNoise)
     relocalised_weight: float = option(0.01, gt=0)
     optimise_window: int = option(15, ge=1)
@@ -165,6 +186,10 @@ class MappingConfig:
     orb_neighbours: int | None = option(None, ge=0, none=True)
     orb_min_inliers: int = option(30, ge=6)
     orb_information_scale: float = option(0.1, gt=0)
+
+    #: options of earlier config.yaml files that live in a sub-config now (read there, with a warning)
+    MOVED_KEYS: ClassVar[dict[str, str]] = {k: f"gate.{k}" for k in ("min_inlier_share", "max_correction_m",
+                                                                     "max_correction_deg")}
 
     def resolved(self, readout_s: float = 0.0) -> "MappingConfig":
         """A copy with the strategy chosen (``auto``: by the camera's ``readout_s``) and every
@@ -442,10 +467,7 @@ class LocalMapper:
                 tried += 1
                 T_init = Pj_inv @ P[r.id]
                 res = align(r.levels, rec.pyramid.gray, T_init, (1.0, 0.0), self.options, rec.pyramid.depth)
-                if not res.finite or res.inlier_share < c.min_inlier_share:
-                    continue
-                ddt, ddr = pose_delta(res.T_cur_ref @ inv_T(T_init))
-                if ddt > c.max_correction_m or ddr > c.max_correction_deg:
+                if not c.gate.converged(res) or not c.gate.admits(*pose_delta(res.T_cur_ref @ inv_T(T_init))):
                     continue
                 self.graph.add_edge(r.id, rec.id, inv_T(res.T_cur_ref), c.information(), "local", robust=True)
                 added += 1
@@ -492,8 +514,7 @@ class LocalMapper:
             pc = pnp_constraint(g, f, self.intrinsics, Pj_inv @ P[r.id], min_inliers=c.orb_min_inliers)
             if pc is None:
                 continue
-            ddt, ddr = pose_delta(inv_T(P[r.id] @ pc.T_ref_cur) @ Pj)
-            if ddt > c.max_correction_m or ddr > c.max_correction_deg:
+            if not c.gate.admits(*pose_delta(inv_T(P[r.id] @ pc.T_ref_cur) @ Pj)):
                 continue
             self.graph.add_edge(r.id, rec.id, pc.T_ref_cur, pc.information * c.orb_information_scale, "orb", robust=True)
             added += 1

@@ -21,7 +21,7 @@ time of every surfel is known), and the keyframe it is anchored to. Per frame
    measurement) or before any read of the map, whichever comes first.
 
 Every step is vectorised over pixels and surfels, and its cost depends on the surfels in view (plus
-a bounded sweep of ``sweep_blocks`` blocks, and a test of each block's box), not on the size of
+a bounded sweep of ``storage.sweep_blocks`` blocks, and a test of each block's box), not on the size of
 the map. The map is read once per frame (two 16-byte-word gathers of the candidates, see
 :mod:`directfusion.surfel.store`) and written once (three word scatters of the updated surfels);
 the measurement arrives in the same word layout, in world coordinates.
@@ -147,12 +147,13 @@ class SurfelMap:
         self.intrinsics = intrinsics
         self.config = config or FusionConfig()
         c = self.config
-        self.store = SurfelStore(c.block_size, c.initial_blocks, c.morton_cell, c.chunk_levels)
+        st = c.storage
+        self.store = SurfelStore(st.block_size, st.initial_blocks, st.morton_cell, st.chunk_levels)
         self._lock = threading.RLock()
         self._tick = 0
         self._n_stable = 0
         self._cos_normal = np.float32(math.cos(math.radians(c.max_normal_angle_deg)))
-        self._margin = c.gate_min + c.gate_sigmas * c.noise_sigma(c.max_depth)
+        self._margin = c.gate_min + c.gate_sigmas * c.depth_noise.sigma(c.max_depth)
         self._pool = None
         self._pending = None  # the last frame's maintenance, see _maintain
         self._tick_time = np.full(1024, np.nan)  # timestamp of each tick (frame fused)
@@ -481,14 +482,14 @@ class SurfelMap:
         if conf_all is not None:
             old = ((tick - last_all) > cfg.unstable_timeout) & (conf_all < thr) & ~updated
             removed = store.remove(rows[old], unique=True)
-        sweep = store.sweep(cfg.sweep_blocks)
+        sweep = store.sweep(cfg.storage.sweep_blocks)
         if len(sweep):
             srow, _ = store.rows_of(sweep, segments=False)
             if len(srow):
                 old = ((tick - store.take("last_tick", srow)) > cfg.unstable_timeout) & (store.take("confidence", srow) < thr)
                 removed += store.remove(srow[old], unique=True)
             store.refresh_bounds(sweep)
-        compacted = store.compact(np.concatenate([blocks, sweep]), cfg.compact_below)
+        compacted = store.compact(np.concatenate([blocks, sweep]), cfg.storage.compact_below)
         if st is not None:
             st.removed_unstable, st.compacted = removed, compacted
 

@@ -360,10 +360,11 @@ def measure(depth: np.ndarray, color: np.ndarray, intrinsics: Intrinsics, config
     # per-cell association bounds (see Measurement): the gate at the cell's depth, then
     # z_far = d + gate (0 without depth: no surfel in front of the camera is below it),
     # z_near = d - gate (+inf unless valid), z_free = min(window minimum, d) - gate (0 without depth)
-    t = dc - f32(config.noise_z0)
+    noise = config.depth_noise
+    t = dc - f32(noise.z0)
     t *= t
-    t *= f32(config.noise_sigma2)
-    t += f32(config.noise_sigma0)
+    t *= f32(noise.sigma2)
+    t += f32(noise.sigma0)
     t *= f32(config.gate_sigmas)
     t += f32(config.gate_min)
     gate = t

@@ -95,6 +95,47 @@ def test_reconstruct_errors_are_one_line(cli, tmp_path):
     assert res.code == 1 and res.stderr.count("error:") == 1
 
 
+def _earlier_config_yaml(path: Path) -> Path:
+    """The defaults as ``reconstruct`` wrote them to ``config.yaml`` before the shared sub-configs:
+    local mapping's and loop closing's gates, fusion's noise model and storage as flat options."""
+    from directfusion.config import to_plain
+    from directfusion.slam.system import ReconstructConfig
+
+    cfg = to_plain(ReconstructConfig())
+    m, lo, fu = cfg["mapping"], cfg["loop"], cfg["fusion"]
+    del m["gate"], lo["refine_gate"], fu["depth_noise"], fu["storage"]
+    m.update(min_inlier_share=0.5, max_correction_m=0.1, max_correction_deg=5.0)
+    lo.update(min_refine_inliers=0.5, max_refine_disagreement_m=0.05, max_refine_disagreement_deg=3.0)
+    fu.update(noise_sigma0=0.0012, noise_sigma2=0.0019, noise_z0=0.4, block_size=512, initial_blocks=256,
+              compact_below=0.25, sweep_blocks=8, morton_cell=0.05, chunk_levels=3)
+    path.write_text(yaml.safe_dump({"directfusion": "0.1.0", "command": "reconstruct", "arguments": {}, "config": cfg},
+                                   sort_keys=False))
+    return path
+
+
+def test_a_config_yaml_of_an_earlier_layout_reproduces_the_same_settings(cli, tmp_path):
+    from directfusion.cli.reconstruct import load_reconstruct_config
+    from directfusion.slam.system import ReconstructConfig
+
+    old = _earlier_config_yaml(tmp_path / "config.yaml")
+    assert load_reconstruct_config(old) == ReconstructConfig()
+    # the command says where the options live now; a capture that needs align still stops at that
+    raw = write_synthetic_capture(loop_start("d415", 3), tmp_path / "raw")
+    res = cli("reconstruct", raw, "-o", tmp_path / "o", "-c", old)
+    assert res.code == 1 and res.stderr.count("error:") == 1 and "directfusion align" in res.stderr
+    assert "reconstruct.fusion: options of an earlier layout read in their new places: noise_sigma0 -> " \
+           "depth_noise.sigma0" in " ".join(res.stderr.split())
+    # an option given in its old and its new place is refused in one line naming the new place
+    both = tmp_path / "both.yaml"
+    both.write_text("loop:\n  max_refine_disagreement_m: 0.05\n  refine_gate:\n    max_correction_m: 0.04\n")
+    res = cli("reconstruct", raw, "-o", tmp_path / "o2", "-c", both)
+    err = [ln for ln in res.stderr.splitlines() if ln.startswith("error:")]
+    assert res.code == 1 and err == [f"error: {both}: reconstruct.loop.max_refine_disagreement_m: given twice, also as "
+                                     "reconstruct.loop.refine_gate.max_correction_m (its place now); keep only "
+                                     "reconstruct.loop.refine_gate.max_correction_m"]
+    assert not (tmp_path / "o").exists() and not (tmp_path / "o2").exists()
+
+
 @pytest.mark.slow
 @pytest.mark.realdata
 def test_fr1_rpy_full_system_meets_the_ate_target(tmp_path, cli):

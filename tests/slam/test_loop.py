@@ -11,7 +11,7 @@ import pytest
 from directfusion.config import ConfigError, from_mapping
 from directfusion.errors import TrackingError
 from directfusion.slam.loop import LoopClosure, LoopConfig, PlaceDatabase, thumbnail_descriptor
-from directfusion.slam.mapping import ConstraintNoise
+from directfusion.slam.mapping import ConstraintGate, ConstraintNoise
 
 
 def _scene(seed: int, shape=(120, 160)) -> np.ndarray:
@@ -76,6 +76,21 @@ def test_loop_config_declares_its_bounds_and_shares_the_noise_model():
     with pytest.raises(ConfigError, match=r"^loop\.noise\.sigma_rotation_deg: expected a number > 0, got 0\.0$"):
         from_mapping(LoopConfig, {"noise": {"sigma_rotation_deg": 0}}, "loop")
     assert from_mapping(LoopConfig, {"thumbnail": [16, 12]}, "loop").thumbnail == (16, 12)
+
+
+def test_the_refinement_gate_is_local_mappings_type_with_loop_closings_bounds(caplog):
+    assert LoopConfig().refine_gate == ConstraintGate(min_inlier_share=0.5, max_correction_m=0.05, max_correction_deg=3.0)
+    # a section that sets one bound keeps loop closing's other ones, not the class's
+    assert from_mapping(LoopConfig, {"refine_gate": {"max_correction_m": 0.04}}, "loop").refine_gate == ConstraintGate(
+        max_correction_m=0.04, max_correction_deg=3.0)
+    # the flat options of an earlier config.yaml are read in the gate, with a note
+    old = {"min_refine_inliers": 0.4, "max_refine_disagreement_m": 0.05, "max_refine_disagreement_deg": 2.0}
+    with caplog.at_level("WARNING", logger="directfusion.config"):
+        cfg = from_mapping(LoopConfig, old, "loop")
+    assert cfg == LoopConfig(refine_gate=ConstraintGate(0.4, 0.05, 2.0))
+    assert "max_refine_disagreement_deg -> refine_gate.max_correction_deg" in caplog.records[0].getMessage()
+    with pytest.raises(ConfigError, match=r"^loop\.min_refine_inliers: given twice, also as loop\.refine_gate\.min_inlier_share"):
+        from_mapping(LoopConfig, {"min_refine_inliers": 0.4, "refine_gate": {"min_inlier_share": 0.5}}, "loop")
 
 
 def test_a_closure_reports_plain_numbers():

@@ -8,8 +8,10 @@ import threading
 import numpy as np
 import pytest
 
+from directfusion.config import ConfigError, from_mapping
 from directfusion.geometry import inv_T, make_T, se3_exp, so3_exp
-from directfusion.slam.mapping import ConstraintNoise, KeyframeRecord, LocalMapper, MapGraph, MappingConfig, information
+from directfusion.slam.mapping import (ConstraintGate, ConstraintNoise, KeyframeRecord, LocalMapper, MapGraph,
+                                       MappingConfig, information)
 from directfusion.slam.optimize import edge_residuals, optimize_pose_graph
 from directfusion.slam.posegraph import PoseGraph
 from directfusion.geometry import pose_delta
@@ -248,7 +250,6 @@ def test_local_mapper_constrains_nearby_keyframes_and_removes_odometry_error():
 def test_mapping_strategy_is_chosen_for_the_camera_shutter():
     """``auto`` follows the camera: ORB + PnP constraints for a rolling shutter, direct constraints
     only for a global one; an explicit strategy and given values always win."""
-    from directfusion.config import ConfigError
     from directfusion.slam.mapping import STRATEGIES
 
     rolling = MappingConfig().resolved(0.025)
@@ -270,6 +271,33 @@ def test_mapping_strategy_is_chosen_for_the_camera_shutter():
         MappingConfig(optimise_iterations=0)
     with pytest.raises(ConfigError, match=r"^sigma_translation: expected a number > 0"):
         MappingConfig(noise=ConstraintNoise(sigma_translation=0))
+
+
+def test_the_constraint_gate_accepts_converged_small_corrections_only():
+    from types import SimpleNamespace as Res
+
+    g = ConstraintGate()
+    assert (g.min_inlier_share, g.max_correction_m, g.max_correction_deg) == (0.5, 0.1, 5.0)  # local mapping's
+    assert g.converged(Res(finite=True, inlier_share=0.5)) and g.converged(Res(finite=True, inlier_share=0.9))
+    assert not g.converged(Res(finite=True, inlier_share=0.49)) and not g.converged(Res(finite=False, inlier_share=1.0))
+    assert g.admits(0.1, 5.0) and g.admits(0.0, 0.0)  # the bounds themselves are inside
+    assert not g.admits(0.1001, 0.0) and not g.admits(0.0, 5.01)
+    with pytest.raises(ConfigError, match=r"^min_inlier_share: expected a number in \[0, 1\], got 1\.5$"):
+        ConstraintGate(min_inlier_share=1.5)
+    with pytest.raises(ConfigError, match=r"^mapping\.gate\.max_correction_deg: expected a number > 0, got 0\.0$"):
+        from_mapping(MappingConfig, {"gate": {"max_correction_deg": 0}}, "mapping")
+
+
+def test_an_earlier_mapping_section_with_flat_gate_options_still_loads(caplog):
+    old = {"min_inlier_share": 0.6, "max_correction_m": 0.1, "max_correction_deg": 4.0, "window": 20}
+    with caplog.at_level("WARNING", logger="directfusion.config"):
+        cfg = from_mapping(MappingConfig, old, "mapping")
+    assert cfg == MappingConfig(window=20, gate=ConstraintGate(min_inlier_share=0.6, max_correction_deg=4.0))
+    assert caplog.records[0].getMessage() == (
+        "mapping: options of an earlier layout read in their new places: min_inlier_share -> gate.min_inlier_share, "
+        "max_correction_m -> gate.max_correction_m, max_correction_deg -> gate.max_correction_deg")
+    with pytest.raises(ConfigError, match=r"^mapping\.max_correction_m: given twice, also as mapping\.gate\.max_correction_m"):
+        from_mapping(MappingConfig, {"max_correction_m": 0.1, "gate": {"max_correction_m": 0.2}}, "mapping")
 
 
 def test_keyframe_features_do_not_depend_on_who_asks():

@@ -12,6 +12,7 @@ from directfusion.camera import Distortion, Intrinsics
 from directfusion.errors import DirectFusionError, ImageError, RigError
 from directfusion.geometry import NonRigidError, make_T, so3_exp
 from directfusion.surfel import FusionConfig, SurfelMap
+from directfusion.surfel.config import SurfelStorage
 
 
 def _fuse(m: SurfelMap, room, poses, intr, start=0, noise=None, seed=0):
@@ -131,7 +132,7 @@ def test_stable_surfels_survive_a_violation_but_lose_confidence(intr):
 
 
 def test_unstable_surfels_time_out_even_out_of_view(room, intr, scene):
-    cfg = FusionConfig(stride=2, stable_confidence=1e6, unstable_timeout=5, sweep_blocks=4)
+    cfg = FusionConfig(stride=2, stable_confidence=1e6, unstable_timeout=5, storage=SurfelStorage(sweep_blocks=4))
     m = SurfelMap(intr, cfg)
     _fuse(m, room, [scene.yaw_pose(0)], intr)
     first = len(m)
