@@ -23,7 +23,7 @@ from directfusion.rig import resolve_rig
 def command(
     captures: List[str] = typer.Argument(..., metavar="CAPTURE...", help="RealSense .bag/.db3, capture folder, or image folder (with --rig)."),
     out: Path = typer.Option(..., "--out", "-o", help="Output capture folder (several captures: one sub-folder each).", readable=False),
-    rig: Optional[str] = typer.Option(None, "--rig", "-r", help="Rig file or preset; replaces the capture's own calibration (e.g. a calibrate result)."),
+    rig: Optional[str] = common.RIG_OPTION,
     fps: Optional[float] = common.FPS_OPTION,
     depth_scale: Optional[float] = common.DEPTH_SCALE_OPTION,
     method: str = typer.Option("w-matrix", "--method", "-m", help="w-matrix (the paper's W matrix, default) or exact (bit-identical to rs.align)."),

@@ -32,6 +32,8 @@ from directfusion.errors import DirectFusionError, InputError, Interrupted
 
 T = TypeVar("T")
 
+#: ``--rig`` of every command that reads captures (``open_capture``: the rig wins over the capture's own calibration)
+RIG_OPTION = typer.Option(None, "--rig", "-r", help="Rig file or preset (tum-fr1|tum-fr2|tum-fr3|d415-paper) to read the capture with, in place of its own calibration (e.g. a calibrate result).")
 #: ``--fps`` and ``--depth-scale`` of every command that reads captures: only image folders take
 #: them (their files carry neither; ``open_capture`` refuses them for other captures)
 FPS_OPTION = typer.Option(None, "--fps", help="Image folders whose file stems are frame numbers: frames per second (default 30).")

@@ -37,7 +37,7 @@ def command(
     capture: str = typer.Argument(..., help="Registered capture: TUM folder or capture folder written by `align`."),
     trajectory: Path = typer.Option(..., "--trajectory", "-t", help="TUM trajectory, T_world_cam of the colour camera (from `track`, or ground truth).", readable=False),
     out: Path = typer.Option(..., "--out", "-o", help="Output folder (map.ply, preview.png, overview.png, stats.json, config.yaml).", readable=False),
-    rig: Optional[str] = typer.Option(None, "--rig", "-r", help="Rig file or preset (tum-fr1|tum-fr2|tum-fr3|d415-paper) to read the capture with."),
+    rig: Optional[str] = common.RIG_OPTION,
     fps: Optional[float] = common.FPS_OPTION,
     depth_scale: Optional[float] = common.DEPTH_SCALE_OPTION,
     all_surfels: bool = typer.Option(False, "--all", help="Export every surfel, not only the stable ones."),

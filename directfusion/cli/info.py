@@ -71,7 +71,7 @@ def frame_summary(frame) -> dict[str, Any]:
 
 def command(
     path: str = typer.Argument(..., help="Capture folder, TUM folder, RealSense .bag/.db3, rig file or preset name."),
-    rig: Optional[str] = typer.Option(None, "--rig", "-r", help="Rig file or preset (tum-fr1|tum-fr2|tum-fr3|d415-paper) to read the capture with."),
+    rig: Optional[str] = common.RIG_OPTION,
     fps: Optional[float] = common.FPS_OPTION,
     depth_scale: Optional[float] = common.DEPTH_SCALE_OPTION,
     as_json: bool = typer.Option(False, "--json", help="Print JSON instead of tables."),

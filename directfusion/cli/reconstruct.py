@@ -180,7 +180,7 @@ def _write_mesh(result, out_dir: Path, warnings: list[str]) -> dict | None:
 def command(
     captures: List[str] = typer.Argument(..., metavar="CAPTURE...", help="Registered capture(s): capture folder (align output), TUM folder, image folder or registered RealSense recording."),
     out: Path = typer.Option(..., "--out", "-o", help="Output folder (trajectory.tum, keyframes.tum, map.ply, preview.png, overview.png, stats.json, config.yaml; several captures: one sub-folder each).", readable=False),
-    rig: Optional[str] = typer.Option(None, "--rig", "-r", help="Rig file or preset (tum-fr1|tum-fr2|tum-fr3|d415-paper)."),
+    rig: Optional[str] = common.RIG_OPTION,
     fps: Optional[float] = common.FPS_OPTION,
     depth_scale: Optional[float] = common.DEPTH_SCALE_OPTION,
     realtime: bool = typer.Option(False, "--realtime", help="Play the capture at its frame rate and drop frames the system has no time for, as a live camera would (default: every frame)."),

@@ -44,7 +44,7 @@ def write_outputs(out: Path, result, source: str) -> dict[str, Path]:
 def command(
     capture: str = typer.Argument(..., help="Registered capture: capture folder (align output), TUM folder or image folder."),
     out: Path = typer.Option(..., "--out", "-o", help="Output folder (created if needed).", readable=False),
-    rig: Optional[str] = typer.Option(None, "--rig", "-r", help="Rig file or preset (tum-fr1|tum-fr2|tum-fr3|d415-paper)."),
+    rig: Optional[str] = common.RIG_OPTION,
     fps: Optional[float] = common.FPS_OPTION,
     depth_scale: Optional[float] = common.DEPTH_SCALE_OPTION,
     config: Optional[Path] = typer.Option(None, "--config", "-c", help="YAML file of tracker options (see config.yaml of a run).", readable=False),
