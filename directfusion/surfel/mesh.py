@@ -1,12 +1,24 @@
 """A triangle mesh of a surfel map: a sparse TSDF built from the surfels, scikit-image's marching cubes.
 
-Each surfel gives the corners of the voxel cell that holds its centre the signed distance to its
-own plane, ``n . (x - p)`` (positive on the side its normal faces, where the camera was), weighted
-by its confidence and by a Gaussian of the corner's distance to the surfel (one voxel). Only those
-corners get values; every other voxel stays *unknown*, and a cube of the grid is meshed only when
-all eight of its corners are known (the faces marching cubes puts into other cubes, where the
-unknown corners were filled in, are dropped). So the surface is extracted where
-surfels are, and a hole in the map wider than about two voxels stays a hole: no face bridges it.
+Each surfel gives the grid corners near it the signed distance to its own plane, ``n . (x - p)``
+(positive on the side its normal faces, where the camera was): every corner of the four grid
+columns (along the normal's dominant axis) through the cell that holds its centre, within a
+truncation band of ``band_for(voxel)`` of the plane and within ``LATERAL`` voxels of the centre
+across the normal. A corner's value is the mean of its votes weighted by the surfels' confidence
+and a Gaussian of the lateral distance (one voxel); along the normal every vote in the band counts
+the same, as in Curless and Levoy's TSDF. Why a band and not just the cell's eight corners: a noisy
+surface is fused into several sheets of surfels a centimetre or two apart along the normal (each
+measurement outside a surfel's gate starts a new one); with votes only in each surfel's own cell,
+each sheet got its own zero crossing and the mesh followed the sheets one by one, where the band lets
+every corner near the surface hear all the sheets, so the zero crossing lands on their weighted
+mean. The band is the cube diagonal (so every cube the plane crosses has all eight corners voted
+on) plus fusion's ``gate_min`` (surfels the fusion cannot tell apart along the normal are averaged).
+
+Only voted corners get values; every other voxel stays *unknown*, and a cube of the grid is meshed
+only when all eight of its corners are known (the faces marching cubes puts into other cubes, where
+the unknown corners were filled in, are dropped). The band runs along the normal only, so the
+surface is extracted where surfels are, and a hole in the map wider than about two voxels stays a
+hole: no face bridges it.
 
 The known voxels are kept sparse (sorted keys) and meshed in blocks of ``BLOCK`` cubes, so memory
 follows the surface, not the scene's bounding box. Vertices on the faces shared by two blocks come
@@ -22,13 +34,18 @@ from dataclasses import dataclass
 import numpy as np
 
 from directfusion.errors import DirectFusionError
+from directfusion.surfel.config import FusionConfig
 
 log = logging.getLogger(__name__)
 
-__all__ = ["TriangleMesh", "MeshError", "mesh_from_surfels", "BLOCK"]
+__all__ = ["TriangleMesh", "MeshError", "mesh_from_surfels", "band_for", "BLOCK", "LATERAL"]
 
 #: cubes per block edge (a block's dense arrays hold (BLOCK + 1)^3 voxels)
 BLOCK = 16
+
+#: how far across its normal (voxels) a surfel votes: the reach of the corners of the cell that
+#: holds its centre, so a hole wider than about two voxels gets no votes and stays a hole
+LATERAL = float(np.sqrt(2.0))
 
 # the 21-bit fields of a voxel key: coordinates offset so that they are non-negative
 _BITS = 21
@@ -59,25 +76,54 @@ def _keys(ijk: np.ndarray) -> np.ndarray:
     return (g[:, 0] << (2 * _BITS)) | (g[:, 1] << _BITS) | g[:, 2]
 
 
-def _sparse_tsdf(P: np.ndarray, N: np.ndarray, w0: np.ndarray, voxel: float):
-    """Sorted voxel keys and their weighted mean signed distance (in voxels) and weight."""
+def _sparse_tsdf(P: np.ndarray, N: np.ndarray, w0: np.ndarray, voxel: float, band_m: float):
+    """Sorted voxel keys and their weighted mean signed distance (in voxels) and weight.
+
+    A surfel votes on the corners of the four grid columns (along its normal's dominant axis) of
+    the cell that holds its centre, within ``band_m`` of its plane and within ``LATERAL`` voxels
+    of its centre across the normal. Each column holds at most one run of corners in the band, so
+    no corner gets two votes from one surfel.
+    """
     g = P / voxel
-    base = np.floor(g).astype(np.int64)
-    offs = np.array([(i, j, k) for i in (0, 1) for j in (0, 1) for k in (0, 1)], np.int64)
+    tau = band_m / voxel
+    a = np.argmax(np.abs(N), axis=1)  # the dominant axis: |n_a| >= 1/sqrt(3)
+    u, v = (a + 1) % 3, (a + 2) % 3
+    rows = np.arange(len(P))
+    na, nu, nv = N[rows, a], N[rows, u], N[rows, v]
+    ga, gu, gv = g[rows, a], g[rows, u], g[rows, v]
+    half = tau / np.abs(na)  # the band's half length along the column
+    steps = int(np.floor(2 * tau * np.sqrt(3.0))) + 1
     keys, sdf, wts = [], [], []
-    for o in offs:  # eight corners per surfel, each a vectorised pass over all surfels
-        c = base + o
-        d = c - g
-        s = np.einsum("ij,ij->i", d, N)
-        w = w0 * np.exp(-np.einsum("ij,ij->i", d, d))
-        keys.append(_keys(c))
-        sdf.append(s * w)
-        wts.append(w)
+    for du in (0, 1):
+        for dv in (0, 1):
+            cu, cv = np.floor(gu) + du, np.floor(gv) + dv
+            w_mid = ga - (nu * (cu - gu) + nv * (cv - gv)) / na  # where the plane crosses the column
+            w_lo = np.ceil(w_mid - half)
+            for j in range(steps):
+                ca = w_lo + j
+                h = na * (ca - ga) + nu * (cu - gu) + nv * (cv - gv)
+                lat2 = (ca - ga) ** 2 + (cu - gu) ** 2 + (cv - gv) ** 2 - h * h
+                ok = (np.abs(h) <= tau) & (lat2 <= LATERAL**2)
+                c = np.empty((int(ok.sum()), 3), np.int64)
+                c[np.arange(len(c)), a[ok]] = ca[ok]
+                c[np.arange(len(c)), u[ok]] = cu[ok]
+                c[np.arange(len(c)), v[ok]] = cv[ok]
+                w = w0[ok] * np.exp(-lat2[ok])
+                keys.append(_keys(c))
+                sdf.append(h[ok] * w)
+                wts.append(w)
     keys = np.concatenate(keys)
     uk, inv = np.unique(keys, return_inverse=True)
     W = np.bincount(inv, np.concatenate(wts), minlength=len(uk))
     S = np.bincount(inv, np.concatenate(sdf), minlength=len(uk)) / np.maximum(W, 1e-12)
     return uk, S.astype(np.float32), W
+
+
+def band_for(voxel_m: float) -> float:
+    """The default truncation band (metres) at ``voxel_m`` voxels: ``sqrt(3) voxel_m`` (every cube a
+    plane crosses then has all eight corners within the band) plus fusion's ``gate_min`` (surfels
+    closer than it along the normal are one surface to the fusion: averaged, not meshed apart)."""
+    return float(np.sqrt(3.0) * voxel_m + FusionConfig().gate_min)
 
 
 def mesh_from_surfels(cloud, voxel_m: float = 0.01, min_confidence: float = 0.0) -> TriangleMesh:
@@ -106,7 +152,7 @@ def mesh_from_surfels(cloud, voxel_m: float = 0.01, min_confidence: float = 0.0)
     Nrm = np.asarray(cloud.normals, np.float64)[keep]
     Nrm /= np.maximum(np.linalg.norm(Nrm, axis=1, keepdims=True), 1e-12)
     conf = np.asarray(cloud.confidences, np.float64)[keep]
-    uk, S, _ = _sparse_tsdf(P, Nrm, np.maximum(conf, 1e-3), voxel_m)
+    uk, S, _ = _sparse_tsdf(P, Nrm, np.maximum(conf, 1e-3), voxel_m, band_for(voxel_m))
     # voxel coordinates of the known voxels, and the blocks that hold them
     ijk = np.stack([(uk >> (2 * _BITS)) & ((1 << _BITS) - 1), (uk >> _BITS) & ((1 << _BITS) - 1),
                     uk & ((1 << _BITS) - 1)], axis=1) - _OFF

@@ -49,6 +49,21 @@ def test_plane_mesh_lies_on_the_plane_coloured_and_facing_the_camera(z):
     assert (np.abs(ends).max(axis=1) > 0.28).all()  # the only open edges are the sheet's rim
 
 
+def test_sheets_of_one_noisy_surface_make_one_sheet_at_their_mean():
+    """Fusion leaves a noisy surface as sheets of surfels a centimetre or two apart (a measurement
+    outside every surfel's gate starts a new one). The mesh must be one sheet at their weighted
+    mean, not one per sheet: here two sheets 2.2 cm apart (more than a voxel, less than the band)."""
+    z = 1.0037
+    a, b = _plane_cloud(z=z - 0.011), _plane_cloud(z=z + 0.011)
+    both = SurfelCloud(*(np.concatenate([x, y]) for x, y in zip(
+        (a.positions, a.normals, a.colors, a.radii, a.confidences),
+        (b.positions, b.normals, b.colors, b.radii, b.confidences))))
+    one = mesh_from_surfels(_plane_cloud(z=z), voxel_m=0.01)
+    m = mesh_from_surfels(both, voxel_m=0.01)
+    assert np.abs(m.vertices[:, 2] - z).max() < 1e-3
+    assert abs(len(m.faces) - len(one.faces)) < 0.02 * len(one.faces)
+
+
 def test_no_face_bridges_a_hole():
     hole = 0.05  # a 10 cm square hole, 10 voxels wide
     m = mesh_from_surfels(_plane_cloud(hole=hole), voxel_m=0.01)
