@@ -52,6 +52,7 @@ sys.path.insert(0, str(HERE.parent))
 
 from directfusion.io import open_capture  # noqa: E402
 from directfusion.io.trajectory import Trajectory, write_tum  # noqa: E402
+from directfusion.slam.align_kernels import photometric_system  # noqa: E402
 from directfusion.slam.prepare import FramePreparer  # noqa: E402
 from directfusion.slam.pyramid import intensity_pyramid  # noqa: E402
 from directfusion.slam.tracker import Tracker, TrackerConfig  # noqa: E402
@@ -217,8 +218,10 @@ def time_stages(frames, rig, n: int = 2) -> dict:
 def time_gn_iteration(frames, rig, compile_torch: bool = False, n: int = 300) -> dict:
     """One photometric Gauss-Newton iteration on a real keyframe's level 0 (warp, bilinear
     sample, residuals, Student-t weights, the 9x9 normal equations, the 8x8 solve), median us:
-    numpy + cv2.remap (what :func:`directfusion.slam.align.align` runs) against torch (eager,
-    ``inference_mode``, tensors made once) and, with ``--torch-compile``, ``torch.compile``."""
+    the compiled kernel :func:`directfusion.slam.align.align` runs
+    (:func:`~directfusion.slam.align_kernels.photometric_system`), the same as numpy array
+    operations + cv2.remap (the engine before the kernel), and torch (eager, ``inference_mode``,
+    tensors made once) and, with ``--torch-compile``, ``torch.compile``."""
     import torch.nn.functional as F
 
     tr = Tracker(rig, TrackerConfig(threads=1))
@@ -230,7 +233,8 @@ def time_gn_iteration(frames, rig, compile_torch: bool = False, n: int = 300) ->
     K = lv.intrinsics.K
     T = np.eye(4)
     T[:3, 3] = (0.002, -0.001, 0.003)
-    P, S, I = lv.points, lv.system.copy(), lv.intensity
+    P, I = lv.points, lv.intensity
+    S = np.vstack([lv.system, np.zeros((1, lv.n), np.float32)])  # [J, I_ref, 1, r]: r filled per iteration
     h, w = img.shape
     N = lv.n
 
@@ -247,6 +251,14 @@ def time_gn_iteration(frames, rig, compile_torch: bool = False, n: int = 300) ->
         np.reciprocal(wt, out=wt)
         S[8] = r
         HH = ((S * wt) @ S.T).astype(np.float64)
+        return np.linalg.solve(HH[:8, :8] + np.eye(8) * 1e-6, HH[:8, 8])
+
+    u, v, r, HH = np.empty(lv.n), np.empty(lv.n), np.empty(lv.n), np.empty((9, 9))
+    no_map = np.zeros((0, 0), np.float32)
+
+    def kernel_iter():
+        photometric_system(P, lv.system, K @ T[:3, :], 0.05, img, no_map, no_map, 1.0, 0.0, 0, 5.0, 1.345, 0.01,
+                           u, v, u, v, r, HH)
         return np.linalg.solve(HH[:8, :8] + np.eye(8) * 1e-6, HH[:8, 8])
 
     Pt, St, It = torch.from_numpy(P), torch.from_numpy(S.copy()), torch.from_numpy(I)
@@ -275,6 +287,8 @@ def time_gn_iteration(frames, rig, compile_torch: bool = False, n: int = 300) ->
     cv2.setNumThreads(1)
     out = {"gn_points": N}
     try:
+        kernel_iter()  # compiled (or loaded from the cache) before timing
+        out["gn_iteration_kernel_us"] = med(kernel_iter)
         out["gn_iteration_numpy_us"] = med(numpy_iter)
         with torch.inference_mode():
             out["gn_iteration_torch_us"] = med(lambda: torch_iter(Mt, Pt, St, It, imt))
@@ -457,8 +471,8 @@ def main(argv=None) -> int:
     print(f"directfusion (1 thread): keyframe frames median {ours1['keyframe_median_ms']:.2f} ms, other frames "
           f"{ours1['other_median_ms']:.2f} ms; stages (median ms): " + ", ".join(
               f"{k[6:-3]} {v:.3f}" for k, v in stages.items()))
-    print(f"one Gauss-Newton iteration ({gn['gn_points']} points, one thread, median us): numpy + cv2.remap "
-          f"{gn['gn_iteration_numpy_us']:.1f}, torch eager {gn['gn_iteration_torch_us']:.1f}" + (
+    print(f"one Gauss-Newton iteration ({gn['gn_points']} points, one thread, median us): kernel "
+          f"{gn['gn_iteration_kernel_us']:.1f}, numpy + cv2.remap {gn['gn_iteration_numpy_us']:.1f}, torch eager {gn['gn_iteration_torch_us']:.1f}" + (
               f", torch.compile {gn['gn_iteration_torch_compiled_us']:.1f} (compiled in {gn['torch_compile_s']:.1f} s)"
               if "torch_compile_s" in gn else ""))
     print(f"pyramid ({cfg.levels} levels, 640x480, median ms): " + ", ".join(f"{k} {v:.3f}" for k, v in pyr.items()))

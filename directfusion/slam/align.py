@@ -1,16 +1,15 @@
 """Coarse-to-fine inverse-compositional Gauss-Newton alignment of a frame against a reference.
 
-Per level and iteration the work is a handful of vector operations on channel-first ``(C, N)``
-float32 arrays (``N`` = the level's selected points):
+Per level and iteration one compiled pass over the level's ``N`` selected points
+(:func:`directfusion.slam.align_kernels.photometric_system`) does, per point:
 
-1. one ``(3, 4) x (4, N)`` product warps the reference points into the current level's pixels;
-2. one bilinear gather of the current level (``cv2.remap`` with a NaN border: points that leave
-   the image come out NaN and need no separate test);
-3. residuals ``r = I_cur(w) - (g I_ref + b)`` and their robust weights (Student-t as DVO, or Huber);
-4. one ``(9, N) x (N, 9)`` product that yields the normal equations, the gradient and the
-   weighted error at once (the reference's ``system`` rows are ``[J, I_ref, 1, r]``). The rows are
-   scaled by the square roots of the weights, so that the product is ``A A^T`` of one array, which
-   BLAS computes as a symmetric rank-k update: half the multiplications of a general product.
+1. the warp of the reference point into the current level's pixels (``K T_cur_ref P``);
+2. its bilinear sample of the current level (NaN when the footprint leaves the image: such
+   points need no separate test), through the lens on level 0 of a distorted camera
+   (:class:`directfusion.slam.prepare.DistortedImage`);
+3. the residual ``r = I_cur(w) - (g I_ref + b)`` and its robust weight (Student-t as DVO, or Huber);
+4. its share of the 9x9 normal equations, the gradient and the weighted error at once
+   (``sum w s s^T`` with ``s = [J, I_ref, 1, r]``, the reference's ``system`` rows and ``r``).
 
 The 8x8 solve (pose + affine brightness, a Cholesky factorisation: the damped normal equations are
 positive definite) and the pose update are float64. The Jacobian is the
@@ -19,14 +18,11 @@ reference's (inverse-compositional, :func:`directfusion.slam.keyframe.build_leve
 left-multiplicative update ``exp(xi) T_cur_ref`` of CONVENTIONS.md with
 ``xi = -Ad(T_cur_ref) delta``.
 
-Why numpy/OpenCV here and not torch: the loop runs ~9 times per frame on ~1500 points, where
-per-call overhead dominates. One photometric iteration on 1858 points of a TUM keyframe (one
-thread, median, ``bench/track.py``) costs 37 us in numpy + ``cv2.remap`` (which is also exact
-bilinear interpolation, 1e-7 from float64) and 87 us in torch (eager, ``inference_mode``, tensors
-made once; ``torch.compile`` is slower still, see :mod:`directfusion.slam`). The same residuals
-and Jacobians are implemented in torch, batch-first and differentiable, in
-:mod:`directfusion.slam.photometric`; the tests check that both agree. Level 0 of a distorted
-camera is sampled through the lens (:class:`directfusion.slam.prepare.DistortedImage`).
+Why a kernel and not array operations or torch: the loop runs ~9 times per frame on ~1500 points,
+where per-call overhead dominates: as numpy array operations + ``cv2.remap`` an iteration was ~55
+calls, in torch (eager) more than twice that time (``bench/track.py`` times all three). The same
+residuals and Jacobians are implemented in torch, batch-first and differentiable, in
+:mod:`directfusion.slam.photometric`; the tests check that both agree.
 
 An optional geometric term (projective point-to-plane distance of the current depth to the
 reference surface: the joint RGB-D cost of DVO-SLAM / ElasticFusion) joins on the finest levels;
@@ -41,12 +37,13 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from directfusion.slam.align_kernels import ROBUST_CODES, geometric_system, photometric_system
 from directfusion.slam.keyframe import KeyframeLevel
 from directfusion.geometry import adjoint, exp6, inv_T
 
 __all__ = ["AlignOptions", "AlignResult", "align", "warp_residuals"]
 
-_NAN = float("nan")
+_NO_MAP = np.zeros((0, 0), np.float32)  # a pinhole image: no lens maps
 
 
 @dataclass
@@ -103,58 +100,16 @@ def warp_residuals(lv: KeyframeLevel, image: np.ndarray, T_cur_ref: np.ndarray, 
                    min_z: float = 0.05) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The solver's photometric residuals of one level: ``r (N,)`` (NaN = invalid), ``u, v (N,)``.
 
-    ``r = I_cur(pi(T P)) - (g I_ref + b)`` with ``I_cur`` = ``image`` (the current frame's level,
-    same intrinsics as ``lv``), bilinear, NaN where the bilinear footprint leaves the image.
+    ``r = I_cur(pi(T P)) - (g I_ref + b)`` with ``I_cur`` = ``image`` (the current frame's pinhole
+    level, same intrinsics as ``lv``), bilinear, NaN where the bilinear footprint leaves the image.
     """
-    M = (lv.intrinsics.K @ np.asarray(T_cur_ref, dtype=np.float64)[:3, :]).astype(np.float32)
-    uvw = M @ lv.points
-    z = np.maximum(uvw[2], np.float32(min_z))
-    u = uvw[0] / z
-    v = uvw[1] / z
-    s = cv2.remap(image, u[None], v[None], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=_NAN)[0]
-    g, b = brightness
-    return s - (lv.intensity * np.float32(g) + np.float32(b)), u, v
-
-
-def _initial_scale2(r: np.ndarray, opt: AlignOptions) -> tuple[float, float]:
-    """Robust scale^2 of residuals ``(N,)`` (NaN = invalid) and the number of valid ones."""
-    rr = r[~np.isnan(r)].astype(np.float64)
-    n = float(rr.size)
-    if not n:
-        return 1.0, 0.0
-    rr *= rr
-    if opt.robust == "huber":
-        s = float(np.median(np.sqrt(rr))) * 1.4826
-        return max(s * s, 1e-10), n
-    return _t_scale2(rr, opt.student_t_nu), n
-
-
-def _t_scale2(rr: np.ndarray, nu: float, iterations: int = 5) -> float:
-    """DVO's fixed point for the Student-t scale: ``s^2 = mean((nu + 1) r^2 / (nu + r^2 / s^2))``."""
-    n = max(float(rr.size), 1.0)
-    s2 = max(rr.sum() / n, 1e-10)
-    c = rr * ((nu + 1.0) / n)
-    d = np.empty_like(rr)
-    for _ in range(iterations):
-        np.multiply(rr, 1.0 / s2, out=d)
-        d += nu
-        s2 = max(float(np.divide(c, d, out=d).sum()), 1e-10)
-    return s2
-
-
-def _weights(r: np.ndarray, sigma2: float, opt: AlignOptions) -> np.ndarray:
-    """Robust weights up to a common factor (Gauss-Newton does not depend on it); 0 where r is NaN."""
-    if opt.robust == "huber":
-        k = np.float32(opt.huber_k * math.sqrt(sigma2))
-        w = np.float32(1.0) / np.maximum(np.abs(r), k)
-    elif opt.robust == "none":
-        w = np.where(np.isnan(r), np.float32(0.0), np.float32(1.0))
-    else:
-        w = r * r
-        w *= np.float32(1.0 / sigma2)
-        w += np.float32(opt.student_t_nu)
-        np.reciprocal(w, out=w)
-    return np.fmax(w, np.float32(0.0), out=w)  # fmax drops NaN: weight 0
+    N = lv.n
+    u, v, r = np.empty(N), np.empty(N), np.empty(N)
+    T = np.asarray(T_cur_ref, dtype=np.float64)
+    photometric_system(lv.points, lv.system, lv.intrinsics.K @ T[:3, :], float(min_z),
+                       np.ascontiguousarray(image, dtype=np.float32), _NO_MAP, _NO_MAP, float(brightness[0]),
+                       float(brightness[1]), ROBUST_CODES["none"], 1.0, 1.0, 1.0, u, v, u, v, r, np.empty((9, 9)))
+    return r, u, v
 
 
 def align(
@@ -190,9 +145,11 @@ def align(
     use_geo = opt.geometric_weight > 0 and depth is not None
     damp = np.eye(nb) * opt.damping
     eps2 = opt.step_eps * opt.step_eps
-    nu1 = opt.student_t_nu + 1.0
+    nu, nu1 = opt.student_t_nu, opt.student_t_nu + 1.0
     student = opt.robust == "student_t"
-    min_z = np.float32(opt.min_z)
+    robust = ROBUST_CODES[opt.robust]
+    min_z = float(opt.min_z)
+    HH = np.empty((9, 9))
     finite = True
     last = None
     for lvl in range(n_levels - 1, opt.finest_level - 1, -1):
@@ -200,49 +157,36 @@ def align(
         N = lv.n
         if N < 10:
             continue
-        P, S, Iref = lv.points, lv.system, lv.intensity
         image = images[lvl]
-        lensed = not isinstance(image, np.ndarray)  # a DistortedImage: sample through the lens
+        if isinstance(image, np.ndarray):  # a pinhole level
+            img, map_x, map_y = np.ascontiguousarray(image, dtype=np.float32), _NO_MAP, _NO_MAP
+        else:  # a DistortedImage: the recorded level 0, sampled through the lens
+            img, map_x, map_y = image.image, image.lens.map_x, image.lens.map_y
         K = lv.intrinsics.K
         max_it = opt.iterations[min(lvl, len(opt.iterations) - 1)]
-        geo = _GeoLevel(lv, lvl, opt, geo_pose) if use_geo and lvl < opt.finest_level + opt.geometric_levels else None
-        A = np.empty_like(S)
-        sigma2 = None
-        n_valid = 0.0
+        geo = (_GeoLevel(lv, lvl, opt, depth, geo_pose) if use_geo and lvl < opt.finest_level + opt.geometric_levels
+               else None)
+        u, v, ud, vd, r = (np.empty(N) for _ in range(5))
+        sigma2 = 0.0  # estimated by the first evaluation
+        n_valid = 0
         for it in range(max_it):
-            uvw = (K @ T[:3, :]).astype(np.float32) @ P
-            z = np.maximum(uvw[2], min_z)
-            u = uvw[0] / z
-            v = uvw[1] / z
-            if lensed:
-                lens_uv = image.lens(u[None], v[None])
-                s = image.sample(None, None, lens_uv)
-            else:
-                lens_uv = None
-                s = cv2.remap(image, u[None], v[None], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=_NAN)[0]
-            r = s - Iref * np.float32(g)
-            r -= np.float32(b)  # NaN where the point left the image
-            if sigma2 is None:
-                sigma2, n_valid = _initial_scale2(r, opt)
+            n, s2 = photometric_system(lv.points, lv.system, K @ T[:3, :], min_z, img, map_x, map_y, g, b, robust, nu,
+                                       opt.huber_k, sigma2, u, v, ud, vd, r, HH)
+            if sigma2 <= 0.0:
+                sigma2, n_valid = s2, n
                 if n_valid < 10:
                     break
-            w = np.sqrt(_weights(r, sigma2, opt))
-            np.copyto(S[8], r)
-            np.copyto(S[8], np.float32(0.0), where=np.isnan(r))
-            np.multiply(S, w, out=A)
-            HH = (A @ A.T).astype(np.float64)  # = (S * w^2) @ S.T, by a symmetric rank-k update
             H = HH[:nb, :nb] + damp * (HH[0, 0] + HH[3, 3] + 1e-12)
-            gvec = HH[:nb, 8]
+            gvec = HH[:nb, 8].copy()
             if student:
                 sigma2 = max(nu1 * HH[8, 8] / n_valid, 1e-10)
             if geo is not None:
-                Hg, gg, gs2 = geo.system(T, u, v, depth, lens_uv)
+                Hg, gg, gs2 = geo.system(T, u, v, ud, vd, map_x.size > 0)
                 if Hg is not None:
                     scale = opt.geometric_weight * sigma2 / gs2
                     H[:6, :6] += scale * Hg
-                    gvec = gvec.copy()
                     gvec[:6] += scale * gg
-            last = (lvl, HH, n_valid, N, sigma2)
+            last = (lvl, HH.copy(), n_valid, N, sigma2, r)
             ok, theta = cv2.solve(H, gvec.reshape(nb, 1), flags=cv2.DECOMP_CHOLESKY)
             theta = theta[:, 0]
             if not ok or not math.isfinite(float(theta.sum())):
@@ -263,10 +207,10 @@ def align(
     if not finite or last is None or not np.all(np.isfinite(T)):
         return AlignResult(np.array(T_init, dtype=np.float64), (g, b), iters_run, math.inf, 0.0, 0.0, math.inf,
                            math.inf, np.zeros((6, 6)), False)
-    lvl, HH, n_valid, N, sigma2 = last
-    r = levels[lvl].system[8]  # residuals of the last evaluation (0 where invalid)
-    rms = math.sqrt(float(r @ r) / max(n_valid, 1.0))
-    inliers = float(np.count_nonzero(np.abs(r) <= opt.inlier_threshold)) - (N - n_valid)
+    lvl, HH, n_valid, N, sigma2, r = last  # r: residuals of the last evaluation (NaN where invalid)
+    ok = ~np.isnan(r)
+    rms = math.sqrt(float(np.square(r[ok]).sum()) / max(n_valid, 1.0))
+    inliers = float(np.count_nonzero(np.abs(r[ok]) <= opt.inlier_threshold))
     Hp = HH[:6, :6] / max(HH[7, 7], 1e-12)
     zmed = levels[lvl].median_depth
     D = np.array([zmed, zmed, zmed, 1.0, 1.0, 1.0])
@@ -274,7 +218,7 @@ def align(
     if np.all(np.isfinite(Hp)):
         ev = np.linalg.eigvalsh(Hp * D[:, None] * D[None, :])
         cond = float(ev[-1] / ev[0]) if ev[0] > 0 else math.inf
-    return AlignResult(T, (g, b), iters_run, rms, n_valid / N, max(inliers, 0.0) / N, math.sqrt(sigma2), cond, Hp, True)
+    return AlignResult(T, (g, b), iters_run, rms, n_valid / N, inliers / N, math.sqrt(sigma2), cond, Hp, True)
 
 
 class _GeoLevel:
@@ -283,8 +227,9 @@ class _GeoLevel:
     The measured point ``Q = z ray(u, v)`` (current level-0 depth ``z``, bilinear, at the warped
     position, along the ray of that pixel) is compared with the reference tangent plane
     ``n . X = n . P`` in the reference frame: ``r = n . (T^-1 Q - P)``. With ``n' = R n`` this is
-    ``r = z (n' . ray) - n' . t - n . P``, one ``(4, 3) x (3, N)`` product and a few vector
-    operations per iteration. Under ``T <- T exp(-delta)``, ``T^-1 Q <- exp(delta) T^-1 Q``, so
+    ``r = z (n' . ray) - n' . t - n . P``: per point, four dot products of the normal with the
+    rows of ``B R`` (:func:`~directfusion.slam.align_kernels.geometric_system`). Under
+    ``T <- T exp(-delta)``, ``T^-1 Q <- exp(delta) T^-1 Q``, so
     ``d r / d delta = [n, q x n]`` with ``q = T^-1 Q``; it is linearised at the reference point
     (``q ~ P`` at convergence), ``[n, P x n]``, which the reference precomputes
     (``KeyframeLevel.geo_system``). Minimising ``(r + J delta)^2`` is the solver's
@@ -292,72 +237,52 @@ class _GeoLevel:
     without a normal or outside the image are NaN and drop out.
     """
 
-    def __init__(self, lv: KeyframeLevel, level: int, opt: AlignOptions, geo_pose=None):
+    def __init__(self, lv: KeyframeLevel, level: int, opt: AlignOptions, depth, geo_pose=None):
         self.lv = lv
         self.pose = None
         if geo_pose is not None:
             L, R = geo_pose
             self.pose = (np.asarray(L, np.float64), np.asarray(R, np.float64), adjoint(inv_T(R)))
-        self.G = lv.geo_system
+        if isinstance(depth, np.ndarray):
+            self.depth, self.map_x, self.map_y = np.ascontiguousarray(depth, dtype=np.float32), _NO_MAP, _NO_MAP
+        else:  # a DistortedImage: the recorded depth, read through the lens
+            self.depth, self.map_x, self.map_y = depth.image, depth.lens.map_x, depth.lens.map_y
         K = lv.intrinsics
-        self.scale = np.float32(1 << level)  # level pixel -> level-0 pixel: u0 = (u + 0.5) 2^l - 0.5
-        self.off = np.float32(0.5 * (1 << level) - 0.5)
+        self.scale = float(1 << level)  # level pixel -> level-0 pixel: u0 = (u + 0.5) 2^l - 0.5
+        self.off = 0.5 * (1 << level) - 0.5
         # B @ R gives the rows (a, b, e) of n'.ray = a u + b v + e, n' = R n, and (row 3 = t) f = n'.t
         self.B = np.array([[1.0 / K.fx, 0.0, 0.0], [0.0, 1.0 / K.fy, 0.0], [-K.cx / K.fx, -K.cy / K.fy, 1.0],
                            [0.0, 0.0, 0.0]])
-        self.A = np.empty_like(self.G) if self.G is not None else None
+        self.HH = np.empty((7, 7))
         self.nu = opt.student_t_nu
-        self.sigma2: float | None = None
-        self.n_ok = 0.0
+        self.sigma2 = 0.0  # estimated by the first evaluation; inf: too few points, no term
+        self.n_ok = 0
 
-    def system(self, T: np.ndarray, u: np.ndarray, v: np.ndarray, depth, lens_uv=None):
-        """Normal equations at pose ``T`` for the points' warped level pixels ``u, v``; ``depth`` is
-        the level-0 depth (an array, or a :class:`~directfusion.slam.prepare.DistortedImage`) and
-        ``lens_uv`` its recorded positions when the caller has them (level 0, same pose)."""
-        lv, G = self.lv, self.G
-        if G is None:
+    def system(self, T: np.ndarray, u: np.ndarray, v: np.ndarray, ud: np.ndarray, vd: np.ndarray, lensed: bool):
+        """Normal equations at pose ``T`` for the points' warped level pixels ``u, v`` (and their
+        lens positions ``ud, vd`` when the photometric term sampled through the lens, ``lensed``)."""
+        lv = self.lv
+        if lv.geo_system is None or math.isinf(self.sigma2):
             return None, None, 0.0
         Ad = None
         if self.pose is not None:
-            lens_uv = None
             L, Rt, Ad = self.pose
             T = L @ T @ Rt
-            uvw = (lv.intrinsics.K @ T[:3, :]).astype(np.float32) @ lv.points
-            z = np.maximum(uvw[2], np.float32(0.05))
-            u = uvw[0] / z
-            v = uvw[1] / z
-        u0, v0 = (u * self.scale + self.off, v * self.scale + self.off) if self.scale != 1 else (u, v)
-        if isinstance(depth, np.ndarray):
-            z = cv2.remap(depth, u0[None], v0[None], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=_NAN)[0]
-        else:
-            z = depth.sample(u0[None], v0[None], lens_uv if self.scale == 1 else None)
         B = self.B
         B[3] = T[:3, 3]
-        abef = (B @ T[:3, :3]).astype(np.float32) @ lv.normals
-        r = abef[0] * u
-        r += abef[1] * v
-        r += abef[2]
-        r *= z
-        r -= abef[3]
-        r -= lv.plane_offset  # NaN without depth or normal
-        if self.sigma2 is None:
-            rr = r[~np.isnan(r)].astype(np.float64)
-            self.n_ok = float(rr.size)
-            self.sigma2 = _t_scale2(rr * rr, self.nu) if rr.size >= 20 else math.inf
-        if not math.isfinite(self.sigma2):
+        lens_uv = lensed and self.scale == 1 and self.pose is None and self.map_x.size > 0
+        n_ok, used = geometric_system(lv.points, lv.intrinsics.K @ T[:3, :], self.pose is not None, u, v, ud, vd,
+                                      lens_uv, self.scale, self.off, self.depth, self.map_x, self.map_y,
+                                      B @ T[:3, :3], lv.normals, lv.plane_offset, lv.geo_system, self.nu,
+                                      self.sigma2, self.HH)
+        if self.sigma2 <= 0.0:
+            self.n_ok = n_ok
+        if math.isinf(used):
+            self.sigma2 = used
             return None, None, 0.0
-        w = r * r
-        w += np.float32(self.nu * self.sigma2)
-        np.sqrt(w, out=w)
-        np.reciprocal(w, out=w)
-        np.fmax(w, np.float32(0.0), out=w)  # square roots of the weights, 0 where r is NaN
-        np.copyto(G[6], r)
-        np.copyto(G[6], np.float32(0.0), where=np.isnan(r))
-        np.multiply(G, w, out=self.A)
-        HH = (self.A @ self.A.T).astype(np.float64) * self.sigma2  # weights 1 / (nu + r^2 / s^2)
-        used = self.sigma2
+        HH = self.HH
         self.sigma2 = max((self.nu + 1.0) * HH[6, 6] / self.n_ok, 1e-10)
         H, g = HH[:6, :6], -HH[:6, 6]
         if Ad is not None:  # delta_geo = Ad delta
             H, g = Ad.T @ H @ Ad, Ad.T @ g
-        return H, g, used
+        return H.copy(), g, used

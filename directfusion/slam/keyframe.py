@@ -51,14 +51,14 @@ class KeyframeLevel:
         uv: ``(N, 2)`` int64 selected pixels.
         points: ``(4, N)`` float32 homogeneous keyframe points ``(X, Y, Z, 1)``.
         intensity: ``(N,)`` float32 keyframe intensities.
-        system: ``(9, N)`` float32 ``[J_pose (6), I_ref, 1, r]``: the inverse-compositional
-            Jacobian, the brightness rows and a row the solver fills with residuals.
+        system: ``(8, N)`` float32 ``[J_pose (6), I_ref, 1]``: the inverse-compositional
+            Jacobian and the brightness rows, the rows of the solver's normal equations.
         normals: ``(3, N)`` float32 unit surface normals (NaN where unknown or not computed,
             so that the geometric term drops those points without a test).
         median_depth: median depth of the points (metres).
-        geo_system: ``(7, N)`` float32 ``[n, P x n, r]`` where normals are known: the point-to-plane
-            Jacobian rows (linearised at the reference point) and a row for residuals; zero
-            columns where the normal is unknown. None on levels without normals.
+        geo_system: ``(6, N)`` float32 ``[n, P x n]`` where normals are known: the point-to-plane
+            Jacobian rows (linearised at the reference point); zero columns where the normal is
+            unknown. None on levels without normals.
         plane_offset: ``(N,)`` float32 ``n . P`` (NaN where the normal is unknown).
     """
 
@@ -148,17 +148,16 @@ def _level_data(K: Intrinsics, uv: np.ndarray, z: np.ndarray, inten: np.ndarray,
     P[1] = (v - np.float32(K.cy)) * np.float32(1.0 / K.fy) * z
     P[2] = z
     P[3] = 1.0
-    system = np.empty((9, n), np.float32)
+    system = np.empty((8, n), np.float32)
     if n:
         system[:6] = ic_jacobian(P, gx, gy, K)
         system[6] = inten
     system[7] = 1.0
-    system[8] = 0.0
     geo = offset = None
     if with_normals and n:
         normals = surface_normals(P[:3].T, uv, depth, K).T  # float32 points: only their depth is read
         unknown = (normals[0] == 0) & (normals[1] == 0) & (normals[2] == 0)
-        geo = np.zeros((7, n), np.float32)
+        geo = np.zeros((6, n), np.float32)
         geo[:3] = normals
         geo[3] = P[1] * normals[2] - P[2] * normals[1]
         geo[4] = P[2] * normals[0] - P[0] * normals[2]
@@ -372,7 +371,7 @@ class Keyframe:
         for i in range(coarse):
             lv = self.levels[i]
             self.levels[i] = KeyframeLevel(lv.intrinsics, np.zeros((0, 2), np.int64), np.zeros((4, 0), np.float32),
-                                           np.zeros(0, np.float32), np.zeros((9, 0), np.float32),
+                                           np.zeros(0, np.float32), np.zeros((8, 0), np.float32),
                                            np.zeros((3, 0), np.float32), lv.median_depth)
 
 

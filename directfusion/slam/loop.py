@@ -203,7 +203,7 @@ def _deltas(T_ref: np.ndarray, poses: list[np.ndarray]) -> tuple[np.ndarray, np.
 def _coarse_levels(level: KeyframeLevel, n_levels: int) -> list[KeyframeLevel]:
     """A level list with only the coarsest level filled (the finer ones empty: skipped by align)."""
     empty = KeyframeLevel(level.intrinsics, np.zeros((0, 2), np.int64), np.zeros((4, 0), np.float32),
-                          np.zeros(0, np.float32), np.zeros((9, 0), np.float32), np.zeros((3, 0), np.float32))
+                          np.zeros(0, np.float32), np.zeros((8, 0), np.float32), np.zeros((3, 0), np.float32))
     return [empty] * (n_levels - 1) + [level]
 
 
