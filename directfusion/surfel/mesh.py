@@ -70,6 +70,18 @@ class TriangleMesh:
         return len(self.faces)
 
 
+def _unique_rows(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``np.unique(a, axis=0, return_inverse=True)`` of an ``(M, 3)`` array by one lexsort (numpy's
+    axis=0 path sorts the rows as opaque byte strings, many times slower)."""
+    order = np.lexsort((a[:, 2], a[:, 1], a[:, 0]))
+    s = a[order]
+    new = np.ones(len(s), bool)
+    new[1:] = (s[1:] != s[:-1]).any(axis=1)
+    inv = np.empty(len(a), np.int64)
+    inv[order] = np.cumsum(new) - 1
+    return s[new], inv
+
+
 def _keys(ijk: np.ndarray) -> np.ndarray:
     """``(M, 3)`` int64 voxel coordinates -> ``(M,)`` int64 keys (sortable, one per voxel)."""
     g = ijk + _OFF
@@ -156,7 +168,7 @@ def mesh_from_surfels(cloud, voxel_m: float = 0.01, min_confidence: float = 0.0)
     # voxel coordinates of the known voxels, and the blocks that hold them
     ijk = np.stack([(uk >> (2 * _BITS)) & ((1 << _BITS) - 1), (uk >> _BITS) & ((1 << _BITS) - 1),
                     uk & ((1 << _BITS) - 1)], axis=1) - _OFF
-    blocks = np.unique(np.floor_divide(ijk, BLOCK), axis=0)
+    blocks = _unique_rows(np.floor_divide(ijk, BLOCK))[0]
     # every block's (BLOCK + 1)^3 corners looked up at once; unknown ones stay NaN
     a = np.arange(BLOCK + 1)
     local = np.stack(np.meshgrid(a, a, a, indexing="ij"), axis=-1).reshape(-1, 3)
@@ -196,7 +208,7 @@ def mesh_from_surfels(cloud, voxel_m: float = 0.01, min_confidence: float = 0.0)
     Vx = np.concatenate(verts)
     F = np.concatenate(faces)
     # weld the vertices that two blocks share (bit-identical coordinates)
-    uv, inv = np.unique(Vx, axis=0, return_inverse=True)
+    uv, inv = _unique_rows(Vx)
     F = inv.reshape(-1)[F]
     F = F[(F[:, 0] != F[:, 1]) & (F[:, 1] != F[:, 2]) & (F[:, 0] != F[:, 2])]
     used, F = np.unique(F, return_inverse=True)  # drop the vertices of the dropped faces
