@@ -1,8 +1,9 @@
 """Relative-pose constraints between two keyframes from ORB features and PnP.
 
 :func:`pnp_constraint` matches the ORB descriptors of a keyframe ``cur`` to the 3-D keypoints of a
-keyframe ``ref`` (3-D from ``ref``'s depth), estimates ``T_cur_ref`` by EPnP RANSAC, refines it by
-Levenberg-Marquardt on the inliers and returns it with its information matrix: the Gauss-Newton
+keyframe ``ref`` (3-D from ``ref``'s depth) guided by an estimate of ``T_cur_ref`` (the pose
+graph's), refines it by Levenberg-Marquardt on the matches within shrinking reprojection gates
+(compiled, :func:`_refine_pose`) and returns it with its information matrix: the Gauss-Newton
 approximation ``Σ Jᵢᵀ Jᵢ / σ²`` of the inliers' reprojection errors, ``σ²`` their residual variance
 (at least ``min_sigma_px``²), expressed for the pose-graph edge ``ref -> cur`` (``T_ref_cur``,
 right perturbation ``T_ref_cur ← T_ref_cur exp(δ)``, translation first; CONVENTIONS.md).
@@ -17,7 +18,6 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
 from directfusion.camera import Intrinsics
@@ -27,6 +27,10 @@ from directfusion.jit import kernel
 from directfusion.slam.relocalise import OrbFeatures
 
 log = logging.getLogger(__name__)
+
+# Levenberg-Marquardt solves per gate at most (OpenCV's solvePnPRefineLM stops at 20 too; from a
+# guided guess the refinement converges in a few)
+_LM_ITERATIONS = 20
 
 __all__ = ["PnPConstraint", "pnp_constraint", "guided_matches", "reprojection_information", "unroll_features"]
 
@@ -257,12 +261,176 @@ def guided_matches(ref: OrbFeatures, cur: OrbFeatures, T_cur_ref: np.ndarray, in
     return pairs
 
 
-def _project(X: np.ndarray, T: np.ndarray, intrinsics: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
-    Y = X @ T[:3, :3].T + T[:3, 3]
-    uv = np.full((len(X), 2), np.inf)
-    ok = Y[:, 2] > 1e-3
-    uv[ok] = Y[ok, :2] / Y[ok, 2:3] * [intrinsics.fx, intrinsics.fy] + [intrinsics.cx, intrinsics.cy]
-    return Y, uv
+@kernel
+def _refine_pose(X, u, R, t, fx, fy, cx, cy, gates, min_inliers, iterations):
+    """:func:`pnp_constraint`'s refinement: for each reprojection gate in turn, the matches within it
+    at the current pose, then Levenberg-Marquardt on their squared reprojection errors from that
+    pose (at most ``iterations`` solves; a step is kept when it lowers the cost). The update is
+    ``R <- exp(w) R``, ``t <- exp(w) t + v`` (``Y <- Y + v + w x Y``): the cost is OpenCV's
+    ``solvePnPRefineLM``'s, so is the optimum; it is solved to convergence (a step below 1e-12),
+    one pass over the points per solve.
+
+    Returns ``(R, t, inlier mask at the last gate, Y = R X + t, status)``; status 0, 1 (fewer than
+    ``min_inliers`` within a gate) or 2 (a pose not finite)."""
+    n = X.shape[0]
+    R = R.copy()
+    t = t.copy()
+    Y = np.empty((n, 3))
+    inl = np.zeros(n, np.bool_)
+    H = np.empty((6, 6))
+    g = np.empty(6)
+    A = np.empty((6, 6))
+    d = np.empty(6)
+    J = np.empty((2, 6))
+    for gi in range(gates.shape[0] + 1):
+        gate = gates[min(gi, gates.shape[0] - 1)]
+        m = 0
+        for k in range(n):
+            y0 = R[0, 0] * X[k, 0] + R[0, 1] * X[k, 1] + R[0, 2] * X[k, 2] + t[0]
+            y1 = R[1, 0] * X[k, 0] + R[1, 1] * X[k, 1] + R[1, 2] * X[k, 2] + t[1]
+            y2 = R[2, 0] * X[k, 0] + R[2, 1] * X[k, 1] + R[2, 2] * X[k, 2] + t[2]
+            Y[k, 0], Y[k, 1], Y[k, 2] = y0, y1, y2
+            inl[k] = False
+            if y2 > 1e-3:
+                e0 = y0 / y2 * fx + cx - u[k, 0]
+                e1 = y1 / y2 * fy + cy - u[k, 1]
+                if np.sqrt(e0 * e0 + e1 * e1) < gate:
+                    inl[k] = True
+                    m += 1
+        if m < min_inliers:
+            return R, t, inl, Y, 1
+        if gi == gates.shape[0]:
+            break
+        lam = 1e-3
+        cost = _reprojection_cost(X, u, inl, R, t, fx, fy, cx, cy)
+        for _it in range(iterations):
+            H[:] = 0.0
+            g[:] = 0.0
+            for k in range(n):
+                if not inl[k]:
+                    continue
+                y0 = R[0, 0] * X[k, 0] + R[0, 1] * X[k, 1] + R[0, 2] * X[k, 2] + t[0]
+                y1 = R[1, 0] * X[k, 0] + R[1, 1] * X[k, 1] + R[1, 2] * X[k, 2] + t[1]
+                y2 = R[2, 0] * X[k, 0] + R[2, 1] * X[k, 1] + R[2, 2] * X[k, 2] + t[2]
+                iz = 1.0 / y2
+                e0 = y0 * iz * fx + cx - u[k, 0]
+                e1 = y1 * iz * fy + cy - u[k, 1]
+                # d(pixel)/d(v, w): dpi/dY (2x3) times [I, -[Y]x]
+                a0, a2 = fx * iz, -fx * y0 * iz * iz
+                b1, b2 = fy * iz, -fy * y1 * iz * iz
+                J[0, 0], J[0, 1], J[0, 2] = a0, 0.0, a2
+                J[0, 3], J[0, 4], J[0, 5] = a2 * y1, a0 * y2 - a2 * y0, -a0 * y1
+                J[1, 0], J[1, 1], J[1, 2] = 0.0, b1, b2
+                J[1, 3], J[1, 4], J[1, 5] = -b1 * y2 + b2 * y1, -b2 * y0, b1 * y0
+                for r in range(6):
+                    g[r] += J[0, r] * e0 + J[1, r] * e1
+                    for c in range(r, 6):
+                        H[r, c] += J[0, r] * J[0, c] + J[1, r] * J[1, c]
+            for r in range(6):
+                for c in range(r):
+                    H[r, c] = H[c, r]
+            moved = False
+            step = 0.0
+            for _attempt in range(10):
+                A[:] = H
+                for r in range(6):
+                    A[r, r] += lam * H[r, r] + 1e-12
+                if not _solve_spd6(A, g, d):
+                    lam *= 10.0
+                    continue
+                Rn, tn = _apply_left(R, t, d)
+                c_new = _reprojection_cost(X, u, inl, Rn, tn, fx, fy, cx, cy)
+                if c_new <= cost:
+                    for r in range(6):
+                        step = max(step, abs(d[r]))
+                    R, t, cost = Rn, tn, c_new
+                    lam = max(lam * 0.1, 1e-12)
+                    moved = True
+                    break
+                lam *= 10.0
+            if not moved or step < 1e-12:  # no step lowers the cost (the optimum to rounding), or converged
+                break
+        for r in range(3):
+            if not np.isfinite(t[r]):
+                return R, t, inl, Y, 2
+            for c in range(3):
+                if not np.isfinite(R[r, c]):
+                    return R, t, inl, Y, 2
+    return R, t, inl, Y, 0
+
+
+@kernel
+def _reprojection_cost(X, u, inl, R, t, fx, fy, cx, cy):
+    """Sum of the squared reprojection errors of the points ``inl`` marks (inf behind the camera)."""
+    s = 0.0
+    for k in range(X.shape[0]):
+        if not inl[k]:
+            continue
+        y0 = R[0, 0] * X[k, 0] + R[0, 1] * X[k, 1] + R[0, 2] * X[k, 2] + t[0]
+        y1 = R[1, 0] * X[k, 0] + R[1, 1] * X[k, 1] + R[1, 2] * X[k, 2] + t[1]
+        y2 = R[2, 0] * X[k, 0] + R[2, 1] * X[k, 1] + R[2, 2] * X[k, 2] + t[2]
+        if not y2 > 1e-3:
+            return np.inf
+        e0 = y0 / y2 * fx + cx - u[k, 0]
+        e1 = y1 / y2 * fy + cy - u[k, 1]
+        s += e0 * e0 + e1 * e1
+    return s
+
+
+@kernel
+def _solve_spd6(A, g, d):
+    """``d = -A⁻¹ g`` for a symmetric positive definite ``(6, 6)`` ``A`` by Cholesky (in place in
+    ``A``); False when ``A`` is not positive definite (or not finite)."""
+    for j in range(6):
+        s = A[j, j]
+        for k in range(j):
+            s -= A[j, k] * A[j, k]
+        if not s > 0.0:
+            return False
+        A[j, j] = np.sqrt(s)
+        for i in range(j + 1, 6):
+            s = A[i, j]
+            for k in range(j):
+                s -= A[i, k] * A[j, k]
+            A[i, j] = s / A[j, j]
+    for i in range(6):  # L z = -g
+        s = -g[i]
+        for k in range(i):
+            s -= A[i, k] * d[k]
+        d[i] = s / A[i, i]
+    for i in range(5, -1, -1):  # Lᵀ d = z
+        s = d[i]
+        for k in range(i + 1, 6):
+            s -= A[k, i] * d[k]
+        d[i] = s / A[i, i]
+    return True
+
+
+@kernel
+def _apply_left(R, t, d):
+    """``(exp(w) R, exp(w) t + v)`` for the step ``d = (v, w)``; ``exp`` by Rodrigues' formula
+    (the rotation of :func:`directfusion.geometry.so3_exp`, written out for the compiled solver)."""
+    w0, w1, w2 = d[3], d[4], d[5]
+    th2 = w0 * w0 + w1 * w1 + w2 * w2
+    if th2 < 1e-16:  # second-order series: exact to rounding for such steps
+        a, b = 1.0 - th2 / 6.0, 0.5 - th2 / 24.0
+    else:
+        th = np.sqrt(th2)
+        a, b = np.sin(th) / th, (1.0 - np.cos(th)) / th2
+    E = np.empty((3, 3))
+    E[0, 0] = 1.0 - b * (w1 * w1 + w2 * w2)
+    E[1, 1] = 1.0 - b * (w0 * w0 + w2 * w2)
+    E[2, 2] = 1.0 - b * (w0 * w0 + w1 * w1)
+    E[0, 1], E[1, 0] = -a * w2 + b * w0 * w1, a * w2 + b * w0 * w1
+    E[0, 2], E[2, 0] = a * w1 + b * w0 * w2, -a * w1 + b * w0 * w2
+    E[1, 2], E[2, 1] = -a * w0 + b * w1 * w2, a * w0 + b * w1 * w2
+    Rn = np.empty((3, 3))
+    tn = np.empty(3)
+    for r in range(3):
+        for c in range(3):
+            Rn[r, c] = E[r, 0] * R[0, c] + E[r, 1] * R[1, c] + E[r, 2] * R[2, c]
+        tn[r] = E[r, 0] * t[0] + E[r, 1] * t[1] + E[r, 2] * t[2] + d[r]
+    return Rn, tn
 
 
 def pnp_constraint(ref: OrbFeatures, cur: OrbFeatures, intrinsics: Intrinsics, T_cur_ref_guess: np.ndarray,
@@ -274,7 +442,7 @@ def pnp_constraint(ref: OrbFeatures, cur: OrbFeatures, intrinsics: Intrinsics, T
 
     Matching is guided by the guess ``T_cur_ref_guess`` (:func:`guided_matches`, the pose graph's
     current estimate); the pose is then refined by Levenberg-Marquardt on the matches within each
-    reprojection gate in turn (``gates_px``, coarse to fine), from the guess.
+    reprojection gate in turn (``gates_px``, coarse to fine), from the guess (:func:`_refine_pose`).
 
     Args:
         ref: features of the keyframe whose 3-D points are used (``points`` finite where it had depth).
@@ -286,26 +454,18 @@ def pnp_constraint(ref: OrbFeatures, cur: OrbFeatures, intrinsics: Intrinsics, T
     pairs = guided_matches(ref, cur, T_guess, intrinsics, radius_px)
     if len(pairs) < min_inliers:
         return None
-    X = ref.points[pairs[:, 0]].astype(np.float64)
-    u = cur.keypoints[pairs[:, 1]].astype(np.float64)
-    rvec = cv2.Rodrigues(T_guess[:3, :3])[0]
-    tvec = T_guess[:3, 3].reshape(3, 1).copy()
-    T = T_guess
-    idx = np.arange(len(X))
-    for gate in gates_px:
-        _, uv = _project(X, T, intrinsics)
-        idx = np.flatnonzero(np.linalg.norm(uv - u, axis=1) < gate)
-        if len(idx) < min_inliers:
-            return None
-        rvec, tvec = cv2.solvePnPRefineLM(X[idx], u[idx], intrinsics.K, None, rvec, tvec)
-        if not (np.all(np.isfinite(rvec)) and np.all(np.isfinite(tvec))):
-            return None
-        T = make_T(cv2.Rodrigues(rvec)[0], tvec.reshape(3))
-    Y, uv = _project(X, T, intrinsics)
-    idx = np.flatnonzero(np.linalg.norm(uv - u, axis=1) < gates_px[-1])
-    if len(idx) < min_inliers or len(idx) < min_inlier_ratio * len(pairs):
+    X = np.ascontiguousarray(ref.points[pairs[:, 0]], np.float64)
+    u = np.ascontiguousarray(cur.keypoints[pairs[:, 1]], np.float64)
+    R, t, inl, Y, status = _refine_pose(X, u, np.ascontiguousarray(T_guess[:3, :3]), T_guess[:3, 3].copy(),
+                                        float(intrinsics.fx), float(intrinsics.fy), float(intrinsics.cx),
+                                        float(intrinsics.cy), np.asarray(gates_px, np.float64), int(min_inliers),
+                                        _LM_ITERATIONS)
+    idx = np.flatnonzero(inl)
+    if status or len(idx) < min_inlier_ratio * len(pairs):
         return None
-    r2 = float(((uv[idx] - u[idx]) ** 2).sum())
+    T = make_T(R, t)
+    e = Y[idx, :2] / Y[idx, 2:3] * [intrinsics.fx, intrinsics.fy] + [intrinsics.cx, intrinsics.cy] - u[idx]
+    r2 = float((e**2).sum())
     sigma = max(float(np.sqrt(r2 / max(2 * len(idx) - 6, 1))), min_sigma_px)
     info = reprojection_information(Y[idx], intrinsics, sigma)
     return PnPConstraint(inv_T(T), info, int(len(idx)), int(len(pairs)), float(np.sqrt(r2 / len(idx))))

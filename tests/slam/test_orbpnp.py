@@ -8,7 +8,7 @@ import pytest
 
 from directfusion.camera import Intrinsics
 from directfusion.errors import TrackingError
-from directfusion.geometry import inv_T, make_T, se3_exp, se3_log
+from directfusion.geometry import inv_T, make_T, pose_delta, se3_exp, se3_log
 from directfusion.slam.orbpnp import guided_matches, pnp_constraint, reprojection_information, unroll_features
 from directfusion.slam.relocalise import OrbFeatures, orb_features
 
@@ -249,3 +249,76 @@ def test_guided_matches_choose_as_the_numpy_reference_with_ties_everywhere():
         assert got.dtype == np.int64 and np.array_equal(got, want), trial
         matched += len(want)
     assert matched > 300  # the scenes do match (the comparison is not between empty answers)
+
+
+def _pnp_reference(ref, cur, K, T_guess, gates=(8.0, 4.0, 2.0), min_inliers=30, min_ratio=0.3, min_sigma=0.5):
+    """The refinement of pnp_constraint in numpy and OpenCV (the compiled solver's reference):
+    the matches within each gate, then cv2.solvePnPRefineLM on them (with criteria tighter than its
+    default, which stops at a relative step of FLT_EPSILON); returns (T_cur_ref, inliers,
+    information, the last refinement's cost as a function of a pose) or None."""
+    pairs = guided_matches(ref, cur, T_guess, K)
+    X = ref.points[pairs[:, 0]].astype(np.float64)
+    u = cur.keypoints[pairs[:, 1]].astype(np.float64)
+
+    def project(T):
+        Y = X @ T[:3, :3].T + T[:3, 3]
+        uv = np.full((len(X), 2), np.inf)
+        ok = Y[:, 2] > 1e-3
+        uv[ok] = Y[ok, :2] / Y[ok, 2:3] * [K.fx, K.fy] + [K.cx, K.cy]
+        return Y, uv
+
+    rvec, tvec, T = cv2.Rodrigues(T_guess[:3, :3])[0], T_guess[:3, 3].reshape(3, 1).copy(), T_guess
+    tight = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 200, 1e-15)
+    for gate in gates:
+        fit = np.flatnonzero(np.linalg.norm(project(T)[1] - u, axis=1) < gate)
+        if len(fit) < min_inliers:
+            return None
+        rvec, tvec = cv2.solvePnPRefineLM(X[fit], u[fit], K.K, None, rvec, tvec, criteria=tight)
+        T = make_T(cv2.Rodrigues(rvec)[0], tvec.reshape(3))
+    Y, uv = project(T)
+    idx = np.flatnonzero(np.linalg.norm(uv - u, axis=1) < gates[-1])
+    if len(idx) < min_inliers or len(idx) < min_ratio * len(pairs):
+        return None
+    r2 = float(((uv[idx] - u[idx]) ** 2).sum())
+    sigma = max(float(np.sqrt(r2 / max(2 * len(idx) - 6, 1))), min_sigma)
+    # the cost the last refinement minimised (over the matches within the last gate before it)
+    return T, len(idx), reprojection_information(Y[idx], K, sigma), lambda P: float(((project(P)[1][fit] - u[fit]) ** 2).sum())
+
+
+def test_pnp_refinement_reaches_opencvs_levenberg_marquardt_optimum(views):
+    """The compiled gated Levenberg-Marquardt of pnp_constraint against the numpy + OpenCV chain it
+    replaces, on synthetic matches with 0.5 px noise and 15 % gross outliers from guesses about
+    1-2 cm and 0.3-0.9 deg off, and on the synthetic views (noisy depth, real ORB): the same
+    inliers, the same optimum of the same squared reprojection errors, the same information.
+    OpenCV's LM stops short of the optimum (its last steps fall below its threshold; up to 1.4e-6 m
+    and 4e-5 deg away on these cases, even with the tight criteria); the compiled solver goes on
+    while the cost falls, so its cost must be no higher, its pose within 1e-5 m and 1e-3 deg."""
+    rng = np.random.default_rng(5)
+    n = 250
+    cases = []
+    for trial in range(6):
+        X = np.column_stack([rng.uniform(-1, 1, n), rng.uniform(-0.7, 0.7, n), rng.uniform(1.5, 3.0, n)])
+        desc = rng.integers(0, 256, (n, 32), dtype=np.uint8)
+        T = make_T(cv2.Rodrigues(rng.normal(0, 0.05, 3))[0], rng.normal(0, 0.05, 3))
+        Y = X @ T[:3, :3].T + T[:3, 3]
+        uv = Y[:, :2] / Y[:, 2:3] * [K.fx, K.fy] + [K.cx, K.cy] + rng.normal(0, 0.5, (n, 2))
+        bad = rng.random(n) < 0.15
+        uv[bad] += rng.uniform(3, 6, (int(bad.sum()), 2)) * rng.choice([-1, 1], (int(bad.sum()), 2))
+        ref = OrbFeatures(np.zeros((n, 2), np.float32), desc, X)
+        cur = OrbFeatures(uv.astype(np.float32), desc, np.full((n, 3), np.nan))
+        scale = 1 + trial % 3
+        guess = se3_exp(np.r_[rng.normal(0, 0.005 * scale, 3), np.radians(rng.normal(0, 0.3 * scale, 3))]) @ T
+        cases.append((ref, cur, K, guess))
+    feats, poses, Kv = views
+    for a, b in ((0, 1), (1, 2), (0, 2)):
+        guess = se3_exp(np.array([0.01, -0.008, 0.005, 0.004, -0.006, 0.003])) @ inv_T(poses[b]) @ poses[a]
+        cases.append((feats[a], feats[b], Kv, guess))
+    for ref, cur, Kc, guess in cases:
+        pc, want = pnp_constraint(ref, cur, Kc, guess), _pnp_reference(ref, cur, Kc, guess)
+        assert pc is not None and want is not None
+        T_ref, inliers, info, cost = want
+        assert pc.inliers == inliers
+        assert cost(inv_T(pc.T_ref_cur)) <= cost(T_ref) * (1 + 1e-12)
+        dt, dr = pose_delta(pc.T_ref_cur @ T_ref)
+        assert dt < 1e-5 and dr < 1e-3, (dt, dr)
+        np.testing.assert_allclose(pc.information, info, rtol=1e-4, atol=1e-9 * np.abs(info).max())
