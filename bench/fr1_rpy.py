@@ -73,9 +73,10 @@ def load(data: Path, n: int = 100) -> Fr1Rpy:
     return Fr1Rpy(res.cloud, res.map.export(stable_only=False), res.poses, frames, und.intrinsics, cap.rig.depth_scale, cap.rig, fuse_s)
 
 
-def open3d_tsdf(s: Fr1Rpy):
+def open3d_tsdf(s: Fr1Rpy, trunc_voxels: float = 8.0):
     """Open3D's VoxelBlockGrid (tsdf, weight, colour; 1 cm, 16^3 blocks) of the same frames and
-    poses; returns ``(vbg, integrate_seconds)``."""
+    poses; returns ``(vbg, integrate_seconds)``. ``trunc_voxels``: the truncation in voxels
+    (Open3D's ``trunc_voxel_multiplier``; 8, its default, is the reference of issue 15)."""
     import open3d as o3d  # heavy: only the benches load it
     import open3d.core as o3c
 
@@ -99,8 +100,8 @@ def open3d_tsdf(s: Fr1Rpy):
         color = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(col)))
         ext = o3c.Tensor(inv_T(s.poses[i]), o3c.float64)
         t0 = time.perf_counter()
-        coords = vbg.compute_unique_block_coordinates(depth, K, ext, 1.0 / s.depth_scale, DEPTH_MAX_M)
-        vbg.integrate(coords, depth, color, K, K, ext, 1.0 / s.depth_scale, DEPTH_MAX_M)
+        coords = vbg.compute_unique_block_coordinates(depth, K, ext, 1.0 / s.depth_scale, DEPTH_MAX_M, trunc_voxels)
+        vbg.integrate(coords, depth, color, K, K, ext, 1.0 / s.depth_scale, DEPTH_MAX_M, trunc_voxels)
         t += time.perf_counter() - t0
     return vbg, t
 

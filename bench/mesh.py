@@ -13,7 +13,10 @@ median is taken mostly near the camera. The bench therefore also reports the sur
 weighted by their area (``radius^2``: the per-area figure comparable with the vertices'), both
 medians by range (distance to the nearest camera position of the trajectory), and which of the two
 meshes the measurements agree with: the median distance of the frames' depth points (3000 per
-frame, back-projected at the poses) to each mesh, over the points within 5 cm of both.
+frame, back-projected at the poses) to each mesh, over the points within 5 cm of both, overall and
+by range. And how much the reference itself moves with its one free setting: our vertices'
+median distance to Open3D's mesh integrated with a 4-voxel truncation instead of its default 8
+(a diagnostic of the reference, not the target figure).
 
     .venv/bin/python bench/mesh.py [--data ../shared/data] [--frames 100] [--png docs/mesh.png]
 
@@ -35,14 +38,19 @@ RANGES_M = ((0.0, 1.0), (1.0, 2.0), (2.0, 3.0), (3.0, 99.0))
 RAW_PER_FRAME = 3000
 
 
+def range_bins(rng: np.ndarray):
+    """``(name, mask)`` of the range bins ``RANGES_M`` ("a-b m", ">a m") of ranges ``rng``."""
+    for a, b in RANGES_M:
+        yield (f"{a:g}-{b:g} m" if b < 99 else f">{a:g} m"), (rng >= a) & (rng < b)
+
+
+def median_mm(d: np.ndarray) -> float:
+    return float(np.median(d) * 1e3) if len(d) else float("nan")
+
+
 def by_range(d: np.ndarray, rng: np.ndarray) -> dict:
     """``{"a-b m": {"share": ..., "median_mm": ...}}`` of distances ``d`` binned by range ``rng``."""
-    out = {}
-    for a, b in RANGES_M:
-        m = (rng >= a) & (rng < b)
-        name = f"{a:g}-{b:g} m" if b < 99 else f">{a:g} m"
-        out[name] = {"share": float(m.mean()), "median_mm": float(np.median(d[m]) * 1e3) if m.any() else float("nan")}
-    return out
+    return {name: {"share": float(m.mean()), "median_mm": median_mm(d[m])} for name, m in range_bins(rng)}
 
 
 def weighted_median(x: np.ndarray, w: np.ndarray) -> float:
@@ -123,6 +131,14 @@ def main() -> None:
     raw_ours = ours_scene.compute_distance(o3d.core.Tensor(pts)).numpy()
     raw_ref = scene.compute_distance(o3d.core.Tensor(pts)).numpy()
     both = (raw_ours < 0.05) & (raw_ref < 0.05)
+    raw_by_range = {name: {"share": float(m.mean()), "to_ours_mm": median_mm(raw_ours[both][m]),
+                           "to_open3d_mm": median_mm(raw_ref[both][m])}
+                    for name, m in range_bins(cams.query(pts[both])[0])}
+    vbg4, _ = open3d_tsdf(s, trunc_voxels=4.0)
+    ref4 = vbg4.extract_triangle_mesh(weight_threshold=1.0)
+    scene4 = o3d.t.geometry.RaycastingScene()
+    scene4.add_triangles(ref4.vertex.positions.to(o3d.core.float32), ref4.triangle.indices.to(o3d.core.uint32))
+    d_mesh4 = scene4.compute_distance(o3d.core.Tensor(mesh.vertices.astype(np.float32))).numpy()
     fig = {
         "faces": int(len(mesh.faces)), "vertices": int(len(mesh.vertices)),
         "median_vertex_to_open3d_mm": float(np.median(d_mesh) * 1e3),
@@ -135,6 +151,8 @@ def main() -> None:
         "depth_points_near_both": float(both.mean()),
         "median_depth_point_to_ours_mm": float(np.median(raw_ours[both]) * 1e3),
         "median_depth_point_to_open3d_mm": float(np.median(raw_ref[both]) * 1e3),
+        "depth_points_by_range": raw_by_range,
+        "median_vertex_to_open3d_trunc4_mm": float(np.median(d_mesh4) * 1e3),
         "open3d_faces": int(ref.triangle.indices.shape[0]), "surfels": len(s.cloud),
     }
     fig["faces_ok"] = fig["faces"] >= 20000
@@ -152,6 +170,10 @@ def main() -> None:
               f"surfels {u['share']:.2f}, median {u['median_mm']:.2f} mm")
     print(f"depth points ({fig['depth_points_near_both']:.2f} of them near both meshes): median distance to ours "
           f"{fig['median_depth_point_to_ours_mm']:.2f} mm, to Open3D's {fig['median_depth_point_to_open3d_mm']:.2f} mm")
+    for k, v in raw_by_range.items():
+        print(f"  range {k:>7}: {v['share']:.2f} of them, to ours {v['to_ours_mm']:.2f} mm, to Open3D's {v['to_open3d_mm']:.2f} mm")
+    print(f"reference's own spread: our vertices to Open3D's mesh with a 4-voxel truncation (default 8): "
+          f"{fig['median_vertex_to_open3d_trunc4_mm']:.2f} mm")
     if a.png:
         first = min(s.poses)
         T = s.poses[first].copy()
