@@ -3,7 +3,7 @@
     .venv/bin/python bench/decode.py [--data ../shared/data] [--frames 200] [--repeats 3]
 
 Ours: ``TumCapture.frame`` (:mod:`directfusion.io.images`: the file read, its checks, the PNG
-decoded by libpng through ``imagecodecs``, colour in RGB order). Anchor: what the anchor of
+inflated by libdeflate and unfiltered by a kernel, :mod:`directfusion.io.png`, colour in RGB order). Anchor: what the anchor of
 ``bench/reconstruct.py`` reads, ``cv2.imread`` of the colour PNG (BGR) and
 ``cv2.imread(IMREAD_UNCHANGED)`` of the depth PNG, with OpenCV's libpng. One thread each
 (``cv2.setNumThreads(1)``, as the tracker runs), CPU by ``time.process_time``, the two

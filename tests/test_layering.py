@@ -1,5 +1,5 @@
 """The package's layering, computed from the source: no import cycle between its rooms, the core
-depends on nothing above it, ``io/`` on the core alone.
+depends on nothing above it, ``io/`` on the core alone (and the kernel decorator, ``jit``).
 
 A room is a subpackage (``slam``, ``io``, ...; ``fixtures`` and ``targets`` too, installed as
 ``directfusion.fixtures`` / ``directfusion.targets`` from the repository's top level) or a
@@ -142,9 +142,14 @@ def test_the_core_imports_nothing_above_it():
     assert not bad, _report(edges, bad)
 
 
+#: what io/ may import besides the core: the kernel decorator (it imports nothing of the package;
+#: io/png.py's unfilter is a kernel)
+IO_ALSO = {"jit"}
+
+
 def test_io_imports_only_the_core():
     edges = imports()
-    bad = sorted((a, b) for a, b in edges if a == "io" and b not in CORE)
+    bad = sorted((a, b) for a, b in edges if a == "io" and b not in CORE | IO_ALSO)
     assert not bad, _report(edges, bad)
 
 

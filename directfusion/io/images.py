@@ -4,13 +4,14 @@ Errors name the file and say what is wrong with it (missing, empty, truncated, n
 bit depth, channel count or size). Writes are atomic and byte-deterministic (same array, same
 bytes), which resumable commands rely on.
 
-PNGs are decoded by libpng through ``imagecodecs`` rather than through OpenCV: the same pixels
-(the tests compare them), in RGB order already, faster on the 640x480 frames of an RGB-D capture
-(``bench/decode.py``), with the GIL released as OpenCV does, and every libpng error (a CRC
-mismatch, damaged compressed data) comes back as an exception: OpenCV's libpng prints its own
+PNGs in the layouts captures use (8/16-bit grey, RGB, RGBA, not interlaced) are decoded by
+:mod:`directfusion.io.png` (libdeflate and a compiled unfilter: the same pixels as libpng and OpenCV,
+the tests compare them, in less time, ``bench/decode.py``); the rest (palettes, 1-4 bit, interlaced)
+by libpng through ``imagecodecs``. Both release the GIL, as OpenCV does, and both report damaged
+data (a CRC mismatch, a damaged compressed stream) as an exception: OpenCV's libpng prints its own
 ``libpng error: ...`` lines on stderr before it gives up, which needed a walk over every chunk's
 CRC in Python before each decode to keep them off the terminal (and still let damaged data with
-valid CRCs through). Other formats go through OpenCV.
+valid CRCs through). Colour comes in RGB order. Other formats go through OpenCV.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ import numpy as np
 
 from directfusion.camera import image_size_problem
 from directfusion.errors import ImageError
+from directfusion.io import png
 from directfusion.io.atomic import atomic_write_bytes
 
 __all__ = ["read_image_bytes", "image_size", "read_color", "read_gray", "read_depth", "encode_png", "write_png", "write_color", "write_depth"]
@@ -141,7 +143,9 @@ def _decode(path: Path, shape: tuple[int, int] | None = None, what: str = "") ->
         raise ImageError(f"image header says {too_large}", path)
     if data.startswith(_PNG_SIG):
         try:
-            img = imagecodecs.png_decode(data)
+            img = png.decode(data) if png.decodes(data) else imagecodecs.png_decode(data)
+        except png.PngDataError as e:
+            raise ImageError(f"not a readable image: corrupt PNG ({e})", path) from None
         except (imagecodecs.PngError, UnicodeDecodeError):
             # libpng refused the data (a CRC mismatch, damaged compressed data). Its message is not
             # quoted: imagecodecs reads it after libpng left the function that formatted it, so it

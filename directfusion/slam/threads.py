@@ -5,8 +5,8 @@ Every hand-over is a :class:`Channel` (a bounded FIFO with one producer and one 
 and nobody reads another thread's private state. A thread owns what it created until it puts it
 into a channel; from then on the consumer owns it.
 
-* :class:`FrameReader` decodes the capture's frames ahead into its channel (PNG decoding by
-  libpng through imagecodecs, like OpenCV's for other formats, releases the GIL), or, with
+* :class:`FrameReader` decodes the capture's frames ahead into its channel (PNG decoding,
+  :mod:`directfusion.io.png`, releases the GIL, as OpenCV's does for other formats), or, with
   ``realtime``, plays them at the capture's clock into a one-frame slot where the newest frame
   replaces one not yet taken (a live camera's behaviour);
 * :class:`Worker` runs one step per item of its channel (local mapping, loop closing, the dense
