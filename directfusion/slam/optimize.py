@@ -2,8 +2,8 @@
 
 Same problem as :meth:`directfusion.slam.posegraph.PoseGraph.optimize` (its cost, its residual
 ``r_ij = log(Z_ij⁻¹ T_i⁻¹ T_j)``, right perturbations ``T ← T exp(δ)``, Cauchy loss on robust
-edges), solved the way a real-time back end needs it: the Jacobians are analytic, evaluated for all
-edges at once,
+edges), solved the way a real-time back end needs it: the Jacobians are analytic, and each edge's
+blocks of the normal equations are made in one compiled pass over the edges (:func:`_edge_blocks`),
 
     ∂r/∂δ_j = J_r⁻¹(r),    ∂r/∂δ_i = -J_r⁻¹(r) Ad(T_j⁻¹ T_i),    J_r⁻¹(r) ≈ I + ½ ad(r),
 
@@ -26,12 +26,13 @@ from typing import Iterable
 
 import numpy as np
 
-from directfusion.geometry import hat, orthonormalise, se3_exp, se3_log
+from directfusion.geometry import orthonormalise, se3_exp, se3_log
+from directfusion.jit import kernel
 from directfusion.slam.posegraph import Edge, PoseGraph, PoseGraphResult
 
 log = logging.getLogger(__name__)
 
-__all__ = ["optimize_pose_graph", "edge_residuals", "adjoints"]
+__all__ = ["optimize_pose_graph", "edge_residuals"]
 
 # unknowns (100 free keyframes) up to which the normal equations are solved dense: on one BLAS
 # thread (reconstruct runs on one, directfusion.blas) such a dense solve takes milliseconds, less
@@ -39,26 +40,84 @@ __all__ = ["optimize_pose_graph", "edge_residuals", "adjoints"]
 _DENSE_MAX = 600
 
 
-def adjoints(T: np.ndarray) -> np.ndarray:
-    """``(E, 6, 6)`` adjoints of poses ``(E, 4, 4)`` for translation-first twists."""
-    R, t = T[:, :3, :3], T[:, :3, 3]
-    Ad = np.zeros((len(T), 6, 6))
-    Ad[:, :3, :3] = R
-    Ad[:, :3, 3:] = hat(t) @ R
-    Ad[:, 3:, 3:] = R
-    return Ad
-
-
-def _jr_inv(r: np.ndarray) -> np.ndarray:
-    """``(E, 6, 6)`` first-order inverse right Jacobians ``I + ½ ad(r)`` of twists ``(E, 6)``."""
-    hv, hw = hat(0.5 * r[:, :3]), hat(0.5 * r[:, 3:])
-    J = np.zeros((len(r), 6, 6))
-    J[:, :3, :3] = hw
-    J[:, :3, 3:] = hv
-    J[:, 3:, 3:] = hw
-    d = np.arange(6)
-    J[:, d, d] += 1.0
-    return J
+@kernel
+def _edge_blocks(Ti, Tj, r, rw, L, w):
+    """Each edge's blocks of the normal equations, ``w Jᵢᵀ Jᵢ``, ``w Jⱼᵀ Jⱼ``, ``w Jᵢᵀ Jⱼ`` ``(E, 6, 6)``
+    and ``w Jᵢᵀ r̃``, ``w Jⱼᵀ r̃`` ``(E, 6)``, one pass over the edges: ``Jⱼ = L (I + ½ ad(r))`` (whitened
+    first-order inverse right Jacobian of the residual ``r``), ``Jᵢ = -Jⱼ Ad(Tⱼ⁻¹ Tᵢ)`` (translation-first
+    adjoint ``[[R, [t]ₓ R], [0, R]]``), ``r̃ = L r`` (``rw``), ``w`` the robust weight."""
+    E = r.shape[0]
+    Hii = np.empty((E, 6, 6))
+    Hjj = np.empty((E, 6, 6))
+    Hij = np.empty((E, 6, 6))
+    gi = np.empty((E, 6))
+    gj = np.empty((E, 6))
+    Jr = np.empty((6, 6))
+    Jj = np.empty((6, 6))
+    Ad = np.zeros((6, 6))
+    Ji = np.empty((6, 6))
+    R = np.empty((3, 3))
+    t = np.empty(3)
+    for e in range(E):
+        v0, v1, v2 = 0.5 * r[e, 0], 0.5 * r[e, 1], 0.5 * r[e, 2]
+        w0, w1, w2 = 0.5 * r[e, 3], 0.5 * r[e, 4], 0.5 * r[e, 5]
+        Jr[:] = 0.0
+        for d in range(6):
+            Jr[d, d] = 1.0
+        for o in (0, 3):  # [w/2]x on both diagonal blocks
+            Jr[o + 0, o + 1], Jr[o + 0, o + 2] = -w2, w1
+            Jr[o + 1, o + 0], Jr[o + 1, o + 2] = w2, -w0
+            Jr[o + 2, o + 0], Jr[o + 2, o + 1] = -w1, w0
+        Jr[0, 4], Jr[0, 5] = -v2, v1  # [v/2]x top right
+        Jr[1, 3], Jr[1, 5] = v2, -v0
+        Jr[2, 3], Jr[2, 4] = -v1, v0
+        for a in range(6):
+            for b in range(6):
+                s = 0.0
+                for k in range(6):
+                    s += L[e, a, k] * Jr[k, b]
+                Jj[a, b] = s
+        # Tj^-1 Ti: R = Rjᵀ Ri, t = Rjᵀ (ti - tj)
+        for a in range(3):
+            t[a] = Tj[e, 0, a] * (Ti[e, 0, 3] - Tj[e, 0, 3]) + Tj[e, 1, a] * (Ti[e, 1, 3] - Tj[e, 1, 3]) \
+                + Tj[e, 2, a] * (Ti[e, 2, 3] - Tj[e, 2, 3])
+            for b in range(3):
+                R[a, b] = Tj[e, 0, a] * Ti[e, 0, b] + Tj[e, 1, a] * Ti[e, 1, b] + Tj[e, 2, a] * Ti[e, 2, b]
+        for a in range(3):
+            for b in range(3):
+                Ad[a, b] = R[a, b]
+                Ad[3 + a, 3 + b] = R[a, b]
+        for b in range(3):  # [t]x R
+            Ad[0, 3 + b] = -t[2] * R[1, b] + t[1] * R[2, b]
+            Ad[1, 3 + b] = t[2] * R[0, b] - t[0] * R[2, b]
+            Ad[2, 3 + b] = -t[1] * R[0, b] + t[0] * R[1, b]
+        for a in range(6):
+            for b in range(6):
+                s = 0.0
+                for k in range(6):
+                    s += Jj[a, k] * Ad[k, b]
+                Ji[a, b] = -s
+        we = w[e]
+        for a in range(6):
+            si = 0.0
+            sj = 0.0
+            for k in range(6):
+                si += Ji[k, a] * rw[e, k]
+                sj += Jj[k, a] * rw[e, k]
+            gi[e, a] = we * si
+            gj[e, a] = we * sj
+            for b in range(6):
+                sii = 0.0
+                sjj = 0.0
+                sij = 0.0
+                for k in range(6):
+                    sii += Ji[k, a] * Ji[k, b]
+                    sjj += Jj[k, a] * Jj[k, b]
+                    sij += Ji[k, a] * Jj[k, b]
+                Hii[e, a, b] = we * sii
+                Hjj[e, a, b] = we * sjj
+                Hij[e, a, b] = we * sij
+    return Hii, Hjj, Hij, gi, gj
 
 
 def _relative(Ti: np.ndarray, Tj: np.ndarray) -> np.ndarray:
@@ -173,15 +232,9 @@ def optimize_pose_graph(
         w = np.ones(E)
         if any_robust:
             w[robust] = 1.0 / (1.0 + s[robust] / c2)
-        Jj = L @ _jr_inv(r)  # whitened d r / d delta_j
-        Ji = -(Jj @ adjoints(_relative(Tj, Ti)))
-        JiwT = (Ji * w[:, None, None]).transpose(0, 2, 1)
-        JjwT = (Jj * w[:, None, None]).transpose(0, 2, 1)
-        Hij = JiwT @ Jj
-        vals = np.concatenate([(JiwT @ Ji)[mi].ravel(), (JjwT @ Jj)[mj].ravel(), Hij[both].ravel(),
+        Hii, Hjj, Hij, gi, gj = _edge_blocks(Ti, Tj, r, np.ascontiguousarray(rw), L, w)
+        vals = np.concatenate([Hii[mi].ravel(), Hjj[mj].ravel(), Hij[both].ravel(),
                                Hij[both].transpose(0, 2, 1).ravel()])
-        gi = (JiwT @ rw[:, :, None])[:, :, 0]
-        gj = (JjwT @ rw[:, :, None])[:, :, 0]
         g = np.bincount(grows, weights=np.concatenate([gi[mi].ravel(), gj[mj].ravel()]), minlength=n)
         if dense:
             Hd = np.bincount(flat, weights=vals, minlength=n * n).reshape(n, n)

@@ -74,26 +74,60 @@ def test_sparse_and_dense_normal_equations_agree(monkeypatch):
         np.testing.assert_allclose(r_sparse.poses[k], r_dense.poses[k], atol=1e-7)
 
 
-def test_jacobians_match_finite_differences():
-    """The solver's edge Jacobians (first-order inverse right Jacobian) against central differences."""
-    from directfusion.slam.optimize import _jr_inv, adjoints
+def _edge_blocks_reference(Ti, Tj, r, rw, L, w):
+    """Plain numpy edge blocks of the normal equations (the compiled _edge_blocks' reference):
+    Jⱼ = L (I + ½ ad(r)), Jᵢ = -Jⱼ Ad(Tⱼ⁻¹ Tᵢ), then w Jᵀ J and w Jᵀ r̃ by stacked products."""
+    from directfusion.geometry import hat
+
+    E = len(r)
+    Jr = np.zeros((E, 6, 6))
+    Jr[:, :3, :3] = Jr[:, 3:, 3:] = hat(0.5 * r[:, 3:])
+    Jr[:, :3, 3:] = hat(0.5 * r[:, :3])
+    Jr[:, np.arange(6), np.arange(6)] += 1.0
+    T = np.linalg.inv(Tj) @ Ti
+    R, t = T[:, :3, :3], T[:, :3, 3]
+    Ad = np.zeros((E, 6, 6))
+    Ad[:, :3, :3] = Ad[:, 3:, 3:] = R
+    Ad[:, :3, 3:] = hat(t) @ R
+    Jj = L @ Jr
+    Ji = -(Jj @ Ad)
+    JiwT = (Ji * w[:, None, None]).transpose(0, 2, 1)
+    JjwT = (Jj * w[:, None, None]).transpose(0, 2, 1)
+    return (JiwT @ Ji, JjwT @ Jj, JiwT @ Jj, (JiwT @ rw[:, :, None])[:, :, 0], (JjwT @ rw[:, :, None])[:, :, 0]), Ji, Jj
+
+
+def test_edge_blocks_match_the_numpy_reference_and_finite_differences():
+    """The compiled normal-equation blocks against the numpy products they replace (to rounding:
+    1e-12 of the block's scale, the sums run in another order), and the Jacobians they are made
+    of (first-order inverse right Jacobian) against central differences of the residual."""
+    from directfusion.slam.optimize import _edge_blocks
 
     rng = np.random.default_rng(3)
-    Ti = se3_exp(rng.normal(0, 0.5, 6))
-    Tj = se3_exp(rng.normal(0, 0.5, 6))
-    Z = inv_T(Ti) @ Tj @ se3_exp(rng.normal(0, 0.02, 6))  # near the optimum: small residual
-    Zinv = inv_T(Z)[None]
-    r0 = edge_residuals(Ti[None], Tj[None], Zinv)
-    Jj = _jr_inv(r0)[0]
-    Ji = -Jj @ adjoints((inv_T(Tj) @ Ti)[None])[0]
+    E = 20
+    Ti = se3_exp(rng.normal(0, 0.5, (E, 6)))
+    Tj = se3_exp(rng.normal(0, 0.5, (E, 6)))
+    Z = np.linalg.inv(Ti) @ Tj @ se3_exp(rng.normal(0, 0.02, (E, 6)))  # near the optimum: small residual
+    Zinv = np.linalg.inv(Z)
+    A = rng.normal(0, 1, (E, 6, 6))
+    L = np.ascontiguousarray(np.linalg.cholesky(A @ A.transpose(0, 2, 1) + 6 * np.eye(6)).transpose(0, 2, 1))
+    w = rng.uniform(0.1, 1.0, E)
+    r = edge_residuals(Ti, Tj, Zinv)
+    rw = np.ascontiguousarray((L @ r[:, :, None])[:, :, 0])
+    got = _edge_blocks(Ti, Tj, r, rw, L, w)
+    want, Ji, Jj = _edge_blocks_reference(Ti, Tj, r, rw, L, w)
+    for g_, w_ in zip(got, want):
+        np.testing.assert_allclose(g_, w_, rtol=0, atol=1e-12 * np.abs(w_).max())
     h = 1e-6
-    for k in range(6):
-        d = np.zeros(6)
-        d[k] = h
-        fd_j = (edge_residuals(Ti[None], (Tj @ se3_exp(d))[None], Zinv) - edge_residuals(Ti[None], (Tj @ se3_exp(-d))[None], Zinv))[0] / (2 * h)
-        fd_i = (edge_residuals((Ti @ se3_exp(d))[None], Tj[None], Zinv) - edge_residuals((Ti @ se3_exp(-d))[None], Tj[None], Zinv))[0] / (2 * h)
-        np.testing.assert_allclose(Jj[:, k], fd_j, atol=2e-4)  # first order in |r| ~ 0.03
-        np.testing.assert_allclose(Ji[:, k], fd_i, atol=2e-4)
+    for e in range(3):
+        for k in range(6):
+            d = np.zeros(6)
+            d[k] = h
+            fd_j = (edge_residuals(Ti[e:e + 1], (Tj[e] @ se3_exp(d))[None], Zinv[e:e + 1])
+                    - edge_residuals(Ti[e:e + 1], (Tj[e] @ se3_exp(-d))[None], Zinv[e:e + 1]))[0] / (2 * h)
+            fd_i = (edge_residuals((Ti[e] @ se3_exp(d))[None], Tj[e:e + 1], Zinv[e:e + 1])
+                    - edge_residuals((Ti[e] @ se3_exp(-d))[None], Tj[e:e + 1], Zinv[e:e + 1]))[0] / (2 * h)
+            np.testing.assert_allclose(Jj[e][:, k], L[e] @ fd_j, atol=2e-4 * np.abs(L[e]).max())  # first order in |r| ~ 0.03
+            np.testing.assert_allclose(Ji[e][:, k], L[e] @ fd_i, atol=2e-4 * np.abs(L[e]).max())
 
 
 def test_window_optimisation_moves_only_free_nodes():
