@@ -11,7 +11,7 @@ time of every surfel is known), and the keyframe it is anchored to. Per frame
    projected into the grid (the index map: one cell per grid pixel);
 3. surfels whose depth and normal agree with their cell's measurement are candidates; the most
    confident one per cell is updated by confidence-weighted averaging (position, normal, colour,
-   radius; the radius guard keeps far views from blurring close ones), in the worker thread;
+   radius; the radius guard keeps far views from blurring close ones), in place;
    unstable candidates that lose to it are its duplicates and are merged into it (removed);
 4. cells without a match (and not next to a matched cell of consistent depth) spawn new unstable
    surfels;
@@ -20,11 +20,12 @@ time of every surfel is known), and the keyframe it is anchored to. Per frame
    maintenance, which runs at the start of the next :meth:`integrate` (overlapping that frame's
    measurement) or before any read of the map, whichever comes first.
 
-Every step is vectorised over pixels and surfels, and its cost depends on the surfels in view (plus
-a bounded sweep of ``storage.sweep_blocks`` blocks, and a test of each block's box), not on the size of
-the map. The map is read once per frame (two 16-byte-word gathers of the candidates, see
-:mod:`directfusion.surfel.store`) and written once (three word scatters of the updated surfels);
-the measurement arrives in the same word layout, in world coordinates.
+Every step is one pass over pixels or surfels (steps 2, 3 and the corrections are compiled
+kernels, :mod:`directfusion.surfel.map_kernels`, reading and writing the map's 16-byte word
+groups in place, see :mod:`directfusion.surfel.store`; the rest vectorised numpy), and its cost
+depends on the surfels in view (plus a bounded sweep of ``storage.sweep_blocks`` blocks, and a test
+of each block's box), not on the size of the map. The measurement arrives in the same word layout,
+in world coordinates.
 
 Thread safety: every public method (``integrate``, ``export``, ``render``, ``surfel_arrays``,
 ``counts``, ``add_surfels``, ``apply_anchor_corrections``) takes the map's lock, so a fusion thread
@@ -49,6 +50,7 @@ from directfusion.camera import Intrinsics
 from directfusion.errors import DirectFusionError, RigError
 from directfusion.geometry import as_rigid
 from directfusion.io.ply import SurfelCloud
+from directfusion.surfel import map_kernels as mk
 from directfusion.surfel.alloc import keep_freed_memory
 from directfusion.surfel.config import FusionConfig
 from directfusion.surfel.measurement import Measurement, check_frame, measure
@@ -89,9 +91,8 @@ class FrameStats:
     stable: int = 0
     #: milliseconds per stage: maintain (the previous frame's, while the measurement thread
     #: works), project, measure (with threads=2: the wait for the measurement thread after
-    #: projecting, or the measurement itself if the thread had not started it), associate, add
-    #: (incl. coverage; the averaging runs meanwhile in the worker), update (the wait for the
-    #: averaging, or the averaging itself if the worker had not started it)
+    #: projecting, or the measurement itself if the thread had not started it), associate,
+    #: update (the averaging), add (removals, coverage and the new surfels)
     stage_ms: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
@@ -298,11 +299,9 @@ class SurfelMap:
         """Surfels that can be visible from ``T``: blocks meeting the frustum, projected into the grid.
 
         Returns the blocks, their live rows, the indices ``sel`` of the rows projecting into the
-        grid, their cells and depths, and the rows' ``pc`` and ``nt`` words (position and
-        confidence, normal and last tick: ``(M, 4)``, see :mod:`directfusion.surfel.store`), the
-        only gathers from the map that association needs, with their confidences and last ticks
-        (``conf``, ``last``). Reads the map only (and needs no measurement: with threads=2 it
-        runs while the frame is measured).
+        grid, their cells and depths, and the rows' confidences and last ticks (``conf``,
+        ``last``, for the maintenance of this frame). Reads the map only (and needs no
+        measurement: with threads=2 it runs while the frame is measured).
         """
         cfg, store, intr = self.config, self.store, self.intrinsics
         s = cfg.stride
@@ -314,36 +313,19 @@ class SurfelMap:
         if not len(rows):
             e = np.zeros(0, np.int64)
             return {"blocks": blocks, "rows": rows, "sel": e, "cell": e, "z": np.zeros(0, np.float32)}
-        pc = store.gather("pc", rows)
-        # grid coordinates times depth, and depth: one 4x5 transform of the (position, confidence)
-        # words (OpenCV's 4-channel path): (u z, v z, z, confidence), u and v in cells (+ 0.5)
+        # grid coordinates times depth, and depth: one 3x5 transform of the (position, confidence)
+        # words, (u z, v z, z), u and v in cells (+ 0.5)
         Rt = T[:3, :3].T
         q = -Rt @ T[:3, 3]
         fu, cu = intr.fx / s, (intr.cx - phase) / s + 0.5
         fv, cv = intr.fy / s, (intr.cy - phase) / s + 0.5
-        A = np.zeros((4, 5))
+        A = np.zeros((3, 5))
         A[0, :3], A[0, 4] = fu * Rt[0] + cu * Rt[2], fu * q[0] + cu * q[2]
         A[1, :3], A[1, 4] = fv * Rt[1] + cv * Rt[2], fv * q[1] + cv * q[2]
         A[2, :3], A[2, 4] = Rt[2], q[2]
-        A[3, 3] = 1.0
-        uvz = cv2.transform(pc.reshape(len(rows), 1, 4), A.astype(np.float32)).reshape(len(rows), 4)
-        z = uvz[:, 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            iz = np.float32(1.0) / z
-            u = uvz[:, 0] * iz
-            v = uvz[:, 1] * iz
-        inb = z > np.float32(1e-6)
-        inb &= u >= 0
-        inb &= u < Ws
-        inb &= v >= 0
-        inb &= v < Hs
-        sel = np.flatnonzero(inb)
-        cell = np.take(v, sel).astype(np.int64)
-        cell *= Ws
-        cell += np.take(u, sel).astype(np.int64)
-        nt = store.gather("nt", rows)
-        return {"blocks": blocks, "rows": rows, "sel": sel, "cell": cell, "z": np.take(z, sel), "pc": pc, "nt": nt,
-                "conf": np.ascontiguousarray(pc[:, 3]), "last": nt.view(np.int32)[:, 3]}
+        nt_bits = store.groups["nt"].view(np.int32)
+        sel, cell, z, conf, last = mk.project(rows, store.groups["pc"], nt_bits, A.astype(np.float32), Ws, Hs)
+        return {"blocks": blocks, "rows": rows, "sel": sel, "cell": cell, "z": z, "conf": conf, "last": last}
 
     def _fuse(self, m: Measurement, proj: dict, T: np.ndarray, tick: int, ts: float, anchor: int, st: FrameStats) -> None:
         cfg, store = self.config, self.store
@@ -360,77 +342,41 @@ class SurfelMap:
         thr = np.float32(cfg.stable_confidence)
         blocks, rows = proj["blocks"], proj["rows"]
         st.blocks, st.candidates = len(blocks), len(rows)
-        best = np.full(Hs * Ws, -1, np.int64)
         matched = np.zeros(Hs * Ws, bool)
-        sel = np.zeros(0, np.int64)
+        sel = cell = wj = dup = vj = np.zeros(0, np.int64)
         conf_all = last_all = None
-        vj = wj = np.zeros(0, np.int64)
         if len(rows):
-            # 2. association: the surfels' cells, gated on depth and normal (per-cell bounds from
-            #    the measurement: each test is one gather and one comparison). Surfels behind the
-            #    measured surface (occluded) or in cells without depth neither match nor violate
-            #    free space; indices j below are into the projected surfels ``sel``
+            # 2. association (mk.associate): the surfels' cells, gated on depth and normal against
+            #    the measurement's per-cell bounds; one winner per cell, the most confident. Surfels
+            #    behind the measured surface (occluded) or in cells without depth neither match nor
+            #    violate free space; indices j below are into the projected surfels ``sel``
             sel, cell, z = proj["sel"], proj["cell"], proj["z"]
-            front = z < np.take(m.z_far, cell)
-            st.projected = int(np.count_nonzero(front))
-            nt_all, conf_all, last_all = proj["nt"], proj["conf"], proj["last"]
-            front &= z > np.take(m.z_near, cell)
-            dj = np.flatnonzero(front)  # depth within the gate of a valid cell
-            cdj = np.take(cell, dj)
-            ns = _rows4(nt_all, np.take(sel, dj))  # surfel and measured normals, world frame
-            mn = _rows4(m.words["nt"], cdj)
-            cosang = ns[:, 0] * mn[:, 0]
-            cosang += ns[:, 1] * mn[:, 1]
-            cosang += ns[:, 2] * mn[:, 2]
-            okm = np.flatnonzero(cosang > self._cos_normal)
-            okj, cok = np.take(dj, okm), np.take(cdj, okm)
-            # one winner per cell: the most confident consistent surfel (the bits of floats >= 0
-            #    order like the floats; the low 32 bits index the projected surfels)
-            sok = np.take(sel, okj)
-            key = np.take(conf_all, sok).view(np.int32).astype(np.int64)
-            key <<= 32
-            key |= okj
-            np.maximum.at(best, cok, key)
-            won = np.take(best, cok) == key
-            wj = okj[won]  # increasing: the winners in row order
-            pw = okm[won]
-            mnt, snt = _rows4(mn, pw), _rows4(ns, pw)  # their measured and own nt words, gathered above
+            conf_all, last_all = proj["conf"], proj["last"]
+            st.projected, wj, matched, dup, vj = mk.associate(
+                rows, sel, cell, z, conf_all.view(np.int32), conf_all, store.groups["nt"], m.z_far, m.z_near,
+                m.z_free, m.words["nt"], self._cos_normal, np.ascontiguousarray(R[:, 2]),
+                np.float32(cfg.violation_min_normal_z), thr)
         lap("associate")
 
-        # 3. update the winners, in row order, so that the writes into the map are sequential
-        #    (as soon as they are known: duplicates and free-space violations follow meanwhile)
-        job = blended = None
+        # 3. update the winners in place (distinct rows, in row order): the averaging, the tick,
+        #    their blocks' bounds
         swj = np.take(sel, wj)
-        if len(wj):
-            urows, ucells = np.take(rows, swj), np.take(cell, wj)
-            words = (_rows4(proj["pc"], swj), snt, store.gather("cr", urows), mnt)
-            # the averaging runs in the worker thread while this one handles violations and new
-            # surfels. It is a pure function of copies (the winners' words, the measurement) and
-            # returns the new words, which this thread writes back afterwards: the worker never
-            # touches the store, so it cannot race the removals or a reallocation meanwhile
-            pool = self._worker()
-            if pool is not None:
-                job = pool.submit(self._blend, m, ucells, tick, words)
-            else:
-                blended = self._blend(m, ucells, tick, words)
         st.matched = len(wj)
-        if len(rows):  # (the rest of the association, while the worker averages)
-            matched[cok[won]] = True
-            lost = sok[~won]
-            # free-space violations: in front of everything measured around the cell (and of the
-            # cell's own depth) by more than the gate (so not a match), facing the camera
-            vj = np.flatnonzero(z < np.take(m.z_free, cell))
-            if len(vj):
-                nv = _rows4(nt_all, np.take(sel, vj))
-                nz = nv[:, 0] * R[0, 2] + nv[:, 1] * R[1, 2] + nv[:, 2] * R[2, 2]  # camera-frame normal z
-                vj = vj[-nz > np.float32(cfg.violation_min_normal_z)]
+        if len(wj):
+            g = store.groups
+            self._n_stable += mk.blend(g["pc"], g["nt"], g["nt"].view(np.int32), g["cr"], np.take(rows, swj),
+                                       m.words["pc"], m.words["nt"], m.words["cr"], np.take(cell, wj),
+                                       np.float32(cfg.radius_update_ratio), tick, thr, store.bmin, store.bmax,
+                                       store.B)
+        lap("update")
         # unstable surfels that agree with their cell's measurement but lost to a more confident
         # one are duplicates of it (they would never be updated again): merged into it, i.e. removed
-        if len(wj) and cfg.merge_duplicates:
-            dup = lost[np.take(conf_all, lost) < thr]
+        if len(dup) and cfg.merge_duplicates:
             st.removed_duplicate = store.remove(np.take(rows, dup), unique=True)
 
-        # 4. free-space violators: unstable ones go, stable ones lose that measurement's confidence
+        # 4. free-space violators (in front of everything measured around the cell, and of the
+        #    cell's own depth, by more than the gate, facing the camera): unstable ones go, stable
+        #    ones lose that measurement's confidence
         if len(vj):
             svj = np.take(sel, vj)
             c = np.take(conf_all, svj)
@@ -450,15 +396,6 @@ class SurfelMap:
             self._add(m, nc, tick, anchor)
         st.new = len(nc)
         lap("add")
-        if job is not None:  # (run here if the worker has not started it)
-            blended = self._blend(m, ucells, tick, words) if job.cancel() else job.result()
-        if blended is not None:
-            n_stable, new_words = blended
-            for g, v in zip(("pc", "nt", "cr"), new_words):
-                store.scatter(g, urows, v)
-            self._n_stable += n_stable
-            store.extend_bounds(*store.block_bounds(urows, new_words[0][:, 0:3].T))
-        lap("update")  # with threads=2: the wait for the averaging after the new surfels
 
         # 6. maintenance (see _maintain), deferred to the start of the next integrate, where it
         #    overlaps the next frame's measurement, or to the next read of the map
@@ -492,39 +429,6 @@ class SurfelMap:
         compacted = store.compact(np.concatenate([blocks, sweep]), cfg.storage.compact_below)
         if st is not None:
             st.removed_unstable, st.compacted = removed, compacted
-
-    def _blend(self, m: Measurement, cells: np.ndarray, tick: int, words):
-        """Confidence-weighted averaging of surfels' words with the measurements of ``cells``.
-
-        ``x <- x + w (x_meas - x)`` with ``w = a / (c + a)`` (``c`` the surfel's confidence, ``a``
-        the measurement's), for position, normal (renormalised), colour and radius; ``w = 0``
-        when the measurement's radius exceeds ``radius_update_ratio`` times the surfel's. Works on
-        the surfels' three word groups and the cells' measured ``nt`` words (``words``: copies of
-        ``pc``, ``nt``, ``cr`` and ``mnt``, updated in place). Reads nothing of the map and writes
-        nothing (it runs in the worker thread): returns the number of surfels that became stable
-        and the new ``(pc, nt, cr)`` words, which the caller writes back.
-        """
-        cfg = self.config
-        pc, nt, cr, mnt = words
-        # the measurements' words: world point + weight, world normal, colour + radius
-        mpc, mcr = _rows4(m.words["pc"], cells), _rows4(m.words["cr"], cells)
-        c = pc[:, 3].copy()
-        a = mpc[:, 3]
-        cn = c + a
-        w = a / cn
-        w[mcr[:, 3] > np.float32(cfg.radius_update_ratio) * cr[:, 3]] = 0
-        W = cv2.merge([w, w, w, w]).reshape(len(w), 4)  # (numpy's broadcasting over 4 words is slow)
-        for x, meas in ((pc, mpc), (nt, mnt), (cr, mcr)):  # x += w (meas - x), all four words
-            meas -= x
-            meas *= W
-            x += meas
-        inv = np.float32(1) / np.maximum(np.sqrt(nt[:, 0] * nt[:, 0] + nt[:, 1] * nt[:, 1] + nt[:, 2] * nt[:, 2]),
-                                         np.float32(1e-12))
-        for k in range(3):
-            nt[:, k] *= inv
-        pc[:, 3] = cn  # the confidence adds up (the radius, the fourth word of cr, is blended)
-        nt.view(np.int32)[:, 3] = tick
-        return int(np.count_nonzero((c < cfg.stable_confidence) & (cn >= cfg.stable_confidence))), (pc, nt, cr)
 
     def _add(self, m: Measurement, cells: np.ndarray, tick: int, anchor: int) -> None:
         """New surfels from the measurements of ``cells`` (their words as they are, ticked now)."""
@@ -588,12 +492,10 @@ class SurfelMap:
         move; the bounds of the blocks holding moved surfels are refreshed. Returns the number of
         surfels moved.
 
-        Finding the moved surfels reads one anchor per live surfel (a table look-up from anchor to
-        correction, so the cost does not grow with the number of corrections); only the moved
-        ones are gathered, transformed (each correction's coefficients gathered per surfel, no
-        per-surfel matrices) and written back, two 16-byte-word scatters, and only their blocks'
-        bounds are recomputed: a correction of the few keyframes local mapping moved touches
-        their surfels, not the map.
+        One pass over the map's rows (:func:`~directfusion.surfel.map_kernels.move_anchored`): a
+        table look-up from each live surfel's anchor to its correction, so the cost does not grow
+        with the number of corrections; only the moved surfels are transformed, in place, and only
+        their blocks' bounds are recomputed.
         """
         if not corrections:
             return 0
@@ -602,36 +504,16 @@ class SurfelMap:
         with self._lock:
             self._maintain()
             store = self.store
-            rows = store.all_rows()
-            if not len(rows):
-                return 0
-            anc = store.fields["anchor"][rows]
-            lo, hi = int(anc.min()), int(anc.max())
-            use = (keys >= lo) & (keys <= hi)
-            if not use.any():
-                return 0
-            lut = np.full(hi - lo + 1, -1, np.int32)  # anchor - lo -> index into keys (-1: not corrected)
-            lut[keys[use] - lo] = np.flatnonzero(use)
-            anc -= lo
-            idx = np.take(lut, anc)
-            hit = np.flatnonzero(idx >= 0)
-            if not len(hit):
-                return 0
-            rows, idx = np.take(rows, hit), np.take(idx, hit)  # rows stay increasing
-            coef = Ts[:, :3, :].reshape(len(Ts), 12)
-            c = [np.take(coef[:, k], idx) for k in range(12)]  # R row-major (r00 r01 r02 t0 r10 ...)
-            pc, nt = store.gather("pc", rows), store.gather("nt", rows)
-            p = pc[:, 0:3].T.astype(np.float64)
-            n = nt[:, 0:3].T.astype(np.float64)
-            for k in range(3):
-                r0, r1, r2, t = c[4 * k : 4 * k + 4]
-                pc[:, k] = r0 * p[0] + r1 * p[1] + r2 * p[2] + t
-                nt[:, k] = r0 * n[0] + r1 * n[1] + r2 * n[2]
-            store.scatter("pc", rows, pc)
-            store.scatter("nt", rows, nt)
-            b = rows // store.B
-            store.refresh_bounds(b[np.r_[True, b[1:] != b[:-1]]])
-            return int(len(rows))
+            lo = int(keys[0])
+            lut = np.full(int(keys[-1]) - lo + 1, -1, np.int64)  # anchor - lo -> index into keys (-1: not corrected)
+            lut[keys - lo] = np.arange(len(keys))
+            coef = np.ascontiguousarray(Ts[:, :3, :].reshape(len(Ts), 12))  # R row-major (r00 r01 r02 t0 r10 ...)
+            g = store.groups
+            moved, touched = mk.move_anchored(store.fields["alive"], store.fields["anchor"], g["pc"], g["nt"],
+                                              store.n_blocks_used * store.B, store.B, lo, lut, coef)
+            if moved:
+                store.refresh_bounds(np.flatnonzero(touched))
+            return int(moved)
 
     # -- output ------------------------------------------------------------------------------
     def _select(self, stable_only: bool) -> np.ndarray:
