@@ -32,6 +32,7 @@ import numpy as np
 
 from directfusion.camera import Intrinsics
 from directfusion.errors import TrackingError
+from directfusion.jit import kernel
 from directfusion.slam.pyramid import ImagePyramid, intensity_pyramid, pyramid_intrinsics
 
 __all__ = ["Lens", "DistortedImage", "LensView", "PreparedFrame", "FramePreparer"]
@@ -256,25 +257,18 @@ class FramePreparer:
         return z
 
     def _depth_raw_u16(self, depth: np.ndarray, depth_scale: float) -> tuple[np.ndarray, int]:
-        """:meth:`depth_raw` of uint16 depth and the number of valid pixels.
-
-        Streaming OpenCV passes, no gather: the raw values in range (``[lo, hi]``, the raw values
-        whose metres ``raw * scale`` lie in ``[min_depth, max_depth]``) as a mask, which also gives
-        the count; ``raw * scale`` in float32 (OpenCV scales in double and rounds once, as
-        ``float32(raw * scale)`` does); NaN written where the mask is off.
-        """
+        """:meth:`depth_raw` of uint16 depth and the number of valid pixels: one pass
+        (:func:`_metres_u16`) over the raw values in range (``[lo, hi]``, the raw values whose
+        metres ``raw * scale`` lie in ``[min_depth, max_depth]``)."""
         rng = self._ranges.get(depth_scale)
         if rng is None:
             metres = np.arange(65536, dtype=np.float64) * depth_scale
             ok = np.flatnonzero((metres >= self.min_depth) & (metres <= self.max_depth))  # contiguous: raw * scale is monotone
             rng = self._ranges.setdefault(depth_scale, (int(ok[0]), int(ok[-1])) if len(ok) else (1, 0))
         lo, hi = rng
-        if lo > hi:
-            return np.full(depth.shape, np.nan, np.float32), 0
-        valid = cv2.inRange(depth, lo, hi)
-        z = cv2.multiply(depth, float(depth_scale), dtype=cv2.CV_32F)
-        cv2.add(z, _NAN, dst=z, mask=cv2.bitwise_not(valid))
-        return z, cv2.countNonZero(valid)
+        z = np.empty(depth.shape, np.float32)
+        valid = _metres_u16(np.ascontiguousarray(depth).reshape(-1), float(depth_scale), lo, hi, z.reshape(-1))
+        return z, valid
 
     def undistort(self, image: np.ndarray, linear: bool = True) -> np.ndarray:
         """Resample a recorded float32 image into the pinhole camera (bilinear, or nearest for
@@ -321,3 +315,18 @@ class FramePreparer:
         g1 = cv2.remap(half, self._m1x, self._m1y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=_NAN)
         images = [DistortedImage(g, self.lens)] + intensity_pyramid(g1, n_levels - 1, self.method)
         return PreparedFrame(images, DistortedImage(z, self.lens), share, self.levels, self, _raw8=g8)
+
+
+@kernel
+def _metres_u16(raw, scale, lo, hi, out):
+    """``out = float32(raw * scale)`` where ``lo <= raw <= hi``, NaN elsewhere (all ``(N,)``);
+    returns the number of valid values. ``raw * scale`` in float64, rounded once."""
+    valid = 0
+    for i in range(raw.size):
+        d = raw[i]
+        if lo <= d <= hi:
+            out[i] = np.float32(d * scale)
+            valid += 1
+        else:
+            out[i] = np.nan
+    return valid

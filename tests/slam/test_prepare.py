@@ -152,3 +152,21 @@ def test_keyframe_gray_is_made_on_first_use():
     assert np.abs(g.astype(int) - f.gray8().astype(int))[seen].max() <= 2
     kf.gray = None
     assert kf.evicted and kf.gray is None
+
+
+@pytest.mark.parametrize("scale", [1 / 5000, 1e-3, 1 / 1000.5])
+def test_uint16_depth_to_metres_matches_numpy(scale):
+    """The one-pass kernel against numpy: ``float32(raw * scale)`` in range, NaN outside, and the count."""
+    prep = FramePreparer(FR1, 3, min_depth=0.1, max_depth=8.0)
+    rng = np.random.default_rng(1)
+    raw = rng.integers(0, 65536, (480, 640)).astype(np.uint16)
+    raw[:10] = 0
+    metres = raw.astype(np.float64) * scale
+    want = np.where((metres >= 0.1) & (metres <= 8.0), metres.astype(np.float32), np.float32(np.nan))
+    lo, hi = np.flatnonzero((np.arange(65536) * scale >= 0.1) & (np.arange(65536) * scale <= 8.0))[[0, -1]]
+    raw[10, :4] = (lo - 1, lo, hi, hi + 1)  # the range's edges
+    want[10, :4] = (np.nan, np.float32(lo * scale), np.float32(hi * scale), np.nan)
+    z, valid = prep._depth_raw_u16(raw, scale)
+    np.testing.assert_array_equal(z, want)
+    assert z.dtype == np.float32 and valid == int(np.count_nonzero(~np.isnan(want)))
+    np.testing.assert_array_equal(prep.depth_raw(raw[::2, ::3], scale), want[::2, ::3])  # a strided view
