@@ -1,8 +1,11 @@
-"""Shared by the CLI tests: a failed command failed cleanly, wrote nothing, changed nothing; small captures."""
+"""Shared by the CLI tests: a failed command failed cleanly, wrote nothing, changed nothing; small captures;
+what a Rerun recording holds."""
 
 from __future__ import annotations
 
 import hashlib
+import subprocess
+import sys
 from pathlib import Path
 from typing import Iterable
 
@@ -58,3 +61,44 @@ def assert_clean_error(result, *needles: str, code: int = 1) -> str:
 def assert_unwritten(paths: Iterable[str | Path]) -> None:
     for p in paths:
         assert not Path(p).exists(), f"{p} was written"
+
+
+def rrd(*args: str | Path) -> subprocess.CompletedProcess:
+    """Rerun's command line (``rerun rrd ...``) from this environment."""
+    return subprocess.run([sys.executable, "-m", "rerun", "rrd", *map(str, args)], capture_output=True, text=True,
+                          timeout=120)
+
+
+def contents(path: Path) -> dict[str, set[str]]:
+    """Entity path -> archetypes logged to it, from ``rerun rrd print``; ``rrd verify`` must pass first."""
+    v = rrd("verify", path)
+    assert v.returncode == 0, v.stdout + v.stderr
+    p = rrd("print", path)
+    assert p.returncode == 0, p.stderr
+    out: dict[str, set[str]] = {}
+    for line in p.stdout.splitlines():  # "Chunk(...) with 1 rows (2 KiB) - /world/map - data columns: [Points3D:colors ...]"
+        if " - data columns: [" not in line:
+            continue
+        head, cols = line.split(" - data columns: [", 1)
+        entity = head.rsplit(" - ", 1)[1]
+        out.setdefault(entity, set()).update(c.split(":")[0] for c in cols.rstrip("]").split())
+    return out
+
+
+def rows(path: Path) -> dict[str, list[dict[str, str]]]:
+    """Entity path -> its rows (column -> cell text), from ``rerun rrd print -vvv``."""
+    out: dict[str, list[dict[str, str]]] = {}
+    entity, header = None, None
+    for line in rrd("print", "-vvv", path).stdout.splitlines():
+        if line.startswith("Chunk("):
+            entity, header = line.split(" - ")[1].strip(), None
+            out.setdefault(entity, [])
+            continue
+        cells = [c.strip(" │") for c in line.split("┆")]
+        if len(cells) < 2 or entity is None:
+            continue
+        if cells[0] == "RowId":
+            header = cells
+        elif header is not None and cells[0].startswith("row_"):
+            out[entity].append(dict(zip(header, cells)))
+    return out

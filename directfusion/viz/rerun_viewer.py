@@ -19,8 +19,11 @@ A map of more than ``MAX_MAP_POINTS`` surfels is shown by every ``k``-th of them
 the surfels are stored block by block, so a stride thins the map evenly in space, and a viewer
 redrawing a few hundred thousand points per refresh stays fluid while the recording stays small.
 
-Logging never holds up the pipeline: calls only queue work for one logging thread, which also
-imports the SDK and opens the recording, so the run starts at once. The camera and its images
+Logging never holds up the pipeline: calls only queue work for one logging thread, which
+resamples and encodes the images and sends everything to a process of its own that imports the
+SDK and writes the recording (:mod:`~directfusion.viz.rerun_writer`, which says why: the SDK's
+Python code held the GIL the pipeline's threads need); it is started with the viewer, so its
+import overlaps the run's start. The camera and its images
 are shown at most ``IMAGE_MAX_HZ`` times per second of the capture's clock (a frame is shown when
 it comes at least 3/4 of ``1 / IMAGE_MAX_HZ`` after the last one shown, and every keyframe is):
 the images are most of the recording's cost, consecutive 30 Hz frames look nearly the same, and
@@ -42,7 +45,11 @@ from __future__ import annotations
 import importlib.util
 import logging
 import os
+import pickle
 import queue
+import subprocess
+import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -77,9 +84,8 @@ PATH_EVERY = 5
 MAX_MAP_POINTS = 150_000
 
 _END = object()
-_KEYFRAME_COLOR = (255, 160, 0)
-_LOOP_COLOR = (255, 0, 255)
-_PATH_COLOR = (0, 200, 255)
+#: the writer process's program, run by path (it imports no directfusion module)
+_WRITER = str(Path(__file__).with_name("rerun_writer.py"))
 
 
 def thin_cloud(positions: np.ndarray, colors: np.ndarray, radii: np.ndarray,
@@ -114,7 +120,9 @@ class _Resampler:
 
 class RerunViewer:
     """Rerun recording of a run: to the file ``target`` (atomically), or to a spawned viewer when
-    ``target`` is None. ``name`` is the recording's name in the viewer."""
+    ``target`` is None. ``name`` is the recording's name in the viewer. The SDK runs in a process
+    of its own (:mod:`~directfusion.viz.rerun_writer`), started here so that its import overlaps
+    the run's start."""
 
     def __init__(self, target: Path | None, name: str = "directfusion"):
         if importlib.util.find_spec("rerun") is None:
@@ -125,8 +133,16 @@ class RerunViewer:
         self._created: Path | None = None  # the folders made for the file: removed again by abort()
         if target is not None:
             self._tmp, self._created = temporary_beside(target)
-        self._rr: Any = None
-        self._rec: Any = None
+        self._stderr = tempfile.TemporaryFile()  # the writer's one-line error, read by close()
+        # -P: the writer's folder (this package) is not put on its sys.path (Python >= 3.11)
+        cmd = [sys.executable, *(["-P"] if sys.version_info >= (3, 11) else []), _WRITER, name,
+               *([self._tmp] if self._tmp is not None else [])]
+        try:
+            self._proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=self._stderr)
+        except OSError as e:
+            self._stderr.close()
+            self._remove_tmp()
+            raise DependencyError(f"cannot start the Rerun recording process: {e.strerror or e}") from None
         self._q: queue.Queue = queue.Queue()
         self._lock = threading.Lock()
         self._pending_frames = 0
@@ -143,9 +159,10 @@ class RerunViewer:
         self.frames_logged = 0
         self.frames_not_shown = 0
         self.maps_logged = 0
-        self.cpu_s = 0.0  # CPU time of the logging thread (the SDK's own threads not included)
+        self.cpu_s = 0.0  # CPU time of the logging thread (the writer process's not included)
         self.error: BaseException | None = None
         self._closed = False
+        self._aborted = False
         self._thread = threading.Thread(target=self._run, name="rerun-viewer", daemon=True)
         self._thread.start()
 
@@ -191,7 +208,8 @@ class RerunViewer:
         self._q.put(("map", index, export, seq))
 
     def close(self) -> None:
-        """Log what is queued, finish the recording and (for a file) rename it into place."""
+        """Send what is queued, let the writer finish the recording and (for a file) rename it
+        into place."""
         if self._closed:
             return
         self._closed = True
@@ -201,18 +219,15 @@ class RerunViewer:
             self._q.put(("path", last))  # the whole path, whatever PATH_EVERY left out
         self._q.put(_END)
         self._thread.join()
-        if self._rec is not None:
-            try:
-                self._rec.flush()
-            finally:
-                self._rec.disconnect()
+        code = self._proc.wait()
         log.info("rerun: %d frames and %d maps logged, %d frames not shown (the logging thread was behind); "
                  "logging thread CPU %.2f s", self.frames_logged, self.maps_logged, self.frames_not_shown, self.cpu_s)
-        if self.error is not None:
+        failure = self._writer_error(code)
+        if failure is not None:
             self._remove_tmp()
             if self.target is None:
-                raise DependencyError(f"the Rerun viewer failed: {self.error}") from self.error
-            raise OutputError(f"the Rerun recording failed: {self.error}", self.target) from self.error
+                raise DependencyError(f"the Rerun viewer failed: {failure}") from self.error
+            raise OutputError(f"the Rerun recording failed: {failure}", self.target) from self.error
         if self._tmp is not None:
             try:
                 os.replace(self._tmp, self.target)
@@ -222,10 +237,12 @@ class RerunViewer:
             self._tmp = None
 
     def abort(self) -> None:
-        """Stop logging and remove the temporary file (and the folders made for it, when empty)."""
+        """Stop logging, end the writer and remove the temporary file (and the folders made for
+        it, when empty)."""
         if self._closed:
             return
         self._closed = True
+        self._aborted = True
         with self._lock:
             self._map_seq += 1 << 30  # queued map refreshes are skipped
         try:
@@ -233,12 +250,13 @@ class RerunViewer:
                 self._q.get_nowait()
         except queue.Empty:
             pass
+        self._proc.kill()  # a write the logging thread is blocked in fails at once
         self._q.put(_END)
         self._thread.join(timeout=10)
         try:
-            if self._rec is not None:
-                self._rec.disconnect()
+            self._proc.wait(timeout=10)
         finally:
+            self._stderr.close()
             self._remove_tmp()
 
     def __enter__(self) -> "RerunViewer":
@@ -249,6 +267,20 @@ class RerunViewer:
             self.close()
         else:
             self.abort()
+
+    def _writer_error(self, code: int) -> str | None:
+        """What went wrong, if anything: the logging thread's own error, or the writer's line
+        (a pipe that broke only says that the writer is gone)."""
+        try:
+            self._stderr.seek(0)
+            lines = self._stderr.read().decode(errors="replace").strip().splitlines()
+        finally:
+            self._stderr.close()
+        if self.error is not None and not isinstance(self.error, BrokenPipeError):
+            return str(self.error)
+        if code == 0 and self.error is None:
+            return None
+        return lines[-1] if lines else f"the recording process ended with exit code {code}"
 
     def _remove_tmp(self) -> None:
         """Remove the unfinished file and any folder made for it that is now empty."""
@@ -261,97 +293,76 @@ class RerunViewer:
             if self.target is not None:
                 remove_created_folders(self.target.parent, self._created)
 
-    # -- the logging thread ------------------------------------------------------------------
-    def _open(self) -> None:
-        # rerun-sdk is heavy (a Rust extension, ~0.5 s to import): imported here, in the logging
-        # thread, only when a recording is made
-        import rerun as rr
-
-        self._rr = rr
-        rec = rr.RecordingStream("directfusion")
-        rec.set_log_time_enabled(False)  # the frame timeline only: the recording does not depend on
-        rec.set_log_tick_enabled(False)  # how fast the machine was
-        if self._tmp is not None:
-            rec.save(self._tmp)
-        else:
-            rec.spawn(connect=True)
-        self._rec = rec
-        rec.send_recording_name(self.name)
-        rec.log("world", rr.ViewCoordinates.RDF, static=True)
+    # -- the logging thread: prepares each item and sends it to the writer -------------------
+    def _send(self, *msg: Any) -> None:
+        pickle.dump(msg, self._proc.stdin, protocol=pickle.HIGHEST_PROTOCOL)
+        self._proc.stdin.flush()  # a live viewer sees each item at once
 
     def _run(self) -> None:
-        try:
-            self._open()
-        except Exception as e:  # noqa: BLE001 - reported by close()
-            log.warning("rerun: cannot start the recording: %s", e)
-            self.error = e
         while True:
             item = self._q.get()
             if item is _END:
-                self.cpu_s = time.thread_time()
-                return
+                break
             try:
                 if self.error is None:  # after an error: keep draining, close() reports it
                     getattr(self, "_log_" + item[0])(*item[1:])
             except Exception as e:  # noqa: BLE001 - reported by close()
-                log.warning("rerun: logging stopped: %s", e)
+                if not self._aborted and not isinstance(e, BrokenPipeError):  # the writer's own error: close()
+                    log.warning("rerun: logging stopped: %s", e)
                 self.error = e
             finally:
                 if item[0] == "frame":
                     with self._lock:
                         self._pending_frames -= 1
+        try:
+            if self.error is None and not self._aborted:
+                self._send("end")
+            self._proc.stdin.close()
+        except OSError as e:  # the writer is gone: close() reports why
+            if self.error is None and not self._aborted:
+                self.error = e
+        self.cpu_s = time.thread_time()
 
-    def _time(self, index: int) -> None:
-        """Set both timelines to frame ``index`` (a frame the pipeline has shown already)."""
-        self._rec.set_time("frame", sequence=int(index))
+    def _time(self, index: int) -> tuple[int, float | None]:
+        """Frame ``index`` (one the pipeline has shown already) and its seconds since the first frame."""
         with self._lock:
             t = self._stamps.get(index)
             if self._t0 is None and self._stamps:
                 self._t0 = self._stamps[min(self._stamps)]
-        if t is not None:
-            self._rec.set_time("time", duration=float(t - self._t0))
+        return index, (float(t - self._t0) if t is not None else None)
 
     def _log_camera(self, rig: Rig) -> None:
-        rr = self._rr
         self._resample = r = _Resampler(rig, IMAGE_STEP)
         self._depth_meter = 1.0 / rig.depth_scale
-        self._rec.log("world/camera/image", rr.Pinhole(image_from_camera=r.K, resolution=[r.width, r.height],
-                                                        camera_xyz=rr.ViewCoordinates.RDF), static=True)
+        self._send("camera", r.K, r.width, r.height)
 
     def _log_frame(self, frame: Frame, T: np.ndarray, is_keyframe: bool) -> None:
-        rr, rec, r = self._rr, self._rec, self._resample
-        self._time(frame.index)
-        rec.log("world/camera", rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]))
+        r = self._resample
+        jpeg = depth = None
         if r is not None:
             ok, jpg = cv2.imencode(".jpg", cv2.cvtColor(r.color(frame.color), cv2.COLOR_RGB2BGR),
                                    [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
-            if ok:
-                rec.log("world/camera/image/color", rr.EncodedImage(contents=jpg.tobytes(), media_type="image/jpeg"))
-            rec.log("world/camera/image/depth", rr.DepthImage(r.depth(frame.depth), meter=self._depth_meter))
+            jpeg = jpg.tobytes() if ok else None
+            depth = r.depth(frame.depth)
+        self._send("frame", *self._time(frame.index), T, jpeg, depth, self._depth_meter)
         self._since_path += 1
         if is_keyframe or self._since_path >= PATH_EVERY:
-            self._log_path_now(is_keyframe)
+            self._log_path_now(frame.index, is_keyframe)
         self.frames_logged += 1
 
-    def _log_path_now(self, keyframes: bool) -> None:
-        rr = self._rr
+    def _log_path_now(self, index: int, keyframes: bool) -> None:
         self._since_path = 0
         with self._lock:
-            path = np.array([self._path[i] for i in sorted(self._path)], np.float32)
+            path = np.array([self._path[i] for i in sorted(self._path)], np.float32).reshape(-1, 3)
             kfs = np.array(list(self._keyframes.values()), np.float32).reshape(-1, 3) if keyframes else None
-        if len(path) >= 2:
-            self._rec.log("world/path", rr.LineStrips3D([path], colors=[_PATH_COLOR], radii=[0.002]))
-        if kfs is not None and len(kfs):
-            self._rec.log("world/keyframes", rr.Points3D(kfs, colors=[_KEYFRAME_COLOR], radii=[0.01]))
+        self._send("path", *self._time(index), path, kfs)
 
     def _log_path(self, index: int) -> None:
-        self._time(index)
-        self._log_path_now(True)
+        self._log_path_now(index, True)
 
     def _log_loop(self, index: int, seg: np.ndarray) -> None:
-        self._time(index)
         self._loops.append(seg)
-        self._rec.log("world/loops", self._rr.LineStrips3D(self._loops, colors=[_LOOP_COLOR], radii=[0.005]))
+        self._send("loops", *self._time(index), self._loops)
 
     def _log_map(self, index: int, export: Callable[[], SurfelCloud], seq: int) -> None:
         with self._lock:
@@ -359,6 +370,5 @@ class RerunViewer:
                 return
         cloud = export()
         positions, colors, radii = thin_cloud(cloud.positions, cloud.colors, cloud.radii, MAX_MAP_POINTS)
-        self._time(index)
-        self._rec.log("world/map", self._rr.Points3D(positions, colors=colors, radii=radii))
+        self._send("map", *self._time(index), positions, colors, radii)
         self.maps_logged += 1

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from clitools import assert_clean_error, listing, loop_start
+from clitools import assert_clean_error, contents, listing, loop_start, rows
 from directfusion.fixtures import write_synthetic_capture
 from directfusion.frame import Frame
 from directfusion.io.trajectory import write_tum
@@ -24,47 +24,6 @@ FRAMES = 10
 @pytest.fixture(scope="module")
 def room(tmp_path_factory) -> Path:
     return write_synthetic_capture(loop_start("registered", FRAMES), tmp_path_factory.mktemp("cap") / "room")
-
-
-def rrd(*args: str | Path) -> subprocess.CompletedProcess:
-    """Rerun's command line (``rerun rrd ...``) from this environment."""
-    return subprocess.run([sys.executable, "-m", "rerun", "rrd", *map(str, args)], capture_output=True, text=True,
-                          timeout=120)
-
-
-def contents(path: Path) -> dict[str, set[str]]:
-    """Entity path -> archetypes logged to it, from ``rerun rrd print``; ``rrd verify`` must pass first."""
-    v = rrd("verify", path)
-    assert v.returncode == 0, v.stdout + v.stderr
-    p = rrd("print", path)
-    assert p.returncode == 0, p.stderr
-    out: dict[str, set[str]] = {}
-    for line in p.stdout.splitlines():  # "Chunk(...) with 1 rows (2 KiB) - /world/map - data columns: [Points3D:colors ...]"
-        if " - data columns: [" not in line:
-            continue
-        head, cols = line.split(" - data columns: [", 1)
-        entity = head.rsplit(" - ", 1)[1]
-        out.setdefault(entity, set()).update(c.split(":")[0] for c in cols.rstrip("]").split())
-    return out
-
-
-def rows(path: Path) -> dict[str, list[dict[str, str]]]:
-    """Entity path -> its rows (column -> cell text), from ``rerun rrd print -vvv``."""
-    out: dict[str, list[dict[str, str]]] = {}
-    entity, header = None, None
-    for line in rrd("print", "-vvv", path).stdout.splitlines():
-        if line.startswith("Chunk("):
-            entity, header = line.split(" - ")[1].strip(), None
-            out.setdefault(entity, [])
-            continue
-        cells = [c.strip(" │") for c in line.split("┆")]
-        if len(cells) < 2 or entity is None:
-            continue
-        if cells[0] == "RowId":
-            header = cells
-        elif header is not None and cells[0].startswith("row_"):
-            out[entity].append(dict(zip(header, cells)))
-    return out
 
 
 def no_temporaries(folder: Path) -> bool:
