@@ -207,8 +207,11 @@ class FramePreparer:
         self._ranges: dict[float, tuple[int, int]] = {}
         if not self.identity:
             self._mx, self._my = intrinsics.undistort_maps()
-            self._nx = np.rint(self._mx).astype(np.float32)
-            self._ny = np.rint(self._my).astype(np.float32)
+            # nearest recorded pixel of each pinhole pixel as a flat index, -1 where none (depth)
+            nx, ny = np.rint(self._mx), np.rint(self._my)
+            with np.errstate(invalid="ignore"):
+                seen = (nx >= 0) & (nx < intrinsics.width) & (ny >= 0) & (ny < intrinsics.height)
+            self._nearest = np.where(seen, np.nan_to_num(ny) * intrinsics.width + np.nan_to_num(nx), -1).astype(np.int64).reshape(-1)
             self._mxy = np.stack([self._mx, self._my], -1).reshape(-1, 2)  # read-only, shared by every LensView
             self.lens = Lens(self._mx, self._my)
             if levels > 1:
@@ -272,12 +275,15 @@ class FramePreparer:
 
     def undistort(self, image: np.ndarray, linear: bool = True) -> np.ndarray:
         """Resample a recorded float32 image into the pinhole camera (bilinear, or nearest for
-        depth); NaN where the pinhole pixel sees no recorded pixel."""
+        depth: a gather at precomputed indices, :func:`_gather`); NaN where the pinhole pixel sees
+        no recorded pixel."""
         if self.identity:
             return image
         if linear:
             return cv2.remap(image, self._mx, self._my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=_NAN)
-        return cv2.remap(image, self._nx, self._ny, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=_NAN)
+        out = np.empty(image.shape, np.float32)
+        _gather(np.ascontiguousarray(image, dtype=np.float32).reshape(-1), self._nearest, out.reshape(-1))
+        return out
 
     def gray(self, color: np.ndarray) -> np.ndarray:
         """Undistorted ``(H, W)`` float32 intensities in [0, 1] (NaN where no recorded pixel is seen)."""
@@ -330,3 +336,11 @@ def _metres_u16(raw, scale, lo, hi, out):
         else:
             out[i] = np.nan
     return valid
+
+
+@kernel
+def _gather(src, index, out):
+    """``out[i] = src[index[i]]``, NaN where ``index[i] < 0`` (all flat)."""
+    for i in range(index.size):
+        j = index[i]
+        out[i] = src[j] if j >= 0 else np.nan

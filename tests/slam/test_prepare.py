@@ -170,3 +170,18 @@ def test_uint16_depth_to_metres_matches_numpy(scale):
     np.testing.assert_array_equal(z, want)
     assert z.dtype == np.float32 and valid == int(np.count_nonzero(~np.isnan(want)))
     np.testing.assert_array_equal(prep.depth_raw(raw[::2, ::3], scale), want[::2, ::3])  # a strided view
+
+
+def test_depth_undistortion_is_the_nearest_recorded_pixel():
+    """The gather against a plain-numpy reference: each pinhole pixel takes the recorded pixel at
+    its rounded undistortion-map position, NaN where that lies outside the recorded image."""
+    prep = FramePreparer(FR1, 3)
+    z = np.random.default_rng(2).uniform(0.5, 5.0, (480, 640)).astype(np.float32)
+    z[200:210, 300:310] = np.nan
+    mx, my = FR1.undistort_maps()
+    nx, ny = np.rint(mx), np.rint(my)
+    inside = (nx >= 0) & (nx <= 639) & (ny >= 0) & (ny <= 479)
+    want = np.full((480, 640), np.nan, np.float32)
+    want[inside] = z[ny[inside].astype(int), nx[inside].astype(int)]
+    assert 0.9 < inside.mean() < 1.0
+    np.testing.assert_array_equal(prep.undistort(z, linear=False), want)
