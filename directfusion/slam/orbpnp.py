@@ -282,7 +282,7 @@ def _refine_pose(X, u, R, t, fx, fy, cx, cy, gates, min_inliers, iterations):
     A = np.empty((6, 6))
     d = np.empty(6)
     J = np.empty((2, 6))
-    for gi in range(gates.shape[0] + 1):
+    for gi in range(gates.shape[0] + 1):  # one pass more: the last counts the inliers at the final pose
         gate = gates[min(gi, gates.shape[0] - 1)]
         m = 0
         for k in range(n):
@@ -451,6 +451,8 @@ def pnp_constraint(ref: OrbFeatures, cur: OrbFeatures, intrinsics: Intrinsics, T
     T_guess = np.asarray(T_cur_ref_guess, np.float64)
     if T_guess.shape != (4, 4):
         raise TrackingError(f"pnp_constraint: the guess must be a (4, 4) pose, got shape {T_guess.shape}")
+    if not len(gates_px):
+        raise TrackingError("pnp_constraint: at least one reprojection gate is needed")
     pairs = guided_matches(ref, cur, T_guess, intrinsics, radius_px)
     if len(pairs) < min_inliers:
         return None

@@ -57,6 +57,8 @@ def test_pnp_constraint_recovers_a_known_relative_pose_from_a_perturbed_guess(vi
     assert pnp_constraint(feats[0], feats[1], K, far) is None
     with pytest.raises(TrackingError):
         pnp_constraint(feats[0], feats[1], K, np.eye(3))
+    with pytest.raises(TrackingError):
+        pnp_constraint(feats[0], feats[1], K, guess, gates_px=())
 
 
 def test_guided_matches_pair_each_point_with_its_own_keypoint():
