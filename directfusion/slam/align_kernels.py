@@ -131,8 +131,13 @@ def photometric_system(P, S, M, min_z, image, map_x, map_y, g, b, robust, nu, hu
             sigma2 = t_scale2(vals, n_valid, nu)
     inv_s2 = 1.0 / sigma2
     k_huber = huber_k * math.sqrt(sigma2)
-    HH[:, :] = 0.0
-    row = np.empty(9)
+    # the 45 sums of the symmetric 9x9 in locals (registers), not in HH: stores to an output array
+    # would be reloaded for every point, as the compiler cannot rule out that HH aliases an input
+    h00 = h01 = h02 = h03 = h04 = h05 = h06 = h07 = h08 = 0.0
+    h11 = h12 = h13 = h14 = h15 = h16 = h17 = h18 = h22 = 0.0
+    h23 = h24 = h25 = h26 = h27 = h28 = h33 = h34 = h35 = 0.0
+    h36 = h37 = h38 = h44 = h45 = h46 = h47 = h48 = h55 = 0.0
+    h56 = h57 = h58 = h66 = h67 = h68 = h77 = h78 = h88 = 0.0
     for i in range(n):
         ri = r[i]
         if ri != ri:
@@ -143,16 +148,36 @@ def photometric_system(P, S, M, min_z, image, map_x, map_y, g, b, robust, nu, hu
             w = 1.0 / max(abs(ri), k_huber)
         else:
             w = 1.0
-        for j in range(8):
-            row[j] = S[j, i]
-        row[8] = ri
-        for a in range(9):
-            wa = w * row[a]
-            for c in range(a, 9):
-                HH[a, c] += wa * row[c]
+        s0, s1, s2 = np.float64(S[0, i]), np.float64(S[1, i]), np.float64(S[2, i])
+        s3, s4, s5 = np.float64(S[3, i]), np.float64(S[4, i]), np.float64(S[5, i])
+        s6, s7, s8 = np.float64(S[6, i]), np.float64(S[7, i]), ri
+        w0 = w * s0
+        h00 += w0 * s0; h01 += w0 * s1; h02 += w0 * s2; h03 += w0 * s3; h04 += w0 * s4; h05 += w0 * s5; h06 += w0 * s6; h07 += w0 * s7; h08 += w0 * s8
+        w1 = w * s1
+        h11 += w1 * s1; h12 += w1 * s2; h13 += w1 * s3; h14 += w1 * s4; h15 += w1 * s5; h16 += w1 * s6; h17 += w1 * s7; h18 += w1 * s8
+        w2 = w * s2
+        h22 += w2 * s2; h23 += w2 * s3; h24 += w2 * s4; h25 += w2 * s5; h26 += w2 * s6; h27 += w2 * s7; h28 += w2 * s8
+        w3 = w * s3
+        h33 += w3 * s3; h34 += w3 * s4; h35 += w3 * s5; h36 += w3 * s6; h37 += w3 * s7; h38 += w3 * s8
+        w4 = w * s4
+        h44 += w4 * s4; h45 += w4 * s5; h46 += w4 * s6; h47 += w4 * s7; h48 += w4 * s8
+        w5 = w * s5
+        h55 += w5 * s5; h56 += w5 * s6; h57 += w5 * s7; h58 += w5 * s8
+        w6 = w * s6
+        h66 += w6 * s6; h67 += w6 * s7; h68 += w6 * s8
+        w7 = w * s7
+        h77 += w7 * s7; h78 += w7 * s8
+        w8 = w * s8
+        h88 += w8 * s8
+    sums = (h00, h01, h02, h03, h04, h05, h06, h07, h08, h11, h12, h13,
+             h14, h15, h16, h17, h18, h22, h23, h24, h25, h26, h27, h28,
+             h33, h34, h35, h36, h37, h38, h44, h45, h46, h47, h48, h55,
+             h56, h57, h58, h66, h67, h68, h77, h78, h88)
+    k = 0
     for a in range(9):
-        for c in range(a):
-            HH[a, c] = HH[c, a]
+        for c in range(a, 9):
+            HH[a, c] = HH[c, a] = sums[k]
+            k += 1
     return n_valid, sigma2
 
 
@@ -228,22 +253,39 @@ def geometric_system(P, M, recompute, u, v, ud, vd, lens_uv, scale, off, depth, 
                 rr[k] = r[i] * r[i]
                 k += 1
         sigma2 = t_scale2(rr, n_ok, nu)
-    HH[:, :] = 0.0
-    row = np.empty(7)
     inv_s2 = 1.0 / sigma2
+    h00 = h01 = h02 = h03 = h04 = h05 = h06 = h11 = h12 = 0.0
+    h13 = h14 = h15 = h16 = h22 = h23 = h24 = h25 = h26 = 0.0
+    h33 = h34 = h35 = h36 = h44 = h45 = h46 = h55 = h56 = 0.0
+    h66 = 0.0
     for i in range(n):
         ri = r[i]
         if ri != ri:
             continue
         w = 1.0 / (nu + ri * ri * inv_s2)
-        for j in range(6):
-            row[j] = G[j, i]
-        row[6] = ri
-        for a in range(7):
-            wa = w * row[a]
-            for c in range(a, 7):
-                HH[a, c] += wa * row[c]
+        s0, s1, s2 = np.float64(G[0, i]), np.float64(G[1, i]), np.float64(G[2, i])
+        s3, s4, s5 = np.float64(G[3, i]), np.float64(G[4, i]), np.float64(G[5, i])
+        s6 = ri
+        w0 = w * s0
+        h00 += w0 * s0; h01 += w0 * s1; h02 += w0 * s2; h03 += w0 * s3; h04 += w0 * s4; h05 += w0 * s5; h06 += w0 * s6
+        w1 = w * s1
+        h11 += w1 * s1; h12 += w1 * s2; h13 += w1 * s3; h14 += w1 * s4; h15 += w1 * s5; h16 += w1 * s6
+        w2 = w * s2
+        h22 += w2 * s2; h23 += w2 * s3; h24 += w2 * s4; h25 += w2 * s5; h26 += w2 * s6
+        w3 = w * s3
+        h33 += w3 * s3; h34 += w3 * s4; h35 += w3 * s5; h36 += w3 * s6
+        w4 = w * s4
+        h44 += w4 * s4; h45 += w4 * s5; h46 += w4 * s6
+        w5 = w * s5
+        h55 += w5 * s5; h56 += w5 * s6
+        w6 = w * s6
+        h66 += w6 * s6
+    sums = (h00, h01, h02, h03, h04, h05, h06, h11, h12, h13, h14, h15,
+             h16, h22, h23, h24, h25, h26, h33, h34, h35, h36, h44, h45,
+             h46, h55, h56, h66)
+    k = 0
     for a in range(7):
-        for c in range(a):
-            HH[a, c] = HH[c, a]
+        for c in range(a, 7):
+            HH[a, c] = HH[c, a] = sums[k]
+            k += 1
     return n_ok, sigma2
