@@ -7,7 +7,8 @@ take a viewer and call it at fixed points: each frame with its pose, each loop c
 refresh of the surfel map. Without ``--rerun`` they get the :class:`NullViewer`, whose methods do
 nothing (kiss-icp's stub visualiser), so a pipeline never asks whether anyone is watching and
 costs nothing extra when nobody is. The Rerun viewer (:mod:`directfusion.viz.rerun_viewer`) is
-imported only by :func:`open_viewer` when asked for.
+imported only by :func:`open_viewer` when asked for; it runs the SDK in a process of its own
+(:mod:`directfusion.viz.rerun_writer`), never in the pipeline's.
 
 A viewer is a context manager: leaving the block normally finishes it (a ``.rrd`` file is
 renamed into place complete), leaving it by an exception or Ctrl-C aborts it (the temporary file

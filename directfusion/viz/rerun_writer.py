@@ -38,6 +38,10 @@ import sys
 import threading
 from typing import Any, BinaryIO
 
+# unpickling an array imports numpy: imported here, before the reader thread starts, so that the
+# reader and the SDK's import (which imports numpy too) do not import it at once (a deadlock)
+import numpy  # noqa: F401
+
 __all__ = ["main", "INBOX"]
 
 #: messages read ahead of the writer (frames are ~0.2 MB, maps up to ~3 MB)
@@ -118,10 +122,6 @@ def main(argv: list[str] | None = None) -> int:
     # the viewer's process decides when this one ends (it closes stdin or kills it): Ctrl-C in
     # the terminal, which reaches both, must not cut the recording short by itself
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    # unpickling an array imports numpy: imported first, here, so that the reader thread and the
-    # SDK's import below do not both import it at once (a module-lock deadlock)
-    import numpy  # noqa: F401
-
     sys.meta_path.insert(0, _NoPandas())
     inbox: queue.Queue = queue.Queue(INBOX)
     threading.Thread(target=_read, args=(sys.stdin.buffer, inbox), name="rerun-reader", daemon=True).start()
