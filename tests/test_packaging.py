@@ -53,7 +53,7 @@ def test_installed_packages_import_from_this_tree():
 
 def test_entry_point_and_extras():
     project = tomllib.loads((ROOT / "pyproject.toml").read_text(encoding="utf-8"))["project"]
-    assert project["scripts"]["directfusion"] == "directfusion.cli.app:main"
+    assert project["scripts"]["directfusion"] == "directfusion.cli.app:entry"
     deps = " ".join(project["dependencies"])
     for d in ("numpy", "scipy", "opencv-contrib-python-headless", "imagecodecs", "torch", "kornia", "trimesh", "pyrealsense2", "pyyaml", "typer", "rich"):
         assert d in deps, d

@@ -7,10 +7,13 @@ internal error (exit 3). ``--debug`` shows the traceback instead.
 
 from __future__ import annotations
 
+import atexit
 import errno
 import functools
 import logging
+import os
 import sys
+import threading
 import traceback
 
 import typer
@@ -157,5 +160,29 @@ def main(argv: list[str] | None = None) -> int:
         return 3
 
 
+def entry() -> None:
+    """The ``directfusion`` command and ``python -m directfusion``: :func:`main`, then the process ends.
+
+    Why not a plain return: once numba has loaded kernels, the interpreter's teardown frees its LLVM
+    state object by object, a few tenths of a second of every run's wall time that no output needs
+    (``bench/reconstruct.py`` counts it in the start-up). So when the command is done -- every output
+    written, closed and renamed, no other thread and no child process alive -- the exit handlers run
+    (logging's flush among them), the standard streams are flushed and the process ends with the
+    command's exit code. Otherwise (numba never loaded, or something still running) it exits as usual.
+    """
+    rc = main()
+    alive = [t for t in threading.enumerate() if t is not threading.main_thread() and not t.daemon]
+    children = sys.modules.get("multiprocessing")
+    if "numba" in sys.modules and not alive and not (children and children.active_children()):
+        atexit._run_exitfuncs()
+        for stream in (sys.stdout, sys.stderr):
+            try:
+                stream.flush()
+            except (OSError, ValueError):  # a closed pipe (``| head``) or stream: nothing left to say
+                pass
+        os._exit(rc)
+    sys.exit(rc)
+
+
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    entry()
