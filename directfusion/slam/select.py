@@ -12,33 +12,50 @@ import cv2
 import numpy as np
 
 from directfusion.errors import TrackingError
+from directfusion.jit import kernel
 
 __all__ = ["select_pixels", "cell_maxima"]
 
 
-def cell_maxima(score: np.ndarray, cell: int) -> tuple[np.ndarray, np.ndarray]:
-    """Per-cell maxima of a ``(H, W)`` score: ``(flat_index, value)`` per cell, ``(C,)`` each.
+@kernel
+def cell_maxima(grad: np.ndarray, mask: np.ndarray, margin: int, cell: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per-cell maxima of the score ``grad`` where ``mask`` is set: ``(flat_index, value)``, ``(C,)`` each.
 
-    Cells are ``cell x cell`` from the top-left corner; the last row/column of cells may be
-    partial (padded with ``-inf``, never chosen).
+    The score is ``grad`` (``(H, W)`` float32) where ``mask`` (``(H, W)`` uint8) is non-zero and
+    at least ``margin`` pixels from the border, else 0. Cells are ``cell x cell`` from the
+    top-left corner, in row-major order; the last row/column of cells may be partial. Each cell
+    gives its first (row-major) strongest pixel; a cell holding a NaN score gives its first NaN,
+    as ``argmax`` does, so it never passes a threshold. One pass over the image instead of a
+    masked copy, a padded copy and a reshaped ``argmax``.
     """
-    h, w = score.shape
+    h, w = grad.shape
     hc, wc = -(-h // cell), -(-w // cell)
-    if hc * cell != h or wc * cell != w:
-        padded = np.full((hc * cell, wc * cell), -np.inf, dtype=np.float32)
-        padded[:h, :w] = score
-    else:
-        padded = score
-    blocks = padded.reshape(hc, cell, wc, cell).transpose(0, 2, 1, 3).reshape(hc * wc, cell * cell)
-    k = blocks.argmax(1)
-    val = blocks[np.arange(len(k)), k]
-    by, bx = np.divmod(np.arange(hc * wc), wc)
-    ky, kx = np.divmod(k, cell)
-    v = by * cell + ky
-    u = bx * cell + kx
-    inside = (v < h) & (u < w)
-    flat = np.where(inside, np.minimum(v, h - 1) * w + np.minimum(u, w - 1), 0)
-    return flat, np.where(inside, val, -np.inf).astype(np.float32)
+    flat = np.empty(hc * wc, np.int64)
+    val = np.empty(hc * wc, np.float32)
+    zero = np.float32(0.0)
+    for by in range(hc):
+        for bx in range(wc):
+            best_i = by * cell * w + bx * cell
+            best = np.float32(-np.inf)
+            first = True
+            for v in range(by * cell, min(by * cell + cell, h)):
+                rim_v = v < margin or v >= h - margin
+                for u in range(bx * cell, min(bx * cell + cell, w)):
+                    if rim_v or u < margin or u >= w - margin or mask[v, u] == 0:
+                        s = zero
+                    else:
+                        s = grad[v, u]
+                    if s != s:  # NaN: argmax stops at the first one
+                        best, best_i = s, v * w + u
+                        break
+                    if first or s > best:
+                        best, best_i, first = s, v * w + u, False
+                if best != best:
+                    break
+            c = by * wc + bx
+            flat[c] = best_i
+            val[c] = best
+    return flat, val
 
 
 def select_pixels(
@@ -68,18 +85,12 @@ def select_pixels(
     if budget <= 0:
         return np.zeros((0, 2), np.int64)
     h, w = grad_mag.shape
-    mask = valid.view(np.uint8) if valid.dtype == np.bool_ else (valid != 0).astype(np.uint8)
-    score = cv2.bitwise_and(grad_mag.astype(np.float32, copy=False), grad_mag.astype(np.float32, copy=False), mask=mask)
-    if margin > 0:
-        score[:margin] = 0.0
-        score[-margin:] = 0.0
-        score[:, :margin] = 0.0
-        score[:, -margin:] = 0.0
+    mask = np.ascontiguousarray(valid.view(np.uint8) if valid.dtype == np.bool_ else (valid != 0).astype(np.uint8))
     if fill is None:
         fill = float(cv2.countNonZero(mask)) / (h * w)
     fill = min(max(fill, 0.02), 1.0)
     cell = max(1, int(np.sqrt(h * w * fill / budget)))
-    flat, val = cell_maxima(score, cell)
+    flat, val = cell_maxima(np.ascontiguousarray(grad_mag, dtype=np.float32), mask, margin, cell)
     keep = val > max(min_grad, 0.0)
     chosen, val = flat[keep], val[keep]
     if len(chosen) > budget:  # keep the strongest

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
@@ -95,12 +96,56 @@ def test_surface_normals_of_a_tilted_plane():
 
 def test_cell_maxima_partial_cells():
     s = np.arange(35, dtype=np.float32).reshape(5, 7)
-    flat, val = cell_maxima(s, 3)
+    flat, val = cell_maxima(s, np.ones(s.shape, np.uint8), 0, 3)
     assert len(flat) == 2 * 3
     # the maximum of each cell is its bottom-right valid pixel on an increasing image
     expect = [2 * 7 + 2, 2 * 7 + 5, 2 * 7 + 6, 4 * 7 + 2, 4 * 7 + 5, 4 * 7 + 6]
     np.testing.assert_array_equal(flat, expect)
     np.testing.assert_array_equal(val, np.array(expect, np.float32))
+
+
+def reference_cell_maxima(grad, mask, margin, cell):
+    """The numpy code the kernel replaced: masked copy, zeroed rim, -inf padding, reshaped argmax."""
+    score = cv2.bitwise_and(grad, grad, mask=mask)
+    if margin > 0:
+        score[:margin] = 0.0
+        score[-margin:] = 0.0
+        score[:, :margin] = 0.0
+        score[:, -margin:] = 0.0
+    h, w = score.shape
+    hc, wc = -(-h // cell), -(-w // cell)
+    if hc * cell != h or wc * cell != w:
+        padded = np.full((hc * cell, wc * cell), -np.inf, dtype=np.float32)
+        padded[:h, :w] = score
+    else:
+        padded = score
+    blocks = padded.reshape(hc, cell, wc, cell).transpose(0, 2, 1, 3).reshape(hc * wc, cell * cell)
+    k = blocks.argmax(1)
+    val = blocks[np.arange(len(k)), k]
+    by, bx = np.divmod(np.arange(hc * wc), wc)
+    ky, kx = np.divmod(k, cell)
+    v = by * cell + ky
+    u = bx * cell + kx
+    inside = (v < h) & (u < w)
+    flat = np.where(inside, np.minimum(v, h - 1) * w + np.minimum(u, w - 1), 0)
+    return flat, np.where(inside, val, -np.inf).astype(np.float32)
+
+
+@pytest.mark.parametrize("shape,cell,margin", [((120, 160), 7, 2), ((61, 83), 5, 0), ((48, 64), 8, 3), ((30, 40), 1, 2)])
+def test_cell_maxima_matches_the_numpy_reference_exactly(shape, cell, margin):
+    """Bit-identical to the numpy code it replaced, ties, NaN, -inf, -0.0 and partial cells included."""
+    rng = np.random.default_rng(cell)
+    # quantised scores: many ties within a cell, where the first (row-major) must win
+    grad = (np.round(rng.random(shape) * 8) / 8).astype(np.float32)
+    grad[rng.random(shape) < 0.01] = np.nan
+    grad[rng.random(shape) < 0.01] = -np.inf
+    grad[rng.random(shape) < 0.01] = -0.0
+    grad[:cell, :cell] = -np.inf  # a cell with nothing in it
+    mask = (rng.random(shape) > 0.3).astype(np.uint8)
+    flat, val = cell_maxima(grad, mask, margin, cell)
+    ref_flat, ref_val = reference_cell_maxima(grad, mask, margin, cell)
+    np.testing.assert_array_equal(flat, ref_flat)
+    assert val.dtype == np.float32 and val.tobytes() == ref_val.tobytes()
 
 
 def test_select_pixels_budget_validity_and_spread():
