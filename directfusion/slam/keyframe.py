@@ -19,6 +19,7 @@ import cv2
 import numpy as np
 
 from directfusion.camera import Intrinsics
+from directfusion.jit import kernel
 from directfusion.slam.pyramid import ImagePyramid, block_spread, depth_pyramid, image_gradients
 from directfusion.slam.select import select_pixels
 
@@ -93,28 +94,43 @@ def surface_normals(points: np.ndarray, uv: np.ndarray, depth: np.ndarray, intri
     ``points`` ``(N, 3)`` are the points at ``uv`` (only their depth is used); pixels within
     ``step`` of the border get zero normals.
     """
+    uv = np.ascontiguousarray(uv, dtype=np.int64)
+    z = np.ascontiguousarray(points[:, 2], dtype=np.float32)
+    K = intrinsics
+    return _surface_normals(z, uv, np.ascontiguousarray(depth, dtype=np.float32), np.float32(K.fx), np.float32(K.fy),
+                            float(np.float32(K.cx)), float(np.float32(K.cy)), step)
+
+
+@kernel
+def _surface_normals(z: np.ndarray, uv: np.ndarray, depth: np.ndarray, fx: np.float32, fy: np.float32, cx: float, cy: float,
+                     step: int) -> np.ndarray:
+    """One pass of :func:`surface_normals` per pixel, in the precision its numpy form had.
+
+    The differences, their scaling, ``fx z_u`` and ``fy z_v`` and the norm are float32; the third
+    component adds the float64 ``(u - cx) z_u`` terms (integer pixel minus a float32 centre is
+    float64 in numpy) and is rounded to float32 once. ``cx, cy`` are the float32 centres widened.
+    """
     h, w = depth.shape
-    u, v = uv[:, 0], uv[:, 1]
-    inside = (u >= step) & (u < w - step) & (v >= step) & (v < h - step)
-    if not inside.all():  # selections keep a margin; only direct callers get here
-        u, v = np.clip(u, step, w - 1 - step), np.clip(v, step, h - 1 - step)
-    m = len(u)
-    taps = depth[np.concatenate([v, v, v - step, v + step]), np.concatenate([u - step, u + step, u, u])]
-    zl, zr, zu, zd = taps[:m], taps[m : 2 * m], taps[2 * m : 3 * m], taps[3 * m :]
-    z = np.asarray(points[:, 2], dtype=np.float32)
-    zx = (zr - zl) * np.float32(0.5 / step)
-    zy = (zd - zu) * np.float32(0.5 / step)
-    n = np.empty((len(uv), 3), np.float32)
-    n[:, 0] = np.float32(intrinsics.fx) * zx
-    n[:, 1] = np.float32(intrinsics.fy) * zy
-    n[:, 2] = -(z + (u - np.float32(intrinsics.cx)) * zx + (v - np.float32(intrinsics.cy)) * zy)
-    norm = np.sqrt((n * n).sum(1))
-    lim = np.float32(0.1) * z
-    with np.errstate(invalid="ignore"):
-        ok = (np.minimum(np.minimum(zl, zr), np.minimum(zu, zd)) > 0) & (np.abs(zr - zl) < lim) & (np.abs(zd - zu) < lim)
-    ok &= (norm > 0) & inside
-    n /= np.where(ok, norm, np.float32(1.0))[:, None]
-    n[~ok] = 0.0
+    n = np.zeros((len(uv), 3), np.float32)
+    half = np.float32(0.5 / step)
+    tenth = np.float32(0.1)
+    for i in range(len(uv)):
+        u, v = uv[i, 0], uv[i, 1]
+        if not (u >= step and u < w - step and v >= step and v < h - step):
+            continue  # within step of the border: zero
+        zl, zr = depth[v, u - step], depth[v, u + step]
+        zu, zd = depth[v - step, u], depth[v + step, u]
+        zx = (zr - zl) * half
+        zy = (zd - zu) * half
+        n0 = fx * zx
+        n1 = fy * zy
+        n2 = np.float32(-((np.float64(z[i]) + (u - cx) * np.float64(zx)) + (v - cy) * np.float64(zy)))
+        norm = np.sqrt((n0 * n0 + n1 * n1) + n2 * n2)  # the order of numpy's sum(1) over three components
+        lim = tenth * z[i]
+        if zl > 0 and zr > 0 and zu > 0 and zd > 0 and abs(zr - zl) < lim and abs(zd - zu) < lim and norm > 0:
+            n[i, 0] = n0 / norm
+            n[i, 1] = n1 / norm
+            n[i, 2] = n2 / norm
     return n
 
 
