@@ -29,7 +29,9 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["SurfelStore", "FIELDS", "GROUPS", "morton_keys"]
+from directfusion.jit import kernel
+
+__all__ = ["SurfelStore", "FIELDS", "GROUPS", "morton_order"]
 
 #: field name -> (dtype, leading shape). Vectors are stored component first, ``(3, capacity)``:
 #: per-component arithmetic on contiguous rows is far faster than ``(N, 3)`` matrix products.
@@ -51,9 +53,10 @@ GROUPS: dict[str, tuple[str, str]] = {"pc": ("position", "confidence"), "nt": ("
 _IN_GROUP = {f: (g, k) for g, fs in GROUPS.items() for k, f in enumerate(fs)}
 
 
-def _spread_bits(x: np.ndarray) -> np.ndarray:
-    """Spread the low 21 bits of ``x`` (uint64) so that there are two zero bits between each."""
-    x = x & np.uint64(0x1FFFFF)
+@kernel
+def _spread21(x):
+    """The low 21 bits of ``x`` (uint64) spread so that there are two zero bits between each."""
+    x &= np.uint64(0x1FFFFF)
     x = (x | (x << np.uint64(32))) & np.uint64(0x1F00000000FFFF)
     x = (x | (x << np.uint64(16))) & np.uint64(0x1F0000FF0000FF)
     x = (x | (x << np.uint64(8))) & np.uint64(0x100F00F00F00F00F)
@@ -62,24 +65,74 @@ def _spread_bits(x: np.ndarray) -> np.ndarray:
     return x
 
 
-_SPREAD11 = _spread_bits(np.arange(1 << 11, dtype=np.uint64))  # 11 bits spread (a lookup table)
+@kernel
+def _radix_argsort(keys):
+    """The stable argsort of uint64 ``keys`` (equal keys keep their order): a least significant
+    digit radix sort, 11 bits a pass, skipping the passes whose digit is the same for every key
+    (most of them: the new surfels of one frame lie in a few metres, a small part of the key
+    range), so it costs a few passes over the keys instead of a comparison sort's log n."""
+    n = keys.shape[0]
+    bits, passes = 11, 6
+    mask = np.uint64((1 << bits) - 1)
+    hist = np.zeros((passes, 1 << bits), np.int64)
+    for i in range(n):
+        k = keys[i]
+        for p in range(passes):
+            hist[p, np.int64((k >> np.uint64(bits * p)) & mask)] += 1
+    order = np.arange(n)
+    tmp = np.empty(n, np.int64)
+    pos = np.empty(1 << bits, np.int64)
+    for p in range(passes):
+        shift = np.uint64(bits * p)
+        if n == 0 or hist[p, np.int64((keys[0] >> shift) & mask)] == n:
+            continue
+        start = 0
+        for b in range(1 << bits):
+            pos[b] = start
+            start += hist[p, b]
+        for i in range(n):
+            j = order[i]
+            d = np.int64((keys[j] >> shift) & mask)
+            tmp[pos[d]] = j
+            pos[d] += 1
+        order, tmp = tmp, order
+    return order
 
 
-def morton_keys(points: np.ndarray, cell: float) -> np.ndarray:
-    """Z-order keys ``(N,)`` uint64 of points ``(3, N)`` (component first) in cubes of side ``cell``."""
-    q = np.floor(np.asarray(points, dtype=np.float64) / cell).astype(np.int64)
-    q += 1 << 20
-    np.clip(q, 0, (1 << 21) - 1, out=q)
-    # the three coordinates' bits spread at once (two table look-ups), then interleaved
-    sp = np.take(_SPREAD11, q >> 11)
-    sp <<= np.uint64(33)
-    q &= 0x7FF
-    sp |= np.take(_SPREAD11, q)
-    sp[1] <<= np.uint64(1)
-    sp[2] <<= np.uint64(2)
-    sp[0] |= sp[1]
-    sp[0] |= sp[2]
-    return sp[0]
+@kernel
+def morton_order(pc, cell, chunk_shift):
+    """Z-order of new surfels and their runs per chunk, in one pass plus a sort.
+
+    ``pc`` ``(n, 4)`` float32 (position + confidence words, C order), ``cell`` the Morton cube
+    side (m), ``chunk_shift`` the key bits below a chunk (``3 chunk_levels``). A point's key
+    interleaves the bits of its cube coordinates ``floor(p / cell) + 2**20`` (float64 division,
+    clipped to 21 bits; x lowest). Returns ``(keys (n,) uint64, order (n,) int64, chunks (k,)
+    int64, counts (k,) int64)``: ``order`` sorts the keys stably (ties keep input order; :func:`_radix_argsort`), and the
+    sorted surfels fall into ``k`` runs of equal chunk key ``key >> chunk_shift``, in that order.
+    One compiled loop instead of some twenty numpy passes and their temporaries per frame.
+    """
+    n = pc.shape[0]
+    keys = np.empty(n, np.uint64)
+    for i in range(n):
+        key = np.uint64(0)
+        for a in range(3):
+            q = np.int64(np.floor(np.float64(pc[i, a]) / cell)) + np.int64(1 << 20)
+            q = min(max(q, np.int64(0)), np.int64((1 << 21) - 1))
+            key |= _spread21(np.uint64(q)) << np.uint64(a)
+        keys[i] = key
+    order = _radix_argsort(keys)
+    shift = np.uint64(chunk_shift)
+    chunks = np.empty(n, np.int64)
+    counts = np.empty(n, np.int64)
+    k = 0
+    for i in range(n):
+        c = np.int64(keys[order[i]] >> shift)
+        if k == 0 or c != chunks[k - 1]:
+            chunks[k] = c
+            counts[k] = 0
+            k += 1
+        counts[k - 1] += 1
+    return keys, order, chunks[:k], counts[:k]
 
 
 class SurfelStore:
@@ -89,7 +142,7 @@ class SurfelStore:
                  chunk_levels: int = 3):
         self.B = int(block_size)
         self.morton_cell = float(morton_cell)
-        self.chunk_shift = np.uint64(3 * int(chunk_levels))
+        self.chunk_shift = 3 * int(chunk_levels)  # key bits below a chunk
         self.chunk_open: dict[int, int] = {}  # chunk key -> its open block
         self.block_chunk = np.zeros(0, np.int64)  # chunk key of each block (-1: free)
         self.n_blocks_cap = 0
@@ -273,12 +326,9 @@ class SurfelStore:
         n = len(words["pc"])
         if n == 0:
             return np.zeros(0, np.int64)
-        keys = morton_keys(words["pc"][:, 0:3].T, self.morton_cell)
-        order = np.argsort(keys, kind="stable")
-        chunks = (np.take(keys, order) >> self.chunk_shift).astype(np.int64)
-        starts = np.flatnonzero(np.r_[True, chunks[1:] != chunks[:-1]])
-        counts = np.diff(np.r_[starts, n])
-        rows, seg, ub = self._allocate_many(np.take(chunks, starts), counts)
+        _, order, chunks, counts = morton_order(np.ascontiguousarray(words["pc"], np.float32), self.morton_cell,
+                                                self.chunk_shift)
+        rows, seg, ub = self._allocate_many(chunks, counts)
         for g in GROUPS:  # one scatter per group
             w = np.take(np.ascontiguousarray(words[g]).view(np.complex128).reshape(n), order)
             self._g128[g][rows] = w

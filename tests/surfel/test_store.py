@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from directfusion.surfel.map import frustum_planes
-from directfusion.surfel.store import FIELDS, SurfelStore, morton_keys
+from directfusion.surfel.store import FIELDS, SurfelStore, morton_order
 
 
 def _values(pos: np.ndarray, tag: int = 0) -> dict[str, np.ndarray]:
@@ -31,14 +31,72 @@ def _naive_morton(q: np.ndarray) -> np.ndarray:
     return out
 
 
+def _spread_bits(x: np.ndarray) -> np.ndarray:
+    x = x & np.uint64(0x1FFFFF)
+    x = (x | (x << np.uint64(32))) & np.uint64(0x1F00000000FFFF)
+    x = (x | (x << np.uint64(16))) & np.uint64(0x1F0000FF0000FF)
+    x = (x | (x << np.uint64(8))) & np.uint64(0x100F00F00F00F00F)
+    x = (x | (x << np.uint64(4))) & np.uint64(0x10C30C30C30C30C3)
+    x = (x | (x << np.uint64(2))) & np.uint64(0x1249249249249249)
+    return x
+
+
+_SPREAD11 = _spread_bits(np.arange(1 << 11, dtype=np.uint64))
+
+
+def _numpy_morton_order(pc: np.ndarray, cell: float, chunk_shift: int):
+    """The numpy chain morton_order replaced (the reference it must match bit for bit)."""
+    q = np.floor(np.asarray(pc[:, 0:3].T, dtype=np.float64) / cell).astype(np.int64)
+    q += 1 << 20
+    np.clip(q, 0, (1 << 21) - 1, out=q)
+    sp = np.take(_SPREAD11, q >> 11)
+    sp <<= np.uint64(33)
+    q &= 0x7FF
+    sp |= np.take(_SPREAD11, q)
+    sp[1] <<= np.uint64(1)
+    sp[2] <<= np.uint64(2)
+    sp[0] |= sp[1]
+    sp[0] |= sp[2]
+    keys = sp[0]
+    order = np.argsort(keys, kind="stable")
+    chunks = (np.take(keys, order) >> np.uint64(chunk_shift)).astype(np.int64)
+    starts = np.flatnonzero(np.r_[True, chunks[1:] != chunks[:-1]])
+    counts = np.diff(np.r_[starts, len(keys)])
+    return keys, order, np.take(chunks, starts), counts
+
+
+def _pc(pts: np.ndarray) -> np.ndarray:
+    pc = np.zeros((pts.shape[1], 4), np.float32)
+    pc[:, 0:3] = pts.T
+    return pc
+
+
+def test_morton_order_matches_numpy_reference():
+    rng = np.random.default_rng(1)
+    # spread points, clustered points with many equal keys (ties keep their input order), points
+    # beyond the 21-bit range on both sides (clipped), cube faces exactly
+    sets = [rng.uniform(-5, 5, (3, 5000)), rng.normal(0, 0.03, (3, 3000)).round(2),
+            rng.uniform(-1e6, 1e6, (3, 500)), np.float32([[0, 0.05, -0.05, 0.1], [0.05, 0, 0, -0.1], [0] * 4])]
+    for pts in sets:
+        pc = _pc(pts)
+        for cell, shift in ((0.05, 9), (0.013, 3), (0.5, 0)):
+            got, want = morton_order(pc, cell, shift), _numpy_morton_order(pc, cell, shift)
+            for g, w in zip(got, want):
+                assert g.dtype == w.dtype and np.array_equal(g, w)
+    assert [len(a) for a in morton_order(_pc(np.zeros((3, 0))), 0.05, 9)] == [0, 0, 0, 0]
+
+
 def test_morton_keys_interleave_bits():
     rng = np.random.default_rng(1)
     pts = rng.uniform(-5, 5, (3, 500))
     cell = 0.05
-    q = (np.floor(pts / cell).astype(np.int64) + (1 << 20)).T
-    assert np.array_equal(morton_keys(pts, cell), _naive_morton(q))
+    pc = _pc(pts)
+    q = (np.floor(pc[:, 0:3].astype(np.float64) / cell).astype(np.int64) + (1 << 20))
+    keys, order, chunks, counts = morton_order(pc, cell, 9)
+    assert np.array_equal(keys, _naive_morton(q))
+    assert np.all(np.diff(keys[order].astype(np.float64)) >= 0) and counts.sum() == 500
     # points in one cell share a key; the order is a Z-curve (x bit lowest)
-    k = morton_keys(np.array([[0.01, 0.02, 0.06, 0.0], [0.0, 0.01, 0.0, 0.06], [0.0, 0.0, 0.0, 0.0]]), cell)
+    k = morton_order(_pc(np.array([[0.01, 0.02, 0.06, 0.0], [0.0, 0.01, 0.0, 0.06], [0.0, 0.0, 0.0, 0.0]])), cell, 9)[0]
     assert k[0] == k[1] and k[2] == k[0] + 1 and k[3] == k[0] + 2
 
 
