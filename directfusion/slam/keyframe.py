@@ -212,41 +212,74 @@ def refine_children(parent_uv: np.ndarray, gray: np.ndarray, depth: np.ndarray, 
     if len(parent_uv) == 0:
         empty = (np.zeros((0, 2), np.int64), np.zeros(0, np.float32), np.zeros(0, np.float32))
         return empty + (np.zeros(0, np.float32),) if with_intensity else empty
-    n = len(parent_uv)
-    u = (parent_uv[:, 0:1] * 2 + np.array([[0, 1, 0, 1]])).reshape(-1)
-    v = (parent_uv[:, 1:2] * 2 + np.array([[0, 0, 1, 1]])).reshape(-1)
-    inside = (u >= margin) & (u < w - margin) & (v >= margin) & (v < h - margin)
+    parent_uv = np.ascontiguousarray(parent_uv, dtype=np.int64)
     # one gather of the 12 distinct pixels the four children's central differences read (their
-    # 2x2 block widened by one pixel left, right, up and down), not 5 taps per child
-    tu = parent_uv[:, 0:1] * 2 + _TAP_DX
-    tv = parent_uv[:, 1:2] * 2 + _TAP_DY
-    if not inside.all():  # children off the margin are never chosen: their taps need only exist
-        u, v = np.clip(u, 1, w - 2), np.clip(v, 1, h - 2)
-        tu, tv = np.clip(tu, 0, w - 1), np.clip(tv, 0, h - 1)
-    taps = gray[tv, tu]
-    gx = ((taps[:, _TAP_RIGHT] - taps[:, _TAP_LEFT]) * np.float32(0.5)).reshape(-1)
-    gy = ((taps[:, _TAP_DOWN] - taps[:, _TAP_UP]) * np.float32(0.5)).reshape(-1)
-    z = depth[v, u]
-    with np.errstate(invalid="ignore"):
-        ok = inside & (z > min_depth) & (z < max_depth)
-    score = np.where(ok, gx * gx + gy * gy, np.float32(-1.0)).reshape(n, 4)
-    # argmax over the four children without a per-row loop
-    a01 = score[:, 1] > score[:, 0]
-    a23 = score[:, 3] > score[:, 2]
-    m01 = np.where(a01, score[:, 1], score[:, 0])
-    m23 = np.where(a23, score[:, 3], score[:, 2])
-    first = np.where(m23 > m01, 2 + a23, a01.astype(np.int64))
-    base = np.arange(n) * 4
-    rows = [base + first]
-    if per_parent >= 2:
-        sc2 = score.copy()
-        sc2[np.arange(n), first] = -2.0
-        rows.append(base + sc2.argmax(1))
-    rows = np.concatenate(rows) if len(rows) > 1 else rows[0]
-    rows = rows[score.reshape(-1)[rows] > 0]
-    rows.sort()
-    out = np.stack([u[rows], v[rows]], 1).astype(np.int64), gx[rows], gy[rows]
-    return out + (taps[:, _TAP_CENTRE].reshape(-1)[rows],) if with_intensity else out
+    # 2x2 block widened by one pixel left, right, up and down), not 5 taps per child; children
+    # off the margin are never chosen: their taps need only exist
+    tu = np.clip(parent_uv[:, 0:1] * 2 + _TAP_DX, 0, w - 1)
+    tv = np.clip(parent_uv[:, 1:2] * 2 + _TAP_DY, 0, h - 1)
+    taps = np.ascontiguousarray(gray[tv, tu], dtype=np.float32)
+    uv, gx, gy, inten = _best_children(parent_uv, taps, np.ascontiguousarray(depth, dtype=np.float32), per_parent,
+                                       _as_compared(min_depth), _as_compared(max_depth), margin)
+    return (uv, gx, gy, inten) if with_intensity else (uv, gx, gy)
+
+
+def _as_compared(limit: float) -> float:
+    """``limit`` as a float32 depth is compared with it in numpy (a Python float is cast to float32,
+    a numpy float64 widens the depth), as the float64 the kernel compares the widened depth with."""
+    return float(np.asarray(limit, dtype=np.result_type(np.float32, limit)))
+
+
+@kernel
+def _best_children(parent_uv: np.ndarray, taps: np.ndarray, depth: np.ndarray, per_parent: int, lo: float, hi: float,
+                   margin: int):
+    """:func:`refine_children` after its gather: per parent, score the four children, keep the best
+    one or two with a positive score, in child order (``np.argmax``'s ties and NaN: first wins)."""
+    h, w = depth.shape
+    n = len(parent_uv)
+    cap = n * (2 if per_parent >= 2 else 1)
+    uv = np.empty((cap, 2), np.int64)
+    gxo = np.empty(cap, np.float32)
+    gyo = np.empty(cap, np.float32)
+    io = np.empty(cap, np.float32)
+    half = np.float32(0.5)
+    score = np.empty(4, np.float32)
+    gx = np.empty(4, np.float32)
+    gy = np.empty(4, np.float32)
+    m = 0
+    for p in range(n):
+        for c in range(4):
+            u = parent_uv[p, 0] * 2 + (c & 1)
+            v = parent_uv[p, 1] * 2 + (c >> 1)
+            gx[c] = (taps[p, _RIGHT[c]] - taps[p, _LEFT[c]]) * half
+            gy[c] = (taps[p, _DOWN[c]] - taps[p, _UP[c]]) * half
+            score[c] = np.float32(-1.0)
+            if u >= margin and u < w - margin and v >= margin and v < h - margin:
+                z = np.float64(depth[v, u])
+                if z > lo and z < hi:
+                    score[c] = gx[c] * gx[c] + gy[c] * gy[c]
+        a01 = score[1] > score[0]
+        a23 = score[3] > score[2]
+        m01 = score[1] if a01 else score[0]
+        m23 = score[3] if a23 else score[2]
+        first = (2 + (1 if a23 else 0)) if m23 > m01 else (1 if a01 else 0)
+        second = -1
+        if per_parent >= 2:
+            best = np.float32(0.0)
+            for c in range(4):
+                sc = np.float32(-2.0) if c == first else score[c]
+                if sc != sc:  # NaN: argmax stops at the first one
+                    second = c
+                    break
+                if c == 0 or sc > best:
+                    best, second = sc, c
+        for c in range(4):
+            if (c == first or c == second) and score[c] > 0:
+                uv[m, 0] = parent_uv[p, 0] * 2 + (c & 1)
+                uv[m, 1] = parent_uv[p, 1] * 2 + (c >> 1)
+                gxo[m], gyo[m], io[m] = gx[c], gy[c], taps[p, _CENTRE[c]]
+                m += 1
+    return uv[:m].copy(), gxo[:m].copy(), gyo[:m].copy(), io[:m].copy()
 
 
 # refine_children's taps around a parent's children block (2x, 2y)..(2x+1, 2y+1): rows 2y and
@@ -254,11 +287,11 @@ def refine_children(parent_uv: np.ndarray, gray: np.ndarray, depth: np.ndarray, 
 # and, per child (dx, dy) in (0, 0), (1, 0), (0, 1), (1, 1), which taps are it and its neighbours
 _TAP_DX = np.array([[-1, 0, 1, 2, -1, 0, 1, 2, 0, 1, 0, 1]])
 _TAP_DY = np.array([[0, 0, 0, 0, 1, 1, 1, 1, -1, -1, 2, 2]])
-_TAP_CENTRE = [1, 2, 5, 6]
-_TAP_RIGHT = [2, 3, 6, 7]
-_TAP_LEFT = [0, 1, 4, 5]
-_TAP_DOWN = [5, 6, 10, 11]
-_TAP_UP = [8, 9, 1, 2]
+_CENTRE = np.array([1, 2, 5, 6])
+_RIGHT = np.array([2, 3, 6, 7])
+_LEFT = np.array([0, 1, 4, 5])
+_DOWN = np.array([5, 6, 10, 11])
+_UP = np.array([8, 9, 1, 2])
 
 
 def build_levels(

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from directfusion.camera import Intrinsics
-from directfusion.slam.keyframe import surface_normals
+from directfusion.slam.keyframe import refine_children, surface_normals
 
 K0 = Intrinsics(640, 480, 517.3, 516.5, 318.6, 255.3)
 
@@ -72,3 +72,70 @@ def test_surface_normals_inside_margin_only():
     z = depth[uv[:, 1], uv[:, 0]]
     pts = np.stack([z, z, z], 1)
     assert surface_normals(pts, uv, depth, K0.scaled(0.25)).tobytes() == reference_surface_normals(pts, uv, depth, K0.scaled(0.25)).tobytes()
+
+
+_TAP_DX = np.array([[-1, 0, 1, 2, -1, 0, 1, 2, 0, 1, 0, 1]])
+_TAP_DY = np.array([[0, 0, 0, 0, 1, 1, 1, 1, -1, -1, 2, 2]])
+_TAP_CENTRE, _TAP_RIGHT, _TAP_LEFT, _TAP_DOWN, _TAP_UP = [1, 2, 5, 6], [2, 3, 6, 7], [0, 1, 4, 5], [5, 6, 10, 11], [8, 9, 1, 2]
+
+
+def reference_refine_children(parent_uv, gray, depth, per_parent, min_depth, max_depth, margin=2):
+    """The numpy code :func:`refine_children` was before its kernel (non-empty parents, with intensity)."""
+    h, w = gray.shape
+    n = len(parent_uv)
+    u = (parent_uv[:, 0:1] * 2 + np.array([[0, 1, 0, 1]])).reshape(-1)
+    v = (parent_uv[:, 1:2] * 2 + np.array([[0, 0, 1, 1]])).reshape(-1)
+    inside = (u >= margin) & (u < w - margin) & (v >= margin) & (v < h - margin)
+    tu = parent_uv[:, 0:1] * 2 + _TAP_DX
+    tv = parent_uv[:, 1:2] * 2 + _TAP_DY
+    if not inside.all():
+        u, v = np.clip(u, 1, w - 2), np.clip(v, 1, h - 2)
+        tu, tv = np.clip(tu, 0, w - 1), np.clip(tv, 0, h - 1)
+    taps = gray[tv, tu]
+    gx = ((taps[:, _TAP_RIGHT] - taps[:, _TAP_LEFT]) * np.float32(0.5)).reshape(-1)
+    gy = ((taps[:, _TAP_DOWN] - taps[:, _TAP_UP]) * np.float32(0.5)).reshape(-1)
+    z = depth[v, u]
+    with np.errstate(invalid="ignore"):
+        ok = inside & (z > min_depth) & (z < max_depth)
+    score = np.where(ok, gx * gx + gy * gy, np.float32(-1.0)).reshape(n, 4)
+    a01 = score[:, 1] > score[:, 0]
+    a23 = score[:, 3] > score[:, 2]
+    m01 = np.where(a01, score[:, 1], score[:, 0])
+    m23 = np.where(a23, score[:, 3], score[:, 2])
+    first = np.where(m23 > m01, 2 + a23, a01.astype(np.int64))
+    base = np.arange(n) * 4
+    rows = [base + first]
+    if per_parent >= 2:
+        sc2 = score.copy()
+        sc2[np.arange(n), first] = -2.0
+        rows.append(base + sc2.argmax(1))
+    rows = np.concatenate(rows) if len(rows) > 1 else rows[0]
+    rows = rows[score.reshape(-1)[rows] > 0]
+    rows.sort()
+    return np.stack([u[rows], v[rows]], 1).astype(np.int64), gx[rows], gy[rows], taps[:, _TAP_CENTRE].reshape(-1)[rows]
+
+
+@pytest.mark.parametrize("per_parent", [0, 1, 2, 3])
+@pytest.mark.parametrize("limits", [(0.1, 8.0), (np.float64(1.6), np.float64(2.2)), (1.6, 2.2)])
+def test_refine_children_matches_the_numpy_reference_exactly(per_parent, limits):
+    """Ties (quantised intensities), NaN intensities and depths, depth limits as Python and numpy
+    floats (numpy compares those in different precisions) and parents on the border."""
+    rng = np.random.default_rng(per_parent)
+    h, w = 96, 128
+    gray = (np.round(rng.random((h, w)) * 4) / 4).astype(np.float32)
+    gray[rng.random((h, w)) < 0.02] = np.nan
+    depth = rough_depth(per_parent, h, w)
+    depth[10:20, 10:20] = np.float32(1.6)  # at a limit: the comparison's precision decides
+    parents = np.stack([rng.integers(0, w // 2, 800), rng.integers(0, h // 2, 800)], 1).astype(np.int64)
+    parents[:4] = [[0, 0], [w // 2 - 1, h // 2 - 1], [1, 5], [5, h // 2 - 1]]
+    parents[4:40] = np.stack([rng.integers(5, 10, 36), rng.integers(5, 10, 36)], 1)
+    got = refine_children(parents, gray, depth, per_parent, *limits, with_intensity=True)
+    ref = reference_refine_children(parents, gray, depth, per_parent, *limits)
+    assert len(got[0]) > 100
+    for a, b in zip(got, ref):
+        assert a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
+    inner = parents[(parents[:, 0] > 2) & (parents[:, 0] < w // 2 - 2) & (parents[:, 1] > 2) & (parents[:, 1] < h // 2 - 2)]
+    got = refine_children(inner, gray, depth, per_parent, *limits)  # every child inside: no clipping
+    ref = reference_refine_children(inner, gray, depth, per_parent, *limits)[:3]
+    for a, b in zip(got, ref):
+        assert a.tobytes() == b.tobytes()
