@@ -158,12 +158,9 @@ def ic_jacobian(P: np.ndarray, gx: np.ndarray, gy: np.ndarray, K: Intrinsics) ->
 def _level_data(K: Intrinsics, uv: np.ndarray, z: np.ndarray, inten: np.ndarray, gx: np.ndarray, gy: np.ndarray,
                 depth: np.ndarray, with_normals: bool) -> KeyframeLevel:
     n = len(uv)
-    u, v = uv[:, 0], uv[:, 1]
-    P = np.empty((4, n), np.float32)
-    P[0] = (u - np.float32(K.cx)) * np.float32(1.0 / K.fx) * z
-    P[1] = (v - np.float32(K.cy)) * np.float32(1.0 / K.fy) * z
-    P[2] = z
-    P[3] = 1.0
+    uv = np.ascontiguousarray(uv, dtype=np.int64)
+    P = _back_project(uv, np.ascontiguousarray(z, dtype=np.float32), float(np.float32(K.cx)), float(np.float32(K.cy)),
+                      float(np.float32(1.0 / K.fx)), float(np.float32(1.0 / K.fy)))
     system = np.empty((8, n), np.float32)
     if n:
         system[:6] = ic_jacobian(P, gx, gy, K)
@@ -171,16 +168,7 @@ def _level_data(K: Intrinsics, uv: np.ndarray, z: np.ndarray, inten: np.ndarray,
     system[7] = 1.0
     geo = offset = None
     if with_normals and n:
-        normals = surface_normals(P[:3].T, uv, depth, K).T  # float32 points: only their depth is read
-        unknown = (normals[0] == 0) & (normals[1] == 0) & (normals[2] == 0)
-        geo = np.zeros((6, n), np.float32)
-        geo[:3] = normals
-        geo[3] = P[1] * normals[2] - P[2] * normals[1]
-        geo[4] = P[2] * normals[0] - P[0] * normals[2]
-        geo[5] = P[0] * normals[1] - P[1] * normals[0]
-        offset = (normals * P[:3]).sum(0)
-        offset[unknown] = np.nan
-        normals[:, unknown] = np.nan
+        geo, offset, normals = _plane_rows(P, surface_normals(P[:3].T, uv, depth, K))  # only the depth is read
     else:
         normals = np.full((3, n), np.nan, np.float32)
     return KeyframeLevel(
@@ -189,11 +177,53 @@ def _level_data(K: Intrinsics, uv: np.ndarray, z: np.ndarray, inten: np.ndarray,
         points=P,
         intensity=system[6].copy(),
         system=system,
-        normals=np.ascontiguousarray(normals, dtype=np.float32),
+        normals=normals,
         median_depth=float(np.partition(z, n // 2)[n // 2]) if n else 1.0,
         geo_system=geo,
         plane_offset=offset,
     )
+
+
+@kernel
+def _back_project(uv: np.ndarray, z: np.ndarray, cx: float, cy: float, ifx: float, ify: float) -> np.ndarray:
+    """``(4, N)`` float32 homogeneous points of pixels ``uv`` at depths ``z``. As numpy computed them:
+    integer pixel minus the float32 centre is float64, times the float32 ``1/f`` and the depth,
+    rounded to float32 once (``cx, cy, ifx, ify`` are those float32 values widened)."""
+    n = len(uv)
+    P = np.empty((4, n), np.float32)
+    for i in range(n):
+        zi = np.float64(z[i])
+        P[0, i] = np.float32((uv[i, 0] - cx) * ifx * zi)
+        P[1, i] = np.float32((uv[i, 1] - cy) * ify * zi)
+        P[2, i] = z[i]
+        P[3, i] = 1.0
+    return P
+
+
+@kernel
+def _plane_rows(P: np.ndarray, nrm: np.ndarray):
+    """The point-to-plane rows of a level from its points ``P`` ``(4, N)`` and normals ``nrm``
+    ``(N, 3)`` (zero where unknown): ``geo`` ``(6, N)`` ``[n, P x n]`` (zero columns where unknown),
+    ``offset`` ``(N,)`` ``n . P`` and the normals ``(3, N)``, both NaN where unknown (so that the
+    geometric term drops those points without a test). All float32, in numpy's order of sums."""
+    n = len(nrm)
+    geo = np.empty((6, n), np.float32)
+    offset = np.empty(n, np.float32)
+    normals = np.empty((3, n), np.float32)
+    for i in range(n):
+        n0, n1, n2 = nrm[i, 0], nrm[i, 1], nrm[i, 2]
+        x, y, z = P[0, i], P[1, i], P[2, i]
+        geo[0, i], geo[1, i], geo[2, i] = n0, n1, n2
+        geo[3, i] = y * n2 - z * n1
+        geo[4, i] = z * n0 - x * n2
+        geo[5, i] = x * n1 - y * n0
+        if n0 == 0 and n1 == 0 and n2 == 0:
+            offset[i] = np.nan
+            normals[0, i] = normals[1, i] = normals[2, i] = np.nan
+        else:
+            offset[i] = (n0 * x + n1 * y) + n2 * z
+            normals[0, i], normals[1, i], normals[2, i] = n0, n1, n2
+    return geo, offset, normals
 
 
 def refine_children(parent_uv: np.ndarray, gray: np.ndarray, depth: np.ndarray, per_parent: int, min_depth: float,

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from directfusion.camera import Intrinsics
-from directfusion.slam.keyframe import refine_children, surface_normals
+from directfusion.slam.keyframe import _level_data, refine_children, surface_normals
 
 K0 = Intrinsics(640, 480, 517.3, 516.5, 318.6, 255.3)
 
@@ -139,3 +139,52 @@ def test_refine_children_matches_the_numpy_reference_exactly(per_parent, limits)
     ref = reference_refine_children(inner, gray, depth, per_parent, *limits)[:3]
     for a, b in zip(got, ref):
         assert a.tobytes() == b.tobytes()
+
+
+def reference_level_data(K, uv, z, inten, gx, gy, depth, with_normals):
+    """The numpy code :func:`_level_data` was before its kernels (the fields they make)."""
+    n = len(uv)
+    u, v = uv[:, 0], uv[:, 1]
+    P = np.empty((4, n), np.float32)
+    P[0] = (u - np.float32(K.cx)) * np.float32(1.0 / K.fx) * z
+    P[1] = (v - np.float32(K.cy)) * np.float32(1.0 / K.fy) * z
+    P[2] = z
+    P[3] = 1.0
+    geo = offset = None
+    if with_normals and n:
+        normals = reference_surface_normals(P[:3].T, uv, depth, K).T
+        unknown = (normals[0] == 0) & (normals[1] == 0) & (normals[2] == 0)
+        geo = np.zeros((6, n), np.float32)
+        geo[:3] = normals
+        geo[3] = P[1] * normals[2] - P[2] * normals[1]
+        geo[4] = P[2] * normals[0] - P[0] * normals[2]
+        geo[5] = P[0] * normals[1] - P[1] * normals[0]
+        offset = (normals * P[:3]).sum(0)
+        offset[unknown] = np.nan
+        normals[:, unknown] = np.nan
+    else:
+        normals = np.full((3, n), np.nan, np.float32)
+    return P, np.ascontiguousarray(normals, dtype=np.float32), geo, offset
+
+
+@pytest.mark.parametrize("with_normals", [True, False])
+@pytest.mark.parametrize("n", [0, 1, 2500])
+def test_level_data_matches_the_numpy_reference_exactly(with_normals, n):
+    depth = rough_depth(7)
+    h, w = depth.shape
+    k = K0.scaled(0.25)
+    rng = np.random.default_rng(n)
+    uv = np.stack([rng.integers(2, w - 2, n), rng.integers(2, h - 2, n)], 1).astype(np.int64)
+    z = depth[uv[:, 1], uv[:, 0]]
+    z = np.where(np.isfinite(z) & (z > 0), z, np.float32(1.25)).astype(np.float32)
+    inten, gx, gy = (rng.random((3, n)) - 0.5).astype(np.float32)
+    lv = _level_data(k, uv, z, inten, gx, gy, depth, with_normals)
+    P, normals, geo, offset = reference_level_data(k, uv, z, inten, gx, gy, depth, with_normals)
+    assert lv.points.tobytes() == P.tobytes() and lv.normals.tobytes() == normals.tobytes()
+    assert lv.normals.flags.c_contiguous and lv.normals.dtype == np.float32
+    if geo is None:
+        assert lv.geo_system is None and lv.plane_offset is None
+    else:
+        assert lv.geo_system.tobytes() == geo.tobytes() and lv.plane_offset.tobytes() == offset.tobytes()
+        assert n < 100 or np.isfinite(offset).mean() > 0.5  # most points have a plane: not a comparison of NaNs
+    np.testing.assert_array_equal(lv.system[6], inten)
