@@ -16,13 +16,14 @@ For a point ``X`` of ``ref`` seen in ``cur`` at ``Y = T_cur_ref X``, the perturb
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from directfusion.camera import Intrinsics
 from directfusion.errors import TrackingError
-from directfusion.geometry import hat, inv_T, make_T, so3_exp
+from directfusion.geometry import SERIES_A, hat, inv_T, make_T, so3_exp
 from directfusion.jit import kernel
 from directfusion.slam.relocalise import OrbFeatures
 
@@ -408,22 +409,24 @@ def _solve_spd6(A, g, d):
 
 @kernel
 def _apply_left(R, t, d):
-    """``(exp(w) R, exp(w) t + v)`` for the step ``d = (v, w)``; ``exp`` by Rodrigues' formula
-    (the rotation of :func:`directfusion.geometry.so3_exp`, written out for the compiled solver)."""
-    w0, w1, w2 = d[3], d[4], d[5]
-    th2 = w0 * w0 + w1 * w1 + w2 * w2
-    if th2 < 1e-16:  # second-order series: exact to rounding for such steps
-        a, b = 1.0 - th2 / 6.0, 0.5 - th2 / 24.0
+    """``(exp(w) R, exp(w) t + v)`` for the step ``d = (v, w)``. ``exp(w)`` is
+    :func:`directfusion.geometry.exp6`'s rotation written out for the compiled solver (the core
+    stays free of numba): the same coefficients, thresholds and expressions, so the same bits
+    (tests/slam/test_orbpnp.py checks it against exp6 from 1e-9 to pi)."""
+    wx, wy, wz = d[3], d[4], d[5]
+    th2 = wx * wx + wy * wy + wz * wz
+    if th2 < SERIES_A**2:
+        A, B = 1 - th2 / 6, 0.5 - th2 / 24
     else:
-        th = np.sqrt(th2)
-        a, b = np.sin(th) / th, (1.0 - np.cos(th)) / th2
+        th = math.sqrt(th2)
+        half = math.sin(0.5 * th) / th
+        A, B = math.sin(th) / th, 2 * half * half
+    xx, yy, zz, xy, xz, yz = wx * wx, wy * wy, wz * wz, wx * wy, wx * wz, wy * wz
     E = np.empty((3, 3))
-    E[0, 0] = 1.0 - b * (w1 * w1 + w2 * w2)
-    E[1, 1] = 1.0 - b * (w0 * w0 + w2 * w2)
-    E[2, 2] = 1.0 - b * (w0 * w0 + w1 * w1)
-    E[0, 1], E[1, 0] = -a * w2 + b * w0 * w1, a * w2 + b * w0 * w1
-    E[0, 2], E[2, 0] = a * w1 + b * w0 * w2, -a * w1 + b * w0 * w2
-    E[1, 2], E[2, 1] = -a * w0 + b * w1 * w2, a * w0 + b * w1 * w2
+    E[0, 0], E[1, 1], E[2, 2] = 1.0 + B * (xx - th2), 1.0 + B * (yy - th2), 1.0 + B * (zz - th2)
+    E[0, 1], E[1, 0] = B * xy - A * wz, B * xy + A * wz
+    E[0, 2], E[2, 0] = B * xz + A * wy, B * xz - A * wy
+    E[1, 2], E[2, 1] = B * yz - A * wx, B * yz + A * wx
     Rn = np.empty((3, 3))
     tn = np.empty(3)
     for r in range(3):

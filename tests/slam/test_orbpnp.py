@@ -8,7 +8,8 @@ import pytest
 
 from directfusion.camera import Intrinsics
 from directfusion.errors import TrackingError
-from directfusion.geometry import inv_T, make_T, pose_delta, se3_exp, se3_log
+from directfusion.geometry import exp6, inv_T, make_T, pose_delta, se3_exp, se3_log, so3_exp
+from directfusion.slam import orbpnp
 from directfusion.slam.orbpnp import guided_matches, pnp_constraint, reprojection_information, unroll_features
 from directfusion.slam.relocalise import OrbFeatures, orb_features
 
@@ -324,3 +325,28 @@ def test_pnp_refinement_reaches_opencvs_levenberg_marquardt_optimum(views):
         dt, dr = pose_delta(pc.T_ref_cur @ T_ref)
         assert dt < 1e-5 and dr < 1e-3, (dt, dr)
         np.testing.assert_allclose(pc.information, info, rtol=1e-4, atol=1e-9 * np.abs(info).max())
+
+
+def test_the_refinements_rotation_update_is_exp6s_bit_for_bit():
+    """The compiled solver writes geometry.exp6's rotation out (the core has no numba): it must stay
+    the same map, to the bit, across the small-angle series and the closed form."""
+    rng = np.random.default_rng(11)
+    R0 = so3_exp(rng.normal(size=3))
+    t0 = rng.normal(size=3)
+    for theta in np.concatenate([np.geomspace(1e-9, np.pi, 60), [0.0, 1e-4, 1e-4 * (1 + 1e-12)]]):
+        axis = rng.normal(size=3)
+        w = axis / np.linalg.norm(axis) * theta
+        d = np.concatenate([rng.normal(size=3), w])
+        R, t = orbpnp._apply_left(R0.copy(), t0.copy(), d)
+        E = exp6(np.concatenate([np.zeros(3), w]))[:3, :3]
+        np.testing.assert_array_equal(R, _matmul_rows(E, R0))
+        np.testing.assert_array_equal(t, _matmul_rows(E, t0[:, None])[:, 0] + d[:3])
+
+
+def _matmul_rows(E, M):
+    """``E @ M`` summed left to right per entry, as the kernel sums (numpy's matmul may use FMA)."""
+    out = np.empty(M.shape)
+    for r in range(3):
+        for c in range(M.shape[1]):
+            out[r, c] = E[r, 0] * M[0, c] + E[r, 1] * M[1, c] + E[r, 2] * M[2, c]
+    return out
