@@ -1,6 +1,8 @@
 """Per-frame surfel measurements: vertex and normal maps, eq. 18 radii and Keller confidences.
 
-All functions are pure numpy (float32 for per-pixel arrays). Depth is in metres with 0 meaning
+The functions are numpy (float32 for per-pixel arrays); :func:`measure` runs OpenCV's filters, then
+one compiled pass over the cells (``_cells``: the float32 operations of the numpy chain it replaced,
+in the same order, so the results are the same bit for bit). Depth is in metres with 0 meaning
 "no measurement"; the camera is the pinhole ``Intrinsics`` of the undistorted image; pixel centres
 are at integer coordinates (CONVENTIONS.md). Camera frame: x right, y down, z forward; normals
 point towards the camera (``n . p < 0``).
@@ -21,6 +23,7 @@ import numpy as np
 
 from directfusion.camera import Intrinsics
 from directfusion.errors import ImageError
+from directfusion.jit import kernel
 from directfusion.surfel.config import FusionConfig
 
 __all__ = [
@@ -236,6 +239,68 @@ def _odd(k: float) -> int:
     return k if k % 2 else k + 1
 
 
+@kernel
+def _cells(dpad, dc, dmin, dmax, okc, xb, yb, inv_len_b, fx, fy, s, edge, min_nz, rfac, rmin, z0, sig2, sig0, gs, gmin,
+           nx_o, ny_o, nz_o, ok_o, rad_o, gate_o, zfar_o, znear_o, zfree_o):
+    """Per cell of the ``(Hs, Ws)`` grid: unit normals, validity, eq. 18 radii, gate and bounds.
+
+    Why one loop: these were some forty numpy passes over the grid, each a call and a temporary;
+    here each cell's values stay in registers. The operations are those of the numpy chain, in its
+    order and in float32 (no fused multiply-add: no fastmath), so the bytes are the same
+    (``tests/surfel/test_measurement.py`` keeps that chain as the reference). ``dpad`` is the
+    smoothed block depth with a one-cell zero border; ``okc`` the cross erosion of its validity;
+    scalars are float32. Central differences, ``s`` pixels either side, of the pinhole points
+    ``p = D (x, y, 1)`` around the block centre ``(x, y)``, in closed form: with ``a = Dr - Dl``,
+    ``b = Dr + Dl``, ``c = Dd - Du``, ``e = Dd + Du``, ``(p_d - p_u) x (p_r - p_l) * fx fy / s =
+    (a e fx, c b fy, -(x a e fx + y c b fy + s e b))``, whose dot product with the direction to the
+    camera ``-(x, y, 1)`` is ``s e b > 0``. A cell is valid where it has depth, ``okc``, no jump
+    above ``edge`` relative depth in its window, a defined normal and ``|n . ray| >= min_nz``.
+    Bounds (see :class:`Measurement`): ``z_far = d + gate`` (0 without depth), ``z_near = d -
+    gate`` (``+inf`` unless valid), ``z_free = min(window minimum, d) - gate`` (0 without depth).
+    """
+    Hs, Ws = dc.shape
+    zero = np.float32(0)
+    one = np.float32(1)
+    tiny = np.float32(1e-20)
+    inf = np.float32(np.inf)
+    for i in range(Hs):
+        ybi = yb[i]
+        for j in range(Ws):
+            dl = dpad[i + 1, j]
+            dr = dpad[i + 1, j + 2]
+            du = dpad[i, j + 1]
+            dd = dpad[i + 2, j + 1]
+            hb = dr + dl
+            he = dd + du
+            nx = (dr - dl) * he * fx
+            ny = (dd - du) * hb * fy
+            eb = hb * he * s
+            nz = -((nx * xb[j] + ny * ybi) + eb)
+            norm = np.sqrt((nx * nx + ny * ny) + nz * nz)
+            d = dc[i, j]
+            has = d > zero
+            mn = dmin[i, j]
+            ok = (okc[i, j] != 0) & has & ((dmax[i, j] - mn) <= edge * d) & (norm > tiny)
+            inv = one / max(norm, tiny)
+            ebn = eb * inv * inv_len_b[i, j]
+            ok = ok & (ebn >= min_nz)
+            nx *= inv
+            ny *= inv
+            nz *= inv
+            nx_o[i, j] = nx
+            ny_o[i, j] = ny
+            nz_o[i, j] = nz
+            ok_o[i, j] = ok
+            rad_o[i, j] = (d * rfac) / max(abs(nz), rmin) * (one if ok else zero)
+            t = d - z0
+            t = ((t * t) * sig2 + sig0) * gs + gmin
+            hf = one if has else zero
+            gate_o[i, j] = t
+            zfar_o[i, j] = (d + t) * hf
+            znear_o[i, j] = (d - t) if ok else inf
+            zfree_o[i, j] = (min(mn, d) - t) * hf
+
+
 def measure(depth: np.ndarray, color: np.ndarray, intrinsics: Intrinsics, config: FusionConfig, phase: int = 0,
             T_world_cam: np.ndarray | None = None) -> Measurement:
     """Measurements of one frame on the stride grid (see module doc).
@@ -300,54 +365,23 @@ def measure(depth: np.ndarray, color: np.ndarray, intrinsics: Intrinsics, config
     dmax = cv2.dilate(bmean, kern, borderType=cv2.BORDER_CONSTANT, borderValue=0)
 
     dc = np.ascontiguousarray(dz[phase : phase + s * Hs : s, phase : phase + s * Ws : s])  # the cells' depth
-    has = dc > 0
     # the four neighbouring blocks' windows have depth: an erosion with a cross (the centre's
     # window has depth wherever the cell has)
-    ok = cv2.erode(svalid.view(np.uint8), _CROSS, borderType=cv2.BORDER_CONSTANT, borderValue=0).view(bool)
-    ok &= has
-    ok &= (dmax - dmin) <= f32(config.edge_jump) * dc  # no depth jump in the window
-
-    # Central differences, s pixels either side, of the pinhole points p = D (x, y, 1) around the
-    # block centre (x, y), in closed form: with a = Dr - Dl, b = Dr + Dl, c = Dd - Du, e = Dd + Du,
-    # (p_d - p_u) x (p_r - p_l) * fx fy / s = (a e fx, c b fy, -(x a e fx + y c b fy + s e b)),
-    # whose dot product with the direction to the camera -(x, y, 1) is s e b > 0.
+    okc = cv2.erode(svalid.view(np.uint8), _CROSS, borderType=cv2.BORDER_CONSTANT, borderValue=0)
+    # the rest per cell in one pass (_cells): normals, validity, eq. 18 radii, gates and bounds
     dpad = cv2.copyMakeBorder(ds, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
-    dl, dr, du, dd = dpad[1:-1, :-2], dpad[1:-1, 2:], dpad[:-2, 1:-1], dpad[2:, 1:-1]
-    hb, he = dr + dl, dd + du
-    nx = cv2.subtract(dr, dl)
-    nx *= he
-    nx *= f32(intrinsics.fx)
-    ny = cv2.subtract(dd, du)
-    ny *= hb
-    ny *= f32(intrinsics.fy)
-    eb = hb
-    eb *= he
-    eb *= f32(s)
-    nz = nx * g["xb"]
-    nz += ny * g["yb"]
-    nz += eb
-    np.negative(nz, out=nz)
-    # numpy, not cv2.magnitude: OpenCV's result varies in the last bit from call to call (its
-    # vectorised and scalar paths round differently and the split between them is not fixed),
-    # which made two identical runs fuse different normals and radii
-    norm = nx * nx
-    norm += ny * ny
-    norm += nz * nz
-    np.sqrt(norm, out=norm)
-    ok &= norm > f32(1e-20)
-    inv = f32(1) / np.maximum(norm, f32(1e-20))  # (nx = ny = nz = 0 where norm = 0)
-    eb *= inv
-    eb *= g["inv_len_b"]
-    ok &= eb >= f32(config.min_normal_z)  # not grazing
-    nx *= inv
-    ny *= inv
-    nz *= inv
+    noise = config.depth_noise
+    focal = 0.5 * (intrinsics.fx + intrinsics.fy)
+    nx, ny, nz, radius, gate, z_far, z_near, z_free = (np.empty((Hs, Ws), f32) for _ in range(8))
+    ok = np.empty((Hs, Ws), bool)
+    _cells(dpad, dc, dmin, dmax, okc, g["xb"].reshape(Ws), g["yb"].reshape(Hs), g["inv_len_b"], f32(intrinsics.fx),
+           f32(intrinsics.fy), f32(s), f32(config.edge_jump), f32(config.min_normal_z), f32(SQRT2 / focal),
+           f32(1.0 / config.radius_max_factor), f32(noise.z0), f32(noise.sigma2), f32(noise.sigma0),
+           f32(config.gate_sigmas), f32(config.gate_min), nx, ny, nz, ok, radius, gate, z_far, z_near, z_free)
     okf = ok.reshape(Ng)
     dcf = dc.reshape(Ng)
 
-    # eq. 18 radii (0 where not valid) and the cells' colours (sampled as 4-byte pixels)
-    radius = surfel_radius(dc, nz, 0.5 * (intrinsics.fx + intrinsics.fy), config.radius_max_factor)
-    radius *= ok
+    # the cells' colours (sampled as 4-byte pixels)
     if color.shape[:2] == (Hs, Ws):  # already the grid's pixels
         col_c = cv2.cvtColor(np.ascontiguousarray(color), cv2.COLOR_RGB2RGBA)
     else:
@@ -357,24 +391,6 @@ def measure(depth: np.ndarray, color: np.ndarray, intrinsics: Intrinsics, config
     cr[:, 3] = radius.reshape(Ng)
     col = col_c.reshape(Ng, 4)[:, 0:3].T  # (3, Ng) view
 
-    # per-cell association bounds (see Measurement): the gate at the cell's depth, then
-    # z_far = d + gate (0 without depth: no surfel in front of the camera is below it),
-    # z_near = d - gate (+inf unless valid), z_free = min(window minimum, d) - gate (0 without depth)
-    noise = config.depth_noise
-    t = dc - f32(noise.z0)
-    t *= t
-    t *= f32(noise.sigma2)
-    t += f32(noise.sigma0)
-    t *= f32(config.gate_sigmas)
-    t += f32(config.gate_min)
-    gate = t
-    z_far = dc + gate
-    z_far *= has
-    z_near = dc - gate
-    z_near[~ok] = np.inf
-    z_free = cv2.min(dmin, dc)
-    z_free -= gate
-    z_free *= has
     dmin_g = dmin.reshape(Ng)
     dmin_g[dmin_g >= big] = np.inf
 

@@ -205,3 +205,88 @@ def test_measure_takes_the_colour_at_the_grid_pixels_only():
         check_frame(depth, color[::2, ::2], intr, stride=3)
     with pytest.raises(ImageError, match="colour must be"):
         check_frame(depth, color[::2, ::2], intr)
+
+
+def _numpy_cells(dpad, dc, dmin, dmax, okc, xb, yb, inv_len_b, fx, fy, s, edge, min_nz, focal, max_factor, z0, sig2,
+                 sig0, gs, gmin):
+    """The numpy chain measure's per-cell kernel (_cells) replaced: the reference it must match bit for bit."""
+    f32 = np.float32
+    has = dc > 0
+    ok = okc.view(bool) & has
+    ok &= (dmax - dmin) <= f32(edge) * dc
+    dl, dr, du, dd = dpad[1:-1, :-2], dpad[1:-1, 2:], dpad[:-2, 1:-1], dpad[2:, 1:-1]
+    hb, he = dr + dl, dd + du
+    nx = dr - dl
+    nx *= he
+    nx *= f32(fx)
+    ny = dd - du
+    ny *= hb
+    ny *= f32(fy)
+    eb = hb
+    eb *= he
+    eb *= f32(s)
+    nz = nx * xb[None, :]
+    nz += ny * yb[:, None]
+    nz += eb
+    np.negative(nz, out=nz)
+    norm = nx * nx
+    norm += ny * ny
+    norm += nz * nz
+    np.sqrt(norm, out=norm)
+    ok &= norm > f32(1e-20)
+    inv = f32(1) / np.maximum(norm, f32(1e-20))
+    eb *= inv
+    eb *= inv_len_b
+    ok &= eb >= f32(min_nz)
+    nx *= inv
+    ny *= inv
+    nz *= inv
+    radius = surfel_radius(dc, nz, focal, max_factor)
+    radius *= ok
+    t = dc - f32(z0)
+    t *= t
+    t *= f32(sig2)
+    t += f32(sig0)
+    t *= f32(gs)
+    t += f32(gmin)
+    gate = t
+    z_far = dc + gate
+    z_far *= has
+    z_near = dc - gate
+    z_near[~ok] = np.inf
+    z_free = np.minimum(dmin, dc)
+    z_free -= gate
+    z_free *= has
+    return nx, ny, nz, ok, radius, gate, z_far, z_near, z_free
+
+
+def test_cells_kernel_matches_numpy_reference():
+    from directfusion.surfel.measurement import SQRT2, _cells
+
+    rng = np.random.default_rng(5)
+    Hs, Ws = 37, 53
+    f32 = np.float32
+    # smoothed depths with holes, window extremes around them (some edges), random erosion flags,
+    # and rays of a 525-pixel camera; stride 2
+    ds = rng.uniform(0.4, 4.0, (Hs, Ws)).astype(f32) * (rng.random((Hs, Ws)) > 0.1)
+    dpad = np.pad(ds, 1).astype(f32)
+    dc = (ds + rng.normal(0, 0.01, ds.shape).astype(f32)) * (rng.random((Hs, Ws)) > 0.1)
+    dc = dc.astype(f32)
+    dmin = np.where(rng.random((Hs, Ws)) > 0.05, dc - rng.uniform(0, 0.3, ds.shape), 1e6).astype(f32)
+    dmax = (dc + rng.uniform(0, 0.3, ds.shape)).astype(f32)
+    okc = (rng.random((Hs, Ws)) > 0.2).astype(np.uint8)
+    xb = ((np.arange(Ws) * 2 + 0.5 - Ws) / 262.5).astype(f32)
+    yb = ((np.arange(Hs) * 2 + 0.5 - Hs) / 262.5).astype(f32)
+    inv_len_b = (1 / np.sqrt(xb[None, :] ** 2 + yb[:, None] ** 2 + 1)).astype(f32)
+    fx, fy, s, edge, min_nz, max_factor = 525.0, 520.0, 2.0, 0.05, 0.3, 2.0
+    z0, sig2, sig0, gs, gmin = 0.4, 0.0012, 0.0019, 3.0, 0.01
+    focal = 0.5 * (fx + fy)
+    want = _numpy_cells(dpad, dc, dmin, dmax, okc, xb, yb, inv_len_b, fx, fy, s, edge, min_nz, focal, max_factor,
+                        z0, sig2, sig0, gs, gmin)
+    got = [np.empty((Hs, Ws), f32) for _ in range(3)] + [np.empty((Hs, Ws), bool)] + [
+        np.empty((Hs, Ws), f32) for _ in range(5)]
+    _cells(dpad, dc, dmin, dmax, okc, xb, yb, inv_len_b, *map(f32, (fx, fy, s, edge, min_nz, SQRT2 / focal,
+           1 / max_factor, z0, sig2, sig0, gs, gmin)), *got)
+    assert 0 < want[3].sum() < Hs * Ws  # some cells valid, some not
+    for g, w in zip(got, want):
+        assert g.dtype == w.dtype and g.tobytes() == w.tobytes()
