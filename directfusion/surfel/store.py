@@ -135,6 +135,28 @@ def morton_order(pc, cell, chunk_shift):
     return keys, order, chunks[:k], counts[:k]
 
 
+@kernel
+def _alive_rows(alive, blocks, fill):
+    """The live rows of ``blocks`` in block order and each block's first index in them, in one
+    scan of the blocks' filled rows (``alive`` ``(n_blocks, B)``; rows past a block's fill are
+    never alive), instead of a ``(k, B)`` copy of the flags, a flatnonzero and a repeat."""
+    B = alive.shape[1]
+    total = 0
+    for b in blocks:
+        total += fill[b]
+    rows = np.empty(total, np.int64)
+    seg = np.empty(len(blocks), np.int64)
+    k = 0
+    for i in range(len(blocks)):
+        b = blocks[i]
+        seg[i] = k
+        base = b * B
+        for r in range(fill[b]):
+            rows[k] = base + r
+            k += alive[b, r]
+    return rows[:k], seg
+
+
 class SurfelStore:
     """Struct of arrays (``FIELDS``) in blocks of ``block_size`` rows, with per-block bounds."""
 
@@ -401,11 +423,8 @@ class SurfelStore:
         """
         blocks = np.asarray(blocks, np.int64)
         if alive_only:
-            # the blocks' alive flags as one (k, B) copy; rows past a block's fill are never alive
-            counts = self.alive_count[blocks].astype(np.int64)
-            loc = np.flatnonzero(self.fields["alive"].reshape(-1, self.B)[blocks])
-            loc += np.repeat((blocks - np.arange(len(blocks))) * self.B, counts)
-            return loc, (np.cumsum(counts) - counts if segments else None)
+            rows, seg = _alive_rows(self.fields["alive"].reshape(-1, self.B), blocks, self.fill)
+            return rows, (seg if segments else None)
         f = self.fill[blocks].astype(np.int64)
         total = int(f.sum())
         if total == 0:
