@@ -340,7 +340,8 @@ def run_open3d(frames, rig):
         depth = f.depth
         if not prep.identity:
             color = cv2.remap(color, prep._mx, prep._my, cv2.INTER_LINEAR)
-            depth = cv2.remap(depth, prep._nx, prep._ny, cv2.INTER_NEAREST)
+            # the nearest recorded pixel, as our tracker resamples depth (0 where none is seen)
+            depth = np.nan_to_num(prep.undistort(depth.astype(np.float32), linear=False)).astype(np.uint16)
         cur = o3d.t.geometry.RGBDImage(o3d.t.geometry.Image(np.ascontiguousarray(color)),
                                        o3d.t.geometry.Image(np.ascontiguousarray(depth)))
         if prev is not None:
