@@ -2,7 +2,7 @@
 
 A PNG frame is a zlib stream of filtered scanlines. libpng (through ``imagecodecs.png_decode``,
 what :mod:`directfusion.io.images` used before) inflates it with zlib, which is most of its time on
-a 640x480 frame; libdeflate inflates the same stream in about 60 % of zlib's time, because it is
+a 640x480 frame; libdeflate inflates the same stream faster (``bench/decode.py`` measures it), being
 handed the whole stream and the exact output size at once (both are known: the IDAT chunks are in
 memory and the header gives the size). The scanlines are then unfiltered by one compiled pass
 (:func:`unfilter`, all five PNG filters), and 16-bit samples turned from PNG's big-endian order.

@@ -17,8 +17,8 @@ is not held up at the start either (up to ``INBOX`` messages; beyond them the pi
 viewer's own limit of frames waiting applies).
 
 Two costs of that import are left out, this process being the SDK's alone: pyarrow imports
-pandas at its first conversion only to ask whether an input is a pandas object (a third of the
-import's CPU time); everything logged here is a numpy array or bytes, so pandas is declared absent
+pandas at its first conversion only to ask whether an input is a pandas object (a large share of
+the import's CPU time); everything logged here is a numpy array or bytes, so pandas is declared absent
 in this process (:class:`_NoPandas`), and pyarrow takes that as it takes pandas not being
 installed. And the interpreter's teardown of the SDK's modules at exit: the recording is
 flushed and closed by then, so the process ends at once (``os._exit``).
