@@ -86,12 +86,10 @@ def hat(w: np.ndarray) -> np.ndarray:
 
 
 # Series thresholds of the coefficients below, shared by the batched, single-vector and torch maps
-# and by the compiled PnP refinement's rotation update (slam/orbpnp.py, which writes exp6's rotation
-# out for numba; tests/slam/test_orbpnp.py checks it bit for bit against exp6)
-# (tests/test_geometry.py checks the three maps against each other across them). Below SERIES_A the
-# first omitted term of A's and B's series is < 1e-17 relative; below SERIES_C that of C's and D's.
-SERIES_A = 1e-4
-SERIES_C = 1e-2
+# (tests/test_geometry.py checks the three against each other across them). Below _SERIES_A the
+# first omitted term of A's and B's series is < 1e-17 relative; below _SERIES_C that of C's and D's.
+_SERIES_A = 1e-4
+_SERIES_C = 1e-2
 
 
 def _coeffs(t2, xp=np):
@@ -99,11 +97,11 @@ def _coeffs(t2, xp=np):
 
     Written once for numpy and torch (``xp`` is the array module). ``1 - cos θ`` loses
     ~|log10 θ²| digits, so B is ``2 sin²(θ/2)/θ²``; ``θ - sin θ`` cancels, so C is its Taylor
-    series below ``SERIES_C``. θ is taken from θ² only where θ is not small, so that the torch
+    series below ``_SERIES_C``. θ is taken from θ² only where θ is not small, so that the torch
     map has finite gradients at ξ = 0 (the point where the tracker's Jacobians are taken).
     """
-    small = t2 < SERIES_A**2
-    series = t2 < SERIES_C**2
+    small = t2 < _SERIES_A**2
+    series = t2 < _SERIES_C**2
     th = xp.sqrt(xp.where(small, xp.ones_like(t2), t2))
     A = xp.where(small, 1 - t2 / 6, xp.sin(th) / th)
     half = xp.sin(0.5 * th) / th
@@ -113,15 +111,17 @@ def _coeffs(t2, xp=np):
     return A, B, C
 
 
-def _coeffs1(t2: float) -> tuple[float, float, float]:
-    """:func:`_coeffs` for one float (the single-vector path; ~20x cheaper than numpy on scalars)."""
-    if t2 < SERIES_A**2:
+def coeffs1(t2: float) -> tuple[float, float, float]:
+    """:func:`_coeffs` for one float: the single-vector path (:func:`exp6`), and the compiled PnP
+    refinement, which has numba compile this very function (math on floats only, no calls into the
+    package), so that the core itself stays free of numba."""
+    if t2 < _SERIES_A**2:
         A, B = 1 - t2 / 6, 0.5 - t2 / 24
     else:
         th = math.sqrt(t2)
         half = math.sin(0.5 * th) / th
         A, B = math.sin(th) / th, 2 * half * half
-    if t2 < SERIES_C**2:
+    if t2 < _SERIES_C**2:
         C = 1 / 6 - t2 / 120 + t2 * t2 / 5040
     else:
         th = math.sqrt(t2)
@@ -131,8 +131,8 @@ def _coeffs1(t2: float) -> tuple[float, float, float]:
 
 def _log_D(theta, xp=np):
     """``D = (1 - A/(2B))/θ²`` of ``V⁻¹ = I - W/2 + D W²``; the difference cancels near 0, so D by
-    its Taylor series below ``SERIES_C`` (first omitted term < 1e-18)."""
-    series = theta < SERIES_C
+    its Taylor series below ``_SERIES_C`` (first omitted term < 1e-18)."""
+    series = theta < _SERIES_C
     th = xp.where(series, xp.ones_like(theta), theta)
     t2 = theta * theta
     A = xp.sin(th) / th
@@ -169,7 +169,7 @@ def so3_log(R: np.ndarray) -> np.ndarray:
     d = R[..., 1, 0] - R[..., 0, 1]
     s2 = 0.5 * np.sqrt(a * a + b * b + d * d)  # sin θ
     th = np.arctan2(s2, (R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2] - 1.0) * 0.5)
-    small = th < SERIES_A
+    small = th < _SERIES_A
     k = np.where(small, 0.5 + th * th / 12.0, th / (2.0 * np.where(small, 1.0, s2)))  # θ / (2 sin θ)
     w = np.stack([a * k, b * k, d * k], -1)
     near_pi = th > math.pi - 1e-3
@@ -219,7 +219,7 @@ def exp6(xi) -> np.ndarray:
     one increment per iteration, where numpy's per-call overhead on 3x3 blocks would dominate."""
     vx, vy, vz, wx, wy, wz = (float(x) for x in xi)
     th2 = wx * wx + wy * wy + wz * wz
-    A, B, C = _coeffs1(th2)
+    A, B, C = coeffs1(th2)
     # W = hat(w); W^2 = w w^T - th2 I
     xx, yy, zz, xy, xz, yz = wx * wx, wy * wy, wz * wz, wx * wy, wx * wz, wy * wz
     r00, r11, r22 = 1.0 + B * (xx - th2), 1.0 + B * (yy - th2), 1.0 + B * (zz - th2)
@@ -252,10 +252,10 @@ def log6(T: np.ndarray) -> np.ndarray:
     th = math.atan2(s2, (float(R[0, 0] + R[1, 1] + R[2, 2]) - 1.0) * 0.5)
     if th > math.pi - 1e-3:
         return se3_log(np.asarray(T, dtype=np.float64))
-    k = 0.5 + th * th / 12.0 if th < SERIES_A else th / (2.0 * s2)  # θ / (2 sin θ)
+    k = 0.5 + th * th / 12.0 if th < _SERIES_A else th / (2.0 * s2)  # θ / (2 sin θ)
     wx, wy, wz = k * a, k * b, k * d
     th2 = th * th
-    if th < SERIES_C:
+    if th < _SERIES_C:
         D = 1 / 12 + th2 / 720 + th2 * th2 / 30240
     else:
         half = math.sin(0.5 * th) / th

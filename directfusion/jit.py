@@ -19,6 +19,12 @@ Decorate with :data:`kernel`. Its settings, and why:
   count (two runs of ``reconstruct`` give the same bytes), and the CPU a kernel reports is the CPU it
   used.
 
+A kernel may call a plain function of another module that numba can compile (math on numbers,
+nothing of the package), wrapped in :data:`kernel` there, as slam/orbpnp.py does with
+:func:`directfusion.geometry.coeffs1`: one definition, the core left free of numba. numba checks
+only the calling kernel's own file for changes, so after editing such a function delete the
+caller's cached files (``__pycache__/*.nbi``, ``*.nbc``) or touch its module; a clean clone has none.
+
 Kernels take and return numpy arrays of explicit dtypes (float64 unless a test says float32 is
 exact enough) and contiguous layouts; callers convert once, outside loops.
 """

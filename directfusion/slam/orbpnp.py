@@ -16,14 +16,13 @@ For a point ``X`` of ``ref`` seen in ``cur`` at ``Y = T_cur_ref X``, the perturb
 from __future__ import annotations
 
 import logging
-import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from directfusion.camera import Intrinsics
 from directfusion.errors import TrackingError
-from directfusion.geometry import SERIES_A, hat, inv_T, make_T, so3_exp
+from directfusion.geometry import coeffs1, hat, inv_T, make_T, so3_exp
 from directfusion.jit import kernel
 from directfusion.slam.relocalise import OrbFeatures
 
@@ -407,20 +406,19 @@ def _solve_spd6(A, g, d):
     return True
 
 
+#: geometry's own coefficients of the SO(3) exponential, compiled for the kernels below
+_coeffs1 = kernel(coeffs1)
+
+
 @kernel
 def _apply_left(R, t, d):
-    """``(exp(w) R, exp(w) t + v)`` for the step ``d = (v, w)``. ``exp(w)`` is
-    :func:`directfusion.geometry.exp6`'s rotation written out for the compiled solver (the core
-    stays free of numba): the same coefficients, thresholds and expressions, so the same bits
+    """``(exp(w) R, exp(w) t + v)`` for the step ``d = (v, w)``: ``exp(w)`` is
+    :func:`directfusion.geometry.exp6`'s rotation, from the same coefficients (geometry's
+    :func:`~directfusion.geometry.coeffs1`, compiled) and the same expressions, so the same bits
     (tests/slam/test_orbpnp.py checks it against exp6 from 1e-9 to pi)."""
     wx, wy, wz = d[3], d[4], d[5]
     th2 = wx * wx + wy * wy + wz * wz
-    if th2 < SERIES_A**2:
-        A, B = 1 - th2 / 6, 0.5 - th2 / 24
-    else:
-        th = math.sqrt(th2)
-        half = math.sin(0.5 * th) / th
-        A, B = math.sin(th) / th, 2 * half * half
+    A, B, _ = _coeffs1(th2)
     xx, yy, zz, xy, xz, yz = wx * wx, wy * wy, wz * wz, wx * wy, wx * wz, wy * wz
     E = np.empty((3, 3))
     E[0, 0], E[1, 1], E[2, 2] = 1.0 + B * (xx - th2), 1.0 + B * (yy - th2), 1.0 + B * (zz - th2)
