@@ -6,7 +6,7 @@ with a few thousand selected pixels or features the calls, not the arithmetic, d
 the same computation written as one loop over the elements and compiled by numba: one pass, no
 temporaries. Every kernel keeps a plain-numpy reference in its tests, which it must match.
 
-Decorate with :data:`kernel`. Its settings, and why:
+Decorate with :func:`kernel`. Its settings, and why:
 
 - ``cache=True``: the machine code is stored beside the module (in ``__pycache__``, or numba's user
   cache where the package is read-only) and loaded by later runs, so compiling (seconds) happens on
@@ -20,8 +20,8 @@ Decorate with :data:`kernel`. Its settings, and why:
   used.
 
 A kernel may call a plain function of another module that numba can compile (math on numbers,
-nothing of the package), wrapped in :data:`kernel` there, as slam/orbpnp.py does with
-:func:`directfusion.geometry.coeffs1`: one definition, the core left free of numba. numba checks
+nothing of the package), wrapped by :func:`kernel` in the caller's module, as slam/orbpnp.py does
+with :func:`directfusion.geometry.coeffs1`: one definition, the core left free of numba. numba checks
 only the calling kernel's own file for changes, so after editing such a function delete the
 caller's cached files (``__pycache__/*.nbi``, ``*.nbc``) or touch its module; a clean clone has none.
 
